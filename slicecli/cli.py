@@ -15,8 +15,10 @@ import click
 # name -> "module:attribute". One line per subcommand; keep alphabetical.
 COMMANDS = {
     "import-poses": "slicecli.commands.import_poses:import_poses",
+    "inspect": "slicecli.commands.inspect:inspect",
     "localize": "slicecli.commands.localize:localize",
     "summary": "slicecli.commands.summary:summary",
+    "synth": "slicecli.commands.synth:synth",
 }
 
 
@@ -29,7 +31,20 @@ class LazyGroup(click.Group):
         if target is None:
             return None
         module, attr = target.split(":")
-        return getattr(importlib.import_module(module), attr)
+        try:
+            return getattr(importlib.import_module(module), attr)
+        except ImportError as exc:  # e.g. an optional dependency is missing: say so, keep --help working
+            return _unavailable(name, exc)
+
+
+def _unavailable(name, exc):
+    from slicecli.errors import SlicecliError
+
+    def callback(**_):
+        raise SlicecliError(f"command '{name}' is unavailable: {exc}")
+
+    return click.Command(name, callback=callback, help=f"(unavailable: {exc})",
+                         context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})

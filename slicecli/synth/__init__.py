@@ -1,0 +1,40 @@
+"""Synthetic city generator: a procedural 2.5-D world rendered to aerial tiles, ground panoramas
+and depth, written in the real VIGOR layout (SPEC 5.1).
+
+Entry point: :func:`main` (``slicecli synth``). Stages, one module each:
+:mod:`~slicecli.synth.config` (parameters and presets), :mod:`~slicecli.synth.world` (the vector
+world), :mod:`~slicecli.synth.raster` (top-down tiles), :mod:`~slicecli.synth.pano` (panoramas and
+depth), :mod:`~slicecli.synth.writer` (files).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from slicecli.synth.config import DIFFICULTY_PRESETS, SIZE_PRESETS, SynthConfig, make_config
+
+__all__ = ["main", "make_config", "SynthConfig", "SIZE_PRESETS", "DIFFICULTY_PRESETS"]
+
+
+def main(conf: SynthConfig, out_dir, *, overwrite: bool = False, progress: bool = True) -> Path:
+    """Generate every city of ``conf`` under ``out_dir``; returns ``out_dir`` as a Path.
+
+    Identical ``conf`` gives identical bytes. Refuses to write into an existing city unless
+    ``overwrite`` (then that city's files are replaced).
+    """
+    from slicecli.synth.writer import prepare_out, write_city
+
+    out = Path(out_dir)
+    prepare_out(conf, out, overwrite)
+    if not progress:
+        for i in range(len(conf.cities)):
+            write_city(conf, i, out, None)
+        return out
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*cols, console=Console(stderr=True)) as bar:
+        for i in range(len(conf.cities)):
+            write_city(conf, i, out, bar)
+    return out

@@ -23,7 +23,8 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/slicecli localize --slice-poses sample_data/slice_poses/sample_poses.csv \
 	    --out demo_out/loc.csv
-	$(VENV)/bin/slicecli summary --loc demo_out/loc.csv
+	$(VENV)/bin/slicecli summary --loc demo_out/loc.csv \
+	    --truth sample_data/slice_poses/sample_truth.csv --mpp 0.111262
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)

@@ -12,6 +12,21 @@ import tempfile
 from pathlib import Path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _mkstemp_like_open(path: Path, suffix: str) -> Path:
+    """A temporary sibling with the permissions a plain ``open(path, 'w')`` would give
+    (mkstemp makes 0600 files, which would surprise users sharing results)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())
+    return Path(tmp)
+
+
 @contextlib.contextmanager
 def atomic_path(path, suffix: str | None = None):
     """Yield a temporary path next to ``path``; on success it is renamed to ``path``.
@@ -20,9 +35,7 @@ def atomic_path(path, suffix: str | None = None):
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or ".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
+    tmp = _mkstemp_like_open(path, suffix or ".tmp")
     try:
         yield tmp
         os.replace(tmp, path)
@@ -52,9 +65,7 @@ def atomic_group(paths):
     try:
         for p in paths:
             p.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-            os.close(fd)
-            tmps.append(Path(tmp))
+            tmps.append(_mkstemp_like_open(p, ".tmp"))
         yield tmps
         for tmp, p in zip(tmps, paths):
             os.replace(tmp, p)

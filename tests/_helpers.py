@@ -14,3 +14,21 @@ def consistent_slices(cam, psi, n, dist):
     return np.asarray(cam, float) + np.asarray(dist, float)[:, None] * u
 
 
+
+
+def run_cli(capsys, *args):
+    """Run the slicecli entry point in-process; returns (exit code, stdout, stderr)."""
+    from slicecli.cli import main
+
+    code = 0
+    try:
+        main([str(a) for a in args])
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def write_poses(path, rows, header="query_id,slice,x,y,heading"):
+    path.write_text(header + "\n" + "\n".join(",".join(map(str, r)) for r in rows) + "\n")
+    return path

@@ -1,0 +1,1 @@
+"""Click commands; each is a thin layer over one stage module's ``main``."""

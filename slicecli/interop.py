@@ -1,0 +1,103 @@
+"""Stage: import-poses — per-slice outputs of other tools -> the slice-pose CSV (SPEC 5.2).
+
+``slice-loc-npy``: the public Slice-Loc code writes ``Pose3DoF/<flag>.npy`` per panorama, an
+``n x 4`` float array ``x, y, cos, sin`` per slice in that slice's rotated ``F x F`` frame
+(F = 512). Restoration (SPEC 5.4): rotate ``(x, y)`` about ``(F/2, F/2)`` with
+``[[cos t, sin t], [-sin t, cos t]]`` where ``t = -w`` and ``w = 360 i / n + 90`` wrapped to
+``(0, 360]``; the orientation ``o = atan2(sin, cos)`` in ``[0, 360)`` gives the slice's camera
+heading ``o + 90`` in this project's convention.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+FORMATS = ("slice-loc-npy",)
+
+
+@dataclass
+class ImportConf:
+    """frame_size: side of the rotated slice frame (px); tile_size: side of the tile the poses
+    should be expressed in (px; scale = tile_size / frame_size); skip_bad: skip bad files."""
+
+    format: str = "slice-loc-npy"
+    frame_size: float = 512.0
+    tile_size: float | None = None
+    skip_bad: bool = False
+
+
+def restore_slice_loc(arr, frame_size: float = 512.0):
+    """Rotation restoration of one Slice-Loc ``(n, 4)`` array.
+
+    Returns ``xy (n, 2)`` in the unrotated ``frame_size`` tile frame (px) and ``heading (n,)``
+    (deg in [0, 360)).
+    """
+    arr = np.asarray(arr, dtype=np.float64)
+    n = arr.shape[0]
+    w = np.mod(360.0 * np.arange(n) / n + 90.0, 360.0)
+    w = np.where(w == 0.0, 360.0, w)  # (0, 360], as the reference wraps it
+    t = np.deg2rad(-w)
+    c0 = frame_size / 2.0
+    dx, dy = arr[:, 0] - c0, arr[:, 1] - c0
+    x = np.cos(t) * dx + np.sin(t) * dy + c0
+    y = -np.sin(t) * dx + np.cos(t) * dy + c0
+    o = np.mod(np.rad2deg(np.arctan2(arr[:, 3], arr[:, 2])), 360.0)
+    return np.stack([x, y], axis=1), np.mod(o + 90.0, 360.0)
+
+
+def _load_one(path: Path):
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise SlicecliError(f"not a readable .npy array ({str(exc).splitlines()[0][:80]})", path=path) from None
+    if arr.ndim != 2 or arr.shape[1] != 4:
+        raise SlicecliError(f"expected an n x 4 array (x, y, cos, sin), got shape {arr.shape}", path=path)
+    if arr.shape[0] < 3:
+        raise SlicecliError(f"{arr.shape[0]} slice(s); OSA-CVL needs at least 3", path=path)
+    if not np.issubdtype(arr.dtype, np.number):
+        raise SlicecliError(f"expected a numeric array, got dtype {arr.dtype}", path=path)
+    if not np.isfinite(arr).all():
+        r = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
+        raise SlicecliError(f"non-finite value in slice {r}", path=path)
+    if np.all(np.hypot(arr[:, 2], arr[:, 3]) == 0):
+        raise SlicecliError("orientation (cos, sin) is zero for every slice", path=path)
+    return arr
+
+
+def main(conf, src_dir, out) -> Path:
+    """Convert every ``*.npy`` in ``src_dir`` (query_id = file stem) to a slice-pose CSV."""
+    conf = conf if isinstance(conf, ImportConf) else ImportConf(**(conf or {}))
+    return import_dir(conf, src_dir, out)[0]
+
+
+def import_dir(conf: ImportConf, src_dir, out):
+    from slicecli.formats import write_slice_poses
+
+    if conf.format not in FORMATS:
+        raise SlicecliError(f"unknown format {conf.format!r}; known: {', '.join(FORMATS)}")
+    src = Path(src_dir)
+    if not src.is_dir():
+        raise SlicecliError("not a directory" if src.exists() else "directory not found", path=src)
+    files = sorted(src.glob("*.npy"))
+    if not files:
+        raise SlicecliError("no .npy files in directory", path=src)
+    scale = 1.0 if conf.tile_size is None else conf.tile_size / conf.frame_size
+    records, skipped = [], []
+    for f in files:
+        try:
+            arr = _load_one(f)
+        except SlicecliError as err:
+            if not conf.skip_bad:
+                raise
+            skipped.append(str(err))
+            continue
+        xy, hd = restore_slice_loc(arr, conf.frame_size)
+        records.append((f.stem, "", xy * scale, hd, None))
+    if not records:
+        raise SlicecliError(f"no usable file ({len(skipped)} skipped)", path=src)
+    return write_slice_poses(out, records), len(records), skipped

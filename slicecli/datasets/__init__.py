@@ -1,0 +1,1 @@
+"""Dataset readers. :mod:`slicecli.datasets.vigor`: the VIGOR layout (real and synthetic)."""

@@ -1,0 +1,412 @@
+"""Reader for the VIGOR layout (SPEC 5.1): the real dataset and the synthetic cities of
+:mod:`slicecli.synth` alike.
+
+::
+
+    <root>/<City>/panorama/<panoid>,<lat>,<lon>,.jpg
+    <root>/<City>/satellite/satellite_<lat>_<lon>.png
+    <root>/<City>/depth/<panoid>.png | .npy                 (synthetic / DReSS-D style; optional)
+    <root>/<City>/meta.json                                 (synthetic only)
+    <root>/splits/<City>/satellite_list.txt
+    <root>/splits/<City>/same_area_balanced_{train,test}.txt
+    <root>/splits/<City>/pano_label_balanced.txt            (cross-area)
+
+A split line has 13 whitespace-separated tokens: the panorama name, then four ``sat d0 d1``
+groups (positive first, then three semi-positives); the camera is at pixel
+``x = S/2 - d1, y = S/2 + d0`` of tile ``sat`` (SPEC tile frame). Files may be CRLF or LF, with or
+without a final newline.
+
+Metres per pixel: real cities from SPEC's table (at 640 px), synthetic cities from their
+``meta.json``. Real split offsets are in pixels of the 640 px tile; if the stored tiles have another
+size, offsets and metres per pixel are rescaled to the stored size.
+
+Main entry: :func:`read_split` -> :class:`Split` of :class:`Query`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.geo import latlon_to_tile_pixel
+
+#: Metres per pixel of the real VIGOR tiles at 640 px (SPEC 5.1, as used by CCVPE).
+REAL_METERS_PER_PIXEL = {"NewYork": 0.113248, "Seattle": 0.100817, "SanFrancisco": 0.118141,
+                         "Chicago": 0.111262}
+REAL_TILE_SIZE = 640
+#: VIGOR's cross-area setting: train on two cities, test on the two others.
+CROSS_AREA = {"train": ("NewYork", "Seattle"), "test": ("SanFrancisco", "Chicago")}
+SPLIT_FILES = {
+    "same_area_train": "same_area_balanced_train.txt",
+    "same_area_test": "same_area_balanced_test.txt",
+    "cross_area": "pano_label_balanced.txt",
+}
+
+
+@dataclass(frozen=True)
+class TileRef:
+    """One tile of a query: file name and path, centre lat/lon (deg), the split file's offsets
+    ``d0, d1`` (px of the stored tile) and the camera pixel ``x, y`` they give (px)."""
+
+    name: str
+    path: Path
+    lat: float
+    lon: float
+    d0: float
+    d1: float
+    x: float
+    y: float
+
+
+@dataclass(frozen=True)
+class Query:
+    """One panorama of a split.
+
+    ``query_id`` is the panoid; ``pano`` the file name; ``lat, lon`` the camera (deg) from the name;
+    ``positive`` the tile whose central quarter holds the camera, ``semi_positives`` the other
+    three; ``gt_x, gt_y`` the camera pixel in the positive (px); ``depth_path`` the per-pixel range
+    map if the dataset has one (see :func:`load_depth`); ``heading_deg`` the panorama's heading
+    (VIGOR panoramas are north-aligned: 0); ``line`` the 1-based line in the split file.
+    """
+
+    query_id: str
+    pano: str
+    pano_path: Path
+    lat: float
+    lon: float
+    positive: TileRef
+    semi_positives: tuple
+    depth_path: Path | None
+    heading_deg: float
+    line: int
+
+    @property
+    def gt_x(self) -> float:
+        return self.positive.x
+
+    @property
+    def gt_y(self) -> float:
+        return self.positive.y
+
+    @property
+    def tiles(self) -> tuple:
+        """(positive, *semi_positives)."""
+        return (self.positive,) + tuple(self.semi_positives)
+
+
+@dataclass
+class CityInfo:
+    """Per-city facts: tile size (px), metres per pixel (and where that number came from),
+    the synthetic ``meta.json`` if any, and the depth encoding."""
+
+    root: Path
+    city: str
+    tile_size: int
+    meters_per_pixel: float
+    mpp_source: str
+    synthetic: bool
+    meta: dict | None = None
+    offset_scale: float = 1.0  # stored px per split-file px (real tiles resized from 640)
+    depth_unit_m: float = 0.01
+
+    @property
+    def city_dir(self) -> Path:
+        return self.root / self.city
+
+
+@dataclass
+class Split:
+    """A parsed split file: the queries, the lines skipped (with ``skip_bad``) and file counts."""
+
+    info: CityInfo
+    path: Path
+    queries: list
+    skipped: list = field(default_factory=list)  # (line, reason)
+    missing_panoramas: int = 0
+    missing_tiles: int = 0
+    bad_images: int = 0
+    malformed_lines: int = 0
+
+    def __len__(self):
+        return len(self.queries)
+
+    def __iter__(self):
+        return iter(self.queries)
+
+    @property
+    def tile_size(self) -> int:
+        return self.info.tile_size
+
+    @property
+    def meters_per_pixel(self) -> float:
+        return self.info.meters_per_pixel
+
+
+# --------------------------------------------------------------------------------------------
+# names
+
+def _float(tok, what, path, line):
+    try:
+        v = float(tok)
+    except ValueError:
+        raise SlicecliError(f"{what} {tok!r} is not a number", path=path, line=line) from None
+    if not math.isfinite(v):
+        raise SlicecliError(f"{what} {tok!r} is not finite", path=path, line=line)
+    return v
+
+
+def parse_pano_name(name: str, *, path=None, line=None):
+    """``'<panoid>,<lat>,<lon>,.jpg'`` -> ``(panoid, lat, lon)``."""
+    parts = name.split(",")
+    if len(parts) != 4 or parts[3] != ".jpg" or not parts[0]:
+        raise SlicecliError(f"panorama name {name!r} is not '<panoid>,<lat>,<lon>,.jpg'", path=path,
+                            line=line)
+    lat = _float(parts[1], "panorama latitude", path, line)
+    lon = _float(parts[2], "panorama longitude", path, line)
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise SlicecliError(f"panorama lat/lon out of range in {name!r}", path=path, line=line)
+    return parts[0], lat, lon
+
+
+def parse_tile_name(name: str, *, path=None, line=None):
+    """``'satellite_<lat>_<lon>.png'`` -> ``(lat, lon)`` of the tile centre."""
+    if not (name.startswith("satellite_") and name.endswith(".png")):
+        raise SlicecliError(f"tile name {name!r} is not 'satellite_<lat>_<lon>.png'", path=path, line=line)
+    parts = name[len("satellite_"):-len(".png")].split("_")
+    if len(parts) != 2:
+        raise SlicecliError(f"tile name {name!r} is not 'satellite_<lat>_<lon>.png'", path=path, line=line)
+    lat = _float(parts[0], "tile latitude", path, line)
+    lon = _float(parts[1], "tile longitude", path, line)
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise SlicecliError(f"tile lat/lon out of range in {name!r}", path=path, line=line)
+    return lat, lon
+
+
+def parse_split_line(text: str, *, path=None, line=None):
+    """A 13-token split line -> ``(pano_name, [(tile_name, d0, d1)] * 4)``."""
+    tok = text.split()
+    if len(tok) != 13:
+        raise SlicecliError(f"expected 13 whitespace-separated tokens, got {len(tok)}", path=path,
+                            line=line)
+    groups = []
+    for g in range(4):
+        sat, d0, d1 = tok[1 + 3 * g: 4 + 3 * g]
+        groups.append((sat, _float(d0, "offset d0", path, line), _float(d1, "offset d1", path, line)))
+    return tok[0], groups
+
+
+# --------------------------------------------------------------------------------------------
+# files
+
+def _png_size(path: Path):
+    """(width, height) from a PNG header, or None if it is not a PNG."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+def image_problem(path: Path) -> str | None:
+    """Cheap structural check (no decoding): None if ``path`` looks like a complete PNG or JPEG,
+    else what is wrong (missing, empty, not an image, truncated)."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        return "missing"
+    if size == 0:
+        return "empty file"
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+        fh.seek(max(0, size - 64))
+        tail = fh.read().rstrip(b"\x00")
+    if head == b"\x89PNG\r\n\x1a\n":
+        return None if tail.endswith(b"IEND\xaeB`\x82") else "truncated PNG (no IEND chunk)"
+    if head[:2] == b"\xff\xd8":
+        return None if tail.endswith(b"\xff\xd9") else "truncated JPEG (no end-of-image marker)"
+    return "not a PNG or JPEG file"
+
+
+def read_meta(root, city) -> dict | None:
+    """The synthetic city's ``meta.json``, or None if there is none (real VIGOR)."""
+    p = Path(root) / city / "meta.json"
+    if not p.exists():
+        return None
+    try:
+        meta = json.loads(p.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise SlicecliError(f"invalid JSON: {exc.msg}", path=p, line=exc.lineno) from None
+    for k in ("meters_per_pixel", "tile_size"):
+        if k not in meta:
+            raise SlicecliError(f"meta.json lacks {k!r}", path=p)
+    return meta
+
+
+def city_info(root, city) -> CityInfo:
+    """Tile size and metres per pixel of ``city``: from meta.json (synthetic) or SPEC (real)."""
+    root = Path(root)
+    if not (root / city).is_dir():
+        raise SlicecliError(f"no city directory {city!r} under the dataset root", path=root / city)
+    meta = read_meta(root, city)
+    if meta is not None:
+        depth = meta.get("depth", {})
+        return CityInfo(root, city, int(meta["tile_size"]), float(meta["meters_per_pixel"]),
+                        "meta.json", True, meta, 1.0, float(depth.get("unit_m", 0.01)))
+    if city not in REAL_METERS_PER_PIXEL:
+        raise SlicecliError(f"city {city!r} is neither a real VIGOR city ({', '.join(REAL_METERS_PER_PIXEL)}) "
+                            "nor has a meta.json", path=root / city)
+    size = REAL_TILE_SIZE
+    sat = root / city / "satellite"
+    first = next(iter(sorted(sat.glob("satellite_*.png"))), None) if sat.is_dir() else None
+    if first is not None and (wh := _png_size(first)) is not None:
+        size = wh[0]
+    scale = size / REAL_TILE_SIZE
+    return CityInfo(root, city, size, REAL_METERS_PER_PIXEL[city] / scale,
+                    f"SPEC 5.1 table ({REAL_METERS_PER_PIXEL[city]} m/px at 640 px)", False, None, scale)
+
+
+def split_path(root, city, split) -> Path:
+    """Resolve ``split``: a name in :data:`SPLIT_FILES`, a file name under ``splits/<City>/``, or a path."""
+    root = Path(root)
+    if split in SPLIT_FILES:
+        return root / "splits" / city / SPLIT_FILES[split]
+    p = Path(split)
+    if p.exists() or p.is_absolute() or len(p.parts) > 1:
+        return p
+    return root / "splits" / city / p
+
+
+def read_satellite_list(root, city) -> list:
+    """Tile file names of ``splits/<City>/satellite_list.txt`` (CRLF or LF)."""
+    p = Path(root) / "splits" / city / "satellite_list.txt"
+    if not p.exists():
+        raise SlicecliError("satellite list not found", path=p)
+    return [t.strip() for t in _read_lines(p) if t.strip()]
+
+
+def _read_lines(path: Path):
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise SlicecliError("split file not found", path=path) from None
+    except IsADirectoryError:
+        raise SlicecliError("split file is a directory", path=path) from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise SlicecliError("not UTF-8 text", path=path, line=line) from None
+    return text.splitlines()  # handles CRLF, LF and a missing final newline
+
+
+def read_split(root, city, split="same_area_test", *, skip_bad: bool = False,
+               check_files: bool = True, check_images: bool = True) -> Split:
+    """Parse one split file of ``city`` into queries with their tiles and camera pixels.
+
+    ``split``: ``same_area_train`` | ``same_area_test`` | ``cross_area`` or a path. Bad lines
+    (malformed, camera outside its tile, missing or truncated files when ``check_files`` /
+    ``check_images``) raise :class:`SlicecliError` naming the split file and line; with
+    ``skip_bad`` they are skipped and counted instead.
+    """
+    root = Path(root)
+    info = city_info(root, city)
+    path = split_path(root, city, split)
+    lines = _read_lines(path)
+    S = info.tile_size
+    city_dir = root / city
+    res = Split(info=info, path=path, queries=[])
+    file_state: dict = {}
+
+    def problem(p: Path):
+        if p not in file_state:
+            file_state[p] = (image_problem(p) if check_images else (None if p.exists() else "missing"))
+        return file_state[p]
+
+    for no, text in enumerate(lines, start=1):
+        if not text.strip():
+            continue
+        try:
+            pano, groups = parse_split_line(text, path=path, line=no)
+            panoid, lat, lon = parse_pano_name(pano, path=path, line=no)
+            tiles = []
+            for g, (sat, d0, d1) in enumerate(groups):
+                tlat, tlon = parse_tile_name(sat, path=path, line=no)
+                d0s, d1s = d0 * info.offset_scale, d1 * info.offset_scale
+                x, y = S / 2 - d1s, S / 2 + d0s
+                if not (-1.0 <= x <= S + 1.0 and -1.0 <= y <= S + 1.0):
+                    raise SlicecliError(f"camera pixel ({x:.1f}, {y:.1f}) from offsets of {sat} lies "
+                                        f"outside the {S} px tile", path=path, line=no)
+                tiles.append(TileRef(sat, city_dir / "satellite" / sat, tlat, tlon, d0s, d1s, x, y))
+            pano_path = city_dir / "panorama" / pano
+            if check_files:
+                why = problem(pano_path)
+                if why:
+                    kind = "missing_panoramas" if why == "missing" else "bad_images"
+                    raise _FileError(kind, f"panorama {pano_path}: {why}", path=path, line=no)
+                for t in tiles:
+                    why = problem(t.path)
+                    if why:
+                        kind = "missing_tiles" if why == "missing" else "bad_images"
+                        raise _FileError(kind, f"tile {t.path}: {why}", path=path, line=no)
+        except _FileError as exc:
+            if not skip_bad:
+                raise SlicecliError(exc.message, path=path, line=no) from None
+            setattr(res, exc.kind, getattr(res, exc.kind) + 1)
+            res.skipped.append((no, exc.message))
+            continue
+        except SlicecliError as exc:
+            if not skip_bad:
+                raise
+            res.malformed_lines += 1
+            res.skipped.append((no, exc.message))
+            continue
+        depth = None
+        for ext in (".png", ".npy"):
+            if (city_dir / "depth" / f"{panoid}{ext}").exists():
+                depth = city_dir / "depth" / f"{panoid}{ext}"
+                break
+        heading = float(info.meta.get("heading_deg", 0.0)) if info.meta else 0.0
+        res.queries.append(Query(panoid, pano, pano_path, lat, lon, tiles[0], tuple(tiles[1:]), depth,
+                                 heading, no))
+    return res
+
+
+class _FileError(SlicecliError):
+    def __init__(self, kind, message, **kw):
+        super().__init__(message, **kw)
+        self.kind = kind
+        self.message = message
+
+
+def camera_pixel_from_latlon(query: Query, tile: TileRef, info: CityInfo):
+    """Camera pixel ``(x, y)`` in ``tile`` computed from the lat/lon in the file names (px).
+
+    Independent of the split file's offsets; for a consistent dataset the two agree to ~1 px
+    (real VIGOR: the names' 6-decimal lat/lon are ~0.1 m).
+    """
+    return latlon_to_tile_pixel(query.lat, query.lon, tile.lat, tile.lon, info.meters_per_pixel,
+                                info.tile_size)
+
+
+def load_depth(path, unit_m: float = 0.01) -> np.ndarray:
+    """(H, W) float32 range along each viewing ray, metres; 0 = no depth (sky).
+
+    ``.png``: 16-bit, value * ``unit_m`` (synthetic cities: centimetres, ``meta.json['depth']``);
+    ``.npy``: float32 metres, where non-finite values are also mapped to 0.
+    """
+    import cv2
+
+    path = Path(path)
+    if path.suffix == ".npy":
+        d = np.load(path).astype(np.float32)
+        d[~np.isfinite(d)] = 0
+        return d
+    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d is None or d.dtype != np.uint16 or d.ndim != 2:
+        raise SlicecliError("depth map is not a single-channel 16-bit PNG", path=path)
+    return d.astype(np.float32) * np.float32(unit_m)

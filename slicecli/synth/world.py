@@ -529,3 +529,36 @@ def sample_cameras(world: World, n: int, rng: np.random.Generator, lo: float, hi
 
 
 W_CAR_CLEAR = float(np.hypot(CAR_LENGTH_M, CAR_WIDTH_M) / 2)
+
+
+def world_from_parts(buildings=(), trees=(), cars=(), size_m: float = 100.0, sun=(180.0, 45.0)) -> World:
+    """A hand-made world (for tests and figures): no roads or blocks, just the given objects.
+
+    buildings: iterable of ``(polygon (k, 2) m, height m)``; trees: ``(x, y, radius, centre
+    height)``; cars: ``(x, y, heading_deg)``. Colours are fixed greys.
+    """
+    polys, hs = [], []
+    for poly, h in buildings:
+        poly = np.asarray(poly, float)
+        polys.append(poly if _area(poly) > 0 else poly[::-1])
+        hs.append(float(h))
+    n = len(polys)
+    verts = np.concatenate(polys) if polys else np.zeros((0, 2))
+    start = np.concatenate([[0], np.cumsum([len(p) for p in polys])]).astype(np.int64)
+    bbox = np.array([[p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()] for p in polys]).reshape(-1, 4)
+    t = np.asarray(list(trees), float).reshape(-1, 4)
+    cq = np.array([_car_quad(np.array([x, y]), np.array([np.sin(np.radians(a)), -np.cos(np.radians(a))]))
+                   for x, y, a in cars]).reshape(-1, 4, 2)
+    grey = np.full((n, 3), 150.0)
+    return World(
+        size_m=float(size_m), seed=0, style={"grass_tint": 0.0}, sun_aerial=tuple(sun), sun_ground=tuple(sun),
+        block_curb=np.zeros((0, 4, 2)), block_lot=np.zeros((0, 4, 2)), block_kind=np.zeros(0, np.int64),
+        road_seg=np.zeros((0, 2, 2)), road_seg_width=np.zeros(0),
+        mark_quads=np.zeros((0, 4, 2)), mark_color=np.zeros((0, 3)),
+        bld_verts=verts, bld_start=start, bld_height=np.array(hs), bld_facade=grey, bld_roof=grey * 0.8,
+        bld_window=np.tile([3.0, 3.2, 0.5, 0.5], (n, 1)), bld_bbox=bbox,
+        roofbox_quads=np.zeros((0, 4, 2)), roofbox_color=np.zeros((0, 3)),
+        tree_xy=t[:, :2], tree_r=t[:, 2], tree_zc=t[:, 3], tree_color=np.tile([60.0, 110.0, 50.0], (len(t), 1)),
+        car_quads=cq, car_color=np.full((len(cq), 3), 120.0), gcar_quads=cq, gcar_color=np.full((len(cq), 3), 120.0),
+        noise=np.zeros((512, 512), np.float32),
+    )

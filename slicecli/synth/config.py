@@ -72,7 +72,7 @@ class SynthConfig:
 SIZE_PRESETS = {
     # ~0.5 km, small tiles (same ~70 m footprint as VIGOR), committed under sample_data/.
     "sample": dict(
-        world_size_m=500.0,
+        world_size_m=460.0,
         tile_size_px=256,
         meters_per_pixel=0.275,
         panos_per_city=24,

@@ -88,6 +88,17 @@ def _write_text(path: Path, text: str) -> None:
     _write_bytes(path, text.encode("utf-8"))
 
 
+def pano_appearance(conf: SynthConfig, city_index: int, k: int) -> Appearance:
+    """The ground capture's look for panorama ``k``: light, gamma and colour drawn per panorama."""
+    prng = np.random.default_rng(np.random.SeedSequence([int(conf.seed), city_index, 11, k]))
+    common = prng.uniform(-1, 1)
+    gain = 1.0 + conf.light_change * common + conf.color_shift * prng.normal(0, 1, 3)
+    return Appearance(gain=tuple(np.clip(gain, 0.4, 1.8).tolist()),
+                      gamma=float(1.0 + conf.light_change * prng.uniform(-1, 1)),
+                      season=conf.season, texture=conf.texture_noise, texture_cell_m=conf.texture_cell_m,
+                      shadow_strength=conf.shadow_strength)
+
+
 def prepare_out(conf: SynthConfig, out: Path, overwrite: bool) -> None:
     """Refuse to mix with an earlier dataset unless ``overwrite`` (then remove its cities)."""
     for city in conf.cities:
@@ -140,14 +151,7 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
     task = progress.add_task(f"{city}: panoramas", total=len(cams)) if progress else None
     jpg = [cv2.IMWRITE_JPEG_QUALITY, int(conf.jpeg_quality)]
     for k, (cam, pid) in enumerate(zip(cams, ids)):
-        prng = np.random.default_rng(np.random.SeedSequence([int(conf.seed), city_index, 11, k]))
-        common = prng.uniform(-1, 1)
-        gain = 1.0 + conf.light_change * common + conf.color_shift * prng.normal(0, 1, 3)
-        look = Appearance(gain=tuple(np.clip(gain, 0.4, 1.8).tolist()),
-                          gamma=float(1.0 + conf.light_change * prng.uniform(-1, 1)),
-                          season=conf.season, texture=conf.texture_noise,
-                          texture_cell_m=conf.texture_cell_m,
-                          shadow_strength=conf.shadow_strength)
+        look = pano_appearance(conf, city_index, k)
         r = render_panorama(world, cam, width=conf.pano_width, height=conf.pano_height,
                             cam_h=conf.camera_height_m, radius=conf.render_radius_m, look=look)
         pano = f"{pid},{lat[k]:.6f},{lon[k]:.6f},.jpg"

@@ -410,3 +410,22 @@ def load_depth(path, unit_m: float = 0.01) -> np.ndarray:
     if d is None or d.dtype != np.uint16 or d.ndim != 2:
         raise SlicecliError("depth map is not a single-channel 16-bit PNG", path=path)
     return d.astype(np.float32) * np.float32(unit_m)
+
+
+def cross_area_cities(root) -> dict:
+    """``{"train": [...], "test": [...]}`` city names of the cross-area setting under ``root``.
+
+    Real VIGOR: SPEC's fixed split (NewYork+Seattle / SanFrancisco+Chicago), for the cities present;
+    synthetic cities: the ``cross_area_role`` in each ``meta.json``.
+    """
+    root = Path(root)
+    out = {"train": [], "test": []}
+    for d in sorted(p for p in root.iterdir() if p.is_dir() and p.name != "splits"):
+        meta = read_meta(root, d.name)
+        if meta is not None and meta.get("cross_area_role") in out:
+            out[meta["cross_area_role"]].append(d.name)
+        else:
+            for role, cities in CROSS_AREA.items():
+                if d.name in cities:
+                    out[role].append(d.name)
+    return out

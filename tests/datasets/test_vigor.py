@@ -159,3 +159,16 @@ def test_inspect_cli(tmp_path, capsys):
     code, so, se = run_cli(capsys, "inspect", "--root", root, "--city", "Chicago", "--out", out, "--skip-bad")
     assert code in (0, None) and "tiles 2" in so and "skipped 2 bad lines" in so
     assert len(pd.read_csv(out)) == 0
+
+
+def test_cross_area_cities(tmp_path):
+    import json
+
+    from slicecli.datasets.vigor import cross_area_cities
+
+    root = make_tree(tmp_path, [LINE1])
+    for name, role in (("SynthA", "train"), ("SynthB", "test")):
+        (root / name).mkdir()
+        (root / name / "meta.json").write_text(json.dumps({"meters_per_pixel": 0.11, "tile_size": 640,
+                                                           "cross_area_role": role}))
+    assert cross_area_cities(root) == {"train": ["SynthA"], "test": ["Chicago", "SynthB"]}

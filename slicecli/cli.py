@@ -17,6 +17,7 @@ COMMANDS = {
     "import-poses": "slicecli.commands.import_poses:import_poses",
     "inspect": "slicecli.commands.inspect:inspect",
     "localize": "slicecli.commands.localize:localize",
+    "retrieve": "slicecli.commands.retrieve:retrieve",
     "summary": "slicecli.commands.summary:summary",
     "synth": "slicecli.commands.synth:synth",
 }

@@ -1,0 +1,388 @@
+"""Stage: retrieve -- rank the aerial tiles of a city for every panorama of a split.
+
+Entry point :func:`main` (``conf``, dataset root, city, split, ``RET.csv``) -> path of
+``RET.csv``; :func:`retrieve` returns a :class:`RetrieveResult` with everything in memory.
+The CLI command ``slicecli retrieve`` is a thin layer over it.
+
+Outputs (written together, atomically):
+
+* ``RET.csv``: ``query_id,rank,ref_id,score`` (rank 1-based, best first, ``ref_id`` = tile
+  file name, ``score`` = inner product of L2-normalised embeddings); with GPS also
+  ``gps_dist_m,gps_ok`` (metres from the query's GPS fix to the tile centre, and whether that is
+  within the radius).
+* ``RET.queries.csv``: one row per query: ``query_id,positive,pos_rank,hit_rank`` (tiles scoring
+  strictly above the positive, all / without the semi-positives; 0 = first) and with GPS
+  ``gps_lat,gps_lon,gps_error_m,top1_gps_dist_m,gps_rejected``.
+* ``RET.metrics.json``: R@1/5/10/1% and hit rate (percent, SPEC section 6), the run's settings
+  and, with GPS, the gating counts.
+
+Modules: :mod:`.encoders` (registry), :mod:`.index` (FAISS, sidecar, chunked search),
+:mod:`.metrics` (chunked positive ranks), :mod:`.gps` (fixes, reject / restrict).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+#: Budget of the one (chunk, n_tiles) float32 score buffer when ``chunk = 0`` (auto).
+SCORE_BUFFER_BYTES = 64 << 20
+
+
+@dataclass
+class RetrieveConf:
+    """Settings of the retrieval stage.
+
+    encoder:       polar | precomputed | sample4geo
+    weights:       encoder weights (precomputed: a directory; sample4geo: a checkpoint)
+    encoder_opts:  encoder settings (polar: slicecli.retrieval.encoders.PolarSettings fields)
+    index:         FAISS index file to reuse or create (with a JSON sidecar); None = in memory
+    index_type:    flat (exact inner product) | ivf | hnsw
+    nprobe:        IVF lists searched; ef_search: HNSW search breadth
+    topk:          rows per query in RET.csv
+    chunk:         queries per search / rank chunk; 0 = auto (a 64 MiB score buffer)
+    gps_csv:       GPS fixes (query_id,lat,lon); gps_noise_m: simulate fixes from the truth
+                   with this Gaussian noise (m per axis, seeded by gps_seed) when no gps_csv
+    gps_radius_m:  gating radius (m); gps_mode: reject | restrict (see slicecli.retrieval.gps)
+    skip_bad:      skip (and count) bad split lines instead of stopping
+    progress:      rich progress bars on stderr while encoding
+    """
+
+    encoder: str = "polar"
+    weights: str | None = None
+    encoder_opts: dict = field(default_factory=dict)
+    index: str | None = None
+    index_type: str = "flat"
+    nprobe: int = 16
+    ef_search: int = 128
+    topk: int = 10
+    chunk: int = 0
+    gps_csv: str | None = None
+    gps_noise_m: float | None = None
+    gps_seed: int = 0
+    gps_radius_m: float = 1000.0
+    gps_mode: str = "reject"
+    skip_bad: bool = False
+    progress: bool = True
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "RetrieveConf":
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SlicecliError(f"unknown retrieve setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        conf = cls(**d)
+        conf.check()
+        return conf
+
+    def check(self):
+        from slicecli.retrieval.encoders import ENCODERS
+        from slicecli.retrieval.gps import GPS_MODES
+        from slicecli.retrieval.index import INDEX_TYPES
+
+        if self.encoder not in ENCODERS:
+            raise SlicecliError(f"unknown encoder {self.encoder!r}; choose one of {', '.join(ENCODERS)}")
+        if self.index_type not in INDEX_TYPES:
+            raise SlicecliError(f"unknown index type {self.index_type!r}; choose one of {', '.join(INDEX_TYPES)}")
+        if self.gps_mode not in GPS_MODES:
+            raise SlicecliError(f"unknown GPS mode {self.gps_mode!r}; choose one of {', '.join(GPS_MODES)}")
+        if int(self.topk) < 1:
+            raise SlicecliError(f"topk must be >= 1, got {self.topk}")
+        if int(self.chunk) < 0:
+            raise SlicecliError(f"chunk must be >= 0 (0 = auto), got {self.chunk}")
+        if not (self.gps_radius_m > 0 and math.isfinite(self.gps_radius_m)):
+            raise SlicecliError(f"gps_radius_m must be a positive number, got {self.gps_radius_m}")
+        if self.gps_noise_m is not None and not (math.isfinite(self.gps_noise_m) and self.gps_noise_m >= 0):
+            raise SlicecliError(f"gps_noise_m must be a number >= 0, got {self.gps_noise_m}")
+        if self.gps_csv and self.gps_noise_m is not None:
+            raise SlicecliError("give either a GPS CSV or --gps-noise-m (simulated fixes), not both")
+
+    @property
+    def uses_gps(self) -> bool:
+        return bool(self.gps_csv) or self.gps_noise_m is not None
+
+
+@dataclass
+class Database:
+    """The tiles searched: ids (file names), paths, centre lat/lon (deg)."""
+
+    ids: list
+    paths: list
+    lat: np.ndarray
+    lon: np.ndarray
+
+    def __len__(self):
+        return len(self.ids)
+
+
+@dataclass
+class RetrieveResult:
+    query_ids: list
+    scores: np.ndarray  # (N, k) float32, -inf = no result
+    ids: np.ndarray  # (N, k) tile indices, -1 = no result
+    rank: np.ndarray  # (N,) tiles strictly above the positive
+    rank_hit: np.ndarray  # (N,) same without semi-positives
+    positive: np.ndarray  # (N,) tile index of the positive
+    db: Database
+    metrics: dict
+    gps: dict | None = None  # lat, lon, dist (N, k), ok (N, k), error_m (N,)
+    skipped: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    index_reused: bool = False
+
+
+def load_database(root, city) -> Database:
+    """All tiles of ``splits/<City>/satellite_list.txt``, with their centres from the names."""
+    from slicecli.datasets.vigor import parse_tile_name, read_satellite_list
+
+    root = Path(root)
+    names = read_satellite_list(root, city)
+    lst = root / "splits" / city / "satellite_list.txt"
+    if not names:
+        raise SlicecliError("satellite list is empty", path=lst)
+    seen = {}
+    lat = np.empty(len(names))
+    lon = np.empty(len(names))
+    for i, n in enumerate(names):
+        if n in seen:
+            raise SlicecliError(f"tile {n} listed twice (entries {seen[n] + 1} and {i + 1})", path=lst)
+        seen[n] = i
+        lat[i], lon[i] = parse_tile_name(n, path=lst, line=i + 1)
+    return Database(names, [root / city / "satellite" / n for n in names], lat, lon)
+
+
+def auto_chunk(n_tiles: int, chunk: int = 0) -> int:
+    return int(chunk) if chunk else max(1, min(4096, SCORE_BUFFER_BYTES // (4 * max(1, n_tiles))))
+
+
+def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
+    """Run retrieval in memory (see the module doc); nothing is written except ``conf.index``."""
+    from slicecli.datasets.vigor import read_split
+    from slicecli.retrieval import gps as gpsmod
+    from slicecli.retrieval.encoders import EncoderContext, make_encoder
+    from slicecli.retrieval.index import build_index, index_vectors, open_index, save_index, search_chunked
+    from slicecli.retrieval.metrics import positive_ranks, recall_metrics
+
+    conf.check()
+    t0 = time.perf_counter()
+    sp = read_split(root, city, split, skip_bad=conf.skip_bad)
+    if not sp.queries:
+        raise SlicecliError("no usable query in the split", path=sp.path)
+    db = load_database(root, city)
+    where = {n: i for i, n in enumerate(db.ids)}
+    lst = Path(root) / "splits" / city / "satellite_list.txt"
+    positive = np.empty(len(sp.queries), np.int64)
+    semi = np.full((len(sp.queries), 3), -1, np.int64)
+    for qi, q in enumerate(sp.queries):
+        if q.positive.name not in where:
+            raise SlicecliError(f"positive tile {q.positive.name} of query {q.query_id} (split line {q.line}) "
+                                f"is not in {lst}", path=sp.path, line=q.line)
+        positive[qi] = where[q.positive.name]
+        for j, t in enumerate(q.semi_positives[:3]):
+            semi[qi, j] = where.get(t.name, -1)
+    qids = [q.query_id for q in sp.queries]
+    dup = len(set(qids)) != len(qids)
+    if dup:
+        seen = {}
+        for q in sp.queries:
+            if q.query_id in seen:
+                raise SlicecliError(f"query {q.query_id} appears twice (lines {seen[q.query_id]} and {q.line})",
+                                    path=sp.path, line=q.line)
+            seen[q.query_id] = q.line
+
+    info = sp.info
+    h = float((info.meta or {}).get("camera_height_m", 2.5))
+    ctx = EncoderContext(tile_size=info.tile_size, meters_per_pixel=info.meters_per_pixel, camera_height_m=h)
+    enc = make_encoder(conf.encoder, weights=conf.weights, context=ctx, options=conf.encoder_opts,
+                       progress=conf.progress)
+    fp = enc.fingerprint()
+
+    # GPS fixes first: a bad GPS file should fail before minutes of encoding
+    gps = None
+    if conf.uses_gps:
+        qlat = np.array([q.lat for q in sp.queries])
+        qlon = np.array([q.lon for q in sp.queries])
+        if conf.gps_csv:
+            glat, glon = gpsmod.read_gps_csv(conf.gps_csv, qids)
+        else:
+            glat, glon = gpsmod.simulate_gps(qlat, qlon, conf.gps_noise_m, conf.gps_seed)
+        gps = {"lat": glat, "lon": glon, "error_m": gpsmod.haversine_m(glat, glon, qlat, qlon)}
+
+    t1 = time.perf_counter()
+    index = None
+    reused = False
+    t_emb = None
+    if conf.index:
+        index = open_index(conf.index, fingerprint=fp, dim=enc.dim, tile_ids=db.ids, index_type=conf.index_type,
+                           nprobe=conf.nprobe, ef_search=conf.ef_search)
+        reused = index is not None
+    if index is None:
+        t_emb = enc.encode_tiles(db.paths, db.ids)
+        _check_emb(t_emb, len(db), enc, "tile")
+        index = build_index(t_emb, conf.index_type, nprobe=conf.nprobe, ef_search=conf.ef_search)
+        if conf.index:
+            save_index(index, conf.index, fingerprint=fp, tile_ids=db.ids, index_type=conf.index_type)
+    else:
+        t_emb = index_vectors(index)
+    t2 = time.perf_counter()
+    q_emb = enc.encode_queries([q.pano_path for q in sp.queries], qids)
+    _check_emb(q_emb, len(qids), enc, "query")
+    t3 = time.perf_counter()
+
+    chunk = auto_chunk(len(db), conf.chunk)
+    k = int(conf.topk)
+    cand = None
+    if gps is not None and conf.gps_mode == "restrict":
+        cand = gpsmod.within_radius(gps["lat"], gps["lon"], db.lat, db.lon, conf.gps_radius_m)
+        scores, ids = gpsmod.restricted_search(q_emb, t_emb, k, cand, chunk=chunk)
+    else:
+        scores, ids = search_chunked(index, q_emb, k, chunk=chunk)
+    rank, rank_hit = positive_ranks(q_emb, t_emb, positive, semi, chunk=chunk, candidates=cand)
+    metrics = recall_metrics(rank, rank_hit, len(db))
+    if gps is not None:
+        dist = gpsmod.distances_to_tiles(gps["lat"], gps["lon"], db.lat, db.lon, ids)
+        ok = dist <= conf.gps_radius_m
+        gps.update(dist=dist, ok=ok)
+        metrics["gps"] = _gps_metrics(conf, gps, ids, positive, semi)
+    t4 = time.perf_counter()
+    metrics.update({
+        "encoder": conf.encoder, "fingerprint": fp, "dim": int(enc.dim), "index_type": conf.index_type,
+        "index_reused": reused, "topk": k, "city": city, "split": str(sp.path), "skipped_lines": len(sp.skipped),
+        "exact_ranks": True,
+    })
+    seconds = {"read": t1 - t0, "tiles": t2 - t1, "queries": t3 - t2, "search": t4 - t3}
+    return RetrieveResult(qids, scores, ids, rank, rank_hit, positive, db, metrics, gps, sp.skipped, seconds, reused)
+
+
+def _check_emb(x, n, enc, what):
+    if x.ndim != 2 or x.shape != (n, enc.dim):
+        raise SlicecliError(f"encoder {enc.name} returned {what} embeddings of shape {x.shape}, "
+                            f"expected ({n}, {enc.dim})")
+
+
+def _gps_metrics(conf, gps, ids, positive, semi) -> dict:
+    """GPS gating of the top-1: TP = right and kept, FP = wrong and kept, TN = wrong and
+    rejected, FN = right and rejected ("right" = the top-1 is the positive)."""
+    top1 = ids[:, 0]
+    has = top1 >= 0
+    right = has & (top1 == positive)
+    kept = has & gps["ok"][:, 0]
+    tp = int(np.sum(right & kept))
+    fp = int(np.sum(~right & kept))
+    tn = int(np.sum(~right & ~kept))
+    fn = int(np.sum(right & ~kept))
+    return {
+        "mode": conf.gps_mode, "radius_m": conf.gps_radius_m,
+        "source": conf.gps_csv or f"simulated: gaussian {conf.gps_noise_m:g} m per axis, seed {conf.gps_seed}",
+        "fix_error_m_mean": float(np.mean(gps["error_m"])), "fix_error_m_median": float(np.median(gps["error_m"])),
+        "queries_without_result": int(np.sum(~has)),
+        "rejected_top1": int(np.sum(has & ~gps["ok"][:, 0])),
+        "TP": tp, "FP": fp, "TN": tn, "FN": fn,
+        "R@1_after_gating": (100.0 * tp / (tp + fp)) if tp + fp else float("nan"),
+        "RoTN": (100.0 * tn / (tn + fp)) if tn + fp else float("nan"),
+        "PoTN": (100.0 * tn / (tn + fn)) if tn + fn else float("nan"),
+        "Acc": 100.0 * (tp + tn) / max(1, len(top1)),
+    }
+
+
+def output_paths(out) -> tuple:
+    """``RET.csv`` -> (``RET.csv``, ``RET.queries.csv``, ``RET.metrics.json``)."""
+    out = Path(out)
+    stem = out.name[:-4] if out.name.endswith(".csv") else out.name
+    return out, out.with_name(stem + ".queries.csv"), out.with_name(stem + ".metrics.json")
+
+
+def write_outputs(res: RetrieveResult, out) -> tuple:
+    """Write RET.csv, RET.queries.csv and RET.metrics.json together, atomically."""
+    import csv
+
+    from slicecli.atomic import atomic_group
+
+    paths = output_paths(out)
+    with atomic_group(paths) as (t_ret, t_q, t_m):
+        with open(t_ret, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(["query_id", "rank", "ref_id", "score"] + (["gps_dist_m", "gps_ok"] if res.gps else []))
+            for qi, q in enumerate(res.query_ids):
+                for r in range(res.ids.shape[1]):
+                    t = res.ids[qi, r]
+                    if t < 0:
+                        break
+                    row = [q, r + 1, res.db.ids[t], f"{res.scores[qi, r]:.6f}"]
+                    if res.gps:
+                        row += [f"{res.gps['dist'][qi, r]:.1f}", "true" if res.gps["ok"][qi, r] else "false"]
+                    w.writerow(row)
+        with open(t_q, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(["query_id", "positive", "pos_rank", "hit_rank"]
+                       + (["gps_lat", "gps_lon", "gps_error_m", "top1_gps_dist_m", "gps_rejected"] if res.gps else []))
+            for qi, q in enumerate(res.query_ids):
+                row = [q, res.db.ids[res.positive[qi]], int(res.rank[qi]), int(res.rank_hit[qi])]
+                if res.gps:
+                    g = res.gps
+                    has = res.ids[qi, 0] >= 0
+                    row += [f"{g['lat'][qi]:.8f}", f"{g['lon'][qi]:.8f}", f"{g['error_m'][qi]:.2f}",
+                            f"{g['dist'][qi, 0]:.1f}" if has else "",
+                            ("false" if g["ok"][qi, 0] else "true") if has else "true"]
+                w.writerow(row)
+        m = dict(res.metrics)
+        m["seconds"] = {k: round(v, 3) for k, v in res.seconds.items()}
+        t_m.write_text(json.dumps(_jsonable(m), indent=1, allow_nan=True) + "\n", encoding="utf-8")
+    return paths
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, (np.floating, np.integer)):
+        return _jsonable(x.item())
+    return x
+
+
+def main(conf, root, city, split, out) -> Path:
+    """Retrieve for every query of ``split`` of ``city``; returns the path of ``RET.csv``.
+
+    conf: :class:`RetrieveConf` or a dict of its fields. Writes ``RET.csv``,
+    ``RET.queries.csv`` and ``RET.metrics.json`` (see the module doc), all or none.
+    """
+    conf = conf if isinstance(conf, RetrieveConf) else RetrieveConf.from_dict(conf)
+    res = retrieve(conf, root, city, split)
+    return write_outputs(res, out)[0]
+
+
+def read_retrieval(path):
+    """Read ``RET.csv`` -> ``{query_id: [(ref_id, score), ...]}`` in rank order (for localization)."""
+    from slicecli.formats import _num, read_text_table
+
+    path = Path(path)
+    header, rows, lines, hl = read_text_table(path, kind="retrieval CSV")
+    need = ("query_id", "rank", "ref_id", "score")
+    miss = [c for c in need if c not in header]
+    if miss:
+        raise SlicecliError(f"missing column(s) {', '.join(miss)}; need {','.join(need)}", path=path, line=hl)
+    c = {k: header.index(k) for k in header}
+    out: dict = {}
+    for rec, line in zip(rows, lines):
+        if len(rec) != len(header):
+            raise SlicecliError(f"expected {len(header)} fields, got {len(rec)}", path=path, line=line)
+        where = dict(path=path, line=line, query=rec[c["query_id"]])
+        try:
+            rk = int(rec[c["rank"]])
+        except ValueError:
+            raise SlicecliError(f"column 'rank' is not an integer ({rec[c['rank']]!r})", **where) from None
+        out.setdefault(rec[c["query_id"]], []).append((rk, rec[c["ref_id"]], _num(rec[c["score"]], "score", where)))
+    return {q: [(r, s) for _, r, s in sorted(v)] for q, v in out.items()}
+
+
+__all__ = ["RetrieveConf", "RetrieveResult", "Database", "retrieve", "main", "write_outputs", "output_paths",
+           "load_database", "read_retrieval"]

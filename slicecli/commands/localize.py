@@ -3,9 +3,51 @@ from __future__ import annotations
 import click
 
 
+def _kv(values):
+    """--estimator-set key=value pairs -> dict (numbers parsed, strings kept)."""
+    import json
+
+    from slicecli.errors import SlicecliError
+
+    out = {}
+    for item in values:
+        if "=" not in item:
+            raise SlicecliError(f"--estimator-set expects key=value, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
 @click.command()
-@click.option("--slice-poses", "slice_poses", type=click.Path(dir_okay=False), required=True,
-              help="Slice-pose CSV: query_id,slice,x,y,heading[,ref_id,score] (tile px, deg).")
+@click.option("--slice-poses", "slice_poses", type=click.Path(dir_okay=False), default=None,
+              help="Slice-pose CSV: query_id,slice,x,y,heading[,ref_id,score] (tile px, deg). "
+                   "Runs OSA-CVL only.")
+@click.option("--root", type=click.Path(file_okay=False), default=None, help="Dataset root (VIGOR layout).")
+@click.option("--city", default=None, help="City folder under --root.")
+@click.option("--split", "split", default="same_area_test", show_default=True,
+              help="same_area_test | same_area_train | cross_area | a split file.")
+@click.option("--pairs", type=click.Path(dir_okay=False), default=None,
+              help="query_id,ref_id[,rank,score] pairs (a retrieval CSV works); default: each query "
+                   "with its positive tile.")
+@click.option("--retrieval", type=click.Path(dir_okay=False), default=None,
+              help="Alias of --pairs for a retrieval CSV (query_id,rank,ref_id,score).")
+@click.option("--topk", type=int, default=None, help="With --pairs/--retrieval: the first K ranks only.")
+@click.option("--estimator", default="bev", show_default=True, help="bev | csv | oracle.")
+@click.option("--estimator-set", "estimator_set", multiple=True, metavar="KEY=VALUE",
+              help="Estimator setting, repeatable (e.g. range_m=25, path=POSES.csv).")
+@click.option("--slices", type=int, default=12, show_default=True, help="Number of slices n.")
+@click.option("--pitch", type=float, default=30.0, show_default=True, help="Slice pitch below the horizon (deg).")
+@click.option("--rotation-noise", type=float, default=45.0, show_default=True,
+              help="Orientation prior error +-deg (seeded roll per query, as CCVPE).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--single-shot/--no-single-shot", default=True, show_default=True,
+              help="Also run the single-shot baseline (OUT.single.csv).")
+@click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--resume", is_flag=True, help="Skip pairs already in OUT.journal.jsonl.")
+@click.option("--limit", type=int, default=None, help="Only the first N pairs.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Localization CSV to write; per-slice diagnostics go to OUT.slices.csv.")
 @click.option("--tau", type=float, default=0.0, show_default=True,
@@ -18,24 +60,60 @@ import click
 @click.option("--skip-bad", is_flag=True, help="Skip and count malformed queries instead of stopping.")
 @click.option("--backend", type=click.Choice(["auto", "numpy", "numba"]), default="auto", show_default=True,
               hidden=True)
-def localize(slice_poses, out, tau, filter_, null, heading_from, skip_bad, backend):
-    """Camera pose and lg NFA per query from per-slice poses (OSA-CVL)."""
+def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
+             rotation_noise, seed, single_shot, workers, resume, limit, out, tau, filter_, null, heading_from,
+             skip_bad, backend):
+    """Camera pose and lg NFA per query: OSA-CVL over per-slice poses.
+
+    Either from a slice-pose CSV (--slice-poses), or from images (--root, --city): slice each
+    panorama, estimate every slice's pose against its tile, then OSA-CVL.
+    """
     from rich.console import Console
 
-    from slicecli.localize import LocalizeConf, localize_poses
+    from slicecli.errors import SlicecliError
 
-    conf = LocalizeConf(tau=tau, filter=filter_, null=null, heading_from=heading_from,
-                        skip_bad=skip_bad, backend=backend)
-    st = localize_poses(conf, slice_poses, out)
     con = Console(stderr=True, highlight=False, soft_wrap=True)
-    for msg in st.skipped[:10]:
-        con.print(f"[yellow]skipped[/]: {msg}")
-    if len(st.skipped) > 10:
-        con.print(f"[yellow]... and {len(st.skipped) - 10} more skipped[/]")
-    share = 100.0 * st.accepted / max(st.queries, 1)
-    con.print(f"{st.queries} queries localized in {st.seconds:.2f} s; "
-              f"{st.accepted} accepted ({share:.1f} %) at lg NFA < {tau:g}"
-              + (f"; {len(st.skipped)} skipped" if st.skipped else ""))
+    if slice_poses and (root or city):
+        raise SlicecliError("give either --slice-poses or --root/--city, not both")
+    if pairs and retrieval:
+        raise SlicecliError("give either --pairs or --retrieval, not both")
+    pairs = pairs or retrieval
+    if slice_poses:
+        from slicecli.localize import LocalizeConf, localize_poses
+
+        conf = LocalizeConf(tau=tau, filter=filter_, null=null, heading_from=heading_from,
+                            skip_bad=skip_bad, backend=backend)
+        st = localize_poses(conf, slice_poses, out)
+        _report_skipped(con, st.skipped)
+        share = 100.0 * st.accepted / max(st.queries, 1)
+        con.print(f"{st.queries} queries localized in {st.seconds:.2f} s; "
+                  f"{st.accepted} accepted ({share:.1f} %) at lg NFA < {tau:g}"
+                  + (f"; {len(st.skipped)} skipped" if st.skipped else ""))
+        if filter_:
+            con.print(f"--filter: kept {st.accepted}, dropped {st.queries - st.accepted}")
+        con.print(f"wrote {st.out} and {st.slices_out}")
+        return
+    if not (root and city):
+        raise SlicecliError("give --slice-poses, or --root and --city for images")
+    from slicecli.estimate import ImageLocalizeConf, run
+
+    conf = ImageLocalizeConf(estimator=estimator, estimator_conf=_kv(estimator_set), slices=slices, pitch=pitch,
+                             rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers,
+                             skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
+                             heading_from=heading_from, limit=limit)
+    res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con)
+    s = res["summary"]
+    _report_skipped(con, res["skipped"])
+    con.print(f"{s['pairs']} pairs localized ({s['seconds']:.1f} s, median {1e3 * s['seconds_per_pair_median']:.0f} ms "
+              f"per pair); {s['accepted']} accepted ({100.0 * s['accepted'] / s['pairs']:.1f} %) at lg NFA < {tau:g}; "
+              f"median error {s['loc_err_m_median']:.2f} m" + (f"; {len(res['skipped'])} skipped" if res["skipped"] else ""))
     if filter_:
-        con.print(f"--filter: kept {st.accepted}, dropped {st.queries - st.accepted}")
-    con.print(f"wrote {st.out} and {st.slices_out}")
+        con.print(f"--filter: kept {s['accepted']}, dropped {s['pairs'] - s['accepted']}")
+    con.print(f"wrote {res['loc']} (+ .slices.csv, .poses.csv, .single.csv, .meta.json, .journal.jsonl)")
+
+
+def _report_skipped(con, skipped):
+    for msg in skipped[:10]:
+        con.print(f"[yellow]skipped[/]: {msg}")
+    if len(skipped) > 10:
+        con.print(f"[yellow]... and {len(skipped) - 10} more skipped[/]")

@@ -1,0 +1,455 @@
+"""Stage: localize on images — (panorama, tile) pairs -> slice poses -> OSA-CVL -> LOC.csv.
+
+For every pair: read the panorama and the tile, apply the orientation noise (a seeded roll per
+query, as CCVPE does), cut the slices, estimate every slice's pose with the chosen estimator
+(and the single-shot baseline's pose), and journal the result keyed by (query_id, ref_id).
+OSA-CVL then runs over all journaled pairs at once, and the outputs are written together:
+
+    LOC.csv            SPEC 5.3 + truth and errors (m, deg) + lat/lon of the estimate
+    LOC.slices.csv     per slice: theta, inlier flag, scene-point truth and error
+    LOC.poses.csv      SPEC 5.2 slice poses of every pair (``localize --slice-poses`` reruns OSA)
+    LOC.single.csv     the single-shot baseline's pose, confidence and errors
+    LOC.meta.json      settings, dataset, counts, timing (``slicecli show`` reads it)
+    LOC.journal.jsonl  the per-pair records; ``--resume`` skips the pairs already there
+
+A run interrupted at any moment resumes from the journal without losing or duplicating pairs:
+each record is one JSON line written and flushed whole; a torn last line is discarded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import zlib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+
+@dataclass
+class ImageLocalizeConf:
+    """Settings of image-based localization (units: deg, m, px)."""
+
+    estimator: str = "bev"
+    estimator_conf: dict = field(default_factory=dict)
+    slices: int = 12
+    hfov: float = 90.0
+    vfov: float = 90.0
+    pitch: float = 30.0
+    slice_size: int = 512
+    scene_window_m: float | None = 20.0
+    rotation_noise: float = 45.0  # +- deg, uniform, seeded per query (0 = north-aligned)
+    heading_margin: float = 5.0  # searched heading window = rotation_noise + margin
+    seed: int = 0
+    single_shot: bool = True
+    camera_height_m: float | None = None  # None: meta.json's value, else 2.5 m
+    workers: int = 1
+    skip_bad: bool = False
+    resume: bool = False
+    tau: float = 0.0
+    filter: bool = False
+    null: str | None = None
+    heading_from: str = "all"
+    limit: int | None = None  # first N pairs only (quick looks)
+
+    @classmethod
+    def from_dict(cls, d):
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SlicecliError(f"unknown localize setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return cls(**d)
+
+    def slicing(self):
+        from slicecli.slicing import SliceConf
+
+        return SliceConf(n=self.slices, hfov=self.hfov, vfov=self.vfov, pitch=self.pitch,
+                         size=self.slice_size, window_m=self.scene_window_m)
+
+
+def output_paths(out) -> dict:
+    out = Path(out)
+    stem, suf = out.stem, out.suffix or ".csv"
+    return {"loc": out, "slices": out.with_name(stem + ".slices" + suf), "poses": out.with_name(stem + ".poses" + suf),
+            "single": out.with_name(stem + ".single" + suf), "meta": out.with_name(stem + ".meta.json"),
+            "journal": out.with_name(stem + ".journal.jsonl")}
+
+
+def rotation_for(query_id: str, conf: ImageLocalizeConf) -> float:
+    """The query's orientation noise (deg): uniform in +-rotation_noise, from (seed, query_id),
+    so it does not depend on the order, the workers or the subset of queries run."""
+    if conf.rotation_noise <= 0:
+        return 0.0
+    rng = np.random.default_rng([int(conf.seed), zlib.crc32(query_id.encode())])
+    return float(rng.uniform(-conf.rotation_noise, conf.rotation_noise))
+
+
+# --------------------------------------------------------------------------------------------
+# pairs
+@dataclass
+class Pair:
+    query: object  # slicecli.datasets.vigor.Query
+    ref_id: str
+    tile_path: Path
+    rank: int = 1
+    retrieval_score: float = math.nan
+
+
+def default_pairs(split):
+    return [Pair(q, q.positive.name, q.positive.path) for q in split.queries]
+
+
+def read_pairs(path, split, *, topk: int | None = None, skip_bad: bool = False):
+    """Pairs from a CSV with ``query_id,ref_id`` (+ optional ``rank``, ``score``: a retrieval
+    file ``RET.csv`` works as is). ``ref_id`` is a tile file name of the city."""
+    from slicecli.formats import read_text_table
+
+    header, rows, lines, hline = read_text_table(path, kind="pairs CSV")
+    for c in ("query_id", "ref_id"):
+        if c not in header:
+            raise SlicecliError(f"missing column {c} (need query_id,ref_id[,rank,score])", path=path, line=hline)
+    col = {c: header.index(c) for c in header}
+    by_id = {q.query_id: q for q in split.queries}
+    sat_dir = split.info.city_dir / "satellite"
+    pairs, skipped = [], []
+    for rec, line in zip(rows, lines):
+        try:
+            if len(rec) != len(header):
+                raise SlicecliError(f"expected {len(header)} fields, got {len(rec)}", path=path, line=line)
+            qid, rid = rec[col["query_id"]], rec[col["ref_id"]]
+            rank = int(rec[col["rank"]]) if "rank" in col else 1
+            score = float(rec[col["score"]]) if "score" in col else math.nan
+            if topk is not None and rank > topk:
+                continue
+            if qid not in by_id:
+                raise SlicecliError(f"unknown query id {qid!r} (not in {split.path.name})", path=path, line=line)
+            tp = sat_dir / rid
+            if not rid or not tp.exists():
+                raise SlicecliError(f"unknown tile {rid!r} (no {tp})", path=path, line=line)
+        except (SlicecliError, ValueError) as exc:
+            err = exc if isinstance(exc, SlicecliError) else SlicecliError(f"bad number ({exc})", path=path, line=line)
+            if not skip_bad:
+                raise err from None
+            skipped.append(str(err))
+            continue
+        pairs.append(Pair(by_id[qid], rid, tp, rank, score))
+    if not pairs:
+        raise SlicecliError("no pairs to localize", path=path)
+    return pairs, skipped
+
+
+# --------------------------------------------------------------------------------------------
+# one pair
+_WORKER = {}
+
+
+def _init_worker(conf_dict, info_dict):
+    conf = ImageLocalizeConf.from_dict(conf_dict)
+    from slicecli.estimators import get_estimator
+
+    est_conf = dict(conf.estimator_conf)
+    _WORKER.update(conf=conf, est=get_estimator(conf.estimator, est_conf), info=info_dict)
+
+
+def _read_image(path: Path, kind: str):
+    import cv2
+
+    if not path.exists():
+        raise SlicecliError(f"{kind} not found", path=path)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise SlicecliError(f"cannot decode {kind} (corrupt or not an image)", path=path)
+    return img
+
+
+def process_pair(task):
+    """Worker: one pair -> a JSON-able record, or ``{"error": message}`` for bad input."""
+    conf, est, info = _WORKER["conf"], _WORKER["est"], _WORKER["info"]
+    try:
+        return _process(task, conf, est, info)
+    except SlicecliError as exc:
+        return {"query_id": task["query_id"], "ref_id": task["ref_id"], "error": str(exc)}
+
+
+def _process(task, conf, est, info):
+    from slicecli.estimators import PairInput
+    from slicecli.slicing import roll_panorama, scene_positions
+
+    t0 = time.perf_counter()
+    mpp, S = info["meters_per_pixel"], info["tile_size"]
+    sc = conf.slicing()
+    rot = rotation_for(task["query_id"], conf)
+    pano = tile = None
+    if est.needs_images or task.get("depth_path"):
+        pano = _read_image(Path(task["pano_path"]), "panorama")
+        if pano.shape[1] != 2 * pano.shape[0]:
+            raise SlicecliError(f"panorama is {pano.shape[1]} x {pano.shape[0]}, not 2:1 equirectangular",
+                                path=task["pano_path"])
+        pano, heading = roll_panorama(pano, rot)
+    else:
+        heading = (360.0 * round(rot / 360.0 * 1024) / 1024) % 360.0
+    heading = (heading + task["pano_heading"]) % 360.0
+    if est.needs_images:
+        tile = _read_image(Path(task["tile_path"]), "tile")
+        if tile.shape[0] != S or tile.shape[1] != S:
+            raise SlicecliError(f"tile is {tile.shape[1]} x {tile.shape[0]} px, expected {S} x {S}", path=task["tile_path"])
+    truth = {"x": task["gt_x"], "y": task["gt_y"], "heading": heading, "tile_size": S}
+    scene = None
+    if task.get("depth_path"):
+        from slicecli.datasets.vigor import load_depth
+
+        depth = load_depth(task["depth_path"], info.get("depth_unit_m", 0.01))
+        if depth.shape[:2] != pano.shape[:2]:
+            raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
+                                f"{pano.shape[1]} x {pano.shape[0]}", path=task["depth_path"])
+        depth, _ = roll_panorama(depth, rot)
+        scene, _ = scene_positions(depth, sc, (task["gt_x"], task["gt_y"]), mpp, heading, S)
+        truth["scene"] = scene
+    item = PairInput(task["query_id"], task["ref_id"], pano, tile, mpp, task["cam_h"], task["pano_heading"],
+                     conf.rotation_noise + conf.heading_margin, sc, truth, not task["positive"])
+    poses, ss = est.run(item, single_shot=conf.single_shot)
+    rec = {"query_id": task["query_id"], "ref_id": task["ref_id"], "rank": task["rank"],
+           "retrieval_score": task["retrieval_score"], "positive": task["positive"], "rotation": rot,
+           "gt_x": task["gt_x"], "gt_y": task["gt_y"], "gt_heading": heading,
+           "xy": np.asarray(poses.xy).round(6).tolist(), "heading": np.asarray(poses.heading).round(6).tolist(),
+           "score": [None if not np.isfinite(v) else round(float(v), 6) for v in np.asarray(poses.score)],
+           "scene": None if scene is None else scene.round(6).tolist(), "seconds": time.perf_counter() - t0}
+    if ss is not None:
+        rec["single"] = {"x": ss.x, "y": ss.y, "heading": ss.heading, "score": ss.score}
+    return rec
+
+
+# --------------------------------------------------------------------------------------------
+# journal
+def read_journal(path: Path) -> dict:
+    """Records keyed by (query_id, ref_id); a torn last line (interrupted write) is cut off."""
+    done = {}
+    if not path.exists():
+        return done
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    if end < len(data):  # torn write: drop the partial line so appends stay line-aligned
+        with open(path, "r+b") as fh:
+            fh.truncate(end)
+        data = data[:end]
+    for raw in data.splitlines():
+        try:
+            rec = json.loads(raw)
+        except json.JSONDecodeError:
+            continue
+        key = (rec.get("query_id"), rec.get("ref_id"))
+        if "error" not in rec and key not in done:
+            done[key] = rec
+    return done
+
+
+def _task(pair: Pair, info, cam_h):
+    q = pair.query
+    from slicecli.datasets.vigor import camera_pixel_from_latlon
+
+    if pair.ref_id == q.positive.name:
+        gx, gy = q.positive.x, q.positive.y
+    else:
+        tref = next((t for t in q.tiles if t.name == pair.ref_id), None)
+        if tref is not None:
+            gx, gy = tref.x, tref.y
+        else:
+            from slicecli.datasets.vigor import TileRef, parse_tile_name
+
+            lat, lon = parse_tile_name(pair.ref_id)
+            gx, gy = camera_pixel_from_latlon(q, TileRef(pair.ref_id, pair.tile_path, lat, lon, 0, 0, 0, 0), info)
+    return {"query_id": q.query_id, "ref_id": pair.ref_id, "pano_path": str(q.pano_path),
+            "tile_path": str(pair.tile_path), "depth_path": str(q.depth_path) if q.depth_path else None,
+            "gt_x": float(gx), "gt_y": float(gy), "pano_heading": float(q.heading_deg), "cam_h": cam_h,
+            "positive": pair.ref_id == q.positive.name, "rank": pair.rank,
+            "retrieval_score": None if not math.isfinite(pair.retrieval_score) else pair.retrieval_score}
+
+
+# --------------------------------------------------------------------------------------------
+def main(conf, root, city, split, out, *, pairs=None, topk=None, progress=True) -> Path:
+    """Localize the pairs of ``split`` (default: each query with its positive tile); returns
+    the path of LOC.csv. See the module docstring for every file written."""
+    return run(conf, root, city, split, out, pairs=pairs, topk=topk, progress=progress)["loc"]
+
+
+def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, console=None):
+    from slicecli.datasets.vigor import read_split
+
+    conf = conf if isinstance(conf, ImageLocalizeConf) else ImageLocalizeConf.from_dict(conf)
+    conf.slicing()  # validate early
+    paths = output_paths(out)
+    t_start = time.perf_counter()
+    sp = read_split(root, city, split, skip_bad=conf.skip_bad)
+    info = sp.info
+    cam_h = conf.camera_height_m or float((info.meta or {}).get("camera_height_m", 2.5))
+    skipped = [f"{sp.path}, line {ln}: {why}" for ln, why in sp.skipped]
+    if pairs:
+        plist, sk = read_pairs(pairs, sp, topk=topk, skip_bad=conf.skip_bad)
+        skipped += sk
+    else:
+        plist = default_pairs(sp)
+    if conf.limit:
+        plist = plist[: conf.limit]
+    tasks = [_task(p, info, cam_h) for p in plist]
+    keys = [(t["query_id"], t["ref_id"]) for t in tasks]
+    if len(set(keys)) != len(keys):
+        dup = next(k for k in keys if keys.count(k) > 1)
+        raise SlicecliError(f"pair ({dup[0]}, {dup[1]}) is listed twice", path=pairs)
+
+    journal = paths["journal"]
+    journal.parent.mkdir(parents=True, exist_ok=True)
+    if conf.resume:
+        done = read_journal(journal)
+    else:
+        done = {}
+        journal.write_bytes(b"")
+    todo = [t for t in tasks if (t["query_id"], t["ref_id"]) not in done]
+    info_d = {"meters_per_pixel": info.meters_per_pixel, "tile_size": info.tile_size,
+              "depth_unit_m": info.depth_unit_m}
+    conf_d = asdict(conf)
+    errors = []
+    with open(journal, "a", encoding="utf-8") as jf:
+        for rec in _map(todo, conf_d, info_d, conf.workers, progress, console):
+            if "error" in rec:
+                if not conf.skip_bad:
+                    raise SlicecliError(rec["error"])
+                errors.append(rec["error"])
+                continue
+            jf.write(json.dumps(rec) + "\n")
+            jf.flush()
+            done[(rec["query_id"], rec["ref_id"])] = rec
+    records = [done[k] for k in keys if k in done]
+    if not records:
+        raise SlicecliError("no pair could be localized" + (f" (first error: {errors[0]})" if errors else ""))
+    summary = write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skipped + errors,
+                            time.perf_counter() - t_start)
+    return {**paths, "summary": summary, "skipped": skipped + errors}
+
+
+def _map(todo, conf_d, info_d, workers, progress, console):
+    if not todo:
+        return
+    if progress:
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        bar = Progress(TextColumn("localizing"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                       console=console or Console(stderr=True), transient=False)
+    else:
+        bar = None
+    if workers and workers > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
+        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(conf_d, info_d))
+        it = pool.imap_unordered(process_pair, todo, chunksize=1)
+    else:
+        _init_worker(conf_d, info_d)
+        pool = None
+        it = (process_pair(t) for t in todo)
+    try:
+        if bar:
+            bar.start()
+            task = bar.add_task("", total=len(todo))
+        for rec in it:
+            if bar:
+                bar.advance(task)
+            yield rec
+    finally:
+        if bar:
+            bar.stop()
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+
+
+# --------------------------------------------------------------------------------------------
+def _ori_err(a, b):
+    d = np.abs(np.asarray(a, float) - np.asarray(b, float)) % 360.0
+    return np.minimum(d, 360.0 - d)
+
+
+def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skipped, seconds):
+    import csv
+
+    from slicecli.atomic import atomic_group
+    from slicecli.formats import _f
+    from slicecli.geo import local_to_latlon
+    from slicecli.localize import LocalizeConf, run_osa, write_localization
+
+    class _Q:  # what run_osa / write_localization need of a query
+        def __init__(self, r):
+            self.query_id, self.ref_id = r["query_id"], r["ref_id"]
+            self.xy, self.heading = np.asarray(r["xy"], float), np.asarray(r["heading"], float)
+
+    qs = [_Q(r) for r in records]
+    lconf = LocalizeConf(tau=conf.tau, null=conf.null, heading_from=conf.heading_from)
+    res = run_osa(qs, lconf)
+    mpp, S = info.meters_per_pixel, info.tile_size
+    tiles = {t.name: t for q in sp.queries for t in q.tiles}
+
+    def latlon(ref_id, x, y):
+        from slicecli.datasets.vigor import parse_tile_name
+
+        t = tiles.get(ref_id)
+        lat0, lon0 = (t.lat, t.lon) if t else parse_tile_name(ref_id)
+        return local_to_latlon((x - S / 2) * mpp, (S / 2 - y) * mpp, lat0, lon0)
+
+    gx = np.array([r["gt_x"] for r in records])
+    gy = np.array([r["gt_y"] for r in records])
+    gh = np.array([r["gt_heading"] for r in records])
+    ex = np.array([r_["xy"][0] for r_ in res])
+    ey = np.array([r_["xy"][1] for r_ in res])
+    loc_err = np.hypot(ex - gx, ey - gy) * mpp
+    ori_err = _ori_err([r_["heading"] for r_ in res], gh)
+    lat, lon = zip(*[latlon(r["ref_id"], x, y) for r, x, y in zip(records, ex, ey)])
+    extra = {"lat": [f"{v:.8f}" for v in lat], "lon": [f"{v:.8f}" for v in lon],
+             "gt_x": [_f(v) for v in gx], "gt_y": [_f(v) for v in gy], "gt_heading": [_f(v) for v in gh],
+             "loc_err_m": [_f(v) for v in loc_err], "ori_err_deg": [_f(v) for v in ori_err],
+             "positive": ["true" if r["positive"] else "false" for r in records],
+             "rank": [str(r["rank"]) for r in records],
+             "retrieval_score": ["" if r["retrieval_score"] is None else _f(r["retrieval_score"]) for r in records]}
+    keep = [bool(r_["accepted"]) for r_ in res] if conf.filter else None
+
+    tmp = {k: paths[k] for k in ("poses", "single", "meta")}
+    with atomic_group(list(tmp.values())) as (t_poses, t_single, t_meta):
+        with open(t_poses, "w", newline="") as fp:
+            w = csv.writer(fp, lineterminator="\n")
+            w.writerow(["query_id", "slice", "x", "y", "heading", "ref_id", "score", "scene_x", "scene_y", "slice_err_m"])
+            for r in records:
+                sc = r["scene"]
+                for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
+                    s = r["score"][k]
+                    if sc is not None:
+                        e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * mpp
+                        tail = [_f(sc[k][0]), _f(sc[k][1]), _f(e)]
+                    else:
+                        tail = ["", "", ""]
+                    w.writerow([r["query_id"], k, _f(p[0]), _f(p[1]), _f(h), r["ref_id"], "" if s is None else _f(s)] + tail)
+        with open(t_single, "w", newline="") as fs:
+            w = csv.writer(fs, lineterminator="\n")
+            w.writerow(["query_id", "ref_id", "x", "y", "heading", "score", "lat", "lon", "loc_err_m", "ori_err_deg", "positive"])
+            for r in records:
+                s = r.get("single")
+                if s is None:
+                    continue
+                la, lo = latlon(r["ref_id"], s["x"], s["y"])
+                w.writerow([r["query_id"], r["ref_id"], _f(s["x"]), _f(s["y"]), _f(s["heading"]), _f(s["score"]),
+                            f"{la:.8f}", f"{lo:.8f}", _f(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * mpp),
+                            _f(float(_ori_err(s["heading"], r["gt_heading"]))), "true" if r["positive"] else "false"])
+        acc = np.array([bool(r_["accepted"]) for r_ in res])
+        summary = {"pairs": len(records), "accepted": int(acc.sum()), "skipped": len(skipped),
+                   "loc_err_m_median": float(np.median(loc_err)), "seconds": seconds,
+                   "seconds_per_pair_median": float(np.median([r["seconds"] for r in records]))}
+        meta = {"root": str(Path(root).resolve()), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
+                "meters_per_pixel": mpp, "tile_size": S, "settings": asdict(conf), "summary": summary,
+                "skipped": skipped[:100]}
+        Path(t_meta).write_text(json.dumps(meta, indent=2) + "\n")
+        write_localization(paths["loc"], qs, res, keep=keep, extra_columns=extra)
+    return summary

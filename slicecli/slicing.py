@@ -1,0 +1,217 @@
+"""Slicing (SPEC section 2): equirectangular panorama -> n perspective slices, per-slice scene
+position ground truth from depth, the per-slice reference rotation and its restoration.
+
+Geometry. Slice ``i`` of a panorama with heading ``psi`` looks along azimuth ``psi + 360 i/n``,
+pitched ``pitch`` degrees below the horizon; it is a pinhole image of ``size x size`` px with
+HFoV/VFoV in degrees. A slice pixel ``(c, r)`` (integer = pixel centre, as OpenCV) has the camera
+ray ``(c - (S-1)/2) / f_x`` right, ``(r - (S-1)/2) / f_y`` down, 1 forward, before the pitch.
+Panorama column ``u`` looks at azimuth ``psi + 360 (u - W/2) / W`` and row ``v`` at elevation
+``90 - 180 (v + 0.5) / H`` (SPEC section 1).
+
+The remap tables depend only on the geometry, so they are computed once per
+``(W, H, n, hfov, vfov, pitch, size)`` and cached; slices differ by a horizontal shift of
+``W / n`` panorama columns, applied to one shared table.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from functools import lru_cache
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+
+@dataclass(frozen=True)
+class SliceConf:
+    """n slices; hfov, vfov, pitch in deg (pitch > 0 looks down); size in px; window_m: scene
+    points farther than this (horizontal distance, m) from the camera are left out of the
+    scene-position ground truth (the public reference uses 20 m; None = no window)."""
+
+    n: int = 12
+    hfov: float = 90.0
+    vfov: float = 90.0
+    pitch: float = 30.0
+    size: int = 512
+    window_m: float | None = 20.0
+
+    def __post_init__(self):
+        if self.n < 3:
+            raise SlicecliError(f"slicing: n must be >= 3 (OSA-CVL needs 3 slices), got {self.n}")
+        if not (0 < self.hfov < 180 and 0 < self.vfov < 180):
+            raise SlicecliError(f"slicing: FoVs must be in (0, 180) deg, got {self.hfov}, {self.vfov}")
+        if self.size < 8:
+            raise SlicecliError(f"slicing: size must be >= 8 px, got {self.size}")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "SliceConf":
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SlicecliError(f"unknown slicing setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return cls(**d)
+
+
+def slice_azimuths(n: int, psi: float = 0.0) -> np.ndarray:
+    """(n,) central azimuth of every slice, deg in [0, 360)."""
+    return np.mod(psi + 360.0 * np.arange(n) / n, 360.0)
+
+
+@lru_cache(maxsize=32)
+def slice_rays(size: int, hfov: float, vfov: float, pitch: float):
+    """Per slice pixel: azimuth relative to the slice's central azimuth and elevation (deg).
+
+    Returns ``(rel_az (S, S), elev (S, S))`` float64, read-only.
+    """
+    fx = (size / 2.0) / math.tan(math.radians(hfov) / 2.0)
+    fy = (size / 2.0) / math.tan(math.radians(vfov) / 2.0)
+    c = (np.arange(size) - (size - 1) / 2.0)
+    xr = np.broadcast_to(c[None, :] / fx, (size, size))  # right
+    yd = np.broadcast_to(c[:, None] / fy, (size, size))  # down
+    p = math.radians(pitch)
+    # camera frame (right, up, forward) = (xr, -yd, 1), pitched down by p about the right axis
+    up = -yd * math.cos(p) - math.sin(p)
+    fwd = math.cos(p) - yd * math.sin(p)
+    rel_az = np.degrees(np.arctan2(xr, fwd))
+    elev = np.degrees(np.arctan2(up, np.hypot(xr, fwd)))
+    rel_az.setflags(write=False)
+    elev.setflags(write=False)
+    return rel_az, elev
+
+
+@lru_cache(maxsize=32)
+def _base_map(W: int, H: int, size: int, hfov: float, vfov: float, pitch: float):
+    rel_az, elev = slice_rays(size, hfov, vfov, pitch)
+    mx = (W / 2.0 + W * rel_az / 360.0).astype(np.float32)  # slice 0, before the shift
+    my = ((90.0 - elev) * H / 180.0 - 0.5).astype(np.float32)
+    return mx, my
+
+
+@lru_cache(maxsize=256)
+def slice_maps(W: int, H: int, conf: SliceConf, i: int):
+    """cv2.remap tables ``(map_x, map_y)`` (S, S) float32 of slice ``i`` into a ``W x H``
+    panorama padded with one wrapped column on each side (see :func:`_pad`)."""
+    mx, my = _base_map(W, H, conf.size, conf.hfov, conf.vfov, conf.pitch)
+    shift = W * i / conf.n
+    # +1: the padded panorama starts with a copy of the last column
+    return (np.mod(mx + shift, W) + 1.0).astype(np.float32), my
+
+
+def _pad(img):
+    return np.concatenate([img[:, -1:], img, img[:, :1]], axis=1)
+
+
+def make_slices(pano, conf: SliceConf, interpolation=None):
+    """Cut a panorama into ``conf.n`` perspective slices.
+
+    pano: (H, W[, C]) array (any dtype cv2.remap takes). Returns (n, S, S[, C]) array, slice ``i``
+    looking along ``psi + 360 i / n`` (``psi`` = the panorama's heading). Bilinear by default;
+    rows above/below the panorama repeat its border.
+    """
+    import cv2
+
+    interpolation = cv2.INTER_LINEAR if interpolation is None else interpolation
+    H, W = pano.shape[:2]
+    padded = np.ascontiguousarray(_pad(pano))
+    out = [cv2.remap(padded, *slice_maps(W, H, conf, i), interpolation, borderMode=cv2.BORDER_REPLICATE)
+           for i in range(conf.n)]
+    return np.stack(out)
+
+
+def roll_panorama(pano, rot_deg: float):
+    """Simulate an orientation prior error as CCVPE does: roll by ``round(rot/360 W)`` columns.
+
+    Returns ``(rolled, heading)``: the centre column of ``rolled`` faces azimuth ``heading`` (deg
+    in [0, 360), exact for the integer shift) if ``pano`` was north-aligned.
+    """
+    W = pano.shape[1]
+    k = int(round(rot_deg / 360.0 * W))
+    return np.roll(pano, -k, axis=1), (360.0 * k / W) % 360.0
+
+
+def scene_positions(depth, conf: SliceConf, cam_xy, meters_per_pixel: float, psi: float = 0.0,
+                    tile_size: float = 640.0):
+    """Per-slice scene position ground truth (paper eqs. 1-4 and the mean over valid pixels).
+
+    depth: (H, W) range along each viewing ray (m), 0 / non-finite = invalid (sky);
+    cam_xy: camera pixel in the tile (px); psi: the panorama's heading (deg).
+    Every slice pixel with valid depth is back-projected, laid on the ground plane, projected
+    into the tile, and the projections are averaged. Points farther than ``conf.window_m``
+    (horizontal) are dropped. A slice with no valid pixel falls back to the point 80 px (at 640 px
+    tile scale) from the camera along its central azimuth, as the reference does.
+
+    Returns ``(xy (n, 2) px, valid_count (n,) int)``.
+    """
+    import cv2
+
+    H, W = depth.shape
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    rel_az, elev = slice_rays(conf.size, conf.hfov, conf.vfov, conf.pitch)
+    horiz = np.cos(np.radians(elev))
+    padded = np.ascontiguousarray(_pad(d))
+    cam = np.asarray(cam_xy, dtype=np.float64)
+    out = np.empty((conf.n, 2))
+    count = np.zeros(conf.n, dtype=np.int64)
+    fallback = 80.0 * tile_size / 640.0
+    for i, a0 in enumerate(slice_azimuths(conf.n, psi)):
+        # nearest, not bilinear: averaging a facade with the sky would invent depths
+        rng_m = cv2.remap(padded, *slice_maps(W, H, conf, i), cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        g = rng_m * horiz  # horizontal distance, m
+        ok = rng_m > 0
+        if conf.window_m is not None:
+            ok &= g <= conf.window_m
+        if ok.any():
+            az = np.radians(a0 + rel_az[ok])
+            east, north = g[ok] * np.sin(az), g[ok] * np.cos(az)
+            out[i] = cam + [east.mean() / meters_per_pixel, -north.mean() / meters_per_pixel]
+            count[i] = int(ok.sum())
+        else:
+            a = math.radians(a0)
+            out[i] = cam + fallback * np.array([math.sin(a), -math.cos(a)])
+    return out, count
+
+
+# --- reference rotation (paper, "Rotating Reference Image") -----------------------------------
+def reference_rotation_deg(i: int, n: int, prior_heading: float = 0.0, target: float = 90.0) -> float:
+    """Clockwise rotation (deg) that turns slice ``i``'s viewing direction (azimuth
+    ``prior + 360 i/n``) to the fixed azimuth ``target`` in the rotated tile."""
+    return (target - (prior_heading + 360.0 * i / n)) % 360.0
+
+
+def _rot_matrix(angle_deg: float, size: float):
+    """2 x 3 affine map of a clockwise rotation (in the image, y down) by ``angle`` about the
+    tile centre ``(size/2, size/2)``."""
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    cx = cy = size / 2.0
+    # clockwise on screen: (x, y) -> (c x - s y, s x + c y) about the centre
+    return np.array([[c, -s, cx - c * cx + s * cy], [s, c, cy - s * cx - c * cy]])
+
+
+def rotate_tile(tile, angle_deg: float):
+    """The tile rotated clockwise by ``angle_deg`` about its centre (same size, black corners).
+
+    A point at ``xy`` in the original is at ``rotate_points(xy, angle, S)`` in the result, and an
+    azimuth ``a`` becomes ``a + angle``.
+    """
+    import cv2
+
+    S = tile.shape[0]
+    M = _rot_matrix(angle_deg, S)
+    return cv2.warpAffine(tile, M, (tile.shape[1], S), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def rotate_points(xy, angle_deg: float, size: float):
+    """(..., 2) points mapped by the clockwise rotation of :func:`rotate_tile`."""
+    M = _rot_matrix(angle_deg, size)
+    xy = np.asarray(xy, dtype=np.float64)
+    return xy @ M[:, :2].T + M[:, 2]
+
+
+def restore_points(xy, angle_deg: float, size: float):
+    """Rotation restoration: points of the rotated tile back to the original tile frame."""
+    return rotate_points(xy, -angle_deg, size)

@@ -115,18 +115,22 @@ class PolarSettings:
 
     n_radii, n_azimuths: descriptor grid (rings x sectors); r_min_m, r_max_m: ground radii
     covered (m; r_max_m <= 0 = the tile's inscribed circle); ring_spacing: "linear" | "log";
-    colour_weight, gradient_weight: relative weights of the colour and gradient blocks;
-    blur: tile pre-blur (px sigma at 640 px, scaled with the tile size).
+    w_*: weights of the feature maps (lightness, saturation, greenness, the two
+    chromaticities together, gradient energy; 0 drops a map); fine: samples per cell side.
+    The defaults were chosen on two seeds of the synthetic ``sample`` preset (96 queries).
     """
 
-    n_radii: int = 4
-    n_azimuths: int = 32
-    r_min_m: float = 2.0
+    n_radii: int = 2
+    n_azimuths: int = 16
+    r_min_m: float = 1.0
     r_max_m: float = 0.0
     ring_spacing: str = "linear"
-    colour_weight: float = 1.0
-    gradient_weight: float = 0.5
-    fine: int = 4
+    w_lightness: float = 0.5
+    w_saturation: float = 1.0
+    w_green: float = 1.0
+    w_chroma: float = 0.5
+    w_gradient: float = 0.0
+    fine: int = 8
 
     @classmethod
     def from_dict(cls, d):
@@ -139,6 +143,8 @@ class PolarSettings:
         s = cls(**d)
         if s.n_radii < 1 or s.n_azimuths < 4 or s.fine < 1:
             raise SlicecliError("polar encoder: n_radii >= 1, n_azimuths >= 4, fine >= 1 required")
+        if not any(getattr(s, f.name) > 0 for f in fields(cls) if f.name.startswith("w_")):
+            raise SlicecliError("polar encoder: at least one feature weight w_* must be > 0")
         if s.ring_spacing not in ("linear", "log"):
             raise SlicecliError(f"polar encoder: ring_spacing must be linear or log, got {s.ring_spacing!r}")
         return s
@@ -170,8 +176,14 @@ class PolarEncoder(Encoder):
         self.s = settings or PolarSettings()
         self.dim = self.s.n_radii * self.s.n_azimuths * self._n_features()
 
+    def _weights(self):
+        s = self.s
+        w = [("lightness", s.w_lightness), ("saturation", s.w_saturation), ("green", s.w_green),
+             ("chroma_r", s.w_chroma), ("chroma_b", s.w_chroma), ("gradient", s.w_gradient)]
+        return [(k, v) for k, v in w if v > 0]
+
     def _n_features(self) -> int:
-        return 3 + (1 if self.s.gradient_weight > 0 else 0)
+        return len(self._weights())
 
     def _radii(self) -> np.ndarray:
         """Fine ground radii (m), ``n_radii * fine`` of them, cell by cell."""
@@ -188,8 +200,9 @@ class PolarEncoder(Encoder):
 
     def fingerprint(self) -> str:
         s = self.s
-        return (f"polar-v1:grid={s.n_radii}x{s.n_azimuths}x{self._n_features()}:fine={s.fine}:"
-                f"r={s.r_min_m:g}-{s.r_max_m:g}:{s.ring_spacing}:w={s.colour_weight:g},{s.gradient_weight:g}:"
+        w = ",".join(f"{k}={v:g}" for k, v in self._weights())
+        return (f"polar-v2:grid={s.n_radii}x{s.n_azimuths}:fine={s.fine}:"
+                f"r={s.r_min_m:g}-{s.r_max_m:g}:{s.ring_spacing}:{w}:"
                 f"tile={self.ctx.tile_size}@{self.ctx.meters_per_pixel:g}m:h={self.ctx.camera_height_m:g}m")
 
     # -- sampling -------------------------------------------------------------------------
@@ -234,15 +247,24 @@ class PolarEncoder(Encoder):
         """Descriptor (dim,) float32 of a fine polar image."""
         s = self.s
         p = polar.astype(np.float32) / 255.0
+        maps = {}
         lum = p.mean(axis=2)
-        tot = p.sum(axis=2) + 1e-3
-        feats = [lum, p[..., 0] / tot, p[..., 2] / tot]  # lightness, two chromaticities
-        weights = [s.colour_weight] * 3
-        if s.gradient_weight > 0:
-            gy = np.diff(lum, axis=0, append=lum[-1:])
-            gx = np.diff(lum, axis=1, append=lum[:, :1])
-            feats.append(np.sqrt(gx * gx + gy * gy))
-            weights.append(s.gradient_weight)
+        for k, _ in self._weights():
+            if k == "lightness":
+                maps[k] = lum
+            elif k == "saturation":
+                mx, mn = p.max(axis=2), p.min(axis=2)
+                maps[k] = (mx - mn) / (mx + 1e-3)
+            elif k == "green":
+                maps[k] = p[..., 1] - 0.5 * (p[..., 0] + p[..., 2])
+            elif k in ("chroma_r", "chroma_b"):
+                maps[k] = p[..., 0 if k == "chroma_r" else 2] / (p.sum(axis=2) + 1e-3)
+            else:
+                gy = np.diff(lum, axis=0, append=lum[-1:])
+                gx = np.diff(lum, axis=1, append=lum[:, :1])
+                maps[k] = np.sqrt(gx * gx + gy * gy)
+        feats = [maps[k] for k, _ in self._weights()]
+        weights = [w for _, w in self._weights()]
         f = s.fine
         out = []
         for m, wgt in zip(feats, weights):

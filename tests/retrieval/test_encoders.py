@@ -188,7 +188,7 @@ def test_polar_settings_and_shapes(tmp_path):
     cv2.imwrite(str(t), rng.integers(0, 255, (64, 64, 3), dtype=np.uint8))
     cv2.imwrite(str(p), rng.integers(0, 255, (64, 128, 3), dtype=np.uint8))
     a, b = enc.encode_tiles([t]), enc.encode_queries([p])
-    assert a.shape == b.shape == (1, enc.dim) and enc.dim == 3 * 8 * 4
+    assert a.shape == b.shape == (1, enc.dim) and enc.dim == 3 * 8 * 5
     assert np.allclose(np.linalg.norm(a, axis=1), 1) and np.allclose(np.linalg.norm(b, axis=1), 1)
     with pytest.raises(SlicecliError, match="cannot decode image"):
         (tmp_path / "bad.png").write_bytes(b"xx")
@@ -199,8 +199,7 @@ def test_polar_column_convention_matches_the_tile():
     """A tile painted by azimuth and a panorama painted by the same azimuth per column give the same
     descriptor (north = centre column, east = 3/4 W, south = column 0)."""
     S, W, H = 128, 256, 128
-    enc = PolarEncoder(EncoderContext(tile_size=S, meters_per_pixel=0.5), PolarSettings(n_radii=2, n_azimuths=16,
-                                                                                       gradient_weight=0))
+    enc = PolarEncoder(EncoderContext(tile_size=S, meters_per_pixel=0.5), PolarSettings(n_radii=2, n_azimuths=16))
     yy, xx = np.mgrid[0:S, 0:S] + 0.5
     az_t = np.degrees(np.arctan2(xx - S / 2, -(yy - S / 2))) % 360
     u = np.arange(W) + 0.5

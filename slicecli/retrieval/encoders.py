@@ -116,7 +116,10 @@ class PolarSettings:
     n_radii, n_azimuths: descriptor grid (rings x sectors); r_min_m, r_max_m: ground radii
     covered (m; r_max_m <= 0 = the tile's inscribed circle); ring_spacing: "linear" | "log";
     w_*: weights of the feature maps (lightness, saturation, greenness, the two
-    chromaticities together, gradient energy; 0 drops a map); fine: samples per cell side.
+    chromaticities together, gradient energy; 0 drops a map); fine: samples per cell side;
+    tile_offsets: a tile's descriptor is the mean of the descriptors around a tile_offsets x
+    tile_offsets grid of centres spaced offset_frac x the tile size (1 = the centre only): the
+    camera may stand anywhere in the positive's central quarter.
     The defaults were chosen on two seeds of the synthetic ``sample`` preset (96 queries).
     """
 
@@ -131,6 +134,8 @@ class PolarSettings:
     w_chroma: float = 0.5
     w_gradient: float = 0.0
     fine: int = 8
+    tile_offsets: int = 1
+    offset_frac: float = 0.125
 
     @classmethod
     def from_dict(cls, d):
@@ -203,12 +208,14 @@ class PolarEncoder(Encoder):
         w = ",".join(f"{k}={v:g}" for k, v in self._weights())
         return (f"polar-v2:grid={s.n_radii}x{s.n_azimuths}:fine={s.fine}:"
                 f"r={s.r_min_m:g}-{s.r_max_m:g}:{s.ring_spacing}:{w}:"
-                f"tile={self.ctx.tile_size}@{self.ctx.meters_per_pixel:g}m:h={self.ctx.camera_height_m:g}m")
+                + (f"offsets={s.tile_offsets}x{s.offset_frac:g}:" if s.tile_offsets > 1 else "")
+                + f"tile={self.ctx.tile_size}@{self.ctx.meters_per_pixel:g}m:h={self.ctx.camera_height_m:g}m")
 
     # -- sampling -------------------------------------------------------------------------
 
-    def tile_polar(self, img: np.ndarray) -> np.ndarray:
-        """(n_radii*fine, n_azimuths*fine, 3) float32 polar resampling of an RGB tile."""
+    def tile_polar(self, img: np.ndarray, offset=(0.0, 0.0)) -> np.ndarray:
+        """(n_radii*fine, n_azimuths*fine, 3) float32 polar resampling of an RGB tile around
+        its centre moved by ``offset`` (px, x east, y south)."""
         import cv2
 
         size = img.shape[0]
@@ -218,8 +225,8 @@ class PolarEncoder(Encoder):
         sigma = max(0.5, 0.4 * 2 * np.pi * float(r.max()) / a.shape[1])  # ~ one fine azimuth step at r_max
         f = img.astype(np.float32)
         f = cv2.GaussianBlur(f, (0, 0), sigma)
-        mx = (size / 2 + r * np.sin(a)).astype(np.float32)
-        my = (size / 2 - r * np.cos(a)).astype(np.float32)
+        mx = (size / 2 + offset[0] + r * np.sin(a)).astype(np.float32)
+        my = (size / 2 + offset[1] - r * np.cos(a)).astype(np.float32)
         return cv2.remap(f, mx - 0.5, my - 0.5, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
     def pano_polar(self, img: np.ndarray) -> np.ndarray:
@@ -286,8 +293,23 @@ class PolarEncoder(Encoder):
     def encode_queries(self, paths, ids=None):
         return self._encode(paths, self.pano_polar, "polar: panoramas")
 
+    def tile_descriptor(self, img: np.ndarray) -> np.ndarray:
+        n = self.s.tile_offsets
+        if n <= 1:
+            return self.describe(self.tile_polar(img))
+        step = self.s.offset_frac * img.shape[0]
+        offs = (np.arange(n) - (n - 1) / 2) * step
+        d = [self.describe(self.tile_polar(img, (ox, oy))) for oy in offs for ox in offs]
+        return np.mean(d, axis=0)
+
     def encode_tiles(self, paths, ids=None):
-        return self._encode(paths, self.tile_polar, "polar: tiles")
+        paths = list(paths)
+        out = np.empty((len(paths), self.dim), np.float32)
+        with progress_bar("polar: tiles", len(paths), self.progress) as adv:
+            for i, p in enumerate(paths):
+                out[i] = self.tile_descriptor(read_rgb(p))
+                adv(1)
+        return _normalise_rows(out, paths)
 
 
 def _normalise_rows(x, paths):

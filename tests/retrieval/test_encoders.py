@@ -190,6 +190,10 @@ def test_polar_settings_and_shapes(tmp_path):
     a, b = enc.encode_tiles([t]), enc.encode_queries([p])
     assert a.shape == b.shape == (1, enc.dim) and enc.dim == 3 * 8 * 5
     assert np.allclose(np.linalg.norm(a, axis=1), 1) and np.allclose(np.linalg.norm(b, axis=1), 1)
+    off = PolarEncoder(enc.ctx, PolarSettings(n_radii=3, n_azimuths=8, tile_offsets=2))
+    off.progress = False
+    assert off.encode_tiles([t]).shape == (1, enc.dim) and "offsets=2x" in off.fingerprint()
+    assert off.fingerprint() != enc.fingerprint()
     with pytest.raises(SlicecliError, match="cannot decode image"):
         (tmp_path / "bad.png").write_bytes(b"xx")
         enc.encode_tiles([tmp_path / "bad.png"])

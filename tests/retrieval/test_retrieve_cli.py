@@ -108,3 +108,26 @@ def test_stage_main_matches_chunking(tiny_vigor, tmp_path):
              tv["root"], "Tiny", "same_area_test", tmp_path / "b.csv")
     assert a.read_text() == b.read_text()
     assert (tmp_path / "a.queries.csv").read_text() == (tmp_path / "b.queries.csv").read_text()
+
+
+SAMPLE = __import__("pathlib").Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+
+
+@pytest.mark.skipif(not (SAMPLE / "splits" / "SynthA" / "satellite_list.txt").exists(),
+                    reason="committed synthetic sample not present")
+def test_polar_on_the_committed_sample(tmp_path, capsys):
+    out = tmp_path / "RET.csv"
+    code, _, err = run_cli(capsys, "retrieve", "--root", SAMPLE, "--city", "SynthA", "--split", "same_area_test",
+                           "--encoder", "polar", "--topk", "10", "--index", tmp_path / "a.faiss", "--out", out,
+                           "--gps-noise-m", "10", "--gps-radius-m", "100", "--no-progress")
+    assert code == 0, err
+    m = json.loads((tmp_path / "RET.metrics.json").read_text())
+    assert m["queries"] == 12 and m["tiles"] == 144
+    assert m["R@1"] <= m["R@5"] <= m["R@10"] and m["R@1"] <= m["hit_rate"]
+    assert m["R@10"] > 100 * 10 / 144  # better than chance
+    rows = _rows(out)
+    q = {r["query_id"]: r for r in _rows(tmp_path / "RET.queries.csv")}
+    top1_right = sum(r["ref_id"] == q[r["query_id"]]["positive"] for r in rows if r["rank"] == "1")
+    assert top1_right == round(m["R@1"] * 12 / 100)
+    g = m["gps"]
+    assert g["FN"] == 0 and g["TP"] == top1_right

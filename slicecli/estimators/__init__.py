@@ -77,21 +77,22 @@ class BevEstimator:
         return self._matchers[key]
 
     def run(self, item: PairInput, single_shot: bool = True):
+        from dataclasses import replace
+
         from slicecli.slicing import make_slices
 
         m = self._matcher(item)
         tf = m.tile_features(item.tile)
-        sc = item.slicing
+        sc = replace(item.slicing, size=self.conf.slice_size)
         slices = make_slices(item.pano, sc)
-        tmpl, mask = m.slice_templates(slices, sc.hfov, sc.vfov, sc.pitch)
+        tm = m.slice_templates(slices, sc.hfov, sc.vfov, sc.pitch)
         offs = 360.0 * np.arange(sc.n) / sc.n
-        r = m.match(tf, tmpl, mask, offs, item.prior_heading, item.window_deg)
+        r = m.match(tf, tm, offs, item.prior_heading, item.window_deg)
         cam = np.stack([r["x"], r["y"]], axis=1)
         poses = SlicePoses(cam + r["centroid"], r["heading"], r["score"], {"camera": cam})
         ss = None
         if single_shot:
-            t1, m1 = m.pano_template(item.pano)
-            s = m.match(tf, t1, m1, np.zeros(1), item.prior_heading, item.window_deg)
+            s = m.match(tf, m.pano_template(item.pano), np.zeros(1), item.prior_heading, item.window_deg)
             ss = SingleShot(float(s["x"][0]), float(s["y"][0]), float(s["heading"][0]), float(s["score"][0]))
         return poses, ss
 

@@ -10,9 +10,10 @@ by normalised cross-correlation:
   variance), which also absorbs the lighting and colour change between the two captures;
 * the template (masked to the slice's ground footprint) is made zero-mean and unit-norm under
   its mask, so the score ``sum(T * I) / sqrt(n_mask)`` is ~1 for a perfect match and ~0 for noise;
-* coarse-to-fine: all headings of the coarse grid are matched at once with batched FFTs
-  (``heading_step`` apart), then the best pose is refined by direct evaluation at halved heading
-  steps and +-1 px, and a parabola through the peak gives sub-pixel positions.
+* coarse-to-fine: at twice ``res_m`` and in gray, every camera position and every heading of a
+  grid ``heading_step`` apart is scored at once with batched FFTs; the best coarse candidates are
+  refined at ``res_m`` in colour by direct evaluation (halved heading steps, +-1 cell), and a
+  parabola through the peak gives sub-cell positions.
 
 The slice's scene point is the centroid of its matched ground footprint: the camera estimate
 plus the footprint centroid, rotated to the matched heading. The single-shot baseline uses the
@@ -38,11 +39,15 @@ class BevConf:
 
     range_m: float = 20.0  # ground taken into the BEV, horizontal distance from the camera
     min_range_m: float = 1.0  # the camera's own footprint (car, pole) is left out
-    res_m: float = 0.5  # matching resolution, m per BEV/tile cell
+    res_m: float = 0.5  # fine matching resolution, m per BEV/tile cell (coarse: twice that)
     heading_step_deg: float = 15.0  # coarse heading grid
-    refine_levels: int = 3  # heading step halvings around the coarse best
+    refine_levels: int = 2  # heading step halvings around the coarse best
     norm_sigma_m: float = 3.0  # local normalisation window
     channels: str = "lab"  # "gray" or "lab" (luminance + 2 chroma)
+    slice_size: int = 256  # the BEV at res_m needs no more; slices are cut at this size
+    coarse_factor: float = 2.0  # coarse level resolution = coarse_factor * res_m
+    coarse_channels: str = "lab"
+    candidates: int = 1  # coarse candidates refined at the fine level
 
     @classmethod
     def from_dict(cls, d):
@@ -52,8 +57,9 @@ class BevConf:
         if unknown:
             raise SlicecliError(f"unknown bev setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         conf = cls(**d)
-        if conf.channels not in ("gray", "lab"):
-            raise SlicecliError(f"bev: channels must be 'gray' or 'lab', got {conf.channels!r}")
+        for key in ("channels", "coarse_channels"):
+            if getattr(conf, key) not in ("gray", "lab"):
+                raise SlicecliError(f"bev: {key} must be 'gray' or 'lab', got {getattr(conf, key)!r}")
         return conf
 
 
@@ -147,169 +153,220 @@ def pano_bev_maps(range_px: int, res_m: float, cam_h: float, W: int, H: int, min
 
 # --------------------------------------------------------------------------------------------
 @dataclass
+class Level:
+    """One resolution of the pyramid: locally normalised tile features (zero border of R)."""
+
+    feat: np.ndarray  # (C, Sc, Sc)
+    padded: np.ndarray  # (C, Sc + 2R, Sc + 2R)
+    R: int  # template radius, cells
+    res_m: float
+    scale: float  # tile px per cell
+    fft: np.ndarray | None = None  # rfft2 of padded at (N, N), coarse level only
+    N: int = 0
+
+
+@dataclass
 class TileFeatures:
-    feat: np.ndarray  # (C, Sc, Sc) locally normalised tile at the matching resolution
-    padded: np.ndarray  # (C, Sc + 2R, Sc + 2R), zero border
-    fft: np.ndarray  # rfft2 of padded at (N, N)
-    N: int
-    scale: float  # tile px per matching cell
+    coarse: Level
+    fine: Level
     size: int  # tile size, px
 
 
+@dataclass
+class Templates:
+    """BEV templates of one view at both levels, looking north: (K, C, T, T) and masks (T, T)."""
+
+    coarse: np.ndarray
+    coarse_mask: np.ndarray
+    fine: np.ndarray
+    fine_mask: np.ndarray
+
+
 class BevMatcher:
-    """Matches BEV templates against a tile. One instance per (conf, tile m/px)."""
+    """Matches BEV templates against a tile. One instance per (conf, tile m/px, camera height).
+
+    Two levels: a coarse one (gray, ``2 * res_m``) searched exhaustively over positions and the
+    heading grid with batched FFTs, and a fine one (``channels``, ``res_m``) that refines the best
+    coarse candidates by direct evaluation.
+    """
 
     def __init__(self, conf: BevConf, meters_per_pixel: float, cam_height_m: float):
         self.conf = conf
         self.mpp = float(meters_per_pixel)
         self.cam_h = float(cam_height_m)
-        self.R = int(math.ceil(conf.range_m / conf.res_m))
-        self.sigma = conf.norm_sigma_m / conf.res_m
+        self.res_f = conf.res_m
+        self.res_c = conf.res_m * conf.coarse_factor
+        self.R_f = int(math.ceil(conf.range_m / self.res_f))
+        self.R_c = int(math.ceil(conf.range_m / self.res_c))
 
     # --- tile ------------------------------------------------------------------------------
-    def tile_features(self, tile_u8) -> TileFeatures:
+    def _level(self, tile_u8, res_m, R, mode, with_fft):
         import cv2
         from scipy import fft as sfft
 
         S = tile_u8.shape[0]
-        if tile_u8.ndim != 3 or tile_u8.shape[1] != S or tile_u8.shape[2] != 3:
-            raise ValueError(f"tile must be a square (S, S, 3) image, got {tile_u8.shape}")
-        scale = self.conf.res_m / self.mpp
+        scale = res_m / self.mpp
         Sc = max(8, int(round(S / scale)))
         small = cv2.resize(tile_u8, (Sc, Sc), interpolation=cv2.INTER_AREA)
-        feat = _local_normalise(_channels(small, self.conf.channels), np.ones((Sc, Sc), np.float32), self.sigma)
-        R = self.R
+        feat = _local_normalise(_channels(small, mode), np.ones((Sc, Sc), np.float32),
+                                self.conf.norm_sigma_m / res_m)
         padded = np.pad(feat, ((0, 0), (R, R), (R, R)))
-        # circular correlation is exact for camera cells [0, Sc) once N >= Sc + 2R (padded length)
-        N = sfft.next_fast_len(Sc + 2 * R + 1, real=True)
-        F = sfft.rfft2(padded, s=(N, N), workers=1)
-        return TileFeatures(feat, padded, F, N, S / Sc, S)
+        lev = Level(feat, padded, R, res_m, S / Sc)
+        if with_fft:
+            # circular correlation is exact for camera cells [0, Sc) once N >= Sc + 2R
+            lev.N = sfft.next_fast_len(Sc + 2 * R + 1, real=True)
+            lev.fft = sfft.rfft2(padded, s=(lev.N, lev.N), workers=1)
+        return lev
+
+    def tile_features(self, tile_u8) -> TileFeatures:
+        S = tile_u8.shape[0]
+        if tile_u8.ndim != 3 or tile_u8.shape[1] != S or tile_u8.shape[2] != 3:
+            raise ValueError(f"tile must be a square (S, S, 3) image, got {tile_u8.shape}")
+        return TileFeatures(self._level(tile_u8, self.res_c, self.R_c, self.conf.coarse_channels, True),
+                            self._level(tile_u8, self.res_f, self.R_f, self.conf.channels, False), S)
 
     # --- templates --------------------------------------------------------------------------
-    def slice_templates(self, slices_u8, hfov, vfov, pitch):
-        """BEV templates of slices (n, S, S, 3) uint8 -> (n, C, 2R+1, 2R+1), mask (2R+1, 2R+1)."""
-        import cv2
-
-        S = slices_u8.shape[1]
-        mx, my, mask = slice_bev_maps(self.R, self.conf.res_m, self.cam_h, S, hfov, vfov, pitch,
-                                      self.conf.min_range_m)
-        out = []
-        # near the camera many slice pixels fall into one BEV cell: blur against aliasing
-        sigma = max(0.5, 0.5 * S / 256.0)
-        for s in slices_u8:
-            s = cv2.GaussianBlur(s, (0, 0), sigma)
-            bev = cv2.remap(s, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            out.append(_local_normalise(_channels(bev, self.conf.channels), mask, self.sigma))
-        return np.stack(out), mask
-
-    def pano_template(self, pano_u8):
+    def _bevs(self, images, maps_for, pad):
         import cv2
 
         from slicecli.slicing import _pad
 
-        H, W = pano_u8.shape[:2]
-        mx, my, mask = pano_bev_maps(self.R, self.conf.res_m, self.cam_h, W, H, self.conf.min_range_m)
-        bev = cv2.remap(np.ascontiguousarray(_pad(pano_u8)), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return _local_normalise(_channels(bev, self.conf.channels), mask, self.sigma)[None], mask
+        out = {}
+        for lvl, res, R, mode in (("coarse", self.res_c, self.R_c, self.conf.coarse_channels),
+                                  ("fine", self.res_f, self.R_f, self.conf.channels)):
+            mx, my, mask = maps_for(R, res)
+            t = []
+            for img in images:
+                src = np.ascontiguousarray(_pad(img)) if pad else img
+                bev = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                t.append(_local_normalise(_channels(bev, mode), mask, self.conf.norm_sigma_m / res))
+            out[lvl] = (np.stack(t), mask)
+        return Templates(out["coarse"][0], out["coarse"][1], out["fine"][0], out["fine"][1])
 
-    def _rotated(self, tmpl, mask, az_deg):
+    def slice_templates(self, slices_u8, hfov, vfov, pitch) -> Templates:
+        """BEV templates of slices (n, S, S, 3) uint8 (each looking north in its own frame)."""
+        import cv2
+
+        S = slices_u8.shape[1]
+        # near the camera many slice pixels fall into one BEV cell: blur against aliasing
+        sigma = max(0.5, 0.5 * S / 256.0)
+        blurred = [cv2.GaussianBlur(s, (0, 0), sigma) for s in slices_u8]
+        return self._bevs(blurred, lambda R, res: slice_bev_maps(R, res, self.cam_h, S, hfov, vfov, pitch,
+                                                                  self.conf.min_range_m), pad=False)
+
+    def pano_template(self, pano_u8) -> Templates:
+        """The 360-degree ground BEV of a panorama (its centre column = local north)."""
+        H, W = pano_u8.shape[:2]
+        return self._bevs([pano_u8], lambda R, res: pano_bev_maps(R, res, self.cam_h, W, H, self.conf.min_range_m),
+                          pad=True)
+
+    @staticmethod
+    def _rotated(tmpl, mask, az_deg):
         """Template (C, T, T) looking north, turned to look along ``az_deg`` (clockwise); made
         zero-mean and unit-norm under its rotated mask. Returns (T'' (C, T, T), n_mask)."""
         import cv2
 
         T = tmpl.shape[-1]
         c = (T - 1) / 2.0
-        # cv2 angles are counter-clockwise in a y-up sense, i.e. clockwise on screen when negated
+        # cv2's positive angles turn counter-clockwise on screen: negate for clockwise
         M = cv2.getRotationMatrix2D((c, c), -az_deg, 1.0)
         m = cv2.warpAffine(mask, M, (T, T), flags=cv2.INTER_LINEAR) > 0.5
-        out = np.empty_like(tmpl)
-        for ch in range(tmpl.shape[0]):
-            out[ch] = cv2.warpAffine(tmpl[ch], M, (T, T), flags=cv2.INTER_LINEAR)
-        out *= m
+        src = np.ascontiguousarray(tmpl.transpose(1, 2, 0)) if tmpl.shape[0] > 1 else tmpl[0]
+        rot = cv2.warpAffine(src, M, (T, T), flags=cv2.INTER_LINEAR)
+        out = (rot.transpose(2, 0, 1) if rot.ndim == 3 else rot[None]) * m
         nm = int(m.sum())
         if nm == 0:
             return out, 0
-        mean = out.sum(axis=(1, 2), keepdims=True) / nm
-        out = (out - mean) * m
-        norm = math.sqrt(float((out * out).sum())) + 1e-12
-        return out / norm, nm
+        out = (out - out.sum(axis=(1, 2), keepdims=True) / nm) * m
+        return out / (math.sqrt(float((out * out).sum())) + 1e-12), nm
 
     # --- matching ---------------------------------------------------------------------------
-    def _coarse(self, tf: TileFeatures, stack):
-        """Batched FFT correlation. stack: (K, C, T, T). Returns scores (K, Sc, Sc)."""
+    @staticmethod
+    def _fft_scores(lev: Level, stack, nmask):
+        """Batched FFT correlation; stack (K, C, T, T) -> normalised scores (K, Sc, Sc).
+
+        Output cell (y, x) = template top-left at padded (y, x) = camera at tile cell (y, x)."""
         from scipy import fft as sfft
 
-        K = stack.shape[0]
-        N = tf.N
+        N = lev.N
         Ft = sfft.rfft2(stack, s=(N, N), workers=1)
-        corr = sfft.irfft2((tf.fft[None] * np.conj(Ft)).sum(axis=1), s=(N, N), workers=1)
-        Sc = tf.feat.shape[-1]
-        return corr[:, :Sc, :Sc]  # shift (dy, dx): template top-left at padded (dy, dx) = camera at tile cell (dy, dx)
+        corr = sfft.irfft2((lev.fft[None] * np.conj(Ft)).sum(axis=1), s=(N, N), workers=1)
+        Sc = lev.feat.shape[-1]
+        return corr[:, :Sc, :Sc] / np.sqrt(np.maximum(nmask, 1))[:, None, None]
 
-    def _direct(self, tf: TileFeatures, tmpl, cy, cx, rad=1):
-        """Scores of one template around camera cell (cy, cx): ((2rad+1)^2 array, offsets)."""
+    @staticmethod
+    def _direct(lev: Level, tmpl, nm, cy, cx, rad):
+        """Scores of one template for camera cells within ``rad`` of (cy, cx): (2rad+1, 2rad+1),
+        -inf outside the tile."""
         T = tmpl.shape[-1]
-        Sc = tf.feat.shape[-1]
+        Sc = lev.feat.shape[-1]
         out = np.full((2 * rad + 1, 2 * rad + 1), -np.inf)
-        for dy in range(-rad, rad + 1):
-            for dx in range(-rad, rad + 1):
-                y, x = cy + dy, cx + dx
-                if 0 <= y < Sc and 0 <= x < Sc:
-                    out[dy + rad, dx + rad] = float((tf.padded[:, y:y + T, x:x + T] * tmpl).sum())
+        norm = math.sqrt(max(nm, 1))
+        P = lev.padded
+        for y in range(max(0, cy - rad), min(Sc - 1, cy + rad) + 1):
+            for x in range(max(0, cx - rad), min(Sc - 1, cx + rad) + 1):
+                out[y - cy + rad, x - cx + rad] = float((P[:, y:y + T, x:x + T] * tmpl).sum()) / norm
         return out
 
-    def match(self, tf: TileFeatures, tmpl, mask, az_offsets, prior_deg, window_deg):
-        """Best camera pose for each template.
+    def match(self, tf: TileFeatures, tm: Templates, az_offsets, prior_deg, window_deg):
+        """Best camera pose for each template of ``tm``.
 
-        tmpl: (K, C, T, T) BEV templates in their own frames; template ``k`` looks along
-        ``heading + az_offsets[k]`` when the camera has ``heading``. Headings searched:
-        ``prior +- window`` on the coarse grid, then refined.
-        Returns dict of arrays (K,): ``x, y`` (tile px, camera), ``heading`` (deg), ``score``,
-        and ``centroid (K, 2)`` the footprint centroid offset in tile px at that heading.
+        Template ``k`` looks along ``heading + az_offsets[k]`` when the camera has ``heading``;
+        headings searched: ``prior +- window`` (coarse grid, then halved steps).
+        Returns dict of arrays (K,): ``x, y`` (tile px, camera), ``heading`` (deg), ``score``
+        (fine-level NCC), and ``centroid (K, 2)``: footprint centroid offset in tile px.
         """
         step = self.conf.heading_step_deg
         nh = max(1, int(math.floor(window_deg / step)))
         heads = prior_deg + step * np.arange(-nh, nh + 1)
-        K = tmpl.shape[0]
-        Sc = tf.feat.shape[-1]
-        best = []
-        scores = np.empty((K, len(heads), Sc, Sc), np.float32)
-        nmask = np.ones((K, len(heads)))
-        rot_cache = {}
+        K = tm.coarse.shape[0]
+        c, f = tf.coarse, tf.fine
+        ratio = c.scale / f.scale  # fine cells per coarse cell
+        out = {k: [] for k in ("x", "y", "heading", "score", "centroid")}
         for k in range(K):
-            stack = []
-            for j, h in enumerate(heads):
-                r, nm = self._rotated(tmpl[k], mask, h + az_offsets[k])
-                rot_cache[(k, j)] = r
-                stack.append(r)
-                nmask[k, j] = max(nm, 1)
-            scores[k] = self._coarse(tf, np.stack(stack)) / np.sqrt(nmask[k])[:, None, None]
-        for k in range(K):
-            j, cy, cx = np.unravel_index(np.argmax(scores[k]), scores[k].shape)
-            h = heads[j]
-            s_best = float(scores[k, j, cy, cx])
-            dstep = step
-            for _ in range(self.conf.refine_levels):
-                dstep /= 2.0
-                for h2 in (h - dstep, h + dstep):
-                    r, nm = self._rotated(tmpl[k], mask, h2 + az_offsets[k])
-                    loc = self._direct(tf, r, cy, cx) / math.sqrt(max(nm, 1))
-                    iy, ix = np.unravel_index(np.argmax(loc), loc.shape)
-                    if loc[iy, ix] > s_best:
-                        s_best, h, cy, cx = float(loc[iy, ix]), h2, cy + iy - 1, cx + ix - 1
-            r, nm = self._rotated(tmpl[k], mask, h + az_offsets[k])
-            loc = self._direct(tf, r, cy, cx) / math.sqrt(max(nm, 1))
-            sy, sx = _parabola(loc)
-            # camera in matching cells -> tile px (cell centres at (i + 0.5) * scale - 0.5)
-            x = (cx + sx + 0.5) * tf.scale - 0.5
-            y = (cy + sy + 0.5) * tf.scale - 0.5
-            best.append((x, y, h % 360.0, s_best, self._centroid(mask, h + az_offsets[k]) * tf.scale))
-        return {"x": np.array([b[0] for b in best]), "y": np.array([b[1] for b in best]),
-                "heading": np.array([b[2] for b in best]), "score": np.array([b[3] for b in best]),
-                "centroid": np.array([b[4] for b in best])}
+            rots = [self._rotated(tm.coarse[k], tm.coarse_mask, h + az_offsets[k]) for h in heads]
+            sc = self._fft_scores(c, np.stack([r[0] for r in rots]), np.array([r[1] for r in rots]))
+            flat = sc.reshape(len(heads), -1)
+            per_h = flat.argmax(axis=1)
+            order = np.argsort(-flat[np.arange(len(heads)), per_h])[: self.conf.candidates]
+            best = (-np.inf, 0.0, 0, 0)
+            for j in order:
+                cy, cx = np.unravel_index(per_h[j], sc.shape[1:])
+                fy = int(round((cy + 0.5) * ratio - 0.5))
+                fx = int(round((cx + 0.5) * ratio - 0.5))
+                cand = self._refine(f, tm, k, az_offsets[k], heads[j], fy, fx, step, int(math.ceil(ratio)))
+                if cand[0] > best[0]:
+                    best = cand
+            s_best, h, fy, fx = best
+            r, nm = self._rotated(tm.fine[k], tm.fine_mask, h + az_offsets[k])
+            sy, sx = _parabola(self._direct(f, r, nm, fy, fx, 1))
+            out["x"].append((fx + sx + 0.5) * f.scale - 0.5)
+            out["y"].append((fy + sy + 0.5) * f.scale - 0.5)
+            out["heading"].append(h % 360.0)
+            out["score"].append(s_best)
+            out["centroid"].append(self._centroid(tm.fine_mask, h + az_offsets[k]) * f.scale)
+        return {k: np.array(v) for k, v in out.items()}
 
-    def _centroid(self, mask, az_deg):
-        """Footprint centroid offset from the camera (matching cells), turned to ``az_deg``."""
+    def _refine(self, f, tm, k, off, h, fy, fx, step, rad):
+        r, nm = self._rotated(tm.fine[k], tm.fine_mask, h + off)
+        loc = self._direct(f, r, nm, fy, fx, rad)
+        iy, ix = np.unravel_index(np.argmax(loc), loc.shape)
+        s_best, fy, fx = float(loc[iy, ix]), fy + iy - rad, fx + ix - rad
+        dstep = step
+        for _ in range(self.conf.refine_levels):
+            dstep /= 2.0
+            h0 = h
+            for h2 in (h0 - dstep, h0 + dstep):
+                r, nm = self._rotated(tm.fine[k], tm.fine_mask, h2 + off)
+                loc = self._direct(f, r, nm, fy, fx, 1)
+                iy, ix = np.unravel_index(np.argmax(loc), loc.shape)
+                if loc[iy, ix] > s_best:
+                    s_best, h, fy, fx = float(loc[iy, ix]), h2, fy + iy - 1, fx + ix - 1
+        return s_best, h, fy, fx
+
+    @staticmethod
+    def _centroid(mask, az_deg):
+        """Footprint centroid offset from the camera (cells), turned to ``az_deg``."""
         T = mask.shape[-1]
         c = (T - 1) / 2.0
         ys, xs = np.nonzero(mask > 0.5)

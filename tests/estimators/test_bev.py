@@ -1,0 +1,86 @@
+"""bev on a flat textured world rendered exactly: the matcher must find the camera and heading,
+and the slice scene points must fall on the slice rays (so OSA-CVL accepts)."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from slicecli import osa
+from slicecli.estimators import BevEstimator, PairInput
+from slicecli.estimators.bev import BevConf
+from slicecli.slicing import SliceConf
+
+MPP, S, CAM_H = 0.275, 256, 2.5
+
+
+def textured_tile(seed=0):
+    rng = np.random.default_rng(seed)
+    noise = rng.random((S // 4, S // 4, 3)).astype(np.float32)
+    tile = cv2.resize(noise, (S, S), interpolation=cv2.INTER_CUBIC)
+    tile = cv2.GaussianBlur(tile, (0, 0), 2.0)
+    tile = (tile - tile.min()) / (tile.max() - tile.min())
+    return (tile * 255).astype(np.uint8)
+
+
+def render_flat_pano(tile, cam_xy, heading, W=1024, H=512):
+    """Equirectangular view of the tile as a flat ground from a camera CAM_H above (cam_xy)."""
+    u = np.arange(W)
+    v = np.arange(H)
+    az = np.radians(heading + 360.0 * (u - W / 2) / W)[None, :]
+    elev = np.radians(90 - 180 * (v + 0.5) / H)[:, None]
+    below = elev < -1e-3
+    dist = np.where(below, CAM_H / np.tan(np.where(below, -elev, 1.0)), 0.0)
+    mx = (cam_xy[0] + dist * np.sin(az) / MPP).astype(np.float32)
+    my = (cam_xy[1] - dist * np.cos(az) / MPP).astype(np.float32)
+    pano = cv2.remap(tile, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(128, 128, 128))
+    pano[~np.broadcast_to(below, (H, W))] = (235, 206, 135)
+    return pano
+
+
+@pytest.mark.parametrize("cam, heading", [((128.0, 128.0), 0.0), ((110.0, 150.0), 25.0), ((140.0, 120.0), -33.0)])
+def test_flat_world_is_recovered(cam, heading):
+    tile = textured_tile()
+    pano = render_flat_pano(tile, cam, heading)
+    est = BevEstimator(BevConf())
+    item = PairInput("q", "t", pano, tile, MPP, CAM_H, 0.0, 50.0, SliceConf(n=12))
+    poses, ss = est.run(item)
+    d = lambda a, b: abs((a - b + 180) % 360 - 180)  # noqa: E731
+    # single shot: the whole ground disc
+    assert math.hypot(ss.x - cam[0], ss.y - cam[1]) * MPP < 0.5
+    assert d(ss.heading, heading) < 2.0
+    assert ss.score > 0.7
+    # every slice finds the camera and the heading
+    cams = poses.extra["camera"]
+    assert np.median(np.hypot(*(cams - cam).T)) * MPP < 0.5
+    assert max(d(h, heading) for h in poses.heading) < 3.0
+    # scene points lie on the slice rays: OSA-CVL accepts and recovers the camera
+    res = osa.estimate(poses.xy, poses.heading)
+    assert res.accepted and res.lg_nfa < -5
+    assert math.hypot(*(res.xy - cam)) * MPP < 0.5
+    # the scene point is ahead of the camera along the slice's central ray (footprint centroid)
+    u = np.stack([np.sin(np.radians(heading + 30.0 * np.arange(12))), -np.cos(np.radians(heading + 30.0 * np.arange(12)))], 1)
+    ahead = ((poses.xy - np.asarray(cam)) * u).sum(1) * MPP
+    assert np.all((ahead > 5) & (ahead < 20))
+
+
+def test_wrong_tile_gives_low_scores_and_no_meaningful_result():
+    tile = textured_tile(0)
+    other = textured_tile(1)
+    pano = render_flat_pano(tile, (128.0, 128.0), 10.0)
+    est = BevEstimator(BevConf())
+    poses, ss = est.run(PairInput("q", "t", pano, other, MPP, CAM_H, 0.0, 50.0, SliceConf(n=12)))
+    good, _ = est.run(PairInput("q", "t", pano, tile, MPP, CAM_H, 0.0, 50.0, SliceConf(n=12)))
+    assert ss.score < 0.5
+    assert np.median(poses.score) < np.median(good.score) - 0.3
+    assert not osa.estimate(poses.xy, poses.heading).accepted
+
+
+def test_conf_errors():
+    from slicecli.errors import SlicecliError
+
+    with pytest.raises(SlicecliError, match="unknown bev setting"):
+        BevConf.from_dict({"range": 10})
+    with pytest.raises(SlicecliError, match="channels"):
+        BevConf.from_dict({"channels": "rgb"})

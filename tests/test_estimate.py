@@ -1,0 +1,159 @@
+"""`slicecli localize --root --city`: image pairs -> slice poses -> OSA-CVL, journal and resume."""
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from _helpers import run_cli
+from slicecli.estimate import output_paths, read_journal, rotation_for, ImageLocalizeConf
+
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "vigor_synth"
+CITY = "SynthB"
+
+
+@pytest.fixture
+def city_copy(tmp_path):
+    """A private copy of one sample city (so tests may break files)."""
+    root = tmp_path / "data"
+    shutil.copytree(SAMPLE / CITY, root / CITY)
+    shutil.copytree(SAMPLE / "splits" / CITY, root / "splits" / CITY)
+    return root
+
+
+def _loc(path):
+    return pd.read_csv(path, dtype={"query_id": str, "ref_id": str}, keep_default_na=False)
+
+
+def test_bev_end_to_end_outputs(tmp_path, capsys):
+    out = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--estimator", "bev",
+                           "--limit", 2, "--out", out)
+    assert code == 0, err
+    p = output_paths(out)
+    df = _loc(out)
+    assert len(df) == 2
+    for c in ("query_id", "ref_id", "x", "y", "heading", "lg_nfa", "n_inliers", "inliers", "accepted",
+              "lat", "lon", "gt_x", "gt_y", "gt_heading", "loc_err_m", "ori_err_deg", "positive"):
+        assert c in df.columns
+    meta = json.loads(p["meta"].read_text())
+    mpp = meta["meters_per_pixel"]
+    np.testing.assert_allclose(df.loc_err_m, np.hypot(df.x - df.gt_x, df.y - df.gt_y) * mpp, atol=1e-5)
+    assert df.positive.all()
+    poses = pd.read_csv(p["poses"])
+    assert len(poses) == 2 * 12 and {"scene_x", "scene_y", "slice_err_m", "score"} <= set(poses.columns)
+    single = pd.read_csv(p["single"])
+    assert len(single) == 2 and (single.score <= 1.0).all()
+    side = pd.read_csv(p["slices"])
+    assert len(side) == 24
+    # the slice poses rerun through OSA-CVL alone give the same localization
+    out2 = tmp_path / "again.csv"
+    assert run_cli(capsys, "localize", "--slice-poses", p["poses"], "--out", out2)[0] == 0
+    again = _loc(out2)
+    np.testing.assert_allclose(again[["x", "y", "lg_nfa"]], df[["x", "y", "lg_nfa"]], atol=1e-5)
+    # the orientation noise is the seeded per-query value, and the heading truth follows it
+    conf = ImageLocalizeConf()
+    for _, r in df.iterrows():
+        rot = rotation_for(r.query_id, conf)
+        k = round(rot / 360 * 1024)
+        assert r.gt_heading == pytest.approx((360 * k / 1024) % 360, abs=1e-6)
+
+
+def test_resume_after_a_torn_write_neither_loses_nor_duplicates(tmp_path, capsys):
+    args = ["localize", "--root", SAMPLE, "--city", CITY, "--estimator", "oracle", "--limit", 6]
+    full = tmp_path / "full.csv"
+    assert run_cli(capsys, *args, "--out", full)[0] == 0
+    part = tmp_path / "part.csv"
+    assert run_cli(capsys, *args, "--out", part)[0] == 0
+    j = output_paths(part)["journal"]
+    lines = j.read_bytes().splitlines(keepends=True)
+    assert len(lines) == 6
+    # interrupted after 3 records, in the middle of writing the 4th
+    j.write_bytes(b"".join(lines[:3]) + lines[3][: len(lines[3]) // 2])
+    for f in ("loc", "slices", "poses", "single", "meta"):
+        output_paths(part)[f].unlink()
+    code, _, err = run_cli(capsys, *args, "--out", part, "--resume")
+    assert code == 0, err
+    recs = [json.loads(x) for x in j.read_bytes().splitlines()]
+    keys = [(r["query_id"], r["ref_id"]) for r in recs]
+    assert len(keys) == 6 and len(set(keys)) == 6
+    pd.testing.assert_frame_equal(_loc(part), _loc(full))
+    # resuming a finished run does no work and changes nothing
+    before = j.read_bytes()
+    assert run_cli(capsys, *args, "--out", part, "--resume")[0] == 0
+    assert j.read_bytes() == before
+    assert len(read_journal(j)) == 6
+
+
+def test_pairs_file_and_unknown_ids(tmp_path, capsys, city_copy):
+    gt = tmp_path / "gt.csv"
+    assert run_cli(capsys, "inspect", "--root", city_copy, "--city", CITY, "--split", "same_area_test", "--out", gt)[0] == 0
+    g = pd.read_csv(gt, dtype=str)
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("query_id,rank,ref_id,score\n" + f"{g.query_id[0]},1,{g.positive[0]},0.9\n"
+                     + f"{g.query_id[0]},2,{g.positive[1]},0.5\n" + f"{g.query_id[1]},1,{g.positive[1]},0.8\n")
+    out = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
+                           "--retrieval", pairs, "--out", out)
+    assert code == 0, err
+    df = _loc(out)
+    assert df[["query_id", "rank"]].values.tolist() == [[g.query_id[0], 1], [g.query_id[0], 2], [g.query_id[1], 1]]
+    assert df.positive.tolist() == ["true", "false", "true"] or df.positive.tolist() == [True, False, True]
+    # the truth in a non-positive tile comes from lat/lon: far outside or elsewhere, but finite
+    assert np.isfinite(df.gt_x).all()
+    code, _, _ = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
+                         "--retrieval", pairs, "--topk", 1, "--out", out)
+    assert code == 0 and len(_loc(out)) == 2
+    bad = tmp_path / "bad_pairs.csv"
+    bad.write_text("query_id,ref_id\nnope,x.png\n" + f"{g.query_id[0]},{g.positive[0]}\n")
+    out2 = tmp_path / "loc2.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
+                           "--pairs", bad, "--out", out2)
+    assert code != 0 and "unknown query id 'nope'" in err and str(bad) in err and "line 2" in err
+    assert not out2.exists()
+    code, _, err = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
+                           "--pairs", bad, "--out", out2, "--skip-bad")
+    assert code == 0 and len(_loc(out2)) == 1 and "1 skipped" in err
+
+
+def test_corrupt_image_and_small_tile(tmp_path, capsys, city_copy):
+    import cv2
+
+    split = (city_copy / "splits" / CITY / "same_area_balanced_test.txt").read_text().split()
+    pano = city_copy / CITY / "panorama" / split[0]
+    tile = city_copy / CITY / "satellite" / split[13 + 1]  # the second query's positive (13 tokens a line)
+    args = ["localize", "--root", city_copy, "--city", CITY, "--estimator", "bev", "--limit", 3,
+            "--no-single-shot"]
+    # a truncated panorama is caught by the split reader (names the split file and line)
+    data = pano.read_bytes()
+    pano.write_bytes(data[: len(data) // 3])
+    out = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, *args, "--out", out)
+    assert code != 0 and "panorama" in err and "line 1" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    pano.write_bytes(data)
+    # a tile of the wrong size: the one-line error names the tile
+    img = cv2.imread(str(tile))
+    cv2.imwrite(str(tile), img[:100, :100])
+    code, _, err = run_cli(capsys, *args, "--out", out)
+    assert code != 0 and "expected 256 x 256" in err and tile.name in err
+    code, _, err = run_cli(capsys, *args, "--out", out, "--skip-bad")
+    assert code == 0 and len(_loc(out)) == 2 and "1 skipped" in err
+
+
+def test_settings_are_recorded_and_checked(tmp_path, capsys):
+    out = tmp_path / "loc.csv"
+    assert run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--estimator", "oracle", "--limit", 2,
+                   "--slices", 8, "--rotation-noise", 10, "--out", out)[0] == 0
+    meta = json.loads(output_paths(out)["meta"].read_text())
+    assert meta["settings"]["slices"] == 8 and meta["settings"]["rotation_noise"] == 10
+    assert len(pd.read_csv(output_paths(out)["poses"])) == 16
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--estimator", "bev",
+                           "--estimator-set", "rnage_m=3", "--out", out)
+    assert code != 0 and "unknown bev setting(s) rnage_m" in err
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--estimator", "nope", "--out", out)
+    assert code != 0 and "unknown estimator 'nope'" in err

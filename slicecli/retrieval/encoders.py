@@ -486,6 +486,9 @@ def _import_timm():
     try:
         import timm
     except ImportError as exc:
+        if getattr(exc, "name", None) not in (None, "timm"):  # timm is there, one of its imports is not
+            raise SlicecliError(f"timm is installed but cannot be imported ({exc}); timm >= 0.9 imports "
+                                "torchvision: install the torchvision build matching your torch") from None
         raise SlicecliError(f"encoder 'sample4geo' needs timm ({exc}): pip install timm "
                             "(or the optional extra: pip install 'slicecli[learned]')") from None
     return timm

@@ -22,7 +22,7 @@ import numpy as np
 from slicecli.nullmodel import BackgroundModel
 
 __all__ = ["OSAResult", "estimate", "lg_comb_table", "lg_nfa_curve", "mean_heading",
-           "geometric_errors", "candidates", "l1_objective"]
+           "geometric_errors", "candidates", "l1_objective", "l1_camera"]
 
 # Added to errors that are exactly 0 from sorted position 2 on (SPEC 3.5): a candidate through
 # three exactly collinear slices would otherwise give log10 Q(0) = -inf.
@@ -244,6 +244,22 @@ def _refine_l1(points, u, vertex, vertex_ok, inliers, start):
         xy[q] = project_onto_hull(start[q], cand[q, tied[q]])
     f1 = l1_objective(xy[:, None], points, d, inliers)[:, 0]
     return xy, f[:, 0], f1
+
+
+def l1_camera(xy, heading, mask=None):
+    """Camera from the given slices without outlier removal (the paper's ablation "step 1").
+
+    The exact minimiser of the L1 point-to-line objective over the slices in ``mask`` (all by
+    default), with the rays from the mean heading. xy: (Q, n, 2) px; heading: (Q, n) deg;
+    mask: (Q, n) bool. Returns (Q, 2) px; flat minima resolve toward the points' mean.
+    """
+    p = np.asarray(xy, dtype=np.float64)
+    h = np.asarray(heading, dtype=np.float64)
+    Q, n = h.shape
+    m = np.ones((Q, n), bool) if mask is None else np.asarray(mask, bool)
+    u = _unit(mean_heading(h)[:, None] + 360.0 * np.arange(n) / n)
+    _, _, vertex, vertex_ok = candidates(p, u)
+    return _refine_l1(p, u, vertex, vertex_ok, m, p.mean(axis=1))[0]
 
 
 # ---------------------------------------------------------------------------------------------

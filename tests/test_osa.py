@@ -359,3 +359,17 @@ def test_batch_equals_single_and_backends_agree(rng):
     # chunking does not change the result
     c = osa.estimate(pts, hd, backend="numpy", chunk=7)
     np.testing.assert_array_equal(c.lg_nfa, a.lg_nfa)
+
+
+def test_l1_camera_uses_every_slice(rng):
+    cam = np.array([300.0, 250.0])
+    pts = consistent_slices(cam, 15.0, 12, rng.uniform(40, 150, 12))
+    np.testing.assert_allclose(osa.l1_camera(pts[None], np.full((1, 12), 15.0))[0], cam, atol=1e-9)
+    # one outlier pulls the unrobust fit (the robust estimate ignores it)
+    pts[4] += [0, 120]
+    step1 = osa.l1_camera(pts[None], np.full((1, 12), 15.0))[0]
+    robust = osa.estimate(pts, np.full(12, 15.0))
+    assert np.abs(robust.xy - cam).max() < 1e-6
+    d = -unit(15.0 + 30.0 * np.arange(12))
+    f = lambda c: osa.l1_objective(c[None], pts, d, np.ones(12, bool))[0]  # noqa: E731
+    assert f(step1) <= f(cam) + 1e-9  # it is the L1 optimum over all slices

@@ -18,6 +18,7 @@ COMMANDS = {
     "inspect": "slicecli.commands.inspect:inspect",
     "localize": "slicecli.commands.localize:localize",
     "retrieve": "slicecli.commands.retrieve:retrieve",
+    "show": "slicecli.commands.show:show",
     "summary": "slicecli.commands.summary:summary",
     "synth": "slicecli.commands.synth:synth",
 }

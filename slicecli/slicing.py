@@ -100,6 +100,17 @@ def slice_maps(W: int, H: int, conf: SliceConf, i: int):
     return (np.mod(mx + shift, W) + 1.0).astype(np.float32), my
 
 
+@lru_cache(maxsize=16)
+def _all_maps_fixed(W: int, H: int, conf: SliceConf):
+    """All n slices' tables stacked to (n*S, S), in OpenCV's fixed-point form: one remap call
+    for the whole panorama, ~2x faster than float tables (1/32-px interpolation steps)."""
+    import cv2
+
+    mx = np.concatenate([slice_maps(W, H, conf, i)[0] for i in range(conf.n)])
+    my = np.concatenate([slice_maps(W, H, conf, i)[1] for i in range(conf.n)])
+    return cv2.convertMaps(mx, my, cv2.CV_16SC2)
+
+
 def _pad(img):
     return np.concatenate([img[:, -1:], img, img[:, :1]], axis=1)
 
@@ -116,9 +127,8 @@ def make_slices(pano, conf: SliceConf, interpolation=None):
     interpolation = cv2.INTER_LINEAR if interpolation is None else interpolation
     H, W = pano.shape[:2]
     padded = np.ascontiguousarray(_pad(pano))
-    out = [cv2.remap(padded, *slice_maps(W, H, conf, i), interpolation, borderMode=cv2.BORDER_REPLICATE)
-           for i in range(conf.n)]
-    return np.stack(out)
+    out = cv2.remap(padded, *_all_maps_fixed(W, H, conf), interpolation, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape((conf.n, conf.size, conf.size) + pano.shape[2:])
 
 
 def roll_panorama(pano, rot_deg: float):

@@ -3,7 +3,6 @@ and the slice scene points must fall on the slice rays (so OSA-CVL accepts)."""
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 
@@ -11,32 +10,17 @@ from slicecli import osa
 from slicecli.estimators import BevEstimator, PairInput
 from slicecli.estimators.bev import BevConf
 from slicecli.slicing import SliceConf
+from slicecli.synth import flat
 
 MPP, S, CAM_H = 0.275, 256, 2.5
 
 
 def textured_tile(seed=0):
-    rng = np.random.default_rng(seed)
-    noise = rng.random((S // 4, S // 4, 3)).astype(np.float32)
-    tile = cv2.resize(noise, (S, S), interpolation=cv2.INTER_CUBIC)
-    tile = cv2.GaussianBlur(tile, (0, 0), 2.0)
-    tile = (tile - tile.min()) / (tile.max() - tile.min())
-    return (tile * 255).astype(np.uint8)
+    return flat.textured_tile(S, seed)
 
 
-def render_flat_pano(tile, cam_xy, heading, W=1024, H=512):
-    """Equirectangular view of the tile as a flat ground from a camera CAM_H above (cam_xy)."""
-    u = np.arange(W)
-    v = np.arange(H)
-    az = np.radians(heading + 360.0 * (u - W / 2) / W)[None, :]
-    elev = np.radians(90 - 180 * (v + 0.5) / H)[:, None]
-    below = elev < -1e-3
-    dist = np.where(below, CAM_H / np.tan(np.where(below, -elev, 1.0)), 0.0)
-    mx = (cam_xy[0] + dist * np.sin(az) / MPP).astype(np.float32)
-    my = (cam_xy[1] - dist * np.cos(az) / MPP).astype(np.float32)
-    pano = cv2.remap(tile, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(128, 128, 128))
-    pano[~np.broadcast_to(below, (H, W))] = (235, 206, 135)
-    return pano
+def render_flat_pano(tile, cam_xy, heading):
+    return flat.render_flat_pano(tile, cam_xy, heading, MPP, CAM_H)
 
 
 @pytest.mark.parametrize("cam, heading", [((128.0, 128.0), 0.0), ((110.0, 150.0), 25.0), ((140.0, 120.0), -33.0)])

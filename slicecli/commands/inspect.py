@@ -15,22 +15,11 @@ import click
 @click.option("--no-image-check", is_flag=True, help="Only check that files exist, not that they are complete.")
 def inspect(root, city, split, out, skip_bad, no_image_check):
     """Ground truth per panorama (query_id,pano,positive,gt_x,gt_y,lat,lon) and a summary."""
-    import csv
-    import io
-
-    from slicecli.atomic import atomic_open
-    from slicecli.datasets.vigor import read_satellite_list, read_split
+    from slicecli.datasets.vigor import read_satellite_list, read_split, write_ground_truth
 
     sp = read_split(root, city, split, skip_bad=skip_bad, check_images=not no_image_check)
     if out:
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["query_id", "pano", "positive", "gt_x", "gt_y", "lat", "lon"])
-        for q in sp.queries:
-            w.writerow([q.query_id, q.pano, q.positive.name, f"{q.gt_x:.4f}", f"{q.gt_y:.4f}",
-                        f"{q.lat:.6f}", f"{q.lon:.6f}"])
-        with atomic_open(out, "w", encoding="utf-8", newline="") as fh:
-            fh.write(buf.getvalue())
+        write_ground_truth(sp, out)
     info = sp.info
     tiles = {t.name for q in sp.queries for t in q.tiles}
     try:

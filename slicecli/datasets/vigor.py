@@ -429,3 +429,21 @@ def cross_area_cities(root) -> dict:
                 if d.name in cities:
                     out[role].append(d.name)
     return out
+
+
+def write_ground_truth(split: Split, out) -> Path:
+    """One row per panorama: ``query_id,pano,positive,gt_x,gt_y,lat,lon`` (``slicecli inspect``)."""
+    import csv
+    import io
+
+    from slicecli.atomic import atomic_open
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["query_id", "pano", "positive", "gt_x", "gt_y", "lat", "lon"])
+    for q in split.queries:
+        w.writerow([q.query_id, q.pano, q.positive.name, f"{q.gt_x:.4f}", f"{q.gt_y:.4f}",
+                    f"{q.lat:.6f}", f"{q.lon:.6f}"])
+    with atomic_open(out, "w", encoding="utf-8", newline="") as fh:
+        fh.write(buf.getvalue())
+    return Path(out)

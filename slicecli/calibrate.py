@@ -1,0 +1,185 @@
+"""Stage: calibrate -- re-fit the background model Q(theta) from runs under the null hypothesis.
+
+Input: a localization run whose references are wrong for (part of) the queries, e.g.
+``make-pairs --mode random`` -> ``localize --pairs``. The slice errors ``theta`` (deg) come from
+the sidecar ``LOC.slices.csv``; by default only those of the pairs whose reference is wrong
+(``positive`` false in ``LOC.csv``), with ``use_all`` every pair's.
+
+Fit (documented choice): **least squares on the histogram density**. The thetas are binned in
+[0, 180] deg (``bin_deg`` wide, density normalised so the histogram integrates to 1); the model
+
+    m(t) = h                          0 <= t < x1
+    m(t) = h (x0 - t) / (x0 - x1)     x1 <= t < x0
+    m(t) = 0                          t >= x0
+
+is fitted over ``(x1, x0, h)``: for each ``(x1, x0)`` on a 0.5-deg grid the best ``h`` is the
+closed-form linear least-squares value; the best grid point is then polished with Nelder-Mead.
+Least squares rather than maximum likelihood because a likelihood with a hard zero at ``x0`` is
+dominated by the few largest errors (any theta beyond ``x0`` has zero likelihood), while the
+histogram fit treats a thin tail as the small residual it is. The model is saved in the
+:class:`~slicecli.nullmodel.BackgroundModel` format: ``x1``, ``y1 = h`` and a second point on the
+line at ``x2 = x1 + 0.9 (x0 - x1)`` (``y2 = 0.1 h``). Only the shape matters: Q divides by
+``int0``. The goodness of fit is the Kolmogorov-Smirnov distance between the thetas' empirical
+CDF and the model's Q (reported for the fit and for SPEC section 4's constants).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.nullmodel import BackgroundModel
+
+
+@dataclass
+class Fit:
+    model: BackgroundModel
+    n: int
+    ks: float  # KS distance of the fitted model
+    ks_default: float  # KS distance of SPEC section 4's constants
+    sse: float
+    bin_deg: float
+
+
+def sample(model: BackgroundModel, size: int, rng) -> np.ndarray:
+    """Draw thetas from a background model by inverse-CDF sampling (tests, simulations)."""
+    u = rng.random(size)
+    a = model.x1 * model.y1 / model.int0  # Q(x1)
+    t = np.empty(size)
+    flat = u < a
+    t[flat] = u[flat] * model.int0 / model.y1
+    # linear part: Q(t) = (x1 y1 + (y1 + k t + b)(t - x1)/2) / int0 = u
+    # with s = t - x1 and the line y1 + k s:  y1 s + k s^2 / 2 = (u - a) int0
+    c = (u[~flat] - a) * model.int0
+    k, y1 = model.k, model.y1
+    disc = np.maximum(y1 * y1 + 2 * k * c, 0.0)
+    s = (-y1 + np.sqrt(disc)) / k
+    t[~flat] = np.minimum(model.x1 + s, model.x0)
+    return t
+
+
+def ks_distance(theta, model: BackgroundModel) -> float:
+    """sup |F_n - Q| over the sample (two-sided, evaluated on both sides of every jump)."""
+    t = np.sort(np.asarray(theta, float))
+    n = len(t)
+    q = model.cdf(t)
+    hi = np.arange(1, n + 1) / n - q
+    lo = q - np.arange(0, n) / n
+    return float(max(hi.max(), lo.max()))
+
+
+def _shape(centers, x1, x0):
+    """(..., bins) model shape with h = 1 for broadcast x1, x0."""
+    c = centers
+    x1 = np.asarray(x1, float)[..., None]
+    x0 = np.asarray(x0, float)[..., None]
+    lin = (x0 - c) / (x0 - x1)
+    return np.where(c < x1, 1.0, np.where(c < x0, lin, 0.0))
+
+
+def fit(theta, *, bin_deg: float = 2.0, name: str = "calibrated", description: str = "") -> Fit:
+    """Least-squares fit of the flat-then-linear density to a histogram of ``theta`` (deg)."""
+    from scipy.optimize import minimize
+
+    t = np.asarray(theta, float)
+    t = t[np.isfinite(t)]
+    if len(t) < 20:
+        raise SlicecliError(f"only {len(t)} slice errors to fit; need at least 20 (more than a few thousand "
+                            "for a useful model)")
+    edges = np.arange(0.0, 180.0 + bin_deg / 2, bin_deg)
+    dens, edges = np.histogram(np.clip(t, 0.0, 180.0), bins=edges, density=True)
+    centers = (edges[:-1] + edges[1:]) / 2
+
+    def best_h(x1, x0):
+        m = _shape(centers, x1, x0)
+        mm = (m * m).sum(-1)
+        h = np.where(mm > 0, (m * dens).sum(-1) / np.where(mm > 0, mm, 1.0), 0.0)
+        sse = ((h[..., None] * m - dens) ** 2).sum(-1)
+        return h, sse
+
+    g1 = np.arange(1.0, 179.0, 0.5)
+    g0 = np.arange(1.5, 300.0, 0.5)
+    best = (np.inf, None)
+    for x1 in g1:  # one row of the grid at a time: (len(g0), bins) arrays only
+        x0 = g0[g0 > x1 + 0.25]
+        h, sse = best_h(x1, x0)
+        i = int(np.argmin(sse))
+        if sse[i] < best[0]:
+            best = (float(sse[i]), (x1, float(x0[i])))
+    x1, x0 = best[1]
+
+    def obj(p):
+        a, b = p
+        if not (0.0 < a < b) or b > 1000.0:
+            return np.inf
+        return float(best_h(a, b)[1])
+
+    res = minimize(obj, [x1, x0], method="Nelder-Mead", options={"xatol": 1e-3, "fatol": 1e-12, "maxiter": 2000})
+    if np.isfinite(res.fun) and res.fun <= best[0]:
+        x1, x0 = (float(v) for v in res.x)
+    h, sse = best_h(x1, x0)
+    h = float(h)
+    if not h > 0:
+        raise SlicecliError("the fitted flat height is not positive; the thetas do not look like a "
+                            "flat-then-decreasing density")
+    x2 = x1 + 0.9 * (x0 - x1)
+    model = BackgroundModel(x1=x1, y1=h, x2=x2, y2=0.1 * h, name=name, description=description)
+    return Fit(model=model, n=len(t), ks=ks_distance(t, model), ks_default=ks_distance(t, BackgroundModel.default()),
+               sse=float(sse), bin_deg=bin_deg)
+
+
+def null_thetas(loc_csv, *, use_all: bool = False):
+    """Thetas of ``LOC.slices.csv`` next to ``loc_csv`` (wrong-reference pairs unless ``use_all``).
+
+    Returns ``(theta array, n_pairs)``.
+    """
+    import pandas as pd
+
+    from slicecli.estimate import output_paths
+    from slicecli.formats import read_text_table
+
+    loc_csv = Path(loc_csv)
+    slices_csv = output_paths(loc_csv)["slices"]
+    lh, lrows, _, lline = read_text_table(loc_csv, kind="localization CSV")
+    sh, srows, _, sline = read_text_table(slices_csv, kind="slices CSV")
+    for c in ("query_id", "theta"):
+        if c not in sh:
+            raise SlicecliError(f"missing column {c}", path=slices_csv, line=sline)
+    if not srows:
+        raise SlicecliError("no data rows", path=slices_csv)
+    sl = pd.DataFrame([r for r in srows if len(r) == len(sh)], columns=sh)
+    if len(sl) != len(srows):
+        raise SlicecliError("rows with a wrong number of fields", path=slices_csv)
+    if "ref_id" not in sl.columns:
+        sl["ref_id"] = ""
+    if not use_all:
+        need = [c for c in ("query_id", "ref_id", "positive") if c not in lh]
+        if need:
+            raise SlicecliError(f"missing column(s) {', '.join(need)}: cannot tell the wrong references "
+                                "(localize on images writes them; or pass --all)", path=loc_csv, line=lline)
+        loc = pd.DataFrame([r for r in lrows if len(r) == len(lh)], columns=lh)
+        wrong = loc[loc["positive"].str.lower() == "false"][["query_id", "ref_id"]].drop_duplicates()
+        if wrong.empty:
+            raise SlicecliError("no pair with a wrong reference (positive = false); run localize on "
+                                "`make-pairs --mode random` pairs, or pass --all", path=loc_csv)
+        sl = sl.merge(wrong, on=["query_id", "ref_id"], how="inner")
+        if sl.empty:
+            raise SlicecliError(f"none of the wrong-reference pairs of {loc_csv} is in {slices_csv}")
+    try:
+        theta = sl["theta"].astype(float).to_numpy()
+    except ValueError:
+        raise SlicecliError("column theta is not numeric", path=slices_csv) from None
+    return theta, len(sl[["query_id", "ref_id"]].drop_duplicates())
+
+
+def main(loc_csv, out, *, use_all: bool = False, bin_deg: float = 2.0) -> Fit:
+    theta, n_pairs = null_thetas(loc_csv, use_all=use_all)
+    what = "all pairs" if use_all else "wrong-reference pairs"
+    f = fit(theta, bin_deg=bin_deg, name=f"calibrated-{Path(loc_csv).stem}",
+            description=f"least-squares fit ({bin_deg:g}-deg bins) to {len(theta)} slice errors of {n_pairs} "
+                        f"{what} of {Path(loc_csv).name}")
+    f.model.save(out)
+    return f

@@ -3,7 +3,11 @@
 Input: a localization run whose references are wrong for (part of) the queries, e.g.
 ``make-pairs --mode random`` -> ``localize --pairs``. The slice errors ``theta`` (deg) come from
 the sidecar ``LOC.slices.csv``; by default only those of the pairs whose reference is wrong
-(``positive`` false in ``LOC.csv``), with ``use_all`` every pair's.
+(``positive`` false in ``LOC.csv``), with ``use_all`` every pair's. In every pair the two
+smallest errors are dropped: the final camera lies on the lines of (at least) two slices -- the
+pair that made the winning candidate, or the two lines of the L1 vertex -- so their errors are 0
+by construction (SPEC 3 step 5 sets them to 0 for the same reason), not draws from the null; the
+other ``n - 2`` are the null sample. Keeping them would put a spike of 2/n of the mass at 0.
 
 Fit (documented choice): **least squares on the histogram density**. The thetas are binned in
 [0, 180] deg (``bin_deg`` wide, density normalised so the histogram integrates to 1); the model
@@ -12,7 +16,7 @@ Fit (documented choice): **least squares on the histogram density**. The thetas 
     m(t) = h (x0 - t) / (x0 - x1)     x1 <= t < x0
     m(t) = 0                          t >= x0
 
-is fitted over ``(x1, x0, h)``: for each ``(x1, x0)`` on a 0.5-deg grid the best ``h`` is the
+is fitted over ``(x1, x0, h)`` with ``0 < x1 < x0 <= 180`` (theta never exceeds 180): for each ``(x1, x0)`` on a 0.5-deg grid the best ``h`` is the
 closed-form linear least-squares value; the best grid point is then polished with Nelder-Mead.
 Least squares rather than maximum likelihood because a likelihood with a hard zero at ``x0`` is
 dominated by the few largest errors (any theta beyond ``x0`` has zero likelihood), while the
@@ -100,8 +104,8 @@ def fit(theta, *, bin_deg: float = 2.0, name: str = "calibrated", description: s
         sse = ((h[..., None] * m - dens) ** 2).sum(-1)
         return h, sse
 
-    g1 = np.arange(1.0, 179.0, 0.5)
-    g0 = np.arange(1.5, 300.0, 0.5)
+    g1 = np.arange(1.0, 179.5, 0.5)
+    g0 = np.arange(1.5, 180.25, 0.5)
     best = (np.inf, None)
     for x1 in g1:  # one row of the grid at a time: (len(g0), bins) arrays only
         x0 = g0[g0 > x1 + 0.25]
@@ -113,7 +117,7 @@ def fit(theta, *, bin_deg: float = 2.0, name: str = "calibrated", description: s
 
     def obj(p):
         a, b = p
-        if not (0.0 < a < b) or b > 1000.0:
+        if not (0.0 < a < b <= 180.0):
             return np.inf
         return float(best_h(a, b)[1])
 
@@ -169,10 +173,18 @@ def null_thetas(loc_csv, *, use_all: bool = False):
         if sl.empty:
             raise SlicecliError(f"none of the wrong-reference pairs of {loc_csv} is in {slices_csv}")
     try:
-        theta = sl["theta"].astype(float).to_numpy()
+        sl["theta"] = sl["theta"].astype(float)
     except ValueError:
         raise SlicecliError("column theta is not numeric", path=slices_csv) from None
+    theta = drop_defining_pair(sl)
     return theta, len(sl[["query_id", "ref_id"]].drop_duplicates())
+
+
+def drop_defining_pair(slices, keys=("query_id", "ref_id")) -> np.ndarray:
+    """Thetas of a slices table without the two smallest of each pair (see the module doc)."""
+    keys = [k for k in keys if k in slices.columns]
+    r = slices.groupby(keys, sort=False)["theta"].rank(method="first")
+    return slices["theta"].to_numpy(float)[(r > 2).to_numpy()]
 
 
 def main(loc_csv, out, *, use_all: bool = False, bin_deg: float = 2.0) -> Fit:

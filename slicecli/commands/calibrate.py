@@ -17,12 +17,10 @@ import click
 def calibrate(loc, out, use_all, bin_deg):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
-    Least squares on the theta histogram; prints the fit beside SPEC section 4's constants with
-    the Kolmogorov-Smirnov distance of each to the data.
+    Least squares on the theta histogram (the two camera-defining slices of each pair left out);
+    prints the fit beside SPEC section 4's constants with the Kolmogorov-Smirnov distance of each
+    to the data.
     """
-    from rich.console import Console
-    from rich.table import Table
-
     from slicecli.calibrate import main
     from slicecli.errors import SlicecliError
     from slicecli.nullmodel import BackgroundModel
@@ -30,13 +28,12 @@ def calibrate(loc, out, use_all, bin_deg):
     if not bin_deg > 0:
         raise SlicecliError("--bin-deg must be positive")
     f = main(loc, out, use_all=use_all, bin_deg=bin_deg)
-    con = Console(highlight=False, soft_wrap=True)
-    t = Table(title=f"Background model: {f.n} slice errors ({'all pairs' if use_all else 'wrong references'})")
-    for c in ("model", "x1", "y1", "x2", "y2", "x0", "flat q = y1/int0", "KS distance"):
-        t.add_column(c, justify="left" if c == "model" else "right")
+    click.echo(f"{f.n} slice errors ({'all pairs' if use_all else 'wrong references'}; "
+               f"2 camera-defining slices per pair left out), {f.bin_deg:g}-deg bins")
+    click.echo(f"{'model':<20}{'x1':>9}{'y1':>12}{'x2':>9}{'y2':>12}{'x0':>9}{'y1/int0':>11}{'KS':>8}")
     for label, m, ks in (("fitted", f.model, f.ks), ("SPEC 4 (reference)", BackgroundModel.default(), f.ks_default)):
-        t.add_row(label, f"{m.x1:.3f}", f"{m.y1:.6g}", f"{m.x2:.3f}", f"{m.y2:.6g}", f"{m.x0:.3f}",
-                  f"{m.y1 / m.int0:.6g}", f"{ks:.4f}")
-    con.print(t)
-    con.print("y1, y2 are unnormalised heights (Q divides by int0); compare the normalised flat density.")
-    con.print(f"wrote {out}")
+        click.echo(f"{label:<20}{m.x1:>9.3f}{m.y1:>12.5g}{m.x2:>9.3f}{m.y2:>12.5g}{m.x0:>9.3f}"
+                   f"{m.y1 / m.int0:>11.5g}{ks:>8.4f}")
+    click.echo("y1, y2 are unnormalised heights (Q divides by int0): compare y1/int0, the normalised flat density; "
+               "KS = max |empirical CDF - Q|.")
+    click.echo(f"wrote {out}")

@@ -591,7 +591,7 @@ def _used_null(meta):
 def plot_theta_hist(slices, loc, meta) -> tuple:
     """(png bytes, note). Stacked inlier/outlier histogram of all slices, the wrong references'
     thetas as a step line, the used Q density and a fit to the wrong-reference thetas."""
-    from slicecli.calibrate import fit
+    from slicecli.calibrate import drop_defining_pair, fit
 
     fig, (a,) = _fig(7, 4.2)
     note = None
@@ -602,14 +602,15 @@ def plot_theta_hist(slices, loc, meta) -> tuple:
     th = slices["theta"].to_numpy(float)
     inl = _bool(slices["inlier"]) if "inlier" in slices.columns else np.zeros(len(th), bool)
     w = np.full(len(th), 1.0 / (len(th) * 2.0))
+    heights = np.histogram(th, bins=edges)[0] / (len(th) * 2.0)
     a.hist([th[inl], th[~inl]], bins=edges, weights=[w[inl], w[~inl]], stacked=True,
            color=["tab:green", "tab:gray"], label=["inliers (all pairs)", "outliers (all pairs)"])
     key = loc[~loc["right"]][["query_id", "ref_id"]]
     wrong = slices.merge(key, on=["query_id", "ref_id"], how="inner") if "ref_id" in slices.columns else slices.iloc[:0]
-    tw = wrong["theta"].to_numpy(float)
+    tw = drop_defining_pair(wrong) if len(wrong) else np.zeros(0)
     if len(tw):
         a.hist(tw, bins=edges, density=True, histtype="step", color="tab:red", lw=1.2,
-               label=f"wrong references ({len(tw)} slices)")
+               label=f"wrong references ({len(tw)} slices, 2 per pair dropped)")
     t = np.linspace(0, 180, 721)
     used, label = _used_null(meta)
     a.plot(t, used.pdf(t), color="k", lw=1.5, label=label)
@@ -622,6 +623,10 @@ def plot_theta_hist(slices, loc, meta) -> tuple:
             note = f"theta fit skipped: {exc}"
     else:
         note = f"only {len(tw)} wrong-reference slice errors: no fitted Q in theta_hist.png."
+    top = 1.4 * max(float(heights[1:].max()) if len(heights) > 1 else 0.0, float(used.pdf(t).max()))
+    if heights.max() > top:  # the near-zero errors of the camera-defining slices: clip, say so
+        a.set_ylim(0, top)
+        a.text(1, top * 0.97, f"first bin {heights[0]:.3f} (clipped)", fontsize=7, va="top")
     a.set_xlabel("theta (deg)")
     a.set_ylabel("density (1/deg)")
     a.set_xlim(0, 180)

@@ -21,10 +21,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 demo: $(STAMP)
-	$(VENV)/bin/slicecli localize --slice-poses sample_data/slice_poses/sample_poses.csv \
-	    --out demo_out/loc.csv
-	$(VENV)/bin/slicecli summary --loc demo_out/loc.csv \
-	    --truth sample_data/slice_poses/sample_truth.csv --mpp 0.111262
+	$(VENV)/bin/slicecli run recipes/sample.toml --out demo_out
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)

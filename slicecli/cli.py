@@ -14,10 +14,14 @@ import click
 
 # name -> "module:attribute". One line per subcommand; keep alphabetical.
 COMMANDS = {
+    "calibrate": "slicecli.commands.calibrate:calibrate",
     "import-poses": "slicecli.commands.import_poses:import_poses",
     "inspect": "slicecli.commands.inspect:inspect",
     "localize": "slicecli.commands.localize:localize",
+    "make-pairs": "slicecli.commands.make_pairs:make_pairs",
+    "report": "slicecli.commands.report:report",
     "retrieve": "slicecli.commands.retrieve:retrieve",
+    "run": "slicecli.commands.run:run",
     "show": "slicecli.commands.show:show",
     "summary": "slicecli.commands.summary:summary",
     "synth": "slicecli.commands.synth:synth",

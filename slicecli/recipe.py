@@ -1,0 +1,261 @@
+"""Recipes: one TOML file chains the stages of a study; ``slicecli run RECIPE --out DIR``.
+
+Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys are errors):
+
+    name = "..."                 description = "..."
+    [synth]     generate a city first (slicecli.synth presets: preset, difficulty, seed, set = {...})
+    [dataset]   root, city, split (paths relative to the recipe file; with [synth], root = DIR/data)
+    [retrieve]  slicecli.retrieval.RetrieveConf fields (encoder, topk, gps_noise_m, ...)
+    [localize]  slicecli.estimate.ImageLocalizeConf fields (estimator, slices, rotation_noise, ...)
+                plus topk = K: how many retrieved candidates are validated (and re-ranked)
+    [random]    the random-reference study: enabled, seed
+    [report]    tau, gps_radius_m
+    [sweep]     slices = [4, 6, 8, 12, 16]: the slice-number study on the positives
+
+Every stage writes its outputs under DIR with names that say what settings made them
+(``retrieve-polar-k5-<hash>.csv``, ``loc-bev-n12-rot45-retrieved-<hash>.csv``, ...) and a
+``.stage.json`` record of the full settings; a rerun skips every stage whose record matches, so
+an interrupted study continues where it stopped and a changed setting recomputes only what
+depends on it.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import time
+from pathlib import Path
+
+from slicecli.errors import SlicecliError
+
+SECTIONS = {"name", "description", "synth", "dataset", "retrieve", "localize", "random", "report", "sweep"}
+SYNTH_KEYS = {"preset", "difficulty", "seed", "set"}
+DATASET_KEYS = {"root", "city", "split"}
+RANDOM_KEYS = {"enabled", "seed"}
+REPORT_KEYS = {"tau", "gps_radius_m"}
+SWEEP_KEYS = {"slices"}
+
+
+def _load_toml(path: Path) -> dict:
+    try:
+        import tomllib
+    except ImportError:  # Python < 3.11
+        import tomli as tomllib
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SlicecliError("recipe not found", path=path) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SlicecliError(f"not valid TOML ({exc})", path=path) from None
+
+
+def _parse_value(text: str):
+    """A --set value: a TOML literal (number, bool, string in quotes, list), else a plain string."""
+    try:
+        import tomllib
+    except ImportError:
+        import tomli as tomllib
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except Exception:
+        return text
+
+
+def apply_sets(recipe: dict, sets, source="--set") -> dict:
+    """``section.key=value`` overrides (nested keys with more dots)."""
+    out = copy.deepcopy(recipe)
+    for item in sets or ():
+        if "=" not in item:
+            raise SlicecliError(f"{source} expects section.key=value, got {item!r}")
+        key, val = item.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) < 2:
+            raise SlicecliError(f"{source} {key!r}: give section.key (e.g. synth.seed=3)")
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise SlicecliError(f"{source} {key!r}: {p} is not a section")
+        d[parts[-1]] = _parse_value(val.strip())
+    return out
+
+
+def load(path, sets=()) -> dict:
+    path = Path(path)
+    recipe = apply_sets(_load_toml(path), sets)
+    unknown = sorted(set(recipe) - SECTIONS)
+    if unknown:
+        raise SlicecliError(f"unknown recipe section(s) {', '.join(unknown)}; known: {', '.join(sorted(SECTIONS))}", path=path)
+    for sec, keys in (("synth", SYNTH_KEYS), ("dataset", DATASET_KEYS), ("random", RANDOM_KEYS),
+                      ("report", REPORT_KEYS), ("sweep", SWEEP_KEYS)):
+        bad = sorted(set(recipe.get(sec, {})) - keys)
+        if bad:
+            raise SlicecliError(f"[{sec}]: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(keys))}", path=path)
+    if "dataset" not in recipe and "synth" not in recipe:
+        raise SlicecliError("a recipe needs a [dataset] or a [synth] section", path=path)
+    recipe["_path"] = str(path.resolve())
+    return recipe
+
+
+def _digest(settings) -> str:
+    return hashlib.sha1(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+class Runner:
+    """Runs the stages of a recipe under ``out_dir``, skipping those already done."""
+
+    def __init__(self, recipe: dict, out_dir, console=None):
+        from rich.console import Console
+
+        self.r = recipe
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.con = console or Console(stderr=True, highlight=False, soft_wrap=True)
+        self.base = Path(recipe["_path"]).parent
+        self.log = []
+
+    def _stage(self, name, settings, output: Path, fn):
+        """Run ``fn()`` unless ``output`` and a matching ``.stage.json`` exist."""
+        rec = output.with_name(output.name + ".stage.json")
+        want = {"stage": name, "settings": settings}
+        if output.exists() and rec.exists():
+            try:
+                if json.loads(rec.read_text()).get("settings") == json.loads(json.dumps(settings, default=str)):
+                    self.con.print(f"[dim]skip[/] {name}: {output.name} is up to date")
+                    self.log.append((name, output, "skipped", 0.0))
+                    return output
+            except json.JSONDecodeError:
+                pass
+        self.con.print(f"[bold]run[/] {name} -> {output.name}")
+        t = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t
+        rec.write_text(json.dumps({**want, "seconds": dt}, indent=2, default=str) + "\n")
+        self.log.append((name, output, "ran", dt))
+        return output
+
+    # --- stages -----------------------------------------------------------------------------
+    def dataset(self):
+        ds = dict(self.r.get("dataset", {}))
+        if "synth" in self.r:
+            from slicecli.synth import main as synth_main, make_config
+
+            sy = dict(self.r["synth"])
+            conf = make_config(sy.get("preset", "small"), sy.get("difficulty", "medium"),
+                               {**sy.get("set", {}), "seed": int(sy.get("seed", 0))}, source=self.r["_path"])
+            root = self.out / "data"
+            city = ds.get("city", conf.cities[-1])  # the last city is a cross-area "test" city
+            marker = root / city / "meta.json"
+
+            def run_synth():
+                synth_main(conf, root, overwrite=True)
+
+            self._stage("synth", conf.to_dict(), marker, run_synth)
+            return root, city, ds.get("split", "same_area_test")
+        for k in ("root", "city"):
+            if k not in ds:
+                raise SlicecliError(f"[dataset] needs {k}", path=self.r["_path"])
+        root = Path(ds["root"])
+        root = root if root.is_absolute() else (self.base / root)
+        return root, ds["city"], ds.get("split", "same_area_test")
+
+    def run(self):
+        from slicecli.datasets.vigor import read_split, write_ground_truth
+
+        root, city, split = self.dataset()
+        gt = self.out / f"gt-{city}-{Path(str(split)).stem}.csv"
+        self._stage("inspect", {"root": str(root), "city": city, "split": str(split)}, gt,
+                    lambda: write_ground_truth(read_split(root, city, split), gt))
+        outputs = {"gt": gt, "root": root, "city": city, "split": split}
+
+        ret = None
+        if "retrieve" in self.r:
+            from slicecli.retrieval import RetrieveConf, main as retrieve_main
+
+            rc = RetrieveConf.from_dict({**self.r["retrieve"], "progress": True})
+            rs = {k: v for k, v in vars(rc).items() if k != "progress"}
+            if rs.get("weights") and not Path(rs["weights"]).is_absolute():
+                rc.weights = rs["weights"] = str(self.base / rs["weights"])
+            ret = self.out / f"retrieve-{rc.encoder}-k{rc.topk}-{_digest([rs, str(root), city, str(split)])}.csv"
+            self._stage("retrieve", {"conf": rs, "root": str(root), "city": city, "split": str(split)}, ret,
+                        lambda: retrieve_main(rc, root, city, split, ret))
+            outputs["retrieval"] = ret
+
+        lconf = dict(self.r.get("localize", {}))
+        topk = int(lconf.pop("topk", 1))
+        from slicecli.estimate import ImageLocalizeConf, run as loc_run
+
+        base_conf = ImageLocalizeConf.from_dict({**lconf, "resume": True})
+        tag = f"{base_conf.estimator}-n{base_conf.slices}-rot{base_conf.rotation_noise:g}"
+
+        def localize(kind, pairs=None, k=None, conf=base_conf):
+            settings = {"conf": {kk: v for kk, v in vars(conf).items() if kk not in ("resume", "workers")},
+                        "root": str(root), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
+                        "topk": k}
+            out = self.out / f"loc-{conf.estimator}-n{conf.slices}-rot{conf.rotation_noise:g}-{kind}-{_digest(settings)}.csv"
+            return self._stage(f"localize ({kind})", settings, out,
+                               lambda: loc_run(conf, root, city, split, out, pairs=pairs, topk=k, console=self.con))
+
+        outputs["loc_positives"] = localize("positives")
+        if ret is not None:
+            outputs["loc_retrieved"] = localize(f"retrieved-top{topk}", pairs=ret, k=topk)
+        rnd = self.r.get("random", {})
+        if rnd.get("enabled", False):
+            from slicecli.pairs import main as pairs_main
+
+            seed = int(rnd.get("seed", 0))
+            pairs = self.out / f"pairs-random-s{seed}-{city}.csv"
+            self._stage("random pairs", {"seed": seed, "root": str(root), "city": city, "split": str(split)}, pairs,
+                        lambda: pairs_main(root, city, split, pairs, mode="random", seed=seed))
+            outputs["loc_random"] = localize(f"random-s{seed}", pairs=pairs)
+        sweep = self.r.get("sweep", {}).get("slices")
+        if sweep:
+            from dataclasses import replace
+
+            outputs["sweep"] = {int(n): localize("positives", conf=replace(base_conf, slices=int(n))) for n in sweep}
+        self.report(outputs, tag)
+        return outputs
+
+    def report(self, outputs, tag):
+        from slicecli.atomic import atomic_open
+
+        rep = dict(self.r.get("report", {}))
+        ins = {k: outputs.get(k) for k in ("retrieval", "loc_retrieved", "loc_positives", "gt", "loc_random")}
+        sweep = outputs.get("sweep") or {}
+        settings = {"conf": rep, "inputs": {k: str(v) for k, v in ins.items()},
+                    "sweep": {str(n): str(p) for n, p in sweep.items()}}
+        rdir = self.out / f"report-{tag}-{_digest(settings)}"
+
+        def build():
+            from slicecli import sweep as sw
+
+            rdir.mkdir(parents=True, exist_ok=True)
+            parts = []
+            if ins["retrieval"] is not None:
+                from slicecli.report import ReportConf, ReportInputs, main as report_main
+
+                conf = ReportConf(**{k: v for k, v in rep.items()})
+                report_main(conf, ReportInputs(retrieval=ins["retrieval"], loc=ins["loc_retrieved"], gt=ins["gt"],
+                                               random_loc=[ins["loc_random"]] if ins["loc_random"] else [],
+                                               accuracy_loc=ins["loc_positives"]), rdir)
+                parts.append((rdir / "report.md").read_text())
+            if sweep:
+                rows = sw.summarise(sweep, float(rep.get("tau", 0.0)))
+                sw.write(rows, rdir)
+                parts.append(sw.markdown(rows))
+            if not parts:
+                parts.append("Nothing to report: the recipe has neither [retrieve] nor [sweep].\n")
+            with atomic_open(rdir / "report.md") as fh:
+                fh.write("\n".join(parts))
+
+        self._stage("report", settings, rdir / "report.md", build)
+        outputs["report"] = rdir
+        with atomic_open(self.out / "report.md") as fh:  # the latest report, at a fixed name
+            fh.write((rdir / "report.md").read_text())
+
+
+def main(recipe_path, out_dir, sets=(), console=None) -> Path:
+    """Run a recipe; returns the report directory."""
+    r = load(recipe_path, sets)
+    return Runner(r, out_dir, console).run()["report"]

@@ -1,0 +1,64 @@
+"""Recipes: the whole chain on the sample, stage skipping on reruns, --set, bad recipes."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from _helpers import run_cli
+from slicecli.errors import SlicecliError
+from slicecli.recipe import apply_sets, load
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def test_sample_recipe_end_to_end_and_rerun_skips(tmp_path, capsys):
+    out = tmp_path / "study"
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2"]
+    code, stdout, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
+    assert code == 0, err
+    rdirs = [p for p in out.iterdir() if p.is_dir() and p.name.startswith("report-")]
+    assert len(rdirs) == 1
+    for f in ("validation.csv", "accuracy.csv", "random_validation.csv", "report.md", "nfa_vs_error.png",
+              "theta_hist.png", "recall.png"):
+        assert (rdirs[0] / f).exists(), f
+    assert "Slice-Loc rerank@2" in (rdirs[0] / "validation.csv").read_text()
+    assert "| method |" in stdout or "method" in stdout  # the tables are printed
+    names = sorted(p.name for p in out.glob("*.csv"))
+    assert any(n.startswith("retrieve-polar-k2-") for n in names)
+    assert any(n.startswith("loc-oracle-n12-rot45-retrieved-top2-") for n in names)
+    assert any(n.startswith("loc-oracle-n12-rot45-positives-") for n in names)
+    assert any(n.startswith("loc-oracle-n12-rot45-random-s0-") for n in names)
+    # a rerun with the same settings runs nothing
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast, "--no-print-report")
+    assert code == 0 and "run " not in err.replace("skip", "") and err.count("skip") >= 6
+    # a changed localize setting recomputes localization and the report, not retrieval
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast, "--set",
+                           "localize.rotation_noise=10", "--no-print-report")
+    assert code == 0
+    assert "skip retrieve" in err and "run localize (positives)" in err and "run report" in err
+
+
+def test_sets_and_validation(tmp_path):
+    r = apply_sets({"synth": {"seed": 1}}, ["synth.seed=3", "synth.preset=small", "localize.slices=8",
+                                            'localize.estimator="bev"', "synth.set.cities=['X']"])
+    assert r["synth"] == {"seed": 3, "preset": "small", "set": {"cities": ["X"]}}
+    assert r["localize"] == {"slices": 8, "estimator": "bev"}
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[dataset]\nroot = 'x'\ncity = 'y'\n[localise]\nslices = 3\n")
+    with pytest.raises(SlicecliError, match="unknown recipe section.*localise"):
+        load(bad)
+    bad.write_text("[dataset]\nroot = 'x'\ncty = 'y'\n")
+    with pytest.raises(SlicecliError, match=r"\[dataset\]: unknown key\(s\) cty"):
+        load(bad)
+    bad.write_text("[dataset\n")
+    with pytest.raises(SlicecliError, match="not valid TOML"):
+        load(bad)
+    with pytest.raises(SlicecliError, match="section.key=value"):
+        apply_sets({}, ["seed"])
+
+
+def test_every_shipped_recipe_loads():
+    for p in RECIPES.glob("*.toml"):
+        r = load(p)
+        assert "dataset" in r or "synth" in r, p

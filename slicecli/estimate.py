@@ -55,6 +55,7 @@ class ImageLocalizeConf:
     filter: bool = False
     null: str | None = None
     heading_from: str = "all"
+    rerank: bool = False  # also write LOC.rerank.csv: per query the candidate with the lowest lg NFA
     limit: int | None = None  # first N pairs only (quick looks)
 
     @classmethod
@@ -78,6 +79,7 @@ def output_paths(out) -> dict:
     stem, suf = out.stem, out.suffix or ".csv"
     return {"loc": out, "slices": out.with_name(stem + ".slices" + suf), "poses": out.with_name(stem + ".poses" + suf),
             "single": out.with_name(stem + ".single" + suf), "meta": out.with_name(stem + ".meta.json"),
+            "rerank": out.with_name(stem + ".rerank" + suf),
             "journal": out.with_name(stem + ".journal.jsonl")}
 
 
@@ -452,4 +454,15 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
                 "skipped": skipped[:100]}
         Path(t_meta).write_text(json.dumps(meta, indent=2) + "\n")
         write_localization(paths["loc"], qs, res, keep=keep, extra_columns=extra)
+    if conf.rerank:
+        import pandas as pd
+
+        from slicecli.rerank import select
+
+        table = pd.DataFrame({"query_id": [r["query_id"] for r in records], "rank": [r["rank"] for r in records],
+                              "lg_nfa": [float(r_["lg_nfa"]) for r_ in res], "_i": np.arange(len(records))})
+        picked = set(select(table)["_i"].tolist())
+        keep_r = [i in picked and (not conf.filter or bool(res[i]["accepted"])) for i in range(len(records))]
+        write_localization(paths["rerank"], qs, res, keep=keep_r, extra_columns=extra)
+        summary["rerank_picks"] = len(picked)
     return summary

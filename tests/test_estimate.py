@@ -157,3 +157,21 @@ def test_settings_are_recorded_and_checked(tmp_path, capsys):
     assert code != 0 and "unknown bev setting(s) rnage_m" in err
     code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--estimator", "nope", "--out", out)
     assert code != 0 and "unknown estimator 'nope'" in err
+
+
+def test_rerank_writes_the_lowest_nfa_candidate_per_query(tmp_path, capsys, city_copy):
+    ret = tmp_path / "ret.csv"
+    assert run_cli(capsys, "retrieve", "--root", city_copy, "--city", CITY, "--split", "same_area_test",
+                   "--encoder", "polar", "--topk", 3, "--out", ret)[0] == 0
+    out = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
+                           "--retrieval", ret, "--topk", 3, "--rerank", "--out", out)
+    assert code == 0, err
+    full = _loc(out)
+    picks = _loc(output_paths(out)["rerank"])
+    assert len(full) == 3 * picks.query_id.nunique() and picks.query_id.is_unique
+    for _, p in picks.iterrows():
+        cands = full[full.query_id == p.query_id]
+        best = cands.lg_nfa.min()
+        assert p.lg_nfa == best
+        assert p["rank"] == cands[cands.lg_nfa == best]["rank"].min()

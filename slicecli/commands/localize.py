@@ -53,6 +53,9 @@ def _kv(values):
 @click.option("--tau", type=float, default=0.0, show_default=True,
               help="Accept a result iff lg NFA < tau (0: 1-meaningful).")
 @click.option("--filter", "filter_", is_flag=True, help="Write only accepted results.")
+@click.option("--rerank", is_flag=True,
+              help="With several references per query: also write OUT.rerank.csv, per query the candidate "
+                   "with the lowest lg NFA (ties: better retrieval rank).")
 @click.option("--null", "null", type=click.Path(dir_okay=False), default=None,
               help="Background-model JSON (from `slicecli calibrate`); default: reference constants.")
 @click.option("--heading-from", type=click.Choice(["all", "inliers"]), default="all", show_default=True,
@@ -61,7 +64,7 @@ def _kv(values):
 @click.option("--backend", type=click.Choice(["auto", "numpy", "numba"]), default="auto", show_default=True,
               hidden=True)
 def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
-             rotation_noise, seed, single_shot, workers, resume, limit, out, tau, filter_, null, heading_from,
+             rotation_noise, seed, single_shot, workers, resume, limit, out, tau, filter_, rerank, null, heading_from,
              skip_bad, backend):
     """Camera pose and lg NFA per query: OSA-CVL over per-slice poses.
 
@@ -81,6 +84,8 @@ def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, 
     if slice_poses:
         from slicecli.localize import LocalizeConf, localize_poses
 
+        if rerank:
+            raise SlicecliError("--rerank needs image localization with --retrieval (ranks per reference)")
         conf = LocalizeConf(tau=tau, filter=filter_, null=null, heading_from=heading_from,
                             skip_bad=skip_bad, backend=backend)
         st = localize_poses(conf, slice_poses, out)
@@ -100,7 +105,7 @@ def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, 
     conf = ImageLocalizeConf(estimator=estimator, estimator_conf=_kv(estimator_set), slices=slices, pitch=pitch,
                              rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers,
                              skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
-                             heading_from=heading_from, limit=limit)
+                             heading_from=heading_from, limit=limit, rerank=rerank)
     res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con)
     s = res["summary"]
     _report_skipped(con, res["skipped"])
@@ -109,6 +114,8 @@ def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, 
               f"median error {s['loc_err_m_median']:.2f} m" + (f"; {len(res['skipped'])} skipped" if res["skipped"] else ""))
     if filter_:
         con.print(f"--filter: kept {s['accepted']}, dropped {s['pairs'] - s['accepted']}")
+    if rerank:
+        con.print(f"--rerank: {s['rerank_picks']} queries, picks in {res['rerank']}")
     con.print(f"wrote {res['loc']} (+ .slices.csv, .poses.csv, .single.csv, .meta.json, .journal.jsonl)")
 
 

@@ -23,7 +23,7 @@ import math
 import os
 import time
 import zlib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -60,12 +60,9 @@ class ImageLocalizeConf:
 
     @classmethod
     def from_dict(cls, d):
-        d = dict(d or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SlicecliError(f"unknown localize setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return cls(**d)
+        from slicecli.config import check_keys
+
+        return cls(**check_keys(cls, d, "localize"))
 
     def slicing(self):
         from slicecli.slicing import SliceConf

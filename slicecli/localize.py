@@ -8,7 +8,7 @@ a panorama and estimating the slice poses first) builds on the same writer.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,13 +37,9 @@ class LocalizeConf:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "LocalizeConf":
-        d = dict(d or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SlicecliError(f"unknown localize setting(s) {', '.join(unknown)}; "
-                                f"known: {', '.join(sorted(known))}")
-        conf = cls(**d)
+        from slicecli.config import check_keys
+
+        conf = cls(**check_keys(cls, d, "localize"))
         if conf.heading_from not in ("all", "inliers"):
             raise SlicecliError(f"heading_from must be 'all' or 'inliers', got {conf.heading_from!r}")
         return conf

@@ -312,7 +312,7 @@ NUMBA_MIN_QUERIES = 512
 
 def _numba_available() -> bool:
     try:
-        import numba  # noqa: F401
+        import numba  # noqa: F401  (availability probe)
     except ImportError:
         return False
     return True

@@ -16,7 +16,7 @@ The remap tables depend only on the geometry, so they are computed once per
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -47,12 +47,9 @@ class SliceConf:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "SliceConf":
-        d = dict(d or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SlicecliError(f"unknown slicing setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return cls(**d)
+        from slicecli.config import check_keys
+
+        return cls(**check_keys(cls, d, "slicing"))
 
 
 def slice_azimuths(n: int, psi: float = 0.0) -> np.ndarray:

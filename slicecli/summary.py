@@ -6,8 +6,6 @@ one-screen summary printed after a run and by ``make demo``.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from slicecli.errors import SlicecliError

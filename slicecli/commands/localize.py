@@ -3,24 +3,6 @@ from __future__ import annotations
 import click
 
 
-def _kv(values):
-    """--estimator-set key=value pairs -> dict (numbers parsed, strings kept)."""
-    import json
-
-    from slicecli.errors import SlicecliError
-
-    out = {}
-    for item in values:
-        if "=" not in item:
-            raise SlicecliError(f"--estimator-set expects key=value, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
-    return out
-
-
 @click.command()
 @click.option("--slice-poses", "slice_poses", type=click.Path(dir_okay=False), default=None,
               help="Slice-pose CSV: query_id,slice,x,y,heading[,ref_id,score] (tile px, deg). "
@@ -100,9 +82,10 @@ def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, 
         return
     if not (root and city):
         raise SlicecliError("give --slice-poses, or --root and --city for images")
+    from slicecli.config import parse_kv
     from slicecli.estimate import ImageLocalizeConf, run
 
-    conf = ImageLocalizeConf(estimator=estimator, estimator_conf=_kv(estimator_set), slices=slices, pitch=pitch,
+    conf = ImageLocalizeConf(estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
                              rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers,
                              skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
                              heading_from=heading_from, limit=limit, rerank=rerank)

@@ -104,16 +104,11 @@ class OracleEstimator:
     needs_images = False
 
     def __init__(self, conf=None, seed: int = 0):
-        from dataclasses import fields
-
+        from slicecli.config import check_keys
         from slicecli.oracle import OracleConf
 
-        d = dict(conf or {})
+        d = check_keys(OracleConf, conf, "oracle", extra=("seed",))
         seed = int(d.pop("seed", seed))
-        known = {f.name for f in fields(OracleConf)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SlicecliError(f"unknown oracle setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known | {'seed'}))}")
         self.conf = OracleConf(**d)
         self.seed = seed
 

@@ -25,7 +25,7 @@ Units: tile px for positions, deg for angles, m for ``*_m`` settings.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -51,12 +51,9 @@ class BevConf:
 
     @classmethod
     def from_dict(cls, d):
-        d = dict(d or {})
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise SlicecliError(f"unknown bev setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        conf = cls(**d)
+        from slicecli.config import check_keys
+
+        conf = cls(**check_keys(cls, d, "bev"))
         for key in ("channels", "coarse_channels"):
             if getattr(conf, key) not in ("gray", "lab"):
                 raise SlicecliError(f"bev: {key} must be 'gray' or 'lab', got {getattr(conf, key)!r}")

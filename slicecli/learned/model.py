@@ -1,0 +1,271 @@
+"""SliceNet: a CCVPE-style slice-pose network (SPEC 5.5; paper, "Supervision for Training").
+
+Inputs: a batch of perspective slices ``(B, 3, s, s)`` and, per slice, the aerial tile already
+rotated so that the slice looks along a fixed azimuth (the paper's reference rotation, see
+:mod:`slicecli.learned.data`) and resized to ``(B, 3, T, T)``; both ImageNet-normalised RGB.
+
+Architecture (widths, resolutions, levels and bins are configuration):
+
+1. two encoders of the same family (EfficientNet-B0-like MBConv stacks: a small pure-torch
+   version for ``tiny``, timm's ``efficientnet_b0`` features for ``paper``), one for the slice
+   and one for the tile (no weight sharing: the two views look nothing alike);
+2. per matching level ``l`` (an encoder stage): the slice feature map is global-average pooled
+   and projected to a descriptor ``g_l (D_l,)``; the tile feature map is projected to
+   ``K = orientation_bins`` descriptors per location ``a_l (K, D_l, h_l, w_l)``, one per
+   orientation bin (bin ``k``: "the slice looks along azimuth ``360 k / K`` from here");
+   the matching volume is the cosine similarity ``m_l = <a_l, g_l> (K, h_l, w_l)``;
+3. a U-Net-like decoder from the coarsest level up, concatenating tile features and matching
+   volumes at every level, then upsampling to ``out_size x out_size``;
+4. heads: ``heatmap (B, H, W)`` location logits and ``orientation (B, 2, H, W)`` = (cos, sin)
+   of the slice's viewing azimuth in the rotated tile frame (unnormalised; normalise to read).
+
+Readout (:func:`decode`): location = heatmap argmax (output px), orientation = the field there,
+score = the softmax peak.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from slicecli.errors import SlicecliError
+
+# ImageNet statistics: timm's efficientnet_b0 weights expect them; tiny uses the same input.
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class SliceNetConf:
+    """Network shape. Sizes in px; ``levels``: encoder stages (0-based) used for matching,
+    finest first; ``descriptor_dim``: D per level; ``widths``/``depths``: the tiny backbone's
+    stage widths and MBConv block counts (stage ``j`` has stride ``2 ** (j + 1)``)."""
+
+    name: str = "tiny"
+    backbone: str = "tiny"  # tiny (pure torch) | efficientnet_b0 (timm)
+    pretrained: bool = False  # timm ImageNet weights (needs them in timm's cache; no network here)
+    tile_size: int = 128  # network input tile side (the tile is resized to it)
+    slice_size: int = 64  # slice side (make_slices renders at this size)
+    out_size: int = 128  # heatmap / orientation field side
+    widths: tuple = (16, 24, 40, 64)
+    depths: tuple = (1, 2, 2, 2)
+    expand: int = 4
+    levels: tuple = (1, 2, 3)
+    descriptor_dim: int = 32
+    orientation_bins: int = 8
+    decoder_width: int = 32
+
+    def __post_init__(self):
+        for k in ("widths", "depths", "levels"):
+            object.__setattr__(self, k, tuple(int(v) for v in getattr(self, k)))
+        if self.backbone not in ("tiny", "efficientnet_b0"):
+            raise SlicecliError(f"slice net: backbone must be tiny or efficientnet_b0, got {self.backbone!r}")
+        n_stages = len(self.widths) if self.backbone == "tiny" else 5
+        if self.backbone == "tiny" and len(self.depths) != len(self.widths):
+            raise SlicecliError("slice net: widths and depths must have the same length")
+        if not self.levels or any(not 0 <= l < n_stages for l in self.levels) or list(self.levels) != sorted(set(self.levels)):
+            raise SlicecliError(f"slice net: levels must be increasing stage indices in 0..{n_stages - 1}, got {self.levels}")
+        coarsest = 2 ** (self.levels[-1] + 1)
+        if self.tile_size % coarsest:
+            raise SlicecliError(f"slice net: tile_size {self.tile_size} must be a multiple of {coarsest} (coarsest stride)")
+        for k in ("tile_size", "slice_size", "out_size", "descriptor_dim", "orientation_bins", "decoder_width"):
+            if getattr(self, k) < 1:
+                raise SlicecliError(f"slice net: {k} must be >= 1")
+        if self.slice_size < 2 ** (self.levels[-1] + 1):
+            raise SlicecliError(f"slice net: slice_size {self.slice_size} is smaller than the coarsest stride")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "SliceNetConf":
+        from slicecli.config import check_keys
+
+        return cls(**check_keys(cls, d, "slice net"))
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+# Named configs. `paper` follows the public Slice-Loc / CCVPE models: EfficientNet-B0 on both
+# views, 512 x 512 slices and tiles, a 512 x 512 heatmap, 16 orientation bins at 4 levels.
+CONFIGS = {
+    "tiny": SliceNetConf(),
+    "paper": SliceNetConf(name="paper", backbone="efficientnet_b0", pretrained=True, tile_size=512, slice_size=512,
+                          out_size=512, levels=(1, 2, 3, 4), descriptor_dim=64, orientation_bins=16,
+                          decoder_width=64),
+}
+
+
+def make_conf(name: str, overrides: dict | None = None) -> SliceNetConf:
+    """A named config with ``overrides`` (unknown keys are errors)."""
+    if name not in CONFIGS:
+        raise SlicecliError(f"unknown slice net config {name!r}; known: {', '.join(CONFIGS)}")
+    from slicecli.config import check_keys
+
+    return replace(CONFIGS[name], **check_keys(SliceNetConf, overrides, "slice net"))
+
+
+# --------------------------------------------------------------------------------------------
+# encoders
+class MBConv(nn.Module):
+    """EfficientNet's inverted residual: 1x1 expand, depthwise kxk, squeeze-excite, 1x1 project.
+    (B, cin, H, W) -> (B, cout, H/stride, W/stride); residual when the shape is kept."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, expand: int = 4, k: int = 3):
+        super().__init__()
+        mid = cin * expand
+        self.expand = nn.Sequential(nn.Conv2d(cin, mid, 1, bias=False), nn.BatchNorm2d(mid), nn.SiLU()) if expand != 1 else nn.Identity()
+        self.dw = nn.Sequential(nn.Conv2d(mid, mid, k, stride, k // 2, groups=mid, bias=False), nn.BatchNorm2d(mid), nn.SiLU())
+        se = max(1, cin // 4)
+        self.se = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(mid, se, 1), nn.SiLU(), nn.Conv2d(se, mid, 1), nn.Sigmoid())
+        self.project = nn.Sequential(nn.Conv2d(mid, cout, 1, bias=False), nn.BatchNorm2d(cout))
+        self.residual = stride == 1 and cin == cout
+
+    def forward(self, x):
+        y = self.dw(self.expand(x))
+        y = self.project(y * self.se(y))
+        return x + y if self.residual else y
+
+
+class TinyEncoder(nn.Module):
+    """Pure-torch MBConv stack: stem (stride 2) then one stage per width, each halving the
+    resolution. forward: (B, 3, H, W) -> list of (B, widths[j], H / 2**(j+1), W / 2**(j+1))."""
+
+    def __init__(self, widths, depths, expand):
+        super().__init__()
+        self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 3, 2, 1, bias=False), nn.BatchNorm2d(widths[0]), nn.SiLU())
+        stages, cin = [], widths[0]
+        for j, (w, d) in enumerate(zip(widths, depths)):
+            blocks = [MBConv(cin, w, 1 if j == 0 else 2, 1 if j == 0 else expand)]
+            blocks += [MBConv(w, w, 1, expand) for _ in range(d - 1)]
+            stages.append(nn.Sequential(*blocks))
+            cin = w
+        self.stages = nn.ModuleList(stages)
+        self.channels = list(widths)
+
+    def forward(self, x):
+        x = self.stem(x)
+        out = []
+        for s in self.stages:
+            x = s(x)
+            out.append(x)
+        return out
+
+
+class TimmEncoder(nn.Module):
+    """timm ``efficientnet_b0`` feature pyramid (strides 2, 4, 8, 16, 32)."""
+
+    def __init__(self, pretrained: bool):
+        super().__init__()
+        try:
+            import timm
+        except Exception as exc:  # ImportError, or torchvision failing to import beside this torch
+            raise SlicecliError(f"the paper slice net needs timm (pip install 'slicecli[learned]'): {exc}") from None
+        try:
+            self.net = timm.create_model("efficientnet_b0", pretrained=pretrained, features_only=True)
+        except Exception as exc:
+            raise SlicecliError(f"cannot build timm efficientnet_b0 (pretrained={pretrained}): {exc}; "
+                                "set pretrained=false to start from random weights") from None
+        self.channels = list(self.net.feature_info.channels())
+
+    def forward(self, x):
+        return list(self.net(x))
+
+
+def make_encoder(conf: SliceNetConf):
+    if conf.backbone == "tiny":
+        return TinyEncoder(conf.widths, conf.depths, conf.expand)
+    return TimmEncoder(conf.pretrained)
+
+
+# --------------------------------------------------------------------------------------------
+def conv_block(cin, cout):
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.SiLU(),
+                         nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.SiLU())
+
+
+class SliceNet(nn.Module):
+    """forward(slices (B, 3, s, s), tiles (B, 3, T, T)) -> dict:
+
+    * ``heatmap (B, H, W)`` location logits, ``H = W = out_size``;
+    * ``orientation (B, 2, H, W)`` (cos, sin) of the viewing azimuth (rotated tile frame);
+    * ``matching``: list per level of ``(B, K, h_l, w_l)`` cosine similarities (the InfoNCE logits).
+    """
+
+    def __init__(self, conf: SliceNetConf | None = None):
+        super().__init__()
+        self.conf = conf = conf or SliceNetConf()
+        self.slice_encoder = make_encoder(conf)
+        self.tile_encoder = make_encoder(conf)
+        K, D = conf.orientation_bins, conf.descriptor_dim
+        cs, ct = self.slice_encoder.channels, self.tile_encoder.channels
+        self.slice_proj = nn.ModuleList(nn.Linear(cs[l], D) for l in conf.levels)
+        self.tile_proj = nn.ModuleList(nn.Conv2d(ct[l], K * D, 1) for l in conf.levels)
+        W = conf.decoder_width
+        dec, cin = [], 0
+        for l in reversed(conf.levels):  # coarsest first
+            dec.append(conv_block(cin + ct[l] + K, W))
+            cin = W
+        self.decoder = nn.ModuleList(dec)
+        # from the finest matching level (stride 2**(l0+1)) to stride 1: one x2 stage per octave,
+        # halving the width each time (the fine stages dominate the cost: keep them thin)
+        up, cin = [], W
+        for _ in range(conf.levels[0] + 1):
+            cout = max(8, cin // 2)
+            up.append(nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.SiLU()))
+            cin = cout
+        self.up = nn.ModuleList(up)
+        self.head_heatmap = nn.Conv2d(cin, 1, 3, 1, 1)
+        self.head_orientation = nn.Conv2d(cin, 2, 3, 1, 1)
+
+    def forward(self, slices, tiles):
+        conf = self.conf
+        K, D = conf.orientation_bins, conf.descriptor_dim
+        fs = self.slice_encoder(slices)
+        ft = self.tile_encoder(tiles)
+        matching = []
+        for j, l in enumerate(conf.levels):
+            g = F.normalize(self.slice_proj[j](fs[l].mean(dim=(2, 3))), dim=1)  # (B, D)
+            a = self.tile_proj[j](ft[l])
+            B, _, h, w = a.shape
+            a = F.normalize(a.view(B, K, D, h, w), dim=2)
+            matching.append(torch.einsum("bkdhw,bd->bkhw", a, g))
+        x = None
+        for j, l in enumerate(reversed(conf.levels)):
+            m = matching[len(conf.levels) - 1 - j]
+            parts = [ft[l], m]
+            if x is not None:
+                x = F.interpolate(x, size=m.shape[-2:], mode="bilinear", align_corners=False)
+                parts.insert(0, x)
+            x = self.decoder[j](torch.cat(parts, dim=1))
+        for blk in self.up:
+            x = blk(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
+        if x.shape[-1] != conf.out_size:
+            x = F.interpolate(x, size=(conf.out_size, conf.out_size), mode="bilinear", align_corners=False)
+        return {"heatmap": self.head_heatmap(x)[:, 0], "orientation": self.head_orientation(x), "matching": matching}
+
+
+def decode(out: dict):
+    """Read poses off the network outputs.
+
+    Returns ``(xy (B, 2) output px as (col, row), azimuth (B,) deg in [0, 360) clockwise from
+    north in the rotated tile frame, score (B,) softmax peak in (0, 1])``, torch tensors.
+    """
+    hm = out["heatmap"]
+    B, H, W = hm.shape
+    flat = hm.reshape(B, -1)
+    prob = torch.softmax(flat, dim=1)
+    score, idx = prob.max(dim=1)
+    r, c = idx // W, idx % W
+    ori = out["orientation"][torch.arange(B), :, r, c]  # (B, 2)
+    az = torch.rad2deg(torch.atan2(ori[:, 1], ori[:, 0])) % 360.0
+    return torch.stack([c, r], dim=1).to(hm.dtype), az, score
+
+
+def n_parameters(model) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+__all__ = ["SliceNetConf", "CONFIGS", "make_conf", "SliceNet", "decode", "MEAN", "STD", "MBConv", "TinyEncoder",
+           "TimmEncoder", "n_parameters"]

@@ -1,0 +1,171 @@
+"""Network inputs and training targets for the slice network.
+
+**The rotated frame.** Slice ``i`` of a panorama with prior heading ``prior`` looks along
+``prior + 360 i / n`` (the true heading differs by the orientation noise). Before the network
+sees the tile it is rotated clockwise by ``angle_i = reference_rotation_deg(i, n, prior)``
+(:func:`slicecli.slicing.rotate_tile`, about the tile centre ``S/2``), so every slice looks
+towards azimuth 90 deg (east, +x) up to the noise, then resized from ``S`` to ``T = tile_size``
+px. A point ``p`` of the original tile (px) is at ``q = to_net(rotate_points(p, angle_i, S))``
+in the network's tile, and the slice's viewing azimuth ``a`` becomes ``a + angle_i``; the
+heatmap / orientation field (``out_size`` px) live in the same frame scaled to ``out_size``.
+Inference undoes it: :func:`from_net` then :func:`slicecli.slicing.restore_points`, and the
+slice's camera heading is ``(a_net - angle_i) - 360 i / n``.
+
+Scaling is pixel-centre aligned as ``cv2.resize``: ``x_T = (x_S + 0.5) T / S - 0.5``.
+
+Targets: the slice's scene position (mean ground point of its valid-depth pixels,
+:func:`slicecli.slicing.scene_positions`, the paper's supervision) or the camera position (the
+ablation), and the viewing azimuth. Augmentations: the panorama's seeded roll (orientation
+noise, as CCVPE) and, in training only, an integer shift of the network tile within
+``+-shift_frac * T`` (the target moves with it and stays inside the tile).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+
+def to_net(xy, src: float, dst: float):
+    """(..., 2) px of a ``src``-sided image -> px of its ``dst``-sided resize (centre aligned)."""
+    return (np.asarray(xy, dtype=np.float64) + 0.5) * (dst / src) - 0.5
+
+
+def from_net(xy, src: float, dst: float):
+    """Inverse of :func:`to_net`: px of the ``dst``-sided resize -> px of the ``src`` image."""
+    return (np.asarray(xy, dtype=np.float64) + 0.5) * (src / dst) - 0.5
+
+
+def image_tensor(imgs):
+    """(B, H, W, 3) uint8 BGR (OpenCV) -> (B, 3, H, W) float32 ImageNet-normalised RGB tensor."""
+    import torch
+
+    from slicecli.learned.model import MEAN, STD
+
+    x = torch.from_numpy(np.ascontiguousarray(np.asarray(imgs)[..., ::-1])).permute(0, 3, 1, 2).float().div_(255.0)
+    mean = torch.tensor(MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(STD).view(1, 3, 1, 1)
+    return (x - mean) / std
+
+
+def rotated_tiles(tile, angles, T: int):
+    """tile (S, S, 3) uint8 -> (len(angles), T, T, 3) uint8: rotated clockwise by each angle
+    (deg) about ``S/2`` at full resolution, then area-resized to ``T``."""
+    import cv2
+
+    from slicecli.slicing import rotate_tile
+
+    S = tile.shape[0]
+    interp = cv2.INTER_AREA if T < S else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(rotate_tile(tile, a), (T, T), interpolation=interp) for a in angles])
+
+
+def shift_image(img, dx: int, dy: int):
+    """(H, W, C) image translated by integer (dx, dy) px, zero fill: pixel (c, r) -> (c+dx, r+dy)."""
+    out = np.zeros_like(img)
+    H, W = img.shape[:2]
+    xs, xd = (slice(0, W - dx), slice(dx, W)) if dx >= 0 else (slice(-dx, W), slice(0, W + dx))
+    ys, yd = (slice(0, H - dy), slice(dy, H)) if dy >= 0 else (slice(-dy, H), slice(0, H + dy))
+    out[yd, xd] = img[ys, xs]
+    return out
+
+
+@dataclass
+class PanoRecord:
+    """What a training panorama needs: paths, camera pixel (px of the stored tile), tile size,
+    metres per pixel, the panorama's heading (deg) and the depth unit."""
+
+    query_id: str
+    pano_path: str
+    tile_path: str
+    depth_path: str | None
+    cam_x: float
+    cam_y: float
+    tile_size: int
+    meters_per_pixel: float
+    heading: float
+    depth_unit_m: float
+    city: str
+
+
+def records_from_split(root, city, split) -> list:
+    """One :class:`PanoRecord` per query of ``split`` with its positive tile."""
+    from slicecli.datasets.vigor import read_split
+
+    sp = read_split(root, city, split)
+    info = sp.info
+    return [PanoRecord(q.query_id, str(q.pano_path), str(q.positive.path), str(q.depth_path) if q.depth_path else None,
+                       q.gt_x, q.gt_y, info.tile_size, info.meters_per_pixel, q.heading_deg, info.depth_unit_m, city)
+            for q in sp.queries]
+
+
+def read_image(path, kind="image"):
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise SlicecliError(f"cannot read {kind} (missing, corrupt or not an image)", path=path)
+    return img
+
+
+def pano_samples(rec: PanoRecord, slicing, net, *, rotation: float, supervision: str = "scene",
+                 shift_frac: float = 0.0, rng=None, scene_size: int = 256):
+    """The ``n`` training samples of one panorama.
+
+    rotation: orientation noise (deg; the panorama is rolled by it); shift_frac, rng: the
+    translation augmentation (:func:`random_shifts`, none when ``shift_frac`` is 0); scene_size:
+    the slice side at which the scene positions are averaged (px; the mean barely depends on
+    it, the cost does). Returns a dict of numpy arrays:
+    ``slices (n, s, s, 3)`` uint8, ``tiles (n, T, T, 3)`` uint8, ``target (n, 2)`` in output px
+    (rotated + shifted frame), ``shifts (n, 2)`` int net-tile px, ``azimuth (n,)`` deg (rotated frame), ``truth_xy (n, 2)`` tile px
+    (original frame), ``heading`` deg (true camera heading), ``angles (n,)`` deg.
+    """
+    from dataclasses import replace
+
+    from slicecli.datasets.vigor import load_depth
+    from slicecli.slicing import make_slices, reference_rotation_deg, roll_panorama, rotate_points, scene_positions
+
+    pano = read_image(rec.pano_path, "panorama")
+    tile = read_image(rec.tile_path, "tile")
+    pano, heading = roll_panorama(pano, rotation)
+    heading = (heading + rec.heading) % 360.0
+    n, S, T, O = slicing.n, rec.tile_size, net.tile_size, net.out_size
+    cam = np.array([rec.cam_x, rec.cam_y])
+    if supervision == "scene":
+        if not rec.depth_path:
+            raise SlicecliError("scene-position supervision needs a depth map per panorama "
+                                "(none found; use --supervision camera)", query=rec.query_id)
+        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m), rotation)
+        truth, _ = scene_positions(depth, replace(slicing, size=scene_size), cam, rec.meters_per_pixel, heading, S)
+    elif supervision == "camera":
+        truth = np.repeat(cam[None], n, axis=0)
+    else:
+        raise SlicecliError(f"supervision must be scene or camera, got {supervision!r}")
+    slices = make_slices(pano, replace(slicing, size=net.slice_size))
+    angles = np.array([reference_rotation_deg(i, n, rec.heading) for i in range(n)])
+    tiles = rotated_tiles(tile, angles, T)
+    target_t = np.stack([to_net(rotate_points(truth[i], angles[i], S), S, T) for i in range(n)])
+    shifts = np.zeros((n, 2), dtype=np.int64)
+    if shift_frac > 0:
+        shifts = random_shifts(rng, target_t, T, shift_frac)
+        tiles = np.stack([shift_image(t, int(dx), int(dy)) for t, (dx, dy) in zip(tiles, shifts)])
+        target_t = target_t + np.asarray(shifts, dtype=np.float64)
+    azimuth = (heading + 360.0 * np.arange(n) / n + angles) % 360.0
+    return {"slices": slices, "tiles": tiles, "target": to_net(target_t, T, O), "azimuth": azimuth,
+            "truth_xy": truth, "heading": heading, "angles": angles, "shifts": shifts}
+
+
+def random_shifts(rng, target_t, T: int, frac: float):
+    """(n, 2) integer shifts in ``+-frac T`` px (net tile), clipped so that every shifted target
+    stays at least 1 px inside the tile."""
+    lim = int(math.floor(frac * T))
+    if lim <= 0:
+        return np.zeros((len(target_t), 2), dtype=np.int64)
+    s = rng.integers(-lim, lim + 1, size=(len(target_t), 2))
+    lo = np.ceil(1.0 - target_t)
+    hi = np.floor(T - 2.0 - target_t)
+    return np.clip(s, np.minimum(lo, 0), np.maximum(hi, 0)).astype(np.int64)

@@ -1,0 +1,118 @@
+"""``--estimator ccvpe``: per-slice poses from a trained :class:`~slicecli.learned.model.SliceNet`.
+
+Per pair: cut the ``n`` slices at the net's slice size, rotate the tile once per slice to the
+reference direction (see :mod:`slicecli.learned.data` for the frame), run all ``n`` slices in
+one forward pass (several pairs at once with :meth:`LearnedSliceEstimator.run_batch`), read the
+heatmap argmax and the orientation there, and map them back: scene point ``(x, y)`` in the
+original tile (px), camera heading of slice ``i`` = its viewing azimuth - ``360 i / n`` (deg),
+score = the softmax peak. GPU when ``torch.cuda.is_available()`` (or ``device=...``).
+
+Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint path, required), ``config``
+(``tiny``/``paper``: only for plain state_dicts without a config), ``device`` (auto|cpu|cuda...),
+``threads`` (CPU threads, default: torch's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+KNOWN = ("weights", "config", "device", "threads")
+
+
+def predict_slices(model, slices, tiles, device="cpu"):
+    """Run the net. slices (B, s, s, 3), tiles (B, T, T, 3) uint8 BGR -> ``xy (B, 2)`` output px,
+    ``azimuth (B,)`` deg (rotated frame), ``score (B,)``; numpy float64."""
+    import torch
+
+    from slicecli.learned.data import image_tensor
+    from slicecli.learned.model import decode
+
+    with torch.no_grad():
+        out = model(image_tensor(slices).to(device), image_tensor(tiles).to(device))
+        xy, az, score = decode(out)
+    return xy.cpu().double().numpy(), az.cpu().double().numpy(), score.cpu().double().numpy()
+
+
+def restore(xy_out, azimuth, angles, n: int, S: int, net):
+    """Output-frame predictions of the ``n`` slices of one pair -> original tile frame.
+
+    xy_out (n, 2) output px, azimuth (n,) deg (rotated frame), angles (n,) the reference
+    rotations (deg). Returns ``xy (n, 2)`` tile px and per-slice camera headings ``(n,)`` deg.
+    """
+    from slicecli.learned.data import from_net
+    from slicecli.slicing import restore_points
+
+    rot = from_net(xy_out, S, net.out_size)  # output px -> rotated-tile px (S frame)
+    xy = np.stack([restore_points(rot[i], angles[i], S) for i in range(n)])
+    heading = (np.asarray(azimuth) - np.asarray(angles) - 360.0 * np.arange(n) / n) % 360.0
+    return xy, heading
+
+
+class LearnedSliceEstimator:
+    name = "ccvpe"
+    needs_images = True
+
+    def __init__(self, conf=None):
+        import torch
+
+        d = dict(conf or {})
+        unknown = sorted(set(d) - set(KNOWN))
+        if unknown:
+            raise SlicecliError(f"unknown ccvpe estimator setting(s) {', '.join(unknown)}; known: {', '.join(KNOWN)}")
+        if not d.get("weights"):
+            raise SlicecliError("the ccvpe estimator needs --estimator-set weights=W.pt")
+        dev = str(d.get("device") or "auto")
+        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if dev == "auto" else dev
+        if d.get("threads"):
+            torch.set_num_threads(int(d["threads"]))
+        from slicecli.learned.checkpoint import load_model
+
+        self.model, ckpt = load_model(d["weights"], d.get("config"), map_location="cpu")
+        self.model.to(self.device)
+        self.net = self.model.conf
+        self.weights = str(d["weights"])
+        self.metrics = ckpt.get("metrics", {}) if isinstance(ckpt, dict) else {}
+
+    @classmethod
+    def from_model(cls, model, device: str = "cpu"):
+        """An estimator around an in-memory model (tests, notebooks): no checkpoint file."""
+        self = cls.__new__(cls)
+        self.model, self.net, self.device = model, model.conf, device
+        self.weights, self.metrics = None, {}
+        return self
+
+    def _inputs(self, item):
+        from slicecli.learned.data import rotated_tiles
+        from slicecli.slicing import make_slices, reference_rotation_deg
+
+        if item.pano is None or item.tile is None:
+            raise SlicecliError("the ccvpe estimator needs the panorama and the tile", query=item.query_id)
+        sc = replace(item.slicing, size=self.net.slice_size)
+        slices = make_slices(item.pano, sc)
+        angles = np.array([reference_rotation_deg(i, sc.n, item.prior_heading) for i in range(sc.n)])
+        return slices, rotated_tiles(item.tile, angles, self.net.tile_size), angles
+
+    def run_batch(self, items):
+        """Several pairs in one forward pass: list of PairInput -> list of SlicePoses."""
+        from slicecli.estimators import SlicePoses
+
+        prepared = [self._inputs(it) for it in items]
+        if not prepared:
+            return []
+        xy, az, score = predict_slices(self.model, np.concatenate([p[0] for p in prepared]),
+                                       np.concatenate([p[1] for p in prepared]), self.device)
+        out, k = [], 0
+        for it, (sl, _, angles) in zip(items, prepared):
+            n = len(sl)
+            pts, hd = restore(xy[k:k + n], az[k:k + n], angles, n, it.tile.shape[0], self.net)
+            out.append(SlicePoses(pts, hd, score[k:k + n], {"rotated_xy": xy[k:k + n], "angles": angles}))
+            k += n
+        return out
+
+    def run(self, item, single_shot: bool = True):
+        """(SlicePoses, None): no single-shot variant (the whole-panorama net is not trained here)."""
+        return self.run_batch([item])[0], None

@@ -25,6 +25,7 @@ COMMANDS = {
     "show": "slicecli.commands.show:show",
     "summary": "slicecli.commands.summary:summary",
     "synth": "slicecli.commands.synth:synth",
+    "train": "slicecli.commands.train:train",
 }
 
 

@@ -167,7 +167,14 @@ class CsvEstimator:
         return SlicePoses(q.xy, q.heading, score), None
 
 
-REGISTRY = {"bev": BevEstimator, "csv": CsvEstimator, "oracle": OracleEstimator}
+def _ccvpe(conf=None):
+    """The learned slice network (torch): imported only when asked for."""
+    from slicecli.learned.estimator import LearnedSliceEstimator
+
+    return LearnedSliceEstimator(conf)
+
+
+REGISTRY = {"bev": BevEstimator, "csv": CsvEstimator, "oracle": OracleEstimator, "ccvpe": _ccvpe}
 
 
 def get_estimator(name: str, conf: dict | None = None):

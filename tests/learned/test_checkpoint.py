@@ -1,0 +1,83 @@
+"""Checkpoint round trip and the strict loader (project checkpoints, plain and DDP state_dicts)."""
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from learned._small import fixed_batch, small_conf  # noqa: E402
+from slicecli.errors import SlicecliError  # noqa: E402
+from slicecli.learned.checkpoint import load_model, save_checkpoint  # noqa: E402
+from slicecli.learned.model import SliceNet  # noqa: E402
+from slicecli.learned.train import TrainConf, make_optimizer, train_step  # noqa: E402
+
+
+def _trained(conf):
+    torch.manual_seed(0)
+    net = SliceNet(conf)
+    tc = TrainConf()
+    opt = make_optimizer(net, tc)
+    train_step(net, opt, fixed_batch(conf), tc)  # moves BN running stats off their defaults too
+    return net.eval(), opt
+
+
+def test_round_trip_gives_identical_outputs(tmp_path):
+    conf = small_conf()
+    net, opt = _trained(conf)
+    p = save_checkpoint(tmp_path / "w.pt", net, config={"model": conf.to_dict(), "train": {}}, epoch=3,
+                        optimizer=opt, metrics={"val": {"median_err_m": 1.5}})
+    assert not list(tmp_path.glob(".*tmp"))  # atomic: no temporary left behind
+    back, ckpt = load_model(p)
+    assert ckpt["epoch"] == 3 and ckpt["metrics"]["val"]["median_err_m"] == 1.5 and ckpt["optimizer"]
+    assert back.conf == conf and not back.training
+    s, t, _, _ = fixed_batch(conf, B=2, seed=3)
+    with torch.no_grad():
+        a, b = net(s, t), back(s, t)
+    assert torch.equal(a["heatmap"], b["heatmap"]) and torch.equal(a["orientation"], b["orientation"])
+
+
+def test_plain_and_ddp_state_dicts_are_accepted(tmp_path):
+    conf = small_conf()
+    net, _ = _trained(conf)
+    torch.save({"module." + k: v for k, v in net.state_dict().items()}, tmp_path / "ddp.pt")
+    torch.save({"state_dict": net.state_dict()}, tmp_path / "wrapped.pt")
+    for name in ("ddp.pt", "wrapped.pt"):
+        back, _ = load_model(tmp_path / name, config=conf)
+        assert all(torch.equal(back.state_dict()[k], v) for k, v in net.state_dict().items())
+    with pytest.raises(SlicecliError, match="ddp.pt.*no config"):
+        load_model(tmp_path / "ddp.pt")
+
+
+def test_wrong_file_names_missing_unexpected_and_shape_keys(tmp_path):
+    conf = small_conf()
+    sd = SliceNet(conf).state_dict()
+    sd.pop("head_heatmap.weight")
+    sd.pop("head_heatmap.bias")
+    sd["extra.layer.weight"] = torch.zeros(3)
+    sd["head_orientation.bias"] = torch.zeros(5)
+    torch.save(sd, tmp_path / "bad.pt")
+    with pytest.raises(SlicecliError) as exc:
+        load_model(tmp_path / "bad.pt", config=conf)
+    msg = str(exc.value)
+    assert "bad.pt" in msg and "\n" not in msg
+    assert "2 missing (head_heatmap.weight, head_heatmap.bias)" in msg
+    assert "1 unexpected (extra.layer.weight)" in msg
+    assert "head_orientation.bias (5,) vs (2,)" in msg
+    # another architecture entirely: counts and the first few keys, not thousands of names
+    other = SliceNet(small_conf(descriptor_dim=4, widths=(8, 8, 16, 24))).state_dict()
+    torch.save({"state_dict": other}, tmp_path / "other.pt")
+    with pytest.raises(SlicecliError, match=r"shape mismatch.*\(\+\d+\)"):
+        load_model(tmp_path / "other.pt", config=conf)
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint", None])
+def test_unreadable_files(tmp_path, content):
+    p = tmp_path / "x.pt"
+    if content is None:
+        torch.save([1, 2, 3], p)
+        match = "holds a list"
+    else:
+        p.write_bytes(content)
+        match = "not a readable torch checkpoint"
+    with pytest.raises(SlicecliError, match=match):
+        load_model(p, config="tiny")
+    with pytest.raises(SlicecliError, match="checkpoint not found"):
+        load_model(tmp_path / "missing.pt")

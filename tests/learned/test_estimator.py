@@ -1,0 +1,82 @@
+"""The ccvpe estimator's frames: a stub net whose heatmap peak sits at a known pixel of the
+rotated frame must come back as the right pixel of the original tile, with the right heading."""
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from learned._small import small_conf  # noqa: E402
+from slicecli.errors import SlicecliError  # noqa: E402
+from slicecli.estimators import PairInput, get_estimator  # noqa: E402
+from slicecli.learned.estimator import LearnedSliceEstimator  # noqa: E402
+from slicecli.slicing import SliceConf  # noqa: E402
+
+
+class PeakNet(torch.nn.Module):
+    """Heatmap peak at output pixel (col, row) = peak for every input; orientation az deg."""
+
+    def __init__(self, conf, peak, az):
+        super().__init__()
+        self.conf, self.peak, self.az = conf, peak, az
+        self.calls = []
+
+    def forward(self, slices, tiles):
+        self.calls.append((tuple(slices.shape), tuple(tiles.shape)))
+        B, O = slices.shape[0], self.conf.out_size
+        hm = torch.zeros(B, O, O)
+        hm[:, self.peak[1], self.peak[0]] = 10.0
+        a = math.radians(self.az)
+        ori = torch.tensor([math.cos(a), math.sin(a)]).view(1, 2, 1, 1).expand(B, 2, O, O)
+        return {"heatmap": hm, "orientation": ori}
+
+
+def _item(S=128, n=4, prior=0.0):
+    pano = np.random.default_rng(0).integers(0, 255, (64, 128, 3), dtype=np.uint8)
+    tile = np.zeros((S, S, 3), np.uint8)
+    return PairInput("q", "t", pano, tile, 0.5, 2.5, prior, 50.0, SliceConf(n=n))
+
+
+def test_peak_in_the_rotated_frame_is_restored_to_the_tile():
+    # S = 128 tile, 64 px output: output pixel (48, 32) is rotated-tile px (96.5, 64.5),
+    # i.e. (32.5, 0.5) from the centre (64, 64), "ahead" (east) of the camera in the rotated frame.
+    conf = small_conf(out_size=64)
+    net = PeakNet(conf, (48, 32), 100.0)
+    est = LearnedSliceEstimator.from_model(net)
+    poses, ss = est.run(_item(), single_shot=True)
+    assert ss is None
+    assert net.calls == [((4, 3, 16, 16), (4, 3, 32, 32))]  # the n slices in one pass
+    # slice i looks along 360 i / 4 = N, E, S, W: "ahead" is that direction in the original tile
+    expect = np.array([[64.5, 31.5], [96.5, 64.5], [63.5, 96.5], [31.5, 63.5]])
+    assert np.allclose(poses.xy, expect, atol=1e-9)
+    # the field says 100 deg in the rotated frame (slices look at 90 there): camera heading 10
+    assert np.allclose(poses.heading, 10.0, atol=1e-4)
+    assert np.allclose(poses.score, 1.0 / (1.0 + (64 * 64 - 1) * math.exp(-10)), rtol=1e-5)
+
+
+def test_prior_heading_rotates_the_frame_too():
+    conf = small_conf(out_size=64)
+    est = LearnedSliceEstimator.from_model(PeakNet(conf, (48, 32), 90.0))
+    poses, _ = est.run(_item(n=4, prior=90.0))
+    # prior 90: slice 0 looks east, 1 south, ...
+    assert np.allclose(poses.xy[0], [96.5, 64.5]) and np.allclose(poses.xy[1], [63.5, 96.5])
+    assert np.allclose(poses.heading, 90.0, atol=1e-4)
+
+
+def test_batches_pairs_in_one_pass():
+    conf = small_conf(out_size=64)
+    net = PeakNet(conf, (48, 32), 90.0)
+    est = LearnedSliceEstimator.from_model(net)
+    res = est.run_batch([_item(n=4), _item(n=6)])
+    assert [len(r.xy) for r in res] == [4, 6] and len(net.calls) == 1
+    assert np.allclose(res[1].xy[0], [64.5, 31.5])
+
+
+def test_registry_settings_and_errors(tmp_path):
+    with pytest.raises(SlicecliError, match="needs --estimator-set weights"):
+        get_estimator("ccvpe", {})
+    with pytest.raises(SlicecliError, match="unknown ccvpe estimator setting.*wieghts"):
+        get_estimator("ccvpe", {"wieghts": "x"})
+    with pytest.raises(SlicecliError, match="checkpoint not found"):
+        get_estimator("ccvpe", {"weights": str(tmp_path / "none.pt")})

@@ -148,3 +148,14 @@ def test_same_seed_same_weights_after_a_step():
 def test_lr_schedule():
     tc = T.TrainConf(lr=1.0, epochs=4)
     assert T.lr_at(tc, 0) == 1.0 and T.lr_at(tc, 3) < T.lr_at(tc, 1) and T.lr_at(tc, 4) >= 0.05 - 1e-12
+
+
+@pytest.mark.slow
+def test_paper_net_builds():
+    try:
+        import timm  # noqa: F401
+    except Exception as exc:
+        pytest.skip(f"timm does not import here: {exc}")
+    conf = M.make_conf("paper", {"pretrained": False, "tile_size": 128, "slice_size": 64, "out_size": 128})
+    out = M.SliceNet(conf)(torch.randn(1, 3, 64, 64), torch.randn(1, 3, 128, 128))
+    assert out["heatmap"].shape == (1, 128, 128) and len(out["matching"]) == 4

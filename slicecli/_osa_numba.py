@@ -35,6 +35,28 @@ def _cdf(t, x1, y1, k, b, x0, int0):
     return 1.0
 
 
+@njit(cache=True, inline="always")
+def _cdf_inv(q, x1, y1, k, b, x0, int0):
+    """Smallest t with Q(t) >= q (deg); +inf when q >= 1."""
+    if q >= 1.0:
+        return math.inf
+    if q <= 0.0:
+        return 0.0
+    if q <= x1 * y1 / int0:
+        return q * int0 / y1
+    # (k/2) t^2 + ((y1 + b - k x1)/2) t + (x1 y1 - (y1 + b) x1/2 - q int0) = 0, root in [x1, x0]
+    A = 0.5 * k
+    B = 0.5 * (y1 + b - k * x1)
+    C = x1 * y1 - 0.5 * (y1 + b) * x1 - q * int0
+    disc = B * B - 4.0 * A * C
+    if disc < 0.0:
+        return x0
+    r = (-B + math.sqrt(disc)) / (2.0 * A)
+    r2 = (-B - math.sqrt(disc)) / (2.0 * A)
+    t = r if x1 - 1e-9 <= r <= x0 + 1e-9 else r2
+    return min(max(t, x1), x0)
+
+
 @njit(cache=True)
 def _mean_heading(h, w):
     n = h.shape[0]
@@ -83,6 +105,7 @@ def osa_kernel(p, h, lgc, x1, y1, k, b, x0, int0, tau, refine, inlier_heading, z
     ones = np.ones(n)
     lg_n2 = math.log10(n - 2)
     const = np.empty(n + 1)
+    thr = np.empty(n + 1)
     for kk in range(3, n + 1):
         const[kk] = lg_n2 + lgc[n, kk] + lgc[kk, 2]
     half = n // 2 if n % 2 == 0 else -1
@@ -103,6 +126,14 @@ def osa_kernel(p, h, lgc, x1, y1, k, b, x0, int0, tau, refine, inlier_heading, z
         bj = -1
         bcx = 0.0
         bcy = 0.0
+        # A candidate can only beat `best` through a k with alpha_k < thr[k], where thr[k] solves
+        # const[k] + (k-2) log10 Q(thr) = best. Errors above every threshold cannot matter, so
+        # they skip the atan2, and ks failing their threshold skip the log10. Exact: whatever
+        # is skipped could not have produced a strictly smaller score.
+        for kk in range(3, n + 1):
+            thr[kk] = math.inf
+        thr_max = math.inf
+        cos_max = -2.0
         for i in range(n - 1):
             pix = p[q, i, 0]
             piy = p[q, i, 1]
@@ -134,9 +165,12 @@ def osa_kernel(p, h, lgc, x1, y1, k, b, x0, int0, tau, refine, inlier_heading, z
                     vy = p[q, m, 1] - cy
                     cr = ux[m] * vy - uy[m] * vx
                     dt = ux[m] * vx + uy[m] * vy
-                    # errors >= x0 all have Q = 1: their exact value cannot change lg eps,
-                    # so skip the atan2 (the inlier step recomputes them exactly)
+                    # errors >= x0 all have Q = 1, and errors above every threshold cannot make
+                    # this candidate win: their exact value is not needed (the inlier step
+                    # recomputes the winner's errors exactly)
                     if dt < 0.0 and dt * dt >= cos2_x0 * (cr * cr + dt * dt) and (vx != 0.0 or vy != 0.0):
+                        srt[m] = 180.0
+                    elif cos_max > -2.0 and dt <= cos_max * math.sqrt(cr * cr + dt * dt) and (vx != 0.0 or vy != 0.0):
                         srt[m] = 180.0
                     else:
                         srt[m] = _angle(ux[m], uy[m], vx, vy)
@@ -155,6 +189,8 @@ def osa_kernel(p, h, lgc, x1, y1, k, b, x0, int0, tau, refine, inlier_heading, z
                     al = srt[kk - 1]
                     if bump and al <= 0.0:
                         al = al + (kk - 1) * zero_step
+                    if not (al < thr[kk]):
+                        continue
                     if al >= x0:
                         val = const[kk]
                     else:
@@ -171,6 +207,14 @@ def osa_kernel(p, h, lgc, x1, y1, k, b, x0, int0, tau, refine, inlier_heading, z
                     bj = j
                     bcx = cx
                     bcy = cy
+                    thr_max = 0.0
+                    for kk in range(3, n + 1):
+                        t_k = _cdf_inv(10.0 ** ((best - const[kk]) / (kk - 2)), x1, y1, k, b, x0, int0)
+                        thr[kk] = t_k * (1.0 + 1e-9) + 1e-12  # slack: rounding never skips a winner
+                        thr_max = max(thr_max, thr[kk])
+                    # the cosine test resolves angles only down to ~1e-6 deg: below 0.01 deg it is
+                    # not used (and a 1e-4 deg margin absorbs its rounding)
+                    cos_max = math.cos((thr_max + 1e-4) / _DEG) if 0.01 <= thr_max < 180.0 else -2.0
 
         if bi < 0:
             mx = 0.0

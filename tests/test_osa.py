@@ -373,3 +373,28 @@ def test_l1_camera_uses_every_slice(rng):
     d = -unit(15.0 + 30.0 * np.arange(12))
     f = lambda c: osa.l1_objective(c[None], pts, d, np.ones(12, bool))[0]  # noqa: E731
     assert f(step1) <= f(cam) + 1e-9  # it is the L1 optimum over all slices
+
+
+def test_pruned_kernel_agrees_with_numpy_across_noise_levels():
+    # the compiled kernel skips work that cannot beat the best candidate so far; check that it
+    # never changes a result, from exact data (errors ~1e-14 deg) to heavy noise
+    rng = np.random.default_rng(99)
+    n, per = 12, 250
+    xs, hs = [], []
+    for sigma in (0.0, 1e-9, 1e-3, 0.5, 3.0, 10.0, 40.0):
+        for _ in range(per):
+            cam = rng.uniform(150, 490, 2)
+            psi = rng.uniform(0, 360)
+            p = consistent_slices(cam, psi, n, rng.uniform(20, 200, n)) + rng.normal(0, sigma, (n, 2))
+            k = rng.integers(0, 4)
+            p[rng.choice(n, k, replace=False)] = rng.uniform(0, 640, (k, 2))
+            xs.append(p)
+            hs.append(psi + rng.normal(0, min(sigma, 5.0), n))
+    xy, hd = np.stack(xs), np.stack(hs)
+    a = osa.estimate(xy, hd, backend="numpy")
+    b = osa.estimate(xy, hd, backend="numba")
+    fin = np.isfinite(a.lg_nfa)
+    assert (fin == np.isfinite(b.lg_nfa)).all()
+    np.testing.assert_allclose(b.lg_nfa[fin], a.lg_nfa[fin], rtol=1e-12, atol=1e-9)
+    assert (a.inliers == b.inliers).all()
+    np.testing.assert_allclose(b.xy, a.xy, atol=1e-6)

@@ -133,6 +133,12 @@ def main():
     print(f"slicing (12 x 512 px from {panos[0].shape[1]} x {panos[0].shape[0]}): "
           f"{1e3 * t_fast:.1f} ms/pano cached vs {1e3 * t_naive:.1f} ms naive -> {t_naive / t_fast:.1f}x "
           f"(goal <= 10 ms: {'met' if t_fast <= 0.010 else 'MISSED'})")
+    sc256 = SliceConf(n=12, size=256)
+    slicing.make_slices(panos[0], sc256)
+    t256 = median_time(lambda p: slicing.make_slices(p, sc256), panos, a.repeats)
+    t256n = median_time(lambda p: naive_slices(p, sc256), panos, a.repeats)
+    print(f"slicing (12 x 256 px, what bev cuts): {1e3 * t256:.1f} ms/pano vs {1e3 * t256n:.1f} ms naive "
+          f"-> {t256n / t256:.1f}x")
 
     conf = BevConf()
     est = BevEstimator(conf)

@@ -25,6 +25,7 @@ score = the softmax peak.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 
 import torch
@@ -57,10 +58,13 @@ class SliceNetConf:
     descriptor_dim: int = 32
     orientation_bins: int = 8
     decoder_width: int = 32
+    norm: str = "group"  # group | batch: normalisation of the tiny backbone and the decoder
 
     def __post_init__(self):
         for k in ("widths", "depths", "levels"):
             object.__setattr__(self, k, tuple(int(v) for v in getattr(self, k)))
+        if self.norm not in ("group", "batch"):
+            raise SlicecliError(f"slice net: norm must be group or batch, got {self.norm!r}")
         if self.backbone not in ("tiny", "efficientnet_b0"):
             raise SlicecliError(f"slice net: backbone must be tiny or efficientnet_b0, got {self.backbone!r}")
         n_stages = len(self.widths) if self.backbone == "tiny" else 5
@@ -108,18 +112,25 @@ def make_conf(name: str, overrides: dict | None = None) -> SliceNetConf:
 
 # --------------------------------------------------------------------------------------------
 # encoders
+# GroupNorm by default: its train and eval modes compute the same function, so validation
+# and inference see the network the loss trained (BatchNorm's running statistics lag far
+# behind on the few hundred small batches a CPU run makes, and early checkpoints are garbage).
+_NORM = {"group": lambda c: nn.GroupNorm(math.gcd(8, c), c), "batch": nn.BatchNorm2d}
+
+
 class MBConv(nn.Module):
     """EfficientNet's inverted residual: 1x1 expand, depthwise kxk, squeeze-excite, 1x1 project.
     (B, cin, H, W) -> (B, cout, H/stride, W/stride); residual when the shape is kept."""
 
-    def __init__(self, cin: int, cout: int, stride: int = 1, expand: int = 4, k: int = 3):
+    def __init__(self, cin: int, cout: int, stride: int = 1, expand: int = 4, k: int = 3, norm: str = "batch"):
         super().__init__()
         mid = cin * expand
-        self.expand = nn.Sequential(nn.Conv2d(cin, mid, 1, bias=False), nn.BatchNorm2d(mid), nn.SiLU()) if expand != 1 else nn.Identity()
-        self.dw = nn.Sequential(nn.Conv2d(mid, mid, k, stride, k // 2, groups=mid, bias=False), nn.BatchNorm2d(mid), nn.SiLU())
+        N = _NORM[norm]
+        self.expand = nn.Sequential(nn.Conv2d(cin, mid, 1, bias=False), N(mid), nn.SiLU()) if expand != 1 else nn.Identity()
+        self.dw = nn.Sequential(nn.Conv2d(mid, mid, k, stride, k // 2, groups=mid, bias=False), N(mid), nn.SiLU())
         se = max(1, cin // 4)
         self.se = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(mid, se, 1), nn.SiLU(), nn.Conv2d(se, mid, 1), nn.Sigmoid())
-        self.project = nn.Sequential(nn.Conv2d(mid, cout, 1, bias=False), nn.BatchNorm2d(cout))
+        self.project = nn.Sequential(nn.Conv2d(mid, cout, 1, bias=False), N(cout))
         self.residual = stride == 1 and cin == cout
 
     def forward(self, x):
@@ -132,13 +143,13 @@ class TinyEncoder(nn.Module):
     """Pure-torch MBConv stack: stem (stride 2) then one stage per width, each halving the
     resolution. forward: (B, 3, H, W) -> list of (B, widths[j], H / 2**(j+1), W / 2**(j+1))."""
 
-    def __init__(self, widths, depths, expand):
+    def __init__(self, widths, depths, expand, norm: str = "batch"):
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 3, 2, 1, bias=False), nn.BatchNorm2d(widths[0]), nn.SiLU())
+        self.stem = nn.Sequential(nn.Conv2d(3, widths[0], 3, 2, 1, bias=False), _NORM[norm](widths[0]), nn.SiLU())
         stages, cin = [], widths[0]
         for j, (w, d) in enumerate(zip(widths, depths)):
-            blocks = [MBConv(cin, w, 1 if j == 0 else 2, 1 if j == 0 else expand)]
-            blocks += [MBConv(w, w, 1, expand) for _ in range(d - 1)]
+            blocks = [MBConv(cin, w, 1 if j == 0 else 2, 1 if j == 0 else expand, norm=norm)]
+            blocks += [MBConv(w, w, 1, expand, norm=norm) for _ in range(d - 1)]
             stages.append(nn.Sequential(*blocks))
             cin = w
         self.stages = nn.ModuleList(stages)
@@ -175,14 +186,15 @@ class TimmEncoder(nn.Module):
 
 def make_encoder(conf: SliceNetConf):
     if conf.backbone == "tiny":
-        return TinyEncoder(conf.widths, conf.depths, conf.expand)
+        return TinyEncoder(conf.widths, conf.depths, conf.expand, conf.norm)
     return TimmEncoder(conf.pretrained)
 
 
 # --------------------------------------------------------------------------------------------
-def conv_block(cin, cout):
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.SiLU(),
-                         nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.SiLU())
+def conv_block(cin, cout, norm="batch"):
+    N = _NORM[norm]
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), N(cout), nn.SiLU(),
+                         nn.Conv2d(cout, cout, 3, 1, 1, bias=False), N(cout), nn.SiLU())
 
 
 class SliceNet(nn.Module):
@@ -205,7 +217,7 @@ class SliceNet(nn.Module):
         W = conf.decoder_width
         dec, cin = [], 0
         for l in reversed(conf.levels):  # coarsest first
-            dec.append(conv_block(cin + ct[l] + K, W))
+            dec.append(conv_block(cin + ct[l] + K, W, conf.norm))
             cin = W
         self.decoder = nn.ModuleList(dec)
         # from the finest matching level (stride 2**(l0+1)) to stride 1: one x2 stage per octave,
@@ -213,7 +225,7 @@ class SliceNet(nn.Module):
         up, cin = [], W
         for _ in range(conf.levels[0] + 1):
             cout = max(8, cin // 2)
-            up.append(nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.SiLU()))
+            up.append(nn.Sequential(nn.Conv2d(cin, cout, 3, 1, 1, bias=False), _NORM[conf.norm](cout), nn.SiLU()))
             cin = cout
         self.up = nn.ModuleList(up)
         self.head_heatmap = nn.Conv2d(cin, 1, 3, 1, 1)

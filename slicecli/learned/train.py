@@ -14,7 +14,8 @@ Losses (weights are config), per sample, averaged over the batch:
   around the target, normalised over the grid;
 * InfoNCE per matching level: the cosine similarity (/ ``nce_temperature``) at the target cell
   in the target's orientation bin against every other cell of that bin;
-* orientation: ``1 - cos(pred - target)`` of the normalised (cos, sin) field at the target pixel.
+* orientation: ``1 - cos(pred - target)`` of the normalised (cos, sin) field around the
+  target pixel (weights: a normalised Gaussian of ``ori_sigma_px``).
 
 A sample whose target falls outside the tile contributes nothing.
 
@@ -54,6 +55,7 @@ class TrainConf:
     w_heatmap: float = 1.0
     w_nce: float = 0.2
     w_ori: float = 1.0
+    ori_sigma_px: float = 4.0  # orientation loss weights: Gaussian around the target, output px
     nce_temperature: float = 0.1
     rotation_noise: float = 45.0  # +- deg, training augmentation and validation prior
     shift_frac: float = 0.25  # tile shift within +- this share of the tile side
@@ -137,11 +139,13 @@ def compute_losses(out: dict, target, azimuth, conf: TrainConf, net):
         logits = m[torch.arange(B), k_t].reshape(B, -1) / conf.nce_temperature
         l_nce = l_nce + F.cross_entropy(logits, r * ww + c, reduction="none")
     l_nce = l_nce / len(out["matching"])
-    c = target[:, 0].round().long().clamp(0, W - 1)
-    r = target[:, 1].round().long().clamp(0, H - 1)
-    o = F.normalize(out["orientation"][torch.arange(B), :, r, c], dim=1)
+    # orientation: around the target, Gaussian-weighted (ori_sigma_px), not at one pixel: the
+    # field is read at the argmax, which lands near the target, rarely on it
+    o = F.normalize(out["orientation"], dim=1)
     a = torch.deg2rad(azimuth.float())
-    l_ori = 1.0 - (o[:, 0] * torch.cos(a) + o[:, 1] * torch.sin(a))
+    cos_d = o[:, 0] * torch.cos(a)[:, None, None] + o[:, 1] * torch.sin(a)[:, None, None]
+    g_o = gaussian_targets(target.clamp(0, W - 1), H, W, conf.ori_sigma_px)
+    l_ori = (g_o * (1.0 - cos_d)).sum(dim=(1, 2))
     total = (w * (conf.w_heatmap * l_hm + conf.w_nce * l_nce + conf.w_ori * l_ori)).sum()
     terms = {k: float((w * v).sum().detach()) for k, v in (("heatmap", l_hm), ("nce", l_nce), ("ori", l_ori))}
     return total, terms

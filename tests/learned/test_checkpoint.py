@@ -15,7 +15,7 @@ def _trained(conf):
     net = SliceNet(conf)
     tc = TrainConf()
     opt = make_optimizer(net, tc)
-    train_step(net, opt, fixed_batch(conf), tc)  # moves BN running stats off their defaults too
+    train_step(net, opt, fixed_batch(conf), tc)  # weights off their init
     return net.eval(), opt
 
 

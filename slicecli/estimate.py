@@ -458,7 +458,7 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
 
         table = pd.DataFrame({"query_id": [r["query_id"] for r in records], "rank": [r["rank"] for r in records],
                               "lg_nfa": [float(r_["lg_nfa"]) for r_ in res], "_i": np.arange(len(records))})
-        picked = set(select(table)["_i"].tolist())
+        picked = set(select(table, tau=conf.tau)["_i"].tolist())
         keep_r = [i in picked and (not conf.filter or bool(res[i]["accepted"])) for i in range(len(records))]
         write_localization(paths["rerank"], qs, res, keep=keep_r, extra_columns=extra)
         summary["rerank_picks"] = len(picked)

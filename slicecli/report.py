@@ -373,7 +373,7 @@ def validation(conf: ReportConf, d: _Data):
         rows.append({"method": "GPS+Slice-Loc", **confusion(right, sl_acc & g_ok, top["loc_err_m"])})
     K = int(loc["rank"].max())
     if K > 1:
-        sel = select(loc, topk=None, rerank=True)
+        sel = select(loc, topk=None, rerank=True, tau=conf.tau)
         rows.append({"method": f"Slice-Loc rerank@{K}",
                      **confusion(sel["right"], sel["lg_nfa"].to_numpy() < conf.tau, sel["loc_err_m"])})
         if gps is not None:
@@ -383,7 +383,7 @@ def validation(conf: ReportConf, d: _Data):
             else:
                 ok = np.array([bool(per.get((q, int(r)), False)) for q, r in zip(loc["query_id"], loc["rank"])])
                 cand = loc[ok]
-                s2 = select(cand, topk=None, rerank=True) if len(cand) else cand.iloc[:0]
+                s2 = select(cand, topk=None, rerank=True, tau=conf.tau) if len(cand) else cand.iloc[:0]
                 s2 = s2.set_index("query_id")
                 picked, accepted = [], []
                 for q, r1 in zip(qids, top.itertuples(index=False)):

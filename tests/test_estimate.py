@@ -159,7 +159,7 @@ def test_settings_are_recorded_and_checked(tmp_path, capsys):
     assert code != 0 and "unknown estimator 'nope'" in err
 
 
-def test_rerank_writes_the_lowest_nfa_candidate_per_query(tmp_path, capsys, city_copy):
+def test_rerank_writes_the_lowest_meaningful_candidate_per_query(tmp_path, capsys, city_copy):
     ret = tmp_path / "ret.csv"
     assert run_cli(capsys, "retrieve", "--root", city_copy, "--city", CITY, "--split", "same_area_test",
                    "--encoder", "polar", "--topk", 3, "--out", ret)[0] == 0
@@ -172,6 +172,10 @@ def test_rerank_writes_the_lowest_nfa_candidate_per_query(tmp_path, capsys, city
     assert len(full) == 3 * picks.query_id.nunique() and picks.query_id.is_unique
     for _, p in picks.iterrows():
         cands = full[full.query_id == p.query_id]
-        best = cands.lg_nfa.min()
-        assert p.lg_nfa == best
-        assert p["rank"] == cands[cands.lg_nfa == best]["rank"].min()
+        meaningful = cands[cands.lg_nfa < 0]
+        if len(meaningful):  # the lowest meaningful lg NFA, ties by rank
+            best = meaningful.lg_nfa.min()
+            assert p.lg_nfa == best
+            assert p["rank"] == meaningful[meaningful.lg_nfa == best]["rank"].min()
+        else:  # nothing meaningful: the retrieval's choice stands
+            assert p["rank"] == 1

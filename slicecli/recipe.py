@@ -117,7 +117,11 @@ class Runner:
 
     def _stage(self, name, settings, output: Path, fn):
         """Run ``fn()`` unless ``output`` and a matching ``.stage.json`` exist."""
+        from slicecli import __version__
+
         rec = output.with_name(output.name + ".stage.json")
+        # the package version is part of what made an output: an upgrade recomputes
+        settings = {"settings": settings, "slicecli": __version__}
         want = {"stage": name, "settings": settings}
         if output.exists() and rec.exists():
             try:

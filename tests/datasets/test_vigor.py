@@ -8,6 +8,8 @@ from slicecli.datasets.vigor import (camera_pixel_from_latlon, city_info, image_
                                      parse_tile_name, read_satellite_list, read_split)
 from slicecli.errors import SlicecliError
 
+from _helpers import run_cli
+
 PANO = "L-1poX8YZAmBZVLMqBu-4w,41.877949,-87.689396,.jpg"
 T1 = "satellite_41.877971796211014_-87.68943505304125.png"
 T2 = "satellite_41.877971796211014_-87.68899446364951.png"
@@ -17,18 +19,6 @@ T4 = "satellite_41.877651603627626_-87.68899446364951.png"
 LINE1 = f"{PANO} {T1} 23.0 -29.0 {T2} 20.0 300.0 {T3} -297.0 -29.0 {T4} -297.0 300.0"
 PANO2 = "AAAAAAAAAAAAAAAAAAAAAA,41.877962,-87.689400,.jpg"
 LINE2 = f"{PANO2} {T1} 9.8 -26.1 {T2} 9.8 301.77 {T3} -310.2 -26.1 {T4} -310.2 301.77"
-
-
-def run_cli(capsys, *args):
-    from slicecli.cli import main
-
-    code = 0
-    try:
-        main([str(a) for a in args])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def make_tree(root, lines, eol="\r\n", size=640):

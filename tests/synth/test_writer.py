@@ -13,19 +13,9 @@ from slicecli.synth.config import make_config
 from slicecli.synth.pano import ray_angles
 from slicecli.synth.world import generate_world
 
+from _helpers import run_cli
+
 TINY = {"world_size_m": 200.0, "panos_per_city": 4, "pano_width": 256, "pano_height": 128}
-
-
-def run_cli(capsys, *args):
-    from slicecli.cli import main
-
-    code = 0
-    try:
-        main([str(a) for a in args])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def digest(root):

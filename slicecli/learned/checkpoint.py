@@ -134,3 +134,17 @@ def load_model(path, config=None, map_location="cpu"):
     model.load_state_dict(sd, strict=True)
     model.eval()
     return model, obj
+
+
+def strip_checkpoint(src, dst) -> Path:
+    """Copy of a project checkpoint without the optimizer state (~1/3 of the size: for shipping
+    weights; ``--resume`` from it starts a fresh optimizer). Written atomically."""
+    import torch
+
+    from slicecli.atomic import atomic_path
+
+    obj = read_checkpoint(src)
+    obj = {**obj, "optimizer": None}
+    with atomic_path(dst, ".pt.tmp") as tmp:
+        torch.save(obj, tmp)
+    return Path(dst)

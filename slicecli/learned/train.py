@@ -292,6 +292,8 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
         model.load_state_dict(sd)
         if ckpt.get("optimizer"):
             optimizer.load_state_dict(ckpt["optimizer"])
+        else:  # a stripped checkpoint (strip_checkpoint): weights only
+            (console or _progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
         history = list((ckpt.get("metrics") or {}).get("history", []))
     sc = tconf.slicing()
     vset = validation_set(vrecords, tconf, net) if vrecords else []

@@ -81,3 +81,15 @@ def test_unreadable_files(tmp_path, content):
         load_model(p, config="tiny")
     with pytest.raises(SlicecliError, match="checkpoint not found"):
         load_model(tmp_path / "missing.pt")
+
+
+def test_strip_keeps_weights_and_drops_the_optimizer(tmp_path):
+    from slicecli.learned.checkpoint import strip_checkpoint
+
+    conf = small_conf()
+    net, opt = _trained(conf)
+    full = save_checkpoint(tmp_path / "w.pt", net, config={"model": conf.to_dict(), "train": {}}, epoch=0, optimizer=opt)
+    small = strip_checkpoint(full, tmp_path / "s.pt")
+    assert small.stat().st_size < full.stat().st_size
+    back, ck = load_model(small)
+    assert ck["optimizer"] is None and all(torch.equal(back.state_dict()[k], v) for k, v in net.state_dict().items())

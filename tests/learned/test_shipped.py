@@ -1,0 +1,42 @@
+"""The shipped tiny slice net reproduces its model card's reference-subset numbers on the CPU."""
+import csv
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from _helpers import run_cli  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+WEIGHTS = REPO / "sample_data" / "models" / "slice_tiny.pt"
+CARD = REPO / "sample_data" / "models" / "slice_tiny.md"
+ROOT = REPO / "sample_data" / "vigor_synth"
+# the card's machine-checked line (see the model card, "Reference subset")
+LINE = re.compile(r"REFERENCE: city (\w+), split (\w+), first (\d+) panoramas, rotation noise (\d+), seed (\d+): "
+                  r"median slice scene-position error ([0-9.]+) m, ([0-9.]+) % < 3 m, "
+                  r"median slice heading error ([0-9.]+) deg")
+
+
+def test_shipped_weights_reproduce_the_model_card(capsys, tmp_path):
+    assert WEIGHTS.exists() and CARD.exists()
+    assert WEIGHTS.stat().st_size < 10e6
+    m = LINE.search(CARD.read_text())
+    assert m, "model card lacks its REFERENCE line"
+    city, split, limit, noise, seed = m.group(1), m.group(2), int(m.group(3)), m.group(4), m.group(5)
+    med, share, ori = float(m.group(6)), float(m.group(7)), float(m.group(8))
+    out = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", ROOT, "--city", city, "--split", split, "--estimator", "ccvpe",
+                           "--estimator-set", f"weights={WEIGHTS}", "--estimator-set", "device=cpu",
+                           "--limit", limit, "--rotation-noise", noise, "--seed", seed, "--no-single-shot", "--out", out)
+    assert code == 0, err
+    poses = list(csv.DictReader(open(tmp_path / "loc.poses.csv")))
+    gt = {r["query_id"]: float(r["gt_heading"]) for r in csv.DictReader(open(out))}
+    e = np.array([float(r["slice_err_m"]) for r in poses])
+    d = np.array([abs((float(r["heading"]) - gt[r["query_id"]] + 180) % 360 - 180) for r in poses])
+    # CPU float differences can move an argmax by a pixel on near-ties: small tolerances
+    assert abs(np.median(e) - med) < 0.3
+    assert abs(100 * np.mean(e < 3) - share) <= 100 * 2 / e.size
+    assert abs(np.median(d) - ori) < 1.0

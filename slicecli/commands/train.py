@@ -27,8 +27,11 @@ def train():
 @click.option("--resume", is_flag=True, help="Continue from --out (its config wins over --config/--set).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads for torch (default: torch's).")
+@click.option("--device", default="cpu", show_default=True,
+              help="cpu (bitwise reproducible), cuda[:N], or auto (CUDA when available; seeded, not bitwise).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def slice_(root, cities, split, val_split, config, sets, supervision, epochs, out, resume, seed, threads, no_progress):
+def slice_(root, cities, split, val_split, config, sets, supervision, epochs, out, resume, seed, threads, device,
+           no_progress):
     """Train the slice-pose network; a checkpoint and a validation line after every epoch."""
     from rich.console import Console
 
@@ -40,7 +43,7 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
     for k, v in (("supervision", supervision), ("epochs", epochs), ("seed", seed)):
         overrides.setdefault(k, v)
     m = tr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
-                progress=not no_progress, console=con)
+                device=device, progress=not no_progress, console=con)
     val = m.get("val") or {}
     if val:
         con.print(f"final: median slice scene-position error {val['median_err_m']:.2f} m "

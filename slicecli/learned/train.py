@@ -24,7 +24,7 @@ panorama with the orientation noise ``localize --seed val_seed`` would use; metr
 median slice scene-position error (m, against depth truth at full slice size, as localize
 computes it), the share below 3 m, and the median camera-heading error (deg).
 
-Deterministic on the CPU: seeded init (``torch.manual_seed``), deterministic algorithms, plain
+Deterministic on the CPU (on CUDA: seeded, not bitwise reproducible): seeded init (``torch.manual_seed``), deterministic algorithms, plain
 loops (no DataLoader workers). A checkpoint is written atomically after every epoch;
 ``resume`` continues from it (per-epoch RNGs make the result equal to an uninterrupted run).
 """
@@ -104,8 +104,8 @@ def gaussian_targets(target, H: int, W: int, sigma: float):
     """target (B, 2) output px (col, row) -> (B, H, W) Gaussians normalised to sum 1."""
     import torch
 
-    ys = torch.arange(H, dtype=torch.float32).view(1, H, 1)
-    xs = torch.arange(W, dtype=torch.float32).view(1, 1, W)
+    ys = torch.arange(H, dtype=torch.float32, device=target.device).view(1, H, 1)
+    xs = torch.arange(W, dtype=torch.float32, device=target.device).view(1, 1, W)
     t = target.float()
     g = torch.exp(-((xs - t[:, 0, None, None]) ** 2 + (ys - t[:, 1, None, None]) ** 2) / (2.0 * sigma ** 2))
     return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
@@ -130,13 +130,13 @@ def compute_losses(out: dict, target, azimuth, conf: TrainConf, net):
     l_hm = -(g * logp).sum(dim=1)
     K = net.orientation_bins
     k_t = torch.round(azimuth / (360.0 / K)).long() % K
-    l_nce = torch.zeros(B)
+    l_nce = torch.zeros(B, device=hm.device)
     for m in out["matching"]:
         h, ww = m.shape[-2:]
         # the target's cell at this level (pixel-centre aligned like the resize)
         c = ((target[:, 0] + 0.5) * ww / W - 0.5).round().long().clamp(0, ww - 1)
         r = ((target[:, 1] + 0.5) * h / H - 0.5).round().long().clamp(0, h - 1)
-        logits = m[torch.arange(B), k_t].reshape(B, -1) / conf.nce_temperature
+        logits = m[torch.arange(B, device=hm.device), k_t].reshape(B, -1) / conf.nce_temperature
         l_nce = l_nce + F.cross_entropy(logits, r * ww + c, reduction="none")
     l_nce = l_nce / len(out["matching"])
     # orientation: around the target, Gaussian-weighted (ori_sigma_px), not at one pixel: the
@@ -166,7 +166,8 @@ def batch_tensors(samples):
 
 def train_step(model, optimizer, batch, conf: TrainConf):
     """One optimisation step on ``batch`` = (slices, tiles, target, azimuth); returns the terms."""
-    slices, tiles, target, az = batch
+    dev = next(model.parameters()).device
+    slices, tiles, target, az = (t.to(dev) for t in batch)
     model.train()
     optimizer.zero_grad(set_to_none=True)
     out = model(slices, tiles)
@@ -177,13 +178,15 @@ def train_step(model, optimizer, batch, conf: TrainConf):
     return terms
 
 
-def set_deterministic(seed: int, threads: int | None = None):
+def set_deterministic(seed: int, threads: int | None = None, device: str = "cpu"):
+    """Seeded and bitwise reproducible on the CPU. On CUDA only seeded: some kernels used here
+    (bilinear upsampling's backward) have no deterministic CUDA version, so warn instead."""
     import torch
 
     if threads:
         torch.set_num_threads(int(threads))
     torch.manual_seed(int(seed))
-    torch.use_deterministic_algorithms(True)
+    torch.use_deterministic_algorithms(True, warn_only=not str(device).startswith("cpu"))
 
 
 def make_optimizer(model, conf: TrainConf):
@@ -225,7 +228,7 @@ def validation_set(records, conf: TrainConf, net):
     return out
 
 
-def evaluate(model, vset, net) -> dict:
+def evaluate(model, vset, net, device="cpu") -> dict:
     """Median slice scene-position error (m), share < 3 m, median heading error (deg)."""
     from slicecli.learned.estimator import predict_slices, restore
 
@@ -234,7 +237,7 @@ def evaluate(model, vset, net) -> dict:
     model.eval()
     errs, oris = [], []
     for v in vset:
-        xy, az, _ = predict_slices(model, v["slices"], v["tiles"])
+        xy, az, _ = predict_slices(model, v["slices"], v["tiles"], device)
         n = len(v["angles"])
         pts, hd = restore(xy, az, v["angles"], n, v["S"], net)
         errs.append(np.hypot(*(pts - v["truth"]).T) * v["mpp"])
@@ -247,9 +250,13 @@ def evaluate(model, vset, net) -> dict:
 
 # --------------------------------------------------------------------------------------------
 def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dict | None = None,
-         resume: bool = False, threads: int | None = None, progress: bool = True, console=None) -> dict:
+         resume: bool = False, threads: int | None = None, device: str = "cpu", progress: bool = True,
+         console=None) -> dict:
     """Train; returns the last epoch's metrics. ``sets``: ``--set`` overrides of the model
-    config and the TrainConf (``supervision``, ``epochs``, ``seed`` are TrainConf fields)."""
+    config and the TrainConf (``supervision``, ``epochs``, ``seed`` are TrainConf fields);
+    ``device``: cpu (deterministic), cuda..., or auto (CUDA when available)."""
+    import torch
+
     from slicecli.learned.checkpoint import read_checkpoint, save_checkpoint
     from slicecli.learned.data import pano_samples, records_from_split
     from slicecli.learned.model import SliceNet, SliceNetConf, make_conf, n_parameters
@@ -268,7 +275,9 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     else:
         net = make_conf(config, m_over)
         tconf = TrainConf(**t_over)
-    set_deterministic(tconf.seed, threads)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    set_deterministic(tconf.seed, threads, device)
     cities = list(cities)
     records = []
     for c in cities:
@@ -281,7 +290,7 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
         for c in cities:
             r = records_from_split(root, c, val_split)
             vrecords += r[: tconf.val_limit] if tconf.val_limit else r
-    model = SliceNet(net)
+    model = SliceNet(net).to(device)
     optimizer = make_optimizer(model, tconf)
     history = []
     if ckpt is not None:
@@ -330,7 +339,7 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
                 if bar:
                     bar.update(task, advance=1, info=f"epoch {epoch + 1}/{tconf.epochs} loss {terms['loss']:.3f}")
             train_m = {k: v / max(count, 1) for k, v in sums.items()}
-            val_m = evaluate(model, vset, net)
+            val_m = evaluate(model, vset, net, device)
             metrics = {"epoch": epoch, "train": train_m, "val": val_m, "seconds": time.perf_counter() - t0,
                        "parameters": n_parameters(model)}
             history.append(metrics)

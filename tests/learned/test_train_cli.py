@@ -51,7 +51,7 @@ def test_same_seed_same_checkpoint_and_camera_supervision(capsys, tmp_path):
         assert code == 0, err
         sds.append(torch.load(tmp_path / name, weights_only=True)["state_dict"])
     assert all(torch.equal(sds[0][k], sds[1][k]) for k in sds[0])
-    code, _, err = _train(capsys, tmp_path / "c.pt", "--supervision", "camera", "--val-split", "none")
+    code, _, err = _train(capsys, tmp_path / "c.pt", "--supervision", "camera", "--val-split", "none", "--device", "auto")
     assert code == 0, err
     ck = torch.load(tmp_path / "c.pt", weights_only=True)
     assert ck["config"]["train"]["supervision"] == "camera"

@@ -118,7 +118,8 @@ def _sidecar(path: Path, tail: str) -> Path:
 def read_table(path, kind: str, required=(), numeric=(), optional=False):
     """A CSV as a DataFrame of strings (numeric columns as float); one-line errors naming the file.
 
-    Returns None for a missing ``optional`` file.
+    Returns None for a missing ``optional`` file, or one with a header and no rows (a sidecar
+    an estimator without that output writes, e.g. ``.single.csv`` without a single-shot pose).
     """
     import pandas as pd
 
@@ -136,6 +137,8 @@ def read_table(path, kind: str, required=(), numeric=(), optional=False):
     if dup:
         raise SlicecliError(f"duplicate column(s) {', '.join(dup)}", path=path, line=hline)
     if not rows:
+        if optional:
+            return None
         raise SlicecliError(f"no data rows in {kind}", path=path)
     for rec, line in zip(rows, lines):
         if len(rec) != len(header):

@@ -62,3 +62,13 @@ def test_every_shipped_recipe_loads():
     for p in RECIPES.glob("*.toml"):
         r = load(p)
         assert "dataset" in r or "synth" in r, p
+
+
+def test_a_run_without_single_shot_still_reports(tmp_path, capsys):
+    # estimators without a single-shot pose (csv, ccvpe) write a header-only .single.csv
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s",
+                           "--set", 'localize.estimator="oracle"', "--set", "localize.single_shot=false",
+                           "--set", "localize.topk=1", "--set", "retrieve.topk=1", "--no-print-report")
+    assert code == 0, err
+    acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
+    assert "Slice-Loc," in acc and "single-shot," not in acc

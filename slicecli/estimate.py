@@ -226,6 +226,25 @@ def _process(task, conf, est, info):
 
 # --------------------------------------------------------------------------------------------
 # journal
+# settings that change what a pair's record holds; the rest (tau, null, filter, ...) only
+# change the OSA-CVL pass and the outputs, which every run recomputes from the journal
+RECORD_SETTINGS = ("estimator", "estimator_conf", "slices", "hfov", "vfov", "pitch", "slice_size",
+                   "scene_window_m", "rotation_noise", "heading_margin", "seed", "single_shot", "camera_height_m")
+
+
+def journal_header(path: Path):
+    """The settings line a journal starts with (None for an empty or headerless journal)."""
+    if not path.exists():
+        return None
+    with open(path, "rb") as fh:
+        first = fh.readline()
+    try:
+        rec = json.loads(first)
+    except json.JSONDecodeError:
+        return None
+    return rec.get("journal_settings") if isinstance(rec, dict) else None
+
+
 def read_journal(path: Path) -> dict:
     """Records keyed by (query_id, ref_id); a torn last line (interrupted write) is cut off."""
     done = {}
@@ -241,6 +260,8 @@ def read_journal(path: Path) -> dict:
         try:
             rec = json.loads(raw)
         except json.JSONDecodeError:
+            continue
+        if "query_id" not in rec:  # the settings header
             continue
         key = (rec.get("query_id"), rec.get("ref_id"))
         if "error" not in rec and key not in done:
@@ -303,11 +324,19 @@ def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, c
 
     journal = paths["journal"]
     journal.parent.mkdir(parents=True, exist_ok=True)
-    if conf.resume:
+    header = {"root": str(Path(root).resolve()), "city": city, "split": str(split),
+              **{k: getattr(conf, k) for k in RECORD_SETTINGS}}
+    header = json.loads(json.dumps(header, default=str))
+    old = journal_header(journal) if conf.resume else None
+    if conf.resume and journal.exists() and journal.stat().st_size and old != header:
+        diff = sorted(k for k in header if (old or {}).get(k) != header[k]) if old else ["(no settings line)"]
+        raise SlicecliError(f"cannot resume: the journal was written with other settings ({', '.join(diff)}); "
+                            "rerun without --resume to start over", path=journal)
+    if conf.resume and journal.exists() and journal.stat().st_size:
         done = read_journal(journal)
     else:
         done = {}
-        journal.write_bytes(b"")
+        journal.write_text(json.dumps({"journal_settings": header}) + "\n")
     todo = [t for t in tasks if (t["query_id"], t["ref_id"]) not in done]
     info_d = {"meters_per_pixel": info.meters_per_pixel, "tile_size": info.tile_size,
               "depth_unit_m": info.depth_unit_m}

@@ -71,14 +71,14 @@ def test_resume_after_a_torn_write_neither_loses_nor_duplicates(tmp_path, capsys
     assert run_cli(capsys, *args, "--out", part)[0] == 0
     j = output_paths(part)["journal"]
     lines = j.read_bytes().splitlines(keepends=True)
-    assert len(lines) == 6
+    assert len(lines) == 1 + 6  # the settings line, then one line per pair
     # interrupted after 3 records, in the middle of writing the 4th
-    j.write_bytes(b"".join(lines[:3]) + lines[3][: len(lines[3]) // 2])
+    j.write_bytes(b"".join(lines[:4]) + lines[4][: len(lines[4]) // 2])
     for f in ("loc", "slices", "poses", "single", "meta"):
         output_paths(part)[f].unlink()
     code, _, err = run_cli(capsys, *args, "--out", part, "--resume")
     assert code == 0, err
-    recs = [json.loads(x) for x in j.read_bytes().splitlines()]
+    recs = [json.loads(x) for x in j.read_bytes().splitlines()][1:]
     keys = [(r["query_id"], r["ref_id"]) for r in recs]
     assert len(keys) == 6 and len(set(keys)) == 6
     pd.testing.assert_frame_equal(_loc(part), _loc(full))
@@ -87,6 +87,12 @@ def test_resume_after_a_torn_write_neither_loses_nor_duplicates(tmp_path, capsys
     assert run_cli(capsys, *args, "--out", part, "--resume")[0] == 0
     assert j.read_bytes() == before
     assert len(read_journal(j)) == 6
+    # resuming with settings that change the records is refused, and nothing is lost
+    code, _, err = run_cli(capsys, *args, "--out", part, "--resume", "--slices", 8)
+    assert code != 0 and "cannot resume" in err and "slices" in err and str(j) in err
+    assert j.read_bytes() == before
+    # settings that only change the OSA pass (tau) resume fine
+    assert run_cli(capsys, *args, "--out", part, "--resume", "--tau", "-1")[0] == 0
 
 
 def test_pairs_file_and_unknown_ids(tmp_path, capsys, city_copy):

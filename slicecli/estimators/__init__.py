@@ -157,10 +157,12 @@ class CsvEstimator:
         self.by_query = {}
         for q in sp.queries:
             self.by_query.setdefault(q.query_id, q)
+        self.has_refs = any(q.ref_id for q in sp.queries)
 
     def run(self, item: PairInput, single_shot: bool = True):
-        q = self.table.get((item.query_id, item.ref_id)) or (self.by_query.get(item.query_id) if not any(
-            k[1] for k in self.table) else None)
+        q = self.table.get((item.query_id, item.ref_id))
+        if q is None and not self.has_refs:  # a file without ref_id applies to any reference
+            q = self.by_query.get(item.query_id)
         if q is None:
             raise SlicecliError(f"no slice poses for query {item.query_id} (ref {item.ref_id or '-'})", path=self.path)
         score = q.score if q.score is not None else np.full(len(q.heading), math.nan)

@@ -49,6 +49,7 @@ class ImageLocalizeConf:
     single_shot: bool = True
     camera_height_m: float | None = None  # None: meta.json's value, else 2.5 m
     workers: int = 1
+    batch: int = 8  # pairs per estimator call (learned estimators batch them in one forward pass)
     skip_bad: bool = False
     resume: bool = False
     tau: float = 0.0
@@ -169,14 +170,50 @@ def _read_image(path: Path, kind: str):
 
 def process_pair(task):
     """Worker: one pair -> a JSON-able record, or ``{"error": message}`` for bad input."""
+    return process_batch([task])[0]
+
+
+def process_batch(tasks):
+    """Worker: a chunk of pairs -> one record (or ``{"error": ...}``) per task, in order.
+    Estimators with ``run_many`` (the learned ones) see the whole chunk at once, so a network
+    runs one forward pass for all its slices; the others run pair by pair."""
     conf, est, info = _WORKER["conf"], _WORKER["est"], _WORKER["info"]
+    out, ready = [None] * len(tasks), []
+    for k, task in enumerate(tasks):
+        try:
+            ready.append((k, _prepare(task, conf, est, info)))
+        except SlicecliError as exc:
+            out[k] = {"query_id": task["query_id"], "ref_id": task["ref_id"], "error": str(exc)}
+    if not ready:
+        return out
+    items = [p[1][0] for p in ready]
+    t_est = time.perf_counter()
     try:
-        return _process(task, conf, est, info)
-    except SlicecliError as exc:
-        return {"query_id": task["query_id"], "ref_id": task["ref_id"], "error": str(exc)}
+        if hasattr(est, "run_many"):
+            results = est.run_many(items, single_shot=conf.single_shot)
+        else:
+            results = [est.run(it, single_shot=conf.single_shot) for it in items]
+    except SlicecliError:
+        if len(ready) == 1:
+            raise
+        # one bad pair must not sink the chunk: retry one by one to find it
+        results = []
+        for it in items:
+            try:
+                results.append(est.run(it, single_shot=conf.single_shot))
+            except SlicecliError as exc:
+                results.append(exc)
+    share = (time.perf_counter() - t_est) / len(ready)  # the estimator's time, shared evenly
+    for (k, (item, rec, prep_s)), res in zip(ready, results):
+        if isinstance(res, SlicecliError):
+            out[k] = {"query_id": rec["query_id"], "ref_id": rec["ref_id"], "error": str(res)}
+            continue
+        out[k] = _finish(rec, *res, prep_s + share)
+    return out
 
 
-def _process(task, conf, est, info):
+def _prepare(task, conf, est, info):
+    """Read and check one pair's images -> ``(PairInput, partial record, seconds it took)``."""
     from slicecli.estimators import PairInput
     from slicecli.slicing import roll_panorama, scene_positions
 
@@ -212,13 +249,20 @@ def _process(task, conf, est, info):
         truth["scene"] = scene
     item = PairInput(task["query_id"], task["ref_id"], pano, tile, mpp, task["cam_h"], task["pano_heading"],
                      conf.rotation_noise + conf.heading_margin, sc, truth, not task["positive"])
-    poses, ss = est.run(item, single_shot=conf.single_shot)
     rec = {"query_id": task["query_id"], "ref_id": task["ref_id"], "rank": task["rank"],
            "retrieval_score": task["retrieval_score"], "positive": task["positive"], "rotation": rot,
            "gt_x": task["gt_x"], "gt_y": task["gt_y"], "gt_heading": heading,
-           "xy": np.asarray(poses.xy).round(6).tolist(), "heading": np.asarray(poses.heading).round(6).tolist(),
+           "scene": None if scene is None else scene.round(6).tolist()}
+    return item, rec, time.perf_counter() - t0
+
+
+def _finish(rec, poses, ss, seconds):
+    rec = {**rec, "xy": np.asarray(poses.xy).round(6).tolist(), "heading": np.asarray(poses.heading).round(6).tolist(),
            "score": [None if not np.isfinite(v) else round(float(v), 6) for v in np.asarray(poses.score)],
-           "scene": None if scene is None else scene.round(6).tolist(), "seconds": time.perf_counter() - t0}
+           "seconds": seconds}
+    # keep the record's key order as before (readers do not care; diffs of journals do)
+    rec = {k: rec[k] for k in ("query_id", "ref_id", "rank", "retrieval_score", "positive", "rotation", "gt_x",
+                               "gt_y", "gt_heading", "xy", "heading", "score", "scene", "seconds")}
     if ss is not None:
         rec["single"] = {"x": ss.x, "y": ss.y, "heading": ss.heading, "score": ss.score}
     return rec
@@ -343,7 +387,10 @@ def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, c
     conf_d = asdict(conf)
     errors = []
     with open(journal, "a", encoding="utf-8") as jf:
-        for rec in _map(todo, conf_d, info_d, conf.workers, progress, console):
+        from slicecli.estimators import BATCHED
+
+        chunk = max(1, conf.batch) if conf.estimator in BATCHED else 1
+        for rec in _map(todo, conf_d, info_d, conf.workers, progress, console, chunk):
             if "error" in rec:
                 if not conf.skip_bad:
                     raise SlicecliError(rec["error"])
@@ -360,9 +407,11 @@ def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, c
     return {**paths, "summary": summary, "skipped": skipped + errors}
 
 
-def _map(todo, conf_d, info_d, workers, progress, console):
+def _map(todo, conf_d, info_d, workers, progress, console, chunk: int = 1):
+    """Records of ``todo`` as they finish (any order with workers); ``chunk`` pairs per call."""
     if not todo:
         return
+    chunks = [todo[i:i + chunk] for i in range(0, len(todo), chunk)]
     if progress:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -376,11 +425,11 @@ def _map(todo, conf_d, info_d, workers, progress, console):
 
         ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
         pool = ctx.Pool(workers, initializer=_init_worker, initargs=(conf_d, info_d))
-        it = pool.imap_unordered(process_pair, todo, chunksize=1)
+        it = (r for rs in pool.imap_unordered(process_batch, chunks, chunksize=1) for r in rs)
     else:
         _init_worker(conf_d, info_d)
         pool = None
-        it = (process_pair(t) for t in todo)
+        it = (r for c in chunks for r in process_batch(c))
     try:
         if bar:
             bar.start()

@@ -185,3 +185,41 @@ def test_rerank_writes_the_lowest_meaningful_candidate_per_query(tmp_path, capsy
             assert p["rank"] == meaningful[meaningful.lg_nfa == best]["rank"].min()
         else:  # nothing meaningful: the retrieval's choice stands
             assert p["rank"] == 1
+
+
+def test_learned_estimator_batches_pairs_and_a_bad_pair_skips_alone(tmp_path, capsys, city_copy):
+    """--batch N: the ccvpe estimator sees N pairs per forward pass; the records equal the
+    pair-by-pair ones, and a bad pair inside a batch is skipped alone (--skip-bad)."""
+    torch = pytest.importorskip("torch")
+    import cv2
+
+    from learned._small import small_conf
+    from slicecli.learned.checkpoint import save_checkpoint
+    from slicecli.learned.model import SliceNet
+
+    torch.manual_seed(0)
+    w, ws = tmp_path / "slice.pt", tmp_path / "pano.pt"
+    for path, conf in ((w, small_conf()), (ws, small_conf(ground="panorama", ground_cols=4))):
+        save_checkpoint(path, SliceNet(conf), config={"model": conf.to_dict()}, epoch=0)
+    args = ["localize", "--root", city_copy, "--city", CITY, "--estimator", "ccvpe", "--estimator-set", f"weights={w}",
+            "--estimator-set", f"single_weights={ws}", "--estimator-set", "threads=1", "--limit", 5]
+    runs = {}
+    for b in (1, 3):
+        out = tmp_path / f"b{b}.csv"
+        code, _, err = run_cli(capsys, *args, "--batch", b, "--out", out)
+        assert code == 0, err
+        runs[b] = (pd.read_csv(output_paths(out)["poses"], dtype={"query_id": str}),
+                   pd.read_csv(output_paths(out)["single"], dtype={"query_id": str}))
+    for k in (0, 1):
+        a, b = runs[1][k], runs[3][k]
+        assert len(a) == len(b) > 0 and list(a.query_id) == list(b.query_id)
+        num = [c for c in a.columns if a[c].dtype.kind == "f"]
+        assert np.allclose(a[num].to_numpy(), b[num].to_numpy(), atol=1e-4, equal_nan=True)
+    assert len(runs[1][1]) == 5  # a single-shot pose per pair from the whole-panorama net
+    # break the second pair's tile: with batches of 3 only that pair goes
+    split = (city_copy / "splits" / CITY / "same_area_balanced_test.txt").read_text().split()
+    tile = city_copy / CITY / "satellite" / split[13 + 1]
+    cv2.imwrite(str(tile), cv2.imread(str(tile))[:100, :100])
+    out = tmp_path / "bad.csv"
+    code, _, err = run_cli(capsys, *args, "--batch", 3, "--skip-bad", "--out", out)
+    assert code == 0 and len(_loc(out)) == 4 and "1 skipped" in err

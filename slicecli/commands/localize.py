@@ -28,6 +28,8 @@ import click
 @click.option("--single-shot/--no-single-shot", default=True, show_default=True,
               help="Also run the single-shot baseline (OUT.single.csv).")
 @click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--batch", type=int, default=8, show_default=True,
+              help="Pairs per forward pass of a learned estimator (ccvpe); others run pair by pair.")
 @click.option("--resume", is_flag=True, help="Skip pairs already in OUT.journal.jsonl.")
 @click.option("--limit", type=int, default=None, help="Only the first N pairs.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
@@ -46,7 +48,7 @@ import click
 @click.option("--backend", type=click.Choice(["auto", "numpy", "numba"]), default="auto", show_default=True,
               hidden=True)
 def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
-             rotation_noise, seed, single_shot, workers, resume, limit, out, tau, filter_, rerank, null, heading_from,
+             rotation_noise, seed, single_shot, workers, batch, resume, limit, out, tau, filter_, rerank, null, heading_from,
              skip_bad, backend):
     """Camera pose and lg NFA per query: OSA-CVL over per-slice poses.
 
@@ -86,7 +88,7 @@ def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, 
     from slicecli.estimate import ImageLocalizeConf, run
 
     conf = ImageLocalizeConf(estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
-                             rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers,
+                             rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers, batch=batch,
                              skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
                              heading_from=heading_from, limit=limit, rerank=rerank)
     res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con)

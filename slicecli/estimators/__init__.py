@@ -177,6 +177,8 @@ def _ccvpe(conf=None):
 
 
 REGISTRY = {"bev": BevEstimator, "csv": CsvEstimator, "oracle": OracleEstimator, "ccvpe": _ccvpe}
+# estimators whose ``run_many`` gains from seeing several pairs at once (one forward pass)
+BATCHED = {"ccvpe"}
 
 
 def get_estimator(name: str, conf: dict | None = None):

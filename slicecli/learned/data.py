@@ -159,6 +159,50 @@ def pano_samples(rec: PanoRecord, slicing, net, *, rotation: float, supervision:
             "truth_xy": truth, "heading": heading, "angles": angles, "shifts": shifts}
 
 
+def ground_panorama(pano, net):
+    """The whole-panorama network's ground input: (H, W, 3) panorama -> (s, 2s, 3) uint8,
+    ``s = net.slice_size`` (area-resized; the column layout, hence the heading, is kept)."""
+    import cv2
+
+    s = net.slice_size
+    interp = cv2.INTER_AREA if pano.shape[0] > s else cv2.INTER_LINEAR
+    return cv2.resize(pano, (2 * s, s), interpolation=interp)
+
+
+def panorama_inputs(pano, tile, prior: float, net):
+    """Inputs of the whole-panorama network for one pair: ``ground (1, s, 2s, 3)``,
+    ``tiles (1, T, T, 3)`` rotated so that the panorama's prior centre direction looks along
+    90 deg (the reference rotation of "slice 0" of a one-slice cut), ``angles (1,)`` deg."""
+    from slicecli.slicing import reference_rotation_deg
+
+    angles = np.array([reference_rotation_deg(0, 1, prior)])
+    return ground_panorama(pano, net)[None], rotated_tiles(tile, angles, net.tile_size), angles
+
+
+def panorama_sample(rec: PanoRecord, net, *, rotation: float, shift_frac: float = 0.0, rng=None):
+    """The one training sample of a panorama for the whole-panorama (single-shot) network,
+    supervised by the camera position (CCVPE). Same keys and frames as :func:`pano_samples`
+    with ``n = 1``; ``slices`` holds the (1, s, 2s, 3) panorama."""
+    from slicecli.slicing import roll_panorama, rotate_points
+
+    pano = read_image(rec.pano_path, "panorama")
+    tile = read_image(rec.tile_path, "tile")
+    pano, heading = roll_panorama(pano, rotation)
+    heading = (heading + rec.heading) % 360.0
+    S, T, O = rec.tile_size, net.tile_size, net.out_size
+    truth = np.array([[rec.cam_x, rec.cam_y]])
+    ground, tiles, angles = panorama_inputs(pano, tile, rec.heading, net)
+    target_t = to_net(rotate_points(truth, angles[0], S), S, T)
+    shifts = np.zeros((1, 2), dtype=np.int64)
+    if shift_frac > 0:
+        shifts = random_shifts(rng, target_t, T, shift_frac)
+        tiles = np.stack([shift_image(tiles[0], int(shifts[0, 0]), int(shifts[0, 1]))])
+        target_t = target_t + np.asarray(shifts, dtype=np.float64)
+    azimuth = (heading + angles) % 360.0
+    return {"slices": ground, "tiles": tiles, "target": to_net(target_t, T, O), "azimuth": azimuth,
+            "truth_xy": truth, "heading": heading, "angles": angles, "shifts": shifts}
+
+
 def random_shifts(rng, target_t, T: int, frac: float):
     """(n, 2) integer shifts in ``+-frac T`` px (net tile), clipped so that every shifted target
     stays at least 1 px inside the tile."""

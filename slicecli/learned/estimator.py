@@ -7,9 +7,16 @@ heatmap argmax and the orientation there, and map them back: scene point ``(x, y
 original tile (px), camera heading of slice ``i`` = its viewing azimuth - ``360 i / n`` (deg),
 score = the softmax peak. GPU when ``torch.cuda.is_available()`` (or ``device=...``).
 
+Single-shot (the learned baseline, CCVPE proper): ``single_weights`` names a whole-panorama
+network (``ground = panorama``, trained with ``slicecli train slice --config tiny-pano``); it
+sees the panorama resized to ``s x 2s`` and the tile rotated once (the reference rotation of a
+one-slice cut) and gives one camera pose, score = its softmax peak. Without it the estimator
+has no single-shot pose.
+
 Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint path, required), ``config``
-(``tiny``/``paper``: only for plain state_dicts without a config), ``device`` (auto|cpu|cuda...),
-``threads`` (CPU threads, default: torch's).
+(``tiny``/``paper``: only for plain state_dicts without a config), ``single_weights`` (the
+whole-panorama checkpoint, optional), ``device`` (auto|cpu|cuda...), ``threads`` (CPU threads,
+default: torch's).
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 
-KNOWN = ("weights", "config", "device", "threads")
+KNOWN = ("weights", "config", "single_weights", "device", "threads")
 
 
 def predict_slices(model, slices, tiles, device="cpu"):
@@ -72,17 +79,27 @@ class LearnedSliceEstimator:
         from slicecli.learned.checkpoint import load_model
 
         self.model, ckpt = load_model(d["weights"], d.get("config"), map_location="cpu")
+        if self.model.conf.ground != "slice":
+            raise SlicecliError("weights= is a whole-panorama network; give it as single_weights= and a slice "
+                                "network as weights=", path=d["weights"])
         self.model.to(self.device)
         self.net = self.model.conf
         self.weights = str(d["weights"])
         self.metrics = ckpt.get("metrics", {}) if isinstance(ckpt, dict) else {}
+        self.single = None
+        if d.get("single_weights"):
+            self.single, _ = load_model(d["single_weights"], None, map_location="cpu")
+            if self.single.conf.ground != "panorama":
+                raise SlicecliError("single_weights= must be a whole-panorama network (ground = panorama), "
+                                    "this one is a slice network", path=d["single_weights"])
+            self.single.to(self.device)
 
     @classmethod
-    def from_model(cls, model, device: str = "cpu"):
-        """An estimator around an in-memory model (tests, notebooks): no checkpoint file."""
+    def from_model(cls, model, device: str = "cpu", single=None):
+        """An estimator around in-memory models (tests, notebooks): no checkpoint file."""
         self = cls.__new__(cls)
         self.model, self.net, self.device = model, model.conf, device
-        self.weights, self.metrics = None, {}
+        self.weights, self.metrics, self.single = None, {}, single
         return self
 
     def _inputs(self, item):
@@ -113,6 +130,27 @@ class LearnedSliceEstimator:
             k += n
         return out
 
+    def single_shots(self, items):
+        """Whole-panorama poses of several pairs in one forward pass -> list of SingleShot."""
+        from slicecli.estimators import SingleShot
+        from slicecli.learned.data import panorama_inputs
+
+        net = self.single.conf
+        prepared = [panorama_inputs(it.pano, it.tile, it.prior_heading, net) for it in items]
+        xy, az, score = predict_slices(self.single, np.concatenate([p[0] for p in prepared]),
+                                       np.concatenate([p[1] for p in prepared]), self.device)
+        out = []
+        for k, (it, (_, _, angles)) in enumerate(zip(items, prepared)):
+            pts, hd = restore(xy[k:k + 1], az[k:k + 1], angles, 1, it.tile.shape[0], net)
+            out.append(SingleShot(float(pts[0, 0]), float(pts[0, 1]), float(hd[0]), float(score[k])))
+        return out
+
+    def run_many(self, items, single_shot: bool = True):
+        """list of PairInput -> list of (SlicePoses, SingleShot or None); batched across pairs."""
+        poses = self.run_batch(items)
+        ss = self.single_shots(items) if single_shot and self.single is not None and items else [None] * len(items)
+        return list(zip(poses, ss))
+
     def run(self, item, single_shot: bool = True):
-        """(SlicePoses, None): no single-shot variant (the whole-panorama net is not trained here)."""
-        return self.run_batch([item])[0], None
+        """(SlicePoses, SingleShot or None): the single-shot pose needs ``single_weights``."""
+        return self.run_many([item], single_shot)[0]

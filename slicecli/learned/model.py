@@ -59,12 +59,23 @@ class SliceNetConf:
     orientation_bins: int = 8
     decoder_width: int = 32
     norm: str = "group"  # group | batch: normalisation of the tiny backbone and the decoder
+    # ground view: one perspective slice (s x s, Slice-Loc) or the whole equirectangular
+    # panorama resized to s x 2s (CCVPE proper, the single-shot learned baseline)
+    ground: str = "slice"
+    # azimuth sectors the ground descriptor keeps: 1 = global average pool (a 90-deg slice);
+    # > 1 pools each of that many column bands and concatenates them, so a 360-deg panorama's
+    # descriptor still says which way each part of the view looks (CCVPE keeps the layout)
+    ground_cols: int = 1
 
     def __post_init__(self):
         for k in ("widths", "depths", "levels"):
             object.__setattr__(self, k, tuple(int(v) for v in getattr(self, k)))
         if self.norm not in ("group", "batch"):
             raise SlicecliError(f"slice net: norm must be group or batch, got {self.norm!r}")
+        if self.ground not in ("slice", "panorama"):
+            raise SlicecliError(f"slice net: ground must be slice or panorama, got {self.ground!r}")
+        if self.ground_cols < 1:
+            raise SlicecliError(f"slice net: ground_cols must be >= 1, got {self.ground_cols}")
         if self.backbone not in ("tiny", "efficientnet_b0"):
             raise SlicecliError(f"slice net: backbone must be tiny or efficientnet_b0, got {self.backbone!r}")
         n_stages = len(self.widths) if self.backbone == "tiny" else 5
@@ -98,6 +109,9 @@ CONFIGS = {
     "paper": SliceNetConf(name="paper", backbone="efficientnet_b0", pretrained=True, tile_size=512, slice_size=512,
                           out_size=512, levels=(1, 2, 3, 4), descriptor_dim=64, orientation_bins=16,
                           decoder_width=64),
+    # the single-shot learned baseline (CCVPE proper): the tiny net on the whole panorama
+    # (64 x 128 px), the ground descriptor keeping 8 azimuth sectors
+    "tiny-pano": SliceNetConf(name="tiny-pano", ground="panorama", ground_cols=8),
 }
 
 
@@ -212,7 +226,7 @@ class SliceNet(nn.Module):
         self.tile_encoder = make_encoder(conf)
         K, D = conf.orientation_bins, conf.descriptor_dim
         cs, ct = self.slice_encoder.channels, self.tile_encoder.channels
-        self.slice_proj = nn.ModuleList(nn.Linear(cs[l], D) for l in conf.levels)
+        self.slice_proj = nn.ModuleList(nn.Linear(cs[l] * conf.ground_cols, D) for l in conf.levels)
         self.tile_proj = nn.ModuleList(nn.Conv2d(ct[l], K * D, 1) for l in conf.levels)
         W = conf.decoder_width
         dec, cin = [], 0
@@ -231,14 +245,24 @@ class SliceNet(nn.Module):
         self.head_heatmap = nn.Conv2d(cin, 1, 3, 1, 1)
         self.head_orientation = nn.Conv2d(cin, 2, 3, 1, 1)
 
+    def ground_descriptor(self, f, j):
+        """(B, C, h, w) ground features of level ``j`` -> (B, D) unit descriptor."""
+        if self.conf.ground_cols == 1:
+            g = f.mean(dim=(2, 3))
+        else:
+            g = F.adaptive_avg_pool2d(f, (1, self.conf.ground_cols)).flatten(1)
+        return F.normalize(self.slice_proj[j](g), dim=1)
+
     def forward(self, slices, tiles):
+        """slices: (B, 3, s, s) slices, or (B, 3, s, 2s) panoramas when ``conf.ground`` is
+        ``panorama``; tiles (B, 3, T, T)."""
         conf = self.conf
         K, D = conf.orientation_bins, conf.descriptor_dim
         fs = self.slice_encoder(slices)
         ft = self.tile_encoder(tiles)
         matching = []
         for j, l in enumerate(conf.levels):
-            g = F.normalize(self.slice_proj[j](fs[l].mean(dim=(2, 3))), dim=1)  # (B, D)
+            g = self.ground_descriptor(fs[l], j)  # (B, D)
             a = self.tile_proj[j](ft[l])
             B, _, h, w = a.shape
             a = F.normalize(a.view(B, K, D, h, w), dim=2)

@@ -214,6 +214,15 @@ def validation_set(records, conf: TrainConf, net):
     rconf = SimpleNamespace(rotation_noise=conf.rotation_noise, seed=conf.val_seed)
     out = []
     for rec in records:
+        if net.ground == "panorama":  # the single-shot net: truth is the camera
+            from slicecli.learned.data import panorama_inputs
+
+            rot = rotation_for(rec.query_id, rconf)
+            pano, heading = roll_panorama(read_image(rec.pano_path, "panorama"), rot)
+            ground, tiles, angles = panorama_inputs(pano, read_image(rec.tile_path, "tile"), rec.heading, net)
+            out.append({"slices": ground, "tiles": tiles, "angles": angles, "truth": np.array([[rec.cam_x, rec.cam_y]]),
+                        "heading": (heading + rec.heading) % 360.0, "S": rec.tile_size, "mpp": rec.meters_per_pixel})
+            continue
         if not rec.depth_path:
             continue  # the metric is the scene-position error: no depth, no truth
         rot = rotation_for(rec.query_id, rconf)
@@ -229,7 +238,8 @@ def validation_set(records, conf: TrainConf, net):
 
 
 def evaluate(model, vset, net, device="cpu") -> dict:
-    """Median slice scene-position error (m), share < 3 m, median heading error (deg)."""
+    """Median slice scene-position error (m), share < 3 m, median heading error (deg); for a
+    whole-panorama net the same keys hold the camera position error."""
     from slicecli.learned.estimator import predict_slices, restore
 
     if not vset:
@@ -258,7 +268,7 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     import torch
 
     from slicecli.learned.checkpoint import read_checkpoint, save_checkpoint
-    from slicecli.learned.data import pano_samples, records_from_split
+    from slicecli.learned.data import pano_samples, panorama_sample, records_from_split
     from slicecli.learned.model import SliceNet, SliceNetConf, make_conf, n_parameters
 
     out = Path(out)
@@ -275,6 +285,9 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     else:
         net = make_conf(config, m_over)
         tconf = TrainConf(**t_over)
+    if net.ground == "panorama" and tconf.supervision != "camera":
+        raise SlicecliError("a whole-panorama network (ground = panorama) predicts the camera: "
+                            "train it with --supervision camera")
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     set_deterministic(tconf.seed, threads, device)
@@ -329,9 +342,14 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
             sums, count = {}, 0
             for s in range(steps):
                 idx = order[s * tconf.batch_panos:(s + 1) * tconf.batch_panos]
-                samples = [pano_samples(records[i], sc, net, rotation=float(rots[i]), supervision=tconf.supervision,
-                                        shift_frac=tconf.shift_frac, rng=np.random.default_rng([int(tconf.seed), epoch, int(i)]),
-                                        scene_size=tconf.scene_size) for i in idx]
+                rngs = [np.random.default_rng([int(tconf.seed), epoch, int(i)]) for i in idx]
+                if net.ground == "panorama":
+                    samples = [panorama_sample(records[i], net, rotation=float(rots[i]), shift_frac=tconf.shift_frac,
+                                               rng=r) for i, r in zip(idx, rngs)]
+                else:
+                    samples = [pano_samples(records[i], sc, net, rotation=float(rots[i]), supervision=tconf.supervision,
+                                            shift_frac=tconf.shift_frac, rng=r, scene_size=tconf.scene_size)
+                               for i, r in zip(idx, rngs)]
                 terms = train_step(model, optimizer, batch_tensors(samples), tconf)
                 for k, v in terms.items():
                     sums[k] = sums.get(k, 0.0) + v
@@ -347,7 +365,8 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
             save_checkpoint(out, model, config=config_d, epoch=epoch, optimizer=optimizer, metrics=metrics)
             line = f"epoch {epoch + 1}/{tconf.epochs}: loss {train_m.get('loss', float('nan')):.4f}"
             if val_m:
-                line += (f"; val median slice error {val_m['median_err_m']:.2f} m, < 3 m {100 * val_m['share_lt3m']:.1f} %, "
+                what = "camera" if net.ground == "panorama" else "slice"
+                line += (f"; val median {what} error {val_m['median_err_m']:.2f} m, < 3 m {100 * val_m['share_lt3m']:.1f} %, "
                          f"median heading error {val_m['median_ori_deg']:.1f} deg")
             line += f" ({metrics['seconds']:.0f} s) -> {out}"
             (bar.console if bar else con).print(line)

@@ -34,13 +34,13 @@ def _parse_opts(items):
 @click.option("--city", required=True, help="City directory name, e.g. Chicago or SynthA.")
 @click.option("--split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")
-@click.option("--encoder", type=click.Choice(["polar", "precomputed", "sample4geo"]), default="polar",
+@click.option("--encoder", type=click.Choice(["polar", "precomputed", "sample4geo", "learned"]), default="polar",
               show_default=True, help="Image encoder.")
 @click.option("--weights", default=None,
               help="precomputed: DIR with queries.npy, query_ids.txt, tiles.npy, tile_ids.txt; "
-                   "sample4geo: the checkpoint (.pth).")
+                   "sample4geo: the checkpoint (.pth); learned: a checkpoint of slicecli train retrieval (.pt).")
 @click.option("--encoder-opt", "encoder_opt", multiple=True, metavar="KEY=VALUE",
-              help="Encoder setting (repeatable), e.g. polar n_azimuths=32; sample4geo batch_size=64.")
+              help="Encoder setting (repeatable), e.g. polar n_azimuths=32; sample4geo batch_size=64; learned threads=1.")
 @click.option("--index", "index", type=click.Path(dir_okay=False), default=None,
               help="FAISS index file (+ IDX.json sidecar): reused when built by the same encoder, else created.")
 @click.option("--index-type", type=click.Choice(["flat", "ivf", "hnsw"]), default="flat", show_default=True,

@@ -1,4 +1,5 @@
-"""``slicecli train``: train learned models (``slice``: the CCVPE-style slice-pose network)."""
+"""``slicecli train``: train learned models (``slice``: the CCVPE-style slice-pose network;
+``retrieval``: the Sample4Geo-style retrieval encoder)."""
 
 from __future__ import annotations
 
@@ -48,4 +49,43 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
     if val:
         con.print(f"final: median slice scene-position error {val['median_err_m']:.2f} m "
                   f"({100 * val['share_lt3m']:.1f} % < 3 m), median heading error {val['median_ori_deg']:.1f} deg")
+    con.print(f"wrote {out}")
+
+
+@train.command("retrieval")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR layout).")
+@click.option("--city", "cities", multiple=True, required=True, help="City folder under --root; repeatable.")
+@click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
+@click.option("--val-split", default="same_area_test", show_default=True,
+              help="Held-out split: R@1/5/10/1% of its queries against all tiles of the city ('none' to skip).")
+@click.option("--config", "config", type=click.Choice(["tiny", "paper"]), default="tiny", show_default=True,
+              help="Named config (tiny: pure torch, CPU; paper: Sample4Geo's convnext_base, documented, not runnable here).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override a setting, e.g. --set lr=0.001 --set gps_sampling=false --set limit=8.")
+@click.option("--epochs", type=int, required=True, help="Number of epochs (with --resume: the new total).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="Checkpoint W.pt, rewritten every epoch.")
+@click.option("--resume", is_flag=True, help="Continue from --out (its config wins over --config/--set).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--threads", type=int, default=None, help="CPU threads for torch (default: torch's).")
+@click.option("--no-progress", is_flag=True, help="No progress bars.")
+def retrieval(root, cities, split, val_split, config, sets, epochs, out, resume, seed, threads, no_progress):
+    """Train the retrieval encoder (Sample4Geo recipe); a checkpoint and a validation line per epoch.
+
+    Use it with: slicecli retrieve --encoder learned --weights W.pt ..."""
+    from rich.console import Console
+
+    from slicecli.config import parse_kv
+    from slicecli.retrieval import learned as lr
+
+    con = Console(stderr=True, highlight=False, soft_wrap=True)
+    overrides = parse_kv(sets, "--set")
+    overrides.setdefault("epochs", epochs)
+    if not resume:
+        overrides.setdefault("seed", seed)
+    m = lr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
+                progress=not no_progress, console=con)
+    val = m.get("val") or {}
+    if val:
+        con.print(f"final: val R@1 {val['R@1']:.2f}  R@5 {val['R@5']:.2f}  R@10 {val['R@10']:.2f}  "
+                  f"R@1% {val['R@1%']:.2f} (k={val['R@1%_k']}, {val['queries']} queries x {val['tiles']} tiles)")
     con.print(f"wrote {out}")

@@ -40,8 +40,8 @@ SCORE_BUFFER_BYTES = 64 << 20
 class RetrieveConf:
     """Settings of the retrieval stage.
 
-    encoder:       polar | precomputed | sample4geo
-    weights:       encoder weights (precomputed: a directory; sample4geo: a checkpoint)
+    encoder:       polar | precomputed | sample4geo | learned
+    weights:       encoder weights (precomputed: a directory; sample4geo, learned: a checkpoint)
     encoder_opts:  encoder settings (polar: slicecli.retrieval.encoders.PolarSettings fields)
     index:         FAISS index file to reuse or create (with a JSON sidecar); None = in memory
     index_type:    flat (exact inner product) | ivf | hnsw

@@ -16,6 +16,8 @@ Encoders:
 * ``precomputed`` -- embeddings from files (any external model), see :class:`PrecomputedEncoder`.
 * ``sample4geo`` -- timm ``convnext_base`` with a public Sample4Geo checkpoint (SPEC 5.5),
   see :class:`Sample4GeoEncoder` (needs the optional extra ``learned``: torch and timm).
+* ``learned`` -- a checkpoint of ``slicecli train retrieval`` (:mod:`slicecli.retrieval.learned`),
+  see :class:`LearnedEncoder` (needs torch only).
 
 Build one with :func:`make_encoder`.
 """
@@ -586,15 +588,80 @@ class Sample4GeoEncoder(Encoder):
 
 
 # --------------------------------------------------------------------------------------------
+# learned (slicecli train retrieval)
+
+class LearnedEncoder(Encoder):
+    """A retrieval encoder trained by ``slicecli train retrieval`` (one backbone for both views,
+    :mod:`slicecli.retrieval.learned`).
+
+    Panoramas are resized to the checkpoint's ``pano_size`` (H x W), tiles to ``tile_size``
+    squared, by the same resize the trainer used; batches of ``batch_size`` images; rows are
+    L2-normalised, (N, dim) float32. Loading is strict (a wrong file is a one-line error listing
+    missing / unexpected / mismatched keys); DDP ``module.`` prefixes are accepted. The
+    fingerprint holds the SHA-256 of the whole checkpoint file, so an index built with any
+    other weights is refused.
+    """
+
+    name = "learned"
+
+    def __init__(self, weights, *, device: str = "cpu", batch_size: int = 64, threads: int | None = None):
+        if weights is None:
+            raise SlicecliError("encoder 'learned' needs --weights W.pt (a checkpoint of slicecli train retrieval)")
+        self.path = Path(weights)
+        if not self.path.is_file():
+            raise SlicecliError("retrieval checkpoint not found", path=self.path)
+        from slicecli.retrieval import learned as lr
+
+        torch = lr._torch()
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.model, _ = lr.load_retrieval_model(self.path)
+        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else str(device)
+        self.model.to(self.device)
+        self.conf = self.model.conf
+        self.dim = int(self.conf.dim)
+        self.batch_size = max(1, int(batch_size))
+        self._digest = lr.file_digest(self.path)
+
+    def fingerprint(self) -> str:
+        c = self.conf
+        return (f"learned:{c.name}:{c.backbone}:dim={self.dim}:ckpt-sha256={self._digest}:"
+                f"ground={c.pano_size[0]}x{c.pano_size[1]}:sat={c.tile_size}x{c.tile_size}")
+
+    def _encode(self, paths, size, desc):
+        import torch
+
+        from slicecli.retrieval import learned as lr
+
+        paths = list(paths)
+        out = np.empty((len(paths), self.dim), np.float32)
+        self.model.eval()
+        with progress_bar(desc, len(paths), self.progress) as adv, torch.no_grad():
+            for a in range(0, len(paths), self.batch_size):
+                chunk = paths[a:a + self.batch_size]
+                x = lr.to_tensor(np.stack([lr.resize_rgb(read_rgb(p), size) for p in chunk])).to(self.device)
+                out[a:a + len(chunk)] = self.model(x).float().cpu().numpy()
+                adv(len(chunk))
+        return l2_normalise(out, what="learned embeddings", path=self.path)
+
+    def encode_queries(self, paths, ids=None):
+        return self._encode(paths, self.conf.pano_size, "learned: panoramas")
+
+    def encode_tiles(self, paths, ids=None):
+        return self._encode(paths, (self.conf.tile_size, self.conf.tile_size), "learned: tiles")
+
+
+# --------------------------------------------------------------------------------------------
 # registry
 
-ENCODERS = ("polar", "precomputed", "sample4geo")
+ENCODERS = ("polar", "precomputed", "sample4geo", "learned")
 
 
 def make_encoder(name: str, *, weights=None, context: EncoderContext | None = None, options: dict | None = None,
                  progress: bool = True) -> Encoder:
     """Encoder ``name`` (one of :data:`ENCODERS`). ``options``: encoder settings (polar:
-    :class:`PolarSettings` fields; sample4geo: device, batch_size, fp16)."""
+    :class:`PolarSettings` fields; sample4geo: device, batch_size, fp16; learned: device,
+    batch_size, threads)."""
     options = dict(options or {})
     if name == "polar":
         if weights is not None:
@@ -610,6 +677,12 @@ def make_encoder(name: str, *, weights=None, context: EncoderContext | None = No
         if unknown:
             raise SlicecliError(f"unknown sample4geo setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         enc = Sample4GeoEncoder(weights, **options)
+    elif name == "learned":
+        known = {"device", "batch_size", "threads"}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise SlicecliError(f"unknown learned-encoder setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        enc = LearnedEncoder(weights, **options)
     else:
         raise SlicecliError(f"unknown encoder {name!r}; choose one of {', '.join(ENCODERS)}")
     enc.progress = progress

@@ -1,0 +1,664 @@
+"""A learned retrieval encoder and its trainer (``slicecli train retrieval``): the Sample4Geo recipe.
+
+**Network** (:class:`RetrievalNet`). ONE backbone shared by both views, as Sample4Geo: the
+panorama (resized to ``pano_size`` = (H, W) px) and the aerial tile (resized to ``tile_size``
+px square) go through the same conv net, a global average pool and a linear projection to
+``dim``; rows are L2-normalised, so the inner product of a query and a tile is their cosine
+similarity. The ``tiny`` backbone is pure torch (residual conv stages, GroupNorm: batch
+statistics would differ between the two views and between training batches and single-image
+inference).
+
+**Loss** (:func:`symmetric_infonce`). For a batch of B (panorama, positive tile) pairs the
+logits are ``exp(logit_scale) * Q @ T.T`` (B x B); the loss is the mean of the query->tile and
+tile->query cross-entropies against the diagonal, with label smoothing 0.1. ``logit_scale`` is
+learnable, initialised to ``log(1 / 0.07)`` (CLIP, Sample4Geo) and clamped at ``log(100)``.
+
+**Batches.** With ``gps_sampling`` (Sample4Geo's "GPS-sampling") a batch is built from a seeded
+random seed query plus its geographically nearest training queries, so each batch holds
+neighbouring places whose tiles overlap: hard negatives. A batch never holds two queries
+with the same positive tile (that would be a false negative on the diagonal's row).
+
+**Augmentation** (training only, seeded per epoch and sample), both views changed together so
+the pair stays a true match: a horizontal flip of the tile with the panorama mirrored (azimuth
+``a -> -a`` in both), and, with ``rot90``, a rotation of the tile by ``k * 90`` deg clockwise
+with the panorama rolled by ``k * W / 4`` columns (azimuth ``a -> a + 90 k`` in both; exact on a
+square pixel grid, the camera stays in the tile). Optional brightness / contrast jitter per view.
+
+**Data handling.** Every image is decoded and resized ONCE at start-up to uint8 arrays
+(:func:`load_images`; the same resize the encoder uses at inference), so an epoch never decodes
+a PNG. Validation: every ``val_every`` epochs (and the last) R@1/5/10/1% of the held-out split's
+queries against ALL tiles of the city's ``satellite_list.txt`` (also tiles positive for no
+query), computed by :mod:`slicecli.retrieval.metrics` as ``slicecli retrieve`` does; the same
+numbers on the training queries show over-fitting.
+
+Deterministic on the CPU: seeded init, ``torch.use_deterministic_algorithms(True)``, per-epoch
+RNGs ``(seed, epoch)`` (so ``--resume`` gives the uninterrupted run's result), plain loops.
+A checkpoint (:mod:`slicecli.learned.checkpoint` format, ``config["kind"] = "retrieval"``) is
+written atomically after every epoch with config and metrics.
+
+Configs: ``tiny`` (CPU, this module's network) and ``paper`` (the fields Sample4Geo uses on
+VIGOR: timm ``convnext_base`` at 384 x 384 tiles / 384 x 768 panoramas, 1024-d, batch 128,
+AdamW lr 1e-4, 40 epochs). ``paper`` is documented, **not runnable here**: it needs timm (which
+does not import in this environment) and a GPU; :func:`make_model` refuses it with a one-line
+error instead of training something else under its name. Public Sample4Geo weights are served
+by the ``sample4geo`` encoder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+KIND = "retrieval"
+MEAN = (0.485, 0.456, 0.406)  # ImageNet RGB, as Sample4Geo normalises
+STD = (0.229, 0.224, 0.225)
+
+
+# --------------------------------------------------------------------------------------------
+# config
+
+@dataclass
+class RetrievalConf:
+    """Network and training settings (units: px, deg, m).
+
+    Network: ``backbone`` tiny | convnext_base (paper, not runnable here); ``pano_size`` (H, W)
+    px of the resized panorama; ``tile_size`` px of the resized tile; ``widths`` / ``depths``
+    channels and residual blocks per stage (each stage halves the resolution); ``groups``
+    GroupNorm groups; ``dim`` embedding size.
+
+    Training: ``epochs``; ``batch_size`` pairs per step; AdamW ``lr`` / ``weight_decay`` with
+    ``warmup_epochs`` linear warm-up then cosine decay to ``lr_min_frac * lr`` (per step);
+    ``label_smoothing``; ``logit_scale_init`` (log of the inverse temperature); ``gps_sampling``
+    batches of geographic neighbours, ``gps_neighbours`` nearest queries considered per seed;
+    ``flip`` / ``rot90`` / ``jitter`` augmentations (jitter: +- relative brightness and
+    contrast); ``val_every`` epochs between validations (the last epoch always validates);
+    ``limit`` / ``val_limit`` first N queries per city (quick runs); ``seed``.
+    """
+
+    name: str = "tiny"
+    backbone: str = "tiny"
+    pano_size: tuple = (64, 128)
+    tile_size: int = 96
+    widths: tuple = (24, 48, 96, 160)
+    depths: tuple = (1, 1, 2, 1)
+    groups: int = 8
+    dim: int = 128
+    epochs: int = 40
+    batch_size: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 0.05
+    warmup_epochs: int = 2
+    lr_min_frac: float = 0.02
+    label_smoothing: float = 0.1
+    logit_scale_init: float = math.log(1 / 0.07)
+    gps_sampling: bool = True
+    gps_neighbours: int = 16
+    flip: bool = True
+    rot90: bool = True
+    jitter: float = 0.2
+    val_every: int = 1
+    limit: int | None = None
+    val_limit: int | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        self.pano_size = tuple(int(v) for v in self.pano_size)
+        self.widths = tuple(int(v) for v in self.widths)
+        self.depths = tuple(int(v) for v in self.depths)
+        if self.backbone not in ("tiny", "convnext_base"):
+            raise SlicecliError(f"retrieval: backbone must be tiny or convnext_base, got {self.backbone!r}")
+        if len(self.pano_size) != 2 or min(self.pano_size) < 16 or self.tile_size < 16:
+            raise SlicecliError("retrieval: pano_size = [H, W] and tile_size must be >= 16 px")
+        if len(self.widths) != len(self.depths) or not self.widths or min(self.widths) < 1:
+            raise SlicecliError("retrieval: widths and depths must be lists of the same length")
+        if any(w % self.groups for w in self.widths):
+            raise SlicecliError(f"retrieval: every width must be divisible by groups={self.groups}")
+        if self.epochs < 1 or self.batch_size < 2 or self.dim < 1 or self.val_every < 1:
+            raise SlicecliError("retrieval: epochs >= 1, batch_size >= 2, dim >= 1, val_every >= 1 required")
+        if not 0 <= self.label_smoothing < 1:
+            raise SlicecliError(f"retrieval: label_smoothing must be in [0, 1), got {self.label_smoothing}")
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SlicecliError(f"unknown retrieval setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+CONFIGS = {
+    "tiny": {},
+    # Sample4Geo on VIGOR (SPEC 5.5, the paper's retrieval stage); documented, not runnable here.
+    "paper": {"backbone": "convnext_base", "pano_size": (384, 768), "tile_size": 384, "dim": 1024,
+              "epochs": 40, "batch_size": 128, "lr": 1e-4, "weight_decay": 0.01, "warmup_epochs": 1,
+              "gps_neighbours": 64, "rot90": True, "jitter": 0.0},
+}
+
+
+def make_conf(name: str = "tiny", sets: dict | None = None) -> RetrievalConf:
+    """Named config ``name`` with ``sets`` overrides; unknown names or keys are errors."""
+    if name not in CONFIGS:
+        raise SlicecliError(f"unknown retrieval config {name!r}; choose one of {', '.join(CONFIGS)}")
+    d = {**CONFIGS[name], **dict(sets or {})}
+    d.setdefault("name", name)
+    return RetrievalConf.from_dict(d)
+
+
+# --------------------------------------------------------------------------------------------
+# network
+
+def _torch():
+    try:
+        import torch
+    except ImportError as exc:
+        raise SlicecliError(f"the learned retrieval encoder needs torch ({exc}): pip install 'slicecli[learned]'") from None
+    return torch
+
+
+def make_model(conf: RetrievalConf):
+    """A :class:`RetrievalNet` for ``conf`` (seed torch first for a reproducible init)."""
+    if conf.backbone != "tiny":
+        raise SlicecliError(f"retrieval backbone {conf.backbone!r} (config {conf.name!r}) needs timm and a GPU and is "
+                            "not runnable in this build; use --config tiny, or the 'sample4geo' encoder for public "
+                            "Sample4Geo weights")
+    _torch()
+    return RetrievalNet(conf)
+
+
+def _build_classes():
+    torch = _torch()
+    nn = torch.nn
+
+    class Block(nn.Module):
+        """Residual 3x3-3x3 conv block, GroupNorm, GELU (``stride`` 2 halves the resolution)."""
+
+        def __init__(self, cin, cout, stride, groups):
+            super().__init__()
+            self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+            self.norm1 = nn.GroupNorm(groups, cout)
+            self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+            self.norm2 = nn.GroupNorm(groups, cout)
+            self.skip = None
+            if stride != 1 or cin != cout:
+                self.skip = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.GroupNorm(groups, cout))
+            self.act = nn.GELU()
+
+        def forward(self, x):
+            y = self.act(self.norm1(self.conv1(x)))
+            y = self.norm2(self.conv2(y))
+            return self.act(y + (x if self.skip is None else self.skip(x)))
+
+    class RetrievalNet(nn.Module):
+        """Shared backbone for panoramas (B, 3, H, W) and tiles (B, 3, T, T): ImageNet-normalised
+        RGB float32 -> (B, dim) L2-normalised embeddings. ``logit_scale``: the InfoNCE inverse
+        temperature (log), a parameter as in CLIP / Sample4Geo."""
+
+        def __init__(self, conf: RetrievalConf):
+            super().__init__()
+            self.conf = conf
+            g = conf.groups
+            w0 = conf.widths[0]
+            # stride-4 stem: the images are small, the first stage works at 1/4 resolution
+            self.stem = nn.Sequential(nn.Conv2d(3, w0, 3, 2, 1, bias=False), nn.GroupNorm(g, w0), nn.GELU(),
+                                      nn.Conv2d(w0, w0, 3, 2, 1, bias=False), nn.GroupNorm(g, w0), nn.GELU())
+            stages, cin = [], w0
+            for i, (w, d) in enumerate(zip(conf.widths, conf.depths)):
+                blocks = [Block(cin, w, 1 if i == 0 else 2, g)]
+                blocks += [Block(w, w, 1, g) for _ in range(d - 1)]
+                stages.append(nn.Sequential(*blocks))
+                cin = w
+            self.stages = nn.Sequential(*stages)
+            self.head = nn.Linear(cin, conf.dim)
+            self.logit_scale = nn.Parameter(torch.tensor(float(conf.logit_scale_init)))
+
+        def forward(self, x):
+            f = self.stages(self.stem(x))
+            return torch.nn.functional.normalize(self.head(f.mean(dim=(2, 3))), dim=-1)
+
+    return RetrievalNet
+
+
+_CLASSES = {}
+
+
+def RetrievalNet(conf: RetrievalConf):  # noqa: N802 - a factory that looks like the class
+    """Build the network (the torch classes are defined on first use: torch stays optional)."""
+    if "net" not in _CLASSES:
+        _CLASSES["net"] = _build_classes()
+    return _CLASSES["net"](conf)
+
+
+def n_parameters(model) -> int:
+    return int(sum(p.numel() for p in model.parameters()))
+
+
+# --------------------------------------------------------------------------------------------
+# images
+
+def resize_rgb(img: np.ndarray, size) -> np.ndarray:
+    """(H0, W0, 3) uint8 -> (H, W, 3) uint8 with ``size`` = (H, W): area when shrinking (no
+    aliasing), bilinear when growing. Training and inference both use this."""
+    import cv2
+
+    h, w = int(size[0]), int(size[1])
+    interp = cv2.INTER_AREA if img.shape[0] > h or img.shape[1] > w else cv2.INTER_LINEAR
+    return cv2.resize(img, (w, h), interpolation=interp)
+
+
+def load_images(paths, size, *, desc="images", progress=True) -> np.ndarray:
+    """Decode and resize every image once: (N, H, W, 3) uint8 RGB (size = (H, W))."""
+    from slicecli.retrieval.encoders import progress_bar, read_rgb
+
+    paths = list(paths)
+    out = np.empty((len(paths), int(size[0]), int(size[1]), 3), np.uint8)
+    with progress_bar(desc, len(paths), progress) as adv:
+        for i, p in enumerate(paths):
+            out[i] = resize_rgb(read_rgb(p), size)
+            adv(1)
+    return out
+
+
+def to_tensor(imgs):
+    """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) float32 ImageNet-normalised tensor."""
+    torch = _torch()
+    x = torch.from_numpy(np.ascontiguousarray(imgs)).permute(0, 3, 1, 2).float().div_(255.0)
+    return (x - torch.tensor(MEAN).view(1, 3, 1, 1)) / torch.tensor(STD).view(1, 3, 1, 1)
+
+
+def augment_pair(pano: np.ndarray, tile: np.ndarray, conf: RetrievalConf, rng) -> tuple:
+    """A consistently augmented (panorama (H, W, 3), tile (T, T, 3)) uint8 pair.
+
+    Flip: tile mirrored left-right (x -> T-1-x: azimuth a -> -a about north) and the panorama
+    mirrored (column u -> W-1-u; its centre column looks north, so also a -> -a). Rotation by
+    k * 90 deg clockwise: tile ``rot90(k=-k)`` (north goes to east: a -> a + 90 k) and the
+    panorama rolled right by k * W/4 columns (the content at azimuth a moves to a + 90 k).
+    """
+    if conf.flip and rng.random() < 0.5:
+        pano, tile = pano[:, ::-1], tile[:, ::-1]
+    if conf.rot90:
+        k = int(rng.integers(0, 4))
+        if k:
+            W = pano.shape[1]
+            if W % 4:
+                raise SlicecliError(f"retrieval: rot90 needs a panorama width divisible by 4, got {W}")
+            tile = np.rot90(tile, k=-k)
+            pano = np.roll(pano, k * W // 4, axis=1)
+    if conf.jitter > 0:
+        out = []
+        for img in (pano, tile):  # each view on its own: the two cameras differ in exposure
+            b = 1.0 + rng.uniform(-conf.jitter, conf.jitter)
+            c = 1.0 + rng.uniform(-conf.jitter, conf.jitter)
+            f = img.astype(np.float32)
+            m = f.mean()
+            out.append(np.clip((f - m) * c + m * b, 0, 255).astype(np.uint8))
+        pano, tile = out
+    return np.ascontiguousarray(pano), np.ascontiguousarray(tile)
+
+
+# --------------------------------------------------------------------------------------------
+# loss, batches, schedule
+
+def symmetric_infonce(q, t, logit_scale, label_smoothing: float = 0.1):
+    """Sample4Geo / CLIP loss. q, t: (B, D) L2-normalised; logit_scale: scalar tensor (log of the
+    inverse temperature, clamped at log 100). Returns the mean of the two cross-entropies of
+    ``exp(logit_scale) q t^T`` (rows: query->tile; columns: tile->query) against the diagonal."""
+    torch = _torch()
+    F = torch.nn.functional
+    scale = logit_scale.clamp(max=math.log(100.0)).exp()
+    logits = scale * (q @ t.T)
+    target = torch.arange(len(q), device=q.device)
+    return 0.5 * (F.cross_entropy(logits, target, label_smoothing=label_smoothing)
+                  + F.cross_entropy(logits.T, target, label_smoothing=label_smoothing))
+
+
+def make_batches(n: int, batch_size: int, rng, *, positives=None, xy=None, neighbours: int = 0) -> list:
+    """Index batches of one epoch, each of >= 2 queries (a single leftover query is dropped:
+    InfoNCE needs a negative).
+
+    positives: (n,) positive-tile ids; two queries with the same positive never share a batch.
+    xy: (n, 2) local metric positions (m); with ``neighbours`` > 0 (GPS sampling) a batch is
+    filled from a random unused seed query's ``neighbours`` nearest unused queries before the
+    next seed is drawn.
+    """
+    order = [int(i) for i in rng.permutation(n)]
+    pos = np.arange(n) if positives is None else np.asarray(positives)
+    near = None
+    if xy is not None and neighbours > 0:
+        d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+        near = np.argsort(d, axis=1, kind="stable")[:, 1:neighbours + 1]
+    used = np.zeros(n, bool)
+    batches, cur, cur_pos = [], [], set()
+
+    def add(i):
+        if used[i] or pos[i] in cur_pos:
+            return False
+        used[i] = True
+        cur.append(i)
+        cur_pos.add(pos[i])
+        return True
+
+    for s in order:
+        if used[s]:
+            continue
+        if not add(s):
+            continue  # same positive as one already in the batch: a later batch takes it
+        if near is not None:
+            for j in near[s]:
+                if len(cur) >= batch_size:
+                    break
+                add(int(j))
+        if len(cur) >= batch_size:
+            batches.append(cur)
+            cur, cur_pos = [], set()
+    # queries left out by the duplicate-positive rule: their own batches
+    rest = [i for i in order if not used[i]]
+    for i in rest:
+        if len(cur) >= batch_size or pos[i] in cur_pos:
+            if len(cur) >= 2:
+                batches.append(cur)
+            cur, cur_pos = [], set()
+        add(i)
+    if len(cur) >= 2:
+        batches.append(cur)
+    return batches
+
+
+def lr_at(conf: RetrievalConf, step: int, steps_per_epoch: int) -> float:
+    """Linear warm-up over ``warmup_epochs``, then cosine from ``lr`` to ``lr_min_frac * lr``."""
+    total = max(1, conf.epochs * steps_per_epoch)
+    warm = conf.warmup_epochs * steps_per_epoch
+    if step < warm:
+        return conf.lr * (step + 1) / warm
+    f = 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+    return conf.lr * (conf.lr_min_frac + (1.0 - conf.lr_min_frac) * f)
+
+
+def train_step(model, optimizer, panos, tiles, conf: RetrievalConf) -> float:
+    """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss."""
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    loss = symmetric_infonce(model(to_tensor(panos)), model(to_tensor(tiles)), model.logit_scale,
+                             conf.label_smoothing)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
+def embed(model, imgs: np.ndarray, batch_size: int = 64, advance=None) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, dim) float32 L2-normalised rows, in eval mode, batched."""
+    torch = _torch()
+    model.eval()
+    out = np.empty((len(imgs), model.conf.dim), np.float32)
+    with torch.no_grad():
+        for a in range(0, len(imgs), batch_size):
+            y = model(to_tensor(imgs[a:a + batch_size]))
+            out[a:a + len(y)] = y.numpy()
+            if advance:
+                advance(len(y))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+@dataclass
+class RetrievalData:
+    """Pre-resized images of one training or validation set: ``panos`` (N, H, W, 3) and the index
+    of each query's positive in ``tiles`` (M, T, T, 3, all tiles of its city; several cities are
+    concatenated), ``semi`` (N, 3) semi-positive indices (-1 = none), ``xy`` (N, 2) query
+    positions (m, local equirectangular; cities are set 1e7 m apart), ``query_ids``."""
+
+    panos: np.ndarray
+    positive: np.ndarray
+    semi: np.ndarray
+    xy: np.ndarray
+    query_ids: list
+    tiles: np.ndarray | None = None
+    n_tiles: int = 0
+    cities: list = field(default_factory=list)
+
+
+def read_queries(root, cities, split, limit=None):
+    """[(city, queries, tile names)] of ``split`` for each city, first ``limit`` queries each."""
+    from slicecli.datasets.vigor import read_satellite_list, read_split
+
+    out = []
+    for city in cities:
+        sp = read_split(root, city, split)
+        qs = sp.queries[:limit] if limit else sp.queries
+        if not qs:
+            raise SlicecliError("no usable query in the split", path=sp.path)
+        out.append((city, qs, read_satellite_list(root, city)))
+    return out
+
+
+def build_data(root, cities, split, conf: RetrievalConf, *, limit=None, tile_cache=None, progress=True):
+    """:class:`RetrievalData` for ``split``; ``tile_cache`` {city: (names, resized tiles)} shares
+    the decoded tiles between the training and validation sets."""
+    root = Path(root)
+    tile_cache = {} if tile_cache is None else tile_cache
+    panos, pos, semi, xy, qids, tiles, offset = [], [], [], [], [], [], 0
+    for ci, (city, qs, names) in enumerate(read_queries(root, cities, split, limit)):
+        if city not in tile_cache:
+            tile_cache[city] = (names, load_images([root / city / "satellite" / n for n in names],
+                                                   (conf.tile_size, conf.tile_size), desc=f"{city}: tiles",
+                                                   progress=progress))
+        names, timgs = tile_cache[city]
+        where = {n: i for i, n in enumerate(names)}
+        lst = root / "splits" / city / "satellite_list.txt"
+        for q in qs:
+            if q.positive.name not in where:
+                raise SlicecliError(f"positive tile {q.positive.name} of query {q.query_id} is not in {lst}",
+                                    line=q.line)
+        panos.append(load_images([q.pano_path for q in qs], conf.pano_size, desc=f"{city}: panoramas",
+                                 progress=progress))
+        pos.append(np.array([where[q.positive.name] + offset for q in qs], np.int64))
+        semi.append(np.array([[where[t.name] + offset if t.name in where else -1 for t in q.semi_positives[:3]]
+                              + [-1] * (3 - len(q.semi_positives[:3])) for q in qs], np.int64))
+        lat = np.array([q.lat for q in qs])
+        lon = np.array([q.lon for q in qs])
+        lat0 = float(np.mean(lat))
+        xy.append(np.stack([(lon - lon.mean()) * 111195.0 * math.cos(math.radians(lat0)),
+                            (lat - lat0) * 111195.0 + 1e7 * ci], axis=1))
+        qids += [q.query_id for q in qs]
+        tiles.append(timgs)
+        offset += len(names)
+    return RetrievalData(np.concatenate(panos), np.concatenate(pos), np.concatenate(semi), np.concatenate(xy), qids,
+                         np.concatenate(tiles) if len(tiles) > 1 else tiles[0], offset, list(cities))
+
+
+def evaluate(model, data: RetrievalData, t_emb=None) -> tuple:
+    """(metrics, tile embeddings): R@1/5/10/1% and hit rate (percent) of ``data``'s queries
+    against all its tiles, as :mod:`slicecli.retrieval.metrics` computes them."""
+    from slicecli.retrieval.metrics import positive_ranks, recall_metrics
+
+    if t_emb is None:
+        t_emb = embed(model, data.tiles)
+    q_emb = embed(model, data.panos)
+    rank, rank_hit = positive_ranks(q_emb, t_emb, data.positive, data.semi)
+    m = recall_metrics(rank, rank_hit, len(t_emb))
+    m["median_rank"] = float(np.median(rank))
+    return m, t_emb
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints
+
+def load_retrieval_model(path, map_location="cpu"):
+    """(RetrievalNet in eval mode, checkpoint dict). Strict: a file that is not a retrieval
+    checkpoint of this network (a slice-net checkpoint, a random dict, another size) raises a
+    one-line SlicecliError naming the file and the missing / unexpected / mismatched keys. A
+    plain state_dict (also DDP ``module.``-prefixed) is read with the ``tiny`` config."""
+    from slicecli.learned.checkpoint import check_state_dict, extract_state_dict, read_checkpoint
+
+    obj = read_checkpoint(path, map_location)
+    cfg = obj.get("config")
+    if isinstance(cfg, dict) and cfg.get("kind") == KIND and isinstance(cfg.get("model"), dict):
+        try:
+            conf = RetrievalConf.from_dict(cfg["model"])
+        except SlicecliError as exc:
+            raise SlicecliError(f"bad config in retrieval checkpoint: {exc}", path=path) from None
+    else:  # not ours, or a plain state_dict: the key check below says what does not fit
+        conf = make_conf("tiny")
+    sd = extract_state_dict(obj, path)
+    model = make_model(conf)
+    check_state_dict(model, sd, path, what=f"retrieval encoder ({conf.name})")
+    model.load_state_dict(sd, strict=True)
+    model.eval()
+    return model, obj
+
+
+def file_digest(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------------------------
+# training
+
+def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resume=False, threads=None,
+         progress=True, console=None) -> dict:
+    """Train (or continue) the retrieval encoder; returns the last epoch's metrics.
+
+    With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
+    from slicecli.learned.checkpoint import read_checkpoint
+    from slicecli.learned.train import set_deterministic
+
+    torch = _torch()
+    sets = dict(sets or {})
+    ckpt = None
+    if resume:
+        if not Path(out).exists():
+            raise SlicecliError("--resume: no checkpoint to resume from", path=out)
+        ckpt = read_checkpoint(out)
+        cfg = ckpt.get("config") or {}
+        if cfg.get("kind") != KIND:
+            raise SlicecliError("--resume: not a retrieval-encoder checkpoint", path=out)
+        d = dict(cfg["model"])
+        if "epochs" in sets:
+            d["epochs"] = sets["epochs"]
+        conf = RetrievalConf.from_dict(d)
+        start_epoch = int(ckpt.get("epoch", -1)) + 1
+    else:
+        conf = make_conf(config, sets)
+        start_epoch = 0
+    set_deterministic(conf.seed, threads)
+    root = Path(root)
+    for city in cities:
+        if not (root / city).is_dir():
+            raise SlicecliError(f"no city directory {city}", path=root)
+    make_model(conf)  # refuses a non-runnable config before minutes of image decoding
+    from rich.console import Console
+
+    con = console or Console(stderr=True, highlight=False, soft_wrap=True)
+    t_load = time.perf_counter()
+    cache = {}
+    train = build_data(root, cities, split, conf, limit=conf.limit, tile_cache=cache, progress=progress)
+    val = None
+    if val_split and str(val_split).lower() != "none":
+        val = build_data(root, cities, val_split, conf, limit=conf.val_limit, tile_cache=cache, progress=progress)
+    con.print(f"loaded {len(train.panos)} training panoramas, {len(val.panos) if val else 0} validation panoramas, "
+              f"{train.n_tiles} tiles in {time.perf_counter() - t_load:.0f} s")
+
+    config_d = {"kind": KIND, "model": conf.to_dict(),
+                "data": {"root": str(root), "cities": list(cities), "split": split, "val_split": val_split,
+                         "panoramas": len(train.panos), "val_panoramas": len(val.panos) if val else 0,
+                         "tiles": int(train.n_tiles)}}
+    return fit(conf, train, val, out, ckpt=ckpt, start_epoch=start_epoch, config_d=config_d, progress=progress,
+               console=con)
+
+
+def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start_epoch=0, config_d=None,
+        progress=True, console=None) -> dict:
+    """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
+    from rich.console import Console
+
+    from slicecli.learned.checkpoint import check_state_dict, extract_state_dict, save_checkpoint
+
+    torch = _torch()
+    con = console or Console(stderr=True, highlight=False, soft_wrap=True)
+    config_d = config_d or {"kind": KIND, "model": conf.to_dict()}
+    torch.manual_seed(int(conf.seed))
+    model = make_model(conf)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+    history = []
+    if ckpt is not None:
+        sd = extract_state_dict(ckpt, out)
+        check_state_dict(model, sd, out, what="retrieval encoder")
+        model.load_state_dict(sd)
+        if ckpt.get("optimizer"):
+            optimizer.load_state_dict(ckpt["optimizer"])
+        else:
+            con.print(f"{out}: no optimizer state, resuming with a fresh optimizer")
+        history = list((ckpt.get("metrics") or {}).get("history", []))
+    metrics = (ckpt or {}).get("metrics") or {}
+    if start_epoch >= conf.epochs:
+        return metrics
+    steps = len(make_batches(len(train.panos), conf.batch_size, np.random.default_rng([conf.seed, 0]),
+                             positives=train.positive,
+                             xy=train.xy if conf.gps_sampling else None, neighbours=conf.gps_neighbours))
+    bar = None
+    if progress:
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                   TimeRemainingColumn)
+
+        bar = Progress(TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                       TimeElapsedColumn(), TimeRemainingColumn(), console=con, transient=False)
+    try:
+        if bar:
+            bar.start()
+            task = bar.add_task("train", total=(conf.epochs - start_epoch) * steps, info="")
+        for epoch in range(start_epoch, conf.epochs):
+            t0 = time.perf_counter()
+            rng = np.random.default_rng([int(conf.seed), epoch])
+            batches = make_batches(len(train.panos), conf.batch_size, rng, positives=train.positive,
+                                   xy=train.xy if conf.gps_sampling else None, neighbours=conf.gps_neighbours)
+            losses = []
+            for s, idx in enumerate(batches):
+                for gr in optimizer.param_groups:
+                    gr["lr"] = lr_at(conf, epoch * steps + s, steps)
+                arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
+                pairs = [augment_pair(train.panos[i], train.tiles[train.positive[i]], conf, arng) for i in idx]
+                loss = train_step(model, optimizer, np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]),
+                                  conf)
+                losses.append(loss)
+                if bar:
+                    bar.update(task, advance=1, info=f"epoch {epoch + 1}/{conf.epochs} loss {loss:.3f}")
+            train_m = {"loss": float(np.mean(losses)) if losses else float("nan"), "steps": len(losses),
+                       "logit_scale": float(model.logit_scale.detach().exp())}
+            val_m, fit_m = {}, {}
+            if val is not None and ((epoch + 1) % conf.val_every == 0 or epoch + 1 == conf.epochs):
+                val_m, t_emb = evaluate(model, val)
+                fit_m, _ = evaluate(model, train, t_emb if train.tiles is val.tiles else None)
+            metrics = {"epoch": epoch, "train": {**train_m, **{f"fit_{k}": v for k, v in fit_m.items()}},
+                       "val": val_m, "seconds": time.perf_counter() - t0, "parameters": n_parameters(model)}
+            history.append(metrics)
+            metrics = {**metrics, "history": history}
+            save_checkpoint(out, model, config=config_d, epoch=epoch, optimizer=optimizer, metrics=metrics)
+            line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"
+            if val_m:
+                line += (f"; val R@1 {val_m['R@1']:.2f} R@5 {val_m['R@5']:.2f} R@10 {val_m['R@10']:.2f} "
+                         f"R@1% {val_m['R@1%']:.2f} (of {val_m['tiles']} tiles); train R@1 {fit_m['R@1']:.2f} "
+                         f"R@1% {fit_m['R@1%']:.2f}")
+            line += f" ({metrics['seconds']:.0f} s) -> {out}"
+            (bar.console if bar else con).print(line)
+    finally:
+        if bar:
+            bar.stop()
+    return metrics

@@ -1,0 +1,237 @@
+"""The learned retrieval encoder: network, loss, batches, checkpoints, `train retrieval` and
+`retrieve --encoder learned` on the committed sample, and the shipped model's card."""
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from _helpers import run_cli  # noqa: E402
+from slicecli.errors import SlicecliError  # noqa: E402
+from slicecli.retrieval import learned as L  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+ROOT = REPO / "sample_data" / "vigor_synth"
+WEIGHTS = REPO / "sample_data" / "models" / "retrieval_tiny.pt"
+CARD = REPO / "sample_data" / "models" / "retrieval_tiny.md"
+# a very small network: the tests check plumbing, not accuracy
+SMALL = {"pano_size": [32, 64], "tile_size": 32, "widths": [8, 16], "depths": [1, 1], "groups": 4, "dim": 16}
+SETS = [a for k, v in SMALL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _model(**kw):
+    torch.manual_seed(0)
+    return L.make_model(L.make_conf("tiny", {**SMALL, **kw}))
+
+
+def _batch(conf, n=4, seed=0):
+    rng = np.random.default_rng(seed)
+    H, W = conf.pano_size
+    return (rng.integers(0, 255, (n, H, W, 3), dtype=np.uint8),
+            rng.integers(0, 255, (n, conf.tile_size, conf.tile_size, 3), dtype=np.uint8))
+
+
+def test_shapes_unit_norm_and_gradients_reach_every_parameter():
+    m = _model()
+    P, T = _batch(m.conf)
+    q, t = m(L.to_tensor(P)), m(L.to_tensor(T))
+    assert q.shape == (4, 16) and t.shape == (4, 16)
+    assert torch.allclose(q.norm(dim=1), torch.ones(4), atol=1e-5)
+    loss = L.symmetric_infonce(q, t, m.logit_scale, 0.1)
+    loss.backward()
+    for name, p in m.named_parameters():
+        assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
+    assert math.isclose(float(m.logit_scale.detach()), math.log(1 / 0.07), rel_tol=1e-6)
+
+
+def test_loss_matches_the_closed_form_on_a_2x2_case():
+    # q t^T = [[0.6, 0], [0.8, 1]]; scale 10 -> logits [[6, 0], [8, 10]]
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    t = torch.tensor([[0.6, 0.8], [0.0, 1.0]])
+    got = float(L.symmetric_infonce(q, t, torch.tensor(math.log(10.0)), 0.1))
+    sp = lambda x: math.log1p(math.exp(-x))  # noqa: E731  -log p of the class ahead by margin x
+    # label smoothing 0.1 over 2 classes: weight 0.95 on the target, 0.05 on the other;
+    # -log p(other) = margin + sp(margin)
+    def row(margin):  # margin = target logit - other logit
+        return 0.95 * sp(margin) + 0.05 * (margin + sp(margin))
+    q2t = (row(6.0 - 0.0) + row(10.0 - 8.0)) / 2  # rows [6, 0] (target 0), [8, 10] (target 1)
+    t2q = (row(6.0 - 8.0) + row(10.0 - 0.0)) / 2  # columns [6, 8] (target 0), [0, 10] (target 1)
+    assert abs(got - 0.5 * (q2t + t2q)) < 1e-6
+
+
+def test_one_step_lowers_the_loss_on_a_fixed_batch():
+    m = _model(jitter=0.0)
+    P, T = _batch(m.conf, n=6)
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-2, weight_decay=0.0)
+
+    def loss():
+        m.eval()
+        with torch.no_grad():
+            return float(L.symmetric_infonce(m(L.to_tensor(P)), m(L.to_tensor(T)), m.logit_scale, 0.1))
+
+    before = loss()
+    L.train_step(m, opt, P, T, m.conf)
+    assert loss() < before
+
+
+def test_augmentation_keeps_the_pair_consistent():
+    """A red mark north of the tile centre and at the panorama's centre column (azimuth 0)
+    must stay at the same azimuth in both views after flip / rotation."""
+    conf = L.make_conf("tiny", {**SMALL, "jitter": 0.0})
+    H, W = conf.pano_size
+    T = conf.tile_size
+    for seed in range(12):
+        pano = np.zeros((H, W, 3), np.uint8)
+        tile = np.zeros((T, T, 3), np.uint8)
+        pano[:, W // 2 + 3] = 255  # a little east of north: flips are visible
+        tile[2, T // 2 + 3] = 255
+        p, t = L.augment_pair(pano, tile, conf, np.random.default_rng(seed))
+        u = int(np.flatnonzero(p[0, :, 0])[0])
+        az_p = 360.0 * (u + 0.5 - W / 2) / W
+        r, c = np.argwhere(t[..., 0])[0]
+        az_t = math.degrees(math.atan2(c + 0.5 - T / 2, T / 2 - (r + 0.5)))
+        assert abs((az_p - az_t + 180) % 360 - 180) < 8.0, (seed, az_p, az_t)
+
+
+def test_gps_batches_are_neighbours_without_duplicate_positives():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 1000, (50, 2))
+    pos = np.arange(50)
+    pos[1] = pos[0]  # two queries with one positive
+    b = L.make_batches(50, 8, np.random.default_rng(1), positives=pos, xy=xy, neighbours=7)
+    flat = [i for bb in b for i in bb]
+    assert sorted(flat) == list(range(50)) and all(len(bb) >= 2 for bb in b)
+    assert all(len({pos[i] for i in bb}) == len(bb) for bb in b)
+    spread = np.mean([np.ptp(xy[bb], axis=0).max() for bb in b[:4]])
+    rand = L.make_batches(50, 8, np.random.default_rng(1), positives=pos)
+    assert spread < np.mean([np.ptp(xy[bb], axis=0).max() for bb in rand[:4]])
+
+
+def test_unknown_setting_and_paper_config_are_one_line_errors():
+    with pytest.raises(SlicecliError, match="unknown retrieval setting.*learning_rate"):
+        L.make_conf("tiny", {"learning_rate": 1})
+    with pytest.raises(SlicecliError, match="not runnable"):
+        L.make_model(L.make_conf("paper"))
+
+
+def test_checkpoint_round_trip_and_strict_loading(tmp_path):
+    from slicecli.learned.checkpoint import save_checkpoint
+    from slicecli.retrieval.encoders import make_encoder
+
+    m = _model()
+    w = tmp_path / "w.pt"
+    save_checkpoint(w, m, config={"kind": "retrieval", "model": m.conf.to_dict()}, epoch=0)
+    imgs = sorted((ROOT / "SynthA" / "satellite").glob("*.png"))[:3]
+    enc = make_encoder("learned", weights=w, progress=False)
+    a = enc.encode_tiles(imgs)
+    assert a.shape == (3, 16) and a.dtype == np.float32
+    assert np.allclose(np.linalg.norm(a, axis=1), 1, atol=1e-5)
+    ref = L.embed(m, np.stack([L.resize_rgb(np.asarray(__import__("cv2").imread(str(p))[..., ::-1]), (32, 32))
+                               for p in imgs]))
+    assert np.array_equal(a, ref)
+    # a DDP-prefixed plain state_dict of the default tiny net loads too
+    big = L.make_model(L.make_conf("tiny"))
+    torch.save({f"module.{k}": v for k, v in big.state_dict().items()}, tmp_path / "ddp.pt")
+    assert make_encoder("learned", weights=tmp_path / "ddp.pt", progress=False).dim == 128
+    # wrong files: one line naming the file and the keys
+    torch.save({"weight": torch.zeros(3), "bias": torch.zeros(2)}, tmp_path / "random.pt")
+    with pytest.raises(SlicecliError) as ei:
+        make_encoder("learned", weights=tmp_path / "random.pt")
+    msg = str(ei.value)
+    assert str(tmp_path / "random.pt") in msg and "missing" in msg and "unexpected" in msg and "\n" not in msg
+    slice_ck = REPO / "sample_data" / "models" / "slice_tiny.pt"
+    with pytest.raises(SlicecliError) as ei:
+        make_encoder("learned", weights=slice_ck)
+    assert str(slice_ck) in str(ei.value) and "unexpected" in str(ei.value) and "\n" not in str(ei.value)
+    other = _model(dim=8)
+    sd = {k: v for k, v in other.state_dict().items()}
+    torch.save({"config": {"kind": "retrieval", "model": m.conf.to_dict()}, "state_dict": sd}, tmp_path / "shape.pt")
+    with pytest.raises(SlicecliError, match="shape mismatch"):
+        make_encoder("learned", weights=tmp_path / "shape.pt")
+    # fingerprints differ with the weights
+    assert enc.fingerprint() != make_encoder("learned", weights=tmp_path / "ddp.pt").fingerprint()
+
+
+def _train(capsys, out, *extra):
+    return run_cli(capsys, "train", "retrieval", "--root", ROOT, "--city", "SynthA", "--config", "tiny",
+                   "--epochs", 1, "--out", out, "--threads", 1, "--no-progress", "--set", "limit=6",
+                   "--set", "batch_size=4", *SETS, *extra)
+
+
+def test_train_cli_then_retrieve_and_index_refusal(capsys, tmp_path):
+    w = tmp_path / "w.pt"
+    code, _, err = _train(capsys, w)
+    assert code == 0, err
+    assert "epoch 1/1" in err and "val R@1" in err and "(of 144 tiles)" in err and w.exists()
+    ck = torch.load(w, weights_only=True)
+    assert set(ck) >= {"config", "state_dict", "epoch", "optimizer", "metrics"}
+    assert ck["config"]["kind"] == "retrieval" and ck["config"]["model"]["tile_size"] == 32
+    assert ck["metrics"]["val"]["queries"] == 12 and ck["metrics"]["val"]["tiles"] == 144
+    # resume to 2 epochs continues at epoch 2
+    code, _, err = _train(capsys, w, "--resume", "--epochs", 2, "--val-split", "none")
+    assert code == 0, err
+    assert "epoch 2/2" in err and "epoch 1/2" not in err and torch.load(w, weights_only=True)["epoch"] == 1
+    # retrieve with it; an index built by polar is refused
+    out = tmp_path / "ret.csv"
+    idx = tmp_path / "t.faiss"
+    code, _, err = run_cli(capsys, "retrieve", "--root", ROOT, "--city", "SynthA", "--encoder", "learned",
+                           "--weights", w, "--encoder-opt", "threads=1", "--out", out, "--no-progress")
+    assert code == 0, err
+    assert "encoder learned (dim 16)" in err
+    m = json.loads((tmp_path / "ret.metrics.json").read_text())
+    assert m["queries"] == 12 and m["tiles"] == 144 and m["fingerprint"].startswith("learned:")
+    code, _, err = run_cli(capsys, "retrieve", "--root", ROOT, "--city", "SynthA", "--encoder", "polar",
+                           "--index", idx, "--out", out, "--no-progress")
+    assert code == 0, err
+    code, _, err = run_cli(capsys, "retrieve", "--root", ROOT, "--city", "SynthA", "--encoder", "learned",
+                           "--weights", w, "--index", idx, "--out", out, "--no-progress")
+    assert code == 2 and "index was built with encoder 'polar" in err and len(err.strip().splitlines()) == 1
+
+
+def test_same_seed_same_weights_and_bad_settings(capsys, tmp_path):
+    sds = []
+    for name in ("a.pt", "b.pt"):
+        code, _, err = _train(capsys, tmp_path / name, "--val-split", "none", "--set", "limit=4")
+        assert code == 0, err
+        sds.append(torch.load(tmp_path / name, weights_only=True)["state_dict"])
+    assert all(torch.equal(sds[0][k], sds[1][k]) for k in sds[0])
+    code, _, err = _train(capsys, tmp_path / "c.pt", "--set", "learning_rate=1")
+    assert code == 2 and "unknown retrieval setting(s) learning_rate" in err
+    code, _, err = _train(capsys, tmp_path / "c.pt", "--config", "paper")
+    assert code == 2 and "not runnable" in err and len(err.strip().splitlines()) == 1
+
+
+# the card's machine-checked line (see the model card, "Reference: the committed sample")
+LINE = re.compile(r"REFERENCE: city (\w+), split (\w+): R@1 ([0-9.]+) R@5 ([0-9.]+) R@10 ([0-9.]+) "
+                  r"R@1% ([0-9.]+) \((\d+) queries x (\d+) tiles\)")
+
+
+def test_shipped_weights_reproduce_the_model_card(capsys, tmp_path):
+    if not WEIGHTS.exists():
+        pytest.skip("no shipped retrieval model")
+    assert CARD.exists() and WEIGHTS.stat().st_size <= 5e6
+    m = LINE.search(CARD.read_text())
+    assert m, "model card lacks its REFERENCE line"
+    out = tmp_path / "ret.csv"
+    code, _, err = run_cli(capsys, "retrieve", "--root", ROOT, "--city", m.group(1), "--split", m.group(2),
+                           "--encoder", "learned", "--weights", WEIGHTS, "--encoder-opt", "threads=1",
+                           "--out", out, "--no-progress")
+    assert code == 0, err
+    got = json.loads((tmp_path / "ret.metrics.json").read_text())
+    assert (got["queries"], got["tiles"]) == (int(m.group(7)), int(m.group(8)))
+    # float differences on another CPU can swap near-ties: one query of slack
+    tol = 100.0 / got["queries"] + 1e-6
+    for k, g in (("R@1", 3), ("R@5", 4), ("R@10", 5), ("R@1%", 6)):
+        assert abs(got[k] - float(m.group(g))) <= tol, (k, got[k], m.group(g))

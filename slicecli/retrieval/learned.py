@@ -92,7 +92,7 @@ class RetrievalConf:
     dim: int = 128
     epochs: int = 40
     batch_size: int = 32
-    lr: float = 2e-3
+    lr: float = 5e-4  # 2e-3 collapsed every embedding to one point on SynthC (loss stuck at ln B)
     weight_decay: float = 0.05
     warmup_epochs: int = 2
     lr_min_frac: float = 0.02

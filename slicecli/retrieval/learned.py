@@ -103,7 +103,7 @@ class RetrievalConf:
     flip: bool = True
     rot90: bool = True
     jitter: float = 0.2
-    val_every: int = 1
+    val_every: int = 5  # a validation encodes every tile of the city: 4x an epoch of tiny training on SynthC
     limit: int | None = None
     val_limit: int | None = None
     seed: int = 0

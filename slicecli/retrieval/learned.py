@@ -540,7 +540,7 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
     from slicecli.learned.checkpoint import read_checkpoint
     from slicecli.learned.train import set_deterministic
 
-    torch = _torch()
+    _torch()  # a missing torch is a one-line error before anything else
     sets = dict(sets or {})
     ckpt = None
     if resume:

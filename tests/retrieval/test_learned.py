@@ -128,7 +128,7 @@ def test_unknown_setting_and_paper_config_are_one_line_errors():
 
 def test_checkpoint_round_trip_and_strict_loading(tmp_path):
     from slicecli.learned.checkpoint import save_checkpoint
-    from slicecli.retrieval.encoders import make_encoder
+    from slicecli.retrieval.encoders import make_encoder, read_rgb
 
     m = _model()
     w = tmp_path / "w.pt"
@@ -138,8 +138,7 @@ def test_checkpoint_round_trip_and_strict_loading(tmp_path):
     a = enc.encode_tiles(imgs)
     assert a.shape == (3, 16) and a.dtype == np.float32
     assert np.allclose(np.linalg.norm(a, axis=1), 1, atol=1e-5)
-    ref = L.embed(m, np.stack([L.resize_rgb(np.asarray(__import__("cv2").imread(str(p))[..., ::-1]), (32, 32))
-                               for p in imgs]))
+    ref = L.embed(m, np.stack([L.resize_rgb(read_rgb(p), (32, 32)) for p in imgs]))
     assert np.array_equal(a, ref)
     # a DDP-prefixed plain state_dict of the default tiny net loads too
     big = L.make_model(L.make_conf("tiny"))

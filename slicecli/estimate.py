@@ -49,7 +49,7 @@ class ImageLocalizeConf:
     single_shot: bool = True
     camera_height_m: float | None = None  # None: meta.json's value, else 2.5 m
     workers: int = 1
-    batch: int = 8  # pairs per estimator call (learned estimators batch them in one forward pass)
+    batch: int | None = None  # pairs per call of a batching estimator (ccvpe); None: 8 on a GPU, 1 on the CPU
     skip_bad: bool = False
     resume: bool = False
     tau: float = 0.0
@@ -389,7 +389,7 @@ def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, c
     with open(journal, "a", encoding="utf-8") as jf:
         from slicecli.estimators import BATCHED
 
-        chunk = max(1, conf.batch) if conf.estimator in BATCHED else 1
+        chunk = max(1, conf.batch or _auto_batch(conf)) if conf.estimator in BATCHED else 1
         for rec in _map(todo, conf_d, info_d, conf.workers, progress, console, chunk):
             if "error" in rec:
                 if not conf.skip_bad:
@@ -405,6 +405,20 @@ def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, c
     summary = write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skipped + errors,
                             time.perf_counter() - t_start)
     return {**paths, "summary": summary, "skipped": skipped + errors}
+
+
+def _auto_batch(conf) -> int:
+    """Pairs per forward pass when --batch is not given: 8 on a GPU; 1 on the CPU, where the
+    tiny net's convolutions are compute-bound and batching measured no gain
+    (benchmarks/bench_learned.py)."""
+    dev = str((conf.estimator_conf or {}).get("device") or "auto")
+    if dev.startswith("cuda"):
+        return 8
+    if dev == "auto":
+        import torch
+
+        return 8 if torch.cuda.is_available() else 1
+    return 1
 
 
 def _map(todo, conf_d, info_d, workers, progress, console, chunk: int = 1):

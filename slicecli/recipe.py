@@ -189,7 +189,7 @@ class Runner:
         lconf = dict(self.r.get("localize", {}))
         topk = int(lconf.pop("topk", 1))
         est = dict(lconf.get("estimator_conf", {}))
-        for key in ("weights", "path"):  # files named in a recipe are relative to the recipe
+        for key in ("weights", "single_weights", "path"):  # files named in a recipe are relative to the recipe
             if isinstance(est.get(key), str) and not Path(est[key]).is_absolute():
                 est[key] = str(self.base / est[key])
         if est:

@@ -28,8 +28,9 @@ import click
 @click.option("--single-shot/--no-single-shot", default=True, show_default=True,
               help="Also run the single-shot baseline (OUT.single.csv).")
 @click.option("--workers", type=int, default=1, show_default=True)
-@click.option("--batch", type=int, default=8, show_default=True,
-              help="Pairs per forward pass of a learned estimator (ccvpe); others run pair by pair.")
+@click.option("--batch", type=click.IntRange(min=1), default=None,
+              help="Pairs per forward pass of a learned estimator (ccvpe) [default: 8 on a GPU, 1 on the CPU]; "
+                   "others run pair by pair.")
 @click.option("--resume", is_flag=True, help="Skip pairs already in OUT.journal.jsonl.")
 @click.option("--limit", type=int, default=None, help="Only the first N pairs.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,

@@ -40,3 +40,30 @@ def test_shipped_weights_reproduce_the_model_card(capsys, tmp_path):
     assert abs(np.median(e) - med) < 0.3
     assert abs(100 * np.mean(e < 3) - share) <= 100 * 2 / e.size
     assert abs(np.median(d) - ori) < 1.0
+
+
+PANO = REPO / "sample_data" / "models" / "pano_tiny.pt"
+PANO_CARD = REPO / "sample_data" / "models" / "pano_tiny.md"
+PANO_LINE = re.compile(r"REFERENCE: city (\w+), split (\w+), first (\d+) panoramas, rotation noise (\d+), seed (\d+): "
+                       r"median single-shot camera error ([0-9.]+) m, median single-shot heading error ([0-9.]+) deg")
+
+
+def test_shipped_panorama_weights_reproduce_their_model_card(capsys, tmp_path):
+    assert PANO.exists() and PANO.stat().st_size < 10e6
+    m = PANO_LINE.search(PANO_CARD.read_text())
+    assert m, "model card lacks its REFERENCE line"
+    city, split, limit, noise, seed = m.group(1), m.group(2), m.group(3), m.group(4), m.group(5)
+    med, ori = float(m.group(6)), float(m.group(7))
+    out = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", ROOT, "--city", city, "--split", split, "--estimator", "ccvpe",
+                           "--estimator-set", f"weights={WEIGHTS}", "--estimator-set", f"single_weights={PANO}",
+                           "--estimator-set", "device=cpu", "--limit", limit, "--rotation-noise", noise, "--seed", seed,
+                           "--out", out)
+    assert code == 0, err
+    ss = list(csv.DictReader(open(tmp_path / "loc.single.csv")))
+    assert len(ss) == int(limit)
+    e = np.array([float(r["loc_err_m"]) for r in ss])
+    d = np.array([float(r["ori_err_deg"]) for r in ss])
+    # an argmax moving by one output pixel (0.55 m here) on a near-tie is the CPU float tolerance
+    assert abs(np.median(e) - med) < 0.6
+    assert abs(np.median(d) - ori) < 1.0

@@ -98,7 +98,7 @@ class RetrievalConf:
     lr_min_frac: float = 0.02
     label_smoothing: float = 0.1
     logit_scale_init: float = math.log(1 / 0.07)
-    gps_sampling: bool = True
+    gps_sampling: bool = False  # Sample4Geo's GPS batches: no measurable gain on SynthC (model card), so opt-in
     gps_neighbours: int = 16
     flip: bool = True
     rot90: bool = True
@@ -144,7 +144,7 @@ CONFIGS = {
     # Sample4Geo on VIGOR (SPEC 5.5, the paper's retrieval stage); documented, not runnable here.
     "paper": {"backbone": "convnext_base", "pano_size": (384, 768), "tile_size": 384, "dim": 1024,
               "epochs": 40, "batch_size": 128, "lr": 1e-4, "weight_decay": 0.01, "warmup_epochs": 1,
-              "gps_neighbours": 64, "rot90": True, "jitter": 0.0},
+              "gps_sampling": True, "gps_neighbours": 64, "rot90": True, "jitter": 0.0},
 }
 
 

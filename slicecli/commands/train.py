@@ -17,12 +17,14 @@ def train():
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
               help="Held-out split for the per-epoch validation metric ('none' to skip).")
-@click.option("--config", "config", type=click.Choice(["tiny", "paper"]), default="tiny", show_default=True,
-              help="Named network config (tiny: pure torch, CPU; paper: timm efficientnet_b0, 512 px).")
+@click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "paper"]), default="tiny", show_default=True,
+              help="Named network config (tiny: pure torch, CPU; tiny-pano: the same on the whole panorama, the "
+                   "single-shot baseline; paper: timm efficientnet_b0, 512 px).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a network or training setting, e.g. --set lr=0.001 --set orientation_bins=16.")
-@click.option("--supervision", type=click.Choice(["scene", "camera"]), default="scene", show_default=True,
-              help="Target of each slice: its scene position from depth (the paper's) or the camera (ablation).")
+@click.option("--supervision", type=click.Choice(["scene", "camera"]), default=None,
+              help="Target of each slice: its scene position from depth (the paper's) or the camera (ablation) "
+                   "[default: scene; camera for tiny-pano].")
 @click.option("--epochs", type=int, required=True, help="Number of epochs (with --resume: the new total).")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Checkpoint W.pt, rewritten every epoch.")
 @click.option("--resume", is_flag=True, help="Continue from --out (its config wins over --config/--set).")
@@ -41,13 +43,15 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
 
     con = Console(stderr=True, highlight=False, soft_wrap=True)
     overrides = parse_kv(sets, "--set")
+    supervision = supervision or ("camera" if config == "tiny-pano" else "scene")
     for k, v in (("supervision", supervision), ("epochs", epochs), ("seed", seed)):
         overrides.setdefault(k, v)
     m = tr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
                 device=device, progress=not no_progress, console=con)
     val = m.get("val") or {}
     if val:
-        con.print(f"final: median slice scene-position error {val['median_err_m']:.2f} m "
+        what = "camera" if m.get("ground") == "panorama" else "slice scene-position"
+        con.print(f"final: median {what} error {val['median_err_m']:.2f} m "
                   f"({100 * val['share_lt3m']:.1f} % < 3 m), median heading error {val['median_ori_deg']:.1f} deg")
     con.print(f"wrote {out}")
 

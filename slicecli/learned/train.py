@@ -359,7 +359,7 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
             train_m = {k: v / max(count, 1) for k, v in sums.items()}
             val_m = evaluate(model, vset, net, device)
             metrics = {"epoch": epoch, "train": train_m, "val": val_m, "seconds": time.perf_counter() - t0,
-                       "parameters": n_parameters(model)}
+                       "parameters": n_parameters(model), "ground": net.ground}
             history.append(metrics)
             metrics = {**metrics, "history": history}
             save_checkpoint(out, model, config=config_d, epoch=epoch, optimizer=optimizer, metrics=metrics)

@@ -64,3 +64,27 @@ def test_bad_settings_are_one_line_errors(capsys, tmp_path):
     code, _, err = run_cli(capsys, "train", "slice", "--root", tmp_path, "--city", "Nowhere", "--epochs", 1,
                            "--out", tmp_path / "w.pt")
     assert code == 2 and "no city directory" in err
+
+
+def test_tiny_pano_trains_on_the_camera_and_gives_the_single_shot_pose(capsys, tmp_path):
+    w, wp = tmp_path / "w.pt", tmp_path / "pano.pt"
+    code, _, err = _train(capsys, w, "--val-split", "none")
+    assert code == 0, err
+    code, _, err = run_cli(capsys, "train", "slice", "--root", ROOT, "--city", "SynthA", "--config", "tiny-pano",
+                           "--epochs", 1, "--out", wp, "--threads", 1, "--no-progress", "--set", "limit=2",
+                           "--set", "val_limit=1", *SETS)
+    assert code == 0, err
+    assert "val median camera error" in err and "final: median camera error" in err
+    ck = torch.load(wp, weights_only=True)
+    assert ck["config"]["train"]["supervision"] == "camera" and ck["config"]["model"]["ground"] == "panorama"
+    loc = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", ROOT, "--city", "SynthA", "--estimator", "ccvpe",
+                           "--estimator-set", f"weights={w}", "--estimator-set", f"single_weights={wp}",
+                           "--estimator-set", "threads=1", "--limit", 2, "--out", loc)
+    assert code == 0, err
+    rows = list(csv.DictReader(open(tmp_path / "loc.single.csv")))
+    assert len(rows) == 2 and all(np.isfinite(float(r["loc_err_m"])) and 0 < float(r["score"]) <= 1 for r in rows)
+    # scene supervision for a whole-panorama net is refused in one line
+    code, _, err = run_cli(capsys, "train", "slice", "--root", ROOT, "--city", "SynthA", "--config", "tiny-pano",
+                           "--supervision", "scene", "--epochs", 1, "--out", tmp_path / "x.pt", "--no-progress")
+    assert code != 0 and "--supervision camera" in err and len(err.strip().splitlines()) == 1

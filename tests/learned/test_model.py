@@ -159,3 +159,43 @@ def test_paper_net_builds():
     conf = M.make_conf("paper", {"pretrained": False, "tile_size": 128, "slice_size": 64, "out_size": 128})
     out = M.SliceNet(conf)(torch.randn(1, 3, 64, 64), torch.randn(1, 3, 128, 128))
     assert out["heatmap"].shape == (1, 128, 128) and len(out["matching"]) == 4
+
+
+def test_paper_wiring_on_a_stand_in_for_timm(monkeypatch):
+    """timm does not import here, so the paper config's wiring (4 matching levels at strides
+    4..32, 16 bins, 64-d descriptors, decoder to out_size) is checked against a stand-in with
+    efficientnet_b0's published feature pyramid: channels 16/24/40/112/320 at strides 2..32."""
+    import sys
+    import types
+
+    calls = []
+
+    class Pyramid(torch.nn.Module):
+        channels = (16, 24, 40, 112, 320)
+
+        def __init__(self):
+            super().__init__()
+            self.convs = torch.nn.ModuleList(torch.nn.Conv2d(3, c, 1) for c in self.channels)
+            self.feature_info = types.SimpleNamespace(channels=lambda: list(self.channels))
+
+        def forward(self, x):
+            return [conv(F.avg_pool2d(x, 2 ** (j + 1))) for j, conv in enumerate(self.convs)]
+
+    def create_model(name, pretrained=False, features_only=False):
+        calls.append((name, pretrained, features_only))
+        return Pyramid()
+
+    import torch.nn.functional as F
+
+    monkeypatch.setitem(sys.modules, "timm", types.SimpleNamespace(create_model=create_model))
+    conf = M.make_conf("paper", {"pretrained": False, "tile_size": 64, "slice_size": 64, "out_size": 64})
+    net = M.SliceNet(conf)
+    assert calls == [("efficientnet_b0", False, True)] * 2  # slice and tile encoders, not shared
+    out = net(torch.randn(2, 3, 64, 64), torch.randn(2, 3, 64, 64))
+    assert out["heatmap"].shape == (2, 64, 64) and out["orientation"].shape == (2, 2, 64, 64)
+    assert [tuple(m.shape) for m in out["matching"]] == [(2, 16, 16, 16), (2, 16, 8, 8), (2, 16, 4, 4), (2, 16, 2, 2)]
+    assert [p.in_features for p in net.slice_proj] == [24, 40, 112, 320]
+    out["heatmap"].mean().backward()
+    # (the stand-in's stages are independent; stride 2, level 0, is not a matching level)
+    for enc in (net.slice_encoder, net.tile_encoder):
+        assert all(c.weight.grad is not None for c in enc.net.convs[1:]) and enc.net.convs[0].weight.grad is None

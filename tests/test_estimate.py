@@ -32,8 +32,9 @@ def _loc(path):
 def test_bev_end_to_end_outputs(tmp_path, capsys):
     out = tmp_path / "loc.csv"
     code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--estimator", "bev",
-                           "--limit", 2, "--out", out)
+                           "--limit", 2, "--out", out, "--no-progress")
     assert code == 0, err
+    assert "localizing" not in err and "2 pairs localized" in err
     p = output_paths(out)
     df = _loc(out)
     assert len(df) == 2

@@ -46,11 +46,12 @@ import click
 @click.option("--heading-from", type=click.Choice(["all", "inliers"]), default="all", show_default=True,
               help="Slices averaged for the camera heading.")
 @click.option("--skip-bad", is_flag=True, help="Skip and count malformed queries instead of stopping.")
+@click.option("--no-progress", is_flag=True, help="No progress bar (logs, batch jobs).")
 @click.option("--backend", type=click.Choice(["auto", "numpy", "numba"]), default="auto", show_default=True,
               hidden=True)
 def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
              rotation_noise, seed, single_shot, workers, batch, resume, limit, out, tau, filter_, rerank, null, heading_from,
-             skip_bad, backend):
+             skip_bad, no_progress, backend):
     """Camera pose and lg NFA per query: OSA-CVL over per-slice poses.
 
     Either from a slice-pose CSV (--slice-poses), or from images (--root, --city): slice each
@@ -92,7 +93,7 @@ def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, 
                              rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers, batch=batch,
                              skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
                              heading_from=heading_from, limit=limit, rerank=rerank)
-    res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con)
+    res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con, progress=not no_progress)
     s = res["summary"]
     _report_skipped(con, res["skipped"])
     con.print(f"{s['pairs']} pairs localized ({s['seconds']:.1f} s, median {1e3 * s['seconds_per_pair_median']:.0f} ms "

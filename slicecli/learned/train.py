@@ -267,7 +267,7 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     ``device``: cpu (deterministic), cuda..., or auto (CUDA when available)."""
     import torch
 
-    from slicecli.learned.checkpoint import read_checkpoint, save_checkpoint
+    from slicecli.learned.checkpoint import read_checkpoint
     from slicecli.learned.data import pano_samples, panorama_sample, records_from_split
     from slicecli.learned.model import SliceNet, SliceNetConf, make_conf, n_parameters
 
@@ -315,14 +315,14 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
         if ckpt.get("optimizer"):
             optimizer.load_state_dict(ckpt["optimizer"])
         else:  # a stripped checkpoint (strip_checkpoint): weights only
-            (console or _progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
+            (console or training_progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
         history = list((ckpt.get("metrics") or {}).get("history", []))
     sc = tconf.slicing()
     vset = validation_set(vrecords, tconf, net) if vrecords else []
     config_d = {"model": net.to_dict(), "train": asdict(tconf),
                 "data": {"root": str(root), "cities": cities, "split": split, "val_split": val_split,
                          "panoramas": len(records), "val_panoramas": len(vset)}}
-    bar, con = _progress(progress, console)
+    bar, con = training_progress(progress, console)
     steps = math.ceil(len(records) / tconf.batch_panos)
     metrics = (ckpt or {}).get("metrics") or {}
     if start_epoch >= tconf.epochs:
@@ -360,23 +360,33 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
             val_m = evaluate(model, vset, net, device)
             metrics = {"epoch": epoch, "train": train_m, "val": val_m, "seconds": time.perf_counter() - t0,
                        "parameters": n_parameters(model), "ground": net.ground}
-            history.append(metrics)
-            metrics = {**metrics, "history": history}
-            save_checkpoint(out, model, config=config_d, epoch=epoch, optimizer=optimizer, metrics=metrics)
             line = f"epoch {epoch + 1}/{tconf.epochs}: loss {train_m.get('loss', float('nan')):.4f}"
             if val_m:
                 what = "camera" if net.ground == "panorama" else "slice"
                 line += (f"; val median {what} error {val_m['median_err_m']:.2f} m, < 3 m {100 * val_m['share_lt3m']:.1f} %, "
                          f"median heading error {val_m['median_ori_deg']:.1f} deg")
-            line += f" ({metrics['seconds']:.0f} s) -> {out}"
-            (bar.console if bar else con).print(line)
+            metrics = end_epoch(out, model, optimizer, config_d, metrics, history, line, bar.console if bar else con)
     finally:
         if bar:
             bar.stop()
     return metrics
 
 
-def _progress(progress, console):
+def end_epoch(out, model, optimizer, config_d, metrics, history, line, printer):
+    """What both trainers do after an epoch: append ``metrics`` to ``history``, write the
+    checkpoint atomically, print ``line`` (+ time and path) on ``printer`` (the bar's console,
+    so it appears above the bar). Returns the metrics with the history, as stored."""
+    from slicecli.learned.checkpoint import save_checkpoint
+
+    history.append(metrics)
+    metrics = {**metrics, "history": history}
+    save_checkpoint(out, model, config=config_d, epoch=metrics["epoch"], optimizer=optimizer, metrics=metrics)
+    printer.print(f"{line} ({metrics['seconds']:.0f} s) -> {out}")
+    return metrics
+
+
+def training_progress(progress, console):
+    """``(bar or None, console)``: the trainers' progress bar on stderr (None when off)."""
     from rich.console import Console
 
     con = console or Console(stderr=True, highlight=False, soft_wrap=True)

@@ -589,7 +589,8 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
     """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
     from rich.console import Console
 
-    from slicecli.learned.checkpoint import check_state_dict, extract_state_dict, save_checkpoint
+    from slicecli.learned.checkpoint import check_state_dict, extract_state_dict
+    from slicecli.learned.train import end_epoch, training_progress
 
     torch = _torch()
     con = console or Console(stderr=True, highlight=False, soft_wrap=True)
@@ -613,13 +614,7 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
     steps = len(make_batches(len(train.panos), conf.batch_size, np.random.default_rng([conf.seed, 0]),
                              positives=train.positive,
                              xy=train.xy if conf.gps_sampling else None, neighbours=conf.gps_neighbours))
-    bar = None
-    if progress:
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                                   TimeRemainingColumn)
-
-        bar = Progress(TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                       TimeElapsedColumn(), TimeRemainingColumn(), console=con, transient=False)
+    bar, _ = training_progress(progress, con)
     try:
         if bar:
             bar.start()
@@ -648,16 +643,12 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
                 fit_m, _ = evaluate(model, train, t_emb if train.tiles is val.tiles else None)
             metrics = {"epoch": epoch, "train": {**train_m, **{f"fit_{k}": v for k, v in fit_m.items()}},
                        "val": val_m, "seconds": time.perf_counter() - t0, "parameters": n_parameters(model)}
-            history.append(metrics)
-            metrics = {**metrics, "history": history}
-            save_checkpoint(out, model, config=config_d, epoch=epoch, optimizer=optimizer, metrics=metrics)
             line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"
             if val_m:
                 line += (f"; val R@1 {val_m['R@1']:.2f} R@5 {val_m['R@5']:.2f} R@10 {val_m['R@10']:.2f} "
                          f"R@1% {val_m['R@1%']:.2f} (of {val_m['tiles']} tiles); train R@1 {fit_m['R@1']:.2f} "
                          f"R@1% {fit_m['R@1%']:.2f}")
-            line += f" ({metrics['seconds']:.0f} s) -> {out}"
-            (bar.console if bar else con).print(line)
+            metrics = end_epoch(out, model, optimizer, config_d, metrics, history, line, bar.console if bar else con)
     finally:
         if bar:
             bar.stop()

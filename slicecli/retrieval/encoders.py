@@ -657,6 +657,14 @@ class LearnedEncoder(Encoder):
 ENCODERS = ("polar", "precomputed", "sample4geo", "learned")
 
 
+def _known_options(options: dict, known: set, what: str) -> dict:
+    """``options`` if every key is in ``known``, else a one-line error listing both."""
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise SlicecliError(f"unknown {what} setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    return options
+
+
 def make_encoder(name: str, *, weights=None, context: EncoderContext | None = None, options: dict | None = None,
                  progress: bool = True) -> Encoder:
     """Encoder ``name`` (one of :data:`ENCODERS`). ``options``: encoder settings (polar:
@@ -672,17 +680,9 @@ def make_encoder(name: str, *, weights=None, context: EncoderContext | None = No
             raise SlicecliError(f"encoder 'precomputed' takes no settings (got {', '.join(sorted(options))})")
         enc = PrecomputedEncoder(weights)
     elif name == "sample4geo":
-        known = {"device", "batch_size", "fp16"}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise SlicecliError(f"unknown sample4geo setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        enc = Sample4GeoEncoder(weights, **options)
+        enc = Sample4GeoEncoder(weights, **_known_options(options, {"device", "batch_size", "fp16"}, "sample4geo"))
     elif name == "learned":
-        known = {"device", "batch_size", "threads"}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise SlicecliError(f"unknown learned-encoder setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        enc = LearnedEncoder(weights, **options)
+        enc = LearnedEncoder(weights, **_known_options(options, {"device", "batch_size", "threads"}, "learned-encoder"))
     else:
         raise SlicecliError(f"unknown encoder {name!r}; choose one of {', '.join(ENCODERS)}")
     enc.progress = progress

@@ -168,11 +168,6 @@ def _read_image(path: Path, kind: str):
     return img
 
 
-def process_pair(task):
-    """Worker: one pair -> a JSON-able record, or ``{"error": message}`` for bad input."""
-    return process_batch([task])[0]
-
-
 def process_batch(tasks):
     """Worker: a chunk of pairs -> one record (or ``{"error": ...}``) per task, in order.
     Estimators with ``run_many`` (the learned ones) see the whole chunk at once, so a network
@@ -260,9 +255,6 @@ def _finish(rec, poses, ss, seconds):
     rec = {**rec, "xy": np.asarray(poses.xy).round(6).tolist(), "heading": np.asarray(poses.heading).round(6).tolist(),
            "score": [None if not np.isfinite(v) else round(float(v), 6) for v in np.asarray(poses.score)],
            "seconds": seconds}
-    # keep the record's key order as before (readers do not care; diffs of journals do)
-    rec = {k: rec[k] for k in ("query_id", "ref_id", "rank", "retrieval_score", "positive", "rotation", "gt_x",
-                               "gt_y", "gt_heading", "xy", "heading", "score", "scene", "seconds")}
     if ss is not None:
         rec["single"] = {"x": ss.x, "y": ss.y, "heading": ss.heading, "score": ss.score}
     return rec

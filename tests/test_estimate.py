@@ -190,7 +190,11 @@ def test_rerank_writes_the_lowest_meaningful_candidate_per_query(tmp_path, capsy
 
 def test_learned_estimator_batches_pairs_and_a_bad_pair_skips_alone(tmp_path, capsys, city_copy):
     """--batch N: the ccvpe estimator sees N pairs per forward pass; the records equal the
-    pair-by-pair ones, and a bad pair inside a batch is skipped alone (--skip-bad)."""
+    pair-by-pair ones, and a bad pair inside a batch is skipped alone (--skip-bad).
+
+    In float32 the CPU's convolution library picks other kernels for other batch sizes (seen:
+    1.5e-3 deg apart with AVX-512), so the check runs in float64, where kernel choice moves a
+    result by ~1e-12: the two runs must then agree to the CSV's written precision."""
     torch = pytest.importorskip("torch")
     import cv2
 
@@ -203,7 +207,7 @@ def test_learned_estimator_batches_pairs_and_a_bad_pair_skips_alone(tmp_path, ca
     for path, conf in ((w, small_conf()), (ws, small_conf(ground="panorama", ground_cols=4))):
         save_checkpoint(path, SliceNet(conf), config={"model": conf.to_dict()}, epoch=0)
     args = ["localize", "--root", city_copy, "--city", CITY, "--estimator", "ccvpe", "--estimator-set", f"weights={w}",
-            "--estimator-set", f"single_weights={ws}", "--estimator-set", "threads=1", "--limit", 5]
+            "--estimator-set", f"single_weights={ws}", "--estimator-set", "threads=1", "--estimator-set", "precision=float64", "--limit", 5]
     runs = {}
     for b in (1, 3):
         out = tmp_path / f"b{b}.csv"
@@ -215,7 +219,8 @@ def test_learned_estimator_batches_pairs_and_a_bad_pair_skips_alone(tmp_path, ca
         a, b = runs[1][k], runs[3][k]
         assert len(a) == len(b) > 0 and list(a.query_id) == list(b.query_id)
         num = [c for c in a.columns if a[c].dtype.kind == "f"]
-        assert np.allclose(a[num].to_numpy(), b[num].to_numpy(), atol=1e-4, equal_nan=True)
+        # float64 kernels agree to ~1e-12; the CSV's 6 decimals then differ by one unit at most
+        assert np.allclose(a[num].to_numpy(), b[num].to_numpy(), rtol=0, atol=1.0001e-6, equal_nan=True)
     assert len(runs[1][1]) == 5  # a single-shot pose per pair from the whole-panorama net
     # break the second pair's tile: with batches of 3 only that pair goes
     split = (city_copy / "splits" / CITY / "same_area_balanced_test.txt").read_text().split()

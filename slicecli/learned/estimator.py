@@ -16,7 +16,8 @@ has no single-shot pose.
 Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint path, required), ``config``
 (``tiny``/``paper``: only for plain state_dicts without a config), ``single_weights`` (the
 whole-panorama checkpoint, optional), ``device`` (auto|cpu|cuda...), ``threads`` (CPU threads,
-default: torch's).
+default: torch's), ``precision`` (``float32``, the default, or ``float64``: slower, but the
+numbers no longer depend on which convolution kernels the CPU's library picks for a batch size).
 """
 
 from __future__ import annotations
@@ -27,19 +28,22 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 
-KNOWN = ("weights", "config", "single_weights", "device", "threads")
+KNOWN = ("weights", "config", "single_weights", "device", "threads", "precision")
+PRECISIONS = ("float32", "float64")
 
 
 def predict_slices(model, slices, tiles, device="cpu"):
     """Run the net. slices (B, s, s, 3), tiles (B, T, T, 3) uint8 BGR -> ``xy (B, 2)`` output px,
-    ``azimuth (B,)`` deg (rotated frame), ``score (B,)``; numpy float64."""
+    ``azimuth (B,)`` deg (rotated frame), ``score (B,)``; numpy float64. Inputs take the dtype of
+    the model's parameters (float64 models run in float64)."""
     import torch
 
     from slicecli.learned.data import image_tensor
     from slicecli.learned.model import decode
 
+    dtype = next(model.parameters()).dtype
     with torch.no_grad():
-        out = model(image_tensor(slices).to(device), image_tensor(tiles).to(device))
+        out = model(image_tensor(slices).to(device, dtype), image_tensor(tiles).to(device, dtype))
         xy, az, score = decode(out)
     return xy.cpu().double().numpy(), az.cpu().double().numpy(), score.cpu().double().numpy()
 
@@ -76,13 +80,17 @@ class LearnedSliceEstimator:
         self.device = ("cuda" if torch.cuda.is_available() else "cpu") if dev == "auto" else dev
         if d.get("threads"):
             torch.set_num_threads(int(d["threads"]))
+        precision = str(d.get("precision") or "float32")
+        if precision not in PRECISIONS:
+            raise SlicecliError(f"ccvpe precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        dtype = torch.float64 if precision == "float64" else torch.float32
         from slicecli.learned.checkpoint import load_model
 
         self.model, ckpt = load_model(d["weights"], d.get("config"), map_location="cpu")
         if self.model.conf.ground != "slice":
             raise SlicecliError("weights= is a whole-panorama network; give it as single_weights= and a slice "
                                 "network as weights=", path=d["weights"])
-        self.model.to(self.device)
+        self.model.to(self.device, dtype)
         self.net = self.model.conf
         self.weights = str(d["weights"])
         self.metrics = ckpt.get("metrics", {}) if isinstance(ckpt, dict) else {}
@@ -92,7 +100,7 @@ class LearnedSliceEstimator:
             if self.single.conf.ground != "panorama":
                 raise SlicecliError("single_weights= must be a whole-panorama network (ground = panorama), "
                                     "this one is a slice network", path=d["single_weights"])
-            self.single.to(self.device)
+            self.single.to(self.device, dtype)
 
     @classmethod
     def from_model(cls, model, device: str = "cpu", single=None):

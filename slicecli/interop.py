@@ -4,8 +4,19 @@
 ``n x 4`` float array ``x, y, cos, sin`` per slice in that slice's rotated ``F x F`` frame
 (F = 512). Restoration (SPEC 5.4): rotate ``(x, y)`` about ``(F/2, F/2)`` with
 ``[[cos t, sin t], [-sin t, cos t]]`` where ``t = -w`` and ``w = 360 i / n + 90`` wrapped to
-``(0, 360]``; the orientation ``o = atan2(sin, cos)`` in ``[0, 360)`` gives the slice's camera
-heading ``o + 90`` in this project's convention.
+``(0, 360]``; the orientation ``o = atan2(sin, cos)`` in ``[0, 360)``; ``o + 90`` is the azimuth
+public slice 0 looks along.
+
+Slice order. The public preprocessing centres slice ``i`` on panorama column ``i W / n`` (slice 0
+on column 0), and its panoramas (DReSS-D, like VIGOR) have north at the centre column: column 0
+faces ``psi - 180``, so public slice ``i`` looks along ``psi + 180 + 360 i / n`` (confirmed by the
+public OSA, whose scene-to-camera ray of slice ``i`` is ``360 i / n + o - 90``, and by its depth
+reader, which gives column 0 the azimuth -180). In this project's convention slice ``k`` looks along
+``psi + 360 k / n``: our slice ``k`` is public slice ``(k + n/2) mod n`` and the camera heading is
+``o + 90 - 180``. OSA-CVL gives the same position and NFA either way (the rays are the same);
+only the heading and the slice labels differ, and in this convention the heading compares with
+the panorama's true heading. :func:`slice_loc_poses` does both steps; it is the one conversion
+used by ``import-poses`` and by the ``slice-loc`` estimator.
 """
 
 from __future__ import annotations
@@ -23,23 +34,27 @@ FORMATS = ("slice-loc-npy",)
 @dataclass
 class ImportConf:
     """frame_size: side of the rotated slice frame (px); tile_size: side of the tile the poses
-    should be expressed in (px; scale = tile_size / frame_size); skip_bad: skip bad files."""
+    should be expressed in (px); crop: the frame shows the centre ``crop`` px of that tile
+    (None = all of it: scale = tile_size / frame_size); skip_bad: skip bad files."""
 
     format: str = "slice-loc-npy"
     frame_size: float = 512.0
     tile_size: float | None = None
+    crop: float | None = None
     skip_bad: bool = False
 
 
-def restore_slice_loc(arr, frame_size: float = 512.0):
-    """Rotation restoration of one Slice-Loc ``(n, 4)`` array.
+def restore_slice_loc(arr, frame_size: float = 512.0, prior: float = 0.0):
+    """Rotation restoration of one Slice-Loc ``(n, 4)`` array, in the public slice order.
 
+    prior: the prior camera heading the tiles were rotated for (deg; 0 in the public code, where
+    slice ``i``'s tile is turned counter-clockwise by ``90 + 360 i / n + prior``).
     Returns ``xy (n, 2)`` in the unrotated ``frame_size`` tile frame (px) and ``heading (n,)``
-    (deg in [0, 360)).
+    = ``o + 90 + prior``, the azimuth public slice 0 looks along (deg in [0, 360)).
     """
     arr = np.asarray(arr, dtype=np.float64)
     n = arr.shape[0]
-    w = np.mod(360.0 * np.arange(n) / n + 90.0, 360.0)
+    w = np.mod(360.0 * np.arange(n) / n + 90.0 + prior, 360.0)
     w = np.where(w == 0.0, 360.0, w)  # (0, 360], as the reference wraps it
     t = np.deg2rad(-w)
     c0 = frame_size / 2.0
@@ -47,7 +62,29 @@ def restore_slice_loc(arr, frame_size: float = 512.0):
     x = np.cos(t) * dx + np.sin(t) * dy + c0
     y = -np.sin(t) * dx + np.cos(t) * dy + c0
     o = np.mod(np.rad2deg(np.arctan2(arr[:, 3], arr[:, 2])), 360.0)
-    return np.stack([x, y], axis=1), np.mod(o + 90.0, 360.0)
+    return np.stack([x, y], axis=1), np.mod(o + 90.0 + prior, 360.0)
+
+
+def slice_loc_poses(arr, frame_size: float = 512.0, tile_size: float | None = None, crop: float | None = None,
+                    prior: float = 0.0):
+    """Public Slice-Loc ``(n, 4)`` output -> this project's slice poses (module doc).
+
+    The ``frame_size`` frame shows the centre ``crop`` px of a ``tile_size`` tile (the public
+    dataset centre-crops 640 px and resizes to 512; crop None = the whole tile; tile_size None
+    = keep frame px). Returns ``xy (n, 2)`` tile px and ``heading (n,)`` deg, in our slice order
+    (slice ``k`` = public slice ``(k + n/2) mod n``). n must be even.
+    """
+    arr = np.asarray(arr, dtype=np.float64)
+    n = arr.shape[0]
+    if n % 2:
+        raise SlicecliError(f"{n} slices: the public slice order maps onto this project's only for an even n")
+    xy, heading = restore_slice_loc(arr, frame_size, prior)
+    if tile_size is not None:
+        c = float(tile_size if crop is None else crop)
+        off = float(int(round((float(tile_size) - c) / 2.0)))  # torchvision's centre-crop offset
+        xy = xy * (c / frame_size) + off
+    k = (np.arange(n) + n // 2) % n
+    return xy[k], np.mod(heading[k] - 180.0, 360.0)
 
 
 def _load_one(path: Path):
@@ -59,6 +96,9 @@ def _load_one(path: Path):
         raise SlicecliError(f"expected an n x 4 array (x, y, cos, sin), got shape {arr.shape}", path=path)
     if arr.shape[0] < 3:
         raise SlicecliError(f"{arr.shape[0]} slice(s); OSA-CVL needs at least 3", path=path)
+    if arr.shape[0] % 2:
+        raise SlicecliError(f"{arr.shape[0]} slices: the public slice order maps onto this project's only for "
+                            "an even count", path=path)
     if not np.issubdtype(arr.dtype, np.number):
         raise SlicecliError(f"expected a numeric array, got dtype {arr.dtype}", path=path)
     if not np.isfinite(arr).all():
@@ -86,7 +126,6 @@ def import_dir(conf: ImportConf, src_dir, out):
     files = sorted(src.glob("*.npy"))
     if not files:
         raise SlicecliError("no .npy files in directory", path=src)
-    scale = 1.0 if conf.tile_size is None else conf.tile_size / conf.frame_size
     records, skipped = [], []
     for f in files:
         try:
@@ -96,8 +135,8 @@ def import_dir(conf: ImportConf, src_dir, out):
                 raise
             skipped.append(str(err))
             continue
-        xy, hd = restore_slice_loc(arr, conf.frame_size)
-        records.append((f.stem, "", xy * scale, hd, None))
+        xy, hd = slice_loc_poses(arr, conf.frame_size, conf.tile_size, conf.crop)
+        records.append((f.stem, "", xy, hd, None))
     if not records:
         raise SlicecliError(f"no usable file ({len(skipped)} skipped)", path=src)
     return write_slice_poses(out, records), len(records), skipped

@@ -11,6 +11,20 @@ Panorama column ``u`` looks at azimuth ``psi + 360 (u - W/2) / W`` and row ``v``
 The remap tables depend only on the geometry, so they are computed once per
 ``(W, H, n, hfov, vfov, pitch, size)`` and cached; slices differ by a horizontal shift of
 ``W / n`` panorama columns, applied to one shared table.
+
+Two conventions (``SliceConf.convention``, presets in :data:`PRESETS`):
+
+* ``project`` (``default`` preset): slice ``i`` looks along ``psi + 360 i / n`` (slice 0 along
+  the heading), the geometry above.
+* ``slice-loc``: the public Slice-Loc preprocessing (SPEC 5.6). Slice ``i`` is centred on the
+  panorama direction ``theta_i = 360 i / n + rotation`` measured clockwise from column 0 (which
+  faces ``psi - 180`` in a north-centred panorama, so slice ``i`` looks along
+  ``psi + 180 + theta_i``). Pixel ``(r, c)`` of an ``S x S`` slice with half-width
+  ``t = tan(fov / 2)`` is the ray ``(a, b, -1)``, ``a = (r + 1/2) 2t/S - t`` (down),
+  ``b = (c + 1/2) 2t/S - t`` (right), turned by ``theta`` about the down axis and then by
+  ``-pitch`` about the turned right axis; a unit ray ``v`` samples the panorama at row
+  ``(asin v_0 + 90 deg) / 180 deg * H`` and column ``(atan2(v_1, -v_2) mod 360 deg) / 360 deg * W``
+  (cv2 pixel-centre coordinates, bilinear, wrapped at the borders).
 """
 
 from __future__ import annotations
@@ -36,8 +50,13 @@ class SliceConf:
     pitch: float = 30.0
     size: int = 512
     window_m: float | None = 20.0
+    convention: str = "project"  # project | slice-loc (see the module doc)
 
     def __post_init__(self):
+        if self.convention not in CONVENTIONS:
+            raise SlicecliError(f"slicing: convention must be one of {', '.join(CONVENTIONS)}, got {self.convention!r}")
+        if self.convention == "slice-loc" and self.hfov != self.vfov:
+            raise SlicecliError("slicing: the slice-loc convention has one FoV (hfov = vfov)")
         if self.n < 3:
             raise SlicecliError(f"slicing: n must be >= 3 (OSA-CVL needs 3 slices), got {self.n}")
         if not (0 < self.hfov < 180 and 0 < self.vfov < 180):
@@ -52,9 +71,53 @@ class SliceConf:
         return cls(**check_keys(cls, d, "slicing"))
 
 
-def slice_azimuths(n: int, psi: float = 0.0) -> np.ndarray:
-    """(n,) central azimuth of every slice, deg in [0, 360)."""
+CONVENTIONS = ("project", "slice-loc")
+
+
+def slice_azimuths(n: int, psi: float = 0.0, convention: str = "project", rotation: float = 0.0) -> np.ndarray:
+    """(n,) central azimuth of every slice, deg in [0, 360), for a panorama of heading ``psi``
+    (its centre column's azimuth); ``rotation`` only in the slice-loc convention."""
+    if convention == "slice-loc":
+        return np.mod(psi + 180.0 + rotation + 360.0 * np.arange(n) / n, 360.0)
     return np.mod(psi + 360.0 * np.arange(n) / n, 360.0)
+
+
+@lru_cache(maxsize=64)
+def sliceloc_rays(size: int, fov: float, pitch: float, theta: float):
+    """Unit rays ``(3, S, S)`` float64 of a slice-loc slice (module doc): components (down,
+    right-at-column-0, backward-at-column-0) in the panorama's frame."""
+    t = math.tan(math.radians(fov) / 2.0)
+    g = (np.arange(size) + 0.5) * (2.0 * t / size) - t
+    ray = np.stack([np.broadcast_to(g[:, None], (size, size)), np.broadcast_to(g[None, :], (size, size)),
+                    -np.ones((size, size))])
+    th, al = math.radians(theta), -math.radians(pitch)
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(th), -math.sin(th)], [0.0, math.sin(th), math.cos(th)]])
+    k = np.array([0.0, math.cos(th), math.sin(th)])  # the turned right axis
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    tilt = math.cos(al) * np.eye(3) + math.sin(al) * kx + (1.0 - math.cos(al)) * np.outer(k, k)  # Rodrigues
+    v = np.tensordot(tilt @ turn, ray, axes=1)
+    v /= np.linalg.norm(v, axis=0)
+    v.setflags(write=False)
+    return v
+
+
+@lru_cache(maxsize=256)
+def sliceloc_maps(W: int, H: int, size: int, fov: float, pitch: float, theta: float):
+    """cv2.remap tables ``(map_col, map_row)`` (S, S) float32 of a slice-loc slice centred on
+    ``theta`` deg clockwise from the panorama's column 0 (unpadded panorama, BORDER_WRAP)."""
+    v = sliceloc_rays(size, fov, pitch, theta)
+    row = (np.arcsin(np.clip(v[0], -1.0, 1.0)) + math.pi / 2.0) / math.pi * H
+    col = np.mod(np.arctan2(v[1], -v[2]), 2.0 * math.pi) / (2.0 * math.pi) * W
+    return col.astype(np.float32), row.astype(np.float32)
+
+
+def _sliceloc_slices(pano, conf: SliceConf, rotation: float, interpolation):
+    import cv2
+
+    H, W = pano.shape[:2]
+    out = [cv2.remap(pano, *sliceloc_maps(W, H, conf.size, conf.hfov, conf.pitch, 360.0 * i / conf.n + rotation),
+                     interpolation, borderMode=cv2.BORDER_WRAP) for i in range(conf.n)]
+    return np.stack(out)
 
 
 @lru_cache(maxsize=32)
@@ -112,16 +175,23 @@ def _pad(img):
     return np.concatenate([img[:, -1:], img, img[:, :1]], axis=1)
 
 
-def make_slices(pano, conf: SliceConf, interpolation=None):
+def make_slices(pano, conf: SliceConf, interpolation=None, rotation: float = 0.0):
     """Cut a panorama into ``conf.n`` perspective slices.
 
     pano: (H, W[, C]) array (any dtype cv2.remap takes). Returns (n, S, S[, C]) array, slice ``i``
-    looking along ``psi + 360 i / n`` (``psi`` = the panorama's heading). Bilinear by default;
-    rows above/below the panorama repeat its border.
+    looking along ``slice_azimuths(n, psi, conf.convention, rotation)[i]`` (``psi`` = the
+    panorama's heading): ``psi + 360 i / n`` in the project convention. Bilinear by default;
+    rows above/below the panorama repeat its border (project) or wrap (slice-loc, as the public
+    code). ``rotation`` (deg) is the slice-loc preprocessing's offset; the project convention
+    takes orientation noise as a rolled panorama instead (:func:`roll_panorama`).
     """
     import cv2
 
     interpolation = cv2.INTER_LINEAR if interpolation is None else interpolation
+    if conf.convention == "slice-loc":
+        return _sliceloc_slices(pano, conf, rotation, interpolation)
+    if rotation:
+        raise SlicecliError("slicing: rotation is a slice-loc convention setting; roll the panorama instead")
     H, W = pano.shape[:2]
     padded = np.ascontiguousarray(_pad(pano))
     out = cv2.remap(padded, *_all_maps_fixed(W, H, conf), interpolation, borderMode=cv2.BORDER_REPLICATE)
@@ -139,47 +209,72 @@ def roll_panorama(pano, rot_deg: float):
     return np.roll(pano, -k, axis=1), (360.0 * k / W) % 360.0
 
 
-def scene_positions(depth, conf: SliceConf, cam_xy, meters_per_pixel: float, psi: float = 0.0,
-                    tile_size: float = 640.0):
-    """Per-slice scene position ground truth (paper eqs. 1-4 and the mean over valid pixels).
+def _slice_samples(W: int, H: int, conf: SliceConf, i: int, psi: float, rotation: float):
+    """Where slice ``i`` samples the panorama and what it sees: ``(maps, border, az (S, S),
+    elev (S, S))``; maps for cv2.remap of the padded (project) or unpadded (slice-loc) panorama,
+    absolute azimuth and elevation of every slice pixel (deg)."""
+    import cv2
 
-    depth: (H, W) range along each viewing ray (m), 0 / non-finite = invalid (sky);
-    cam_xy: camera pixel in the tile (px); psi: the panorama's heading (deg).
-    Every slice pixel with valid depth is back-projected, laid on the ground plane, projected
-    into the tile, and the projections are averaged. Points farther than ``conf.window_m``
-    (horizontal) are dropped. A slice with no valid pixel falls back to the point 80 px (at 640 px
-    tile scale) from the camera along its central azimuth, as the reference does.
+    if conf.convention == "slice-loc":
+        theta = 360.0 * i / conf.n + rotation
+        v = sliceloc_rays(conf.size, conf.hfov, conf.pitch, theta)
+        az = psi - 180.0 + np.degrees(np.arctan2(v[1], -v[2]))
+        elev = -np.degrees(np.arcsin(np.clip(v[0], -1.0, 1.0)))
+        return sliceloc_maps(W, H, conf.size, conf.hfov, conf.pitch, theta), cv2.BORDER_WRAP, az, elev
+    rel_az, elev = slice_rays(conf.size, conf.hfov, conf.vfov, conf.pitch)
+    return slice_maps(W, H, conf, i), cv2.BORDER_REPLICATE, slice_azimuths(conf.n, psi)[i] + rel_az, elev
 
-    Returns ``(xy (n, 2) px, valid_count (n,) int)``.
+
+def scene_offsets(depth, conf: SliceConf, psi: float = 0.0, rotation: float = 0.0):
+    """Per-slice mean ground offset of the scene (paper eqs. 1-4), metres from the camera.
+
+    depth: (H, W) range along each viewing ray (m), 0 / non-finite = invalid (sky); psi: the
+    panorama's heading (deg). Every slice pixel with valid depth is back-projected and laid on
+    the ground plane; points farther than ``conf.window_m`` (horizontal) are dropped.
+    Returns ``(east_north (n, 2) m, NaN where no pixel is valid; valid_count (n,) int)``.
     """
     import cv2
 
     H, W = depth.shape
     d = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-    rel_az, elev = slice_rays(conf.size, conf.hfov, conf.vfov, conf.pitch)
-    horiz = np.cos(np.radians(elev))
-    padded = np.ascontiguousarray(_pad(d))
-    cam = np.asarray(cam_xy, dtype=np.float64)
-    out = np.empty((conf.n, 2))
+    src = np.ascontiguousarray(d if conf.convention == "slice-loc" else _pad(d))
+    out = np.full((conf.n, 2), np.nan)
     count = np.zeros(conf.n, dtype=np.int64)
-    fallback = 80.0 * tile_size / 640.0
-    for i, a0 in enumerate(slice_azimuths(conf.n, psi)):
+    for i in range(conf.n):
+        maps, border, az, elev = _slice_samples(W, H, conf, i, psi, rotation)
         # nearest, not bilinear: averaging a facade with the sky would invent depths
-        rng_m = cv2.remap(padded, *slice_maps(W, H, conf, i), cv2.INTER_NEAREST,
-                          borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-        g = rng_m * horiz  # horizontal distance, m
+        rng_m = cv2.remap(src, *maps, cv2.INTER_NEAREST, borderMode=border).astype(np.float64)
+        g = rng_m * np.cos(np.radians(elev))  # horizontal distance, m
         ok = rng_m > 0
         if conf.window_m is not None:
             ok &= g <= conf.window_m
         if ok.any():
-            az = np.radians(a0 + rel_az[ok])
-            east, north = g[ok] * np.sin(az), g[ok] * np.cos(az)
-            out[i] = cam + [east.mean() / meters_per_pixel, -north.mean() / meters_per_pixel]
+            a = np.radians(az[ok])
+            out[i] = (g[ok] * np.sin(a)).mean(), (g[ok] * np.cos(a)).mean()
             count[i] = int(ok.sum())
-        else:
-            a = math.radians(a0)
-            out[i] = cam + fallback * np.array([math.sin(a), -math.cos(a)])
     return out, count
+
+
+def scene_positions(depth, conf: SliceConf, cam_xy, meters_per_pixel: float, psi: float = 0.0,
+                    tile_size: float = 640.0, rotation: float = 0.0):
+    """Per-slice scene position ground truth (paper eqs. 1-4 and the mean over valid pixels).
+
+    depth: (H, W) range along each viewing ray (m), 0 / non-finite = invalid (sky);
+    cam_xy: camera pixel in the tile (px); psi: the panorama's heading (deg).
+    Every slice pixel with valid depth is back-projected, laid on the ground plane, projected
+    into the tile, and the projections are averaged (:func:`scene_offsets`). Points farther than
+    ``conf.window_m`` (horizontal) are dropped. A slice with no valid pixel falls back to the
+    point 80 px (at 640 px tile scale) from the camera along its central azimuth, as the
+    reference does.
+
+    Returns ``(xy (n, 2) px, valid_count (n,) int)``.
+    """
+    en, count = scene_offsets(depth, conf, psi, rotation)
+    cam = np.asarray(cam_xy, dtype=np.float64)
+    out = cam + np.stack([en[:, 0], -en[:, 1]], axis=1) / meters_per_pixel
+    a = np.radians(slice_azimuths(conf.n, psi, conf.convention, rotation))
+    fallback = cam + (80.0 * tile_size / 640.0) * np.stack([np.sin(a), -np.cos(a)], axis=1)
+    return np.where(count[:, None] > 0, out, fallback), count
 
 
 # --- reference rotation (paper, "Rotating Reference Image") -----------------------------------

@@ -1,4 +1,6 @@
-"""import-poses --format slice-loc-npy: the rotation restoration of SPEC 5.4."""
+"""import-poses --format slice-loc-npy: the rotation restoration of SPEC 5.4 and the public
+slice order mapped onto this project's (public slice i = our slice (i + n/2) mod n, heading
+o + 90 - 180)."""
 
 import math
 
@@ -7,7 +9,7 @@ import pandas as pd
 import pytest
 
 from _helpers import run_cli
-from slicecli.interop import restore_slice_loc
+from slicecli.interop import restore_slice_loc, slice_loc_poses
 
 
 def to_rotated_frame(xy, heading, n, frame=512.0):
@@ -39,6 +41,37 @@ def test_restoration_closed_form():
     np.testing.assert_allclose(xy2[9], [300.0, 200.0], atol=1e-9)
 
 
+def test_public_order_maps_onto_ours_and_osa_finds_the_camera():
+    """A camera at c facing psi, seen through the public pipeline: public slice i looks along
+    psi + 180 + 360 i/n (its slice 0 is centred on panorama column 0, which faces backwards).
+    After the conversion, our slice k looks along psi + 360 k/n, the headings are psi, and
+    OSA-CVL puts the camera at c facing psi."""
+    from slicecli import osa
+    from slicecli.nullmodel import BackgroundModel
+
+    n, c, psi = 12, np.array([230.0, 281.0]), 37.0
+    a_pub = np.radians(psi + 180.0 + 360.0 * np.arange(n) / n)
+    r = 40.0 + 3.0 * np.arange(n)
+    pub_xy = c + r[:, None] * np.stack([np.sin(a_pub), -np.cos(a_pub)], axis=1)
+    arr = to_rotated_frame(pub_xy, np.full(n, psi + 180.0), n)
+    xy, hd = slice_loc_poses(arr)
+    k = np.arange(n)
+    np.testing.assert_allclose(xy, pub_xy[(k + n // 2) % n], atol=1e-9)
+    d = (hd - psi) % 360.0
+    assert np.all(np.minimum(d, 360.0 - d) < 1e-9)
+    a_ours = np.radians(psi + 360.0 * k / n)  # our slice k's scene point lies along its azimuth
+    along = (xy - c) @ np.array([[1.0, 0.0], [0.0, -1.0]])
+    np.testing.assert_allclose(np.arctan2(along[:, 0], along[:, 1]) % (2 * np.pi), a_ours % (2 * np.pi), atol=1e-9)
+    res = osa.estimate(xy, hd, null=BackgroundModel.default())
+    np.testing.assert_allclose(res.xy, c, atol=1e-6)
+    assert res.heading == pytest.approx(psi, abs=1e-9) and res.accepted
+    # the tile frame: the 512 frame is the centre 640 of an 800-px tile, resized
+    xy_t, _ = slice_loc_poses(arr, tile_size=800.0, crop=640.0)
+    np.testing.assert_allclose(xy_t, xy * 1.25 + 80.0, atol=1e-9)
+    with pytest.raises(Exception, match="even"):
+        slice_loc_poses(arr[:11])
+
+
 def test_import_round_trip_cli(tmp_path, capsys):
     rng = np.random.default_rng(0)
     src = tmp_path / "Pose3DoF"
@@ -54,10 +87,11 @@ def test_import_round_trip_cli(tmp_path, capsys):
     assert code == 0, err
     df = pd.read_csv(out)
     assert list(df.columns) == ["query_id", "slice", "x", "y", "heading"]
+    k = (np.arange(12) + 6) % 12  # our slice k is public slice k + n/2, heading 180 less
     for q, (xy, hd) in truth.items():
         sub = df[df.query_id == q].sort_values("slice")
-        np.testing.assert_allclose(sub[["x", "y"]].to_numpy(), xy, atol=1e-5)
-        d = (sub["heading"].to_numpy() - hd) % 360
+        np.testing.assert_allclose(sub[["x", "y"]].to_numpy(), xy[k], atol=1e-5)
+        d = (sub["heading"].to_numpy() - (hd[k] - 180.0)) % 360
         assert np.all(np.minimum(d, 360 - d) < 1e-5)
     # rescaled to a 640-px tile
     out2 = tmp_path / "p640.csv"

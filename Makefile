@@ -1,9 +1,11 @@
 # The README's two commands: `make demo` and `make test`. Both create .venv and install everything.
 # torch: the default spec resolves to the CPU wheel available on the project machines;
 # override with e.g. `make test TORCH=torch==2.5.1`, or `make test TORCH=` to skip torch.
+# efficientnet-pytorch (torch-only; the public Slice-Loc backbone) comes with torch: it needs it.
 PYTHON ?= python3
 VENV ?= .venv
 TORCH ?= torch==2.13.0
+EFFNET ?= efficientnet-pytorch==0.7.1
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(subst /,_,$(subst =,_,$(subst <,_,$(subst >,_,$(or $(TORCH),none)))))
 PYTEST_ARGS ?=
@@ -12,10 +14,10 @@ PYTEST_ARGS ?=
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade "pip>=23"
-	$(if $(TORCH),$(PY) -m pip install -q "$(TORCH)",@echo "TORCH empty: not installing torch")
+	$(if $(TORCH),$(PY) -m pip install -q "$(TORCH)" "$(EFFNET)",@echo "TORCH empty: not installing torch")
 	$(PY) -m pip install -q -e ".[test]"
 	rm -f $(VENV)/.installed-*
 	touch $@

@@ -368,29 +368,36 @@ def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, c
         diff = sorted(k for k in header if (old or {}).get(k) != header[k]) if old else ["(no settings line)"]
         raise SlicecliError(f"cannot resume: the journal was written with other settings ({', '.join(diff)}); "
                             "rerun without --resume to start over", path=journal)
-    if conf.resume and journal.exists() and journal.stat().st_size:
-        done = read_journal(journal)
-    else:
-        done = {}
-        journal.write_text(json.dumps({"journal_settings": header}) + "\n")
+    fresh = not (conf.resume and journal.exists() and journal.stat().st_size)
+    done = {} if fresh else read_journal(journal)
     todo = [t for t in tasks if (t["query_id"], t["ref_id"]) not in done]
     info_d = {"meters_per_pixel": info.meters_per_pixel, "tile_size": info.tile_size,
               "depth_unit_m": info.depth_unit_m}
     conf_d = asdict(conf)
     errors = []
-    with open(journal, "a", encoding="utf-8") as jf:
-        from slicecli.estimators import BATCHED
+    from slicecli.estimators import BATCHED
 
-        chunk = max(1, conf.batch or _auto_batch(conf)) if conf.estimator in BATCHED else 1
+    chunk = max(1, conf.batch or _auto_batch(conf)) if conf.estimator in BATCHED else 1
+    # the journal is opened at the first finished pair: a run that fails before (a bad setting,
+    # a checkpoint that does not fit) writes nothing and leaves an earlier journal as it was
+    jf = None
+    try:
         for rec in _map(todo, conf_d, info_d, conf.workers, progress, console, chunk):
             if "error" in rec:
                 if not conf.skip_bad:
                     raise SlicecliError(rec["error"])
                 errors.append(rec["error"])
                 continue
+            if jf is None:
+                jf = open(journal, "w" if fresh else "a", encoding="utf-8")
+                if fresh:
+                    jf.write(json.dumps({"journal_settings": header}) + "\n")
             jf.write(json.dumps(rec) + "\n")
             jf.flush()
             done[(rec["query_id"], rec["ref_id"])] = rec
+    finally:
+        if jf is not None:
+            jf.close()
     records = [done[k] for k in keys if k in done]
     if not records:
         raise SlicecliError("no pair could be localized" + (f" (first error: {errors[0]})" if errors else ""))

@@ -65,6 +65,14 @@ def restore_slice_loc(arr, frame_size: float = 512.0, prior: float = 0.0):
     return np.stack([x, y], axis=1), np.mod(o + 90.0 + prior, 360.0)
 
 
+def centre_crop_offset(size: int, crop: int) -> int:
+    """Left/top offset (px) of torchvision's centre crop of ``crop`` px from ``size`` px (the
+    public dataset's ``TF.center_crop``; negative: the crop is larger, zero-padded)."""
+    if crop > size:
+        return -((crop - size) // 2)
+    return int(round((size - crop) / 2.0))
+
+
 def slice_loc_poses(arr, frame_size: float = 512.0, tile_size: float | None = None, crop: float | None = None,
                     prior: float = 0.0):
     """Public Slice-Loc ``(n, 4)`` output -> this project's slice poses (module doc).
@@ -80,9 +88,8 @@ def slice_loc_poses(arr, frame_size: float = 512.0, tile_size: float | None = No
         raise SlicecliError(f"{n} slices: the public slice order maps onto this project's only for an even n")
     xy, heading = restore_slice_loc(arr, frame_size, prior)
     if tile_size is not None:
-        c = float(tile_size if crop is None else crop)
-        off = float(int(round((float(tile_size) - c) / 2.0)))  # torchvision's centre-crop offset
-        xy = xy * (c / frame_size) + off
+        c = int(tile_size if crop is None else crop)
+        xy = xy * (c / frame_size) + centre_crop_offset(int(tile_size), c)
     k = (np.arange(n) + n // 2) % n
     return xy[k], np.mod(heading[k] - 180.0, 360.0)
 

@@ -17,7 +17,7 @@ import click
 @click.option("--retrieval", type=click.Path(dir_okay=False), default=None,
               help="Alias of --pairs for a retrieval CSV (query_id,rank,ref_id,score).")
 @click.option("--topk", type=int, default=None, help="With --pairs/--retrieval: the first K ranks only.")
-@click.option("--estimator", default="bev", show_default=True, help="bev | ccvpe | csv | oracle.")
+@click.option("--estimator", default="bev", show_default=True, help="bev | ccvpe | csv | oracle | slice-loc (the published model: --estimator-set weights=model.pt).")
 @click.option("--estimator-set", "estimator_set", multiple=True, metavar="KEY=VALUE",
               help="Estimator setting, repeatable (e.g. range_m=25, path=POSES.csv).")
 @click.option("--slices", type=int, default=12, show_default=True, help="Number of slices n.")

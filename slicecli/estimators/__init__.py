@@ -7,6 +7,9 @@ can, a single-shot camera pose for the whole panorama (the baseline).
 * ``bev``    training-free BEV template matching (:mod:`slicecli.estimators.bev`)
 * ``csv``    precomputed slice poses (SPEC 5.2), any external model plugs in
 * ``oracle`` the truth plus a configurable noise and outlier model (:mod:`slicecli.oracle`)
+* ``ccvpe``  this project's learned slice network (:mod:`slicecli.learned.estimator`)
+* ``slice-loc`` the published Slice-Loc model and its public inference pipeline
+  (:mod:`slicecli.learned.sliceloc_pipeline`; released checkpoints load strictly)
 """
 
 from __future__ import annotations
@@ -176,9 +179,17 @@ def _ccvpe(conf=None):
     return LearnedSliceEstimator(conf)
 
 
-REGISTRY = {"bev": BevEstimator, "csv": CsvEstimator, "oracle": OracleEstimator, "ccvpe": _ccvpe}
+def _sliceloc(conf=None):
+    """The published Slice-Loc model (torch, efficientnet-pytorch): imported only when asked for."""
+    from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
+
+    return SliceLocEstimator(conf)
+
+
+REGISTRY = {"bev": BevEstimator, "csv": CsvEstimator, "oracle": OracleEstimator, "ccvpe": _ccvpe,
+            "slice-loc": _sliceloc}
 # estimators whose ``run_many`` gains from seeing several pairs at once (one forward pass)
-BATCHED = {"ccvpe"}
+BATCHED = {"ccvpe", "slice-loc"}
 
 
 def get_estimator(name: str, conf: dict | None = None):

@@ -50,7 +50,13 @@ def _efficientnet_b0():
         raise SlicecliError(f"the Slice-Loc model needs efficientnet-pytorch (pip install 'slicecli[learned]'): {exc}") from None
     # random init: the public code starts from ImageNet weights, which cannot be downloaded here;
     # a released checkpoint overwrites every tensor anyway
-    return EfficientNet.from_name("efficientnet-b0")
+    net = EfficientNet.from_name("efficientnet-b0")
+    # x * sigmoid(x) as one fused kernel instead of the package's two-op autograd function: the
+    # same function (float rounding apart), no parameters, ~10 % of a CPU forward saved
+    net._swish = nn.SiLU()
+    for block in net._blocks:
+        block._swish = nn.SiLU()
+    return net
 
 
 def _features(net, x, keep: bool = False):
@@ -132,6 +138,7 @@ class SliceLocNet(nn.Module):
         self.deconv2_ori, self.conv2_ori = nn.ConvTranspose2d(64, 32, 2, 2), _double_conv(32 + 16, 32)
         self.deconv1_ori = nn.ConvTranspose2d(32, 16, 2, 2)
         self.conv1_ori = nn.Sequential(nn.Conv2d(16, 16, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(16, 2, 3, padding=1))
+        self.to(memory_format=torch.channels_last)  # see forward; loading a state_dict keeps it
 
     def ground_descriptors(self, grd):
         """(B, 3, 512, W) -> six descriptors (B, 16 c_l W/512) (the public heads need 16 feature rows)."""
@@ -147,6 +154,10 @@ class SliceLocNet(nn.Module):
         return d.transpose(1, 2).reshape(B, -1, 8, 8)
 
     def forward(self, grd, sat):
+        # channels-last: oneDNN's fast convolution layout on the CPU, and contiguous per-pixel
+        # channel reductions (the normalisations); measured 1.6x on a 12-slice CPU forward
+        cl = torch.channels_last
+        grd, sat = grd.contiguous(memory_format=cl), sat.contiguous(memory_format=cl)
         g = self.ground_descriptors(grd)
         vol, blocks = _features(self.sat_efficientnet, sat, keep=True)
         skips = [blocks[i] for i in SAT_BLOCKS]

@@ -1,0 +1,248 @@
+"""The published Slice-Loc model: key layout, strict loading, the batched forward against its
+literal loop form, the read-out, the public input pipeline and the estimator through localize.
+
+Float comparisons run in float64 where two computations differ only in summation order: their
+gap is then bounded by ~K * 2.2e-16 relative (K = the longest accumulation, <= 12,096 terms of a
+3 x 3 conv over 1,344 channels, compounded over ~100 layers), so 1e-9 relative is a bound that
+holds on any x86-64 CPU whatever kernels its BLAS/oneDNN picks.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("efficientnet_pytorch")
+
+from _helpers import run_cli  # noqa: E402
+from slicecli.errors import SlicecliError  # noqa: E402
+from slicecli.learned import sliceloc  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURE = Path(__file__).parent / "fixtures" / "sliceloc_state_dict.json"
+SAMPLE = ROOT / "sample_data" / "vigor_synth"
+F64_REL = 1e-9  # see the module doc
+
+
+def _loop_module():
+    spec = importlib.util.spec_from_file_location("sliceloc_loop", ROOT / "benchmarks" / "sliceloc_loop.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    return sliceloc.SliceLocNet().eval()
+
+
+@pytest.fixture(scope="module")
+def ddp_checkpoint(net, tmp_path_factory):
+    """The net saved as DDP training saves it (``module.`` keys, a plain OrderedDict)."""
+    p = tmp_path_factory.mktemp("ckpt") / "model.pt"
+    torch.save({"module." + k: v for k, v in net.state_dict().items()}, p)
+    return p
+
+
+def test_state_dict_is_the_public_layout(net):
+    fx = json.loads(FIXTURE.read_text())
+    ours = [[k, list(v.shape)] for k, v in net.state_dict().items()]
+    assert fx["n_tensors"] == len(fx["tensors"]) == sliceloc.N_TENSORS == 818
+    assert ours == fx["tensors"]  # names, shapes and order
+
+
+def test_window_cosine_equals_the_roll_loop_at_every_level():
+    loop = _loop_module()
+    g = torch.Generator().manual_seed(0)
+    for L, C, step in zip((256, 128, 64, 32, 16, 16), (2048, 512, 256, 128, 128, 32), sliceloc.WINDOW_STEPS):
+        gd = torch.randn(2, L, generator=g, dtype=torch.float64)
+        x = torch.randn(2, C, 3, 2, generator=g, dtype=torch.float64)
+        ours, ref = sliceloc.window_cosine(gd, x, step), loop._loop_match(gd, x, step)
+        assert ours.shape == (2, 16, 3, 2)
+        np.testing.assert_allclose(ours.numpy(), ref.numpy(), rtol=0, atol=C * 2.3e-16 * 4)
+    # closed form: a ground descriptor equal (up to scale) to bin 3's window scores 1 there
+    x = torch.randn(1, 32, 1, 1, generator=g, dtype=torch.float64)
+    gd = 2.5 * x[0, [(24 + j) % 32 for j in range(16)], 0, 0][None]
+    s = sliceloc.window_cosine(gd, x, 8)
+    assert s[0, 3, 0, 0].item() == pytest.approx(1.0, abs=1e-15)
+    # step 8 over 32 channels repeats every 4 bins (the public model's finest level)
+    np.testing.assert_array_equal(s[:, :4].numpy(), s[:, 4:8].numpy())
+
+
+def test_aerial_cells_unfold_equals_the_cell_loop(net):
+    loop = _loop_module()
+    n64 = sliceloc.SliceLocNet().double().eval()  # cheap: only the linear layer is used
+    vol = torch.randn(2, 1280, 16, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        ours, ref = n64.aerial_descriptors(vol), loop._loop_cells(n64, vol)
+    assert ours.shape == (2, 2048, 8, 8)
+    np.testing.assert_allclose(ours.numpy(), ref.numpy(), rtol=0, atol=5120 * 2.3e-16 * ref.abs().max().item())
+
+
+def test_forward_equals_the_literal_loop_form(net):
+    """One 512 x 512 pair in float64: every output of the batched forward equals the loop form."""
+    import copy
+
+    loop = _loop_module()
+    n64 = copy.deepcopy(net).double()
+    g = torch.Generator().manual_seed(2)
+    grd = torch.randn(1, 3, 512, 512, generator=g, dtype=torch.float64)
+    sat = torch.randn(1, 3, 512, 512, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        ours, ref = n64(grd, sat), loop.loop_forward(n64, grd, sat)
+    shapes = [(1, 512 * 512), (1, 1, 512, 512), (1, 2, 512, 512)] + [(1, 16, s, s) for s in (8, 16, 32, 64, 128, 256)]
+    assert [tuple(t.shape) for t in ours] == shapes
+    for a, b in zip(ours, ref):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=F64_REL * b.abs().max().item())
+    heat, ori = ours[1], ours[2]
+    assert heat.sum().item() == pytest.approx(1.0, abs=1e-12)  # a softmax over the 512 x 512 cells
+    np.testing.assert_allclose(torch.linalg.vector_norm(ori, dim=1).numpy(), 1.0, atol=1e-12)  # unit (cos, sin)
+    np.testing.assert_array_equal(ours[8][:, :4].numpy(), ours[8][:, 4:8].numpy())
+
+
+def test_read_out_is_argmax_col_row_and_the_field_there():
+    heat = torch.zeros(2, 1, 6, 8)
+    heat[0, 0, 3, 5] = 2.0
+    heat[0, 0, 4, 1] = 2.0  # a later tie: the first maximum (row-major) wins
+    heat[1, 0, 0, 7] = 1.0
+    ori = torch.zeros(2, 2, 6, 8)
+    ori[0, :, 3, 5] = torch.tensor([0.5, -0.75])  # binary fractions: exact in float32
+    ori[1, :, 0, 7] = torch.tensor([-1.0, 0.0])
+    np.testing.assert_array_equal(sliceloc.read_out(heat, ori), [[5, 3, 0.5, -0.75], [7, 0, -1.0, 0.0]])
+
+
+def test_load_sliceloc_plain_ddp_and_wrapped(net, ddp_checkpoint, tmp_path):
+    loaded = sliceloc.load_sliceloc(ddp_checkpoint, device="cpu")
+    assert not loaded.training
+    ref = net.state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in loaded.state_dict().items())
+    wrapped = tmp_path / "wrapped.pt"
+    torch.save({"state_dict": net.state_dict(), "epoch": 3}, wrapped)
+    again = sliceloc.load_sliceloc(wrapped, device="cpu")
+    assert all(torch.equal(v, ref[k]) for k, v in again.state_dict().items())
+    # {"model": ...} and plain dicts go through the same extraction (in memory: no 240 MB writes)
+    from slicecli.learned.checkpoint import extract_state_dict
+
+    for obj in ({"model": ref}, dict(ref)):
+        assert list(extract_state_dict(obj)) == list(ref)
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda sd: [sd.pop(k) for k in list(sd)[:3]], "3 missing (grd_efficientnet._conv_stem.weight"),
+    (lambda sd: sd.update({"extra.weight": torch.zeros(1)}), "1 unexpected (extra.weight)"),
+    (lambda sd: sd.update({"deconv1.weight": torch.zeros(33, 16, 3, 3)}),
+     "1 shape mismatch(es) file vs model (deconv1.weight (33, 16, 3, 3) vs (33, 16, 2, 2))"),
+])
+def test_mismatch_messages_name_the_first_keys_with_counts(net, edit, fragment):
+    from slicecli.learned.checkpoint import check_state_dict
+
+    sd = dict(net.state_dict())
+    edit(sd)
+    with pytest.raises(SlicecliError) as e:
+        check_state_dict(net, sd, "m.pt", what="published Slice-Loc model (CVM_Slice_Loc)")
+    msg = str(e.value)
+    assert fragment in msg and "m.pt" in msg and "\n" not in msg
+
+
+def test_a_checkpoint_of_another_model_is_refused_in_one_line(tmp_path, capsys):
+    """The public script would load nothing from it (strict=False) and run on random weights."""
+    out = tmp_path / "LOC.csv"
+    wrong = ROOT / "sample_data" / "models" / "slice_tiny.pt"
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", "SynthA", "--estimator", "slice-loc",
+                           "--estimator-set", f"weights={wrong}", "--limit", 1, "--out", out)
+    lines = err.strip().splitlines()
+    assert code != 0 and len(lines) == 1 and "slice_tiny.pt" in lines[0]
+    assert "818 missing" in lines[0] and "unexpected" in lines[0] and "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.iterdir())
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", "SynthA", "--estimator", "slice-loc",
+                           "--estimator-set", "weights=nowhere.pt", "--limit", 1, "--out", out)
+    assert code != 0 and "nowhere.pt" in err and "not found" in err and not out.exists()
+
+
+# --- the public input pipeline -----------------------------------------------------------------
+def test_prepared_tile_puts_a_point_where_the_restoration_reads_it_back():
+    """A bright block at tile px c goes, in slice i's network tile, to where the public read-out
+    + restoration maps back to c, within the public code's own half-pixel conventions: PIL
+    rotates about the continuous centre (pixel 319.5 of 640) and resizes pixel-centre aligned
+    (512 px p is 640 px 1.25 p + 0.125), while the restoration rotates about 512-px pixel 256
+    (= 640-px 320.125) and scales by 1.25: a centre 0.625 * sqrt(2) = 0.88 px off moves a point
+    by up to 2 * 0.88 = 1.77 px under a rotation, plus 0.125 * sqrt(2) = 0.18 px of scale, plus
+    <= 0.5 px of nearest-neighbour rotation of the block: 2.5 px bounds it. The network learned
+    these same conventions (its targets are made with them), so they are kept."""
+    from slicecli.interop import restore_slice_loc
+    from slicecli.learned.sliceloc_pipeline import prepare_tile
+
+    tile = np.zeros((640, 640, 3), np.uint8)
+    c = np.array([400.0, 200.0])
+    tile[199:202, 399:402] = 255
+    for i in range(12):
+        net_tile = prepare_tile(tile, i, 12)
+        assert net_tile.shape == (512, 512, 3)
+        w = net_tile[..., 0].astype(float)
+        ys, xs = np.nonzero(w > 0)
+        p = np.array([(xs * w[ys, xs]).sum(), (ys * w[ys, xs]).sum()]) / w[ys, xs].sum()
+        arr = np.zeros((12, 4))
+        arr[:, 2] = 1.0
+        arr[i, :2] = p
+        xy, _ = restore_slice_loc(arr)
+        assert np.hypot(*(xy[i] * 640 / 512 - c)) < 2.5, i
+
+
+def test_prepared_tile_shift_and_crop():
+    from slicecli.learned.sliceloc_pipeline import prepare_tile, tile_rotation
+
+    assert tile_rotation(0, 12) == 90.0 and tile_rotation(9, 12) == 0.0 and tile_rotation(3, 12, 30.0) == 210.0
+    tile = np.zeros((800, 800, 3), np.uint8)
+    tile[100, 700] = (0, 0, 255)  # red in BGR
+    # slice 9 of 12 rotates by 360 = identity; shift (-20, 30) moves the pixel to (680, 130);
+    # the 640 centre crop starts at 80 and the resize to 640 keeps the scale
+    out = prepare_tile(tile, 9, 12, shift=(-20.0, 30.0), crop=640, out=640)
+    ys, xs = np.nonzero(out[..., 0])
+    assert (int(xs.mean() + 0.5), int(ys.mean() + 0.5)) == (680 - 80, 130 - 80)
+    assert out[ys[0], xs[0]].tolist()[1:] == [0, 0]  # RGB out: the red channel only
+
+
+def test_estimator_conversion_equals_import_poses(net, tmp_path, capsys):
+    """The estimator's public-format arrays, written as Pose3DoF files and run through
+    import-poses, give exactly the estimator's slice poses (one conversion)."""
+    import cv2
+
+    from slicecli.estimators import PairInput
+    from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
+    from slicecli.slicing import SliceConf
+
+    pano = cv2.imread(str(next((SAMPLE / "SynthA" / "panorama").glob("*.jpg"))))
+    tile = cv2.imread(str(next((SAMPLE / "SynthA" / "satellite").glob("*.png"))))
+    est = SliceLocEstimator.from_net(net)
+    item = PairInput("q0", "t0", pano, tile, 0.275, 2.5, 0.0, 50.0, SliceConf(n=4))
+    poses, single = est.run(item)
+    assert single is None and poses.xy.shape == (4, 2) and np.all((poses.score > 0) & (poses.score <= 1))
+    src = tmp_path / "Pose3DoF"
+    src.mkdir()
+    np.save(src / "q0.npy", poses.extra["pose3dof"])
+    out = tmp_path / "imported.csv"
+    code, _, err = run_cli(capsys, "import-poses", src, "--tile-size", tile.shape[0], "--out", out)
+    assert code == 0, err
+    df = pd.read_csv(out).sort_values("slice")
+    np.testing.assert_allclose(df[["x", "y"]].to_numpy(), poses.xy, rtol=0, atol=5e-7)  # the CSV's 6 decimals
+    np.testing.assert_allclose(df["heading"].to_numpy(), poses.heading, rtol=0, atol=5e-7)
+
+
+def test_localize_with_a_released_style_checkpoint(ddp_checkpoint, tmp_path, capsys):
+    """localize --estimator slice-loc on the sample: a DDP checkpoint loads, every slice gets a
+    pose, and the run is recorded as slice-loc."""
+    out = tmp_path / "LOC.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", "SynthA", "--estimator", "slice-loc",
+                           "--estimator-set", f"weights={ddp_checkpoint}", "--slices", 4, "--limit", 1,
+                           "--no-progress", "--out", out)
+    assert code == 0, err
+    loc = pd.read_csv(out)
+    poses = pd.read_csv(tmp_path / "LOC.poses.csv")
+    assert len(loc) == 1 and len(poses) == 4 and poses[["x", "y", "heading"]].notna().all().all()
+    meta = json.loads((tmp_path / "LOC.meta.json").read_text())
+    assert meta["settings"]["estimator"] == "slice-loc"

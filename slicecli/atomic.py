@@ -74,3 +74,28 @@ def atomic_group(paths):
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
         raise
+
+
+@contextlib.contextmanager
+def atomic_dir(path):
+    """Yield a temporary sibling folder of ``path``; on success it replaces ``path`` (an existing
+    folder is swapped out and removed, so a rerun leaves no stale files). On any exception the
+    temporary folder is removed and ``path`` is left as it was."""
+    import shutil
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        old = None
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+            os.replace(path, old / "d")
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

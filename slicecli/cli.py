@@ -23,6 +23,7 @@ COMMANDS = {
     "retrieve": "slicecli.commands.retrieve:retrieve",
     "run": "slicecli.commands.run:run",
     "show": "slicecli.commands.show:show",
+    "slice": "slicecli.commands.slice:slice_",
     "summary": "slicecli.commands.summary:summary",
     "synth": "slicecli.commands.synth:synth",
     "train": "slicecli.commands.train:train",

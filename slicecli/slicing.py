@@ -72,6 +72,9 @@ class SliceConf:
 
 
 CONVENTIONS = ("project", "slice-loc")
+# named slicings: this project's default, and the public Slice-Loc preprocessing
+# (crop_panorama_image: n = 12, FoV 90, 30 deg down, 512 x 512, slice 0 on column 0)
+PRESETS = {"default": SliceConf(), "slice-loc": SliceConf(convention="slice-loc")}
 
 
 def slice_azimuths(n: int, psi: float = 0.0, convention: str = "project", rotation: float = 0.0) -> np.ndarray:

@@ -156,3 +156,90 @@ def test_conf_validation():
         SliceConf(n=2)
     with pytest.raises(SlicecliError, match="unknown slicing setting"):
         SliceConf.from_dict({"slices": 12})
+
+
+# --- the slice-loc convention (the public preprocessing, SPEC 5.6) ---------------------------
+def public_maps(W, H, size, fov, pitch, theta):
+    """An independent transcription of the public crop_panorama_image maths, step by step and in
+    float32 as it runs: a pixel grid (row -> x, column -> y, z = -1), a rotation by theta about
+    x, a Rodrigues rotation by -pitch about the turned axis (0, cos theta, sin theta), then
+    asin / atan2 to panorama rows and columns."""
+    th, ph = math.radians(theta), math.radians(pitch)
+    half = math.tan(math.radians(fov) / 2)
+    pix = 2 * half / size
+    x = np.tile(np.arange(size, dtype=np.float32), (size, 1)).T * pix + pix / 2 - half
+    y = np.tile(np.arange(size, dtype=np.float32), (size, 1)) * pix + pix / 2 - half
+    z = -np.ones((size, size), np.float32)
+    vec = np.stack([x.ravel(), y.ravel(), z.ravel()]).astype(np.float32)
+    ct, st_ = math.cos(th), math.sin(th)
+    r1 = np.array([[1, 0, 0], [0, ct, -st_], [0, st_, ct]], np.float32)
+    ax, ay, az = 0.0, ct, st_
+    c, s = math.cos(ph), -math.sin(ph)
+    r2 = np.array([[c + ax * ax * (1 - c), ax * ay * (1 - c) - az * s, ax * az * (1 - c) + ay * s],
+                   [ay * ax * (1 - c) + az * s, c + ay * ay * (1 - c), ay * az * (1 - c) - ax * s],
+                   [az * ax * (1 - c) - ay * s, az * ay * (1 - c) + ax * s, c + az * az * (1 - c)]], np.float32)
+    vec = r2.dot(r1.dot(vec))
+    vec /= np.sqrt((vec ** 2).sum(axis=0))
+    rows = (np.arcsin(vec[0]) + math.pi / 2) / math.pi * H
+    cols = np.mod(np.arctan2(vec[1], -vec[2]), 2 * math.pi) / (2 * math.pi) * W
+    return cols.reshape(size, size), rows.reshape(size, size)
+
+
+@pytest.mark.parametrize("theta", [0.0, 37.5, 180.0, 300.0])
+def test_sliceloc_maps_equal_the_public_maths(theta):
+    import cv2
+
+    ours = slicing.sliceloc_maps(256, 128, 48, 90.0, 30.0, theta)
+    ref = public_maps(256, 128, 48, 90.0, 30.0, theta)
+    for a, b in zip(ours, ref):
+        d = np.abs(a - b)
+        d = np.minimum(d, 256 - d)  # a column at the seam may read 0 or 256
+        assert d.max() < 2e-3  # float32 rounding of the public arithmetic on coordinates <= 256
+    # the images: a smooth panorama (<= 2 grey levels per px), so cv2's 1/32-px interpolation
+    # steps leave at most one grey level between the two tables
+    u = np.arange(256)[None, :, None]
+    v = np.arange(128)[:, None, None]
+    pano = (127 + 100 * np.sin(2 * np.pi * u / 256 + np.array([0, 1, 2])) * np.cos(np.pi * v / 128)).astype(np.uint8)
+    conf = SliceConf(n=4, size=48, convention="slice-loc")
+    k = int(theta // 90) if theta % 90 == 0 else None
+    if k is not None:
+        mine = slicing.make_slices(pano, conf)[k]
+        theirs = cv2.remap(pano, *ref, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        assert np.abs(mine.astype(int) - theirs).max() <= 1
+
+
+def test_sliceloc_slice_centres_closed_form():
+    """Slice i of an odd-sized slice-loc cut is centred on column (360 i/n + rotation)/360 W and
+    on the row of the pitch; its azimuth is psi + 180 + 360 i/n + rotation."""
+    n, rot, psi = 6, 12.5, 20.0
+    for i in range(n):
+        col, row = slicing.sliceloc_maps(W, H, 33, 90.0, 30.0, 360.0 * i / n + rot)
+        assert col[16, 16] == pytest.approx(((360.0 * i / n + rot) / 360.0 * W) % W, abs=1e-3)
+        assert row[16, 16] == pytest.approx((30.0 + 90.0) / 180.0 * H, abs=1e-3)
+    az = slicing.slice_azimuths(n, psi, "slice-loc", rot)
+    np.testing.assert_allclose(az, (psi + 180.0 + rot + 60.0 * np.arange(n)) % 360.0)
+
+
+def test_sliceloc_scene_offsets_are_ours_relabelled():
+    """Both conventions cast the same pinhole rays (pixel centres at (c + 1/2) 2t/S - t =
+    (c - (S-1)/2) / f): slice-loc slice i is our slice (i + n/2) mod n. With a constant range the
+    mean ground offset points along the slice's azimuth."""
+    depth = np.full((128, 256), 10.0, np.float32)
+    n = 8
+    ours, c1 = slicing.scene_offsets(depth, SliceConf(n=n, size=32), psi=15.0)
+    pub, c2 = slicing.scene_offsets(depth, SliceConf(n=n, size=32, convention="slice-loc"), psi=15.0)
+    k = (np.arange(n) + n // 2) % n
+    np.testing.assert_allclose(pub, ours[k], atol=1e-9)
+    assert (c1 == 32 * 32).all() and (c2 == 32 * 32).all()
+    direction = np.degrees(np.arctan2(pub[:, 0], pub[:, 1])) % 360.0
+    d = (direction - slicing.slice_azimuths(n, 15.0, "slice-loc")) % 360.0
+    assert np.all(np.minimum(d, 360.0 - d) < 1e-6)
+
+
+def test_sliceloc_conf_and_presets():
+    assert slicing.PRESETS["slice-loc"] == SliceConf(n=12, hfov=90, vfov=90, pitch=30, size=512, convention="slice-loc")
+    assert slicing.PRESETS["default"].convention == "project"
+    with pytest.raises(SlicecliError, match="convention"):
+        SliceConf(convention="other")
+    with pytest.raises(SlicecliError, match="rotation"):
+        slicing.make_slices(np.zeros((8, 16, 3), np.uint8), SliceConf(n=4, size=8), rotation=5.0)

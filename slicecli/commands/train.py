@@ -19,7 +19,7 @@ def train():
               help="Held-out split for the per-epoch validation metric ('none' to skip).")
 @click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "paper"]), default="tiny", show_default=True,
               help="Named network config (tiny: pure torch, CPU; tiny-pano: the same on the whole panorama, the "
-                   "single-shot baseline; paper: timm efficientnet_b0, 512 px).")
+                   "single-shot baseline; paper: EfficientNet-B0 (efficientnet-pytorch), 512 px; slice-loc: the published Slice-Loc model).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a network or training setting, e.g. --set lr=0.001 --set orientation_bins=16.")
 @click.option("--supervision", type=click.Choice(["scene", "camera"]), default=None,

@@ -7,7 +7,7 @@ rotated so that the slice looks along a fixed azimuth (the paper's reference rot
 Architecture (widths, resolutions, levels and bins are configuration):
 
 1. two encoders of the same family (EfficientNet-B0-like MBConv stacks: a small pure-torch
-   version for ``tiny``, timm's ``efficientnet_b0`` features for ``paper``), one for the slice
+   version for ``tiny``, efficientnet-pytorch's B0 pyramid for ``paper``), one for the slice
    and one for the tile (no weight sharing: the two views look nothing alike);
 2. per matching level ``l`` (an encoder stage): the slice feature map is global-average pooled
    and projected to a descriptor ``g_l (D_l,)``; the tile feature map is projected to
@@ -34,7 +34,7 @@ import torch.nn.functional as F
 
 from slicecli.errors import SlicecliError
 
-# ImageNet statistics: timm's efficientnet_b0 weights expect them; tiny uses the same input.
+# ImageNet statistics: EfficientNet-B0 weights expect them; tiny uses the same input.
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
 
@@ -46,8 +46,8 @@ class SliceNetConf:
     stage widths and MBConv block counts (stage ``j`` has stride ``2 ** (j + 1)``)."""
 
     name: str = "tiny"
-    backbone: str = "tiny"  # tiny (pure torch) | efficientnet_b0 (timm)
-    pretrained: bool = False  # timm ImageNet weights (needs them in timm's cache; no network here)
+    backbone: str = "tiny"  # tiny (pure torch) | efficientnet_b0 (efficientnet-pytorch)
+    pretrained: bool = False  # ImageNet weights (downloaded at build time: not on these machines)
     tile_size: int = 128  # network input tile side (the tile is resized to it)
     slice_size: int = 64  # slice side (make_slices renders at this size)
     out_size: int = 128  # heatmap / orientation field side
@@ -106,7 +106,7 @@ class SliceNetConf:
 # views, 512 x 512 slices and tiles, a 512 x 512 heatmap, 16 orientation bins at 4 levels.
 CONFIGS = {
     "tiny": SliceNetConf(),
-    "paper": SliceNetConf(name="paper", backbone="efficientnet_b0", pretrained=True, tile_size=512, slice_size=512,
+    "paper": SliceNetConf(name="paper", backbone="efficientnet_b0", pretrained=False, tile_size=512, slice_size=512,
                           out_size=512, levels=(1, 2, 3, 4), descriptor_dim=64, orientation_bins=16,
                           decoder_width=64),
     # the single-shot learned baseline (CCVPE proper): the tiny net on the whole panorama
@@ -178,30 +178,36 @@ class TinyEncoder(nn.Module):
         return out
 
 
-class TimmEncoder(nn.Module):
-    """timm ``efficientnet_b0`` feature pyramid (strides 2, 4, 8, 16, 32)."""
+class EfficientNetEncoder(nn.Module):
+    """EfficientNet-B0 feature pyramid on ``efficientnet-pytorch`` (the public Slice-Loc/CCVPE
+    backbone): the outputs of blocks 0, 2, 4, 10 and 15 end the stages of strides 2, 4, 8, 16, 32,
+    with 16, 24, 40, 112 and 320 channels (timm's ``features_only`` pyramid of the same net)."""
+
+    STAGE_ENDS = (0, 2, 4, 10, 15)
+    channels = (16, 24, 40, 112, 320)
 
     def __init__(self, pretrained: bool):
         super().__init__()
-        try:
-            import timm
-        except Exception as exc:  # ImportError, or torchvision failing to import beside this torch
-            raise SlicecliError(f"the paper slice net needs timm (pip install 'slicecli[learned]'): {exc}") from None
-        try:
-            self.net = timm.create_model("efficientnet_b0", pretrained=pretrained, features_only=True)
-        except Exception as exc:
-            raise SlicecliError(f"cannot build timm efficientnet_b0 (pretrained={pretrained}): {exc}; "
-                                "set pretrained=false to start from random weights") from None
-        self.channels = list(self.net.feature_info.channels())
+        from slicecli.learned.sliceloc import _efficientnet_b0
+
+        if pretrained:
+            raise SlicecliError("pretrained=true: efficientnet-pytorch downloads ImageNet weights at build time, "
+                                "which cannot be done here; start from random weights (pretrained=false) or "
+                                "from a checkpoint (--init)")
+        self.net = _efficientnet_b0()
+        self.channels = list(self.channels)
 
     def forward(self, x):
-        return list(self.net(x))
+        from slicecli.learned.sliceloc import _features
+
+        _, blocks = _features(self.net, x, keep=True)
+        return [blocks[i] for i in self.STAGE_ENDS]
 
 
 def make_encoder(conf: SliceNetConf):
     if conf.backbone == "tiny":
         return TinyEncoder(conf.widths, conf.depths, conf.expand, conf.norm)
-    return TimmEncoder(conf.pretrained)
+    return EfficientNetEncoder(conf.pretrained)
 
 
 # --------------------------------------------------------------------------------------------
@@ -304,4 +310,4 @@ def n_parameters(model) -> int:
 
 
 __all__ = ["SliceNetConf", "CONFIGS", "make_conf", "SliceNet", "decode", "MEAN", "STD", "MBConv", "TinyEncoder",
-           "TimmEncoder", "n_parameters"]
+           "EfficientNetEncoder", "n_parameters"]

@@ -77,14 +77,9 @@ def test_configs_and_unknown_keys():
     assert c == M.CONFIGS["tiny"]
 
 
-def test_paper_config_without_timm_is_a_clear_error():
-    try:
-        import timm  # noqa: F401
-    except Exception:
-        with pytest.raises(SlicecliError, match="needs timm"):
-            M.SliceNet(M.make_conf("paper", {"pretrained": False}))
-    else:
-        pytest.skip("timm imports here; the paper net is built in test_paper_net_builds (slow)")
+def test_paper_config_refuses_imagenet_weights_it_cannot_download():
+    with pytest.raises(SlicecliError, match="pretrained=true"):
+        M.SliceNet(M.make_conf("paper", {"pretrained": True}))
 
 
 def test_gaussian_target_is_normalised_and_peaks_at_target():
@@ -150,52 +145,19 @@ def test_lr_schedule():
     assert T.lr_at(tc, 0) == 1.0 and T.lr_at(tc, 3) < T.lr_at(tc, 1) and T.lr_at(tc, 4) >= 0.05 - 1e-12
 
 
-@pytest.mark.slow
-def test_paper_net_builds():
-    try:
-        import timm  # noqa: F401
-    except Exception as exc:
-        pytest.skip(f"timm does not import here: {exc}")
-    conf = M.make_conf("paper", {"pretrained": False, "tile_size": 128, "slice_size": 64, "out_size": 128})
-    out = M.SliceNet(conf)(torch.randn(1, 3, 64, 64), torch.randn(1, 3, 128, 128))
-    assert out["heatmap"].shape == (1, 128, 128) and len(out["matching"]) == 4
-
-
-def test_paper_wiring_on_a_stand_in_for_timm(monkeypatch):
-    """timm does not import here, so the paper config's wiring (4 matching levels at strides
-    4..32, 16 bins, 64-d descriptors, decoder to out_size) is checked against a stand-in with
-    efficientnet_b0's published feature pyramid: channels 16/24/40/112/320 at strides 2..32."""
-    import sys
-    import types
-
-    calls = []
-
-    class Pyramid(torch.nn.Module):
-        channels = (16, 24, 40, 112, 320)
-
-        def __init__(self):
-            super().__init__()
-            self.convs = torch.nn.ModuleList(torch.nn.Conv2d(3, c, 1) for c in self.channels)
-            self.feature_info = types.SimpleNamespace(channels=lambda: list(self.channels))
-
-        def forward(self, x):
-            return [conv(F.avg_pool2d(x, 2 ** (j + 1))) for j, conv in enumerate(self.convs)]
-
-    def create_model(name, pretrained=False, features_only=False):
-        calls.append((name, pretrained, features_only))
-        return Pyramid()
-
-    import torch.nn.functional as F
-
-    monkeypatch.setitem(sys.modules, "timm", types.SimpleNamespace(create_model=create_model))
-    conf = M.make_conf("paper", {"pretrained": False, "tile_size": 64, "slice_size": 64, "out_size": 64})
+def test_paper_net_on_efficientnet_pytorch():
+    """The paper config's backbone is efficientnet-pytorch's B0 (no timm): its pyramid has the
+    published channels 16/24/40/112/320 at strides 2..32, and the wiring (4 matching levels at
+    strides 4..32, 16 bins, decoder to out_size) trains end to end."""
+    pytest.importorskip("efficientnet_pytorch")
+    conf = M.make_conf("paper", {"tile_size": 64, "slice_size": 64, "out_size": 64})
     net = M.SliceNet(conf)
-    assert calls == [("efficientnet_b0", False, True)] * 2  # slice and tile encoders, not shared
+    feats = net.tile_encoder(torch.randn(1, 3, 64, 64))
+    assert [(f.shape[1], 64 // f.shape[-1]) for f in feats] == [(16, 2), (24, 4), (40, 8), (112, 16), (320, 32)]
     out = net(torch.randn(2, 3, 64, 64), torch.randn(2, 3, 64, 64))
     assert out["heatmap"].shape == (2, 64, 64) and out["orientation"].shape == (2, 2, 64, 64)
     assert [tuple(m.shape) for m in out["matching"]] == [(2, 16, 16, 16), (2, 16, 8, 8), (2, 16, 4, 4), (2, 16, 2, 2)]
     assert [p.in_features for p in net.slice_proj] == [24, 40, 112, 320]
+    assert net.slice_encoder is not net.tile_encoder  # two encoders, no weight sharing
     out["heatmap"].mean().backward()
-    # (the stand-in's stages are independent; stride 2, level 0, is not a matching level)
-    for enc in (net.slice_encoder, net.tile_encoder):
-        assert all(c.weight.grad is not None for c in enc.net.convs[1:]) and enc.net.convs[0].weight.grad is None
+    assert net.tile_encoder.net._conv_stem.weight.grad is not None

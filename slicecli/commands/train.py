@@ -17,7 +17,8 @@ def train():
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
               help="Held-out split for the per-epoch validation metric ('none' to skip).")
-@click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "paper"]), default="tiny", show_default=True,
+@click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "paper", "slice-loc"]), default="tiny",
+              show_default=True,
               help="Named network config (tiny: pure torch, CPU; tiny-pano: the same on the whole panorama, the "
                    "single-shot baseline; paper: EfficientNet-B0 (efficientnet-pytorch), 512 px; slice-loc: the published Slice-Loc model).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
@@ -28,32 +29,58 @@ def train():
 @click.option("--epochs", type=int, required=True, help="Number of epochs (with --resume: the new total).")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Checkpoint W.pt, rewritten every epoch.")
 @click.option("--resume", is_flag=True, help="Continue from --out (its config wins over --config/--set).")
+@click.option("--init", "init", type=click.Path(dir_okay=False), default=None,
+              help="slice-loc: start from this Slice-Loc checkpoint (a released model.pt or ours), loaded strictly.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads for torch (default: torch's).")
 @click.option("--device", default="cpu", show_default=True,
               help="cpu (bitwise reproducible), cuda[:N], or auto (CUDA when available; seeded, not bitwise).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def slice_(root, cities, split, val_split, config, sets, supervision, epochs, out, resume, seed, threads, device,
+def slice_(root, cities, split, val_split, config, sets, supervision, epochs, out, resume, init, seed, threads, device,
            no_progress):
-    """Train the slice-pose network; a checkpoint and a validation line after every epoch."""
+    """Train the slice-pose network; a checkpoint and a validation line after every epoch.
+
+    --config slice-loc trains the published Slice-Loc architecture with the public losses
+    (InfoNCE at six levels, heatmap cross-entropy, orientation; Adam 1e-4 halved per epoch)."""
     from rich.console import Console
 
     from slicecli.config import parse_kv
-    from slicecli.learned import train as tr
+    from slicecli.errors import SlicecliError
 
     con = Console(stderr=True, highlight=False, soft_wrap=True)
     overrides = parse_kv(sets, "--set")
     supervision = supervision or ("camera" if config == "tiny-pano" else "scene")
     for k, v in (("supervision", supervision), ("epochs", epochs), ("seed", seed)):
         overrides.setdefault(k, v)
-    m = tr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
-                device=device, progress=not no_progress, console=con)
+    if config == "slice-loc" or (resume and _is_sliceloc_checkpoint(out)):
+        from slicecli.learned import sliceloc_train as tr
+
+        m = tr.main(root, cities, split, val_split, out, sets=overrides, init=init, resume=resume, threads=threads,
+                    device=device, progress=not no_progress, console=con)
+    else:
+        from slicecli.learned import train as tr
+
+        if init:
+            raise SlicecliError("--init is for --config slice-loc (a checkpoint of the published model)")
+        m = tr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
+                    device=device, progress=not no_progress, console=con)
     val = m.get("val") or {}
     if val:
         what = "camera" if m.get("ground") == "panorama" else "slice scene-position"
         con.print(f"final: median {what} error {val['median_err_m']:.2f} m "
                   f"({100 * val['share_lt3m']:.1f} % < 3 m), median heading error {val['median_ori_deg']:.1f} deg")
     con.print(f"wrote {out}")
+
+
+def _is_sliceloc_checkpoint(path) -> bool:
+    from pathlib import Path
+
+    if not Path(path).is_file():
+        return False
+    from slicecli.learned.checkpoint import read_checkpoint
+
+    c = read_checkpoint(path).get("config") or {}
+    return isinstance(c, dict) and (c.get("model") or {}).get("name") == "slice-loc"
 
 
 @train.command("retrieval")

@@ -10,7 +10,14 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(subst /,_,$(subst =,_,$(subst <,_,$(subst >,_,$(or $(TORCH),none)))))
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-all bench clean
+# timm (Sample4Geo's backbone) needs torchvision, which does not install beside the CPU torch
+# wheel: `make test-timm` builds a separate environment from the registry's standard torch build
+# (~5 GB, it runs on the CPU) once, outside .venv, and runs the tests marked `timm`.
+TIMM_VENV ?= .venv-timm
+TIMM_PY := $(TIMM_VENV)/bin/python
+TIMM_SPEC ?= torch==2.13.0 torchvision==0.28.0 timm
+
+.PHONY: install demo test test-all test-timm bench clean
 
 install: $(STAMP)
 
@@ -26,13 +33,22 @@ demo: $(STAMP)
 	$(VENV)/bin/slicecli run recipes/sample.toml --out demo_out
 
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not slow and not timm" $(PYTEST_ARGS)
 
 test-all: $(STAMP)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not timm" $(PYTEST_ARGS)
+
+$(TIMM_VENV)/.installed: pyproject.toml
+	test -x $(TIMM_PY) || $(PYTHON) -m venv $(TIMM_VENV)
+	PIP_FIND_LINKS= $(TIMM_PY) -m pip install --isolated -q $(TIMM_SPEC) "$(EFFNET)"
+	$(TIMM_PY) -m pip install -q -e ".[test]"
+	touch $@
+
+test-timm: $(TIMM_VENV)/.installed
+	$(TIMM_PY) -m pytest -q -m timm $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_osa.py
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache
+	rm -rf $(VENV) $(TIMM_VENV) demo_out .pytest_cache

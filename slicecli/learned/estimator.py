@@ -41,7 +41,8 @@ def predict_slices(model, slices, tiles, device="cpu"):
     from slicecli.learned.data import image_tensor
     from slicecli.learned.model import decode
 
-    dtype = next(model.parameters()).dtype
+    p0 = next(model.parameters(), None)  # stand-in models in tests have none
+    dtype = torch.float32 if p0 is None else p0.dtype
     with torch.no_grad():
         out = model(image_tensor(slices).to(device, dtype), image_tensor(tiles).to(device, dtype))
         xy, az, score = decode(out)

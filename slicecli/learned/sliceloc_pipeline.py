@@ -90,7 +90,8 @@ def predict(net, slices, tiles, device="cpu"):
 
     from slicecli.learned.sliceloc import read_out
 
-    dtype = next(net.parameters()).dtype
+    p0 = next(net.parameters(), None)
+    dtype = torch.float32 if p0 is None else p0.dtype
     with torch.inference_mode():
         _, heatmap, ori = net(normalise(slices, dtype).to(device), normalise(tiles, dtype).to(device))[:3]
         peak = heatmap.flatten(1).amax(dim=1).double().cpu().numpy()

@@ -246,3 +246,32 @@ def test_localize_with_a_released_style_checkpoint(ddp_checkpoint, tmp_path, cap
     assert len(loc) == 1 and len(poses) == 4 and poses[["x", "y", "heading"]].notna().all().all()
     meta = json.loads((tmp_path / "LOC.meta.json").read_text())
     assert meta["settings"]["estimator"] == "slice-loc"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_forward_and_estimator_match_the_cpu(net, ddp_checkpoint):
+    """On a GPU: the same outputs as on the CPU (float32; cuDNN's kernels sum in other orders,
+    so the bound is float32 rounding compounded over the net: 1e-4 of the field's scale), and
+    the estimator runs there with several pairs per pass."""
+    import copy
+
+    import cv2
+
+    from slicecli.estimators import PairInput
+    from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
+    from slicecli.slicing import SliceConf
+
+    g = torch.Generator().manual_seed(3)
+    grd, sat = torch.randn(2, 3, 512, 512, generator=g), torch.randn(2, 3, 512, 512, generator=g)
+    gpu = copy.deepcopy(net).cuda()
+    with torch.no_grad():
+        a, b = net(grd, sat), gpu(grd.cuda(), sat.cuda())
+    for i in (1, 2):
+        ref = a[i]
+        np.testing.assert_allclose(b[i].cpu().numpy(), ref.numpy(), rtol=0, atol=1e-4 * ref.abs().max().item())
+    est = SliceLocEstimator({"weights": str(ddp_checkpoint), "device": "cuda"})
+    pano = cv2.imread(str(next((SAMPLE / "SynthA" / "panorama").glob("*.jpg"))))
+    tile = cv2.imread(str(next((SAMPLE / "SynthA" / "satellite").glob("*.png"))))
+    items = [PairInput(f"q{k}", "t", pano, tile, 0.275, 2.5, 0.0, 50.0, SliceConf(n=4)) for k in range(3)]
+    out = est.run_many(items)
+    assert len(out) == 3 and all(p.xy.shape == (4, 2) for p, _ in out)

@@ -247,13 +247,15 @@ def _prepare(task, conf, est, info):
     rec = {"query_id": task["query_id"], "ref_id": task["ref_id"], "rank": task["rank"],
            "retrieval_score": task["retrieval_score"], "positive": task["positive"], "rotation": rot,
            "gt_x": task["gt_x"], "gt_y": task["gt_y"], "gt_heading": heading,
-           "scene": None if scene is None else scene.round(6).tolist()}
+           "scene": None if scene is None else scene.tolist()}
     return item, rec, time.perf_counter() - t0
 
 
 def _finish(rec, poses, ss, seconds):
-    rec = {**rec, "xy": np.asarray(poses.xy).round(6).tolist(), "heading": np.asarray(poses.heading).round(6).tolist(),
-           "score": [None if not np.isfinite(v) else round(float(v), 6) for v in np.asarray(poses.score)],
+    # full precision: the journal is where the final outputs are written from
+    rec = {**rec, "xy": np.asarray(poses.xy, dtype=np.float64).tolist(),
+           "heading": np.asarray(poses.heading, dtype=np.float64).tolist(),
+           "score": [None if not np.isfinite(v) else float(v) for v in np.asarray(poses.score)],
            "seconds": seconds}
     if ss is not None:
         rec["single"] = {"x": ss.x, "y": ss.y, "heading": ss.heading, "score": ss.score}
@@ -469,7 +471,7 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
     import csv
 
     from slicecli.atomic import atomic_group
-    from slicecli.formats import _f
+    from slicecli.formats import float_text
     from slicecli.geo import local_to_latlon
     from slicecli.localize import LocalizeConf, run_osa, write_localization
 
@@ -499,12 +501,12 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
     loc_err = np.hypot(ex - gx, ey - gy) * mpp
     ori_err = _ori_err([r_["heading"] for r_ in res], gh)
     lat, lon = zip(*[latlon(r["ref_id"], x, y) for r, x, y in zip(records, ex, ey)])
-    extra = {"lat": [f"{v:.8f}" for v in lat], "lon": [f"{v:.8f}" for v in lon],
-             "gt_x": [_f(v) for v in gx], "gt_y": [_f(v) for v in gy], "gt_heading": [_f(v) for v in gh],
-             "loc_err_m": [_f(v) for v in loc_err], "ori_err_deg": [_f(v) for v in ori_err],
+    extra = {"lat": [float_text(v) for v in lat], "lon": [float_text(v) for v in lon],
+             "gt_x": [float_text(v) for v in gx], "gt_y": [float_text(v) for v in gy], "gt_heading": [float_text(v) for v in gh],
+             "loc_err_m": [float_text(v) for v in loc_err], "ori_err_deg": [float_text(v) for v in ori_err],
              "positive": ["true" if r["positive"] else "false" for r in records],
              "rank": [str(r["rank"]) for r in records],
-             "retrieval_score": ["" if r["retrieval_score"] is None else _f(r["retrieval_score"]) for r in records]}
+             "retrieval_score": ["" if r["retrieval_score"] is None else float_text(r["retrieval_score"]) for r in records]}
     keep = [bool(r_["accepted"]) for r_ in res] if conf.filter else None
 
     tmp = {k: paths[k] for k in ("poses", "single", "meta")}
@@ -518,10 +520,10 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
                     s = r["score"][k]
                     if sc is not None:
                         e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * mpp
-                        tail = [_f(sc[k][0]), _f(sc[k][1]), _f(e)]
+                        tail = [float_text(sc[k][0]), float_text(sc[k][1]), float_text(e)]
                     else:
                         tail = ["", "", ""]
-                    w.writerow([r["query_id"], k, _f(p[0]), _f(p[1]), _f(h), r["ref_id"], "" if s is None else _f(s)] + tail)
+                    w.writerow([r["query_id"], k, float_text(p[0]), float_text(p[1]), float_text(h), r["ref_id"], "" if s is None else float_text(s)] + tail)
         with open(t_single, "w", newline="") as fs:
             w = csv.writer(fs, lineterminator="\n")
             w.writerow(["query_id", "ref_id", "x", "y", "heading", "score", "lat", "lon", "loc_err_m", "ori_err_deg", "positive"])
@@ -530,9 +532,9 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
                 if s is None:
                     continue
                 la, lo = latlon(r["ref_id"], s["x"], s["y"])
-                w.writerow([r["query_id"], r["ref_id"], _f(s["x"]), _f(s["y"]), _f(s["heading"]), _f(s["score"]),
-                            f"{la:.8f}", f"{lo:.8f}", _f(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * mpp),
-                            _f(float(_ori_err(s["heading"], r["gt_heading"]))), "true" if r["positive"] else "false"])
+                w.writerow([r["query_id"], r["ref_id"], float_text(s["x"]), float_text(s["y"]), float_text(s["heading"]), float_text(s["score"]),
+                            float_text(la), float_text(lo), float_text(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * mpp),
+                            float_text(float(_ori_err(s["heading"], r["gt_heading"]))), "true" if r["positive"] else "false"])
         acc = np.array([bool(r_["accepted"]) for r_ in res])
         summary = {"pairs": len(records), "accepted": int(acc.sum()), "skipped": len(skipped),
                    "loc_err_m_median": float(np.median(loc_err)), "seconds": seconds,

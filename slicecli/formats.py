@@ -215,18 +215,21 @@ def write_slice_poses(path, records) -> Path:
         w.writerow(cols)
         for qid, rid, xy, hd, sc in records:
             for i in range(len(hd)):
-                row = [qid, i, _f(xy[i, 0]), _f(xy[i, 1]), _f(hd[i])]
+                row = [qid, i, float_text(xy[i, 0]), float_text(xy[i, 1]), float_text(hd[i])]
                 if with_ref:
                     row.append(rid)
                 if with_score:
-                    row.append(_f(sc[i]) if sc is not None else "")
+                    row.append(float_text(sc[i]) if sc is not None else "")
                 w.writerow(row)
     return Path(path)
 
 
-def _f(v, digits: int = 6) -> str:
+def float_text(v) -> str:
+    """A float as text that reads back bit-identical: the shortest round-trip form (``repr``),
+    ``inf``/``-inf``/``nan`` spelt out. Every number slicecli writes goes through here."""
+    v = float(v)
     if v == math.inf:
         return "inf"
     if v == -math.inf:
         return "-inf"
-    return f"{v:.{digits}f}"
+    return repr(v)

@@ -96,7 +96,7 @@ def write_localization(out, queries, results, *, keep=None, extra_columns=None):
     import csv
 
     from slicecli.atomic import atomic_group
-    from slicecli.formats import LOC_COLUMNS, SLICES_COLUMNS, _f
+    from slicecli.formats import LOC_COLUMNS, SLICES_COLUMNS, float_text
 
     out = Path(out)
     side = sidecar_path(out)
@@ -111,11 +111,11 @@ def write_localization(out, queries, results, *, keep=None, extra_columns=None):
                 acc = "true" if r["accepted"] else "false"
                 inl = np.flatnonzero(r["inliers"])
                 if keep is None or keep[i]:
-                    wo.writerow([q.query_id, q.ref_id, _f(r["xy"][0]), _f(r["xy"][1]), _f(r["heading"]),
-                                 _f(r["lg_nfa"]), len(inl), ";".join(map(str, inl)), acc]
+                    wo.writerow([q.query_id, q.ref_id, float_text(r["xy"][0]), float_text(r["xy"][1]), float_text(r["heading"]),
+                                 float_text(r["lg_nfa"]), len(inl), ";".join(map(str, inl)), acc]
                                 + [extra[c][i] for c in extra])
                 for k, th in enumerate(r["theta"]):
-                    ws.writerow([q.query_id, q.ref_id, k, _f(th), "true" if r["inliers"][k] else "false", acc])
+                    ws.writerow([q.query_id, q.ref_id, k, float_text(th), "true" if r["inliers"][k] else "false", acc])
     return out, side
 
 

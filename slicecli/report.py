@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.formats import float_text
 
 VALIDATION_COLUMNS = ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1", "avg_m"]
 RANDOM_COLUMNS = ["split", "PoTN", "RoTN", "F1", "Acc"]
@@ -678,7 +679,7 @@ def _csv_text(rows, cols) -> str:
         for c in cols:
             v = r.get(c)
             if isinstance(v, float):
-                out.append("" if not math.isfinite(v) else f"{v:.4f}")
+                out.append("" if not math.isfinite(v) else float_text(v))
             else:
                 out.append("" if v is None else str(v))
         w.writerow(out)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from slicecli.formats import float_text
+
 SWEEP_COLUMNS = ("n", "count", "PoR", "loc_mean_m", "loc_median_m", "loc_mean_accepted_m", "ori_median_deg",
                  "share_lt10m", "share_lt10m_accepted", "RoTN", "ms_per_query")
 
@@ -54,5 +56,5 @@ def write(rows, out_dir) -> Path:
         fh.write(",".join(SWEEP_COLUMNS) + "\n")
         for r in rows:
             fh.write(",".join("" if isinstance(r[c], float) and not np.isfinite(r[c]) else
-                              (f"{r[c]:.4f}" if isinstance(r[c], float) else str(r[c])) for c in SWEEP_COLUMNS) + "\n")
+                              (float_text(r[c]) if isinstance(r[c], float) else str(r[c])) for c in SWEEP_COLUMNS) + "\n")
     return out

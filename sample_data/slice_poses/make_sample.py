@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.formats import write_slice_poses
+from slicecli.formats import float_text, write_slice_poses
 from slicecli.oracle import OracleConf, oracle_slice_poses
 
 HERE = Path(__file__).resolve().parent
@@ -30,7 +30,8 @@ def main(seed: int = 2026, count: int = 200):
     with open(HERE / "sample_truth.csv", "w") as fh:
         fh.write("query_id,x,y,heading,right_reference\n")
         for i, q in enumerate(ids):
-            fh.write(f"{q},{cam[i, 0]:.6f},{cam[i, 1]:.6f},{psi[i]:.6f},{str(not wrong[i]).lower()}\n")
+            fh.write(f"{q},{float_text(cam[i, 0])},{float_text(cam[i, 1])},{float_text(psi[i])},"
+                     f"{str(not wrong[i]).lower()}\n")
 
 
 if __name__ == "__main__":

@@ -437,13 +437,13 @@ def write_ground_truth(split: Split, out) -> Path:
     import io
 
     from slicecli.atomic import atomic_open
+    from slicecli.formats import float_text
 
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["query_id", "pano", "positive", "gt_x", "gt_y", "lat", "lon"])
     for q in split.queries:
-        w.writerow([q.query_id, q.pano, q.positive.name, f"{q.gt_x:.4f}", f"{q.gt_y:.4f}",
-                    f"{q.lat:.6f}", f"{q.lon:.6f}"])
+        w.writerow([q.query_id, q.pano, q.positive.name, float_text(q.gt_x), float_text(q.gt_y), float_text(q.lat), float_text(q.lon)])
     with atomic_open(out, "w", encoding="utf-8", newline="") as fh:
         fh.write(buf.getvalue())
     return Path(out)

@@ -305,6 +305,7 @@ def write_outputs(res: RetrieveResult, out) -> tuple:
     import csv
 
     from slicecli.atomic import atomic_group
+    from slicecli.formats import float_text
 
     paths = output_paths(out)
     with atomic_group(paths) as (t_ret, t_q, t_m):
@@ -316,9 +317,9 @@ def write_outputs(res: RetrieveResult, out) -> tuple:
                     t = res.ids[qi, r]
                     if t < 0:
                         break
-                    row = [q, r + 1, res.db.ids[t], f"{res.scores[qi, r]:.6f}"]
+                    row = [q, r + 1, res.db.ids[t], float_text(res.scores[qi, r])]
                     if res.gps:
-                        row += [f"{res.gps['dist'][qi, r]:.1f}", "true" if res.gps["ok"][qi, r] else "false"]
+                        row += [float_text(res.gps['dist'][qi, r]), "true" if res.gps["ok"][qi, r] else "false"]
                     w.writerow(row)
         with open(t_q, "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh, lineterminator="\n")
@@ -329,12 +330,12 @@ def write_outputs(res: RetrieveResult, out) -> tuple:
                 if res.gps:
                     g = res.gps
                     has = res.ids[qi, 0] >= 0
-                    row += [f"{g['lat'][qi]:.8f}", f"{g['lon'][qi]:.8f}", f"{g['error_m'][qi]:.2f}",
-                            f"{g['dist'][qi, 0]:.1f}" if has else "",
+                    row += [float_text(g['lat'][qi]), float_text(g['lon'][qi]), float_text(g['error_m'][qi]),
+                            float_text(g['dist'][qi, 0]) if has else "",
                             ("false" if g["ok"][qi, 0] else "true") if has else "true"]
                 w.writerow(row)
         m = dict(res.metrics)
-        m["seconds"] = {k: round(v, 3) for k, v in res.seconds.items()}
+        m["seconds"] = dict(res.seconds)
         t_m.write_text(json.dumps(_jsonable(m), indent=1, allow_nan=True) + "\n", encoding="utf-8")
     return paths
 

@@ -82,13 +82,14 @@ def write_gps_csv(path, query_ids, lat, lon, true_lat=None, true_lon=None):
     import csv
 
     from slicecli.atomic import atomic_open
+    from slicecli.formats import float_text
 
     with atomic_open(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["query_id", "lat", "lon"] + (["error_m"] if true_lat is not None else []))
         err = haversine_m(lat, lon, true_lat, true_lon) if true_lat is not None else None
         for i, q in enumerate(query_ids):
-            w.writerow([q, f"{lat[i]:.8f}", f"{lon[i]:.8f}"] + ([f"{err[i]:.3f}"] if err is not None else []))
+            w.writerow([q, float_text(lat[i]), float_text(lon[i])] + ([float_text(err[i])] if err is not None else []))
     return Path(path)
 
 

@@ -18,6 +18,29 @@ def check_keys(cls, d: dict, what: str, extra=()) -> dict:
     return d
 
 
+_TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,), "dict": (dict,),
+          "list": (list, tuple), "tuple": (list, tuple)}
+
+
+def check_types(obj, what: str):
+    """Raise SlicecliError naming ``what`` and the field if a dataclass instance holds a value
+    of the wrong type (a recipe's ``slices = "twelve"``): ints for int fields (not bools),
+    numbers for floats, ``None`` only where the field is optional."""
+    from slicecli.errors import SlicecliError
+
+    for f in fields(obj):
+        names = str(f.type).replace(" ", "").split("|")
+        allowed = tuple(t for n in names for t in _TYPES.get(n, ()))
+        if not allowed:
+            continue  # a type this check does not know (objects, paths)
+        v = getattr(obj, f.name)
+        if v is None and "None" in names:
+            continue
+        if v is None or (isinstance(v, bool) and bool not in allowed) or not isinstance(v, allowed):
+            want = " or ".join(n for n in names if n in _TYPES) + (" or none" if "None" in names else "")
+            raise SlicecliError(f"{what} setting {f.name}: expected {want}, got {v!r}")
+
+
 def parse_kv(items, flag: str) -> dict:
     """``KEY=VALUE`` strings (repeatable CLI flags) -> dict; values as JSON literals where they
     parse (numbers, true/false, lists, quoted strings), else kept as text."""

@@ -164,9 +164,118 @@ class Runner:
         root = root if root.is_absolute() else (self.base / root)
         return root, ds["city"], ds.get("split", "same_area_test")
 
+    # --- the whole recipe, before the first stage ---------------------------------------------
+    def check(self):
+        """Every section, key and type, the dataset, the retrieval encoder and its weights, the
+        localize settings and estimator (its checkpoints exist and load), the random, report and
+        sweep settings: a mistake anywhere fails here, in one line naming the recipe and the
+        section, before minutes of earlier stages."""
+        path = self.r["_path"]
+        for section, fn in (("synth", self._check_synth), ("dataset", self._check_dataset),
+                            ("retrieve", self._check_retrieve), ("localize", self._check_localize),
+                            ("random", self._check_random), ("report", self._check_report),
+                            ("sweep", self._check_sweep)):
+            if section not in self.r and section not in ("dataset", "localize"):
+                continue
+            try:
+                fn()
+            except SlicecliError as exc:
+                raise SlicecliError(f"[{section}] {exc}", path=path) from None
+            except (TypeError, ValueError) as exc:
+                raise SlicecliError(f"[{section}] {exc}", path=path) from None
+
+    def _check_synth(self):
+        from slicecli.synth import make_config
+
+        sy = dict(self.r["synth"])
+        make_config(sy.get("preset", "small"), sy.get("difficulty", "medium"),
+                    {**sy.get("set", {}), "seed": int(sy.get("seed", 0))}, source=self.r["_path"])
+
+    def _check_dataset(self):
+        if "synth" in self.r:
+            return
+        ds = self.r.get("dataset", {})
+        for k in ("root", "city"):
+            if k not in ds:
+                raise SlicecliError(f"needs {k}")
+        root, city, _ = self.dataset()
+        if not root.is_dir():
+            raise SlicecliError("root: directory not found", path=root)
+        if not (root / city).is_dir():
+            raise SlicecliError(f"city {city!r}: no such folder", path=root / city)
+
+    def _retrieve_conf(self):
+        from slicecli.retrieval import RetrieveConf
+
+        rc = RetrieveConf.from_dict({**self.r["retrieve"], "progress": True})
+        for key in ("weights", "gps_csv"):  # files named in a recipe are relative to the recipe
+            v = getattr(rc, key)
+            if isinstance(v, str) and v and not Path(v).is_absolute():
+                setattr(rc, key, str(self.base / v))
+        return rc
+
+    def _check_retrieve(self):
+        from slicecli.config import check_types
+        from slicecli.retrieval.encoders import EncoderContext, make_encoder
+
+        rc = self._retrieve_conf()
+        check_types(rc, "retrieve")
+        if rc.gps_csv and not Path(rc.gps_csv).is_file():
+            raise SlicecliError("gps_csv: file not found", path=rc.gps_csv)
+        make_encoder(rc.encoder, weights=rc.weights, context=EncoderContext(), options=rc.encoder_opts, progress=False)
+
+    def _localize_conf(self):
+        from slicecli.estimate import ImageLocalizeConf
+
+        lconf = dict(self.r.get("localize", {}))
+        topk = lconf.pop("topk", 1)
+        if isinstance(topk, bool) or not isinstance(topk, int) or topk < 1:
+            raise SlicecliError(f"localize setting topk: expected an int >= 1, got {topk!r}")
+        est = dict(lconf.get("estimator_conf", {}))
+        for key in ("weights", "single_weights", "path"):  # files named in a recipe are relative to the recipe
+            if isinstance(est.get(key), str) and not Path(est[key]).is_absolute():
+                est[key] = str(self.base / est[key])
+        if est:
+            lconf["estimator_conf"] = est
+        if isinstance(lconf.get("null"), str) and not Path(lconf["null"]).is_absolute():
+            lconf["null"] = str(self.base / lconf["null"])
+        return ImageLocalizeConf.from_dict({**lconf, "resume": True}), topk
+
+    def _check_localize(self):
+        from slicecli.config import check_types
+        from slicecli.estimators import get_estimator
+
+        conf, _ = self._localize_conf()
+        check_types(conf, "localize")
+        conf.slicing()
+        if conf.null:
+            from slicecli.nullmodel import BackgroundModel
+
+            BackgroundModel.load(conf.null)
+        get_estimator(conf.estimator, dict(conf.estimator_conf))  # settings, and checkpoints load
+
+    def _check_random(self):
+        rnd = self.r["random"]
+        if not isinstance(rnd.get("enabled", False), bool):
+            raise SlicecliError(f"enabled: expected true or false, got {rnd['enabled']!r}")
+        if isinstance(rnd.get("seed", 0), bool) or not isinstance(rnd.get("seed", 0), int):
+            raise SlicecliError(f"seed: expected an int, got {rnd['seed']!r}")
+
+    def _check_report(self):
+        from slicecli.config import check_types
+        from slicecli.report import ReportConf
+
+        check_types(ReportConf(**self.r["report"]), "report")
+
+    def _check_sweep(self):
+        n = self.r["sweep"].get("slices")
+        if not isinstance(n, list) or not n or any(isinstance(v, bool) or not isinstance(v, int) or v < 3 for v in n):
+            raise SlicecliError(f"slices: expected a list of ints >= 3, got {n!r}")
+
     def run(self):
         from slicecli.datasets.vigor import read_split, write_ground_truth
 
+        self.check()
         root, city, split = self.dataset()
         gt = self.out / f"gt-{city}-{Path(str(split)).stem}.csv"
         self._stage("inspect", {"root": str(root), "city": city, "split": str(split)}, gt,
@@ -175,28 +284,18 @@ class Runner:
 
         ret = None
         if "retrieve" in self.r:
-            from slicecli.retrieval import RetrieveConf, main as retrieve_main
+            from slicecli.retrieval import main as retrieve_main
 
-            rc = RetrieveConf.from_dict({**self.r["retrieve"], "progress": True})
+            rc = self._retrieve_conf()
             rs = {k: v for k, v in vars(rc).items() if k != "progress"}
-            if rs.get("weights") and not Path(rs["weights"]).is_absolute():
-                rc.weights = rs["weights"] = str(self.base / rs["weights"])
             ret = self.out / f"retrieve-{rc.encoder}-k{rc.topk}-{_digest([rs, str(root), city, str(split)])}.csv"
             self._stage("retrieve", {"conf": rs, "root": str(root), "city": city, "split": str(split)}, ret,
                         lambda: retrieve_main(rc, root, city, split, ret))
             outputs["retrieval"] = ret
 
-        lconf = dict(self.r.get("localize", {}))
-        topk = int(lconf.pop("topk", 1))
-        est = dict(lconf.get("estimator_conf", {}))
-        for key in ("weights", "single_weights", "path"):  # files named in a recipe are relative to the recipe
-            if isinstance(est.get(key), str) and not Path(est[key]).is_absolute():
-                est[key] = str(self.base / est[key])
-        if est:
-            lconf["estimator_conf"] = est
-        from slicecli.estimate import ImageLocalizeConf, run as loc_run
+        from slicecli.estimate import run as loc_run
 
-        base_conf = ImageLocalizeConf.from_dict({**lconf, "resume": True})
+        base_conf, topk = self._localize_conf()
         tag = f"{base_conf.estimator}-n{base_conf.slices}-rot{base_conf.rotation_noise:g}"
 
         def localize(kind, pairs=None, k=None, conf=base_conf):

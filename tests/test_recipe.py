@@ -23,7 +23,7 @@ def test_sample_recipe_end_to_end_and_rerun_skips(tmp_path, capsys):
               "theta_hist.png", "recall.png"):
         assert (rdirs[0] / f).exists(), f
     assert "Slice-Loc rerank@2" in (rdirs[0] / "validation.csv").read_text()
-    assert "| method |" in stdout or "method" in stdout  # the tables are printed
+    assert "| method |" in stdout  # the tables are printed
     names = sorted(p.name for p in out.glob("*.csv"))
     assert any(n.startswith("retrieve-polar-k2-") for n in names)
     assert any(n.startswith("loc-oracle-n12-rot45-retrieved-top2-") for n in names)
@@ -91,3 +91,30 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
     assert "Slice-Loc," in acc and "single-shot," in acc  # the single-shot rows come from pano_tiny
     assert next((tmp_path / "s").glob("retrieve-learned-*.csv")).exists()
+
+
+@pytest.mark.parametrize("sets, fragment", [
+    (["localize.slicez=12"], "[localize] unknown localize setting(s) slicez"),
+    (['localize.slices="twelve"'], "[localize] localize setting slices: expected int, got 'twelve'"),
+    (["localize.topk=0"], "[localize] localize setting topk: expected an int >= 1"),
+    (['localize.estimator="ccvpe"', 'localize.estimator_conf.weights="nowhere.pt"'], "nowhere.pt: checkpoint not found"),
+    (['localize.estimator="slice-loc"', 'localize.estimator_conf.weigths="m.pt"'], "unknown slice-loc estimator setting(s) weigths"),
+    (['localize.estimator="warp"'], "[localize] unknown estimator 'warp'"),
+    (['retrieve.encoder="learned"', 'retrieve.weights="none.pt"'], "[retrieve]"),
+    (["retrieve.encoder_opts.bogus=1"], "[retrieve] unknown polar encoder setting(s) bogus"),
+    (['retrieve.gps_radius_m="far"'], "[retrieve] retrieve setting gps_radius_m: expected float"),
+    (['report.tau="low"'], "[report] report setting tau: expected float"),
+    (['random.seed="zero"'], "[random] seed: expected an int"),
+    (["sweep.slices=[4, 2]"], "[sweep] slices: expected a list of ints >= 3"),
+    (['dataset.city="Atlantis"'], "Atlantis: city 'Atlantis': no such folder"),
+])
+def test_the_whole_recipe_is_checked_before_the_first_stage(tmp_path, capsys, sets, fragment):
+    """A mistake anywhere fails at once, in one line naming the recipe and the section; no
+    stage has run (retrieval would take minutes on a real city)."""
+    out = tmp_path / "study"
+    args = [a for s in sets for a in ("--set", s)]
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *args)
+    lines = err.strip().splitlines()
+    assert code != 0 and len(lines) == 1, err
+    assert fragment in lines[0] and "sample.toml" in lines[0] and "Traceback" not in err
+    assert not out.exists() or not any(out.iterdir())

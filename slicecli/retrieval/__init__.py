@@ -80,6 +80,9 @@ class RetrieveConf:
         if unknown:
             raise SlicecliError(f"unknown retrieve setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         conf = cls(**d)
+        from slicecli.config import check_types
+
+        check_types(conf, "retrieve")
         conf.check()
         return conf
 

@@ -158,14 +158,9 @@ def _init_worker(conf_dict, info_dict):
 
 
 def _read_image(path: Path, kind: str):
-    import cv2
+    from slicecli.images import read_image
 
-    if not path.exists():
-        raise SlicecliError(f"{kind} not found", path=path)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise SlicecliError(f"cannot decode {kind} (corrupt or not an image)", path=path)
-    return img
+    return read_image(path, kind)
 
 
 def process_batch(tasks):

@@ -45,12 +45,10 @@ def main(conf: SliceExportConf, pano_path, out_dir, depth_path=None) -> Path:
     sc = replace(sc, n=conf.n or sc.n, size=conf.size or sc.size)
     if conf.rotation and sc.convention != "slice-loc":
         raise SlicecliError("--rotation is the slice-loc preset's offset; the default preset slices along the heading")
+    from slicecli.images import read_image
+
     pano_path = Path(pano_path)
-    if not pano_path.is_file():
-        raise SlicecliError("panorama not found", path=pano_path)
-    pano = cv2.imread(str(pano_path), cv2.IMREAD_COLOR)
-    if pano is None:
-        raise SlicecliError("cannot decode panorama (corrupt or not an image)", path=pano_path)
+    pano = read_image(pano_path, "panorama")
     if pano.shape[1] != 2 * pano.shape[0]:
         raise SlicecliError(f"panorama is {pano.shape[1]} x {pano.shape[0]}, not 2:1 equirectangular", path=pano_path)
     offsets = count = None

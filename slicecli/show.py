@@ -35,6 +35,7 @@ def main(conf, loc, query, out, ref=None) -> Path:
     import matplotlib.pyplot as plt
 
     from slicecli.estimate import ImageLocalizeConf, output_paths, rotation_for
+    from slicecli.images import read_image
     from slicecli.slicing import make_slices, roll_panorama
 
     paths = output_paths(loc)
@@ -64,14 +65,14 @@ def main(conf, loc, query, out, ref=None) -> Path:
 
     settings = ImageLocalizeConf.from_dict(meta["settings"])
     root, city = Path(meta["root"]), meta["city"]
-    tile = cv2.imread(str(root / city / "satellite" / row.ref_id))
+    tile = read_image(root / city / "satellite" / row.ref_id, "tile")
     from slicecli.datasets.vigor import read_split
 
     sp = read_split(root, city, meta["split"], check_images=False)
     q = next((qq for qq in sp.queries if qq.query_id == query), None)
     if tile is None or q is None:
         raise SlicecliError(f"cannot find the tile or panorama of query {query} under {root / city}")
-    pano = cv2.imread(str(q.pano_path))
+    pano = read_image(q.pano_path, "panorama")
     pano, _ = roll_panorama(pano, rotation_for(query, settings))
     sc = settings.slicing()
     from dataclasses import replace

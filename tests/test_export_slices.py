@@ -62,5 +62,5 @@ def test_rotation_rerun_and_bad_input(tmp_path, capsys, pano_and_depth):
     bad = tmp_path / "bad.jpg"
     bad.write_bytes(b"not an image")
     code, _, err = run_cli(capsys, "slice", "--pano", bad, "--out", out)
-    assert code != 0 and "bad.jpg" in err and "cannot decode" in err
+    assert code != 0 and "bad.jpg" in err and "not a PNG or JPEG" in err
     assert (out / "slices.json").read_text() == before  # nothing already written was lost

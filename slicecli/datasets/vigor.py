@@ -203,33 +203,7 @@ def parse_split_line(text: str, *, path=None, line=None):
 # --------------------------------------------------------------------------------------------
 # files
 
-def _png_size(path: Path):
-    """(width, height) from a PNG header, or None if it is not a PNG."""
-    with open(path, "rb") as fh:
-        head = fh.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-
-
-def image_problem(path: Path) -> str | None:
-    """Cheap structural check (no decoding): None if ``path`` looks like a complete PNG or JPEG,
-    else what is wrong (missing, empty, not an image, truncated)."""
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        return "missing"
-    if size == 0:
-        return "empty file"
-    with open(path, "rb") as fh:
-        head = fh.read(8)
-        fh.seek(max(0, size - 64))
-        tail = fh.read().rstrip(b"\x00")
-    if head == b"\x89PNG\r\n\x1a\n":
-        return None if tail.endswith(b"IEND\xaeB`\x82") else "truncated PNG (no IEND chunk)"
-    if head[:2] == b"\xff\xd8":
-        return None if tail.endswith(b"\xff\xd9") else "truncated JPEG (no end-of-image marker)"
-    return "not a PNG or JPEG file"
+from slicecli.images import image_problem, png_size as _png_size  # noqa: E402,F401 (re-exported)
 
 
 def read_meta(root, city) -> dict | None:
@@ -399,17 +373,22 @@ def load_depth(path, unit_m: float = 0.01) -> np.ndarray:
     ``.png``: 16-bit, value * ``unit_m`` (synthetic cities: centimetres, ``meta.json['depth']``);
     ``.npy``: float32 metres, where non-finite values are also mapped to 0.
     """
-    import cv2
-
     path = Path(path)
     if path.suffix == ".npy":
-        d = np.load(path).astype(np.float32)
+        if not path.is_file():
+            raise SlicecliError("depth map not found", path=path)
+        try:
+            d = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise SlicecliError(f"not a readable .npy array ({str(exc).splitlines()[0][:80]})", path=path) from None
+        if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
+            raise SlicecliError(f"depth map must be a 2-D numeric array, got {d.dtype} {d.shape}", path=path)
+        d = d.astype(np.float32)
         d[~np.isfinite(d)] = 0
         return d
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None or d.dtype != np.uint16 or d.ndim != 2:
-        raise SlicecliError("depth map is not a single-channel 16-bit PNG", path=path)
-    return d.astype(np.float32) * np.float32(unit_m)
+    from slicecli.images import read_image
+
+    return read_image(path, "depth map", depth=True).astype(np.float32) * np.float32(unit_m)
 
 
 def cross_area_cities(root) -> dict:

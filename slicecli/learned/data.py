@@ -104,12 +104,9 @@ def records_from_split(root, city, split) -> list:
 
 
 def read_image(path, kind="image"):
-    import cv2
+    from slicecli.images import read_image as _read
 
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise SlicecliError(f"cannot read {kind} (missing, corrupt or not an image)", path=path)
-    return img
+    return _read(path, kind)
 
 
 def pano_samples(rec: PanoRecord, slicing, net, *, rotation: float, supervision: str = "scene",

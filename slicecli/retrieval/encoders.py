@@ -82,13 +82,9 @@ def read_rgb(path) -> np.ndarray:
     """(H, W, 3) uint8 RGB; a one-line error naming the file if it cannot be decoded."""
     import cv2
 
-    path = Path(path)
-    if not path.exists():
-        raise SlicecliError("image not found", path=path)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise SlicecliError("cannot decode image (not a PNG/JPEG, or truncated)", path=path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    from slicecli.images import read_image
+
+    return cv2.cvtColor(read_image(path, "image"), cv2.COLOR_BGR2RGB)
 
 
 class Encoder:

@@ -194,7 +194,7 @@ def test_polar_settings_and_shapes(tmp_path):
     off.progress = False
     assert off.encode_tiles([t]).shape == (1, enc.dim) and "offsets=2x" in off.fingerprint()
     assert off.fingerprint() != enc.fingerprint()
-    with pytest.raises(SlicecliError, match="cannot decode image"):
+    with pytest.raises(SlicecliError, match="bad.png: image: not a PNG or JPEG file"):
         (tmp_path / "bad.png").write_bytes(b"xx")
         enc.encode_tiles([tmp_path / "bad.png"])
 

@@ -115,10 +115,31 @@ class Runner:
         self.base = Path(recipe["_path"]).parent
         self.log = []
 
+    def _portable(self, obj):
+        """``obj`` with every path inside the output folder written relative to it (``<out>/...``):
+        stage names and records then depend on settings and inputs, not on where the study
+        lives, so two folders of one recipe name their stages alike and can be compared, merged
+        or moved."""
+        if isinstance(obj, dict):
+            return {k: self._portable(v) for k, v in obj.items()}
+        if isinstance(obj, (list, tuple)):
+            return [self._portable(v) for v in obj]
+        if isinstance(obj, Path) or (isinstance(obj, str) and obj.startswith(("/", "."))):
+            try:
+                rel = Path(obj).resolve().relative_to(self.out.resolve())
+            except (ValueError, OSError):
+                return str(obj)
+            return f"<out>/{rel.as_posix()}"
+        return obj
+
+    def _digest(self, settings) -> str:
+        return _digest(self._portable(settings))
+
     def _stage(self, name, settings, output: Path, fn):
         """Run ``fn()`` unless ``output`` and a matching ``.stage.json`` exist."""
         from slicecli import __version__
 
+        settings = self._portable(settings)
         rec = output.with_name(output.name + ".stage.json")
         # the package version is part of what made an output: an upgrade recomputes
         settings = {"settings": settings, "slicecli": __version__}
@@ -288,7 +309,7 @@ class Runner:
 
             rc = self._retrieve_conf()
             rs = {k: v for k, v in vars(rc).items() if k != "progress"}
-            ret = self.out / f"retrieve-{rc.encoder}-k{rc.topk}-{_digest([rs, str(root), city, str(split)])}.csv"
+            ret = self.out / f"retrieve-{rc.encoder}-k{rc.topk}-{self._digest([rs, str(root), city, str(split)])}.csv"
             self._stage("retrieve", {"conf": rs, "root": str(root), "city": city, "split": str(split)}, ret,
                         lambda: retrieve_main(rc, root, city, split, ret))
             outputs["retrieval"] = ret
@@ -302,7 +323,7 @@ class Runner:
             settings = {"conf": {kk: v for kk, v in vars(conf).items() if kk not in ("resume", "workers")},
                         "root": str(root), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
                         "topk": k}
-            out = self.out / f"loc-{conf.estimator}-n{conf.slices}-rot{conf.rotation_noise:g}-{kind}-{_digest(settings)}.csv"
+            out = self.out / f"loc-{conf.estimator}-n{conf.slices}-rot{conf.rotation_noise:g}-{kind}-{self._digest(settings)}.csv"
             return self._stage(f"localize ({kind})", settings, out,
                                lambda: loc_run(conf, root, city, split, out, pairs=pairs, topk=k, console=self.con))
 
@@ -334,7 +355,7 @@ class Runner:
         sweep = outputs.get("sweep") or {}
         settings = {"conf": rep, "inputs": {k: str(v) for k, v in ins.items()},
                     "sweep": {str(n): str(p) for n, p in sweep.items()}}
-        rdir = self.out / f"report-{tag}-{_digest(settings)}"
+        rdir = self.out / f"report-{tag}-{self._digest(settings)}"
 
         def build():
             from slicecli import sweep as sw

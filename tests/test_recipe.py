@@ -118,3 +118,21 @@ def test_the_whole_recipe_is_checked_before_the_first_stage(tmp_path, capsys, se
     assert code != 0 and len(lines) == 1, err
     assert fragment in lines[0] and "sample.toml" in lines[0] and "Traceback" not in err
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys):
+    """The same recipe into two folders names every stage alike (the random-references stage's
+    pairs file lives inside the folder), and a moved study folder still skips finished stages."""
+    import shutil
+
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+            "--no-print-report"]
+    names = []
+    for d in ("a", "nested/b"):
+        out = tmp_path / d
+        assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)[0] == 0
+        names.append(sorted(p.name for p in out.iterdir()))
+    assert names[0] == names[1] and any("-random-s0-" in n for n in names[0])
+    shutil.move(str(tmp_path / "a"), str(tmp_path / "moved"))
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "moved", *fast)
+    assert code == 0 and "run " not in err.replace("skip", "")

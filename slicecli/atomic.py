@@ -99,3 +99,43 @@ def atomic_dir(path):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+@contextlib.contextmanager
+def output_lock(path, what: str):
+    """Hold an exclusive claim on an output while a run writes it.
+
+    ``path`` is a lock file beside the output holding the owner's pid. The claim is a kernel
+    ``flock`` on it, released when the process ends however it ends: a lock file left by a
+    killed run is stale and taken over without asking; one held by a live process makes the
+    second run refuse in one line naming that pid. (POSIX; elsewhere no lock is taken.)
+    """
+    from slicecli.errors import SlicecliError
+
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(path, "a+", encoding="utf-8")
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except (BlockingIOError, PermissionError):
+            fh.seek(0)
+            owner = fh.read().strip().split(" ")[0] or "?"
+            raise SlicecliError(f"another slicecli {what} (pid {owner}) is writing this output; wait for it to "
+                                "finish (the lock goes with that process)", path=path) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()} {what}\n")
+        fh.flush()
+        try:
+            yield
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()  # still ours: we hold the flock
+    finally:
+        fh.close()

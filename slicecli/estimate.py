@@ -332,6 +332,16 @@ def main(conf, root, city, split, out, *, pairs=None, topk=None, progress=True) 
 
 
 def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, console=None):
+    """:func:`main` with every output path, the summary and the skipped pairs. One run at a
+    time per output: a second one (on the same journal) refuses while the first lives."""
+    from slicecli.atomic import output_lock
+
+    lock = output_paths(out)["loc"]
+    with output_lock(lock.with_name(lock.stem + ".lock"), "localize"):
+        return _run(conf, root, city, split, out, pairs=pairs, topk=topk, progress=progress, console=console)
+
+
+def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, console=None):
     from slicecli.datasets.vigor import read_split
 
     conf = conf if isinstance(conf, ImageLocalizeConf) else ImageLocalizeConf.from_dict(conf)

@@ -294,9 +294,16 @@ class Runner:
             raise SlicecliError(f"slices: expected a list of ints >= 3, got {n!r}")
 
     def run(self):
-        from slicecli.datasets.vigor import read_split, write_ground_truth
+        """Check the recipe, then every stage in order; one run per output folder at a time."""
+        from slicecli.atomic import output_lock
 
         self.check()
+        with output_lock(self.out / ".slicecli-run.lock", "run"):
+            return self._run()
+
+    def _run(self):
+        from slicecli.datasets.vigor import read_split, write_ground_truth
+
         root, city, split = self.dataset()
         gt = self.out / f"gt-{city}-{Path(str(split)).stem}.csv"
         self._stage("inspect", {"root": str(root), "city": city, "split": str(split)}, gt,

@@ -136,3 +136,55 @@ def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys):
     shutil.move(str(tmp_path / "a"), str(tmp_path / "moved"))
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "moved", *fast)
     assert code == 0 and "run " not in err.replace("skip", "")
+
+
+def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    out = tmp_path / "study"
+    out.mkdir()
+    lock = out / ".slicecli-run.lock"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, sys, time\n"
+        f"fh = open({str(lock)!r}, 'a+'); fcntl.flock(fh, fcntl.LOCK_EX)\n"
+        "fh.write(f'{os.getpid()} run'); fh.flush(); print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        fast = ["--set", 'localize.estimator="oracle"', "--no-print-report"]
+        code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
+        lines = err.strip().splitlines()
+        assert code != 0 and len(lines) == 1 and f"pid {holder.pid}" in lines[0] and ".slicecli-run.lock" in lines[0]
+        assert sorted(p.name for p in out.iterdir()) == [".slicecli-run.lock"]  # nothing ran
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder is gone (killed): its lock file is stale and the next run takes it over
+    assert lock.exists()
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
+    assert code == 0, err
+    assert not lock.exists()  # released at the end
+
+
+def test_localize_resume_refuses_while_another_localize_writes(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    out = tmp_path / "LOC.csv"
+    lock = tmp_path / "LOC.lock"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, time\n"
+        f"fh = open({str(lock)!r}, 'a+'); fcntl.flock(fh, fcntl.LOCK_EX)\n"
+        "fh.write(f'{os.getpid()} localize'); fh.flush(); print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        sample = RECIPES.parent / "sample_data" / "vigor_synth"
+        code, _, err = run_cli(capsys, "localize", "--root", sample, "--city", "SynthB", "--estimator", "oracle",
+                               "--resume", "--out", out)
+        assert code != 0 and f"pid {holder.pid}" in err and len(err.strip().splitlines()) == 1
+        assert not out.exists()
+    finally:
+        holder.kill()
+        holder.wait()

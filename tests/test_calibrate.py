@@ -56,20 +56,39 @@ def _run(tmp_path, truth, n_wrong=800, n_pos=200, n=12, positive_col=True):
 
 
 def test_cli_fits_wrong_reference_thetas(tmp_path, capsys):
+    """The CLI fits exactly the wrong-reference pairs' errors without each pair's two
+    camera-defining zeros (the same model as fit() on those thetas, bit for bit), which
+    recover the truth within the fit's spread at 8,000 samples; --all fits every pair's."""
+    import pandas as pd
+
     truth = BackgroundModel(40.0, 1.0, 120.0, 0.1)
     loc = _run(tmp_path, truth)
     out = tmp_path / "null.json"
     code, o, e = run_cli(capsys, "calibrate", "--loc", loc, "--out", out)
     assert code == 0, e
     m = BackgroundModel.load(out)
-    assert m.x1 == pytest.approx(truth.x1, abs=6)
-    assert m.x0 == pytest.approx(truth.x0, abs=6)
+    sl = pd.read_csv(tmp_path / "LOC.slices.csv")
+    wrong = sl[sl.query_id.str[1:].astype(int) < 800]
+    t_wrong = wrong[wrong.theta > 0].theta.to_numpy()
+    assert len(t_wrong) == 8000
+    ref = fit(t_wrong).model
+    assert (m.x1, m.y1, m.x2, m.y2) == (ref.x1, ref.y1, ref.x2, ref.y2)
+    # 2.5 deg at 100,000 samples (test_fit_recovers_known_constants) scales as 1/sqrt(n)
+    tol = 2.5 * (100_000 / 8000) ** 0.5
+    assert m.x1 == pytest.approx(truth.x1, abs=tol) and m.x0 == pytest.approx(truth.x0, abs=tol)
     assert "SPEC 4 (reference)" in o and "KS" in o and "8000 slice errors" in o
     assert json.loads(out.read_text())["name"].startswith("calibrated")
-    # --all adds the positives' small errors: a different (worse-looking) fit
+    # --all adds the positives' small errors (uniform on [0, 3] deg): another fit, that of all
+    # 10,000 thetas, with a flat part that starts higher
     code, o, e = run_cli(capsys, "calibrate", "--loc", loc, "--out", tmp_path / "all.json", "--all")
     assert code == 0, e
     assert "10000 slice errors" in o
+    m_all = BackgroundModel.load(tmp_path / "all.json")
+    # per pair, all but its two smallest errors, in file order
+    keep = sl.groupby("query_id", sort=False).theta.rank(method="first") > 2
+    ref_all = fit(sl.theta[keep].to_numpy()).model
+    assert (m_all.x1, m_all.y1, m_all.x2, m_all.y2) == (ref_all.x1, ref_all.y1, ref_all.x2, ref_all.y2)
+    assert (m_all.x1, m_all.y1) != (m.x1, m.y1)
 
 
 def test_cli_errors(tmp_path, capsys):

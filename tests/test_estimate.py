@@ -45,6 +45,10 @@ def test_bev_end_to_end_outputs(tmp_path, capsys):
     mpp = meta["meters_per_pixel"]
     np.testing.assert_allclose(df.loc_err_m, np.hypot(df.x - df.gt_x, df.y - df.gt_y) * mpp, atol=1e-5)
     assert df.positive.all()
+    # accuracy on the sample (measured: 2.8 and 0.6 m, 1.3 and 2.2 deg, both 1-meaningful); the
+    # bounds leave room for float differences between CPUs, not for a broken matcher (its
+    # errors are tens of metres, the tile is 70 m wide)
+    assert (df.loc_err_m < 5.0).all() and (df.ori_err_deg < 5.0).all() and (df.lg_nfa < 0).all()
     poses = pd.read_csv(p["poses"])
     assert len(poses) == 2 * 12 and {"scene_x", "scene_y", "slice_err_m", "score"} <= set(poses.columns)
     single = pd.read_csv(p["single"])
@@ -55,7 +59,8 @@ def test_bev_end_to_end_outputs(tmp_path, capsys):
     out2 = tmp_path / "again.csv"
     assert run_cli(capsys, "localize", "--slice-poses", p["poses"], "--out", out2)[0] == 0
     again = _loc(out2)
-    np.testing.assert_allclose(again[["x", "y", "lg_nfa"]], df[["x", "y", "lg_nfa"]], atol=1e-5)
+    # bit for bit: the poses file is lossless, and OSA-CVL is the same computation
+    np.testing.assert_array_equal(again[["x", "y", "heading", "lg_nfa"]], df[["x", "y", "heading", "lg_nfa"]])
     # the orientation noise is the seeded per-query value, and the heading truth follows it
     conf = ImageLocalizeConf()
     for _, r in df.iterrows():

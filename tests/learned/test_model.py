@@ -141,8 +141,13 @@ def test_same_seed_same_weights_after_a_step():
 
 
 def test_lr_schedule():
-    tc = T.TrainConf(lr=1.0, epochs=4)
-    assert T.lr_at(tc, 0) == 1.0 and T.lr_at(tc, 3) < T.lr_at(tc, 1) and T.lr_at(tc, 4) >= 0.05 - 1e-12
+    """Cosine decay from lr to a 5 % floor: lr (0.05 + 0.95 (1 + cos(pi e / E)) / 2)."""
+    import math
+
+    tc = T.TrainConf(lr=2.0, epochs=4)
+    for e, f in ((0, 1.0), (1, 0.5 + 0.5 * math.cos(math.pi / 4)), (2, 0.5), (3, 0.5 - 0.5 * math.cos(math.pi / 4)),
+                 (4, 0.0)):
+        assert T.lr_at(tc, e) == pytest.approx(2.0 * (0.05 + 0.95 * f), rel=1e-12), e
 
 
 def test_paper_net_on_efficientnet_pytorch():

@@ -76,28 +76,44 @@ def test_precomputed_errors(tmp_path, rng):
 
 # ------------------------------------------------------------------ sample4geo loader
 
-torch = pytest.importorskip("torch")
+def _torch():
+    """torch for the tests below only: the torch-free tests above run without it
+    (``make test TORCH=``)."""
+    return pytest.importorskip("torch")
 
 
-class TinyNet(torch.nn.Module):
-    """Stand-in for timm convnext_base: same call signature (images -> (B, D) features)."""
+def _tiny_net(d=8, record=None):
+    """Stand-in for timm convnext_base: same call signature (images -> (B, D) features); with
+    ``record`` (a list) it keeps every input batch it sees."""
+    torch = _torch()
 
-    def __init__(self, d=8):
-        super().__init__()
-        self.stem = torch.nn.Sequential(torch.nn.Conv2d(3, d, 4, 4))
-        self.head = torch.nn.Linear(d, d)
+    class TinyNet(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.stem = torch.nn.Sequential(torch.nn.Conv2d(3, d, 4, 4))
+            self.head = torch.nn.Linear(d, d)
 
-    def forward(self, x):
-        return self.head(self.stem(x).mean(dim=(2, 3)))
+        def forward(self, x):
+            if record is not None:
+                record.append(x.detach().clone())
+            return self.head(self.stem(x).mean(dim=(2, 3)))
+
+    return TinyNet()
+
+
+def TinyNet():  # noqa: N802 (used like the class it builds)
+    return _tiny_net()
 
 
 def _ckpt(model, prefix="model."):
+    torch = _torch()
     sd = {prefix + k: v.clone() for k, v in model.state_dict().items()}
     sd["logit_scale"] = torch.tensor(3.0)
     return sd
 
 
 def test_check_state_dict_reports_every_problem():
+    torch = _torch()
     net = TinyNet()
     own = {k: tuple(v.shape) for k, v in net.state_dict().items()}
     sd = _ckpt(net)
@@ -114,6 +130,7 @@ def test_check_state_dict_reports_every_problem():
 
 
 def test_load_strict_loads_or_names_the_keys(tmp_path):
+    torch = _torch()
     src, dst = TinyNet(), TinyNet()
     load_strict(dst, _ckpt(src), path="ck.pth")
     assert torch.equal(dst.head.weight, src.head.weight)
@@ -127,6 +144,7 @@ def test_load_strict_loads_or_names_the_keys(tmp_path):
 
 
 def test_unwrap_state_dict():
+    _torch()
     net = TinyNet()
     sd = _ckpt(net)
     ddp = {"module." + k: v for k, v in sd.items()}
@@ -137,21 +155,38 @@ def test_unwrap_state_dict():
 
 
 def test_sample4geo_encoder_with_a_stand_in_model(tmp_path):
+    """The documented input: panoramas resized to 384 x 768, tiles to 384 x 384, RGB, ImageNet
+    mean/std; outputs L2-normalised."""
     import cv2
 
-    src = TinyNet()
+    torch = _torch()
+    seen = []
+    src = _tiny_net()
     ck = tmp_path / "weights.pth"
     torch.save(_ckpt(src), ck)
-    enc = Sample4GeoEncoder(ck, model_factory=TinyNet, device="cpu", batch_size=2)
+    enc = Sample4GeoEncoder(ck, model_factory=lambda: _tiny_net(record=seen), device="cpu", batch_size=2)
     assert enc.dim == 8 and "sample4geo:convnext_base:dim=8" in enc.fingerprint()
     enc.progress = False
+    bgr = (10, 100, 200)
     paths = []
     for i in range(3):
         p = tmp_path / f"p{i},1,2,.jpg"
-        cv2.imwrite(str(p), np.full((40, 80, 3), 60 * i, np.uint8))
+        cv2.imwrite(str(p), np.full((40, 80, 3), bgr, np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 100])
         paths.append(p)
+    seen.clear()
     e = enc.encode_queries(paths)
     assert e.shape == (3, 8) and np.allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
+    assert [tuple(x.shape) for x in seen] == [(2, 3, 384, 768), (1, 3, 384, 768)]
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    want = (np.array(bgr[::-1]) / 255.0 - mean) / std  # RGB order, then ImageNet statistics
+    got = seen[0][0].mean(dim=(1, 2)).numpy()
+    np.testing.assert_allclose(got, want, atol=2 / 255 / 0.224)  # JPEG may move a flat colour by a level or two
+    t = tmp_path / "satellite_1_2.png"
+    cv2.imwrite(str(t), np.full((64, 64, 3), bgr, np.uint8))
+    seen.clear()
+    enc.encode_tiles([t])
+    assert tuple(seen[0].shape) == (1, 3, 384, 384)
+    np.testing.assert_allclose(seen[0][0].mean(dim=(1, 2)).numpy(), want, atol=1e-5)  # PNG: exact
     bad = tmp_path / "bad.pth"
     sd = _ckpt(src)
     sd.pop("model.head.weight")
@@ -164,6 +199,7 @@ def test_sample4geo_encoder_with_a_stand_in_model(tmp_path):
 
 
 def test_sample4geo_without_timm_says_pip_install(tmp_path, monkeypatch):
+    torch = _torch()
     ck = tmp_path / "w.pth"
     torch.save({"logit_scale": torch.tensor(1.0)}, ck)
     monkeypatch.setitem(sys.modules, "timm", None)  # import timm -> ImportError

@@ -226,11 +226,22 @@ def test_shipped_weights_reproduce_the_model_card(capsys, tmp_path):
     out = tmp_path / "ret.csv"
     code, _, err = run_cli(capsys, "retrieve", "--root", ROOT, "--city", m.group(1), "--split", m.group(2),
                            "--encoder", "learned", "--weights", WEIGHTS, "--encoder-opt", "threads=1",
-                           "--out", out, "--no-progress")
+                           "--topk", 12, "--out", out, "--no-progress")
     assert code == 0, err
     got = json.loads((tmp_path / "ret.metrics.json").read_text())
     assert (got["queries"], got["tiles"]) == (int(m.group(7)), int(m.group(8)))
-    # float differences on another CPU can swap near-ties: one query of slack
-    tol = 100.0 / got["queries"] + 1e-6
+    # exact, except where another CPU's float rounding can swap a near-tie: a query whose
+    # positive sits at rank k or k + 1 with the two scores closer than float32 cosine rounding
+    # (1e-5 for unit 64-d embeddings) may move across R@k; each such query is one query of slack
+    import pandas as pd
+
+    ret = pd.read_csv(out, dtype={"query_id": str})
+    qs = pd.read_csv(tmp_path / "ret.queries.csv", dtype={"query_id": str})
+    scores = {q: g.sort_values("rank").score.to_numpy() for q, g in ret.groupby("query_id")}
+    k1 = max(1, got["tiles"] // 100)
     for k, g in (("R@1", 3), ("R@5", 4), ("R@10", 5), ("R@1%", 6)):
-        assert abs(got[k] - float(m.group(g))) <= tol, (k, got[k], m.group(g))
+        kk = {"R@1": 1, "R@5": 5, "R@10": 10, "R@1%": k1}[k]
+        near = sum(1 for q, r in zip(qs.query_id, qs.pos_rank) if r in (kk, kk + 1)
+                   and abs(scores[q][kk - 1] - scores[q][kk]) < 1e-5)
+        # (+ 0.005: the card prints two decimals)
+        assert abs(got[k] - float(m.group(g))) <= near * 100.0 / got["queries"] + 0.005 + 1e-9, (k, got[k], m.group(g), near)

@@ -118,12 +118,14 @@ def test_identical_bytes_for_identical_arguments(tiny, tmp_path, capsys):
                              "--no-progress", *sets)
     assert code in (0, None), err
     assert digest(tmp_path) == digest(root)
-    # Another seed changes the content.
-    other = make_config("sample", "medium", dict(TINY, seed=8, cities=["SynthA"]))
+    # Another seed changes the content: the same city, tile for tile under the same names (the
+    # tile grid depends on the size, not the seed), has other pixels
+    other = make_config("sample", "medium", dict(TINY, seed=8))
     synth.main(other, tmp_path / "o", progress=False)
     a, b = digest(tmp_path / "o"), digest(root)
-    assert a["SynthA/meta.json"] != b["SynthA/meta.json"]
-    assert set(a) != set(b)
+    tiles = [k for k in b if k.startswith("SynthA/satellite/")]
+    assert tiles and all(k in a for k in tiles)
+    assert sum(a[k] != b[k] for k in tiles) > len(tiles) // 2
 
 
 def test_refuses_to_overwrite(tiny):

@@ -233,3 +233,16 @@ def float_text(v) -> str:
     if v == -math.inf:
         return "-inf"
     return repr(v)
+
+
+def load_npy(path, kind: str = ".npy array") -> np.ndarray:
+    """``np.load`` without pickles; any unreadable file (numpy raises ValueError, OSError,
+    EOFError, even SyntaxError on a mangled header) is a one-line SlicecliError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise SlicecliError(f"{kind} not found", path=path)
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001 (numpy's header parser raises anything)
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SlicecliError(f"not a readable {kind} ({msg[:80]})", path=path) from None

@@ -95,10 +95,9 @@ def slice_loc_poses(arr, frame_size: float = 512.0, tile_size: float | None = No
 
 
 def _load_one(path: Path):
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise SlicecliError(f"not a readable .npy array ({str(exc).splitlines()[0][:80]})", path=path) from None
+    from slicecli.formats import load_npy
+
+    arr = load_npy(path)
     if arr.ndim != 2 or arr.shape[1] != 4:
         raise SlicecliError(f"expected an n x 4 array (x, y, cos, sin), got shape {arr.shape}", path=path)
     if arr.shape[0] < 3:

@@ -46,6 +46,8 @@ def _load_toml(path: Path) -> dict:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SlicecliError("recipe not found", path=path) from None
+    except UnicodeDecodeError as exc:
+        raise SlicecliError(f"not UTF-8 text (byte {exc.start})", path=path) from None
     except tomllib.TOMLDecodeError as exc:
         raise SlicecliError(f"not valid TOML ({exc})", path=path) from None
 

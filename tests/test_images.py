@@ -60,7 +60,7 @@ def test_depth_npy_garbage(tmp_path):
 
     bad = tmp_path / "d.npy"
     bad.write_bytes(b"\x93NUMPY garbage")
-    with pytest.raises(SlicecliError, match="d.npy: not a readable .npy array"):
+    with pytest.raises(SlicecliError, match="d.npy: not a readable depth map"):
         load_depth(bad)
     np.save(bad, np.zeros((2, 3, 4)))
     with pytest.raises(SlicecliError, match="2-D numeric array"):

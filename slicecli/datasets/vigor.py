@@ -375,12 +375,9 @@ def load_depth(path, unit_m: float = 0.01) -> np.ndarray:
     """
     path = Path(path)
     if path.suffix == ".npy":
-        if not path.is_file():
-            raise SlicecliError("depth map not found", path=path)
-        try:
-            d = np.load(path, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
-            raise SlicecliError(f"not a readable .npy array ({str(exc).splitlines()[0][:80]})", path=path) from None
+        from slicecli.formats import load_npy
+
+        d = load_npy(path, "depth map")
         if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
             raise SlicecliError(f"depth map must be a 2-D numeric array, got {d.dtype} {d.shape}", path=path)
         d = d.astype(np.float32)

@@ -357,10 +357,9 @@ class PrecomputedEncoder(Encoder):
 
     def _load(self, npy, ids_txt, *, query):
         p = self.dir / npy
-        try:
-            arr = np.load(p, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise SlicecliError(f"not a readable .npy array ({str(exc).splitlines()[0]})", path=p) from None
+        from slicecli.formats import load_npy
+
+        arr = load_npy(p)
         if arr.ndim != 2 or arr.shape[1] < 1:
             raise SlicecliError(f"expected a 2-D (count, dim) array, got shape {arr.shape}", path=p)
         if not np.issubdtype(arr.dtype, np.number):

@@ -19,15 +19,16 @@ __all__ = ["main", "make_config", "SynthConfig", "SIZE_PRESETS", "DIFFICULTY_PRE
 def main(conf: SynthConfig, out_dir, *, overwrite: bool = False, progress: bool = True) -> Path:
     """Generate every city of ``conf`` under ``out_dir``; returns ``out_dir`` as a Path.
 
-    Identical ``conf`` gives identical bytes. Refuses to write into an existing city unless
-    ``overwrite`` (then that city's files are replaced).
+    Identical ``conf`` gives identical bytes. Resumable: cities already complete with this
+    config are kept, a city an interrupted run left half-written is redone. Refuses to write
+    into another dataset's (or config's) city unless ``overwrite`` (then it is replaced).
     """
     from slicecli.synth.writer import prepare_out, write_city
 
     out = Path(out_dir)
-    prepare_out(conf, out, overwrite)
+    todo = prepare_out(conf, out, overwrite)
     if not progress:
-        for i in range(len(conf.cities)):
+        for i in todo:
             write_city(conf, i, out, None)
         return out
     from rich.console import Console
@@ -35,6 +36,6 @@ def main(conf: SynthConfig, out_dir, *, overwrite: bool = False, progress: bool 
 
     cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*cols, console=Console(stderr=True)) as bar:
-        for i in range(len(conf.cities)):
+        for i in todo:
             write_city(conf, i, out, bar)
     return out

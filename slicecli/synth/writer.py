@@ -99,15 +99,45 @@ def pano_appearance(conf: SynthConfig, city_index: int, k: int) -> Appearance:
                       shadow_strength=conf.shadow_strength)
 
 
-def prepare_out(conf: SynthConfig, out: Path, overwrite: bool) -> None:
-    """Refuse to mix with an earlier dataset unless ``overwrite`` (then remove its cities)."""
-    for city in conf.cities:
+INCOMPLETE = ".synth-incomplete"  # in a city folder while it is being written
+
+
+def city_state(conf: SynthConfig, out: Path, city: str) -> str:
+    """``absent``, ``done`` (complete, written with this very config: ``meta.json`` is the last
+    file a city gets), ``partial`` (an interrupted synth left it: its marker is still there),
+    or ``other`` (another dataset or another config)."""
+    d, s = out / city, out / "splits" / city
+    if not any(p.exists() and any(p.iterdir()) for p in (d, s)):
+        return "absent"
+    if (d / INCOMPLETE).exists():
+        return "partial"
+    try:
+        meta = json.loads((d / "meta.json").read_text())
+    except (OSError, ValueError):
+        return "other"
+    same = meta.get("parameters") == conf.to_dict() and meta.get("generator") == GENERATOR_VERSION
+    return "done" if same and meta.get("city") == city else "other"
+
+
+def prepare_out(conf: SynthConfig, out: Path, overwrite: bool) -> list:
+    """The indices of the cities to write. A city already complete with this config is kept
+    (so the same command after an interruption finishes the job); one an interrupted synth left
+    half-written is removed and redone; another dataset's or config's city is refused unless
+    ``overwrite`` (then removed)."""
+    todo = []
+    for i, city in enumerate(conf.cities):
+        state = city_state(conf, out, city)
+        if state == "done" and not overwrite:
+            continue
+        if state == "other" and not overwrite:
+            d = out / city if (out / city).exists() else out / "splits" / city
+            raise SlicecliError("output already holds this city (another dataset or other settings); pass "
+                                "--overwrite to replace it", path=d)
         for d in (out / city, out / "splits" / city):
-            if d.exists() and any(d.iterdir()):
-                if not overwrite:
-                    raise SlicecliError("output already holds this city; pass --overwrite to replace it",
-                                        path=d)
+            if d.exists():
                 shutil.rmtree(d)
+        todo.append(i)
+    return todo
 
 
 def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> dict:
@@ -138,6 +168,8 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
     ids = ["".join(rng.choice(_ID_ALPHABET, 22)) for _ in range(len(cams))]
 
     city_dir = out / city
+    city_dir.mkdir(parents=True, exist_ok=True)
+    (city_dir / INCOMPLETE).write_text("an interrupted slicecli synth: rerun the same command to finish\n")
     task = progress.add_task(f"{city}: tiles", total=n * n) if progress else None
     for j in range(n):
         for i in range(n):
@@ -221,5 +253,6 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
         "parameters": conf.to_dict(),
     }
     _write_text(city_dir / "meta.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    (city_dir / INCOMPLETE).unlink()
     return {"city": city, "tiles": int(n * n), "panoramas": len(lines), "train": int((~test).sum()),
             "test": int(test.sum())}

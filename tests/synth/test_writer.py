@@ -1,5 +1,6 @@
 """synth -> files in the VIGOR layout -> reader: the truth survives the round trip."""
 import hashlib
+import shutil
 import json
 
 import numpy as np
@@ -128,10 +129,33 @@ def test_identical_bytes_for_identical_arguments(tiny, tmp_path, capsys):
     assert sum(a[k] != b[k] for k in tiles) > len(tiles) // 2
 
 
-def test_refuses_to_overwrite(tiny):
+def test_rerun_keeps_a_finished_city_and_refuses_other_settings(tiny):
     conf, root = tiny
+    before = {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()}
+    synth.main(conf, root, progress=False)  # the same command again: nothing to do
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()} == before
+    with pytest.raises(SlicecliError, match="other settings.*--overwrite"):
+        synth.main(make_config("sample", "medium", dict(TINY, seed=8)), root, progress=False)
+
+
+def test_a_half_written_city_is_redone(tiny, tmp_path):
+    """An interrupted synth leaves its marker in the city it was writing; the same command
+    again removes that city and writes it anew: the same bytes as an uninterrupted run."""
+    conf, root = tiny
+    part = tmp_path / "part"
+    shutil.copytree(root, part)
+    city = conf.cities[-1]
+    victims = sorted((part / city / "panorama").iterdir())[1:]
+    for v in victims:
+        v.unlink()
+    (part / city / "meta.json").unlink()
+    (part / city / ".synth-incomplete").write_text("interrupted")
+    synth.main(conf, part, progress=False)
+    assert digest(part) == digest(root)
+    # a folder without meta.json and without the marker is not ours: refused, not removed
+    (part / city / "meta.json").unlink()
     with pytest.raises(SlicecliError, match="--overwrite"):
-        synth.main(conf, root, progress=False)
+        synth.main(conf, part, progress=False)
 
 
 def test_cli_bad_parameter_is_one_line(tmp_path, capsys):

@@ -391,7 +391,8 @@ class Runner:
         self._stage("report", settings, rdir / "report.md", build)
         outputs["report"] = rdir
         with atomic_open(self.out / "report.md") as fh:  # the latest report, at a fixed name
-            fh.write((rdir / "report.md").read_text())
+            fh.write(f"<!-- a copy of {rdir.name}/report.md: its paths are relative to that folder -->\n"
+                     + (rdir / "report.md").read_text())
 
 
 def main(recipe_path, out_dir, sets=(), console=None) -> Path:

@@ -707,11 +707,17 @@ def _md_table(rows, cols, headers=None) -> str:
     return "\n".join(lines)
 
 
-def _markdown(conf, inputs, val, rand, accu, notes, meta, retmetrics) -> str:
+def _markdown(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=None) -> str:
+    import os
+
+    def rel(p):  # relative to the report's folder: a moved or copied study still reads right
+        return os.path.relpath(p, out_dir) if out_dir is not None else str(p)
+
     md = ["# slicecli report", ""]
-    md.append(f"Inputs: retrieval `{inputs.retrieval}`, localization `{inputs.loc}`, truth `{inputs.gt}`"
-              + (f", random references {', '.join(f'`{p}`' for p in inputs.random_loc)}" if inputs.random_loc else "")
-              + (f", accuracy run `{inputs.accuracy_loc}`" if inputs.accuracy_loc else "") + ".")
+    md.append(f"Inputs (paths relative to this report's folder): retrieval `{rel(inputs.retrieval)}`, "
+              f"localization `{rel(inputs.loc)}`, truth `{rel(inputs.gt)}`"
+              + (f", random references {', '.join(f'`{rel(p)}`' for p in inputs.random_loc)}" if inputs.random_loc else "")
+              + (f", accuracy run `{rel(inputs.accuracy_loc)}`" if inputs.accuracy_loc else "") + ".")
     if meta:
         s = meta.get("settings", {})
         md.append(f"Dataset `{meta.get('city')}` / `{meta.get('split')}`, estimator `{s.get('estimator')}`, "
@@ -779,7 +785,7 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
     if n3:
         notes.append(n3)
     png_rec = plot_recall(d.retq, retm.get("tiles"))
-    md = _markdown(conf, inputs, val, rand, accu, notes, d.meta, retm)
+    md = _markdown(conf, inputs, val, rand, accu, notes, d.meta, retm, out_dir)
     files = {"validation.csv": _csv_text(val, VALIDATION_COLUMNS).encode(),
              "accuracy.csv": _csv_text(accu, ACCURACY_COLUMNS).encode(),
              "nfa_vs_error.png": png_nfa, "theta_hist.png": png_theta, "recall.png": png_rec,

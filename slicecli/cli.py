@@ -15,6 +15,7 @@ import click
 # name -> "module:attribute". One line per subcommand; keep alphabetical.
 COMMANDS = {
     "calibrate": "slicecli.commands.calibrate:calibrate",
+    "export-poses": "slicecli.commands.export_poses:export_poses",
     "import-poses": "slicecli.commands.import_poses:import_poses",
     "inspect": "slicecli.commands.inspect:inspect",
     "localize": "slicecli.commands.localize:localize",

@@ -116,7 +116,7 @@ def read_pairs(path, split, *, topk: int | None = None, skip_bad: bool = False):
             raise SlicecliError(f"missing column {c} (need query_id,ref_id[,rank,score])", path=path, line=hline)
     col = {c: header.index(c) for c in header}
     by_id = {q.query_id: q for q in split.queries}
-    sat_dir = split.info.city_dir / "satellite"
+    sat_dir = split.info.tile_dir
     pairs, skipped = [], []
     for rec, line in zip(rows, lines):
         try:
@@ -208,9 +208,11 @@ def _prepare(task, conf, est, info):
     from slicecli.slicing import roll_panorama, scene_positions
 
     t0 = time.perf_counter()
-    mpp, S = info["meters_per_pixel"], info["tile_size"]
+    S = info["tile_size"]
+    mpp = task.get("mpp") or info["meters_per_pixel"]  # DReSS-D: the tile's own
     sc = conf.slicing()
-    rot = rotation_for(task["query_id"], conf)
+    # DReSS-D's protocol draws the orientation noise per query (o_rand * range); else seeded
+    rot = task["o_rand"] * conf.rotation_noise if task.get("o_rand") is not None else rotation_for(task["query_id"], conf)
     pano = tile = None
     if est.needs_images or task.get("depth_path"):
         pano = _read_image(Path(task["pano_path"]), "panorama")
@@ -225,12 +227,16 @@ def _prepare(task, conf, est, info):
         tile = _read_image(Path(task["tile_path"]), "tile")
         if tile.shape[0] != S or tile.shape[1] != S:
             raise SlicecliError(f"tile is {tile.shape[1]} x {tile.shape[0]} px, expected {S} x {S}", path=task["tile_path"])
+        if any(task.get("tile_shift") or ()):
+            from slicecli.datasets.dress import shift_tile
+
+            tile = shift_tile(tile, *task["tile_shift"])
     truth = {"x": task["gt_x"], "y": task["gt_y"], "heading": heading, "tile_size": S}
     scene = None
     if task.get("depth_path"):
-        from slicecli.datasets.vigor import load_depth
+        from slicecli.datasets import load_depth
 
-        depth = load_depth(task["depth_path"], info.get("depth_unit_m", 0.01))
+        depth = load_depth(task["depth_path"], info.get("depth_unit_m", 0.01), pano.shape)
         if depth.shape[:2] != pano.shape[:2]:
             raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
                                 f"{pano.shape[1]} x {pano.shape[0]}", path=task["depth_path"])
@@ -241,7 +247,7 @@ def _prepare(task, conf, est, info):
                      conf.rotation_noise + conf.heading_margin, sc, truth, not task["positive"])
     rec = {"query_id": task["query_id"], "ref_id": task["ref_id"], "rank": task["rank"],
            "retrieval_score": task["retrieval_score"], "positive": task["positive"], "rotation": rot,
-           "gt_x": task["gt_x"], "gt_y": task["gt_y"], "gt_heading": heading,
+           "gt_x": task["gt_x"], "gt_y": task["gt_y"], "gt_heading": heading, "mpp": mpp,
            "scene": None if scene is None else scene.tolist()}
     return item, rec, time.perf_counter() - t0
 
@@ -308,6 +314,12 @@ def _task(pair: Pair, info, cam_h):
 
     if pair.ref_id == q.positive.name:
         gx, gy = q.positive.x, q.positive.y
+    elif info.layout == "dress-d":  # another query's tile: the camera's lat/lon in its frame, shifted
+        from slicecli.datasets.dress import TileGeo
+
+        geo = TileGeo.from_file(Path(pair.tile_path).parent / "tl_pos.txt", info.tile_size)
+        px, py = geo.to_pixel(q.lon, q.lat)
+        gx, gy = float(px) + q.tile_shift[0], float(py) + q.tile_shift[1]
     else:
         tref = next((t for t in q.tiles if t.name == pair.ref_id), None)
         if tref is not None:
@@ -321,7 +333,8 @@ def _task(pair: Pair, info, cam_h):
             "tile_path": str(pair.tile_path), "depth_path": str(q.depth_path) if q.depth_path else None,
             "gt_x": float(gx), "gt_y": float(gy), "pano_heading": float(q.heading_deg), "cam_h": cam_h,
             "positive": pair.ref_id == q.positive.name, "rank": pair.rank,
-            "retrieval_score": None if not math.isfinite(pair.retrieval_score) else pair.retrieval_score}
+            "retrieval_score": None if not math.isfinite(pair.retrieval_score) else pair.retrieval_score,
+            "tile_shift": [float(v) for v in q.tile_shift], "o_rand": q.o_rand, "mpp": q.meters_per_pixel}
 
 
 # --------------------------------------------------------------------------------------------
@@ -342,7 +355,7 @@ def run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, c
 
 
 def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, console=None):
-    from slicecli.datasets.vigor import read_split
+    from slicecli.datasets import read_split
 
     conf = conf if isinstance(conf, ImageLocalizeConf) else ImageLocalizeConf.from_dict(conf)
     conf.slicing()  # validate early
@@ -488,15 +501,28 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
     qs = [_Q(r) for r in records]
     lconf = LocalizeConf(tau=conf.tau, null=conf.null, heading_from=conf.heading_from)
     res = run_osa(qs, lconf)
-    mpp, S = info.meters_per_pixel, info.tile_size
+    S = info.tile_size
+    mpp_of = {(r["query_id"], r["ref_id"]): r.get("mpp") or info.meters_per_pixel for r in records}
+    shifts = {q.query_id: q.tile_shift for q in sp.queries}
     tiles = {t.name: t for q in sp.queries for t in q.tiles}
 
-    def latlon(ref_id, x, y):
+    def latlon(r, x, y):
+        ref_id = r["ref_id"]
+        if info.layout == "dress-d":  # the tile's own geography; x, y are in its shifted frame
+            from slicecli.datasets.dress import TileGeo
+
+            geo = TileGeo.from_file(info.tile_dir / Path(ref_id).parent / "tl_pos.txt", S)
+            sx, sy = shifts.get(r["query_id"], (0.0, 0.0))
+            lon, lat = geo.to_lonlat(x - sx, y - sy)
+            return float(lat), float(lon)
         from slicecli.datasets.vigor import parse_tile_name
 
         t = tiles.get(ref_id)
         lat0, lon0 = (t.lat, t.lon) if t else parse_tile_name(ref_id)
-        return local_to_latlon((x - S / 2) * mpp, (S / 2 - y) * mpp, lat0, lon0)
+        m = mpp_of[r["query_id"], ref_id]
+        return local_to_latlon((x - S / 2) * m, (S / 2 - y) * m, lat0, lon0)
+
+    mpp = np.array([mpp_of[r["query_id"], r["ref_id"]] for r in records])
 
     gx = np.array([r["gt_x"] for r in records])
     gy = np.array([r["gt_y"] for r in records])
@@ -505,7 +531,7 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
     ey = np.array([r_["xy"][1] for r_ in res])
     loc_err = np.hypot(ex - gx, ey - gy) * mpp
     ori_err = _ori_err([r_["heading"] for r_ in res], gh)
-    lat, lon = zip(*[latlon(r["ref_id"], x, y) for r, x, y in zip(records, ex, ey)])
+    lat, lon = zip(*[latlon(r, x, y) for r, x, y in zip(records, ex, ey)])
     extra = {"lat": [float_text(v) for v in lat], "lon": [float_text(v) for v in lon],
              "gt_x": [float_text(v) for v in gx], "gt_y": [float_text(v) for v in gy], "gt_heading": [float_text(v) for v in gh],
              "loc_err_m": [float_text(v) for v in loc_err], "ori_err_deg": [float_text(v) for v in ori_err],
@@ -519,12 +545,12 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
         with open(t_poses, "w", newline="") as fp:
             w = csv.writer(fp, lineterminator="\n")
             w.writerow(["query_id", "slice", "x", "y", "heading", "ref_id", "score", "scene_x", "scene_y", "slice_err_m"])
-            for r in records:
+            for r, m in zip(records, mpp):
                 sc = r["scene"]
                 for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
                     s = r["score"][k]
                     if sc is not None:
-                        e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * mpp
+                        e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * m
                         tail = [float_text(sc[k][0]), float_text(sc[k][1]), float_text(e)]
                     else:
                         tail = ["", "", ""]
@@ -532,20 +558,21 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
         with open(t_single, "w", newline="") as fs:
             w = csv.writer(fs, lineterminator="\n")
             w.writerow(["query_id", "ref_id", "x", "y", "heading", "score", "lat", "lon", "loc_err_m", "ori_err_deg", "positive"])
-            for r in records:
+            for r, m in zip(records, mpp):
                 s = r.get("single")
                 if s is None:
                     continue
-                la, lo = latlon(r["ref_id"], s["x"], s["y"])
+                la, lo = latlon(r, s["x"], s["y"])
                 w.writerow([r["query_id"], r["ref_id"], float_text(s["x"]), float_text(s["y"]), float_text(s["heading"]), float_text(s["score"]),
-                            float_text(la), float_text(lo), float_text(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * mpp),
+                            float_text(la), float_text(lo), float_text(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * m),
                             float_text(float(_ori_err(s["heading"], r["gt_heading"]))), "true" if r["positive"] else "false"])
         acc = np.array([bool(r_["accepted"]) for r_ in res])
         summary = {"pairs": len(records), "accepted": int(acc.sum()), "skipped": len(skipped),
                    "loc_err_m_median": float(np.median(loc_err)), "seconds": seconds,
                    "seconds_per_pair_median": float(np.median([r["seconds"] for r in records]))}
         meta = {"root": str(Path(root).resolve()), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
-                "meters_per_pixel": mpp, "tile_size": S, "settings": asdict(conf), "summary": summary,
+                "meters_per_pixel": info.meters_per_pixel, "meters_per_pixel_source": info.mpp_source,
+                "layout": info.layout, "tile_size": S, "settings": asdict(conf), "summary": summary,
                 "skipped": skipped[:100]}
         Path(t_meta).write_text(json.dumps(meta, indent=2) + "\n")
         write_localization(paths["loc"], qs, res, keep=keep, extra_columns=extra)

@@ -146,3 +146,56 @@ def import_dir(conf: ImportConf, src_dir, out):
     if not records:
         raise SlicecliError(f"no usable file ({len(skipped)} skipped)", path=src)
     return write_slice_poses(out, records), len(records), skipped
+
+
+def to_slice_loc(xy, heading, frame_size: float = 512.0, tile_size: float | None = None, crop: float | None = None,
+                 prior: float = 0.0) -> np.ndarray:
+    """The inverse of :func:`slice_loc_poses`: our slice poses (tile px, our order and heading)
+    -> the public ``(n, 4)`` Pose3DoF array (``x, y`` in each slice's rotated frame, ``cos, sin``)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    heading = np.asarray(heading, dtype=np.float64)
+    n = len(heading)
+    if n % 2:
+        raise SlicecliError(f"{n} slices: the public slice order maps onto this project's only for an even n")
+    i = (np.arange(n) + n // 2) % n  # public slice i = our slice (i + n/2) mod n
+    p, hd = xy[i], heading[i] + 180.0
+    if tile_size is not None:
+        c = int(tile_size if crop is None else crop)
+        p = (p - centre_crop_offset(int(tile_size), c)) * (frame_size / c)
+    w = np.mod(360.0 * np.arange(n) / n + 90.0 + prior, 360.0)
+    w = np.where(w == 0.0, 360.0, w)
+    t = np.deg2rad(-w)
+    c0 = frame_size / 2.0
+    dx, dy = p[:, 0] - c0, p[:, 1] - c0
+    # the restoration is R(t) (p - c0) + c0 with R orthonormal: apply its transpose
+    x = np.cos(t) * dx - np.sin(t) * dy + c0
+    y = np.sin(t) * dx + np.cos(t) * dy + c0
+    o = np.deg2rad(hd - 90.0 - prior)
+    return np.stack([x, y, np.cos(o), np.sin(o)], axis=1)
+
+
+def export_dir(poses_csv, out_dir, *, frame_size: float = 512.0, tile_size: float | None = None,
+               crop: float | None = None) -> tuple:
+    """``export-poses --format slice-loc-npy``: one ``<query_id>.npy`` per query of a slice-pose
+    CSV (e.g. ``LOC.poses.csv``), in the public layout; written into a folder swapped in
+    atomically. A query with several references is refused (the public layout has one pose
+    file per panorama). Returns ``(out_dir, count)``."""
+    from slicecli.atomic import atomic_dir
+    from slicecli.formats import read_slice_poses
+
+    sp = read_slice_poses(poses_csv)
+    seen = {}
+    for q in sp.queries:
+        if q.query_id in seen and seen[q.query_id] != q.ref_id:
+            raise SlicecliError(f"query {q.query_id} has poses against several references ({seen[q.query_id]}, "
+                                f"{q.ref_id}); the public layout holds one per panorama: export a positives run",
+                                path=poses_csv)
+        seen[q.query_id] = q.ref_id
+    arrays = {q.query_id: to_slice_loc(q.xy, q.heading, frame_size, tile_size, crop) for q in sp.queries}
+    out = Path(out_dir)
+    with atomic_dir(out) as tmp:
+        for qid, a in arrays.items():
+            if "/" in qid or qid.startswith("."):
+                raise SlicecliError(f"query id {qid!r} cannot be a file name", path=poses_csv)
+            np.save(tmp / f"{qid}.npy", a)
+    return out, len(arrays)

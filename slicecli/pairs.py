@@ -77,14 +77,12 @@ def make_pairs(split, tiles: list, *, mode: str = "random", seed: int = 0):
 def main(root, city, split, out, *, mode: str = "random", seed: int = 0) -> PairsResult:
     """Write the pairs CSV ``out`` for ``split`` of ``city``; returns counts."""
     from slicecli.atomic import atomic_open
-    from slicecli.datasets.vigor import read_satellite_list, read_split
+    from slicecli.datasets import read_split, tile_ids
 
     sp = read_split(root, city, split, check_images=False)
-    tiles = read_satellite_list(root, city) if mode == "random" else []
-    if mode == "random" and not tiles:
-        raise SlicecliError("satellite list is empty", path=Path(root) / "splits" / city / "satellite_list.txt")
+    tiles = list(tile_ids(root, city)[0]) if mode == "random" else []
     rows = make_pairs(sp, tiles, mode=mode, seed=seed)
-    sat = sp.info.city_dir / "satellite"
+    sat = sp.info.tile_dir
     for qid, rid, pos in rows:
         if not pos and not (sat / rid).exists():
             raise SlicecliError(f"tile {rid!r} drawn for query {qid} is listed in satellite_list.txt but "

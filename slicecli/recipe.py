@@ -304,7 +304,8 @@ class Runner:
             return self._run()
 
     def _run(self):
-        from slicecli.datasets.vigor import read_split, write_ground_truth
+        from slicecli.datasets import read_split
+        from slicecli.datasets.vigor import write_ground_truth
 
         root, city, split = self.dataset()
         gt = self.out / f"gt-{city}-{Path(str(split)).stem}.csv"

@@ -15,7 +15,8 @@ import click
 @click.option("--no-image-check", is_flag=True, help="Only check that files exist, not that they are complete.")
 def inspect(root, city, split, out, skip_bad, no_image_check):
     """Ground truth per panorama (query_id,pano,positive,gt_x,gt_y,lat,lon) and a summary."""
-    from slicecli.datasets.vigor import read_satellite_list, read_split, write_ground_truth
+    from slicecli.datasets import read_split, tile_ids
+    from slicecli.datasets.vigor import write_ground_truth
 
     sp = read_split(root, city, split, skip_bad=skip_bad, check_images=not no_image_check)
     if out:
@@ -23,13 +24,13 @@ def inspect(root, city, split, out, skip_bad, no_image_check):
     info = sp.info
     tiles = {t.name for q in sp.queries for t in q.tiles}
     try:
-        listed = len(read_satellite_list(root, city))
+        listed = len(tile_ids(root, city)[0])
     except Exception:  # the list is optional for inspection
         listed = None
     n_depth = sum(q.depth_path is not None for q in sp.queries)
     click.echo(f"{info.city}: {sp.path}")
     click.echo(f"  panoramas      {len(sp.queries)}" + (f" (skipped {len(sp.skipped)} bad lines)" if sp.skipped else ""))
-    click.echo(f"  tiles          {len(tiles)} referenced" + (f", {listed} in satellite_list.txt" if listed is not None else ""))
+    click.echo(f"  tiles          {len(tiles)} referenced" + (f", {listed} in the city" if listed is not None else ""))
     click.echo(f"  tile size      {info.tile_size} px")
     click.echo(f"  m/px           {info.meters_per_pixel:.6f} ({info.mpp_source})")
     click.echo(f"  depth maps     {n_depth}/{len(sp.queries)}")

@@ -17,9 +17,11 @@ import click
               help="JSON object of parameter overrides (see docs/synth.md); unknown keys are errors.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=JSON",
               help="Override one parameter, e.g. --set panos_per_city=10 --set 'cities=[\"A\"]'.")
+@click.option("--layout", type=click.Choice(["vigor", "dress-d"]), default="vigor", show_default=True,
+              help="Dataset layout: VIGOR's, or DReSS-D's as the public Slice-Loc code reads it.")
 @click.option("--overwrite", is_flag=True, help="Replace cities that already exist under --out.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def synth(preset, difficulty, seed, out_dir, config_file, sets, overwrite, no_progress):
+def synth(preset, difficulty, seed, out_dir, config_file, sets, layout, overwrite, no_progress):
     """Generate a procedural city (tiles, panoramas, depth, splits) in the real VIGOR layout."""
     import json
 
@@ -38,5 +40,5 @@ def synth(preset, difficulty, seed, out_dir, config_file, sets, overwrite, no_pr
             overrides[key.strip()] = value  # a bare string, e.g. --set season=autumn
     overrides["seed"] = seed
     conf = make_config(preset, difficulty, overrides, source=config_file)
-    out = main(conf, out_dir, overwrite=overwrite, progress=not no_progress)
+    out = main(conf, out_dir, overwrite=overwrite, progress=not no_progress, layout=layout)
     click.echo(f"wrote {len(conf.cities)} cities ({', '.join(conf.cities)}) under {out}")

@@ -84,6 +84,12 @@ class Query:
     depth_path: Path | None
     heading_deg: float
     line: int
+    # DReSS-D (slicecli.datasets.dress): the experiment's translation of the tile (raw px; the
+    # camera then sits at the tile centre + shift), its orientation-noise draw o_rand (the
+    # rotation is o_rand * rotation_noise) and the tile's own metres per pixel
+    tile_shift: tuple = (0.0, 0.0)
+    o_rand: float | None = None
+    meters_per_pixel: float | None = None
 
     @property
     def gt_x(self) -> float:
@@ -113,10 +119,17 @@ class CityInfo:
     meta: dict | None = None
     offset_scale: float = 1.0  # stored px per split-file px (real tiles resized from 640)
     depth_unit_m: float = 0.01
+    layout: str = "vigor"  # vigor | dress-d
 
     @property
     def city_dir(self) -> Path:
         return self.root / self.city
+
+    @property
+    def tile_dir(self) -> Path:
+        """Where a reference id (tile name) is found: ``satellite/<name>`` (VIGOR) or
+        ``sat_img/<flag>/satellite.jpg`` with the id ``<flag>/satellite.jpg`` (DReSS-D)."""
+        return self.city_dir / ("sat_img" if self.layout == "dress-d" else "satellite")
 
 
 @dataclass

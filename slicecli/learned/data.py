@@ -94,7 +94,7 @@ class PanoRecord:
 
 def records_from_split(root, city, split) -> list:
     """One :class:`PanoRecord` per query of ``split`` with its positive tile."""
-    from slicecli.datasets.vigor import read_split
+    from slicecli.datasets import read_split
 
     sp = read_split(root, city, split)
     info = sp.info

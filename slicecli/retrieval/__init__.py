@@ -144,22 +144,10 @@ class RetrieveResult:
 
 def load_database(root, city) -> Database:
     """All tiles of ``splits/<City>/satellite_list.txt``, with their centres from the names."""
-    from slicecli.datasets.vigor import parse_tile_name, read_satellite_list
+    from slicecli.datasets import tile_ids
 
-    root = Path(root)
-    names = read_satellite_list(root, city)
-    lst = root / "splits" / city / "satellite_list.txt"
-    if not names:
-        raise SlicecliError("satellite list is empty", path=lst)
-    seen = {}
-    lat = np.empty(len(names))
-    lon = np.empty(len(names))
-    for i, n in enumerate(names):
-        if n in seen:
-            raise SlicecliError(f"tile {n} listed twice (entries {seen[n] + 1} and {i + 1})", path=lst)
-        seen[n] = i
-        lat[i], lon[i] = parse_tile_name(n, path=lst, line=i + 1)
-    return Database(names, [root / city / "satellite" / n for n in names], lat, lon)
+    names, paths, lat, lon = tile_ids(root, city)
+    return Database(list(names), list(paths), lat, lon)
 
 
 def auto_chunk(n_tiles: int, chunk: int = 0) -> int:
@@ -168,7 +156,7 @@ def auto_chunk(n_tiles: int, chunk: int = 0) -> int:
 
 def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
     """Run retrieval in memory (see the module doc); nothing is written except ``conf.index``."""
-    from slicecli.datasets.vigor import read_split
+    from slicecli.datasets import read_split
     from slicecli.retrieval import gps as gpsmod
     from slicecli.retrieval.encoders import EncoderContext, make_encoder
     from slicecli.retrieval.index import build_index, index_vectors, open_index, save_index, search_chunked

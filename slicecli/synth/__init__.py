@@ -16,7 +16,7 @@ from slicecli.synth.config import DIFFICULTY_PRESETS, SIZE_PRESETS, SynthConfig,
 __all__ = ["main", "make_config", "SynthConfig", "SIZE_PRESETS", "DIFFICULTY_PRESETS"]
 
 
-def main(conf: SynthConfig, out_dir, *, overwrite: bool = False, progress: bool = True) -> Path:
+def main(conf: SynthConfig, out_dir, *, overwrite: bool = False, progress: bool = True, layout: str = "vigor") -> Path:
     """Generate every city of ``conf`` under ``out_dir``; returns ``out_dir`` as a Path.
 
     Identical ``conf`` gives identical bytes. Resumable: cities already complete with this
@@ -25,8 +25,14 @@ def main(conf: SynthConfig, out_dir, *, overwrite: bool = False, progress: bool 
     """
     from slicecli.synth.writer import prepare_out, write_city
 
+    if layout not in ("vigor", "dress-d"):
+        from slicecli.errors import SlicecliError
+
+        raise SlicecliError(f"unknown synth layout {layout!r}; known: vigor, dress-d")
+    if layout == "dress-d":
+        from slicecli.synth.dress_writer import write_city_dress as write_city  # noqa: F811
     out = Path(out_dir)
-    todo = prepare_out(conf, out, overwrite)
+    todo = prepare_out(conf, out, overwrite, layout)
     if not progress:
         for i in todo:
             write_city(conf, i, out, None)

@@ -102,11 +102,15 @@ def pano_appearance(conf: SynthConfig, city_index: int, k: int) -> Appearance:
 INCOMPLETE = ".synth-incomplete"  # in a city folder while it is being written
 
 
-def city_state(conf: SynthConfig, out: Path, city: str) -> str:
+def _split_dir(out: Path, city: str, layout: str) -> Path:
+    return out / ("split_slice_loc" if layout == "dress-d" else "splits") / city
+
+
+def city_state(conf: SynthConfig, out: Path, city: str, layout: str = "vigor") -> str:
     """``absent``, ``done`` (complete, written with this very config: ``meta.json`` is the last
     file a city gets), ``partial`` (an interrupted synth left it: its marker is still there),
     or ``other`` (another dataset or another config)."""
-    d, s = out / city, out / "splits" / city
+    d, s = out / city, _split_dir(out, city, layout)
     if not any(p.exists() and any(p.iterdir()) for p in (d, s)):
         return "absent"
     if (d / INCOMPLETE).exists():
@@ -115,25 +119,26 @@ def city_state(conf: SynthConfig, out: Path, city: str) -> str:
         meta = json.loads((d / "meta.json").read_text())
     except (OSError, ValueError):
         return "other"
-    same = meta.get("parameters") == conf.to_dict() and meta.get("generator") == GENERATOR_VERSION
+    same = (meta.get("parameters") == conf.to_dict() and meta.get("generator") == GENERATOR_VERSION
+            and meta.get("layout", "vigor") == layout)
     return "done" if same and meta.get("city") == city else "other"
 
 
-def prepare_out(conf: SynthConfig, out: Path, overwrite: bool) -> list:
+def prepare_out(conf: SynthConfig, out: Path, overwrite: bool, layout: str = "vigor") -> list:
     """The indices of the cities to write. A city already complete with this config is kept
     (so the same command after an interruption finishes the job); one an interrupted synth left
     half-written is removed and redone; another dataset's or config's city is refused unless
     ``overwrite`` (then removed)."""
     todo = []
     for i, city in enumerate(conf.cities):
-        state = city_state(conf, out, city)
+        state = city_state(conf, out, city, layout)
         if state == "done" and not overwrite:
             continue
         if state == "other" and not overwrite:
-            d = out / city if (out / city).exists() else out / "splits" / city
+            d = out / city if (out / city).exists() else _split_dir(out, city, layout)
             raise SlicecliError("output already holds this city (another dataset or other settings); pass "
                                 "--overwrite to replace it", path=d)
-        for d in (out / city, out / "splits" / city):
+        for d in (out / city, _split_dir(out, city, layout)):
             if d.exists():
                 shutil.rmtree(d)
         todo.append(i)

@@ -1,0 +1,309 @@
+"""Reader for the DReSS-D layout (the Slice-Loc paper's dataset, as the public code reads it).
+
+::
+
+    <root>/<City>/panorama/<City>,<flag>,<lat>,<lon>,<hei>,<year>.jpg       north-centred
+    <root>/<City>/depth/North/<same name without .jpg>.depthmap.jpg          8-bit, 1/4 size each
+                                                                             axis, 0.2 m per unit,
+                                                                             255 = no depth
+    <root>/<City>/sat_img/<flag>/satellite.jpg + tl_pos.txt                  the panorama's own
+                                                                             tile; tl_pos: "lon lat"
+                                                                             of its top-left, then
+                                                                             bottom-right corner
+    <root>/split_slice_loc/<City>/{pano_label_balanced.txt (cross-area),
+                                   same_area_balanced_train.txt, same_area_balanced_test.txt}
+                                   lines "<panorama file name> o_rand x_rand y_rand"
+
+Each query's reference is its own ``sat_img/<flag>`` tile (id ``<flag>/satellite.jpg``); the
+evaluation translates it by ``160 (x_rand, y_rand)`` px of the raw tile, so the camera lies at
+the raw tile's centre + that shift, and applies the orientation noise ``o_rand *
+rotation_noise`` (the public dataset's protocol; ``slicecli localize`` follows it on this
+layout). The query id is the panorama's ``flag`` (the public ``Pose3DoF/<flag>.npy`` name).
+
+Geography as the public code: the UTM zone of the tile's top-left corner (pyproj; EPSG 326zz
+north, 327zz south), degrees per pixel from ``tl_pos.txt``, metres per degree from the UTM
+distance of a 1e-5 deg step at the corner; a raw tile's metres per pixel = the mean of
+``lon_ratio |dlon/px|`` and ``lat_ratio |dlat/px|``. The public code takes one tile's value for a
+whole city; slicecli computes it per tile (``Query.meters_per_pixel``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+SPLIT_DIR = "split_slice_loc"
+SPLIT_FILES = {
+    "same_area_train": "same_area_balanced_train.txt",
+    "same_area_test": "same_area_balanced_test.txt",
+    "cross_area": "pano_label_balanced.txt",
+}
+SHIFT_PX = 160.0  # the public evaluation's translation range, raw-tile px
+DEPTH_UNIT_M = 0.2
+DEPTH_INVALID = 255
+DEPTH_SCALE = 4  # the depth map is 1/4 of the panorama in each axis
+
+
+def is_dress(root) -> bool:
+    """True if ``root`` is laid out as DReSS-D (its split folder, or a city with ``sat_img``)."""
+    root = Path(root)
+    if (root / SPLIT_DIR).is_dir():
+        return True
+    return root.is_dir() and any((d / "sat_img").is_dir() for d in root.iterdir() if d.is_dir())
+
+
+def parse_pano_name(name: str, *, path=None, line=None) -> dict:
+    """``<City>,<flag>,<lat>,<lon>,<hei>,<year>.jpg`` -> dict (the public decom_pano_name)."""
+    stem = name[:-4] if name.lower().endswith(".jpg") else name
+    parts = stem.split(",")
+    if len(parts) != 6 or not all(parts[:2]):
+        raise SlicecliError(f"panorama name {name!r} is not six comma-separated fields "
+                            "(City,flag,lat,lon,hei,year)", path=path, line=line)
+    try:
+        lat, lon, hei = float(parts[2]), float(parts[3]), float(parts[4])
+    except ValueError:
+        raise SlicecliError(f"panorama name {name!r}: lat, lon, hei must be numbers", path=path, line=line) from None
+    if not (math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
+        raise SlicecliError(f"panorama name {name!r}: lat/lon out of range", path=path, line=line)
+    return {"stem": stem, "city": parts[0], "flag": parts[1], "lat": lat, "lon": lon, "hei": hei, "year": parts[5]}
+
+
+def read_tl_pos(path) -> tuple:
+    """``(tl_lon, tl_lat, br_lon, br_lat)`` from a ``tl_pos.txt``."""
+    path = Path(path)
+    if not path.is_file():
+        raise SlicecliError("tl_pos.txt not found (the tile's corner coordinates)", path=path)
+    try:
+        rows = [r.split() for r in path.read_text(encoding="utf-8-sig").splitlines() if r.strip()]
+    except UnicodeDecodeError:
+        raise SlicecliError("tl_pos.txt is not UTF-8 text", path=path) from None
+    if len(rows) < 2 or any(len(r) < 2 for r in rows[:2]):
+        raise SlicecliError("tl_pos.txt needs two lines 'lon lat' (top-left, bottom-right)", path=path)
+    try:
+        v = [float(rows[0][0]), float(rows[0][1]), float(rows[1][0]), float(rows[1][1])]
+    except ValueError:
+        raise SlicecliError("tl_pos.txt: 'lon lat' must be numbers", path=path) from None
+    if not all(math.isfinite(x) for x in v) or v[0] == v[2] or v[1] == v[3]:
+        raise SlicecliError("tl_pos.txt: corners must be finite and distinct", path=path)
+    if not (-180 <= v[0] <= 180 and -90 <= v[1] <= 90 and -180 <= v[2] <= 180 and -90 <= v[3] <= 90):
+        raise SlicecliError("tl_pos.txt: lon/lat out of range", path=path)
+    return tuple(v)
+
+
+def utm_epsg(lon: float, lat: float) -> int:
+    """The public zone rule: zone ``int((lon + 180) / 6) + 1``, EPSG 326zz north, 327zz south."""
+    zone = min(int((lon + 180.0) / 6.0) + 1, 60)
+    return (32600 if lat >= 0 else 32700) + zone
+
+
+@lru_cache(maxsize=64)
+def _transformer(epsg: int):
+    try:
+        from pyproj import Transformer
+    except ImportError as exc:
+        raise SlicecliError(f"the DReSS-D layout needs pyproj (pip install pyproj): {exc}") from None
+    return Transformer.from_crs(4326, epsg, always_xy=True)
+
+
+@dataclass(frozen=True)
+class TileGeo:
+    """A raw tile's geography: corners, degrees per pixel, UTM metres per degree at its corner."""
+
+    tl_lon: float
+    tl_lat: float
+    sol_lon: float  # deg per px (east)
+    sol_lat: float  # deg per px (south: usually negative)
+    size: int
+    epsg: int
+    lon_ratio: float  # m per deg of longitude
+    lat_ratio: float  # m per deg of latitude
+
+    @classmethod
+    def from_file(cls, tl_path, size: int) -> "TileGeo":
+        tl_lon, tl_lat, br_lon, br_lat = read_tl_pos(tl_path)
+        epsg = utm_epsg(tl_lon, tl_lat)
+        t = _transformer(epsg)
+        x1, y1 = t.transform(tl_lon, tl_lat)
+        x2, y2 = t.transform(tl_lon + 1e-5, tl_lat)
+        x3, y3 = t.transform(tl_lon, tl_lat + 1e-5)
+        return cls(tl_lon, tl_lat, (br_lon - tl_lon) / size, (br_lat - tl_lat) / size, int(size), epsg,
+                   math.hypot(x2 - x1, y2 - y1) / 1e-5, math.hypot(x3 - x1, y3 - y1) / 1e-5)
+
+    @property
+    def meters_per_pixel(self) -> float:
+        return (self.lon_ratio * abs(self.sol_lon) + self.lat_ratio * abs(self.sol_lat)) / 2.0
+
+    def to_pixel(self, lon, lat):
+        """Pixel (x, y) of lon/lat (pixel centres at integers, as the public Geo2Ispace)."""
+        return (np.asarray(lon) - self.tl_lon) / self.sol_lon - 0.5, (np.asarray(lat) - self.tl_lat) / self.sol_lat - 0.5
+
+    def to_lonlat(self, x, y):
+        return (np.asarray(x) + 0.5) * self.sol_lon + self.tl_lon, (np.asarray(y) + 0.5) * self.sol_lat + self.tl_lat
+
+
+def split_path(root, city, split) -> Path:
+    root = Path(root)
+    if split in SPLIT_FILES:
+        return root / SPLIT_DIR / city / SPLIT_FILES[split]
+    p = Path(split)
+    if p.exists() or p.is_absolute() or len(p.parts) > 1:
+        return p
+    return root / SPLIT_DIR / city / p
+
+
+def _image_size(path: Path):
+    from slicecli.images import header
+
+    w, h, _ = header(path)
+    return w, h
+
+
+def read_split(root, city, split="same_area_test", *, skip_bad: bool = False, check_files: bool = True,
+               check_images: bool = True):
+    """A DReSS-D split -> :class:`slicecli.datasets.vigor.Split` (the same queries every stage
+    reads): per query its own tile (shifted camera truth), depth map, o_rand and metres per pixel.
+
+    Bad lines (not four fields, a panorama name that is not six comma-separated fields, a missing
+    panorama, tile or ``tl_pos.txt``, a tile of another size than the city's, a wrongly sized
+    depth map) raise one-line errors naming the file and line; ``skip_bad`` skips and counts them.
+    """
+    from slicecli.datasets.vigor import CityInfo, Query, Split, TileRef, _read_lines, read_meta
+    from slicecli.images import image_problem
+
+    root = Path(root)
+    city_dir = root / city
+    if not city_dir.is_dir():
+        raise SlicecliError(f"city {city!r}: no such folder", path=city_dir)
+    path = split_path(root, city, split)
+    lines = _read_lines(path)
+    meta = read_meta(root, city)
+    queries, skipped, sizes, mpps = [], [], {}, []
+    counts = {"missing_panoramas": 0, "missing_tiles": 0, "bad_images": 0, "malformed_lines": 0}
+    for ln, text in enumerate(lines, 1):
+        tok = text.split()
+        if not tok:
+            continue
+        try:
+            if len(tok) != 4:
+                counts["malformed_lines"] += 1
+                raise SlicecliError(f"expected 4 fields (name o_rand x_rand y_rand), got {len(tok)}", path=path, line=ln)
+            info = parse_pano_name(tok[0], path=path, line=ln)
+            try:
+                o_rand, x_rand, y_rand = (float(t) for t in tok[1:])
+            except ValueError:
+                counts["malformed_lines"] += 1
+                raise SlicecliError("o_rand, x_rand, y_rand must be numbers", path=path, line=ln) from None
+            if not all(math.isfinite(v) and abs(v) <= 1.0 for v in (o_rand, x_rand, y_rand)):
+                counts["malformed_lines"] += 1
+                raise SlicecliError("o_rand, x_rand, y_rand must lie in [-1, 1]", path=path, line=ln)
+            pano_path = city_dir / "panorama" / tok[0]
+            tdir = city_dir / "sat_img" / info["flag"]
+            tile = tdir / "satellite.jpg"
+            if check_files:
+                bad = image_problem(pano_path) if check_images else (None if pano_path.exists() else "missing")
+                if bad:
+                    counts["missing_panoramas" if bad == "missing" else "bad_images"] += 1
+                    raise SlicecliError(f"panorama {tok[0]} {'not found' if bad == 'missing' else bad}",
+                                        path=path, line=ln)
+                bad = image_problem(tile) if check_images else (None if tile.exists() else "missing")
+                if bad:
+                    counts["missing_tiles" if bad == "missing" else "bad_images"] += 1
+                    raise SlicecliError(f"tile {info['flag']}/satellite.jpg {'not found' if bad == 'missing' else bad}",
+                                        path=path, line=ln)
+            if not tile.exists():
+                raise SlicecliError(f"tile {info['flag']}/satellite.jpg not found", path=path, line=ln)
+            w, h = sizes.get(tile) or _image_size(tile)
+            sizes[tile] = (w, h)
+            if w != h:
+                raise SlicecliError(f"tile is {w} x {h} px, not square", path=tile)
+            if sizes and len({s[0] for s in sizes.values()}) > 1:
+                first = next(iter(sizes.values()))[0]
+                raise SlicecliError(f"tile is {w} px wide, the city's others {first} px", path=tile)
+            geo = TileGeo.from_file(tdir / "tl_pos.txt", w)
+            depth = city_dir / "depth" / "North" / f"{info['stem']}.depthmap.jpg"
+            if check_files and depth.exists() and check_images:
+                from slicecli.images import header
+
+                dw, dh, _ = header(depth)
+                pw, ph, _ = header(pano_path)
+                if (dw * DEPTH_SCALE, dh * DEPTH_SCALE) != (pw, ph):
+                    counts["bad_images"] += 1
+                    raise SlicecliError(f"depth map is {dw} x {dh} px, the panorama {pw} x {ph} "
+                                        f"(expected 1/{DEPTH_SCALE} in each axis)", path=depth)
+            sx, sy = SHIFT_PX * x_rand, SHIFT_PX * y_rand
+            x, y = w / 2.0 + sx, h / 2.0 + sy
+            lon_c, lat_c = geo.to_lonlat(w / 2.0, h / 2.0)
+            ref = TileRef(f"{info['flag']}/satellite.jpg", tile, float(lat_c), float(lon_c), float(y - h / 2.0),
+                          float(w / 2.0 - x), x, y)
+            lat, lon = info["lat"], info["lon"]
+            queries.append(Query(info["flag"], tok[0], pano_path, lat, lon, ref, (),
+                                 depth if depth.exists() else None, 0.0, ln, (sx, sy), o_rand, geo.meters_per_pixel))
+            mpps.append(geo.meters_per_pixel)
+        except SlicecliError as exc:
+            if not skip_bad:
+                raise
+            skipped.append((ln, exc.message))
+    if not queries:
+        raise SlicecliError("no usable line in split file" + (f" ({len(skipped)} skipped)" if skipped else ""), path=path)
+    S = next(iter(sizes.values()))[0]
+    cinfo = CityInfo(root, city, S, float(np.median(mpps)), "tl_pos.txt (UTM, per tile; the median shown)",
+                     meta is not None, meta, 1.0, DEPTH_UNIT_M, "dress-d")
+    return Split(cinfo, path, queries, skipped, **counts)
+
+
+def load_depth(path, shape=None) -> np.ndarray:
+    """(H, W) float32 range along each ray (m), 0 = no depth, from a DReSS-D ``.depthmap.jpg``:
+    8-bit, 0.2 m per unit, 255 = invalid, 1/4 of the panorama in each axis. With ``shape`` (the
+    panorama's (H, W)) it is upsampled by nearest neighbour, as the public reader indexes it at
+    ``pixel / 4``."""
+    import cv2
+
+    from slicecli.images import read_image
+
+    d = read_image(path, "depth map")[..., 0].astype(np.float32)  # the public code reads channel 0
+    if shape is not None:
+        H, W = shape[:2]
+        if (d.shape[1] * DEPTH_SCALE, d.shape[0] * DEPTH_SCALE) != (W, H):
+            raise SlicecliError(f"depth map is {d.shape[1]} x {d.shape[0]} px, the panorama {W} x {H} "
+                                f"(expected 1/{DEPTH_SCALE} in each axis)", path=path)
+        d = cv2.resize(d, (W, H), interpolation=cv2.INTER_NEAREST)
+    return np.where(d >= DEPTH_INVALID, 0.0, d * DEPTH_UNIT_M).astype(np.float32)
+
+
+def list_tiles(root, city):
+    """Every ``sat_img/<flag>`` tile of a city: ``(ids, paths, centre lat, centre lon)``."""
+    root = Path(root)
+    base = root / city / "sat_img"
+    if not base.is_dir():
+        raise SlicecliError("no sat_img folder", path=base)
+    ids, paths, lat, lon = [], [], [], []
+    for d in sorted(p for p in base.iterdir() if p.is_dir()):
+        tile = d / "satellite.jpg"
+        if not tile.exists():
+            raise SlicecliError("satellite.jpg not found", path=tile)
+        w, _ = _image_size(tile)
+        geo = TileGeo.from_file(d / "tl_pos.txt", w)
+        lo, la = geo.to_lonlat(w / 2.0, w / 2.0)
+        ids.append(f"{d.name}/satellite.jpg")
+        paths.append(tile)
+        lat.append(float(la))
+        lon.append(float(lo))
+    if not ids:
+        raise SlicecliError("no tiles in sat_img", path=base)
+    return ids, paths, np.array(lat), np.array(lon)
+
+
+def shift_tile(tile, sx: float, sy: float):
+    """The public evaluation's translation of a tile by ``(sx, sy)`` px (PIL affine, bilinear, the
+    uncovered border black): a point at ``p`` moves to ``p + (sx, sy)``. tile: (S, S, 3) uint8 BGR."""
+    from PIL import Image
+
+    img = Image.fromarray(np.ascontiguousarray(tile[..., ::-1]))
+    img = img.transform(img.size, Image.AFFINE, (1, 0, -float(sx), 0, 1, -float(sy)), resample=Image.BILINEAR)
+    return np.ascontiguousarray(np.asarray(img)[..., ::-1])

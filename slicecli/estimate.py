@@ -58,6 +58,7 @@ class ImageLocalizeConf:
     heading_from: str = "all"
     rerank: bool = False  # also write LOC.rerank.csv: per query the candidate with the lowest lg NFA
     limit: int | None = None  # first N pairs only (quick looks)
+    layout: str | None = None  # dataset layout of root: vigor | dress-d | None = detect
 
     @classmethod
     def from_dict(cls, d):
@@ -361,7 +362,7 @@ def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, 
     conf.slicing()  # validate early
     paths = output_paths(out)
     t_start = time.perf_counter()
-    sp = read_split(root, city, split, skip_bad=conf.skip_bad)
+    sp = read_split(root, city, split, skip_bad=conf.skip_bad, layout=conf.layout)
     info = sp.info
     cam_h = conf.camera_height_m or float((info.meta or {}).get("camera_height_m", 2.5))
     skipped = [f"{sp.path}, line {ln}: {why}" for ln, why in sp.skipped]

@@ -53,11 +53,11 @@ def main(conf: SliceExportConf, pano_path, out_dir, depth_path=None) -> Path:
         raise SlicecliError(f"panorama is {pano.shape[1]} x {pano.shape[0]}, not 2:1 equirectangular", path=pano_path)
     offsets = count = None
     if depth_path is not None:
-        from slicecli.datasets.vigor import load_depth
+        from slicecli.datasets import load_depth
 
         if not Path(depth_path).is_file():
             raise SlicecliError("depth map not found", path=depth_path)
-        depth = load_depth(depth_path, conf.depth_unit_m)
+        depth = load_depth(depth_path, conf.depth_unit_m, pano.shape)
         if depth.shape[:2] != pano.shape[:2]:
             raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
                                 f"{pano.shape[1]} x {pano.shape[0]}", path=depth_path)

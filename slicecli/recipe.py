@@ -3,7 +3,8 @@
 Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys are errors):
 
     name = "..."                 description = "..."
-    [synth]     generate a city first (slicecli.synth presets: preset, difficulty, seed, set = {...})
+    [synth]     generate a city first (slicecli.synth presets: preset, difficulty, seed, set = {...},
+                layout = "vigor" | "dress-d")
     [dataset]   root, city, split (paths relative to the recipe file; with [synth], root = DIR/data)
     [retrieve]  slicecli.retrieval.RetrieveConf fields (encoder, topk, gps_noise_m, ...)
     [localize]  slicecli.estimate.ImageLocalizeConf fields (estimator, slices, rotation_noise, ...)
@@ -30,7 +31,7 @@ from pathlib import Path
 from slicecli.errors import SlicecliError
 
 SECTIONS = {"name", "description", "synth", "dataset", "retrieve", "localize", "random", "report", "sweep"}
-SYNTH_KEYS = {"preset", "difficulty", "seed", "set"}
+SYNTH_KEYS = {"preset", "difficulty", "seed", "set", "layout"}
 DATASET_KEYS = {"root", "city", "split"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m"}
@@ -175,10 +176,12 @@ class Runner:
             city = ds.get("city", conf.cities[-1])  # the last city is a cross-area "test" city
             marker = root / city / "meta.json"
 
-            def run_synth():
-                synth_main(conf, root, overwrite=True)
+            layout = sy.get("layout", "vigor")
 
-            self._stage("synth", conf.to_dict(), marker, run_synth)
+            def run_synth():
+                synth_main(conf, root, overwrite=True, layout=layout)
+
+            self._stage("synth", {**conf.to_dict(), **({"layout": layout} if layout != "vigor" else {})}, marker, run_synth)
             return root, city, ds.get("split", "same_area_test")
         for k in ("root", "city"):
             if k not in ds:
@@ -211,6 +214,8 @@ class Runner:
         from slicecli.synth import make_config
 
         sy = dict(self.r["synth"])
+        if sy.get("layout", "vigor") not in ("vigor", "dress-d"):
+            raise SlicecliError(f"layout: expected vigor or dress-d, got {sy['layout']!r}")
         make_config(sy.get("preset", "small"), sy.get("difficulty", "medium"),
                     {**sy.get("set", {}), "seed": int(sy.get("seed", 0))}, source=self.r["_path"])
 

@@ -177,7 +177,20 @@ def _ids_equal(a, a_path, b, b_path):
                         + " -- are they from the same split and run?")
 
 
-def _tile_latlon(names):
+def _tile_latlon(names, meta=None):
+    """Tile-centre lat/lon of reference ids: from VIGOR names, or (DReSS-D) each tile's tl_pos.txt."""
+    meta = meta or {}
+    if meta.get("layout") == "dress-d":
+        from slicecli.datasets.dress import TileGeo
+
+        base = Path(meta["root"]) / meta["city"] / "sat_img"
+        S = int(meta["tile_size"])
+        out = []
+        for n in names:
+            lon, lat = TileGeo.from_file(base / Path(n).parent / "tl_pos.txt", S).to_lonlat(S / 2.0, S / 2.0)
+            out.append((float(lat), float(lon)))
+        out = np.array(out, float).reshape(-1, 2)
+        return out[:, 0], out[:, 1]
     from slicecli.datasets.vigor import parse_tile_name
 
     out = np.array([parse_tile_name(n) for n in names], float).reshape(-1, 2)
@@ -358,7 +371,7 @@ def validation(conf: ReportConf, d: _Data):
     gt = d.gt.set_index("query_id")
     top = loc[loc["rank"] == 1].copy()
     qids = top["query_id"].to_numpy()
-    tlat, tlon = _tile_latlon(top["ref_id"])
+    tlat, tlon = _tile_latlon(top["ref_id"], d.meta)
     tile_err = haversine_m(tlat, tlon, gt.loc[qids, "lat"].to_numpy(), gt.loc[qids, "lon"].to_numpy())
     right = top["right"].to_numpy()
     sl_acc = top["lg_nfa"].to_numpy() < conf.tau

@@ -6,25 +6,27 @@ import click
 
 
 @click.command("inspect")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR layout).")
+@click.option("--root", type=click.Path(file_okay=False), required=True,
+              help="Dataset root (VIGOR or DReSS-D layout, detected; --layout forces it).")
+@click.option("--layout", type=click.Choice(["vigor", "dress-d"]), default=None, help="Dataset layout [default: detected].")
 @click.option("--city", required=True, help="City directory name, e.g. Chicago or SynthA.")
 @click.option("--split", "split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")
 @click.option("--out", "out", type=click.Path(dir_okay=False), help="Write the ground-truth CSV here.")
 @click.option("--skip-bad", is_flag=True, help="Skip (and count) malformed lines and missing or truncated files.")
 @click.option("--no-image-check", is_flag=True, help="Only check that files exist, not that they are complete.")
-def inspect(root, city, split, out, skip_bad, no_image_check):
+def inspect(root, city, split, out, skip_bad, no_image_check, layout):
     """Ground truth per panorama (query_id,pano,positive,gt_x,gt_y,lat,lon) and a summary."""
     from slicecli.datasets import read_split, tile_ids
     from slicecli.datasets.vigor import write_ground_truth
 
-    sp = read_split(root, city, split, skip_bad=skip_bad, check_images=not no_image_check)
+    sp = read_split(root, city, split, skip_bad=skip_bad, check_images=not no_image_check, layout=layout)
     if out:
         write_ground_truth(sp, out)
     info = sp.info
     tiles = {t.name for q in sp.queries for t in q.tiles}
     try:
-        listed = len(tile_ids(root, city)[0])
+        listed = len(tile_ids(root, city, layout)[0])
     except Exception:  # the list is optional for inspection
         listed = None
     n_depth = sum(q.depth_path is not None for q in sp.queries)

@@ -7,7 +7,9 @@ import click
 @click.option("--slice-poses", "slice_poses", type=click.Path(dir_okay=False), default=None,
               help="Slice-pose CSV: query_id,slice,x,y,heading[,ref_id,score] (tile px, deg). "
                    "Runs OSA-CVL only.")
-@click.option("--root", type=click.Path(file_okay=False), default=None, help="Dataset root (VIGOR layout).")
+@click.option("--root", type=click.Path(file_okay=False), default=None,
+              help="Dataset root (VIGOR or DReSS-D layout, detected; --layout forces it).")
+@click.option("--layout", type=click.Choice(["vigor", "dress-d"]), default=None, help="Dataset layout [default: detected].")
 @click.option("--city", default=None, help="City folder under --root.")
 @click.option("--split", "split", default="same_area_test", show_default=True,
               help="same_area_test | same_area_train | cross_area | a split file.")
@@ -49,7 +51,7 @@ import click
 @click.option("--no-progress", is_flag=True, help="No progress bar (logs, batch jobs).")
 @click.option("--backend", type=click.Choice(["auto", "numpy", "numba"]), default="auto", show_default=True,
               hidden=True)
-def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
+def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
              rotation_noise, seed, single_shot, workers, batch, resume, limit, out, tau, filter_, rerank, null, heading_from,
              skip_bad, no_progress, backend):
     """Camera pose and lg NFA per query: OSA-CVL over per-slice poses.
@@ -92,7 +94,7 @@ def localize(slice_poses, root, city, split, pairs, retrieval, topk, estimator, 
     conf = ImageLocalizeConf(estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
                              rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers, batch=batch,
                              skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
-                             heading_from=heading_from, limit=limit, rerank=rerank)
+                             heading_from=heading_from, limit=limit, rerank=rerank, layout=layout)
     res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con, progress=not no_progress)
     s = res["summary"]
     _report_skipped(con, res["skipped"])

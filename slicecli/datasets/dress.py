@@ -227,7 +227,10 @@ def read_split(root, city, split="same_area_test", *, skip_bad: bool = False, ch
                 raise SlicecliError(f"tile is {w} px wide, the city's others {first} px", path=tile)
             geo = TileGeo.from_file(tdir / "tl_pos.txt", w)
             depth = city_dir / "depth" / "North" / f"{info['stem']}.depthmap.jpg"
-            if check_files and depth.exists() and check_images:
+            if check_files and not depth.exists():
+                counts["bad_images"] += 1
+                raise SlicecliError(f"depth map of {tok[0]} not found ({depth})", path=path, line=ln)
+            if check_files and check_images:
                 from slicecli.images import header
 
                 dw, dh, _ = header(depth)

@@ -98,8 +98,11 @@ def records_from_split(root, city, split) -> list:
 
     sp = read_split(root, city, split)
     info = sp.info
+    # the camera in the raw tile (DReSS-D's evaluation shift is not applied in training, which
+    # shifts tiles itself)
     return [PanoRecord(q.query_id, str(q.pano_path), str(q.positive.path), str(q.depth_path) if q.depth_path else None,
-                       q.gt_x, q.gt_y, info.tile_size, info.meters_per_pixel, q.heading_deg, info.depth_unit_m, city)
+                       q.gt_x - q.tile_shift[0], q.gt_y - q.tile_shift[1], info.tile_size, q.meters_per_pixel or info.meters_per_pixel, q.heading_deg,
+                       info.depth_unit_m, city)
             for q in sp.queries]
 
 
@@ -123,7 +126,7 @@ def pano_samples(rec: PanoRecord, slicing, net, *, rotation: float, supervision:
     """
     from dataclasses import replace
 
-    from slicecli.datasets.vigor import load_depth
+    from slicecli.datasets import load_depth
     from slicecli.slicing import make_slices, reference_rotation_deg, roll_panorama, rotate_points, scene_positions
 
     pano = read_image(rec.pano_path, "panorama")
@@ -136,7 +139,7 @@ def pano_samples(rec: PanoRecord, slicing, net, *, rotation: float, supervision:
         if not rec.depth_path:
             raise SlicecliError("scene-position supervision needs a depth map per panorama "
                                 "(none found; use --supervision camera)", query=rec.query_id)
-        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m), rotation)
+        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m, pano.shape), rotation)
         truth, _ = scene_positions(depth, replace(slicing, size=scene_size), cam, rec.meters_per_pixel, heading, S)
     elif supervision == "camera":
         truth = np.repeat(cam[None], n, axis=0)

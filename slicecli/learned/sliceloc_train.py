@@ -153,7 +153,7 @@ def pano_samples(rec, conf: SliceLocTrainConf, *, rotation: float, rng):
     """The ``n`` samples of one panorama (dict of numpy arrays, only the slices whose target
     lies in the 512 frame): ``slices, tiles (k, 512, 512, 3)`` uint8 RGB, ``gauss (k, 512, 512)``,
     ``bins (k, 16)``, ``ori (k, 2)``."""
-    from slicecli.datasets.vigor import load_depth
+    from slicecli.datasets import load_depth
     from slicecli.learned.data import read_image
     from slicecli.learned.sliceloc_pipeline import PUBLIC_CROP, SLICING, prepare_tile, tile_rotation
     from slicecli.slicing import make_slices, roll_panorama, scene_positions
@@ -167,7 +167,7 @@ def pano_samples(rec, conf: SliceLocTrainConf, *, rotation: float, rng):
         if not rec.depth_path:
             raise SlicecliError("scene supervision needs a depth map for every training panorama "
                                 "(or --supervision camera)", path=rec.pano_path)
-        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m), rotation)
+        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m, pano.shape), rotation)
         truth, _ = scene_positions(depth, replace(sc, size=conf.scene_size, window_m=conf.scene_window_m),
                                    (rec.cam_x, rec.cam_y), rec.meters_per_pixel, heading, S)
     else:
@@ -193,7 +193,7 @@ def pano_samples(rec, conf: SliceLocTrainConf, *, rotation: float, rng):
 
 def validation_pairs(records, conf: SliceLocTrainConf):
     """Held-out panoramas as the estimator sees them, with their per-slice scene truth (our order)."""
-    from slicecli.datasets.vigor import load_depth
+    from slicecli.datasets import load_depth
     from slicecli.estimate import rotation_for
     from slicecli.estimators import PairInput
     from slicecli.learned.data import read_image
@@ -208,7 +208,7 @@ def validation_pairs(records, conf: SliceLocTrainConf):
         rot = rotation_for(rec.query_id, rconf)
         pano, roll = roll_panorama(read_image(rec.pano_path, "panorama"), rot)
         heading = (roll + rec.heading) % 360.0
-        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m), rot)
+        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m, pano.shape), rot)
         truth, _ = scene_positions(depth, sc, (rec.cam_x, rec.cam_y), rec.meters_per_pixel, heading, rec.tile_size)
         item = PairInput(rec.query_id, "", pano, read_image(rec.tile_path, "tile"), rec.meters_per_pixel, 2.5,
                          rec.heading, conf.rotation_noise, sc)

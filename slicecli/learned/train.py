@@ -205,7 +205,7 @@ def lr_at(conf: TrainConf, epoch: int) -> float:
 # validation
 def validation_set(records, conf: TrainConf, net):
     """Fixed inputs of the held-out panoramas: per panorama the estimator's inputs and truth."""
-    from slicecli.datasets.vigor import load_depth
+    from slicecli.datasets import load_depth
     from slicecli.estimate import rotation_for
     from slicecli.learned.data import read_image, rotated_tiles
     from slicecli.slicing import make_slices, reference_rotation_deg, roll_panorama, scene_positions
@@ -228,7 +228,7 @@ def validation_set(records, conf: TrainConf, net):
         rot = rotation_for(rec.query_id, rconf)
         pano, heading = roll_panorama(read_image(rec.pano_path, "panorama"), rot)
         heading = (heading + rec.heading) % 360.0
-        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m), rot)
+        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m, pano.shape), rot)
         truth, _ = scene_positions(depth, sc, (rec.cam_x, rec.cam_y), rec.meters_per_pixel, heading, rec.tile_size)
         angles = np.array([reference_rotation_deg(i, sc.n, rec.heading) for i in range(sc.n)])
         tiles = rotated_tiles(read_image(rec.tile_path, "tile"), angles, net.tile_size)

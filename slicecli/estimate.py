@@ -241,8 +241,17 @@ def _prepare(task, conf, est, info):
         if depth.shape[:2] != pano.shape[:2]:
             raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
                                 f"{pano.shape[1]} x {pano.shape[0]}", path=task["depth_path"])
-        depth, _ = roll_panorama(depth, rot)
-        scene, _ = scene_positions(depth, sc, (task["gt_x"], task["gt_y"]), mpp, heading, S)
+        if info.get("layout") == "dress-d" and task["positive"]:
+            # the public find_coor on the original panorama, then the evaluation shift, in our order
+            from slicecli.datasets.dress import TileGeo, find_coor_scene
+
+            geo = TileGeo.from_file(Path(task["tile_path"]).parent / "tl_pos.txt", S)
+            pub = find_coor_scene(task["depth_path"], pano.shape, geo, task["lon"], task["lat"], rot, sc.n,
+                                  sc.hfov, sc.pitch, sc.size) + np.asarray(task["tile_shift"])
+            scene = pub[(np.arange(sc.n) + sc.n // 2) % sc.n]
+        else:
+            depth, _ = roll_panorama(depth, rot)
+            scene, _ = scene_positions(depth, sc, (task["gt_x"], task["gt_y"]), mpp, heading, S)
         truth["scene"] = scene
     item = PairInput(task["query_id"], task["ref_id"], pano, tile, mpp, task["cam_h"], task["pano_heading"],
                      conf.rotation_noise + conf.heading_margin, sc, truth, not task["positive"])
@@ -335,7 +344,8 @@ def _task(pair: Pair, info, cam_h):
             "gt_x": float(gx), "gt_y": float(gy), "pano_heading": float(q.heading_deg), "cam_h": cam_h,
             "positive": pair.ref_id == q.positive.name, "rank": pair.rank,
             "retrieval_score": None if not math.isfinite(pair.retrieval_score) else pair.retrieval_score,
-            "tile_shift": [float(v) for v in q.tile_shift], "o_rand": q.o_rand, "mpp": q.meters_per_pixel}
+            "tile_shift": [float(v) for v in q.tile_shift], "o_rand": q.o_rand, "mpp": q.meters_per_pixel,
+            "lat": q.lat, "lon": q.lon}
 
 
 # --------------------------------------------------------------------------------------------
@@ -393,7 +403,7 @@ def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, 
     done = {} if fresh else read_journal(journal)
     todo = [t for t in tasks if (t["query_id"], t["ref_id"]) not in done]
     info_d = {"meters_per_pixel": info.meters_per_pixel, "tile_size": info.tile_size,
-              "depth_unit_m": info.depth_unit_m}
+              "depth_unit_m": info.depth_unit_m, "layout": info.layout}
     conf_d = asdict(conf)
     errors = []
     from slicecli.estimators import BATCHED

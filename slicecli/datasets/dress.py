@@ -310,3 +310,50 @@ def shift_tile(tile, sx: float, sy: float):
     img = Image.fromarray(np.ascontiguousarray(tile[..., ::-1]))
     img = img.transform(img.size, Image.AFFINE, (1, 0, -float(sx), 0, 1, -float(sy)), resample=Image.BILINEAR)
     return np.ascontiguousarray(np.asarray(img)[..., ::-1])
+
+
+def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: float, rand: float, n: int = 12,
+                    fov: float = 90.0, pitch: float = 30.0, size: int = 512) -> np.ndarray:
+    """Per-slice scene points (raw-tile px, the public slice order) as the public preprocessing's
+    ``find_coor`` computes them: slice ``i`` cut at ``theta = 360 i / n + rand`` (its
+    crop_panorama_image maps, :func:`slicecli.slicing.sliceloc_maps`), the 8-bit depth read at
+    ``pixel / 4`` (255 = none, 0.2 m per unit), each point ``Z`` along its ray from the camera's
+    lon/lat (``lon0 + Z sin(phi) sin(theta) / lon_ratio``, ``lat0 + Z sin(phi) cos(theta) /
+    lat_ratio``), kept within a 20-m box in UTM around the camera, projected into the tile through
+    ``tl_pos.txt`` and averaged; without any, the point 80 px ahead of the tile centre.
+    Returns ``(n, 2)``."""
+    from slicecli.images import read_image
+    from slicecli.slicing import sliceloc_maps
+
+    d = read_image(depth_path, "depth map")[..., 0].astype(np.float64)
+    H, W = pano_shape[:2]
+    t = _transformer(geo.epsg)
+    x0, y0 = t.transform(lon0, lat0)
+    c = geo.size / 2.0
+    out = np.empty((n, 2))
+    for i in range(n):
+        theta = 360.0 * i / n + rand
+        col, row = sliceloc_maps(W, H, size, fov, pitch, theta)
+        ui, vi = col.ravel().astype(np.float64) / 4.0, row.ravel().astype(np.float64) / 4.0
+        u = ui / d.shape[1] * 2.0 * np.pi - np.pi
+        v = vi / d.shape[0] * np.pi
+        iu = np.minimum(ui.astype(int), d.shape[1] - 1)
+        iv = np.minimum(vi.astype(int), d.shape[0] - 1)
+        z = d[iv, iu]
+        ok = z < DEPTH_INVALID
+        pt = None
+        if ok.any():
+            th, ph, z = u[ok], v[ok], z[ok] * DEPTH_UNIT_M
+            lon = lon0 + z * np.sin(ph) * np.sin(th) / geo.lon_ratio
+            lat = lat0 + z * np.sin(ph) * np.cos(th) / geo.lat_ratio
+            xs, ys = t.transform(lon, lat)
+            keep = (np.abs(xs - x0) < 20) & (np.abs(ys - y0) < 20)
+            if keep.any():
+                px, py = geo.to_pixel(lon[keep], lat[keep])
+                pt = (float(np.mean(px)), float(np.mean(py)))
+        if pt is None:  # the public default: 80 px from the centre, along the slice
+            a = math.radians(-rand - theta)
+            dx, dy = 0.0, 80.0
+            pt = (math.cos(a) * dx + math.sin(a) * dy + c, -math.sin(a) * dx + math.cos(a) * dy + c)
+        out[i] = pt
+    return out

@@ -184,3 +184,37 @@ def test_bad_input_is_named_and_skip_bad_skips(worlds, tmp_path, capsys, breakit
 def _rename_line(d, c, old, new):
     p = d / "split_slice_loc" / c / "pano_label_balanced.txt"
     p.write_text(p.read_text().replace(old, new, 1))
+
+
+def test_find_coor_scene_points(worlds, tmp_path):
+    """The public find_coor's per-slice scene points (its 20-m UTM box, its degree steps) agree
+    with this project's scene_positions (a 20-m circle in the tile's metres) relabelled into our
+    order, to the windows' difference: the box admits points to 28 m, the circle to 20 m, and this
+    world's 256-px panoramas have a 64 x 32 depth map whose coarse pixels move a slice's mean by up
+    to ~2 m (measured 1.8 m; on 1024-px panoramas <= 0.8 m): bound 2.5 m. With no depth
+    the public default is 80 px from the tile centre along the slice (slice 0 of rand = 0 looks
+    south: straight down the tile)."""
+    import cv2
+
+    from slicecli.datasets import load_depth
+    from slicecli.slicing import SliceConf, roll_panorama, scene_positions
+
+    conf, _, d = worlds
+    sp = read_split(d, conf.cities[0], "cross_area")
+    shape = (conf.pano_height, conf.pano_width)
+    S = sp.tile_size
+    for q in sp.queries:
+        geo = dress.TileGeo.from_file(q.positive.path.parent / "tl_pos.txt", S)
+        rot = q.o_rand * 45.0
+        pub = dress.find_coor_scene(q.depth_path, shape, geo, q.lon, q.lat, rot, 12, 90.0, 30.0, 128)
+        depth, h = roll_panorama(load_depth(q.depth_path, shape=shape), rot)
+        ours, _ = scene_positions(depth, SliceConf(size=128), (S / 2, S / 2), q.meters_per_pixel, h, S)
+        gap = np.hypot(*(pub[(np.arange(12) + 6) % 12] - ours).T) * q.meters_per_pixel
+        assert gap.max() < 2.5, gap
+    blank = tmp_path / "none.depthmap.jpg"
+    cv2.imwrite(str(blank), np.full((shape[0] // 4, shape[1] // 4), 255, np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 100])
+    q = sp.queries[0]
+    geo = dress.TileGeo.from_file(q.positive.path.parent / "tl_pos.txt", S)
+    pts = dress.find_coor_scene(blank, shape, geo, q.lon, q.lat, 0.0, 4, 90.0, 30.0, 16)
+    c = S / 2
+    np.testing.assert_allclose(pts, [[c, c + 80], [c - 80, c], [c, c - 80], [c + 80, c]], atol=1e-9)

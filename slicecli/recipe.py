@@ -32,7 +32,7 @@ from slicecli.errors import SlicecliError
 
 SECTIONS = {"name", "description", "synth", "dataset", "retrieve", "localize", "random", "report", "sweep"}
 SYNTH_KEYS = {"preset", "difficulty", "seed", "set", "layout"}
-DATASET_KEYS = {"root", "city", "split"}
+DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m"}
 SWEEP_KEYS = {"slices"}
@@ -304,9 +304,12 @@ class Runner:
         """Check the recipe, then every stage in order; one run per output folder at a time."""
         from slicecli.atomic import output_lock
 
-        self.check()
-        with output_lock(self.out / ".slicecli-run.lock", "run"):
-            return self._run()
+        from slicecli.datasets import forced_layout
+
+        with forced_layout(self.r.get("dataset", {}).get("layout")):
+            self.check()
+            with output_lock(self.out / ".slicecli-run.lock", "run"):
+                return self._run()
 
     def _run(self):
         from slicecli.datasets import read_split

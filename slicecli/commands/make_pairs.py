@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import click
 
+from slicecli.commands import layout_option
+
 
 @click.command("make-pairs")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR layout).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout).")
 @click.option("--city", required=True, help="City directory name.")
 @click.option("--split", "split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")
@@ -16,6 +18,7 @@ import click
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random choice.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Pairs CSV to write (query_id,ref_id,rank); input of `localize --pairs`.")
+@layout_option
 def make_pairs(root, city, split, mode, seed, out):
     """Pairs CSV for `slicecli localize --pairs` (paper: NFA and reference validation)."""
     from slicecli.pairs import main

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from slicecli.commands import layout_option
+
 
 def _parse_opts(items):
     """``key=value`` pairs -> dict; values parsed as int, float, true/false, else kept as text."""
@@ -30,7 +32,7 @@ def _parse_opts(items):
 
 
 @click.command("retrieve")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR layout).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout).")
 @click.option("--city", required=True, help="City directory name, e.g. Chicago or SynthA.")
 @click.option("--split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")
@@ -60,6 +62,7 @@ def _parse_opts(items):
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="RET.csv to write (+ RET.queries.csv, RET.metrics.json).")
+@layout_option
 def retrieve(root, city, split, encoder, weights, encoder_opt, index, index_type, nprobe, topk, chunk, gps_csv,
              gps_noise_m, gps_seed, gps_radius_m, gps_mode, skip_bad, no_progress, out):
     """Top-k aerial tiles per panorama, with R@1/5/10/1% and hit rate (SPEC section 6)."""

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import click
 
+from slicecli.commands import layout_option
+
 
 @click.group("train")
 def train():
@@ -12,7 +14,7 @@ def train():
 
 
 @train.command("slice")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR layout, with depth).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout, with depth).")
 @click.option("--city", "cities", multiple=True, required=True, help="City folder under --root; repeatable.")
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
@@ -36,6 +38,7 @@ def train():
 @click.option("--device", default="cpu", show_default=True,
               help="cpu (bitwise reproducible), cuda[:N], or auto (CUDA when available; seeded, not bitwise).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@layout_option
 def slice_(root, cities, split, val_split, config, sets, supervision, epochs, out, resume, init, seed, threads, device,
            no_progress):
     """Train the slice-pose network; a checkpoint and a validation line after every epoch.
@@ -84,7 +87,7 @@ def _is_sliceloc_checkpoint(path) -> bool:
 
 
 @train.command("retrieval")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR layout).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout).")
 @click.option("--city", "cities", multiple=True, required=True, help="City folder under --root; repeatable.")
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
@@ -99,6 +102,7 @@ def _is_sliceloc_checkpoint(path) -> bool:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads for torch (default: torch's).")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
+@layout_option
 def retrieval(root, cities, split, val_split, config, sets, epochs, out, resume, seed, threads, no_progress):
     """Train the retrieval encoder (Sample4Geo recipe); a checkpoint and a validation line per epoch.
 

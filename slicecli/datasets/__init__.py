@@ -74,3 +74,27 @@ def tile_ids(root, city, layout: str | None = None):
         seen[n] = i
         lat[i], lon[i] = parse_tile_name(n, path=lst, line=i + 1)
     return names, [root / city / "satellite" / n for n in names], lat, lon
+
+
+class forced_layout:
+    """``with forced_layout("dress-d"):`` every reader in the block takes that layout (None: no
+    change); the previous setting comes back afterwards (commands run in-process stay apart)."""
+
+    def __init__(self, layout: str | None):
+        if layout is not None and layout not in LAYOUTS:
+            raise SlicecliError(f"unknown dataset layout {layout!r}; known: {', '.join(LAYOUTS)}")
+        self.layout = layout
+
+    def __enter__(self):
+        self.old = os.environ.get("SLICECLI_LAYOUT")
+        if self.layout is not None:
+            os.environ["SLICECLI_LAYOUT"] = self.layout
+        return self
+
+    def __exit__(self, *exc):
+        if self.layout is not None:
+            if self.old is None:
+                os.environ.pop("SLICECLI_LAYOUT", None)
+            else:
+                os.environ["SLICECLI_LAYOUT"] = self.old
+        return False

@@ -218,3 +218,23 @@ def test_find_coor_scene_points(worlds, tmp_path):
     pts = dress.find_coor_scene(blank, shape, geo, q.lon, q.lat, 0.0, 4, 90.0, 30.0, 16)
     c = S / 2
     np.testing.assert_allclose(pts, [[c, c + 80], [c - 80, c], [c, c - 80], [c + 80, c]], atol=1e-9)
+
+
+def test_layout_is_forced_on_every_command_and_does_not_leak(worlds, tmp_path, capsys):
+    import os
+
+    conf, v, d = worlds
+    city = conf.cities[0]
+    for cmd in (["retrieve", "--encoder", "polar"], ["make-pairs", "--mode", "random"]):
+        code, _, err = run_cli(capsys, *cmd, "--root", d, "--layout", "vigor", "--city", city, "--split", "cross_area",
+                               "--out", tmp_path / f"{cmd[0]}.csv")
+        assert code != 0 and "splits" in err and "not found" in err  # read as VIGOR: no splits/ folder
+        assert "SLICECLI_LAYOUT" not in os.environ
+        code, _, err = run_cli(capsys, *cmd, "--root", d, "--layout", "dress-d", "--city", city, "--split", "cross_area",
+                               "--out", tmp_path / f"{cmd[0]}.csv")
+        assert code == 0, err
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(f'[dataset]\nroot = "{d}"\ncity = "{city}"\nsplit = "cross_area"\nlayout = "vigor"\n'
+                      '[localize]\nestimator = "oracle"\n')
+    code, _, err = run_cli(capsys, "run", recipe, "--out", tmp_path / "s")
+    assert code != 0 and "not found" in err and "SLICECLI_LAYOUT" not in os.environ

@@ -102,6 +102,7 @@ def test_the_chain_on_dress_d(worlds, tmp_path, capsys):
     assert "tl_pos.txt (UTM, per tile" in out
     gt = pd.read_csv(tmp_path / "gt.csv", dtype={"query_id": str})
     assert len(gt) == 4 and gt.positive.str.endswith("/satellite.jpg").all()
+    assert (gt.meters_per_pixel.to_numpy() == [q.meters_per_pixel for q in read_split(d, city, "cross_area").queries]).all()
     loc = tmp_path / "LOC.csv"
     code, _, err = run_cli(capsys, "localize", "--root", d, "--city", city, "--split", "cross_area",
                            "--estimator", "bev", "--no-progress", "--out", loc)

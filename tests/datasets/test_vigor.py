@@ -137,7 +137,7 @@ def test_inspect_cli(tmp_path, capsys):
                            "same_area_test", "--out", out)
     assert code in (0, None), se
     df = pd.read_csv(out)
-    assert list(df.columns) == ["query_id", "pano", "positive", "gt_x", "gt_y", "lat", "lon"]
+    assert list(df.columns) == ["query_id", "pano", "positive", "gt_x", "gt_y", "lat", "lon", "meters_per_pixel"]
     assert df.loc[0, "pano"] == PANO and df.loc[0, "positive"] == T1
     assert (df.loc[0, "gt_x"], df.loc[0, "gt_y"]) == (349.0, 343.0)
     assert "panoramas      2" in so and "640 px" in so and "0.111262" in so

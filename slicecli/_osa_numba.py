@@ -81,7 +81,7 @@ def _mean_heading(h, w):
     return m - 360.0 if m >= 360.0 else m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def osa_kernel(p, h, lgc, x1, y1, k, b, x0, int0, tau, refine, inlier_heading, zero_step, opp_max,
                l1_tie):
     """p: (Q, n, 2) px; h: (Q, n) deg; lgc: log10 C table. Returns the OSAResult arrays."""
@@ -350,10 +350,31 @@ def osa_kernel(p, h, lgc, x1, y1, k, b, x0, int0, tau, refine, inlier_heading, z
     return out_xy, out_h, out_lg, out_inl, out_acc, out_theta, out_cand, out_valid, out_f0, out_f1
 
 
-def run(p, h, null, tau, heading_from, refine, lgc, zero_step, opp_max, l1_tie):
+PARALLEL_MIN_QUERIES = 4096  # below this, threads cost more than they save
+
+
+def run(p, h, null, tau, heading_from, refine, lgc, zero_step, opp_max, l1_tie, threads=None):
+    """The kernel over all queries; big batches split across threads (the kernel releases the
+    GIL; every query is computed alone, so the split changes no bit of the result)."""
+    import os
+
     keys = ("xy", "heading", "lg_nfa", "inliers", "accepted", "theta", "candidate", "valid",
             "l1_start", "l1_final")
-    arrs = osa_kernel(np.ascontiguousarray(p), np.ascontiguousarray(h), lgc, null.x1, null.y1,
-                      null.k, null.b, null.x0, null.int0, float(tau), bool(refine),
-                      heading_from == "inliers", zero_step, opp_max, l1_tie)
-    return dict(zip(keys, arrs))
+    p, h = np.ascontiguousarray(p), np.ascontiguousarray(h)
+
+    def kernel(a, b):
+        return osa_kernel(p[a:b], h[a:b], lgc, null.x1, null.y1, null.k, null.b, null.x0, null.int0, float(tau),
+                          bool(refine), heading_from == "inliers", zero_step, opp_max, l1_tie)
+
+    Q = p.shape[0]
+    if threads is None:
+        threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    t = max(1, min(int(threads), Q // (PARALLEL_MIN_QUERIES // 2) or 1))
+    if t == 1:
+        return dict(zip(keys, kernel(0, Q)))
+    from concurrent.futures import ThreadPoolExecutor
+
+    cuts = np.linspace(0, Q, t + 1).astype(int)
+    with ThreadPoolExecutor(t) as ex:
+        parts = list(ex.map(lambda ab: kernel(*ab), zip(cuts[:-1], cuts[1:])))
+    return dict(zip(keys, (np.concatenate([pt[i] for pt in parts]) for i in range(len(keys)))))

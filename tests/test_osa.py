@@ -400,3 +400,24 @@ def test_pruned_kernel_agrees_with_numpy_across_noise_levels():
     np.testing.assert_allclose(b.lg_nfa[fin], a.lg_nfa[fin], rtol=1e-10, atol=1e-8)
     assert (a.inliers == b.inliers).all()
     np.testing.assert_allclose(b.xy, a.xy, atol=1e-6)
+
+
+def test_numba_threads_change_no_bit():
+    """Big batches run the compiled kernel on several threads; each query is computed alone, so
+    the result equals the one-thread run exactly."""
+    pytest.importorskip("numba")
+    from slicecli import _osa_numba
+    from slicecli.nullmodel import BackgroundModel
+
+    rng = np.random.default_rng(3)
+    Q, n = 9000, 12
+    xy = rng.uniform(0, 640, (Q, n, 2))
+    hd = rng.uniform(0, 360, (Q, n))
+    a = osa.estimate(xy, hd, backend="numba")
+    import slicecli.osa as O
+
+    one = _osa_numba.run(xy, hd, BackgroundModel.default(), 0.0, "all", True, O.lg_comb_table(n), O.ZERO_STEP,
+                         O.OPPOSITE_MAX_DEG, O.L1_TIE, threads=1)
+    np.testing.assert_array_equal(one["xy"], a.xy)
+    np.testing.assert_array_equal(one["lg_nfa"], a.lg_nfa)
+    np.testing.assert_array_equal(one["theta"], a.theta)

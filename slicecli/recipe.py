@@ -7,7 +7,7 @@ Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys ar
                 layout = "vigor" | "dress-d")
     [dataset]   root, city, split (paths relative to the recipe file; with [synth], root = DIR/data)
     [retrieve]  slicecli.retrieval.RetrieveConf fields (encoder, topk, gps_noise_m, ...)
-    [localize]  slicecli.estimate.ImageLocalizeConf fields (estimator, slices, rotation_noise, ...)
+    [localize]  slicecli.localize_images.ImageLocalizeConf fields (estimator, slices, rotation_noise, ...)
                 plus topk = K: how many retrieved candidates are validated (and re-ranked)
     [random]    the random-reference study: enabled, seed
     [report]    tau, gps_radius_m
@@ -253,7 +253,7 @@ class Runner:
         make_encoder(rc.encoder, weights=rc.weights, context=EncoderContext(), options=rc.encoder_opts, progress=False)
 
     def _localize_conf(self):
-        from slicecli.estimate import ImageLocalizeConf
+        from slicecli.localize_images import ImageLocalizeConf
 
         lconf = dict(self.r.get("localize", {}))
         topk = lconf.pop("topk", 1)
@@ -332,7 +332,7 @@ class Runner:
                         lambda: retrieve_main(rc, root, city, split, ret))
             outputs["retrieval"] = ret
 
-        from slicecli.estimate import run as loc_run
+        from slicecli.localize_images import run as loc_run
 
         base_conf, topk = self._localize_conf()
         tag = f"{base_conf.estimator}-n{base_conf.slices}-rot{base_conf.rotation_noise:g}"

@@ -34,7 +34,7 @@ def main(conf, loc, query, out, ref=None) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from slicecli.estimate import ImageLocalizeConf, output_paths, rotation_for
+    from slicecli.localize_images import ImageLocalizeConf, output_paths, rotation_for
     from slicecli.images import read_image
     from slicecli.slicing import make_slices, roll_panorama
 

@@ -70,7 +70,7 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
         raise SlicecliError("give either --pairs or --retrieval, not both")
     pairs = pairs or retrieval
     if slice_poses:
-        from slicecli.localize import LocalizeConf, localize_poses
+        from slicecli.localize_poses import LocalizeConf, localize_poses
 
         if rerank:
             raise SlicecliError("--rerank needs image localization with --retrieval (ranks per reference)")
@@ -89,7 +89,7 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
     if not (root and city):
         raise SlicecliError("give --slice-poses, or --root and --city for images")
     from slicecli.config import parse_kv
-    from slicecli.estimate import ImageLocalizeConf, run
+    from slicecli.localize_images import ImageLocalizeConf, run
 
     conf = ImageLocalizeConf(estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
                              rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers, batch=batch,

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from _helpers import run_cli
-from slicecli.estimate import output_paths, read_journal, rotation_for, ImageLocalizeConf
+from slicecli.localize_images import output_paths, read_journal, rotation_for, ImageLocalizeConf
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "vigor_synth"
 CITY = "SynthB"

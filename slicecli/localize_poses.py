@@ -1,4 +1,5 @@
-"""Stage: localize — OSA-CVL over per-slice poses, one row per (query, reference).
+"""Stage: localize from slice poses (``localize --slice-poses``): OSA-CVL over per-slice poses,
+one row per (query, reference).
 
 Entry point :func:`main` (``conf``, slice-pose CSV in, localization CSV out). The CLI command
 ``slicecli localize --slice-poses`` is a thin layer over it. Image-based localization (slicing

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from _helpers import run_cli
-from slicecli import localize as L
+from slicecli import localize_poses as L
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,5 @@
-"""Stage: localize on images — (panorama, tile) pairs -> slice poses -> OSA-CVL -> LOC.csv.
+"""Stage: localize from images (``localize --root``): (panorama, tile) pairs -> slice poses ->
+OSA-CVL -> LOC.csv.
 
 For every pair: read the panorama and the tile, apply the orientation noise (a seeded roll per
 query, as CCVPE does), cut the slices, estimate every slice's pose with the chosen estimator
@@ -502,7 +503,7 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
     from slicecli.atomic import atomic_group
     from slicecli.formats import float_text
     from slicecli.geo import local_to_latlon
-    from slicecli.localize import LocalizeConf, run_osa, write_localization
+    from slicecli.localize_poses import LocalizeConf, run_osa, write_localization
 
     class _Q:  # what run_osa / write_localization need of a query
         def __init__(self, r):

@@ -83,9 +83,12 @@ def output_paths(out) -> dict:
             "journal": out.with_name(stem + ".journal.jsonl")}
 
 
-def rotation_for(query_id: str, conf: ImageLocalizeConf) -> float:
+def rotation_for(query_id: str, conf: ImageLocalizeConf, o_rand: float | None = None) -> float:
     """The query's orientation noise (deg): uniform in +-rotation_noise, from (seed, query_id),
-    so it does not depend on the order, the workers or the subset of queries run."""
+    so it does not depend on the order, the workers or the subset of queries run; with the
+    dataset's own draw ``o_rand`` (DReSS-D's protocol) ``o_rand * rotation_noise``."""
+    if o_rand is not None:
+        return o_rand * conf.rotation_noise
     if conf.rotation_noise <= 0:
         return 0.0
     rng = np.random.default_rng([int(conf.seed), zlib.crc32(query_id.encode())])
@@ -214,7 +217,7 @@ def _prepare(task, conf, est, info):
     mpp = task.get("mpp") or info["meters_per_pixel"]  # DReSS-D: the tile's own
     sc = conf.slicing()
     # DReSS-D's protocol draws the orientation noise per query (o_rand * range); else seeded
-    rot = task["o_rand"] * conf.rotation_noise if task.get("o_rand") is not None else rotation_for(task["query_id"], conf)
+    rot = rotation_for(task["query_id"], conf, task.get("o_rand"))
     pano = tile = None
     if est.needs_images or task.get("depth_path"):
         pano = _read_image(Path(task["pano_path"]), "panorama")

@@ -116,11 +116,56 @@ def _sidecar(path: Path, tail: str) -> Path:
     return path.with_name(stem + tail + (suf if not tail.endswith(".json") else ""))
 
 
-def read_table(path, kind: str, required=(), numeric=(), optional=False):
+FAST_MIN_BYTES = 4 << 20  # files this big are parsed by pandas' C reader when they are regular
+
+
+def _fast_frame(path: Path, usecols=None):
+    """The DataFrame :func:`read_table` would build, through pandas' C reader: for big regular
+    files (no stray spaces around fields, no comma-only lines, every row as wide as the header).
+    None when the file is not that regular; the checking reader then takes it (and names any
+    problem), so both give the same table."""
+    import csv
+    import re
+
+    import pandas as pd
+
+    try:
+        raw = path.read_bytes()
+    except OSError:
+        return None
+    if b"\x00" in raw[:65536] or not raw.strip():
+        return None
+    body = b"\n" + raw[raw.find(b"\n") + 1:] + b"\n"
+    # spaces to strip, blank-cell lines to skip, quotes: the checking reader's job (plain byte
+    # searches: a regex with anchors costs seconds on a 100 MB file)
+    for needle in (b", ", b" ,", b",\t", b"\t,", b"\n ", b" \n", b" \r\n", b"\n\t", b"\t\n", b'"'):
+        if needle in body:
+            return None
+    if re.search(rb"\n,+\r?\n", body):
+        return None
+    try:
+        head = raw[:raw.find(b"\n")].decode("utf-8-sig")
+        header = next(csv.reader([head]))
+        df = pd.read_csv(io.BytesIO(raw), dtype=str, keep_default_na=False, na_filter=False, encoding="utf-8-sig",
+                         skip_blank_lines=True, engine="c",
+                         usecols=(lambda c: c in usecols) if usecols else None)
+    except (ValueError, UnicodeDecodeError, StopIteration, pd.errors.ParserError, pd.errors.EmptyDataError):
+        return None
+    want = [c for c in header if usecols is None or c in usecols]
+    if [c.strip() for c in header] != header or list(df.columns) != want or not isinstance(df.index, pd.RangeIndex):
+        return None
+    if len(set(header)) != len(header) or not len(df) or df.isna().to_numpy().any():
+        return None
+    return df
+
+
+def read_table(path, kind: str, required=(), numeric=(), optional=False, usecols=None):
     """A CSV as a DataFrame of strings (numeric columns as float); one-line errors naming the file.
 
     Returns None for a missing ``optional`` file, or one with a header and no rows (a sidecar
     an estimator without that output writes, e.g. ``.single.csv`` without a single-shot pose).
+    ``usecols``: keep only these columns (of those present). Big regular files go through
+    pandas' C reader (:func:`_fast_frame`), the same table in a fraction of the time and memory.
     """
     import pandas as pd
 
@@ -129,6 +174,19 @@ def read_table(path, kind: str, required=(), numeric=(), optional=False):
     path = Path(path)
     if optional and not path.exists():
         return None
+    if path.is_file() and path.stat().st_size >= FAST_MIN_BYTES:
+        df = _fast_frame(path, usecols=usecols)
+        if df is not None and all(c in df.columns for c in required):
+            for c in numeric:
+                if c in df.columns:
+                    vals = pd.to_numeric(df[c], errors="coerce")
+                    if (vals.isna() & ~df[c].str.lower().isin(["", "nan"])).any():
+                        df = None  # the checking reader names the line
+                        break
+                    df[c] = vals.astype(float)
+            if df is not None:
+                df.attrs["path"] = path
+                return df
     header, rows, lines, hline = read_text_table(path, kind=kind)
     missing = [c for c in required if c not in header]
     if missing:
@@ -145,6 +203,8 @@ def read_table(path, kind: str, required=(), numeric=(), optional=False):
         if len(rec) != len(header):
             raise SlicecliError(f"expected {len(header)} fields, got {len(rec)}", path=path, line=line)
     df = pd.DataFrame(rows, columns=header)
+    if usecols:
+        df = df[[c for c in header if c in usecols]]
     for c in numeric:
         if c not in df.columns:
             continue
@@ -785,7 +845,7 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
     accu, pop, n2 = accuracy(conf, d, inputs)
     notes += n1 + n2
     slices = read_table(_sidecar(inputs.loc, ".slices"), "slices CSV", required=("query_id", "theta"),
-                        numeric=("theta",), optional=True)
+                        numeric=("theta",), optional=True, usecols=("query_id", "ref_id", "theta", "inlier"))
     retm_p = _sidecar(inputs.retrieval, ".metrics.json")
     retm = {}
     if retm_p.exists():

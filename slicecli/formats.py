@@ -241,8 +241,12 @@ def load_npy(path, kind: str = ".npy array") -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise SlicecliError(f"{kind} not found", path=path)
+    import warnings
+
     try:
-        return np.load(path, allow_pickle=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # numpy's note on Python-2 headers: not the user's concern
+            return np.load(path, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 (numpy's header parser raises anything)
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise SlicecliError(f"not a readable {kind} ({msg[:80]})", path=path) from None

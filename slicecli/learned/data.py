@@ -106,6 +106,22 @@ def records_from_split(root, city, split) -> list:
             for q in sp.queries]
 
 
+def training_records(root, cities, split, val_split, limit=None, val_limit=None):
+    """``(train, val)`` record lists of both trainers: the first ``limit`` / ``val_limit``
+    panoramas of each city's split (``val_split`` None or "none": no validation)."""
+    def load(sp, lim):
+        out = []
+        for c in cities:
+            r = records_from_split(root, c, sp)
+            out += r[:lim] if lim else r
+        return out
+
+    records = load(split, limit)
+    if not records:
+        raise SlicecliError(f"no training panoramas in split {split} of {', '.join(cities)}")
+    return records, (load(val_split, val_limit) if val_split and val_split != "none" else [])
+
+
 def read_image(path, kind="image"):
     from slicecli.images import read_image as _read
 

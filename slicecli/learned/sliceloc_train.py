@@ -253,7 +253,7 @@ def main(root, cities, split, val_split, out, *, sets: dict | None = None, init=
     import torch
 
     from slicecli.learned.checkpoint import check_state_dict, extract_state_dict, read_checkpoint
-    from slicecli.learned.data import records_from_split
+    from slicecli.learned.data import training_records
     from slicecli.learned.model import n_parameters
     from slicecli.learned.sliceloc import SliceLocNet, state_dict_of
     from slicecli.learned.train import end_epoch, set_deterministic, training_progress
@@ -277,17 +277,8 @@ def main(root, cities, split, val_split, out, *, sets: dict | None = None, init=
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     set_deterministic(conf.seed, threads, device)
-    records = []
-    for c in cities:
-        r = records_from_split(root, c, split)
-        records += r[: conf.limit] if conf.limit else r
-    if not records:
-        raise SlicecliError(f"no training panoramas in split {split} of {', '.join(cities)}")
-    vrecords = []
-    if val_split and val_split != "none":
-        for c in cities:
-            r = records_from_split(root, c, val_split)
-            vrecords += r[: conf.val_limit] if conf.val_limit else r
+    cities = list(cities)
+    records, vrecords = training_records(root, cities, split, val_split, conf.limit, conf.val_limit)
     model = SliceLocNet()
     src = out if ckpt is not None else init
     if src is not None:

@@ -268,7 +268,7 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     import torch
 
     from slicecli.learned.checkpoint import read_checkpoint
-    from slicecli.learned.data import pano_samples, panorama_sample, records_from_split
+    from slicecli.learned.data import pano_samples, panorama_sample, training_records
     from slicecli.learned.model import SliceNet, SliceNetConf, make_conf, n_parameters
 
     out = Path(out)
@@ -292,17 +292,7 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
         device = "cuda" if torch.cuda.is_available() else "cpu"
     set_deterministic(tconf.seed, threads, device)
     cities = list(cities)
-    records = []
-    for c in cities:
-        r = records_from_split(root, c, split)
-        records += r[: tconf.limit] if tconf.limit else r
-    if not records:
-        raise SlicecliError(f"no training panoramas in split {split} of {', '.join(cities)}")
-    vrecords = []
-    if val_split and val_split != "none":
-        for c in cities:
-            r = records_from_split(root, c, val_split)
-            vrecords += r[: tconf.val_limit] if tconf.val_limit else r
+    records, vrecords = training_records(root, cities, split, val_split, tconf.limit, tconf.val_limit)
     model = SliceNet(net).to(device)
     optimizer = make_optimizer(model, tconf)
     history = []

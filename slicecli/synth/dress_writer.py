@@ -16,7 +16,7 @@ import json
 
 import numpy as np
 
-from slicecli.geo import latlon_to_local, local_to_latlon
+from slicecli.geo import local_to_latlon
 from slicecli.synth.config import GENERATOR_VERSION, SynthConfig
 
 SPLIT_DIR = "split_slice_loc"
@@ -28,24 +28,15 @@ def write_city_dress(conf: SynthConfig, city_index: int, out, progress=None) -> 
     from slicecli.datasets.dress import DEPTH_INVALID, DEPTH_SCALE, DEPTH_UNIT_M, SHIFT_PX
     from slicecli.synth.pano import render_panorama
     from slicecli.synth.raster import render_tile
-    from slicecli.synth.world import generate_world, sample_cameras
-    from slicecli.synth.writer import (_ID_ALPHABET, INCOMPLETE, _encode, _write_bytes, _write_text, pano_appearance,
-                                       tile_grid)
+    from slicecli.synth.world import generate_world
+    from slicecli.synth.writer import INCOMPLETE, _encode, _write_bytes, _write_text, city_cameras, pano_appearance
 
     city = conf.cities[city_index]
     world = generate_world(conf, city_index)
     S, mpp = conf.tile_size_px, conf.meters_per_pixel
-    half = S * mpp / 2.0
     lat0, lon0 = conf.origin_lat, conf.origin_lon + city_index * conf.city_lon_step
-    centres = tile_grid(conf)
-    # the same cameras as the VIGOR writer (same seed stream), so one world reads the same both ways
-    rng = np.random.default_rng(np.random.SeedSequence([int(conf.seed), city_index, 5]))
-    cams = sample_cameras(world, conf.panos_per_city, rng, half + 0.5, centres[-1] - 0.5)
-    lat, lon = local_to_latlon(cams[:, 0], -cams[:, 1], lat0, lon0)
-    lat, lon = np.round(lat, 6), np.round(lon, 6)
-    east, north = latlon_to_local(lat, lon, lat0, lon0)
-    cams = np.stack([east, -north], 1)
-    ids = ["".join(rng.choice(_ID_ALPHABET, 22)) for _ in range(len(cams))]
+    # the same cameras as the VIGOR writer, so one world reads the same both ways
+    cams, lat, lon, ids = city_cameras(conf, city_index, world)
 
     city_dir = out / city
     city_dir.mkdir(parents=True, exist_ok=True)

@@ -145,6 +145,21 @@ def prepare_out(conf: SynthConfig, out: Path, overwrite: bool, layout: str = "vi
     return todo
 
 
+def city_cameras(conf: SynthConfig, city_index: int, world):
+    """The city's cameras, as both layouts' writers place them: ``(cams (k, 2) world m, lat (k,),
+    lon (k,), ids)``. On roads, inside the area where all four covering tiles exist; lat/lon
+    rounded to the 6 decimals of the names, and the cameras moved to exactly what the names say."""
+    half = conf.tile_size_px * conf.meters_per_pixel / 2.0
+    lat0, lon0 = conf.origin_lat, conf.origin_lon + city_index * conf.city_lon_step
+    rng = np.random.default_rng(np.random.SeedSequence([int(conf.seed), city_index, 5]))
+    cams = sample_cameras(world, conf.panos_per_city, rng, half + 0.5, tile_grid(conf)[-1] - 0.5)
+    lat, lon = local_to_latlon(cams[:, 0], -cams[:, 1], lat0, lon0)
+    lat, lon = np.round(lat, 6), np.round(lon, 6)
+    east, north = latlon_to_local(lat, lon, lat0, lon0)
+    ids = ["".join(rng.choice(_ID_ALPHABET, 22)) for _ in range(len(cams))]
+    return np.stack([east, -north], 1), lat, lon, ids
+
+
 def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> dict:
     """Generate, render and write city ``conf.cities[city_index]``; returns a summary dict."""
     city = conf.cities[city_index]
@@ -163,14 +178,7 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
             lat, lon = local_to_latlon(cx, -cy, lat0, lon0)
             tile_names[j, i] = f"satellite_{float(lat)!r}_{float(lon)!r}.png"
 
-    # Cameras: on roads, inside the area where all four covering tiles exist.
-    rng = np.random.default_rng(np.random.SeedSequence([int(conf.seed), city_index, 5]))
-    cams = sample_cameras(world, conf.panos_per_city, rng, half + 0.5, centres[-1] - 0.5)
-    lat, lon = local_to_latlon(cams[:, 0], -cams[:, 1], lat0, lon0)
-    lat, lon = np.round(lat, 6), np.round(lon, 6)
-    east, north = latlon_to_local(lat, lon, lat0, lon0)
-    cams = np.stack([east, -north], 1)  # the truth is the position the name states
-    ids = ["".join(rng.choice(_ID_ALPHABET, 22)) for _ in range(len(cams))]
+    cams, lat, lon, ids = city_cameras(conf, city_index, world)
 
     city_dir = out / city
     city_dir.mkdir(parents=True, exist_ok=True)

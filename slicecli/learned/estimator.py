@@ -64,27 +64,34 @@ def restore(xy_out, azimuth, angles, n: int, S: int, net):
     return xy, heading
 
 
+def runtime_settings(d: dict, what: str):
+    """The torch runtime settings every learned estimator takes: ``(device, dtype)`` from
+    ``device`` (auto = CUDA when available), ``precision`` (float32 | float64); ``threads`` sets
+    torch's CPU threads."""
+    import torch
+
+    dev = str(d.get("device") or "auto")
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if dev == "auto" else dev
+    if d.get("threads"):
+        torch.set_num_threads(int(d["threads"]))
+    precision = str(d.get("precision") or "float32")
+    if precision not in PRECISIONS:
+        raise SlicecliError(f"{what} precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return device, (torch.float64 if precision == "float64" else torch.float32)
+
+
 class LearnedSliceEstimator:
     name = "ccvpe"
     needs_images = True
 
     def __init__(self, conf=None):
-        import torch
-
         d = dict(conf or {})
         unknown = sorted(set(d) - set(KNOWN))
         if unknown:
             raise SlicecliError(f"unknown ccvpe estimator setting(s) {', '.join(unknown)}; known: {', '.join(KNOWN)}")
         if not d.get("weights"):
             raise SlicecliError("the ccvpe estimator needs --estimator-set weights=W.pt")
-        dev = str(d.get("device") or "auto")
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if dev == "auto" else dev
-        if d.get("threads"):
-            torch.set_num_threads(int(d["threads"]))
-        precision = str(d.get("precision") or "float32")
-        if precision not in PRECISIONS:
-            raise SlicecliError(f"ccvpe precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-        dtype = torch.float64 if precision == "float64" else torch.float32
+        self.device, dtype = runtime_settings(d, "ccvpe")
         from slicecli.learned.checkpoint import load_model
 
         self.model, ckpt = load_model(d["weights"], d.get("config"), map_location="cpu")

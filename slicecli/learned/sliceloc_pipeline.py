@@ -105,8 +105,6 @@ class SliceLocEstimator:
     needs_images = True
 
     def __init__(self, conf=None):
-        import torch
-
         from slicecli.learned.sliceloc import load_sliceloc
 
         d = dict(conf or {})
@@ -116,18 +114,12 @@ class SliceLocEstimator:
         if not d.get("weights"):
             raise SlicecliError("the slice-loc estimator needs --estimator-set weights=model.pt "
                                 "(a released Slice-Loc checkpoint or one from slicecli train slice --config slice-loc)")
-        dev = str(d.get("device") or "auto")
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if dev == "auto" else dev
-        if d.get("threads"):
-            torch.set_num_threads(int(d["threads"]))
-        precision = str(d.get("precision") or "float32")
-        if precision not in ("float32", "float64"):
-            raise SlicecliError(f"slice-loc precision must be float32 or float64, got {precision!r}")
+        from slicecli.learned.estimator import runtime_settings
+
+        self.device, dtype = runtime_settings(d, "slice-loc")
         self.crop = self._crop_setting(d.get("crop", "auto"))
         self.weights = str(d["weights"])
-        self.net = load_sliceloc(self.weights, device=self.device)
-        if precision == "float64":
-            self.net = self.net.double()
+        self.net = load_sliceloc(self.weights, device=self.device).to(dtype)
 
     @staticmethod
     def _crop_setting(v):

@@ -138,20 +138,26 @@ def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys):
     assert code == 0 and "run " not in err.replace("skip", "")
 
 
-def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp_path, capsys):
+def _lock_holder(lock, what):
+    """Another process holding ``lock`` (flock, its pid written in), as a running slicecli would."""
     import subprocess
     import sys
 
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, time\n"
+        f"fh = open({str(lock)!r}, 'a+'); fcntl.flock(fh, fcntl.LOCK_EX)\n"
+        f"fh.write(f'{{os.getpid()}} {what}'); fh.flush(); print('held', flush=True); time.sleep(60)")],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp_path, capsys):
     out = tmp_path / "study"
     out.mkdir()
     lock = out / ".slicecli-run.lock"
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import fcntl, os, sys, time\n"
-        f"fh = open({str(lock)!r}, 'a+'); fcntl.flock(fh, fcntl.LOCK_EX)\n"
-        "fh.write(f'{os.getpid()} run'); fh.flush(); print('held', flush=True); time.sleep(60)")],
-        stdout=subprocess.PIPE, text=True)
+    holder = _lock_holder(lock, "run")
     try:
-        assert holder.stdout.readline().strip() == "held"
         fast = ["--set", 'localize.estimator="oracle"', "--no-print-report"]
         code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
         lines = err.strip().splitlines()
@@ -168,18 +174,9 @@ def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp
 
 
 def test_localize_resume_refuses_while_another_localize_writes(tmp_path, capsys):
-    import subprocess
-    import sys
-
     out = tmp_path / "LOC.csv"
-    lock = tmp_path / "LOC.lock"
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import fcntl, os, time\n"
-        f"fh = open({str(lock)!r}, 'a+'); fcntl.flock(fh, fcntl.LOCK_EX)\n"
-        "fh.write(f'{os.getpid()} localize'); fh.flush(); print('held', flush=True); time.sleep(60)")],
-        stdout=subprocess.PIPE, text=True)
+    holder = _lock_holder(tmp_path / "LOC.lock", "localize")
     try:
-        assert holder.stdout.readline().strip() == "held"
         sample = RECIPES.parent / "sample_data" / "vigor_synth"
         code, _, err = run_cli(capsys, "localize", "--root", sample, "--city", "SynthB", "--estimator", "oracle",
                                "--resume", "--out", out)

@@ -239,21 +239,22 @@ def _prepare(task, conf, est, info):
     truth = {"x": task["gt_x"], "y": task["gt_y"], "heading": heading, "tile_size": S}
     scene = None
     if task.get("depth_path"):
-        from slicecli.datasets import load_depth
-
-        depth = load_depth(task["depth_path"], info.get("depth_unit_m", 0.01), pano.shape)
-        if depth.shape[:2] != pano.shape[:2]:
-            raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
-                                f"{pano.shape[1]} x {pano.shape[0]}", path=task["depth_path"])
         if info.get("layout") == "dress-d" and task["positive"]:
-            # the public find_coor on the original panorama, then the evaluation shift, in our order
-            from slicecli.datasets.dress import TileGeo, find_coor_scene
+            # the public find_coor on the original panorama (it reads the depth map itself), then
+            # the evaluation shift, in our slice order
+            from slicecli.datasets.dress import find_coor_scene, tile_geo
 
-            geo = TileGeo.from_file(Path(task["tile_path"]).parent / "tl_pos.txt", S)
+            geo = tile_geo(Path(task["tile_path"]).parent / "tl_pos.txt", S)
             pub = find_coor_scene(task["depth_path"], pano.shape, geo, task["lon"], task["lat"], rot, sc.n,
                                   sc.hfov, sc.pitch, sc.size) + np.asarray(task["tile_shift"])
             scene = pub[(np.arange(sc.n) + sc.n // 2) % sc.n]
         else:
+            from slicecli.datasets import load_depth
+
+            depth = load_depth(task["depth_path"], info.get("depth_unit_m", 0.01), pano.shape)
+            if depth.shape[:2] != pano.shape[:2]:
+                raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
+                                    f"{pano.shape[1]} x {pano.shape[0]}", path=task["depth_path"])
             depth, _ = roll_panorama(depth, rot)
             scene, _ = scene_positions(depth, sc, (task["gt_x"], task["gt_y"]), mpp, heading, S)
         truth["scene"] = scene
@@ -329,9 +330,9 @@ def _task(pair: Pair, info, cam_h):
     if pair.ref_id == q.positive.name:
         gx, gy = q.positive.x, q.positive.y
     elif info.layout == "dress-d":  # another query's tile: the camera's lat/lon in its frame, shifted
-        from slicecli.datasets.dress import TileGeo
+        from slicecli.datasets.dress import tile_geo
 
-        geo = TileGeo.from_file(Path(pair.tile_path).parent / "tl_pos.txt", info.tile_size)
+        geo = tile_geo(Path(pair.tile_path).parent / "tl_pos.txt", info.tile_size)
         px, py = geo.to_pixel(q.lon, q.lat)
         gx, gy = float(px) + q.tile_shift[0], float(py) + q.tile_shift[1]
     else:
@@ -524,9 +525,9 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
     def latlon(r, x, y):
         ref_id = r["ref_id"]
         if info.layout == "dress-d":  # the tile's own geography; x, y are in its shifted frame
-            from slicecli.datasets.dress import TileGeo
+            from slicecli.datasets.dress import tile_geo
 
-            geo = TileGeo.from_file(info.tile_dir / Path(ref_id).parent / "tl_pos.txt", S)
+            geo = tile_geo(info.tile_dir / Path(ref_id).parent / "tl_pos.txt", S)
             sx, sy = shifts.get(r["query_id"], (0.0, 0.0))
             lon, lat = geo.to_lonlat(x - sx, y - sy)
             return float(lat), float(lon)

@@ -241,13 +241,13 @@ def _tile_latlon(names, meta=None):
     """Tile-centre lat/lon of reference ids: from VIGOR names, or (DReSS-D) each tile's tl_pos.txt."""
     meta = meta or {}
     if meta.get("layout") == "dress-d":
-        from slicecli.datasets.dress import TileGeo
+        from slicecli.datasets.dress import tile_geo
 
         base = Path(meta["root"]) / meta["city"] / "sat_img"
         S = int(meta["tile_size"])
         out = []
         for n in names:
-            lon, lat = TileGeo.from_file(base / Path(n).parent / "tl_pos.txt", S).to_lonlat(S / 2.0, S / 2.0)
+            lon, lat = tile_geo(base / Path(n).parent / "tl_pos.txt", S).to_lonlat(S / 2.0, S / 2.0)
             out.append((float(lat), float(lon)))
         out = np.array(out, float).reshape(-1, 2)
         return out[:, 0], out[:, 1]

@@ -147,6 +147,22 @@ class TileGeo:
         return (np.asarray(x) + 0.5) * self.sol_lon + self.tl_lon, (np.asarray(y) + 0.5) * self.sol_lat + self.tl_lat
 
 
+@lru_cache(maxsize=4096)
+def _tile_geo(path: str, size: int, mtime_ns: int) -> TileGeo:
+    return TileGeo.from_file(path, size)
+
+
+def tile_geo(tl_path, size: int) -> TileGeo:
+    """:meth:`TileGeo.from_file`, cached per file (and its modification time): outputs and truth
+    ask for the same tile's geography once per pair and row."""
+    p = Path(tl_path)
+    try:
+        mtime = p.stat().st_mtime_ns
+    except OSError:
+        return TileGeo.from_file(p, size)  # the one-line "not found" error
+    return _tile_geo(str(p), int(size), mtime)
+
+
 def split_path(root, city, split) -> Path:
     root = Path(root)
     if split in SPLIT_FILES:
@@ -225,7 +241,7 @@ def read_split(root, city, split="same_area_test", *, skip_bad: bool = False, ch
             if sizes and len({s[0] for s in sizes.values()}) > 1:
                 first = next(iter(sizes.values()))[0]
                 raise SlicecliError(f"tile is {w} px wide, the city's others {first} px", path=tile)
-            geo = TileGeo.from_file(tdir / "tl_pos.txt", w)
+            geo = tile_geo(tdir / "tl_pos.txt", w)
             depth = city_dir / "depth" / "North" / f"{info['stem']}.depthmap.jpg"
             if check_files and not depth.exists():
                 counts["bad_images"] += 1
@@ -291,7 +307,7 @@ def list_tiles(root, city):
         if not tile.exists():
             raise SlicecliError("satellite.jpg not found", path=tile)
         w, _ = _image_size(tile)
-        geo = TileGeo.from_file(d / "tl_pos.txt", w)
+        geo = tile_geo(d / "tl_pos.txt", w)
         lo, la = geo.to_lonlat(w / 2.0, w / 2.0)
         ids.append(f"{d.name}/satellite.jpg")
         paths.append(tile)
@@ -327,6 +343,9 @@ def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: flo
 
     d = read_image(depth_path, "depth map")[..., 0].astype(np.float64)
     H, W = pano_shape[:2]
+    if (d.shape[1] * DEPTH_SCALE, d.shape[0] * DEPTH_SCALE) != (W, H):
+        raise SlicecliError(f"depth map is {d.shape[1]} x {d.shape[0]} px, the panorama {W} x {H} "
+                            f"(expected 1/{DEPTH_SCALE} in each axis)", path=depth_path)
     t = _transformer(geo.epsg)
     x0, y0 = t.transform(lon0, lat0)
     c = geo.size / 2.0

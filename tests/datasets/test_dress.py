@@ -116,6 +116,14 @@ def test_the_chain_on_dress_d(worlds, tmp_path, capsys):
     assert (df.loc_err_m < 10).sum() >= 2  # bev on 4 small-world queries (measured: 3 within 2.4 m)
     poses = pd.read_csv(tmp_path / "LOC.poses.csv")
     assert poses.scene_x.notna().all()  # scene truth from the 8-bit depth
+    # the csv estimator on DReSS-D: bev's poses handed back give bev's localization, row for row
+    code, _, err = run_cli(capsys, "localize", "--root", d, "--city", city, "--split", "cross_area", "--estimator", "csv",
+                           "--estimator-set", f"path={tmp_path / 'LOC.poses.csv'}", "--no-progress",
+                           "--out", tmp_path / "csv" / "LOC.csv")
+    assert code == 0, err
+    again = pd.read_csv(tmp_path / "csv" / "LOC.csv", dtype={"query_id": str})
+    cols = ["query_id", "ref_id", "x", "y", "heading", "lg_nfa", "loc_err_m", "gt_heading"]
+    pd.testing.assert_frame_equal(again[cols], df[cols])
     exp = tmp_path / "Pose3DoF"
     S = sp.tile_size
     assert run_cli(capsys, "export-poses", "--poses", tmp_path / "LOC.poses.csv", "--tile-size", S, "--out", exp)[0] == 0

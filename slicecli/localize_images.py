@@ -49,8 +49,11 @@ class ImageLocalizeConf:
     seed: int = 0
     single_shot: bool = True
     camera_height_m: float | None = None  # None: meta.json's value, else 2.5 m
-    workers: int = 1
-    batch: int | None = None  # pairs per call of a batching estimator (ccvpe); None: 8 on a GPU, 1 on the CPU
+    workers: int = 1  # worker processes (local) or actors (ray)
+    executor: str = "local"  # local | ray (slicecli.execution)
+    ray_address: str | None = None  # ray: a running cluster to join (auto | HOST:PORT); None: start one
+    gpus_per_worker: float = 0.0  # ray: GPUs each actor reserves
+    batch: int | None = None  # pairs per worker call (one forward pass of a batching estimator); None: 8 on a GPU, else 1
     skip_bad: bool = False
     resume: bool = False
     tau: float = 0.0
@@ -66,6 +69,12 @@ class ImageLocalizeConf:
         from slicecli.config import check_keys
 
         return cls(**check_keys(cls, d, "localize"))
+
+    def execution(self):
+        from slicecli.execution import ExecConf
+
+        return ExecConf(executor=self.executor, workers=int(self.workers), address=self.ray_address,
+                        gpus_per_worker=self.gpus_per_worker)
 
     def slicing(self):
         from slicecli.slicing import SliceConf
@@ -151,15 +160,13 @@ def read_pairs(path, split, *, topk: int | None = None, skip_bad: bool = False):
 
 # --------------------------------------------------------------------------------------------
 # one pair
-_WORKER = {}
-
-
-def _init_worker(conf_dict, info_dict):
+def init_worker(conf_dict, info_dict) -> dict:
+    """A worker's state (:mod:`slicecli.execution` recipe): the settings and the estimator, built
+    once per worker (a learned estimator loads its network here)."""
     conf = ImageLocalizeConf.from_dict(conf_dict)
     from slicecli.estimators import get_estimator
 
-    est_conf = dict(conf.estimator_conf)
-    _WORKER.update(conf=conf, est=get_estimator(conf.estimator, est_conf), info=info_dict)
+    return {"conf": conf, "est": get_estimator(conf.estimator, dict(conf.estimator_conf)), "info": info_dict}
 
 
 def _read_image(path: Path, kind: str):
@@ -168,11 +175,11 @@ def _read_image(path: Path, kind: str):
     return read_image(path, kind)
 
 
-def process_batch(tasks):
+def process_batch(state, tasks):
     """Worker: a chunk of pairs -> one record (or ``{"error": ...}``) per task, in order.
     Estimators with ``run_many`` (the learned ones) see the whole chunk at once, so a network
     runs one forward pass for all its slices; the others run pair by pair."""
-    conf, est, info = _WORKER["conf"], _WORKER["est"], _WORKER["info"]
+    conf, est, info = state["conf"], state["est"], state["info"]
     out, ready = [None] * len(tasks), []
     for k, task in enumerate(tasks):
         try:
@@ -188,12 +195,11 @@ def process_batch(tasks):
             results = est.run_many(items, single_shot=conf.single_shot)
         else:
             results = [est.run(it, single_shot=conf.single_shot) for it in items]
-    except SlicecliError:
-        if len(ready) == 1:
-            raise
-        # one bad pair must not sink the chunk: retry one by one to find it
-        results = []
-        for it in items:
+    except SlicecliError as exc:
+        # one bad pair must not sink the chunk: retry one by one to find it (a chunk of one is
+        # that pair's error record, which --skip-bad skips and otherwise stops the run)
+        results = [exc] if len(ready) == 1 else []
+        for it in items if len(ready) > 1 else ():
             try:
                 results.append(est.run(it, single_shot=conf.single_shot))
             except SlicecliError as exc:
@@ -299,28 +305,51 @@ def journal_header(path: Path):
     return rec.get("journal_settings") if isinstance(rec, dict) else None
 
 
-def read_journal(path: Path) -> dict:
-    """Records keyed by (query_id, ref_id); a torn last line (interrupted write) is cut off."""
-    done = {}
+def index_journal(path: Path) -> dict:
+    """Where each finished pair's record is: {(query_id, ref_id): (byte offset, length)}; the
+    first record of a pair wins, error records are not finished pairs. A torn last line
+    (interrupted write) is cut off so appends stay line-aligned. Records stay on disk: the
+    journal is the store, memory holds only this index."""
+    index = {}
     if not path.exists():
-        return done
-    data = path.read_bytes()
-    end = data.rfind(b"\n") + 1
-    if end < len(data):  # torn write: drop the partial line so appends stay line-aligned
-        with open(path, "r+b") as fh:
-            fh.truncate(end)
-        data = data[:end]
-    for raw in data.splitlines():
-        try:
-            rec = json.loads(raw)
-        except json.JSONDecodeError:
-            continue
-        if "query_id" not in rec:  # the settings header
-            continue
-        key = (rec.get("query_id"), rec.get("ref_id"))
-        if "error" not in rec and key not in done:
-            done[key] = rec
-    return done
+        return index
+    with open(path, "r+b") as fh:
+        pos, keep = 0, 0
+        for raw in fh:
+            if not raw.endswith(b"\n"):
+                break
+            n = len(raw)
+            try:
+                rec = json.loads(raw)
+            except json.JSONDecodeError:
+                rec = None
+            if isinstance(rec, dict) and isinstance(rec.get("query_id"), str) and isinstance(rec.get("ref_id"), str) \
+                    and "error" not in rec:
+                index.setdefault((rec.get("query_id"), rec.get("ref_id")), (pos, n))
+            pos += n
+            keep = pos
+        if keep < path.stat().st_size:
+            fh.truncate(keep)
+    return index
+
+
+def read_records(fh, index, keys) -> list:
+    """The journal records of ``keys`` (in that order) from the open binary journal ``fh``."""
+    out = []
+    for k in keys:
+        off, n = index[k]
+        fh.seek(off)
+        out.append(json.loads(fh.read(n)))
+    return out
+
+
+def read_journal(path: Path) -> dict:
+    """Every finished record keyed by (query_id, ref_id) (small journals, tests)."""
+    index = index_journal(path)
+    if not index:
+        return {}
+    with open(path, "rb") as fh:
+        return dict(zip(index, read_records(fh, index, list(index))))
 
 
 def _task(pair: Pair, info, cam_h):
@@ -388,10 +417,10 @@ def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, 
         plist = default_pairs(sp)
     if conf.limit:
         plist = plist[: conf.limit]
-    tasks = [_task(p, info, cam_h) for p in plist]
-    keys = [(t["query_id"], t["ref_id"]) for t in tasks]
+    keys = [(p.query.query_id, p.ref_id) for p in plist]
     if len(set(keys)) != len(keys):
-        dup = next(k for k in keys if keys.count(k) > 1)
+        seen = set()
+        dup = next(k for k in keys if k in seen or seen.add(k))
         raise SlicecliError(f"pair ({dup[0]}, {dup[1]}) is listed twice", path=pairs)
 
     journal = paths["journal"]
@@ -404,42 +433,66 @@ def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, 
         diff = sorted(k for k in header if (old or {}).get(k) != header[k]) if old else ["(no settings line)"]
         raise SlicecliError(f"cannot resume: the journal was written with other settings ({', '.join(diff)}); "
                             "rerun without --resume to start over", path=journal)
+    ex = conf.execution()
     fresh = not (conf.resume and journal.exists() and journal.stat().st_size)
-    done = {} if fresh else read_journal(journal)
-    todo = [t for t in tasks if (t["query_id"], t["ref_id"]) not in done]
+    index = {} if fresh else index_journal(journal)
+    todo = [p for p, k in zip(plist, keys) if k not in index]
     info_d = {"meters_per_pixel": info.meters_per_pixel, "tile_size": info.tile_size,
               "depth_unit_m": info.depth_unit_m, "layout": info.layout}
     conf_d = asdict(conf)
     errors = []
     from slicecli.estimators import BATCHED
 
-    chunk = max(1, conf.batch or _auto_batch(conf)) if conf.estimator in BATCHED else 1
+    # pairs per worker call: a batching estimator runs them in one forward pass; the others run
+    # them one by one (a chunk then only saves round trips to a Ray actor)
+    chunk = max(1, conf.batch or (_auto_batch(conf) if conf.estimator in BATCHED else 1))
+    stats = {}
     # the journal is opened at the first finished pair: a run that fails before (a bad setting,
     # a checkpoint that does not fit) writes nothing and leaves an earlier journal as it was
     jf = None
     try:
-        for rec in _map(todo, conf_d, info_d, conf.workers, progress, console, chunk):
+        for rec in _map(_Chunks(todo, chunk, info, cam_h), conf_d, info_d, ex, progress, console, stats):
             if "error" in rec:
                 if not conf.skip_bad:
                     raise SlicecliError(rec["error"])
                 errors.append(rec["error"])
                 continue
             if jf is None:
-                jf = open(journal, "w" if fresh else "a", encoding="utf-8")
+                jf = open(journal, "wb" if fresh else "ab")
                 if fresh:
-                    jf.write(json.dumps({"journal_settings": header}) + "\n")
-            jf.write(json.dumps(rec) + "\n")
+                    jf.write((json.dumps({"journal_settings": header}) + "\n").encode())
+            line = (json.dumps(rec) + "\n").encode()
+            index[(rec["query_id"], rec["ref_id"])] = (jf.tell(), len(line))
+            jf.write(line)
             jf.flush()
-            done[(rec["query_id"], rec["ref_id"])] = rec
     finally:
         if jf is not None:
             jf.close()
-    records = [done[k] for k in keys if k in done]
-    if not records:
+    keys = [k for k in keys if k in index]
+    if not keys:
         raise SlicecliError("no pair could be localized" + (f" (first error: {errors[0]})" if errors else ""))
-    summary = write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skipped + errors,
-                            time.perf_counter() - t_start)
+    summary = write_outputs(journal, index, keys, conf, info, paths, sp, root, city, split, pairs, skipped + errors,
+                            time.perf_counter() - t_start, {**ex.to_dict(), **stats})
     return {**paths, "summary": summary, "skipped": skipped + errors}
+
+
+class _Chunks:
+    """The chunks of pairs still to run, as task dicts built when a worker asks for one (the
+    whole list of task dicts would grow with the number of pairs)."""
+
+    def __init__(self, pairs, size, info, cam_h):
+        self.pairs, self.size, self.info, self.cam_h = pairs, size, info, cam_h
+
+    def __len__(self):
+        return (len(self.pairs) + self.size - 1) // self.size
+
+    def __getitem__(self, i):
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        return [_task(p, self.info, self.cam_h) for p in self.pairs[i * self.size:(i + 1) * self.size]]
+
+    def pairs_in(self, i) -> int:
+        return min(self.size, len(self.pairs) - i * self.size)
 
 
 def _auto_batch(conf) -> int:
@@ -456,43 +509,34 @@ def _auto_batch(conf) -> int:
     return 1
 
 
-def _map(todo, conf_d, info_d, workers, progress, console, chunk: int = 1):
-    """Records of ``todo`` as they finish (any order with workers); ``chunk`` pairs per call."""
-    if not todo:
+def _map(chunks, conf_d, info_d, ex, progress, console, stats):
+    """Records of ``chunks`` as they finish (any order with several workers), run by the
+    executor ``ex`` (:mod:`slicecli.execution`); one progress bar here, on the driver."""
+    from slicecli.execution import map_chunks
+
+    if not len(chunks):
         return
-    chunks = [todo[i:i + chunk] for i in range(0, len(todo), chunk)]
+    bar = None
     if progress:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-        bar = Progress(TextColumn("localizing"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        bar = Progress(TextColumn("localizing" + (f" ({ex.executor}, {ex.workers} workers)" if ex.workers > 1 or
+                                                   ex.executor != "local" else "")),
+                       BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                        console=console or Console(stderr=True), transient=False)
-    else:
-        bar = None
-    if workers and workers > 1:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
-        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(conf_d, info_d))
-        it = (r for rs in pool.imap_unordered(process_batch, chunks, chunksize=1) for r in rs)
-    else:
-        _init_worker(conf_d, info_d)
-        pool = None
-        it = (r for c in chunks for r in process_batch(c))
     try:
         if bar:
             bar.start()
-            task = bar.add_task("", total=len(todo))
-        for rec in it:
-            if bar:
-                bar.advance(task)
-            yield rec
+            task = bar.add_task("", total=len(chunks.pairs))
+        for _, recs in map_chunks(ex, init_worker, (conf_d, info_d), process_batch, chunks, stats):
+            for rec in recs:
+                if bar:
+                    bar.advance(task)
+                yield rec
     finally:
         if bar:
             bar.stop()
-        if pool is not None:
-            pool.terminate()
-            pool.join()
 
 
 # --------------------------------------------------------------------------------------------
@@ -501,28 +545,34 @@ def _ori_err(a, b):
     return np.minimum(d, 360.0 - d)
 
 
-def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skipped, seconds):
+#: Pairs per chunk when the outputs are written from the journal (OSA-CVL runs per chunk).
+WRITE_CHUNK = 4096
+
+
+def write_outputs(journal, index, keys, conf, info, paths, sp, root, city, split, pairs, skipped, seconds,
+                  execution=None):
+    """Write every output from the journal's records of ``keys`` (in that order), a chunk of
+    :data:`WRITE_CHUNK` pairs at a time: OSA-CVL per chunk (pairs are independent), rows
+    appended to the temporary outputs, all renamed into place together at the end. Memory holds
+    one chunk of records plus a few numbers per pair (for the summary and re-ranking)."""
     import csv
 
     from slicecli.atomic import atomic_group
     from slicecli.formats import float_text
     from slicecli.geo import local_to_latlon
-    from slicecli.localize_poses import LocalizeConf, run_osa, write_localization
+    from slicecli.localize_poses import LocalizationWriter, LocalizeConf, run_osa, sidecar_path
 
-    class _Q:  # what run_osa / write_localization need of a query
+    class _Q:  # what run_osa / LocalizationWriter need of a query
         def __init__(self, r):
             self.query_id, self.ref_id = r["query_id"], r["ref_id"]
             self.xy, self.heading = np.asarray(r["xy"], float), np.asarray(r["heading"], float)
 
-    qs = [_Q(r) for r in records]
     lconf = LocalizeConf(tau=conf.tau, null=conf.null, heading_from=conf.heading_from)
-    res = run_osa(qs, lconf)
     S = info.tile_size
-    mpp_of = {(r["query_id"], r["ref_id"]): r.get("mpp") or info.meters_per_pixel for r in records}
     shifts = {q.query_id: q.tile_shift for q in sp.queries}
     tiles = {t.name: t for q in sp.queries for t in q.tiles}
 
-    def latlon(r, x, y):
+    def latlon(r, x, y, m):
         ref_id = r["ref_id"]
         if info.layout == "dress-d":  # the tile's own geography; x, y are in its shifted frame
             from slicecli.datasets.dress import tile_geo
@@ -535,72 +585,110 @@ def write_outputs(records, conf, info, paths, sp, root, city, split, pairs, skip
 
         t = tiles.get(ref_id)
         lat0, lon0 = (t.lat, t.lon) if t else parse_tile_name(ref_id)
-        m = mpp_of[r["query_id"], ref_id]
         return local_to_latlon((x - S / 2) * m, (S / 2 - y) * m, lat0, lon0)
 
-    mpp = np.array([mpp_of[r["query_id"], r["ref_id"]] for r in records])
+    def chunk_rows(records):
+        """(queries, OSA results, extra LOC columns, mpp) of one chunk of records."""
+        qs = [_Q(r) for r in records]
+        res = run_osa(qs, lconf)
+        mpp = np.array([r.get("mpp") or info.meters_per_pixel for r in records])
+        gx = np.array([r["gt_x"] for r in records])
+        gy = np.array([r["gt_y"] for r in records])
+        gh = np.array([r["gt_heading"] for r in records])
+        ex = np.array([r_["xy"][0] for r_ in res])
+        ey = np.array([r_["xy"][1] for r_ in res])
+        loc_err = np.hypot(ex - gx, ey - gy) * mpp
+        ori_err = _ori_err([r_["heading"] for r_ in res], gh)
+        lat, lon = zip(*[latlon(r, x, y, m) for r, x, y, m in zip(records, ex, ey, mpp)])
+        extra = {"lat": [float_text(v) for v in lat], "lon": [float_text(v) for v in lon],
+                 "gt_x": [float_text(v) for v in gx], "gt_y": [float_text(v) for v in gy],
+                 "gt_heading": [float_text(v) for v in gh],
+                 "loc_err_m": [float_text(v) for v in loc_err], "ori_err_deg": [float_text(v) for v in ori_err],
+                 "positive": ["true" if r["positive"] else "false" for r in records],
+                 "rank": [str(r["rank"]) for r in records],
+                 "retrieval_score": ["" if r["retrieval_score"] is None else float_text(r["retrieval_score"])
+                                     for r in records]}
+        return qs, res, extra, mpp, loc_err
 
-    gx = np.array([r["gt_x"] for r in records])
-    gy = np.array([r["gt_y"] for r in records])
-    gh = np.array([r["gt_heading"] for r in records])
-    ex = np.array([r_["xy"][0] for r_ in res])
-    ey = np.array([r_["xy"][1] for r_ in res])
-    loc_err = np.hypot(ex - gx, ey - gy) * mpp
-    ori_err = _ori_err([r_["heading"] for r_ in res], gh)
-    lat, lon = zip(*[latlon(r, x, y) for r, x, y in zip(records, ex, ey)])
-    extra = {"lat": [float_text(v) for v in lat], "lon": [float_text(v) for v in lon],
-             "gt_x": [float_text(v) for v in gx], "gt_y": [float_text(v) for v in gy], "gt_heading": [float_text(v) for v in gh],
-             "loc_err_m": [float_text(v) for v in loc_err], "ori_err_deg": [float_text(v) for v in ori_err],
-             "positive": ["true" if r["positive"] else "false" for r in records],
-             "rank": [str(r["rank"]) for r in records],
-             "retrieval_score": ["" if r["retrieval_score"] is None else float_text(r["retrieval_score"]) for r in records]}
-    keep = [bool(r_["accepted"]) for r_ in res] if conf.filter else None
+    spans = [keys[a:a + WRITE_CHUNK] for a in range(0, len(keys), WRITE_CHUNK)]
+    n = len(keys)
+    lg_nfa, accepted = np.empty(n), np.zeros(n, bool)
+    loc_err_all, secs = np.empty(n), np.empty(n)
+    ranks = np.empty(n, np.int64)
+    group = [paths["poses"], paths["single"], paths["loc"], sidecar_path(paths["loc"])]
+    if conf.rerank:
+        group += [paths["rerank"], sidecar_path(paths["rerank"])]
+    group.append(paths["meta"])  # last: it is renamed into place after every table
+    with atomic_group(group) as tmps, open(journal, "rb") as jfh:
+        t_poses, t_single, t_loc, t_side = tmps[:4]
+        with open(t_poses, "w", newline="") as fp, open(t_single, "w", newline="") as fs, \
+                open(t_loc, "w", newline="") as fo, open(t_side, "w", newline="") as fside:
+            wp = csv.writer(fp, lineterminator="\n")
+            ws = csv.writer(fs, lineterminator="\n")
+            wp.writerow(["query_id", "slice", "x", "y", "heading", "ref_id", "score", "scene_x", "scene_y",
+                         "slice_err_m"])
+            ws.writerow(["query_id", "ref_id", "x", "y", "heading", "score", "lat", "lon", "loc_err_m", "ori_err_deg",
+                         "positive"])
+            loc = None
+            a = 0
+            for span in spans:
+                records = read_records(jfh, index, span)
+                qs, res, extra, mpp, loc_err = chunk_rows(records)
+                if loc is None:
+                    loc = LocalizationWriter(fo, fside, extra)
+                b = a + len(records)
+                lg_nfa[a:b] = [float(r_["lg_nfa"]) for r_ in res]
+                accepted[a:b] = [bool(r_["accepted"]) for r_ in res]
+                loc_err_all[a:b] = loc_err
+                secs[a:b] = [r["seconds"] for r in records]
+                ranks[a:b] = [r["rank"] for r in records]
+                loc.write(qs, res, keep=accepted[a:b].tolist() if conf.filter else None, extra_columns=extra)
+                for r, m in zip(records, mpp):
+                    sc = r["scene"]
+                    for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
+                        s = r["score"][k]
+                        if sc is not None:
+                            e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * m
+                            tail = [float_text(sc[k][0]), float_text(sc[k][1]), float_text(e)]
+                        else:
+                            tail = ["", "", ""]
+                        wp.writerow([r["query_id"], k, float_text(p[0]), float_text(p[1]), float_text(h), r["ref_id"],
+                                     "" if s is None else float_text(s)] + tail)
+                    s = r.get("single")
+                    if s is None:
+                        continue
+                    la, lo = latlon(r, s["x"], s["y"], m)
+                    ws.writerow([r["query_id"], r["ref_id"], float_text(s["x"]), float_text(s["y"]),
+                                 float_text(s["heading"]), float_text(s["score"]), float_text(la), float_text(lo),
+                                 float_text(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * m),
+                                 float_text(float(_ori_err(s["heading"], r["gt_heading"]))),
+                                 "true" if r["positive"] else "false"])
+                a = b
+        summary = {"pairs": n, "accepted": int(accepted.sum()), "skipped": len(skipped),
+                   "loc_err_m_median": float(np.median(loc_err_all)), "seconds": seconds,
+                   "seconds_per_pair_median": float(np.median(secs))}
+        if conf.rerank:
+            import pandas as pd
 
-    tmp = {k: paths[k] for k in ("poses", "single", "meta")}
-    with atomic_group(list(tmp.values())) as (t_poses, t_single, t_meta):
-        with open(t_poses, "w", newline="") as fp:
-            w = csv.writer(fp, lineterminator="\n")
-            w.writerow(["query_id", "slice", "x", "y", "heading", "ref_id", "score", "scene_x", "scene_y", "slice_err_m"])
-            for r, m in zip(records, mpp):
-                sc = r["scene"]
-                for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
-                    s = r["score"][k]
-                    if sc is not None:
-                        e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * m
-                        tail = [float_text(sc[k][0]), float_text(sc[k][1]), float_text(e)]
-                    else:
-                        tail = ["", "", ""]
-                    w.writerow([r["query_id"], k, float_text(p[0]), float_text(p[1]), float_text(h), r["ref_id"], "" if s is None else float_text(s)] + tail)
-        with open(t_single, "w", newline="") as fs:
-            w = csv.writer(fs, lineterminator="\n")
-            w.writerow(["query_id", "ref_id", "x", "y", "heading", "score", "lat", "lon", "loc_err_m", "ori_err_deg", "positive"])
-            for r, m in zip(records, mpp):
-                s = r.get("single")
-                if s is None:
-                    continue
-                la, lo = latlon(r, s["x"], s["y"])
-                w.writerow([r["query_id"], r["ref_id"], float_text(s["x"]), float_text(s["y"]), float_text(s["heading"]), float_text(s["score"]),
-                            float_text(la), float_text(lo), float_text(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * m),
-                            float_text(float(_ori_err(s["heading"], r["gt_heading"]))), "true" if r["positive"] else "false"])
-        acc = np.array([bool(r_["accepted"]) for r_ in res])
-        summary = {"pairs": len(records), "accepted": int(acc.sum()), "skipped": len(skipped),
-                   "loc_err_m_median": float(np.median(loc_err)), "seconds": seconds,
-                   "seconds_per_pair_median": float(np.median([r["seconds"] for r in records]))}
+            from slicecli.rerank import select
+
+            table = pd.DataFrame({"query_id": [k[0] for k in keys], "rank": ranks, "lg_nfa": lg_nfa,
+                                  "_i": np.arange(n)})
+            picked = np.zeros(n, bool)
+            picked[select(table, tau=conf.tau)["_i"].to_numpy()] = True
+            keep_r = picked & (accepted if conf.filter else True)
+            with open(tmps[4], "w", newline="") as fo, open(tmps[5], "w", newline="") as fside:
+                rer, a = None, 0
+                for span in spans:  # OSA-CVL again, chunk by chunk: cheaper than keeping every result
+                    qs, res, extra, _, _ = chunk_rows(read_records(jfh, index, span))
+                    if rer is None:
+                        rer = LocalizationWriter(fo, fside, extra)
+                    rer.write(qs, res, keep=keep_r[a:a + len(qs)].tolist(), extra_columns=extra)
+                    a += len(qs)
+            summary["rerank_picks"] = int(picked.sum())
         meta = {"root": str(Path(root).resolve()), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
                 "meters_per_pixel": info.meters_per_pixel, "meters_per_pixel_source": info.mpp_source,
                 "layout": info.layout, "tile_size": S, "settings": asdict(conf), "summary": summary,
-                "skipped": skipped[:100]}
-        Path(t_meta).write_text(json.dumps(meta, indent=2) + "\n")
-        write_localization(paths["loc"], qs, res, keep=keep, extra_columns=extra)
-    if conf.rerank:
-        import pandas as pd
-
-        from slicecli.rerank import select
-
-        table = pd.DataFrame({"query_id": [r["query_id"] for r in records], "rank": [r["rank"] for r in records],
-                              "lg_nfa": [float(r_["lg_nfa"]) for r_ in res], "_i": np.arange(len(records))})
-        picked = set(select(table, tau=conf.tau)["_i"].tolist())
-        keep_r = [i in picked and (not conf.filter or bool(res[i]["accepted"])) for i in range(len(records))]
-        write_localization(paths["rerank"], qs, res, keep=keep_r, extra_columns=extra)
-        summary["rerank_picks"] = len(picked)
+                "execution": execution or {}, "skipped": skipped[:100]}
+        Path(tmps[-1]).write_text(json.dumps(meta, indent=2) + "\n")
     return summary

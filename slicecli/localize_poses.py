@@ -94,30 +94,46 @@ def write_localization(out, queries, results, *, keep=None, extra_columns=None):
     keep: optional bool per row for LOC.csv (the sidecar keeps every row, with ``accepted``);
     extra_columns: optional ``{name: list of str}`` appended to LOC.csv (truth, errors).
     """
-    import csv
-
     from slicecli.atomic import atomic_group
-    from slicecli.formats import LOC_COLUMNS, SLICES_COLUMNS, float_text
 
     out = Path(out)
     side = sidecar_path(out)
-    extra = extra_columns or {}
     with atomic_group([out, side]) as (tmp_out, tmp_side):
         with open(tmp_out, "w", newline="") as fo, open(tmp_side, "w", newline="") as fs:
-            wo = csv.writer(fo, lineterminator="\n")
-            ws = csv.writer(fs, lineterminator="\n")
-            wo.writerow(list(LOC_COLUMNS) + list(extra))
-            ws.writerow(list(SLICES_COLUMNS) + ["accepted"])
-            for i, (q, r) in enumerate(zip(queries, results)):
-                acc = "true" if r["accepted"] else "false"
-                inl = np.flatnonzero(r["inliers"])
-                if keep is None or keep[i]:
-                    wo.writerow([q.query_id, q.ref_id, float_text(r["xy"][0]), float_text(r["xy"][1]), float_text(r["heading"]),
-                                 float_text(r["lg_nfa"]), len(inl), ";".join(map(str, inl)), acc]
-                                + [extra[c][i] for c in extra])
-                for k, th in enumerate(r["theta"]):
-                    ws.writerow([q.query_id, q.ref_id, k, float_text(th), "true" if r["inliers"][k] else "false", acc])
+            rows = LocalizationWriter(fo, fs, extra_columns)
+            rows.write(queries, results, keep=keep, extra_columns=extra_columns)
     return out, side
+
+
+class LocalizationWriter:
+    """Rows of LOC.csv (``fo``) and its sidecar LOC.slices.csv (``fs``), open text files, written
+    chunk by chunk: the header at construction, then :meth:`write` per chunk of queries."""
+
+    def __init__(self, fo, fs, extra_columns=None):
+        import csv
+
+        from slicecli.formats import LOC_COLUMNS, SLICES_COLUMNS
+
+        self.wo = csv.writer(fo, lineterminator="\n")
+        self.ws = csv.writer(fs, lineterminator="\n")
+        self.wo.writerow(list(LOC_COLUMNS) + list(extra_columns or {}))
+        self.ws.writerow(list(SLICES_COLUMNS) + ["accepted"])
+
+    def write(self, queries, results, *, keep=None, extra_columns=None):
+        """queries / results / keep / extra_columns of one chunk, as :func:`write_localization`."""
+        from slicecli.formats import float_text
+
+        extra = extra_columns or {}
+        wo, ws = self.wo, self.ws
+        for i, (q, r) in enumerate(zip(queries, results)):
+            acc = "true" if r["accepted"] else "false"
+            inl = np.flatnonzero(r["inliers"])
+            if keep is None or keep[i]:
+                wo.writerow([q.query_id, q.ref_id, float_text(r["xy"][0]), float_text(r["xy"][1]), float_text(r["heading"]),
+                             float_text(r["lg_nfa"]), len(inl), ";".join(map(str, inl)), acc]
+                            + [extra[c][i] for c in extra])
+            for k, th in enumerate(r["theta"]):
+                ws.writerow([q.query_id, q.ref_id, k, float_text(th), "true" if r["inliers"][k] else "false", acc])
 
 
 def main(conf, slice_poses, out) -> Path:

@@ -30,12 +30,18 @@ from pathlib import Path
 
 from slicecli.errors import SlicecliError
 
-SECTIONS = {"name", "description", "synth", "dataset", "retrieve", "localize", "random", "report", "sweep"}
+SECTIONS = {"name", "description", "synth", "dataset", "execution", "retrieve", "localize", "random", "report",
+            "sweep"}
 SYNTH_KEYS = {"preset", "difficulty", "seed", "set", "layout"}
 DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m"}
 SWEEP_KEYS = {"slices"}
+# [execution] key -> the stage settings it sets (slicecli.execution: where retrieval's encoding and
+# image localization run); none of them changes a result, so none is part of a stage's name
+EXECUTION_KEYS = {"executor": "executor", "address": "ray_address", "workers": "workers",
+                  "gpus_per_worker": "gpus_per_worker"}
+NOT_IN_NAMES = ("resume", "progress", *EXECUTION_KEYS.values())
 
 
 def _load_toml(path: Path) -> dict:
@@ -91,7 +97,7 @@ def load(path, sets=()) -> dict:
     if unknown:
         raise SlicecliError(f"unknown recipe section(s) {', '.join(unknown)}; known: {', '.join(sorted(SECTIONS))}", path=path)
     for sec, keys in (("synth", SYNTH_KEYS), ("dataset", DATASET_KEYS), ("random", RANDOM_KEYS),
-                      ("report", REPORT_KEYS), ("sweep", SWEEP_KEYS)):
+                      ("report", REPORT_KEYS), ("sweep", SWEEP_KEYS), ("execution", set(EXECUTION_KEYS))):
         bad = sorted(set(recipe.get(sec, {})) - keys)
         if bad:
             raise SlicecliError(f"[{sec}]: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(keys))}", path=path)
@@ -198,6 +204,7 @@ class Runner:
         section, before minutes of earlier stages."""
         path = self.r["_path"]
         for section, fn in (("synth", self._check_synth), ("dataset", self._check_dataset),
+                            ("execution", self._check_execution),
                             ("retrieve", self._check_retrieve), ("localize", self._check_localize),
                             ("random", self._check_random), ("report", self._check_report),
                             ("sweep", self._check_sweep)):
@@ -232,10 +239,24 @@ class Runner:
         if not (root / city).is_dir():
             raise SlicecliError(f"city {city!r}: no such folder", path=root / city)
 
+    def _execution(self, section: str) -> dict:
+        """The [execution] table as ``section``'s settings; a stage section that also sets one of
+        them is refused (two places for one setting)."""
+        ex = self.r.get("execution", {})
+        both = sorted(v for k, v in EXECUTION_KEYS.items() if k in ex and v in self.r.get(section, {}))
+        if both:
+            raise SlicecliError(f"{', '.join(both)} set in both [execution] and [{section}]; keep it in [execution]")
+        return {EXECUTION_KEYS[k]: v for k, v in ex.items()}
+
+    def _check_execution(self):
+        from slicecli.execution import ExecConf
+
+        ExecConf.from_dict(dict(self.r["execution"]))
+
     def _retrieve_conf(self):
         from slicecli.retrieval import RetrieveConf
 
-        rc = RetrieveConf.from_dict({**self.r["retrieve"], "progress": True})
+        rc = RetrieveConf.from_dict({**self.r["retrieve"], **self._execution("retrieve"), "progress": True})
         for key in ("weights", "gps_csv"):  # files named in a recipe are relative to the recipe
             v = getattr(rc, key)
             if isinstance(v, str) and v and not Path(v).is_absolute():
@@ -267,7 +288,7 @@ class Runner:
             lconf["estimator_conf"] = est
         if isinstance(lconf.get("null"), str) and not Path(lconf["null"]).is_absolute():
             lconf["null"] = str(self.base / lconf["null"])
-        return ImageLocalizeConf.from_dict({**lconf, "resume": True}), topk
+        return ImageLocalizeConf.from_dict({**lconf, **self._execution("localize"), "resume": True}), topk
 
     def _check_localize(self):
         from slicecli.config import check_types
@@ -326,7 +347,7 @@ class Runner:
             from slicecli.retrieval import main as retrieve_main
 
             rc = self._retrieve_conf()
-            rs = {k: v for k, v in vars(rc).items() if k != "progress"}
+            rs = {k: v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
             ret = self.out / f"retrieve-{rc.encoder}-k{rc.topk}-{self._digest([rs, str(root), city, str(split)])}.csv"
             self._stage("retrieve", {"conf": rs, "root": str(root), "city": city, "split": str(split)}, ret,
                         lambda: retrieve_main(rc, root, city, split, ret))
@@ -338,7 +359,7 @@ class Runner:
         tag = f"{base_conf.estimator}-n{base_conf.slices}-rot{base_conf.rotation_noise:g}"
 
         def localize(kind, pairs=None, k=None, conf=base_conf):
-            settings = {"conf": {kk: v for kk, v in vars(conf).items() if kk not in ("resume", "workers")},
+            settings = {"conf": {kk: v for kk, v in vars(conf).items() if kk not in NOT_IN_NAMES},
                         "root": str(root), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
                         "topk": k}
             out = self.out / f"loc-{conf.estimator}-n{conf.slices}-rot{conf.rotation_noise:g}-{kind}-{self._digest(settings)}.csv"

@@ -2,6 +2,8 @@ from __future__ import annotations
 
 import click
 
+from slicecli.commands import execution_options
+
 
 @click.command()
 @click.option("--slice-poses", "slice_poses", type=click.Path(dir_okay=False), default=None,
@@ -29,10 +31,9 @@ import click
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--single-shot/--no-single-shot", default=True, show_default=True,
               help="Also run the single-shot baseline (OUT.single.csv).")
-@click.option("--workers", type=int, default=1, show_default=True)
 @click.option("--batch", type=click.IntRange(min=1), default=None,
-              help="Pairs per forward pass of a learned estimator (ccvpe) [default: 8 on a GPU, 1 on the CPU]; "
-                   "others run pair by pair.")
+              help="Pairs per worker call: one forward pass of a learned estimator (ccvpe, slice-loc) "
+                   "[default: 8 on a GPU, 1 on the CPU]; others run them pair by pair (fewer Ray round trips).")
 @click.option("--resume", is_flag=True, help="Skip pairs already in OUT.journal.jsonl.")
 @click.option("--limit", type=int, default=None, help="Only the first N pairs.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
@@ -51,8 +52,9 @@ import click
 @click.option("--no-progress", is_flag=True, help="No progress bar (logs, batch jobs).")
 @click.option("--backend", type=click.Choice(["auto", "numpy", "numba"]), default="auto", show_default=True,
               hidden=True)
+@execution_options
 def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
-             rotation_noise, seed, single_shot, workers, batch, resume, limit, out, tau, filter_, rerank, null, heading_from,
+             rotation_noise, seed, single_shot, execution, batch, resume, limit, out, tau, filter_, rerank, null, heading_from,
              skip_bad, no_progress, backend):
     """Camera pose and lg NFA per query: OSA-CVL over per-slice poses.
 
@@ -74,6 +76,9 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
 
         if rerank:
             raise SlicecliError("--rerank needs image localization with --retrieval (ranks per reference)")
+        if execution["executor"] != "local" or execution["workers"] > 1:
+            raise SlicecliError("--slice-poses runs OSA-CVL in this process (it uses every core); --executor and "
+                                "--workers are for localization from images")
         conf = LocalizeConf(tau=tau, filter=filter_, null=null, heading_from=heading_from,
                             skip_bad=skip_bad, backend=backend)
         st = localize_poses(conf, slice_poses, out)
@@ -92,7 +97,7 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
     from slicecli.localize_images import ImageLocalizeConf, run
 
     conf = ImageLocalizeConf(estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
-                             rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, workers=workers, batch=batch,
+                             rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, batch=batch, **execution,
                              skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
                              heading_from=heading_from, limit=limit, rerank=rerank, layout=layout)
     res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con, progress=not no_progress)

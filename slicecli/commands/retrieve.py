@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from slicecli.commands import layout_option
+from slicecli.commands import execution_options, layout_option
 
 
 def _parse_opts(items):
@@ -63,8 +63,9 @@ def _parse_opts(items):
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="RET.csv to write (+ RET.queries.csv, RET.metrics.json).")
 @layout_option
+@execution_options
 def retrieve(root, city, split, encoder, weights, encoder_opt, index, index_type, nprobe, topk, chunk, gps_csv,
-             gps_noise_m, gps_seed, gps_radius_m, gps_mode, skip_bad, no_progress, out):
+             gps_noise_m, gps_seed, gps_radius_m, gps_mode, skip_bad, no_progress, out, execution):
     """Top-k aerial tiles per panorama, with R@1/5/10/1% and hit rate (SPEC section 6)."""
     from rich.console import Console
 
@@ -74,7 +75,7 @@ def retrieve(root, city, split, encoder, weights, encoder_opt, index, index_type
         encoder=encoder, weights=weights, encoder_opts=_parse_opts(encoder_opt), index=index,
         index_type=index_type, nprobe=nprobe, topk=topk, chunk=chunk, gps_csv=gps_csv, gps_noise_m=gps_noise_m,
         gps_seed=gps_seed, gps_radius_m=gps_radius_m, gps_mode=gps_mode, skip_bad=skip_bad,
-        progress=not no_progress))
+        progress=not no_progress, **execution))
     res = run(conf, root, city, split)
     paths = write_outputs(res, out)
     con = Console(stderr=True, highlight=False, soft_wrap=True)

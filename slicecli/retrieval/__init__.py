@@ -53,6 +53,9 @@ class RetrieveConf:
     gps_radius_m:  gating radius (m); gps_mode: reject | restrict (see slicecli.retrieval.gps)
     skip_bad:      skip (and count) bad split lines instead of stopping
     progress:      rich progress bars on stderr while encoding
+    executor:      where images are encoded: local | ray (slicecli.execution); workers: processes
+                   or actors (1 with local: this process); ray_address: a Ray cluster to join
+                   (None: start one); gpus_per_worker: GPUs per actor
     """
 
     encoder: str = "polar"
@@ -71,6 +74,10 @@ class RetrieveConf:
     gps_mode: str = "reject"
     skip_bad: bool = False
     progress: bool = True
+    executor: str = "local"
+    workers: int = 1
+    ray_address: str | None = None
+    gpus_per_worker: float = 0.0
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RetrieveConf":
@@ -107,6 +114,13 @@ class RetrieveConf:
             raise SlicecliError(f"gps_noise_m must be a number >= 0, got {self.gps_noise_m}")
         if self.gps_csv and self.gps_noise_m is not None:
             raise SlicecliError("give either a GPS CSV or --gps-noise-m (simulated fixes), not both")
+        self.execution()
+
+    def execution(self):
+        from slicecli.execution import ExecConf
+
+        return ExecConf(executor=self.executor, workers=self.workers, address=self.ray_address,
+                        gpus_per_worker=self.gpus_per_worker)
 
     @property
     def uses_gps(self) -> bool:
@@ -195,6 +209,17 @@ def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
     enc = make_encoder(conf.encoder, weights=conf.weights, context=ctx, options=conf.encoder_opts,
                        progress=conf.progress)
     fp = enc.fingerprint()
+    ex = conf.execution()
+    ex_stats = {"executor": ex.executor, "workers": ex.workers}
+    # the precomputed "encoder" only reads arrays: nothing to spread over workers
+    parallel = conf.encoder != "precomputed" and (ex.executor != "local" or ex.workers > 1)
+
+    def encode(kind, paths, ids):
+        if not parallel:
+            return (enc.encode_tiles if kind == "tiles" else enc.encode_queries)(paths, ids)
+        from slicecli.retrieval.parallel import encode as run
+
+        return run(ex, enc, conf, ctx, kind, paths, ids, ex_stats, conf.progress)
 
     # GPS fixes first: a bad GPS file should fail before minutes of encoding
     gps = None
@@ -216,7 +241,7 @@ def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
                            nprobe=conf.nprobe, ef_search=conf.ef_search)
         reused = index is not None
     if index is None:
-        t_emb = enc.encode_tiles(db.paths, db.ids)
+        t_emb = encode("tiles", db.paths, db.ids)
         _check_emb(t_emb, len(db), enc, "tile")
         index = build_index(t_emb, conf.index_type, nprobe=conf.nprobe, ef_search=conf.ef_search)
         if conf.index:
@@ -224,7 +249,7 @@ def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
     else:
         t_emb = index_vectors(index)
     t2 = time.perf_counter()
-    q_emb = enc.encode_queries([q.pano_path for q in sp.queries], qids)
+    q_emb = encode("queries", [q.pano_path for q in sp.queries], qids)
     _check_emb(q_emb, len(qids), enc, "query")
     t3 = time.perf_counter()
 
@@ -247,7 +272,7 @@ def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
     metrics.update({
         "encoder": conf.encoder, "fingerprint": fp, "dim": int(enc.dim), "index_type": conf.index_type,
         "index_reused": reused, "topk": k, "city": city, "split": str(sp.path), "skipped_lines": len(sp.skipped),
-        "exact_ranks": True,
+        "exact_ranks": True, "execution": {**ex.to_dict(), **ex_stats},
     })
     seconds = {"read": t1 - t0, "tiles": t2 - t1, "queries": t3 - t2, "search": t4 - t3}
     return RetrieveResult(qids, scores, ids, rank, rank_hit, positive, db, metrics, gps, sp.skipped, seconds, reused)

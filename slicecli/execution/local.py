@@ -1,0 +1,36 @@
+"""The local executor: this process (``workers <= 1``) or a forked process pool."""
+
+from __future__ import annotations
+
+import os
+
+_STATE = {}
+
+
+def _pool_init(init, init_args):
+    _STATE["state"] = init(*init_args)
+
+
+def _pool_call(job):
+    i, call, chunk = job
+    return i, call(_STATE["state"], chunk)
+
+
+def map_chunks(ex, init, init_args, call, chunks, stats):
+    if ex.workers <= 1:
+        state = init(*init_args)
+        for i in range(len(chunks)):
+            yield i, call(state, chunks[i])
+        return
+    import multiprocessing as mp
+
+    # fork: the workers start with the parent's imports (numba kernels, torch) already loaded
+    ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
+    pool = ctx.Pool(ex.workers, initializer=_pool_init, initargs=(init, init_args))
+    try:
+        # a generator: the pool's feeder pulls chunks as the pipe to the workers drains, so lazily
+        # built chunks are not all built up front
+        yield from pool.imap_unordered(_pool_call, ((i, call, chunks[i]) for i in range(len(chunks))), chunksize=1)
+    finally:
+        pool.terminate()
+        pool.join()

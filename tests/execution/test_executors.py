@@ -1,0 +1,101 @@
+"""slicecli.execution: the executor settings, the local executor, the [execution] recipe table
+(Ray itself: test_ray_actors.py)."""
+
+import sys
+
+import pytest
+
+from slicecli.errors import SlicecliError
+from slicecli.execution import ExecConf, map_chunks
+
+
+def _init(k):
+    return {"k": k}
+
+
+def _call(state, chunk):
+    return [state["k"] * v for v in chunk]
+
+
+class _Lazy:
+    """Chunks built on demand; counts how many were built."""
+
+    def __init__(self, n):
+        self.n, self.built = n, 0
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        self.built += 1
+        return [i, i + 1]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_local_executor_returns_every_chunk_once(workers):
+    chunks = _Lazy(9)
+    stats = {}
+    got = list(map_chunks(ExecConf("local", workers=workers), _init, (3,), _call, chunks, stats))
+    assert sorted(i for i, _ in got) == list(range(9))
+    assert dict(got) == {i: [3 * i, 3 * (i + 1)] for i in range(9)}
+    assert chunks.built == 9 and stats == {"executor": "local", "workers": workers}
+
+
+@pytest.mark.parametrize("bad, msg", [
+    (dict(executor="dask"), "unknown executor 'dask'"),
+    (dict(workers=0), "workers must be an integer >= 1"),
+    (dict(workers=True), "workers must be an integer >= 1"),
+    (dict(executor="ray", gpus_per_worker=-1), "gpus_per_worker must be a number >= 0"),
+    (dict(address="auto"), "need the ray executor"),
+    (dict(executor="ray", retries=-1), "retries must be an integer >= 0"),
+])
+def test_bad_settings_are_one_line_errors(bad, msg):
+    with pytest.raises(SlicecliError, match=msg):
+        ExecConf(**bad)
+    with pytest.raises(SlicecliError, match="unknown execution setting"):
+        ExecConf.from_dict({"executors": "ray"})
+
+
+def test_ray_missing_is_a_one_line_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(SlicecliError, match=r"pip install 'slicecli\[ray\]'"):
+        list(map_chunks(ExecConf("ray", workers=1), _init, (1,), _call, [[1]], {}))
+
+
+def _runner(tmp_path, text):
+    from slicecli.recipe import Runner, load
+
+    p = tmp_path / "r.toml"
+    p.write_text(text)
+    return Runner(load(p), tmp_path / "out")
+
+
+DS = '[dataset]\nroot = "{root}"\ncity = "SynthB"\n[retrieve]\nencoder = "polar"\n'
+
+
+def test_the_execution_table_reaches_both_heavy_stages_and_not_the_stage_names(tmp_path):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+    r = _runner(tmp_path, DS.format(root=root) + '[execution]\nexecutor = "ray"\nworkers = 3\n'
+                'address = "auto"\ngpus_per_worker = 0.5\n[localize]\nestimator = "bev"\n')
+    r.check()
+    lc, _ = r._localize_conf()
+    rc = r._retrieve_conf()
+    for c in (lc, rc):
+        assert (c.executor, c.workers, c.ray_address, c.gpus_per_worker) == ("ray", 3, "auto", 0.5)
+        assert c.execution() == ExecConf("ray", 3, "auto", 0.5)
+    from slicecli.recipe import NOT_IN_NAMES
+
+    assert {"executor", "workers", "ray_address", "gpus_per_worker"} <= set(NOT_IN_NAMES)
+
+    both = _runner(tmp_path, DS.format(root=root) + '[execution]\nworkers = 2\n[localize]\nworkers = 2\n')
+    with pytest.raises(SlicecliError, match=r"workers set in both \[execution\] and \[localize\]"):
+        both.check()
+    bad = _runner(tmp_path, DS.format(root=root) + '[execution]\nexecutor = "spark"\n')
+    with pytest.raises(SlicecliError, match=r"\[execution\] unknown executor 'spark'"):
+        bad.check()
+    with pytest.raises(SlicecliError, match=r"\[execution\]: unknown key\(s\) nodes"):
+        _runner(tmp_path, DS.format(root=root) + '[execution]\nnodes = 2\n')

@@ -183,8 +183,27 @@ def null_thetas(loc_csv, *, use_all: bool = False):
 def drop_defining_pair(slices, keys=("query_id", "ref_id")) -> np.ndarray:
     """Thetas of a slices table without the two smallest of each pair (see the module doc)."""
     keys = [k for k in keys if k in slices.columns]
-    r = slices.groupby(keys, sort=False)["theta"].rank(method="first")
-    return slices["theta"].to_numpy(float)[(r > 2).to_numpy()]
+    group = slices.groupby(keys, sort=False).ngroup().to_numpy()
+    return drop_two_smallest(group, slices["theta"].to_numpy(float))
+
+
+def drop_two_smallest(group, theta) -> np.ndarray:
+    """``theta`` (S,) without the two smallest values of each ``group`` (S,) int label, in row
+    order: a group's rows ranked by value, ties by row order (pandas' rank "first"); NaN values
+    and negative labels (a missing key) are never kept. One sort, no per-group Python work."""
+    group = np.asarray(group)
+    theta = np.asarray(theta, dtype=float)
+    n = len(theta)
+    if not n:
+        return theta.copy()
+    bad = np.isnan(theta)
+    order = np.lexsort((np.arange(n), np.where(bad, np.inf, theta), group))
+    g = group[order]
+    start = np.concatenate([[0], np.flatnonzero(g[1:] != g[:-1]) + 1])
+    rank = np.arange(n) - np.repeat(start, np.diff(np.concatenate([start, [n]])))  # 0-based within the group
+    keep = np.empty(n, bool)
+    keep[order] = rank >= 2
+    return theta[keep & ~bad & (group >= 0)]
 
 
 def main(loc_csv, out, *, use_all: bool = False, bin_deg: float = 2.0) -> Fit:

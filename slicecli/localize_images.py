@@ -525,11 +525,12 @@ def _map(chunks, conf_d, info_d, ex, progress, console, stats):
                                                    ex.executor != "local" else "")),
                        BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                        console=console or Console(stderr=True), transient=False)
+    it = map_chunks(ex, init_worker, (conf_d, info_d), process_batch, chunks, stats)
     try:
         if bar:
             bar.start()
             task = bar.add_task("", total=len(chunks.pairs))
-        for _, recs in map_chunks(ex, init_worker, (conf_d, info_d), process_batch, chunks, stats):
+        for _, recs in it:
             for rec in recs:
                 if bar:
                     bar.advance(task)
@@ -537,6 +538,9 @@ def _map(chunks, conf_d, info_d, ex, progress, console, stats):
     finally:
         if bar:
             bar.stop()
+        close = getattr(it, "close", None)
+        if close:
+            close()  # a pool or Ray actors are released at once, not when garbage-collected
 
 
 # --------------------------------------------------------------------------------------------

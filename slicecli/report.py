@@ -54,6 +54,7 @@ Plots: ``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``reca
 from __future__ import annotations
 
 import io
+import os
 import json
 import math
 from dataclasses import dataclass, field
@@ -119,34 +120,73 @@ def _sidecar(path: Path, tail: str) -> Path:
 FAST_MIN_BYTES = 4 << 20  # files this big are parsed by pandas' C reader when they are regular
 
 
+_NEEDLES = (b", ", b" ,", b",\t", b"\t,", b"\n ", b" \n", b" \r\n", b"\n\t", b"\t\n", b'"')
+_BLOCK = 32 << 20
+
+
+def _regular(path: Path):
+    """The header line (text) of ``path`` if the whole file is regular enough for pandas' C
+    reader to build the checking reader's table: no NUL, no spaces or tabs to strip around
+    fields, no quotes (comma-only lines, which the checking reader skips, the callers find in
+    the parsed table). Read in blocks cut at line ends, so memory stays one block."""
+    import re
+
+    try:
+        fh = open(path, "rb")
+    except OSError:
+        return None
+    with fh:
+        head = fh.readline()
+        if b"\x00" in head or not head.strip():
+            return None
+        carry, first, any_rows = b"", True, False
+        while True:
+            block = fh.read(_BLOCK)
+            data = carry + block
+            if not block:
+                cut = len(data)
+            else:
+                cut = data.rfind(b"\n") + 1
+                if cut == 0:  # one line longer than a block: read on
+                    carry = data
+                    continue
+            part, carry = data[:cut], data[cut:]
+            if first and b"\x00" in part[:65536]:
+                return None
+            first = False
+            # most files hold no space, tab or quote: three single-byte searches of the block (fast,
+            # unlike two-byte ones) settle it; the others get every check on a copy framed by line
+            # ends. Comma-only lines are caught after parsing (rows with every read field empty).
+            if b" " in part or b"\t" in part or b'"' in part:
+                body = b"\n" + part + (b"" if part.endswith(b"\n") else b"\n")
+                if any(n in body for n in _NEEDLES) or re.search(rb"\n,+\r?\n", body):
+                    return None
+            any_rows = any_rows or bool(part.strip())
+            if not block:
+                break
+    if not any_rows:
+        return None
+    try:
+        return head.decode("utf-8-sig").rstrip("\r\n")
+    except UnicodeDecodeError:
+        return None
+
+
 def _fast_frame(path: Path, usecols=None):
     """The DataFrame :func:`read_table` would build, through pandas' C reader: for big regular
-    files (no stray spaces around fields, no comma-only lines, every row as wide as the header).
-    None when the file is not that regular; the checking reader then takes it (and names any
-    problem), so both give the same table."""
+    files (:func:`_regular`; every row as wide as the header). None when the file is not that
+    regular; the checking reader then takes it (and names any problem), so both give the same
+    table."""
     import csv
-    import re
 
     import pandas as pd
 
-    try:
-        raw = path.read_bytes()
-    except OSError:
-        return None
-    if b"\x00" in raw[:65536] or not raw.strip():
-        return None
-    body = b"\n" + raw[raw.find(b"\n") + 1:] + b"\n"
-    # spaces to strip, blank-cell lines to skip, quotes: the checking reader's job (plain byte
-    # searches: a regex with anchors costs seconds on a 100 MB file)
-    for needle in (b", ", b" ,", b",\t", b"\t,", b"\n ", b" \n", b" \r\n", b"\n\t", b"\t\n", b'"'):
-        if needle in body:
-            return None
-    if re.search(rb"\n,+\r?\n", body):
+    head = _regular(path)
+    if head is None:
         return None
     try:
-        head = raw[:raw.find(b"\n")].decode("utf-8-sig")
         header = next(csv.reader([head]))
-        df = pd.read_csv(io.BytesIO(raw), dtype=str, keep_default_na=False, na_filter=False, encoding="utf-8-sig",
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, na_filter=False, encoding="utf-8-sig",
                          skip_blank_lines=True, engine="c",
                          usecols=(lambda c: c in usecols) if usecols else None)
     except (ValueError, UnicodeDecodeError, StopIteration, pd.errors.ParserError, pd.errors.EmptyDataError):
@@ -155,6 +195,8 @@ def _fast_frame(path: Path, usecols=None):
     if [c.strip() for c in header] != header or list(df.columns) != want or not isinstance(df.index, pd.RangeIndex):
         return None
     if len(set(header)) != len(header) or not len(df) or df.isna().to_numpy().any():
+        return None
+    if (df == "").all(axis=1).any():  # a comma-only line (or a row empty where read): checking reader
         return None
     return df
 
@@ -174,7 +216,7 @@ def read_table(path, kind: str, required=(), numeric=(), optional=False, usecols
     path = Path(path)
     if optional and not path.exists():
         return None
-    if path.is_file() and path.stat().st_size >= FAST_MIN_BYTES:
+    if path.is_file() and path.stat().st_size >= FAST_MIN_BYTES and not os.environ.get("SLICECLI_REPORT_SLOW"):
         df = _fast_frame(path, usecols=usecols)
         if df is not None and all(c in df.columns for c in required):
             for c in numeric:
@@ -321,6 +363,11 @@ def most_confident(score, count):
 
 
 # ---------------------------------------------------------------------------------------------
+#: The LOC.csv columns the report reads (the others are not loaded: memory at VIGOR scale).
+LOC_USED = ("query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "ori_err_deg", "positive", "gt_x", "gt_y",
+            "gt_heading")
+
+
 @dataclass
 class _Data:
     ret: object
@@ -342,7 +389,8 @@ def _load(conf: ReportConf, inputs: ReportInputs) -> _Data:
     gt = read_table(gt_p, "ground-truth CSV", required=("query_id", "positive", "lat", "lon"),
                     numeric=("lat", "lon", "gt_x", "gt_y"))
     loc = read_table(loc_p, "localization CSV", required=("query_id", "ref_id", "lg_nfa", "rank", "loc_err_m"),
-                     numeric=("lg_nfa", "rank", "loc_err_m", "ori_err_deg", "x", "y", "gt_x", "gt_y", "gt_heading"))
+                     numeric=("lg_nfa", "rank", "loc_err_m", "ori_err_deg", "gt_x", "gt_y", "gt_heading"),
+                     usecols=LOC_USED)
     for df, p in ((ret, ret_p), (retq, retq_p), (gt, gt_p)):
         key = ["query_id", "rank"] if df is ret else ["query_id"]
         d = df.duplicated(key)
@@ -393,7 +441,9 @@ def _load(conf: ReportConf, inputs: ReportInputs) -> _Data:
 
 
 def _gps(conf, d: _Data):
-    """(top-1 rejected per query id dict, per-(query, rank) ok dict or None, description) or None."""
+    """(top-1 rejected per query id dict, per-(query, rank) ok Series or None, description) or None."""
+    import pandas as pd
+
     retq, ret = d.retq, d.ret
     top1 = None
     how = None
@@ -414,10 +464,11 @@ def _gps(conf, d: _Data):
     if top1 is None:
         return None
     per = None
+    index = pd.MultiIndex.from_arrays([ret["query_id"], ret["rank"].astype(int)]) if len(ret) else None
     if conf.gps_radius_m is not None and "gps_dist_m" in ret.columns:
-        per = dict(zip(zip(ret["query_id"], ret["rank"].astype(int)), (ret["gps_dist_m"] <= conf.gps_radius_m)))
+        per = pd.Series((ret["gps_dist_m"] <= conf.gps_radius_m).to_numpy(bool), index=index)
     elif "gps_ok" in ret.columns:
-        per = dict(zip(zip(ret["query_id"], ret["rank"].astype(int)), _bool(ret["gps_ok"])))
+        per = pd.Series(np.asarray(_bool(ret["gps_ok"]), bool), index=index)
     return top1, per, how
 
 
@@ -425,6 +476,8 @@ def validation(conf: ReportConf, d: _Data):
     """Rows of validation.csv (list of dicts) and notes."""
     from slicecli.geo import haversine_m
     from slicecli.rerank import select
+
+    import pandas as pd
 
     notes = []
     loc = d.loc
@@ -442,7 +495,7 @@ def validation(conf: ReportConf, d: _Data):
                      "(retrieve with --gps or --gps-noise-m to get them).")
     else:
         top1_rej, per, how = gps
-        g_ok = ~np.array([bool(top1_rej.get(q, True)) for q in qids])
+        g_ok = ~pd.Series(top1_rej, dtype=bool).reindex(qids, fill_value=True).to_numpy(bool)
         notes.append(f"GPS rejection: {how}.")
         rows.append({"method": "GPS", **confusion(right, g_ok, tile_err)})
     rows.append({"method": "Slice-Loc", **confusion(right, sl_acc, top["loc_err_m"])})
@@ -458,22 +511,18 @@ def validation(conf: ReportConf, d: _Data):
                 notes.append("No per-candidate GPS flag (gps_ok / gps_dist_m in the retrieval CSV): "
                              "GPS+Slice-Loc rerank row omitted.")
             else:
-                ok = np.array([bool(per.get((q, int(r)), False)) for q, r in zip(loc["query_id"], loc["rank"])])
+                ok = per.reindex(pd.MultiIndex.from_arrays([loc["query_id"], loc["rank"].astype(int)]),
+                                 fill_value=False).to_numpy(bool)
                 cand = loc[ok]
                 s2 = select(cand, topk=None, rerank=True, tau=conf.tau) if len(cand) else cand.iloc[:0]
                 s2 = s2.set_index("query_id")
-                picked, accepted = [], []
-                for q, r1 in zip(qids, top.itertuples(index=False)):
-                    if q in s2.index:
-                        r = s2.loc[q]
-                        picked.append((bool(r["right"]), float(r["loc_err_m"])))
-                        accepted.append(bool(r["lg_nfa"] < conf.tau))
-                    else:  # every candidate GPS-rejected: rank-1 tile, rejected
-                        picked.append((bool(r1.right), float(r1.loc_err_m)))
-                        accepted.append(False)
-                pr = np.array([p[0] for p in picked], bool)
-                pe = np.array([p[1] for p in picked], float)
-                rows.append({"method": f"GPS+Slice-Loc rerank@{K}", **confusion(pr, np.array(accepted), pe)})
+                has = pd.Index(qids).isin(s2.index)
+                s2 = s2.reindex(qids)
+                # every candidate GPS-rejected: the rank-1 tile, rejected
+                pr = np.where(has, s2["right"].to_numpy(object), top["right"].to_numpy(object)).astype(bool)
+                pe = np.where(has, s2["loc_err_m"].to_numpy(float), top["loc_err_m"].to_numpy(float))
+                accepted = has & (np.where(has, s2["lg_nfa"].to_numpy(float), np.inf) < conf.tau)
+                rows.append({"method": f"GPS+Slice-Loc rerank@{K}", **confusion(pr, accepted, pe)})
     return rows, notes
 
 
@@ -482,7 +531,7 @@ def random_validation(conf: ReportConf, paths) -> list:
     for p in paths:
         p = Path(p)
         loc = read_table(p, "random-reference localization CSV", required=("query_id", "ref_id", "lg_nfa", "positive"),
-                         numeric=("lg_nfa", "rank"))
+                         numeric=("lg_nfa", "rank"), usecols=("query_id", "ref_id", "lg_nfa", "positive", "rank"))
         if "rank" in loc.columns:
             loc = loc[loc["rank"] == 1]
         name = p.stem
@@ -500,29 +549,46 @@ def random_validation(conf: ReportConf, paths) -> list:
     return rows
 
 
+def _pair_keys(q, r) -> np.ndarray:
+    """One string per (query_id, ref_id) pair (ids cannot hold the unit separator)."""
+    return (np.asarray(q, dtype=object) + "\x1f" + np.asarray(r, dtype=object)).astype(object)
+
+
+STEP1_CHUNK = 8192  # pairs per l1_camera call: ~50 MB per (pairs, 66, 12) float64 temporary
+
+
 def _step1(pop, poses, mpp):
-    """(loc_err_m, ori_err_deg) of the no-outlier-removal camera for the population's pairs."""
+    """(loc_err_m, ori_err_deg) of the no-outlier-removal camera for the population's pairs.
+
+    Vectorised: the poses' rows are sorted once by (pair, slice); each pair's rows are then a
+    contiguous run, gathered per slice count n as one (pairs, n) index array."""
+    import pandas as pd
+
     from slicecli.osa import l1_camera, mean_heading
 
-    poses = poses.copy()
-    poses["slice"] = poses["slice"].astype(int)
-    key = list(zip(pop["query_id"], pop["ref_id"]))
-    groups = {k: g.sort_values("slice") for k, g in poses.groupby(["query_id", "ref_id"], sort=False)}
-    missing = [k for k in key if k not in groups]
-    if missing:
-        return None, f"LOC.poses.csv lacks pair {missing[0]}: no step-1 row."
-    le = np.full(len(key), np.nan)
-    oe = np.full(len(key), np.nan)
-    by_n: dict = {}
-    for i, k in enumerate(key):
-        by_n.setdefault(len(groups[k]), []).append(i)
+    pk = _pair_keys(poses["query_id"].to_numpy(), poses["ref_id"].to_numpy())
+    codes, uniq = pd.factorize(pk, sort=False)
+    sl = poses["slice"].astype(int).to_numpy()
+    order = np.lexsort((sl, codes))
+    counts = np.bincount(codes, minlength=len(uniq))
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    want = pd.Index(uniq).get_indexer(_pair_keys(pop["query_id"].to_numpy(), pop["ref_id"].to_numpy()))
+    if (want < 0).any():
+        i = int(np.flatnonzero(want < 0)[0])
+        return None, f"LOC.poses.csv lacks pair {(pop['query_id'].iloc[i], pop['ref_id'].iloc[i])}: no step-1 row."
+    x, y, hd_all = (poses[c].to_numpy(float)[order] for c in ("x", "y", "heading"))
+    le = np.full(len(pop), np.nan)
+    oe = np.full(len(pop), np.nan)
     gx, gy, gh = (pop[c].to_numpy(float) for c in ("gt_x", "gt_y", "gt_heading"))
-    for n, idx in by_n.items():
-        xy = np.stack([groups[key[i]][["x", "y"]].to_numpy(float) for i in idx])
-        hd = np.stack([groups[key[i]]["heading"].to_numpy(float) for i in idx])
+    n_of = counts[want]
+    blocks = [(n, idx[a:a + STEP1_CHUNK]) for n in np.unique(n_of) for idx in [np.flatnonzero(n_of == n)]
+              for a in range(0, len(idx), STEP1_CHUNK)]
+    for n, idx in blocks:  # rows are independent: chunks bound the (pairs, candidates, n) temporaries
+        rows = start[want[idx]][:, None] + np.arange(n)[None, :]
+        xy = np.stack([x[rows], y[rows]], axis=-1)
+        hd = hd_all[rows]
         cam = l1_camera(xy, hd)
         h = mean_heading(hd)
-        idx = np.array(idx)
         le[idx] = np.hypot(cam[:, 0] - gx[idx], cam[:, 1] - gy[idx]) * mpp
         d = np.abs(h - gh[idx]) % 360.0
         oe[idx] = np.minimum(d, 360.0 - d)
@@ -534,8 +600,8 @@ def accuracy(conf: ReportConf, d: _Data, inputs: ReportInputs):
     if inputs.accuracy_loc is not None:
         ap = Path(inputs.accuracy_loc)
         aloc = read_table(ap, "localization CSV", required=("query_id", "ref_id", "lg_nfa", "loc_err_m"),
-                          numeric=("lg_nfa", "rank", "loc_err_m", "ori_err_deg", "x", "y", "gt_x", "gt_y",
-                                   "gt_heading"))
+                          numeric=("lg_nfa", "rank", "loc_err_m", "ori_err_deg", "gt_x", "gt_y", "gt_heading"),
+                          usecols=LOC_USED)
         unknown = sorted(set(aloc["query_id"]) - set(d.gt["query_id"]))
         if unknown:
             raise SlicecliError(f"{len(unknown)} query ids of {ap} are not in {inputs.gt} (e.g. {unknown[0]})")
@@ -560,7 +626,8 @@ def accuracy(conf: ReportConf, d: _Data, inputs: ReportInputs):
     allk = np.ones(N, bool)
     rows = [accuracy_row("Slice-Loc", False, le, oe, allk), accuracy_row("Slice-Loc", True, le, oe, acc)]
     single = read_table(_sidecar(src, ".single"), "single-shot CSV", required=("query_id", "ref_id", "score",
-                        "loc_err_m", "ori_err_deg"), numeric=("score", "loc_err_m", "ori_err_deg"), optional=True)
+                        "loc_err_m", "ori_err_deg"), numeric=("score", "loc_err_m", "ori_err_deg"), optional=True,
+                        usecols=("query_id", "ref_id", "score", "loc_err_m", "ori_err_deg"))
     if single is None:
         notes.append(f"{_sidecar(src, '.single').name} not found: no single-shot rows.")
     else:
@@ -575,7 +642,8 @@ def accuracy(conf: ReportConf, d: _Data, inputs: ReportInputs):
             rows.append(accuracy_row("single-shot", True, sle, soe, most_confident(s["score"], int(acc.sum()))))
     rows.append(accuracy_row(f"Slice-Loc tau{conf.tau_strict:g}", True, le, oe, lg < conf.tau_strict))
     poses = read_table(_sidecar(src, ".poses"), "slice-pose CSV", required=("query_id", "slice", "x", "y", "heading",
-                       "ref_id"), numeric=("x", "y", "heading"), optional=True)
+                       "ref_id"), numeric=("x", "y", "heading"), optional=True,
+                       usecols=("query_id", "slice", "x", "y", "heading", "ref_id"))
     mpp = meta.get("meters_per_pixel")
     if poses is None:
         notes.append(f"{_sidecar(src, '.poses').name} not found: no step-1 row.")
@@ -665,26 +733,118 @@ def _used_null(meta):
     return BackgroundModel.default(), "Q used (SPEC 4 reference)"
 
 
-def plot_theta_hist(slices, loc, meta) -> tuple:
+SLICES_CHUNK_ROWS = 500_000
+SLICES_USED = ("query_id", "ref_id", "theta", "inlier")
+
+
+def _theta_parts(df, wrong_keys):
+    """(theta, inlier flags, wrong-reference pair codes, their thetas) of a slices table (part);
+    id and flag columns may be categorical (the chunked reader's): then each distinct value or
+    pair is looked at once, not once per row."""
+    import pandas as pd
+
+    th = df["theta"].to_numpy(float)
+    if "inlier" not in df.columns:
+        inl = np.zeros(len(th), bool)
+    elif isinstance(df["inlier"].dtype, pd.CategoricalDtype):
+        inl = _bool(pd.Series(df["inlier"].cat.categories.astype(str)))[df["inlier"].cat.codes.to_numpy()]
+    else:
+        inl = _bool(df["inlier"])
+    if "ref_id" not in df.columns or not len(wrong_keys):
+        return th, inl, np.zeros(0, np.int32), np.zeros(0)
+    q, r = df["query_id"], df["ref_id"]
+    if isinstance(q.dtype, pd.CategoricalDtype) and isinstance(r.dtype, pd.CategoricalDtype):
+        nr = len(r.cat.categories)
+        pair = q.cat.codes.to_numpy(np.int64) * nr + r.cat.codes.to_numpy(np.int64)
+        uniq, inv = np.unique(pair, return_inverse=True)
+        qs = np.asarray(q.cat.categories.astype(str), dtype=object)[uniq // nr]
+        rs = np.asarray(r.cat.categories.astype(str), dtype=object)[uniq % nr]
+        code = wrong_keys.get_indexer(_pair_keys(qs, rs))[inv.ravel()]
+    else:
+        code = wrong_keys.get_indexer(_pair_keys(q.to_numpy(), r.to_numpy()))
+    w = code >= 0
+    return th, inl, code[w].astype(np.int32), th[w]
+
+
+def slice_thetas(path, loc):
+    """What the theta histogram needs of ``LOC.slices.csv``: (theta (S,) deg, inlier (S,) bool,
+    wrong-reference thetas without each pair's two smallest) or None without the file.
+
+    Big regular files are read in chunks of :data:`SLICES_CHUNK_ROWS` rows through pandas' C
+    reader, keeping only these numbers (the ids of millions of rows would not fit in memory as
+    strings); others, or a chunk that does not parse, go through :func:`read_table`, which names
+    the bad line. Both give the same arrays."""
+    import pandas as pd
+
+    from slicecli.calibrate import drop_two_smallest
+
+    path = Path(path)
+    if not path.exists():
+        return None
+    wrong = loc[~loc["right"]]
+    wrong_keys = pd.Index(_pair_keys(wrong["query_id"].to_numpy(), wrong["ref_id"].to_numpy())).unique()
+    parts = None
+    head = None
+    if path.stat().st_size >= FAST_MIN_BYTES and not os.environ.get("SLICECLI_REPORT_SLOW"):
+        head = _regular(path)
+    if head is not None:
+        import csv
+
+        header = next(csv.reader([head]))
+        cols = [c for c in header if c in SLICES_USED]
+        if "query_id" in cols and "theta" in cols and len(set(header)) == len(header):
+            parts = []
+            try:
+                dt = {c: ("category" if c != "theta" else str) for c in cols}
+                reader = pd.read_csv(path, dtype=dt, keep_default_na=False, na_filter=False, encoding="utf-8-sig",
+                                     skip_blank_lines=True, engine="c", usecols=cols, chunksize=SLICES_CHUNK_ROWS)
+                for df in reader:
+                    if list(df.columns) != cols or df["theta"].isna().any() or \
+                            any((df[c].cat.codes < 0).any() for c in cols if c != "theta") or \
+                            "" in df["query_id"].cat.categories:
+                        parts = None  # a short row, a comma-only line: the checking reader's job
+                        break
+                    vals = pd.to_numeric(df["theta"], errors="coerce")
+                    if (vals.isna() & ~df["theta"].str.lower().isin(["", "nan"])).any():
+                        parts = None  # the checking reader names the line
+                        break
+                    df["theta"] = vals.astype(float)
+                    parts.append(_theta_parts(df, wrong_keys))
+            except (ValueError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError):
+                parts = None
+            if parts is not None and not parts:
+                parts = None
+    if parts is None:
+        slices = read_table(path, "slices CSV", required=("query_id", "theta"), numeric=("theta",), optional=True,
+                            usecols=SLICES_USED)
+        if slices is None:
+            return np.zeros(0), np.zeros(0, bool), np.zeros(0)
+        parts = [_theta_parts(slices, wrong_keys)]
+    th = np.concatenate([p[0] for p in parts])
+    inl = np.concatenate([p[1] for p in parts])
+    code_w = np.concatenate([p[2] for p in parts])
+    th_w = np.concatenate([p[3] for p in parts])
+    tw = drop_two_smallest(code_w, th_w)
+    return th, inl, tw
+
+
+def plot_theta_hist(thetas, meta) -> tuple:
     """(png bytes, note). Stacked inlier/outlier histogram of all slices, the wrong references'
-    thetas as a step line, the used Q density and a fit to the wrong-reference thetas."""
-    from slicecli.calibrate import drop_defining_pair, fit
+    thetas as a step line, the used Q density and a fit to the wrong-reference thetas.
+    ``thetas``: :func:`slice_thetas`'s arrays (None: no slices file)."""
+    from slicecli.calibrate import fit
 
     fig, (a,) = _fig(7, 4.2)
     note = None
     edges = np.arange(0, 182, 2.0)
-    if slices is None or not len(slices):
+    if thetas is None or not len(thetas[0]):
         a.text(0.5, 0.5, "no LOC.slices.csv", ha="center", transform=a.transAxes)
         return _png(fig), "LOC.slices.csv not found: empty theta histogram."
-    th = slices["theta"].to_numpy(float)
-    inl = _bool(slices["inlier"]) if "inlier" in slices.columns else np.zeros(len(th), bool)
+    th, inl, tw = thetas
     w = np.full(len(th), 1.0 / (len(th) * 2.0))
     heights = np.histogram(th, bins=edges)[0] / (len(th) * 2.0)
     a.hist([th[inl], th[~inl]], bins=edges, weights=[w[inl], w[~inl]], stacked=True,
            color=["tab:green", "tab:gray"], label=["inliers (all pairs)", "outliers (all pairs)"])
-    key = loc[~loc["right"]][["query_id", "ref_id"]]
-    wrong = slices.merge(key, on=["query_id", "ref_id"], how="inner") if "ref_id" in slices.columns else slices.iloc[:0]
-    tw = drop_defining_pair(wrong) if len(wrong) else np.zeros(0)
     if len(tw):
         a.hist(tw, bins=edges, density=True, histtype="step", color="tab:red", lw=1.2,
                label=f"wrong references ({len(tw)} slices, 2 per pair dropped)")
@@ -844,8 +1004,7 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
     rand = random_validation(conf, inputs.random_loc)
     accu, pop, n2 = accuracy(conf, d, inputs)
     notes += n1 + n2
-    slices = read_table(_sidecar(inputs.loc, ".slices"), "slices CSV", required=("query_id", "theta"),
-                        numeric=("theta",), optional=True, usecols=("query_id", "ref_id", "theta", "inlier"))
+    thetas = slice_thetas(_sidecar(inputs.loc, ".slices"), d.loc)
     retm_p = _sidecar(inputs.retrieval, ".metrics.json")
     retm = {}
     if retm_p.exists():
@@ -854,7 +1013,7 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
         except (OSError, ValueError):
             notes.append(f"{retm_p.name} unreadable: retrieval metrics not shown.")
     png_nfa = plot_nfa_vs_error(d.loc, pop, conf)
-    png_theta, n3 = plot_theta_hist(slices, d.loc, d.meta)
+    png_theta, n3 = plot_theta_hist(thetas, d.meta)
     if n3:
         notes.append(n3)
     png_rec = plot_recall(d.retq, retm.get("tiles"))

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 from _helpers import run_cli
 
 from slicecli.calibrate import fit, ks_distance, sample
@@ -102,3 +103,20 @@ def test_cli_errors(tmp_path, capsys):
     code, _, e = run_cli(capsys, "calibrate", "--loc", loc, "--out", tmp_path / "n.json", "--all")
     assert code == 2 and "empty" in e and "LOC.slices.csv" in e
     assert not (tmp_path / "n.json").exists()
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 4), st.one_of(st.sampled_from([0.0, 1.5, 3.0, float("nan")]),
+                                                       st.floats(0, 180))), min_size=0, max_size=40))
+def test_drop_two_smallest_equals_the_pandas_rank_definition(rows):
+    """The sort-based drop equals pandas' groupby rank(method="first") > 2, ties and NaN included."""
+    import pandas as pd
+
+    from slicecli.calibrate import drop_defining_pair
+
+    df = pd.DataFrame(rows or [], columns=["query_id", "theta"]).astype({"theta": float})
+    df["ref_id"] = "t"
+    r = df.groupby(["query_id", "ref_id"], sort=False)["theta"].rank(method="first")
+    want = df["theta"].to_numpy(float)[(r > 2).to_numpy()]
+    got = drop_defining_pair(df)
+    assert np.array_equal(got, want)

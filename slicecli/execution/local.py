@@ -19,9 +19,11 @@ def _pool_call(job):
 def map_chunks(ex, init, init_args, call, chunks, stats):
     if ex.workers <= 1:
         state = init(*init_args)
-        for i in range(len(chunks)):
-            yield i, call(state, chunks[i])
-        return
+        return ((i, call(state, chunks[i])) for i in range(len(chunks)))
+    return _pool_map(ex, init, init_args, call, chunks)
+
+
+def _pool_map(ex, init, init_args, call, chunks):
     import multiprocessing as mp
 
     # fork: the workers start with the parent's imports (numba kernels, torch) already loaded

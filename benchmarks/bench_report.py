@@ -1,0 +1,130 @@
+"""Benchmark (not a test): `slicecli report` at VIGOR scale.
+
+Run from the repository root:
+
+    .venv/bin/python benchmarks/bench_report.py --pairs 500000
+
+Builds report inputs of ``--pairs`` retrieved pairs (top-5) by replicating a real study of the
+bundled sample (``slicecli run recipes/sample.toml``, run first into a temporary folder): every
+query id ``q`` of every input (retrieval CSV and its queries file, ground truth, the retrieved,
+positives and random-reference localizations with their sidecars) becomes ``q~0 .. q~R-1``.
+Then runs ``slicecli report`` in fresh processes, same run, on the same inputs: this checkout's
+code, and the baseline -- the report of another revision (``--baseline-rev``, default ``a90a596``:
+main before the report was made to stream, issue 12), extracted with ``git archive`` into a
+temporary folder -- or, with ``--baseline slow``, this code with the checking reader for every
+table (``SLICECLI_REPORT_SLOW=1``). Reports wall seconds, peak RSS (the child's ``ru_maxrss``),
+their ratio, and whether the CSV tables are identical. Goals (issue 12): <= 30 s and <= 1 GiB at
+500k pairs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def replicate(src: Path, dst: Path, reps: int):
+    """Copy the CSV ``src`` with each data row repeated ``reps`` times, the first field (the query
+    id) suffixed ``~r`` per copy."""
+    lines = src.read_text().splitlines(keepends=True)
+    head, rows = lines[0], lines[1:]
+    split = [r.split(",", 1) for r in rows]
+    with open(dst, "w") as fh:
+        fh.write(head)
+        for r in range(reps):
+            fh.write("".join(f"{q}~{r},{rest}" for q, rest in split))
+
+
+def build(tmp: Path, pairs: int) -> list:
+    study = tmp / "study"
+    subprocess.run([str(ROOT / ".venv" / "bin" / "slicecli"), "run", str(ROOT / "recipes" / "sample.toml"),
+                    "--out", str(study)], check=True, capture_output=True)
+    rec = json.loads(next(study.glob("report-*/report.md.stage.json")).read_text())["settings"]["settings"]["inputs"]
+    path = {k: Path(str(v).replace("<out>", str(study))) for k, v in rec.items() if v}
+    n_ret = sum(1 for _ in open(path["loc_retrieved"])) - 1
+    reps = max(1, -(-pairs // n_ret))
+    data = tmp / "data"
+    data.mkdir()
+    out = {}
+    for key, p in path.items():
+        tails = [""]
+        if key.startswith("loc"):
+            tails = ["", ".slices", ".poses", ".single"]
+        elif key == "retrieval":
+            tails = ["", ".queries"]
+        for t in tails:
+            s = p.with_name(p.stem + t + p.suffix)
+            replicate(s, data / s.name, reps)
+        for side in (".meta.json", ".metrics.json"):
+            m = p.with_name(p.stem + side)
+            if m.exists():
+                (data / m.name).write_text(m.read_text())
+        out[key] = data / p.name
+    print(f"inputs: {reps * n_ret} retrieved pairs ({reps} x {n_ret}), {sum(f.stat().st_size for f in data.iterdir()) / 2**20:.0f} MiB")
+    return ["--retrieval", out["retrieval"], "--loc", out["loc_retrieved"], "--gt", out["gt"],
+            "--accuracy-loc", out["loc_positives"], "--random-loc", out["loc_random"], "--gps-radius-m", "60"]
+
+
+def run(args, out: Path, env_extra: dict, code: Path = ROOT):
+    import os
+
+    cmd = [sys.executable, "-c",
+           "import resource, sys; from slicecli.cli import main\n"
+           "try:\n main(sys.argv[1:])\nexcept SystemExit as e:\n pass\n"
+           "print('MAXRSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)",
+           "report", *map(str, args), "--out", str(out)]
+    t0 = time.perf_counter()
+    env = {**os.environ, **env_extra, "PYTHONPATH": str(code)}
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=code)
+    wall = time.perf_counter() - t0
+    rss = [int(line.split()[1]) for line in r.stderr.splitlines() if line.startswith("MAXRSS")]
+    if not rss or not (out / "validation.csv").exists():
+        raise SystemExit(f"report failed:\n{r.stderr[-2000:]}")
+    return wall, rss[0] / 1024.0
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=100000)
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each path (the median is printed)")
+    ap.add_argument("--baseline", choices=["rev", "slow", "none"], default="rev")
+    ap.add_argument("--baseline-rev", default="a90a596", help="git revision whose report is the baseline")
+    a = ap.parse_args()
+    import statistics
+
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        args = build(tmp, a.pairs)
+        fast = [run(args, tmp / f"fast{i}", {}) for i in range(a.repeats)]
+        ws, rs = statistics.median(w for w, _ in fast), max(r for _, r in fast)
+        print(f"report (this checkout): {ws:6.1f} s, peak RSS {rs:7.0f} MiB (median of {a.repeats})")
+        if a.baseline == "none":
+            return
+        env, code, name = {}, ROOT, ""
+        if a.baseline == "slow":
+            env, name = {"SLICECLI_REPORT_SLOW": "1"}, "checking reader"
+        else:
+            code = tmp / "baseline"
+            code.mkdir()
+            tar = subprocess.run(["git", "-C", str(ROOT), "archive", a.baseline_rev, "slicecli"], check=True,
+                                 capture_output=True).stdout
+            subprocess.run(["tar", "-x", "-C", str(code)], input=tar, check=True)
+            name = f"report at {a.baseline_rev}"
+        slow = [run(args, tmp / f"slow{i}", env, code) for i in range(a.repeats)]
+        wo, ro = statistics.median(w for w, _ in slow), max(r for _, r in slow)
+        same = all(filecmp.cmp(tmp / "fast0" / f, tmp / "slow0" / f, shallow=False)
+                   for f in ("validation.csv", "random_validation.csv", "accuracy.csv"))
+        print(f"{name:22s}: {wo:6.1f} s, peak RSS {ro:7.0f} MiB")
+        print(f"ratio: {wo / ws:.2f}x faster, {ro / rs:.2f}x less memory; tables identical: {same}")
+
+
+if __name__ == "__main__":
+    main()

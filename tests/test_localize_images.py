@@ -234,3 +234,29 @@ def test_learned_estimator_batches_pairs_and_a_bad_pair_skips_alone(tmp_path, ca
     out = tmp_path / "bad.csv"
     code, _, err = run_cli(capsys, *args, "--batch", 3, "--skip-bad", "--out", out)
     assert code == 0 and len(_loc(out)) == 4 and "1 skipped" in err
+
+
+def test_outputs_written_in_chunks_from_the_journal_equal_one_chunk(tmp_path, capsys, city_copy, monkeypatch):
+    """The outputs are written from the journal a chunk of pairs at a time (memory bounded by the
+    chunk, not the run): chunks of 7 pairs (cutting queries apart) give the bytes of one chunk,
+    --filter and --rerank included; the records are not kept in memory between chunks."""
+    import slicecli.localize_images as L
+
+    ret = tmp_path / "ret.csv"
+    assert run_cli(capsys, "retrieve", "--root", city_copy, "--city", CITY, "--encoder", "polar", "--topk", 3,
+                   "--out", ret)[0] == 0
+    outs = {}
+    real = L.read_records
+    for chunk in (10 ** 6, 7):
+        monkeypatch.setattr(L, "WRITE_CHUNK", chunk)
+        seen = []
+        monkeypatch.setattr(L, "read_records", lambda fh, index, keys: seen.append(len(keys)) or real(fh, index, keys))
+        out = tmp_path / f"c{chunk}" / "loc.csv"
+        code, _, err = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
+                               "--retrieval", ret, "--topk", 3, "--rerank", "--filter", "--out", out, "--no-progress")
+        assert code == 0, err
+        assert max(seen) == min(chunk, 36) and sum(seen) == 2 * 36  # outputs, then the re-ranked picks
+        outs[chunk] = out
+    for key in ("loc", "slices", "poses", "single", "rerank"):
+        a, b = output_paths(outs[10 ** 6])[key], output_paths(outs[7])[key]
+        assert a.read_bytes() == b.read_bytes(), key

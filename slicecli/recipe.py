@@ -329,8 +329,21 @@ class Runner:
 
         with forced_layout(self.r.get("dataset", {}).get("layout")):
             self.check()
-            with output_lock(self.out / ".slicecli-run.lock", "run"):
+            with output_lock(self.out / ".slicecli-run.lock", "run"), self._ray_session():
                 return self._run()
+
+    def _ray_session(self):
+        """With ``[execution] executor = "ray"``: one Ray connection for every stage of the run (a
+        local Ray is started once, not per stage)."""
+        import contextlib
+
+        ex = self.r.get("execution", {})
+        if ex.get("executor") != "ray":
+            return contextlib.nullcontext()
+        from slicecli.execution import ExecConf
+        from slicecli.execution.ray_actors import session
+
+        return session(ExecConf.from_dict(dict(ex)))
 
     def _run(self):
         from slicecli.datasets import read_split

@@ -15,6 +15,7 @@ chunk is then retried).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 from collections import deque
@@ -66,7 +67,8 @@ class _Worker:
 def _connect(ray, ex):
     """(started by us?, address text)."""
     if ray.is_initialized():
-        return False, "running"
+        ctx = ray.get_runtime_context()
+        return False, getattr(ctx, "gcs_address", None) or "running"
     kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         if ex.address:
@@ -77,6 +79,19 @@ def _connect(ray, ex):
         where = f"the Ray cluster at {ex.address}" if ex.address else "a local Ray"
         raise SlicecliError(f"could not start or join {where}: {str(exc).splitlines()[0] if str(exc) else exc}") from None
     return True, ex.address or "local"
+
+
+@contextlib.contextmanager
+def session(ex):
+    """Connect to (or start) Ray for several stages; the stages' :func:`map_chunks` calls find
+    it running and leave it up; it is shut down at the end if it was started here."""
+    ray = _import_ray()
+    started, _ = _connect(ray, ex)
+    try:
+        yield
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def _check_resources(ray, ex):

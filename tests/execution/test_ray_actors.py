@@ -142,3 +142,21 @@ def test_a_killed_driver_resumes_on_ray(local_run, tmp_path):
     keys = _journal_keys(out)
     assert len(keys) == 12 and len(set(keys)) == 12  # the first run's pairs were not redone
     _same_tables(local_run, out)
+
+
+def test_a_recipe_s_execution_table_runs_its_stages_on_ray(ray_session, tmp_path, capsys):
+    from _helpers import run_cli
+
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+            "--set", "random.enabled=false", "--no-print-report"]
+    recipe = REPO / "recipes" / "sample.toml"
+    assert run_cli(capsys, "run", recipe, "--out", tmp_path / "local", *fast)[0] == 0
+    code, _, err = run_cli(capsys, "run", recipe, "--out", tmp_path / "ray", *fast, "--set",
+                           'execution.executor="ray"', "--set", "execution.workers=2")
+    assert code == 0, err
+    locs = sorted(p.name for p in (tmp_path / "local").glob("loc-*.csv"))
+    assert locs and locs == sorted(p.name for p in (tmp_path / "ray").glob("loc-*.csv"))  # same stage names
+    for name in locs + [p.name for p in (tmp_path / "local").glob("retrieve-*.csv")]:
+        assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "ray" / name).read_bytes(), name
+    meta = json.loads(next((tmp_path / "ray").glob("loc-*positives*.meta.json")).read_text())
+    assert meta["execution"]["executor"] == "ray" and meta["execution"]["workers"] == 2

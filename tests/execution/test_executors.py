@@ -99,3 +99,31 @@ def test_the_execution_table_reaches_both_heavy_stages_and_not_the_stage_names(t
         bad.check()
     with pytest.raises(SlicecliError, match=r"\[execution\]: unknown key\(s\) nodes"):
         _runner(tmp_path, DS.format(root=root) + '[execution]\nnodes = 2\n')
+
+
+def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys):
+    """localize --workers 2 and retrieve --workers 2 (forked pools) against one process."""
+    from pathlib import Path
+
+    from _helpers import run_cli
+
+    root = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+    out = {}
+    for w in (1, 2):
+        d = tmp_path / f"w{w}"
+        ret = d / "RET.csv"
+        assert run_cli(capsys, "retrieve", "--root", root, "--city", "SynthB", "--topk", 2, "--out", ret,
+                       "--workers", w, "--no-progress")[0] == 0
+        code, _, err = run_cli(capsys, "localize", "--root", root, "--city", "SynthB", "--retrieval", ret, "--topk", 2,
+                               "--estimator", "bev", "--limit", 8, "--workers", w, "--out", d / "LOC.csv",
+                               "--no-progress")
+        assert code == 0, err
+        out[w] = d
+    for name in ("RET.csv", "RET.queries.csv", "LOC.csv", "LOC.slices.csv", "LOC.poses.csv", "LOC.single.csv"):
+        assert (out[1] / name).read_bytes() == (out[2] / name).read_bytes(), name
+    import json
+
+    assert json.loads((out[2] / "RET.metrics.json").read_text())["execution"]["workers"] == 2
+    code, _, err = run_cli(capsys, "localize", "--slice-poses", out[1] / "LOC.poses.csv", "--out", tmp_path / "x.csv",
+                           "--workers", 2)
+    assert code != 0 and "--slice-poses runs OSA-CVL in this process" in err

@@ -14,6 +14,14 @@ and the exact rank of the positive (tiles scoring strictly above it) for R@k / h
 * naive: the whole (queries x tiles) float32 similarity matrix, ``argpartition`` for the top-k
   and ``(S > s_pos).sum(1)`` for the ranks (what a straightforward script does).
 
+Encoding throughput (``--encode``): panoramas/s and tiles/s of the training-free ``polar``
+encoder and of learned checkpoints (``--weights``, repeatable) on the same files in the same run
+(decode + resize + network, as ``slicecli retrieve`` encodes), the median of ``--repeats`` runs,
+and each encoder's ratio against ``polar``:
+
+    .venv/bin/python benchmarks/bench_retrieval.py --encode --root sample_data/vigor_synth --city SynthA \
+        --weights sample_data/models/retrieval_polar_tiny.pt --weights sample_data/models/retrieval_tiny.pt
+
 Each method runs in a fresh subprocess (so peak RSS is its own); peak memory = peak RSS minus
 the RSS after the embeddings were made. Thread counts are pinned (``--threads``, default 1)
 for both. The results are checked to agree (top-1 ids and ranks).
@@ -93,8 +101,58 @@ def worker(args):
                       "r1": float(np.mean(rank == 0))}))
 
 
+def encode_bench(args) -> int:
+    """Panoramas/s and tiles/s of polar and of each --weights checkpoint, same files, medians."""
+    import statistics
+    import time
+    from pathlib import Path
+
+    sys.path.insert(0, ROOT)
+    from slicecli.retrieval.encoders import EncoderContext, make_encoder
+
+    root = Path(args.root)
+    panos = sorted((root / args.city / "panorama").glob("*.jpg"))[:args.n]
+    tiles = sorted((root / args.city / "satellite").glob("*.png"))[:args.n]
+    if not panos or not tiles:
+        print(f"no panoramas / tiles under {root / args.city}")
+        return 1
+    ctx = EncoderContext()
+    meta = root / args.city / "meta.json"
+    if meta.exists():
+        m = json.loads(meta.read_text())
+        ctx = EncoderContext(int(m.get("tile_size", 640)), float(m.get("meters_per_pixel", 0.111262)),
+                             float(m.get("camera_height_m", 2.5)))
+    encs = [("polar", make_encoder("polar", context=ctx, progress=False))]
+    for w in args.weights:
+        encs.append((f"learned:{Path(w).name}", make_encoder("learned", weights=w, progress=False,
+                                                             options={"threads": args.threads})))
+    print(f"encoding {len(panos)} panoramas and {len(tiles)} tiles of {root / args.city}, {args.threads} thread(s), "
+          f"median of {args.repeats} runs")
+    res = {}
+    for name, enc in encs:
+        tq, tt = [], []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            enc.encode_queries(panos)
+            tq.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            enc.encode_tiles(tiles)
+            tt.append(time.perf_counter() - t0)
+        res[name] = (len(panos) / statistics.median(tq), len(tiles) / statistics.median(tt))
+    p0, t0 = res["polar"]
+    for name, (pq, pt) in res.items():
+        print(f"  {name:40s} {pq:8.1f} panoramas/s ({pq / p0:5.2f}x polar)   {pt:8.1f} tiles/s ({pt / t0:5.2f}x polar)")
+    return 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--encode", action="store_true", help="encoding throughput of polar vs --weights instead")
+    ap.add_argument("--root", default=os.path.join(ROOT, "sample_data", "vigor_synth"))
+    ap.add_argument("--city", default="SynthA")
+    ap.add_argument("--weights", action="append", default=[])
+    ap.add_argument("--n", type=int, default=200, help="--encode: at most this many panoramas and tiles")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--queries", type=int, default=10000)
     ap.add_argument("--tiles", type=int, default=20000)
     ap.add_argument("--dim", type=int, default=256)
@@ -107,6 +165,11 @@ def main():
     args = ap.parse_args()
     if args.method:
         return worker(args)
+    if args.encode:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        return encode_bench(args)
 
     import tempfile
 

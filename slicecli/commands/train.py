@@ -92,8 +92,14 @@ def _is_sliceloc_checkpoint(path) -> bool:
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
               help="Held-out split: R@1/5/10/1% of its queries against all tiles of the city ('none' to skip).")
-@click.option("--config", "config", type=click.Choice(["tiny", "paper"]), default="tiny", show_default=True,
-              help="Named config (tiny: pure torch, CPU; paper: Sample4Geo's convnext_base, documented, not runnable here).")
+@click.option("--val-city", "val_cities", multiple=True,
+              help="Validate on this city (repeatable) instead of the training cities: one never trained on.")
+@click.option("--val-root", type=click.Path(file_okay=False), default=None,
+              help="Dataset root of --val-city (default: --root).")
+@click.option("--config", "config", type=click.Choice(["tiny", "polar-tiny", "paper"]), default="tiny", show_default=True,
+              help="Named config (tiny: pure torch, CPU; polar-tiny: the tile polar-resampled onto the panorama's "
+                   "azimuth grid, two backbones, layout-keeping head, CPU; paper: Sample4Geo's convnext_base, "
+                   "documented, not runnable here).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a setting, e.g. --set lr=0.001 --set gps_sampling=false --set limit=8.")
 @click.option("--epochs", type=int, required=True, help="Number of epochs (with --resume: the new total).")
@@ -103,7 +109,8 @@ def _is_sliceloc_checkpoint(path) -> bool:
 @click.option("--threads", type=int, default=None, help="CPU threads for torch (default: torch's).")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
 @layout_option
-def retrieval(root, cities, split, val_split, config, sets, epochs, out, resume, seed, threads, no_progress):
+def retrieval(root, cities, split, val_split, val_cities, val_root, config, sets, epochs, out, resume, seed, threads,
+              no_progress):
     """Train the retrieval encoder (Sample4Geo recipe); a checkpoint and a validation line per epoch.
 
     Use it with: slicecli retrieve --encoder learned --weights W.pt ..."""
@@ -118,7 +125,7 @@ def retrieval(root, cities, split, val_split, config, sets, epochs, out, resume,
     if not resume:
         overrides.setdefault("seed", seed)
     m = lr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
-                progress=not no_progress, console=con)
+                progress=not no_progress, console=con, val_root=val_root, val_cities=val_cities)
     val = m.get("val") or {}
     if val:
         con.print(f"final: val R@1 {val['R@1']:.2f}  R@5 {val['R@5']:.2f}  R@10 {val['R@10']:.2f}  "

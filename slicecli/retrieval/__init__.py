@@ -41,7 +41,8 @@ class RetrieveConf:
     """Settings of the retrieval stage.
 
     encoder:       polar | precomputed | sample4geo | learned
-    weights:       encoder weights (precomputed: a directory; sample4geo, learned: a checkpoint)
+    weights:       encoder weights (precomputed: a directory; sample4geo, learned: a checkpoint;
+                   "" = none, so a recipe's weights can be unset: --set retrieve.weights='""')
     encoder_opts:  encoder settings (polar: slicecli.retrieval.encoders.PolarSettings fields)
     index:         FAISS index file to reuse or create (with a JSON sidecar); None = in memory
     index_type:    flat (exact inner product) | ivf | hnsw
@@ -86,6 +87,8 @@ class RetrieveConf:
         unknown = sorted(set(d) - known)
         if unknown:
             raise SlicecliError(f"unknown retrieve setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        if d.get("weights") == "":
+            d["weights"] = None
         conf = cls(**d)
         from slicecli.config import check_types
 

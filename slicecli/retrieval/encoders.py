@@ -623,7 +623,7 @@ class LearnedEncoder(Encoder):
         return (f"learned:{c.name}:{c.backbone}:dim={self.dim}:ckpt-sha256={self._digest}:"
                 f"ground={c.pano_size[0]}x{c.pano_size[1]}:sat={c.tile_size}x{c.tile_size}")
 
-    def _encode(self, paths, size, desc):
+    def _encode(self, paths, size, desc, view):
         import torch
 
         from slicecli.retrieval import learned as lr
@@ -635,15 +635,15 @@ class LearnedEncoder(Encoder):
             for a in range(0, len(paths), self.batch_size):
                 chunk = paths[a:a + self.batch_size]
                 x = lr.to_tensor(np.stack([lr.resize_rgb(read_rgb(p), size) for p in chunk])).to(self.device)
-                out[a:a + len(chunk)] = self.model(x).float().cpu().numpy()
+                out[a:a + len(chunk)] = self.model(x, view).float().cpu().numpy()
                 adv(len(chunk))
         return l2_normalise(out, what="learned embeddings", path=self.path)
 
     def encode_queries(self, paths, ids=None):
-        return self._encode(paths, self.conf.pano_size, "learned: panoramas")
+        return self._encode(paths, self.conf.pano_size, "learned: panoramas", "pano")
 
     def encode_tiles(self, paths, ids=None):
-        return self._encode(paths, (self.conf.tile_size, self.conf.tile_size), "learned: tiles")
+        return self._encode(paths, (self.conf.tile_size, self.conf.tile_size), "learned: tiles", "tile")
 
 
 # --------------------------------------------------------------------------------------------

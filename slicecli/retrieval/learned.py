@@ -79,7 +79,19 @@ class RetrievalConf:
     batches of geographic neighbours, ``gps_neighbours`` nearest queries considered per seed;
     ``flip`` / ``rot90`` / ``jitter`` augmentations (jitter: +- relative brightness and
     contrast); ``val_every`` epochs between validations (the last epoch always validates);
-    ``limit`` / ``val_limit`` first N queries per city (quick runs); ``seed``.
+    ``limit`` / ``val_limit`` first N queries per city (quick runs); ``fit_limit`` the training-set
+    R@k (over-fitting check) on N evenly spaced training queries only (None = all); ``seed``.
+
+    Cross-view layout (the ``polar-tiny`` config; all off in ``tiny``): ``tile_polar`` resamples
+    the (resized) tile inside the network onto a ``pano_size`` polar grid aligned with the
+    north-aligned panorama column for column (:func:`polar_grid`, SAFA's transform);
+    ``polar_r_max`` the outermost radius as a fraction of the half tile; ``polar_rows`` ``linear``
+    (SAFA: radius linear in the row) or ``ground`` (row at elevation e samples the ground at
+    ``camera_height_m / tan|e|``, the panorama's own geometry below the horizon, mirrored above
+    it; ``tile_span_m`` the tile's side on the ground); ``shared`` one backbone
+    for both views (Sample4Geo) or one per view (SAFA); ``pool`` ``avg`` (global average: the
+    embedding forgets where things are) or ``flatten`` (the final feature map, azimuth by
+    azimuth, goes into the linear head: the layout is kept, as SAFA's spatial-aware pooling).
     """
 
     name: str = "tiny"
@@ -106,7 +118,15 @@ class RetrievalConf:
     val_every: int = 5  # a validation encodes every tile of the city: 4x an epoch of tiny training on SynthC
     limit: int | None = None
     val_limit: int | None = None
+    fit_limit: int | None = None
     seed: int = 0
+    tile_polar: bool = False
+    polar_r_max: float = 1.0
+    polar_rows: str = "linear"
+    tile_span_m: float = 70.4
+    camera_height_m: float = 2.5
+    shared: bool = True
+    pool: str = "avg"
 
     def __post_init__(self):
         self.pano_size = tuple(int(v) for v in self.pano_size)
@@ -124,6 +144,17 @@ class RetrievalConf:
             raise SlicecliError("retrieval: epochs >= 1, batch_size >= 2, dim >= 1, val_every >= 1 required")
         if not 0 <= self.label_smoothing < 1:
             raise SlicecliError(f"retrieval: label_smoothing must be in [0, 1), got {self.label_smoothing}")
+        if self.pool not in ("avg", "flatten"):
+            raise SlicecliError(f"retrieval: pool must be avg or flatten, got {self.pool!r}")
+        if self.polar_rows not in ("linear", "ground"):
+            raise SlicecliError(f"retrieval: polar_rows must be linear or ground, got {self.polar_rows!r}")
+        if self.tile_span_m <= 0 or self.camera_height_m <= 0:
+            raise SlicecliError("retrieval: tile_span_m and camera_height_m must be > 0")
+        if not 0 < self.polar_r_max <= 1.5:
+            raise SlicecliError(f"retrieval: polar_r_max must be in (0, 1.5], got {self.polar_r_max}")
+        if self.pool == "flatten" and not self.tile_polar and self.pano_size != (self.tile_size,) * 2:
+            raise SlicecliError("retrieval: pool=flatten needs both views the same size (tile_polar=true, or a "
+                                "square pano_size equal to tile_size)")
 
     @classmethod
     def from_dict(cls, d: dict):
@@ -141,6 +172,12 @@ class RetrievalConf:
 
 CONFIGS = {
     "tiny": {},
+    # SAFA-style layout on the tiny backbone: the tile polar-resampled onto the panorama's grid,
+    # one backbone per view, the azimuth layout kept in the head (model card retrieval_polar_tiny.md)
+    "polar-tiny": {"pano_size": (64, 256), "tile_size": 128, "tile_polar": True, "shared": False, "pool": "flatten",
+                   "widths": (16, 32, 64), "depths": (1, 1, 1), "dim": 256, "epochs": 12, "batch_size": 64,
+                   "lr": 1e-3, "warmup_epochs": 1, "gps_sampling": True, "gps_neighbours": 64, "val_every": 2,
+                   "fit_limit": 400},
     # Sample4Geo on VIGOR (SPEC 5.5, the paper's retrieval stage); documented, not runnable here.
     "paper": {"backbone": "convnext_base", "pano_size": (384, 768), "tile_size": 384, "dim": 1024,
               "epochs": 40, "batch_size": 128, "lr": 1e-4, "weight_decay": 0.01, "warmup_epochs": 1,
@@ -201,14 +238,11 @@ def _build_classes():
             y = self.norm2(self.conv2(y))
             return self.act(y + (x if self.skip is None else self.skip(x)))
 
-    class RetrievalNet(nn.Module):
-        """Shared backbone for panoramas (B, 3, H, W) and tiles (B, 3, T, T): ImageNet-normalised
-        RGB float32 -> (B, dim) L2-normalised embeddings. ``logit_scale``: the InfoNCE inverse
-        temperature (log), a parameter as in CLIP / Sample4Geo."""
+    class Backbone(nn.Module):
+        """Stride-4 stem, residual stages (each after the first halves the resolution)."""
 
-        def __init__(self, conf: RetrievalConf):
+        def __init__(self, conf):
             super().__init__()
-            self.conf = conf
             g = conf.groups
             w0 = conf.widths[0]
             # stride-4 stem: the images are small, the first stage works at 1/4 resolution
@@ -221,12 +255,62 @@ def _build_classes():
                 stages.append(nn.Sequential(*blocks))
                 cin = w
             self.stages = nn.Sequential(*stages)
+
+        def forward(self, x):
+            return self.stages(self.stem(x))
+
+    class RetrievalNet(nn.Module):
+        """Backbone(s) for panoramas (B, 3, H, W) and tiles (B, 3, T, T): ImageNet-normalised
+        RGB float32 -> (B, dim) L2-normalised embeddings; ``forward(x, view)`` with ``view``
+        ``"pano"`` or ``"tile"`` (the ``tiny`` config treats both alike). ``logit_scale``: the
+        InfoNCE inverse temperature (log), a parameter as in CLIP / Sample4Geo.
+
+        With ``tile_polar`` a tile is first resampled (bilinear, :func:`polar_grid`) onto the
+        panorama's (H, W) azimuth grid; with ``shared=False`` tiles go through a second backbone
+        (``tile_backbone``); with ``pool="flatten"`` the final (C, h, w) feature map is flattened
+        into the head instead of averaged."""
+
+        def __init__(self, conf: RetrievalConf):
+            super().__init__()
+            self.conf = conf
+            self._legacy = conf.shared and not conf.tile_polar and conf.pool == "avg"
+            if self._legacy:  # the original tiny layout, parameter for parameter (shipped checkpoints)
+                bb = Backbone(conf)
+                self.stem, self.stages = bb.stem, bb.stages
+            else:
+                self.backbone = Backbone(conf)
+                if not conf.shared:
+                    self.tile_backbone = Backbone(conf)
+            if conf.tile_polar:
+                self.register_buffer("polar_grid", torch.from_numpy(polar_grid(conf)[None]), persistent=False)
+            cin = conf.widths[-1]
+            if conf.pool == "flatten":
+                with torch.no_grad():
+                    h, w = self._features(torch.zeros(1, 3, *conf.pano_size), "pano").shape[2:]
+                cin *= int(h) * int(w)
             self.head = nn.Linear(cin, conf.dim)
             self.logit_scale = nn.Parameter(torch.tensor(float(conf.logit_scale_init)))
 
-        def forward(self, x):
-            f = self.stages(self.stem(x))
-            return torch.nn.functional.normalize(self.head(f.mean(dim=(2, 3))), dim=-1)
+        def _features(self, x, view):
+            if self._legacy:
+                return self.stages(self.stem(x))
+            if view == "tile" and not self.conf.shared:
+                return self.tile_backbone(x)
+            return self.backbone(x)
+
+        def polar(self, x):
+            """(B, 3, T, T) tiles -> (B, 3, H, W) polar images (:func:`polar_grid`)."""
+            g = self.polar_grid.expand(len(x), -1, -1, -1)
+            return torch.nn.functional.grid_sample(x, g, mode="bilinear", padding_mode="border", align_corners=False)
+
+        def forward(self, x, view: str = "pano"):
+            if view not in ("pano", "tile"):
+                raise ValueError(f"view must be pano or tile, got {view!r}")
+            if view == "tile" and self.conf.tile_polar:
+                x = self.polar(x)
+            f = self._features(x, view)
+            f = f.flatten(1) if self.conf.pool == "flatten" else f.mean(dim=(2, 3))
+            return torch.nn.functional.normalize(self.head(f), dim=-1)
 
     return RetrievalNet
 
@@ -239,6 +323,42 @@ def RetrievalNet(conf: RetrievalConf):  # noqa: N802 - a factory that looks like
     if "net" not in _CLASSES:
         _CLASSES["net"] = _build_classes()
     return _CLASSES["net"](conf)
+
+
+def polar_pixels(conf: RetrievalConf) -> tuple:
+    """(x, y) px of the tile sample behind each cell of the (H, W) = ``pano_size`` polar grid,
+    in the resized ``tile_size`` px tile (continuous coordinates, pixel k spans [k, k+1), x east,
+    y south, the tile centre at T/2).
+
+    Column j looks at azimuth ``a_j = 360 (j + 0.5 - W/2) / W`` deg clockwise from north (the
+    panorama's convention: its centre column looks north); row i (0 = top) lies at ground radius
+    ``r_i = R (1 - (i + 0.5) / H)`` px with ``R = polar_r_max * T / 2``: the top row is the
+    outermost ring (towards the panorama's horizon), the bottom row the tile centre (the ground
+    under the camera), as SAFA's polar transform. ``x = T/2 + r sin a``, ``y = T/2 - r cos a``.
+    With ``polar_rows="ground"`` row i (elevation ``e_i = 90 - 180 (i + 0.5) / H`` deg, as the
+    panorama's rows) lies at ``r_i = min(R, h / tan|e_i| * T / tile_span_m)`` px (h = camera
+    height): where the panorama sees the ground at that radius (rows above the horizon mirror
+    those below it: a facade's foot stands where its roof begins)."""
+    H, W = conf.pano_size
+    T = float(conf.tile_size)
+    R = conf.polar_r_max * T / 2.0
+    if conf.polar_rows == "ground":
+        e = np.radians(np.abs(90.0 - 180.0 * (np.arange(H) + 0.5) / H))
+        r = np.minimum(R, conf.camera_height_m / np.maximum(np.tan(e), 1e-9) * T / conf.tile_span_m)
+    else:
+        r = R * (1.0 - (np.arange(H) + 0.5) / H)
+    a = np.radians(360.0 * (np.arange(W) + 0.5 - W / 2.0) / W)
+    x = T / 2.0 + r[:, None] * np.sin(a)[None, :]
+    y = T / 2.0 - r[:, None] * np.cos(a)[None, :]
+    return x, y
+
+
+def polar_grid(conf: RetrievalConf) -> np.ndarray:
+    """(H, W, 2) float32 ``grid_sample`` grid (align_corners=False: -1 and 1 are the tile's outer
+    edges) of :func:`polar_pixels`."""
+    x, y = polar_pixels(conf)
+    T = float(conf.tile_size)
+    return np.stack([2.0 * x / T - 1.0, 2.0 * y / T - 1.0], axis=-1).astype(np.float32)
 
 
 def n_parameters(model) -> int:
@@ -390,21 +510,22 @@ def train_step(model, optimizer, panos, tiles, conf: RetrievalConf) -> float:
     """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    loss = symmetric_infonce(model(to_tensor(panos)), model(to_tensor(tiles)), model.logit_scale,
+    loss = symmetric_infonce(model(to_tensor(panos), "pano"), model(to_tensor(tiles), "tile"), model.logit_scale,
                              conf.label_smoothing)
     loss.backward()
     optimizer.step()
     return float(loss.detach())
 
 
-def embed(model, imgs: np.ndarray, batch_size: int = 64, advance=None) -> np.ndarray:
-    """(N, H, W, 3) uint8 -> (N, dim) float32 L2-normalised rows, in eval mode, batched."""
+def embed(model, imgs: np.ndarray, batch_size: int = 64, advance=None, view: str = "pano") -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, dim) float32 L2-normalised rows of ``view`` (pano | tile), in
+    eval mode, batched."""
     torch = _torch()
     model.eval()
     out = np.empty((len(imgs), model.conf.dim), np.float32)
     with torch.no_grad():
         for a in range(0, len(imgs), batch_size):
-            y = model(to_tensor(imgs[a:a + batch_size]))
+            y = model(to_tensor(imgs[a:a + batch_size]), view)
             out[a:a + len(y)] = y.numpy()
             if advance:
                 advance(len(y))
@@ -480,14 +601,23 @@ def build_data(root, cities, split, conf: RetrievalConf, *, limit=None, tile_cac
                          np.concatenate(tiles) if len(tiles) > 1 else tiles[0], offset, list(cities))
 
 
+def fit_subset(data: RetrievalData, n) -> RetrievalData:
+    """``n`` evenly spaced queries of ``data`` (all its tiles); ``data`` itself if n is None or >= its size."""
+    if n is None or n >= len(data.panos):
+        return data
+    idx = np.unique(np.linspace(0, len(data.panos) - 1, max(1, int(n))).round().astype(np.int64))
+    return RetrievalData(data.panos[idx], data.positive[idx], data.semi[idx], data.xy[idx],
+                         [data.query_ids[i] for i in idx], data.tiles, data.n_tiles, list(data.cities))
+
+
 def evaluate(model, data: RetrievalData, t_emb=None) -> tuple:
     """(metrics, tile embeddings): R@1/5/10/1% and hit rate (percent) of ``data``'s queries
     against all its tiles, as :mod:`slicecli.retrieval.metrics` computes them."""
     from slicecli.retrieval.metrics import positive_ranks, recall_metrics
 
     if t_emb is None:
-        t_emb = embed(model, data.tiles)
-    q_emb = embed(model, data.panos)
+        t_emb = embed(model, data.tiles, view="tile")
+    q_emb = embed(model, data.panos, view="pano")
     rank, rank_hit = positive_ranks(q_emb, t_emb, data.positive, data.semi)
     m = recall_metrics(rank, rank_hit, len(t_emb))
     m["median_rank"] = float(np.median(rank))
@@ -533,8 +663,11 @@ def file_digest(path) -> str:
 # training
 
 def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resume=False, threads=None,
-         progress=True, console=None) -> dict:
+         progress=True, console=None, val_root=None, val_cities=None) -> dict:
     """Train (or continue) the retrieval encoder; returns the last epoch's metrics.
+
+    Validation runs on ``val_split`` of the training ``cities``, or, with ``val_cities``, of
+    those cities under ``val_root`` (default ``root``): a city the model never trains on.
 
     With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
     from slicecli.learned.checkpoint import read_checkpoint
@@ -560,9 +693,12 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
         start_epoch = 0
     set_deterministic(conf.seed, threads)
     root = Path(root)
-    for city in cities:
-        if not (root / city).is_dir():
-            raise SlicecliError(f"no city directory {city}", path=root)
+    val_root = Path(val_root) if val_root else root
+    val_cities = list(val_cities or [])
+    for r, cs in ((root, cities), (val_root, val_cities)):
+        for city in cs:
+            if not (r / city).is_dir():
+                raise SlicecliError(f"no city directory {city}", path=r)
     make_model(conf)  # refuses a non-runnable config before minutes of image decoding
     from rich.console import Console
 
@@ -572,12 +708,16 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
     train = build_data(root, cities, split, conf, limit=conf.limit, tile_cache=cache, progress=progress)
     val = None
     if val_split and str(val_split).lower() != "none":
-        val = build_data(root, cities, val_split, conf, limit=conf.val_limit, tile_cache=cache, progress=progress)
+        if val_cities:
+            val = build_data(val_root, val_cities, val_split, conf, limit=conf.val_limit, progress=progress)
+        else:
+            val = build_data(root, cities, val_split, conf, limit=conf.val_limit, tile_cache=cache, progress=progress)
     con.print(f"loaded {len(train.panos)} training panoramas, {len(val.panos) if val else 0} validation panoramas, "
               f"{train.n_tiles} tiles in {time.perf_counter() - t_load:.0f} s")
 
     config_d = {"kind": KIND, "model": conf.to_dict(),
                 "data": {"root": str(root), "cities": list(cities), "split": split, "val_split": val_split,
+                         **({"val_root": str(val_root), "val_cities": val_cities} if val_cities else {}),
                          "panoramas": len(train.panos), "val_panoramas": len(val.panos) if val else 0,
                          "tiles": int(train.n_tiles)}}
     return fit(conf, train, val, out, ckpt=ckpt, start_epoch=start_epoch, config_d=config_d, progress=progress,
@@ -640,7 +780,7 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
             val_m, fit_m = {}, {}
             if val is not None and ((epoch + 1) % conf.val_every == 0 or epoch + 1 == conf.epochs):
                 val_m, t_emb = evaluate(model, val)
-                fit_m, _ = evaluate(model, train, t_emb if train.tiles is val.tiles else None)
+                fit_m, _ = evaluate(model, fit_subset(train, conf.fit_limit), t_emb if train.tiles is val.tiles else None)
             metrics = {"epoch": epoch, "train": {**train_m, **{f"fit_{k}": v for k, v in fit_m.items()}},
                        "val": val_m, "seconds": time.perf_counter() - t0, "parameters": n_parameters(model)}
             line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"

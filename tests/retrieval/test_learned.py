@@ -217,15 +217,20 @@ LINE = re.compile(r"REFERENCE: city (\w+), split (\w+): R@1 ([0-9.]+) R@5 ([0-9.
                   r"R@1% ([0-9.]+) \((\d+) queries x (\d+) tiles\)")
 
 
-def test_shipped_weights_reproduce_the_model_card(capsys, tmp_path):
-    if not WEIGHTS.exists():
-        pytest.skip("no shipped retrieval model")
-    assert CARD.exists() and WEIGHTS.stat().st_size <= 5e6
-    m = LINE.search(CARD.read_text())
+SHIPPED = [(WEIGHTS, CARD), (REPO / "sample_data" / "models" / "retrieval_polar_tiny.pt",
+                             REPO / "sample_data" / "models" / "retrieval_polar_tiny.md")]
+
+
+@pytest.mark.parametrize("weights,card", SHIPPED, ids=[w.stem for w, _ in SHIPPED])
+def test_shipped_weights_reproduce_the_model_card(capsys, tmp_path, weights, card):
+    if not weights.exists():
+        pytest.skip(f"no shipped retrieval model {weights.name}")
+    assert card.exists() and weights.stat().st_size <= 5e6
+    m = LINE.search(card.read_text())
     assert m, "model card lacks its REFERENCE line"
     out = tmp_path / "ret.csv"
     code, _, err = run_cli(capsys, "retrieve", "--root", ROOT, "--city", m.group(1), "--split", m.group(2),
-                           "--encoder", "learned", "--weights", WEIGHTS, "--encoder-opt", "threads=1",
+                           "--encoder", "learned", "--weights", weights, "--encoder-opt", "threads=1",
                            "--topk", 12, "--out", out, "--no-progress")
     assert code == 0, err
     got = json.loads((tmp_path / "ret.metrics.json").read_text())

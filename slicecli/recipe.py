@@ -107,6 +107,28 @@ def load(path, sets=()) -> dict:
     return recipe
 
 
+def file_digests(paths) -> dict:
+    """{path: SHA-256 prefix} of the files among ``paths`` (models, null models, pose or GPS
+    files a stage reads; a folder: its files in order): part of a stage's settings, so a model
+    replaced under the same name makes a new stage instead of a stale skip."""
+    out = {}
+    for p in paths:
+        if not isinstance(p, str) or not p:
+            continue
+        path = Path(p)
+        files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path] if path.is_file() else []
+        if not files:
+            continue
+        h = hashlib.sha256()
+        for f in files:
+            h.update(f.name.encode())
+            with open(f, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        out[str(p)] = h.hexdigest()[:16]
+    return out
+
+
 def _digest(settings) -> str:
     return hashlib.sha1(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
@@ -361,6 +383,9 @@ class Runner:
 
             rc = self._retrieve_conf()
             rs = {k: v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
+            files = file_digests([rc.weights, rc.gps_csv])
+            if files:  # a model replaced under the same name is another stage
+                rs = {**rs, "files": files}
             ret = self.out / f"retrieve-{rc.encoder}-k{rc.topk}-{self._digest([rs, str(root), city, str(split)])}.csv"
             self._stage("retrieve", {"conf": rs, "root": str(root), "city": city, "split": str(split)}, ret,
                         lambda: retrieve_main(rc, root, city, split, ret))
@@ -375,6 +400,10 @@ class Runner:
             settings = {"conf": {kk: v for kk, v in vars(conf).items() if kk not in NOT_IN_NAMES},
                         "root": str(root), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
                         "topk": k}
+            est = conf.estimator_conf or {}
+            files = file_digests([est.get("weights"), est.get("single_weights"), est.get("path"), conf.null])
+            if files:
+                settings["files"] = files
             out = self.out / f"loc-{conf.estimator}-n{conf.slices}-rot{conf.rotation_noise:g}-{kind}-{self._digest(settings)}.csv"
             return self._stage(f"localize ({kind})", settings, out,
                                lambda: loc_run(conf, root, city, split, out, pairs=pairs, topk=k, console=self.con))

@@ -185,3 +185,24 @@ def test_localize_resume_refuses_while_another_localize_writes(tmp_path, capsys)
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_a_model_replaced_under_the_same_name_is_a_new_stage(tmp_path, capsys):
+    """Stage names and records hold the digest of the files a stage reads (here the null model):
+    replacing the file in place reruns the stage instead of skipping it with stale results."""
+    null = tmp_path / "null.json"
+    null.write_text((Path(__file__).resolve().parents[1] / "slicecli" / "data" / "null_default.json").read_text())
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+            "--set", "random.enabled=false", "--no-print-report", "--set", f'localize.null="{null}"']
+    out = tmp_path / "s"
+    assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)[0] == 0
+    first = sorted(p.name for p in out.glob("loc-*.csv"))
+    assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)[0] == 0
+    assert sorted(p.name for p in out.glob("loc-*.csv")) == first  # unchanged file: skipped, same names
+    m = json.loads(null.read_text())
+    m["description"] = "edited"
+    null.write_text(json.dumps(m))
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
+    assert code == 0, err
+    now = sorted(p.name for p in out.glob("loc-*.csv"))
+    assert len(now) == 2 * len(first) and set(first) < set(now)

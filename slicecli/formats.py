@@ -250,3 +250,14 @@ def load_npy(path, kind: str = ".npy array") -> np.ndarray:
     except Exception as exc:  # noqa: BLE001 (numpy's header parser raises anything)
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise SlicecliError(f"not a readable {kind} ({msg[:80]})", path=path) from None
+
+
+def file_digest(path) -> str:
+    """SHA-256 of a file's bytes, first 16 hex digits (read in 1 MiB blocks)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]

@@ -196,14 +196,9 @@ def process_batch(state, tasks):
         else:
             results = [est.run(it, single_shot=conf.single_shot) for it in items]
     except SlicecliError as exc:
-        # one bad pair must not sink the chunk: retry one by one to find it (a chunk of one is
-        # that pair's error record, which --skip-bad skips and otherwise stops the run)
-        results = [exc] if len(ready) == 1 else []
-        for it in items if len(ready) > 1 else ():
-            try:
-                results.append(est.run(it, single_shot=conf.single_shot))
-            except SlicecliError as exc:
-                results.append(exc)
+        # a chunk of one: that pair's error record (--skip-bad skips it, else it stops the run);
+        # a bigger chunk must not sink for one bad pair: run it one by one to find it
+        results = [exc] if len(items) == 1 else [_run_one(est, it, conf) for it in items]
     share = (time.perf_counter() - t_est) / len(ready)  # the estimator's time, shared evenly
     for (k, (item, rec, prep_s)), res in zip(ready, results):
         if isinstance(res, SlicecliError):
@@ -211,6 +206,13 @@ def process_batch(state, tasks):
             continue
         out[k] = _finish(rec, *res, prep_s + share)
     return out
+
+
+def _run_one(est, item, conf):
+    try:
+        return est.run(item, single_shot=conf.single_shot)
+    except SlicecliError as exc:
+        return exc
 
 
 def _prepare(task, conf, est, info):

@@ -111,21 +111,19 @@ def file_digests(paths) -> dict:
     """{path: SHA-256 prefix} of the files among ``paths`` (models, null models, pose or GPS
     files a stage reads; a folder: its files in order): part of a stage's settings, so a model
     replaced under the same name makes a new stage instead of a stale skip."""
+    from slicecli.formats import file_digest
+
     out = {}
     for p in paths:
         if not isinstance(p, str) or not p:
             continue
         path = Path(p)
         files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path] if path.is_file() else []
-        if not files:
-            continue
-        h = hashlib.sha256()
-        for f in files:
-            h.update(f.name.encode())
-            with open(f, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(block)
-        out[str(p)] = h.hexdigest()[:16]
+        if len(files) == 1 and files[0] == path:
+            out[str(p)] = file_digest(path)
+        elif files:
+            out[str(p)] = hashlib.sha256("".join(f"{f.relative_to(path)}:{file_digest(f)}\n"
+                                                 for f in files).encode()).hexdigest()[:16]
     return out
 
 

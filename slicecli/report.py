@@ -201,6 +201,15 @@ def _fast_frame(path: Path, usecols=None):
     return df
 
 
+def _floats(col):
+    """(float Series, bool Series of cells that are not numbers) of a column of strings; empty
+    cells and "nan" are NaN, not errors."""
+    import pandas as pd
+
+    vals = pd.to_numeric(col, errors="coerce")
+    return vals.astype(float), vals.isna() & ~col.str.lower().isin(["", "nan"])
+
+
 def read_table(path, kind: str, required=(), numeric=(), optional=False, usecols=None):
     """A CSV as a DataFrame of strings (numeric columns as float); one-line errors naming the file.
 
@@ -221,11 +230,11 @@ def read_table(path, kind: str, required=(), numeric=(), optional=False, usecols
         if df is not None and all(c in df.columns for c in required):
             for c in numeric:
                 if c in df.columns:
-                    vals = pd.to_numeric(df[c], errors="coerce")
-                    if (vals.isna() & ~df[c].str.lower().isin(["", "nan"])).any():
+                    vals, bad = _floats(df[c])
+                    if bad.any():
                         df = None  # the checking reader names the line
                         break
-                    df[c] = vals.astype(float)
+                    df[c] = vals
             if df is not None:
                 df.attrs["path"] = path
                 return df
@@ -250,12 +259,11 @@ def read_table(path, kind: str, required=(), numeric=(), optional=False, usecols
     for c in numeric:
         if c not in df.columns:
             continue
-        vals = pd.to_numeric(df[c], errors="coerce")
-        bad = vals.isna() & ~df[c].str.lower().isin(["", "nan"])
+        vals, bad = _floats(df[c])
         if bad.any():
             i = int(np.flatnonzero(bad.to_numpy())[0])
             raise SlicecliError(f"column {c} is not a number ({df[c].iloc[i]!r})", path=path, line=lines[i])
-        df[c] = vals.astype(float)
+        df[c] = vals
     df.attrs["path"] = path
     return df
 
@@ -804,11 +812,11 @@ def slice_thetas(path, loc):
                             "" in df["query_id"].cat.categories:
                         parts = None  # a short row, a comma-only line: the checking reader's job
                         break
-                    vals = pd.to_numeric(df["theta"], errors="coerce")
-                    if (vals.isna() & ~df["theta"].str.lower().isin(["", "nan"])).any():
+                    vals, bad = _floats(df["theta"])
+                    if bad.any():
                         parts = None  # the checking reader names the line
                         break
-                    df["theta"] = vals.astype(float)
+                    df["theta"] = vals
                     parts.append(_theta_parts(df, wrong_keys))
             except (ValueError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError):
                 parts = None

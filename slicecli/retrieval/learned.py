@@ -46,7 +46,6 @@ by the ``sample4geo`` encoder.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -55,6 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.formats import file_digest  # noqa: F401 - checkpoint digests (LearnedEncoder, trainer)
 
 KIND = "retrieval"
 MEAN = (0.485, 0.456, 0.406)  # ImageNet RGB, as Sample4Geo normalises
@@ -651,12 +651,6 @@ def load_retrieval_model(path, map_location="cpu"):
     return model, obj
 
 
-def file_digest(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
 
 
 # --------------------------------------------------------------------------------------------

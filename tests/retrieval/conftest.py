@@ -5,6 +5,17 @@ import numpy as np
 import pytest
 
 
+@pytest.fixture
+def one_torch_thread():
+    """torch on one thread for the test (the learned-encoder tests compare exact values)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def make_tiny_vigor(root, *, side=4, n_queries=6, tile=64, mpp=1.0, seed=0, city="Tiny"):
     """``side x side`` tiles spaced half a tile apart, ``n_queries`` panoramas each at the centre
     of a tile (positive) with three neighbours as semi-positives. Returns a dict of facts."""

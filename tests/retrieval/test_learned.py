@@ -23,12 +23,7 @@ SMALL = {"pano_size": [32, 64], "tile_size": 32, "widths": [8, 16], "depths": [1
 SETS = [a for k, v in SMALL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _model(**kw):

@@ -16,12 +16,7 @@ SMALL = {"pano_size": [16, 64], "tile_size": 32, "widths": [8, 16], "depths": [1
          "jitter": 0.0}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _conf(**kw):

@@ -444,21 +444,49 @@ def symmetric_infonce(q, t, logit_scale, label_smoothing: float = 0.1):
                   + F.cross_entropy(logits.T, target, label_smoothing=label_smoothing))
 
 
-def make_batches(n: int, batch_size: int, rng, *, positives=None, xy=None, neighbours: int = 0) -> list:
+NEAR_BLOCK = 512  # query rows per block of the neighbour search: (512, n) float64 distances
+
+
+def gps_neighbours(xy: np.ndarray, k: int, block: int = NEAR_BLOCK) -> np.ndarray:
+    """(n, min(k, n - 1)) int64: row i lists the queries nearest to query i (``xy`` (n, 2), m),
+    nearest first, ties in index order, the first of the sorted row (query i itself) left out:
+    exactly ``np.argsort(D, axis=1, kind="stable")[:, 1:k + 1]`` of the full (n, n) distance
+    matrix D, but in row blocks (memory O(block n), not O(n^2): 40 cities of 600 queries need 18 GB
+    densely) and selecting the k + 1 smallest per row instead of sorting whole rows."""
+    xy = np.asarray(xy, np.float64)
+    if not np.isfinite(xy).all():
+        raise SlicecliError("a query position is not finite (GPS sampling needs every query's lat/lon)")
+    n = len(xy)
+    m = min(int(k), n - 1) + 1  # the k nearest plus the row's first entry (itself)
+    out = np.empty((n, m - 1), np.int64)
+    for a in range(0, n, block):
+        b = min(n, a + block)
+        d = np.hypot(xy[a:b, None, 0] - xy[None, :, 0], xy[a:b, None, 1] - xy[None, :, 1])
+        # the m-th smallest distance per row; every entry up to it (ties included) is a candidate
+        thr = np.partition(d, m - 1, axis=1)[:, m - 1] if m < n else d.max(axis=1)
+        rows, cols = np.nonzero(d <= thr[:, None])
+        order = np.lexsort((cols, d[rows, cols], rows))  # by row, then distance, then index (= stable)
+        rows, cols = rows[order], cols[order]
+        start = np.searchsorted(rows, np.arange(b - a))
+        out[a:b] = cols[start[:, None] + np.arange(1, m)]
+    return out
+
+
+def make_batches(n: int, batch_size: int, rng, *, positives=None, xy=None, neighbours: int = 0,
+                 near: np.ndarray | None = None) -> list:
     """Index batches of one epoch, each of >= 2 queries (a single leftover query is dropped:
     InfoNCE needs a negative).
 
     positives: (n,) positive-tile ids; two queries with the same positive never share a batch.
     xy: (n, 2) local metric positions (m); with ``neighbours`` > 0 (GPS sampling) a batch is
     filled from a random unused seed query's ``neighbours`` nearest unused queries before the
-    next seed is drawn.
+    next seed is drawn. ``near``: those neighbours already computed (:func:`gps_neighbours`; they
+    do not change between epochs).
     """
     order = [int(i) for i in rng.permutation(n)]
     pos = np.arange(n) if positives is None else np.asarray(positives)
-    near = None
-    if xy is not None and neighbours > 0:
-        d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
-        near = np.argsort(d, axis=1, kind="stable")[:, 1:neighbours + 1]
+    if near is None and xy is not None and neighbours > 0:
+        near = gps_neighbours(xy, neighbours)
     used = np.zeros(n, bool)
     batches, cur, cur_pos = [], [], set()
 
@@ -745,9 +773,9 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
     metrics = (ckpt or {}).get("metrics") or {}
     if start_epoch >= conf.epochs:
         return metrics
+    near = gps_neighbours(train.xy, conf.gps_neighbours) if conf.gps_sampling and conf.gps_neighbours > 0 else None
     steps = len(make_batches(len(train.panos), conf.batch_size, np.random.default_rng([conf.seed, 0]),
-                             positives=train.positive,
-                             xy=train.xy if conf.gps_sampling else None, neighbours=conf.gps_neighbours))
+                             positives=train.positive, near=near))
     bar, _ = training_progress(progress, con)
     try:
         if bar:
@@ -756,8 +784,7 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
         for epoch in range(start_epoch, conf.epochs):
             t0 = time.perf_counter()
             rng = np.random.default_rng([int(conf.seed), epoch])
-            batches = make_batches(len(train.panos), conf.batch_size, rng, positives=train.positive,
-                                   xy=train.xy if conf.gps_sampling else None, neighbours=conf.gps_neighbours)
+            batches = make_batches(len(train.panos), conf.batch_size, rng, positives=train.positive, near=near)
             losses = []
             for s, idx in enumerate(batches):
                 for gr in optimizer.param_groups:

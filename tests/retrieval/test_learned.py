@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
 
@@ -112,6 +114,22 @@ def test_gps_batches_are_neighbours_without_duplicate_positives():
     spread = np.mean([np.ptp(xy[bb], axis=0).max() for bb in b[:4]])
     rand = L.make_batches(50, 8, np.random.default_rng(1), positives=pos)
     assert spread < np.mean([np.ptp(xy[bb], axis=0).max() for bb in rand[:4]])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 40), st.integers(1, 12), st.integers(1, 9), st.integers(0, 2**32 - 1))
+def test_gps_neighbours_equal_the_dense_stable_argsort(n, k, block, seed):
+    # positions on a coarse grid: equal distances and repeated positions (ties) are common
+    xy = np.random.default_rng(seed).integers(0, 4, (n, 2)).astype(np.float64) * 7.5
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    want = np.argsort(d, axis=1, kind="stable")[:, 1:k + 1]
+    got = L.gps_neighbours(xy, k, block=block)
+    assert got.dtype == np.int64 and np.array_equal(got, want)
+
+
+def test_gps_neighbours_refuse_a_missing_position():
+    with pytest.raises(SlicecliError, match="not finite"):
+        L.gps_neighbours(np.array([[0.0, 0.0], [np.nan, 1.0], [2.0, 2.0]]), 1)
 
 
 def test_unknown_setting_and_paper_config_are_one_line_errors():

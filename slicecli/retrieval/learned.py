@@ -457,7 +457,7 @@ def gps_neighbours(xy: np.ndarray, k: int, block: int = NEAR_BLOCK) -> np.ndarra
     if not np.isfinite(xy).all():
         raise SlicecliError("a query position is not finite (GPS sampling needs every query's lat/lon)")
     n = len(xy)
-    m = min(int(k), n - 1) + 1  # the k nearest plus the row's first entry (itself)
+    m = max(min(int(k), n - 1), 0) + 1  # the k nearest plus the row's first entry (itself)
     out = np.empty((n, m - 1), np.int64)
     for a in range(0, n, block):
         b = min(n, a + block)

@@ -117,7 +117,7 @@ def test_gps_batches_are_neighbours_without_duplicate_positives():
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.integers(2, 40), st.integers(1, 12), st.integers(1, 9), st.integers(0, 2**32 - 1))
+@given(st.integers(0, 40), st.integers(0, 12), st.integers(1, 9), st.integers(0, 2**32 - 1))
 def test_gps_neighbours_equal_the_dense_stable_argsort(n, k, block, seed):
     # positions on a coarse grid: equal distances and repeated positions (ties) are common
     xy = np.random.default_rng(seed).integers(0, 4, (n, 2)).astype(np.float64) * 7.5

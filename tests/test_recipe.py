@@ -206,3 +206,12 @@ def test_a_model_replaced_under_the_same_name_is_a_new_stage(tmp_path, capsys):
     assert code == 0, err
     now = sorted(p.name for p in out.glob("loc-*.csv"))
     assert len(now) == 2 * len(first) and set(first) < set(now)
+
+
+def test_printed_report_names_each_plot_file_and_keeps_the_tables(tmp_path):
+    from slicecli.commands.run import terminal_report
+
+    text = "## Plots\n\n![lg NFA vs error](nfa_vs_error.png)\n\n| a | b |\n|---|---|\n| 1 | ![x](y) |\n"
+    out = terminal_report(text, tmp_path / "rep")
+    assert out.splitlines() == ["## Plots", "", f"- lg NFA vs error: {tmp_path / 'rep' / 'nfa_vs_error.png'}", "",
+                                "| a | b |", "|---|---|", "| 1 | ![x](y) |"]

@@ -22,6 +22,17 @@ def run(recipe, out, sets, print_report):
     rdir = main(recipe, out, sets, console=con)
     con.print(f"report: {Path(rdir) / 'report.md'}")
     if print_report:
-        text = (Path(rdir) / "report.md").read_text()
-        # the markdown as it is (wide tables stay readable), without the pictures
-        click.echo("\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("![")))
+        click.echo(terminal_report((Path(rdir) / "report.md").read_text(), Path(rdir)))
+
+
+def terminal_report(text: str, rdir) -> str:
+    """report.md as printed: the markdown as it is (wide tables stay readable), each picture as
+    the path of its file (a terminal cannot show it)."""
+    import re
+
+    pic = re.compile(r"^\s*!\[(?P<alt>[^\]]*)\]\((?P<src>[^)]+)\)\s*$")
+    lines = []
+    for ln in text.splitlines():
+        m = pic.match(ln)
+        lines.append(f"- {m['alt']}: {rdir / m['src']}" if m else ln)
+    return "\n".join(lines)

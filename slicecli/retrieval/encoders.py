@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.formats import file_digest
 
 
 @dataclass
@@ -616,7 +617,7 @@ class LearnedEncoder(Encoder):
         self.conf = self.model.conf
         self.dim = int(self.conf.dim)
         self.batch_size = max(1, int(batch_size))
-        self._digest = lr.file_digest(self.path)
+        self._digest = file_digest(self.path)
 
     def fingerprint(self) -> str:
         c = self.conf

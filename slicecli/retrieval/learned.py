@@ -54,7 +54,6 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
-from slicecli.formats import file_digest  # noqa: F401 - checkpoint digests (LearnedEncoder, trainer)
 
 KIND = "retrieval"
 MEAN = (0.485, 0.456, 0.406)  # ImageNet RGB, as Sample4Geo normalises
@@ -774,8 +773,10 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
     if start_epoch >= conf.epochs:
         return metrics
     near = gps_neighbours(train.xy, conf.gps_neighbours) if conf.gps_sampling and conf.gps_neighbours > 0 else None
-    steps = len(make_batches(len(train.panos), conf.batch_size, np.random.default_rng([conf.seed, 0]),
-                             positives=train.positive, near=near))
+    # epoch 0's batches (its RNG is (seed, 0)) fix the steps per epoch of the learning-rate schedule
+    first = make_batches(len(train.panos), conf.batch_size, np.random.default_rng([int(conf.seed), 0]),
+                         positives=train.positive, near=near)
+    steps = len(first)
     bar, _ = training_progress(progress, con)
     try:
         if bar:
@@ -783,8 +784,9 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
             task = bar.add_task("train", total=(conf.epochs - start_epoch) * steps, info="")
         for epoch in range(start_epoch, conf.epochs):
             t0 = time.perf_counter()
-            rng = np.random.default_rng([int(conf.seed), epoch])
-            batches = make_batches(len(train.panos), conf.batch_size, rng, positives=train.positive, near=near)
+            batches = first if epoch == 0 else make_batches(
+                len(train.panos), conf.batch_size, np.random.default_rng([int(conf.seed), epoch]),
+                positives=train.positive, near=near)
             losses = []
             for s, idx in enumerate(batches):
                 for gr in optimizer.param_groups:

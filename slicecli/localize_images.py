@@ -501,14 +501,9 @@ def _auto_batch(conf) -> int:
     """Pairs per forward pass when --batch is not given: 8 on a GPU; 1 on the CPU, where the
     tiny net's convolutions are compute-bound and batching measured no gain
     (benchmarks/bench_learned.py)."""
-    dev = str((conf.estimator_conf or {}).get("device") or "auto")
-    if dev.startswith("cuda"):
-        return 8
-    if dev == "auto":
-        import torch
+    from slicecli.learned.runtime import resolve_device
 
-        return 8 if torch.cuda.is_available() else 1
-    return 1
+    return 8 if resolve_device((conf.estimator_conf or {}).get("device")).startswith("cuda") else 1
 
 
 def _map(chunks, conf_d, info_d, ex, progress, console, stats):

@@ -42,14 +42,9 @@ def from_net(xy, src: float, dst: float):
 
 def image_tensor(imgs):
     """(B, H, W, 3) uint8 BGR (OpenCV) -> (B, 3, H, W) float32 ImageNet-normalised RGB tensor."""
-    import torch
+    from slicecli.learned.runtime import imagenet_tensor
 
-    from slicecli.learned.model import MEAN, STD
-
-    x = torch.from_numpy(np.ascontiguousarray(np.asarray(imgs)[..., ::-1])).permute(0, 3, 1, 2).float().div_(255.0)
-    mean = torch.tensor(MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(STD).view(1, 3, 1, 1)
-    return (x - mean) / std
+    return imagenet_tensor(np.asarray(imgs)[..., ::-1])
 
 
 def rotated_tiles(tile, angles, T: int):

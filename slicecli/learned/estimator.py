@@ -27,9 +27,9 @@ from dataclasses import replace
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import runtime_settings
 
 KNOWN = ("weights", "config", "single_weights", "device", "threads", "precision")
-PRECISIONS = ("float32", "float64")
 
 
 def predict_slices(model, slices, tiles, device="cpu"):
@@ -62,22 +62,6 @@ def restore(xy_out, azimuth, angles, n: int, S: int, net):
     xy = np.stack([restore_points(rot[i], angles[i], S) for i in range(n)])
     heading = (np.asarray(azimuth) - np.asarray(angles) - 360.0 * np.arange(n) / n) % 360.0
     return xy, heading
-
-
-def runtime_settings(d: dict, what: str):
-    """The torch runtime settings every learned estimator takes: ``(device, dtype)`` from
-    ``device`` (auto = CUDA when available), ``precision`` (float32 | float64); ``threads`` sets
-    torch's CPU threads."""
-    import torch
-
-    dev = str(d.get("device") or "auto")
-    device = ("cuda" if torch.cuda.is_available() else "cpu") if dev == "auto" else dev
-    if d.get("threads"):
-        torch.set_num_threads(int(d["threads"]))
-    precision = str(d.get("precision") or "float32")
-    if precision not in PRECISIONS:
-        raise SlicecliError(f"{what} precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    return device, (torch.float64 if precision == "float64" else torch.float32)
 
 
 class LearnedSliceEstimator:

@@ -35,8 +35,6 @@ import torch.nn.functional as F
 from slicecli.errors import SlicecliError
 
 # ImageNet statistics: EfficientNet-B0 weights expect them; tiny uses the same input.
-MEAN = (0.485, 0.456, 0.406)
-STD = (0.229, 0.224, 0.225)
 
 
 @dataclass(frozen=True)
@@ -309,5 +307,5 @@ def n_parameters(model) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-__all__ = ["SliceNetConf", "CONFIGS", "make_conf", "SliceNet", "decode", "MEAN", "STD", "MBConv", "TinyEncoder",
+__all__ = ["SliceNetConf", "CONFIGS", "make_conf", "SliceNet", "decode", "MBConv", "TinyEncoder",
            "EfficientNetEncoder", "n_parameters"]

@@ -32,9 +32,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import resolve_device
 
-MEAN = (0.485, 0.456, 0.406)  # ImageNet, as the public transforms
-STD = (0.229, 0.224, 0.225)
 SIZE = 512  # input side of both views and of the output fields (px)
 N_BINS = 16  # orientation bins of every matching level
 GROUND_CHANNELS = (16, 8, 4, 2, 1, 1)  # c_l of the six ground descriptor heads
@@ -222,6 +221,5 @@ def load_sliceloc(path, device=None) -> SliceLocNet:
     net = SliceLocNet()
     check_state_dict(net, sd, path, what="published Slice-Loc model (CVM_Slice_Loc)")
     net.load_state_dict(sd, strict=True)
-    if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = resolve_device(device)
     return net.to(device).eval()

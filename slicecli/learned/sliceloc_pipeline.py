@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import imagenet_tensor, runtime_settings
 from slicecli.slicing import SliceConf
 
 SLICING = SliceConf(n=12, hfov=90.0, vfov=90.0, pitch=30.0, size=512, convention="slice-loc")
@@ -58,17 +59,6 @@ def prepare_tile(tile, i: int, n: int, prior: float = 0.0, shift=(0.0, 0.0), cro
     return np.asarray(img.resize((out, out), Image.BILINEAR))
 
 
-def normalise(rgb, dtype=None):
-    """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) ImageNet-normalised tensor (ToTensor + Normalize)."""
-    import torch
-
-    from slicecli.learned.sliceloc import MEAN, STD
-
-    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float().div_(255.0)
-    x = (x - torch.tensor(MEAN).view(1, 3, 1, 1)) / torch.tensor(STD).view(1, 3, 1, 1)
-    return x if dtype is None else x.to(dtype)
-
-
 def pair_inputs(pano, tile, n: int, prior: float = 0.0, shift=(0.0, 0.0), crop: int = PUBLIC_CROP):
     """One pair's network inputs: ``(slices (n, 512, 512, 3), tiles (n, 512, 512, 3))`` uint8 RGB.
 
@@ -93,7 +83,7 @@ def predict(net, slices, tiles, device="cpu"):
     p0 = next(net.parameters(), None)
     dtype = torch.float32 if p0 is None else p0.dtype
     with torch.inference_mode():
-        _, heatmap, ori = net(normalise(slices, dtype).to(device), normalise(tiles, dtype).to(device))[:3]
+        _, heatmap, ori = net(imagenet_tensor(slices, dtype).to(device), imagenet_tensor(tiles, dtype).to(device))[:3]
         peak = heatmap.flatten(1).amax(dim=1).double().cpu().numpy()
         return read_out(heatmap, ori), peak
 
@@ -114,8 +104,6 @@ class SliceLocEstimator:
         if not d.get("weights"):
             raise SlicecliError("the slice-loc estimator needs --estimator-set weights=model.pt "
                                 "(a released Slice-Loc checkpoint or one from slicecli train slice --config slice-loc)")
-        from slicecli.learned.estimator import runtime_settings
-
         self.device, dtype = runtime_settings(d, "slice-loc")
         self.crop = self._crop_setting(d.get("crop", "auto"))
         self.weights = str(d["weights"])

@@ -36,6 +36,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import resolve_device
 
 N_BINS = 16
 
@@ -238,10 +239,10 @@ def evaluate(net, vpairs, device="cpu") -> dict:
 def _batch(samples, device, dtype):
     import torch
 
-    from slicecli.learned.sliceloc_pipeline import normalise
+    from slicecli.learned.runtime import imagenet_tensor
 
     cat = {k: np.concatenate([s[k] for s in samples]) for k in samples[0]}
-    return (normalise(cat["slices"], dtype).to(device), normalise(cat["tiles"], dtype).to(device),
+    return (imagenet_tensor(cat["slices"], dtype).to(device), imagenet_tensor(cat["tiles"], dtype).to(device),
             torch.from_numpy(cat["gauss"][:, None]).to(device, dtype), torch.from_numpy(cat["bins"]).to(device, dtype),
             torch.from_numpy(cat["ori"]).to(device, dtype))
 
@@ -274,8 +275,7 @@ def main(root, cities, split, val_split, out, *, sets: dict | None = None, init=
         start_epoch = int(ckpt.get("epoch", -1)) + 1
     else:
         conf = SliceLocTrainConf.from_dict(sets)
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = resolve_device(device)
     set_deterministic(conf.seed, threads, device)
     cities = list(cities)
     records, vrecords = training_records(root, cities, split, val_split, conf.limit, conf.val_limit)

@@ -33,6 +33,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.formats import file_digest
+from slicecli.learned.runtime import imagenet_tensor, resolve_device
 
 
 @dataclass
@@ -405,8 +406,6 @@ class PrecomputedEncoder(Encoder):
 # --------------------------------------------------------------------------------------------
 # sample4geo
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def check_state_dict(model_keys_shapes: dict, state_dict: dict, *, prefix: str = "model.",
@@ -519,7 +518,7 @@ class Sample4GeoEncoder(Encoder):
         if model_factory is None:
             timm = _import_timm()
             model_factory = lambda: timm.create_model("convnext_base", pretrained=False, num_classes=0)  # noqa: E731
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+        self.device = resolve_device(device)
         self.fp16 = (self.device.startswith("cuda")) if fp16 is None else bool(fp16)
         self.batch_size = int(batch_size)
         try:
@@ -551,9 +550,7 @@ class Sample4GeoEncoder(Encoder):
         img = read_rgb(path)
         img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_AREA
                          if img.shape[0] > size[0] else cv2.INTER_LINEAR)
-        x = img.astype(np.float32) / 255.0
-        x = (x - np.array(IMAGENET_MEAN, np.float32)) / np.array(IMAGENET_STD, np.float32)
-        return x.transpose(2, 0, 1)
+        return imagenet_tensor(img[None])[0].numpy()
 
     def _encode(self, paths, size, desc):
         import torch
@@ -612,7 +609,7 @@ class LearnedEncoder(Encoder):
         if threads:
             torch.set_num_threads(int(threads))
         self.model, _ = lr.load_retrieval_model(self.path)
-        self.device = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else str(device)
+        self.device = resolve_device(device)
         self.model.to(self.device)
         self.conf = self.model.conf
         self.dim = int(self.conf.dim)
@@ -635,7 +632,7 @@ class LearnedEncoder(Encoder):
         with progress_bar(desc, len(paths), self.progress) as adv, torch.no_grad():
             for a in range(0, len(paths), self.batch_size):
                 chunk = paths[a:a + self.batch_size]
-                x = lr.to_tensor(np.stack([lr.resize_rgb(read_rgb(p), size) for p in chunk])).to(self.device)
+                x = imagenet_tensor(np.stack([lr.resize_rgb(read_rgb(p), size) for p in chunk])).to(self.device)
                 out[a:a + len(chunk)] = self.model(x, view).float().cpu().numpy()
                 adv(len(chunk))
         return l2_normalise(out, what="learned embeddings", path=self.path)

@@ -54,10 +54,9 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import imagenet_tensor
 
 KIND = "retrieval"
-MEAN = (0.485, 0.456, 0.406)  # ImageNet RGB, as Sample4Geo normalises
-STD = (0.229, 0.224, 0.225)
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,13 +389,6 @@ def load_images(paths, size, *, desc="images", progress=True) -> np.ndarray:
     return out
 
 
-def to_tensor(imgs):
-    """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) float32 ImageNet-normalised tensor."""
-    torch = _torch()
-    x = torch.from_numpy(np.ascontiguousarray(imgs)).permute(0, 3, 1, 2).float().div_(255.0)
-    return (x - torch.tensor(MEAN).view(1, 3, 1, 1)) / torch.tensor(STD).view(1, 3, 1, 1)
-
-
 def augment_pair(pano: np.ndarray, tile: np.ndarray, conf: RetrievalConf, rng) -> tuple:
     """A consistently augmented (panorama (H, W, 3), tile (T, T, 3)) uint8 pair.
 
@@ -537,7 +529,7 @@ def train_step(model, optimizer, panos, tiles, conf: RetrievalConf) -> float:
     """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    loss = symmetric_infonce(model(to_tensor(panos), "pano"), model(to_tensor(tiles), "tile"), model.logit_scale,
+    loss = symmetric_infonce(model(imagenet_tensor(panos), "pano"), model(imagenet_tensor(tiles), "tile"), model.logit_scale,
                              conf.label_smoothing)
     loss.backward()
     optimizer.step()
@@ -552,7 +544,7 @@ def embed(model, imgs: np.ndarray, batch_size: int = 64, advance=None, view: str
     out = np.empty((len(imgs), model.conf.dim), np.float32)
     with torch.no_grad():
         for a in range(0, len(imgs), batch_size):
-            y = model(to_tensor(imgs[a:a + batch_size]), view)
+            y = model(imagenet_tensor(imgs[a:a + batch_size]), view)
             out[a:a + len(y)] = y.numpy()
             if advance:
                 advance(len(y))

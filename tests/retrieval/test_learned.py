@@ -14,6 +14,7 @@ torch = pytest.importorskip("torch")
 
 from _helpers import run_cli  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
+from slicecli.learned.runtime import imagenet_tensor  # noqa: E402
 from slicecli.retrieval import learned as L  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -43,7 +44,7 @@ def _batch(conf, n=4, seed=0):
 def test_shapes_unit_norm_and_gradients_reach_every_parameter():
     m = _model()
     P, T = _batch(m.conf)
-    q, t = m(L.to_tensor(P)), m(L.to_tensor(T))
+    q, t = m(imagenet_tensor(P)), m(imagenet_tensor(T))
     assert q.shape == (4, 16) and t.shape == (4, 16)
     assert torch.allclose(q.norm(dim=1), torch.ones(4), atol=1e-5)
     loss = L.symmetric_infonce(q, t, m.logit_scale, 0.1)
@@ -76,7 +77,7 @@ def test_one_step_lowers_the_loss_on_a_fixed_batch():
     def loss():
         m.eval()
         with torch.no_grad():
-            return float(L.symmetric_infonce(m(L.to_tensor(P)), m(L.to_tensor(T)), m.logit_scale, 0.1))
+            return float(L.symmetric_infonce(m(imagenet_tensor(P)), m(imagenet_tensor(T)), m.logit_scale, 0.1))
 
     before = loss()
     L.train_step(m, opt, P, T, m.conf)

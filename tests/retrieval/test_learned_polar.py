@@ -9,6 +9,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from slicecli.errors import SlicecliError  # noqa: E402
+from slicecli.learned.runtime import imagenet_tensor  # noqa: E402
 from slicecli.retrieval import learned as L  # noqa: E402
 
 # small, fast: 16 x 64 panorama grid, 32 px tiles
@@ -121,14 +122,14 @@ def test_two_backbones_flatten_head_and_gradients():
     rng = np.random.default_rng(0)
     P = rng.integers(0, 255, (4, 16, 64, 3), dtype=np.uint8)
     T = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
-    q, t = m(L.to_tensor(P), "pano"), m(L.to_tensor(T), "tile")
+    q, t = m(imagenet_tensor(P), "pano"), m(imagenet_tensor(T), "tile")
     assert q.shape == (4, 16) and t.shape == (4, 16)
     assert torch.allclose(t.norm(dim=1), torch.ones(4), atol=1e-5)
     L.symmetric_infonce(q, t, m.logit_scale).backward()
     for name, p in m.named_parameters():
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
     # the views differ: the same tensor through the tile path is not the pano path's result
-    x = L.to_tensor(np.ascontiguousarray(T[:, :16, :32].repeat(2, axis=2)))  # (4, 3, 16, 64)
+    x = imagenet_tensor(np.ascontiguousarray(T[:, :16, :32].repeat(2, axis=2)))  # (4, 3, 16, 64)
     assert not torch.allclose(m(x, "pano"), m(torch.nn.functional.interpolate(x, (32, 32)), "tile"))
     with pytest.raises(ValueError, match="view"):
         m(x, "sky")

@@ -17,7 +17,7 @@ TIMM_VENV ?= .venv-timm
 TIMM_PY := $(TIMM_VENV)/bin/python
 TIMM_SPEC ?= torch==2.13.0 torchvision==0.28.0 timm
 
-.PHONY: install demo test test-all test-timm bench clean
+.PHONY: install demo test test-all test-timm lint bench clean
 
 install: $(STAMP)
 
@@ -25,12 +25,16 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade "pip>=23"
 	$(if $(TORCH),$(PY) -m pip install -q "$(TORCH)" "$(EFFNET)",@echo "TORCH empty: not installing torch")
-	$(PY) -m pip install -q -e ".[test,ray]"
+	$(PY) -m pip install -q -e ".[test,ray,lint]"
 	rm -f $(VENV)/.installed-*
 	touch $@
 
 demo: $(STAMP)
 	$(VENV)/bin/slicecli run recipes/sample.toml --out demo_out
+
+# ruff's rules: [tool.ruff] in pyproject.toml
+lint: $(STAMP)
+	$(VENV)/bin/ruff check slicecli tests benchmarks
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow and not timm" $(PYTEST_ARGS)

@@ -1,7 +1,7 @@
 """Synthetic city generator: a procedural 2.5-D world rendered to aerial tiles, ground panoramas
 and depth, written in the real VIGOR layout (SPEC 5.1).
 
-Entry point: :func:`main` (``slicecli synth``). Stages, one module each:
+Entry point: :func:`~slicecli.synth.generate.main` (``slicecli synth``). Stages, one module each:
 :mod:`~slicecli.synth.config` (parameters and presets), :mod:`~slicecli.synth.world` (the vector
 world), :mod:`~slicecli.synth.raster` (top-down tiles), :mod:`~slicecli.synth.pano` (panoramas and
 depth), :mod:`~slicecli.synth.writer` (files).
@@ -9,39 +9,7 @@ depth), :mod:`~slicecli.synth.writer` (files).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from slicecli.synth.config import DIFFICULTY_PRESETS, SIZE_PRESETS, SynthConfig, make_config
+from slicecli.synth.generate import main
 
 __all__ = ["main", "make_config", "SynthConfig", "SIZE_PRESETS", "DIFFICULTY_PRESETS"]
-
-
-def main(conf: SynthConfig, out_dir, *, overwrite: bool = False, progress: bool = True, layout: str = "vigor") -> Path:
-    """Generate every city of ``conf`` under ``out_dir``; returns ``out_dir`` as a Path.
-
-    Identical ``conf`` gives identical bytes. Resumable: cities already complete with this
-    config are kept, a city an interrupted run left half-written is redone. Refuses to write
-    into another dataset's (or config's) city unless ``overwrite`` (then it is replaced).
-    """
-    from slicecli.synth.writer import prepare_out, write_city
-
-    if layout not in ("vigor", "dress-d"):
-        from slicecli.errors import SlicecliError
-
-        raise SlicecliError(f"unknown synth layout {layout!r}; known: vigor, dress-d")
-    if layout == "dress-d":
-        from slicecli.synth.dress_writer import write_city_dress as write_city  # noqa: F811
-    out = Path(out_dir)
-    todo = prepare_out(conf, out, overwrite, layout)
-    if not progress:
-        for i in todo:
-            write_city(conf, i, out, None)
-        return out
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*cols, console=Console(stderr=True)) as bar:
-        for i in todo:
-            write_city(conf, i, out, bar)
-    return out

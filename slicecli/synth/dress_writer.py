@@ -29,7 +29,7 @@ def write_city_dress(conf: SynthConfig, city_index: int, out, progress=None) -> 
     from slicecli.synth.pano import render_panorama
     from slicecli.synth.raster import render_tile
     from slicecli.synth.world import generate_world
-    from slicecli.synth.writer import INCOMPLETE, _encode, _write_bytes, _write_text, city_cameras, pano_appearance
+    from slicecli.synth.writer import INCOMPLETE, city_cameras, encode_image, pano_appearance, write_bytes, write_text
 
     city = conf.cities[city_index]
     world = generate_world(conf, city_index)
@@ -50,24 +50,24 @@ def write_city_dress(conf: SynthConfig, city_index: int, out, progress=None) -> 
         names.append(name)
         r = render_panorama(world, cam, width=conf.pano_width, height=conf.pano_height, cam_h=conf.camera_height_m,
                             radius=conf.render_radius_m, look=pano_appearance(conf, city_index, k))
-        _write_bytes(city_dir / "panorama" / name, _encode(".jpg", r.rgb[..., ::-1], jpg))
+        write_bytes(city_dir / "panorama" / name, encode_image(".jpg", r.rgb[..., ::-1], jpg))
         # quarter size: depth pixel (u, v) covers panorama columns 4u..4u+3 (the public reader
         # indexes it at pixel / 4); sampled at the block's centre
         o = DEPTH_SCALE // 2
         q = r.depth[o::DEPTH_SCALE, o::DEPTH_SCALE]
         units = np.round(q / DEPTH_UNIT_M)
         d8 = np.where((q > 0) & (units <= DEPTH_INVALID - 1), units, DEPTH_INVALID).astype(np.uint8)
-        _write_bytes(city_dir / "depth" / "North" / f"{name[:-4]}.depthmap.jpg", _encode(".png", d8, png))
+        write_bytes(city_dir / "depth" / "North" / f"{name[:-4]}.depthmap.jpg", encode_image(".png", d8, png))
         tdir = city_dir / "sat_img" / flag
         img = render_tile(world, (cam[0], cam[1]), S, mpp, texture=conf.texture_noise,
                           texture_cell_m=conf.texture_cell_m, shadow_strength=conf.shadow_strength)
-        _write_bytes(tdir / "satellite.jpg", _encode(".jpg", img[..., ::-1], jpg))
+        write_bytes(tdir / "satellite.jpg", encode_image(".jpg", img[..., ::-1], jpg))
         # corners: pixel i's centre is cam + (i - S/2) mpp, so the top-left corner is half a
         # pixel before pixel 0's centre (the public Geo2Ispace's -0.5)
         x_tl, y_tl = cam[0] - (S / 2 + 0.5) * mpp, cam[1] - (S / 2 + 0.5) * mpp
         tl_lat, tl_lon = local_to_latlon(x_tl, -y_tl, lat0, lon0)
         br_lat, br_lon = local_to_latlon(x_tl + S * mpp, -(y_tl + S * mpp), lat0, lon0)
-        _write_text(tdir / "tl_pos.txt", f"{float(tl_lon)!r} {float(tl_lat)!r}\n{float(br_lon)!r} {float(br_lat)!r}\n")
+        write_text(tdir / "tl_pos.txt", f"{float(tl_lon)!r} {float(tl_lat)!r}\n{float(br_lon)!r} {float(br_lat)!r}\n")
         if progress:
             progress.advance(task)
 
@@ -81,9 +81,9 @@ def write_city_dress(conf: SynthConfig, city_index: int, out, progress=None) -> 
     test = np.zeros(len(lines), bool)
     test[perm[:int(round(len(lines) * conf.test_fraction))]] = True
     sdir = out / SPLIT_DIR / city
-    _write_text(sdir / "same_area_balanced_train.txt", "\n".join(l for l, t in zip(lines, test) if not t) + "\n")
-    _write_text(sdir / "same_area_balanced_test.txt", "\n".join(l for l, t in zip(lines, test) if t) + "\n")
-    _write_text(sdir / "pano_label_balanced.txt", "\n".join(lines) + "\n")
+    write_text(sdir / "same_area_balanced_train.txt", "\n".join(l for l, t in zip(lines, test) if not t) + "\n")
+    write_text(sdir / "same_area_balanced_test.txt", "\n".join(l for l, t in zip(lines, test) if t) + "\n")
+    write_text(sdir / "pano_label_balanced.txt", "\n".join(lines) + "\n")
 
     n_train_cities = (len(conf.cities) + 1) // 2
     meta = {"generator": GENERATOR_VERSION, "layout": "dress-d", "city": city, "seed": int(conf.seed),
@@ -95,6 +95,6 @@ def write_city_dress(conf: SynthConfig, city_index: int, out, progress=None) -> 
             "depth": {"format": "dress-d 8-bit quarter size (PNG bytes)", "unit_m": DEPTH_UNIT_M,
                       "invalid": DEPTH_INVALID, "scale": DEPTH_SCALE},
             "parameters": conf.to_dict()}
-    _write_text(city_dir / "meta.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    write_text(city_dir / "meta.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
     (city_dir / INCOMPLETE).unlink()
     return {"city": city, "panoramas": len(lines), "test": int(test.sum())}

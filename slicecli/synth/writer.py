@@ -70,22 +70,25 @@ def _fmt(v: float) -> str:
     return repr(round(float(v), 4))
 
 
-def _encode(ext: str, img: np.ndarray, params) -> bytes:
+def encode_image(ext: str, img: np.ndarray, params) -> bytes:
+    """(H, W[, 3]) uint8 image (BGR) -> the bytes of its ``ext`` (".jpg", ".png") encoding."""
     ok, buf = cv2.imencode(ext, img, params)
     if not ok:  # pragma: no cover - cv2 failure, not user input
         raise RuntimeError(f"cv2 could not encode {ext}")
     return buf.tobytes()
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` atomically (a reader never sees half a file), with the umask's mode."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
         # mkstemp makes 0600 files; a dataset is meant to be shared like any other output.
         os.chmod(tmp, 0o666 & ~_UMASK)
 
 
-def _write_text(path: Path, text: str) -> None:
-    _write_bytes(path, text.encode("utf-8"))
+def write_text(path: Path, text: str) -> None:
+    """:func:`write_bytes` of ``text`` in UTF-8."""
+    write_bytes(path, text.encode("utf-8"))
 
 
 def pano_appearance(conf: SynthConfig, city_index: int, k: int) -> Appearance:
@@ -188,7 +191,7 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
         for i in range(n):
             img = render_tile(world, (centres[i], centres[j]), S, mpp, texture=conf.texture_noise,
                               texture_cell_m=conf.texture_cell_m, shadow_strength=conf.shadow_strength)
-            _write_bytes(city_dir / "satellite" / tile_names[j, i], _encode(".png", img[..., ::-1], png))
+            write_bytes(city_dir / "satellite" / tile_names[j, i], encode_image(".png", img[..., ::-1], png))
             if progress:
                 progress.advance(task)
 
@@ -200,9 +203,9 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
         r = render_panorama(world, cam, width=conf.pano_width, height=conf.pano_height,
                             cam_h=conf.camera_height_m, radius=conf.render_radius_m, look=look)
         pano = f"{pid},{lat[k]:.6f},{lon[k]:.6f},.jpg"
-        _write_bytes(city_dir / "panorama" / pano, _encode(".jpg", r.rgb[..., ::-1], jpg))
+        write_bytes(city_dir / "panorama" / pano, encode_image(".jpg", r.rgb[..., ::-1], jpg))
         dcm = np.where(r.depth > 0, np.clip(np.round(r.depth / DEPTH_UNIT_M), 1, 65535), 0)
-        _write_bytes(city_dir / "depth" / f"{pid}.png", _encode(".png", dcm.astype(np.uint16), png))
+        write_bytes(city_dir / "depth" / f"{pid}.png", encode_image(".png", dcm.astype(np.uint16), png))
 
         groups, truth = [], None
         for (i, j) in covering_tiles(cam[0], cam[1], centres, half):
@@ -222,19 +225,19 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
     n_test = int(round(len(lines) * conf.test_fraction))
     test = np.zeros(len(lines), bool)
     test[perm[:n_test]] = True
-    _write_text(split_dir / "satellite_list.txt", "\n".join(tile_names.ravel().tolist()) + "\n")
-    _write_text(split_dir / "same_area_balanced_train.txt",
+    write_text(split_dir / "satellite_list.txt", "\n".join(tile_names.ravel().tolist()) + "\n")
+    write_text(split_dir / "same_area_balanced_train.txt",
                 "\n".join(l for l, t in zip(lines, test) if not t) + "\n")
-    _write_text(split_dir / "same_area_balanced_test.txt",
+    write_text(split_dir / "same_area_balanced_test.txt",
                 "\n".join(l for l, t in zip(lines, test) if t) + "\n")
-    _write_text(split_dir / "pano_label_balanced.txt", "\n".join(lines) + "\n")
+    write_text(split_dir / "pano_label_balanced.txt", "\n".join(lines) + "\n")
 
     buf = io.StringIO()
     wr = csv.writer(buf, lineterminator="\n")
     wr.writerow(["panoid", "pano", "east_m", "north_m", "height_m", "heading_deg", "lat", "lon",
                  "positive", "gt_x", "gt_y"])
     wr.writerows(poses)
-    _write_text(city_dir / "poses.csv", buf.getvalue())
+    write_text(city_dir / "poses.csv", buf.getvalue())
 
     n_train_cities = (len(conf.cities) + 1) // 2
     meta = {
@@ -265,7 +268,7 @@ def write_city(conf: SynthConfig, city_index: int, out: Path, progress=None) -> 
         "style": world.style,
         "parameters": conf.to_dict(),
     }
-    _write_text(city_dir / "meta.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    write_text(city_dir / "meta.json", json.dumps(meta, indent=2, sort_keys=True) + "\n")
     (city_dir / INCOMPLETE).unlink()
     return {"city": city, "tiles": int(n * n), "panoramas": len(lines), "train": int((~test).sum()),
             "test": int(test.sum())}

@@ -1,0 +1,60 @@
+"""Stage: report -- :func:`main` ``(conf, inputs, out_dir) -> out_dir`` (what it writes: the
+package docstring of :mod:`slicecli.report`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from slicecli.errors import SlicecliError
+from slicecli.report.conf import ReportConf, ReportInputs
+from slicecli.report.inputs import load_inputs
+from slicecli.report.markdown import report_md
+from slicecli.report.metrics import ACCURACY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS
+from slicecli.report.plots import plot_nfa_vs_error, plot_recall, plot_theta_hist
+from slicecli.report.studies import accuracy, random_validation, validation
+from slicecli.report.tables import csv_text, sidecar, slice_thetas
+
+OUTPUTS = ("validation.csv", "random_validation.csv", "accuracy.csv", "nfa_vs_error.png", "theta_hist.png",
+           "recall.png", "report.md")
+
+
+def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
+    """Compute everything in memory, then write all outputs of ``out_dir`` in one atomic group."""
+    from slicecli.atomic import atomic_group
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SlicecliError("report output exists and is not a directory", path=out_dir)
+    d = load_inputs(inputs)
+    notes = list(d.notes)
+    val, n1 = validation(conf, d)
+    rand = random_validation(conf, inputs.random_loc)
+    accu, pop, n2 = accuracy(conf, d, inputs)
+    notes += n1 + n2
+    thetas = slice_thetas(sidecar(inputs.loc, ".slices"), d.loc)
+    retm_p = sidecar(inputs.retrieval, ".metrics.json")
+    retm = {}
+    if retm_p.exists():
+        try:
+            retm = json.loads(retm_p.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            notes.append(f"{retm_p.name} unreadable: retrieval metrics not shown.")
+    png_nfa = plot_nfa_vs_error(d.loc, pop, conf)
+    png_theta, n3 = plot_theta_hist(thetas, d.meta)
+    if n3:
+        notes.append(n3)
+    png_rec = plot_recall(d.retq, retm.get("tiles"))
+    md = report_md(conf, inputs, val, rand, accu, notes, d.meta, retm, out_dir)
+    files = {"validation.csv": csv_text(val, VALIDATION_COLUMNS).encode(),
+             "accuracy.csv": csv_text(accu, ACCURACY_COLUMNS).encode(),
+             "nfa_vs_error.png": png_nfa, "theta_hist.png": png_theta, "recall.png": png_rec,
+             "report.md": md.encode("utf-8")}
+    if rand:
+        files["random_validation.csv"] = csv_text(rand, RANDOM_COLUMNS).encode()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = list(files)
+    with atomic_group([out_dir / n for n in names]) as tmps:
+        for n, t in zip(names, tmps):
+            Path(t).write_bytes(files[n])
+    return out_dir

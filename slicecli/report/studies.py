@@ -1,0 +1,260 @@
+"""The report's studies, each a list of table rows (dicts) and notes: retrieved-reference
+validation (:func:`validation`, validation.csv), random-reference validation
+(:func:`random_validation`) and localization accuracy on the positive references
+(:func:`accuracy`, accuracy.csv)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.report.conf import ReportConf, ReportInputs
+from slicecli.report.inputs import LOC_USED, ReportData
+from slicecli.report.metrics import accuracy_row, confusion, most_confident
+from slicecli.report.tables import flags, pair_keys, read_table, sidecar
+
+
+def tile_centres_latlon(meta, names):
+    """(lat (N,), lon (N,)) in deg of the centres of the reference tiles ``names`` (N ids): from
+    VIGOR names ``satellite_<lat>_<lon>.png``, or, where ``meta`` (a LOC.meta.json: layout, root,
+    city, tile_size) says the layout is DReSS-D, from each tile's ``tl_pos.txt``. The one place
+    the report depends on the dataset layout."""
+    meta = meta or {}
+    if meta.get("layout") == "dress-d":
+        from slicecli.datasets.dress import tile_geo
+
+        base = Path(meta["root"]) / meta["city"] / "sat_img"
+        S = int(meta["tile_size"])
+        out = []
+        for n in names:
+            lon, lat = tile_geo(base / Path(n).parent / "tl_pos.txt", S).to_lonlat(S / 2.0, S / 2.0)
+            out.append((float(lat), float(lon)))
+        out = np.array(out, float).reshape(-1, 2)
+        return out[:, 0], out[:, 1]
+    from slicecli.datasets.vigor import parse_tile_name
+
+    out = np.array([parse_tile_name(n) for n in names], float).reshape(-1, 2)
+    return out[:, 0], out[:, 1]
+
+
+def _gps(conf: ReportConf, d: ReportData):
+    """(top-1 rejected per query id dict, per-(query, rank) ok Series or None, description) or None."""
+    import pandas as pd
+
+    retq, ret = d.retq, d.ret
+    top1 = None
+    how = None
+    if conf.gps_radius_m is not None:
+        if "top1_gps_dist_m" in retq.columns:
+            top1 = dict(zip(retq["query_id"], ~(retq["top1_gps_dist_m"] <= conf.gps_radius_m)))
+        elif "gps_dist_m" in ret.columns:
+            r1 = ret[ret["rank"] == 1]
+            top1 = dict(zip(r1["query_id"], ~(r1["gps_dist_m"] <= conf.gps_radius_m)))
+        how = f"rank-1 tile farther than {conf.gps_radius_m:g} m from the GPS fix"
+    elif "gps_rejected" in retq.columns:
+        top1 = dict(zip(retq["query_id"], flags(retq["gps_rejected"])))
+        how = "the retrieval run's gps_rejected flag"
+    elif "gps_ok" in ret.columns:
+        r1 = ret[ret["rank"] == 1]
+        top1 = dict(zip(r1["query_id"], ~flags(r1["gps_ok"])))
+        how = "the retrieval run's gps_ok flag of the rank-1 tile"
+    if top1 is None:
+        return None
+    per = None
+    index = pd.MultiIndex.from_arrays([ret["query_id"], ret["rank"].astype(int)]) if len(ret) else None
+    if conf.gps_radius_m is not None and "gps_dist_m" in ret.columns:
+        per = pd.Series((ret["gps_dist_m"] <= conf.gps_radius_m).to_numpy(bool), index=index)
+    elif "gps_ok" in ret.columns:
+        per = pd.Series(np.asarray(flags(ret["gps_ok"]), bool), index=index)
+    return top1, per, how
+
+
+def validation(conf: ReportConf, d: ReportData):
+    """Rows of validation.csv (list of dicts) and notes."""
+    from slicecli.geo import haversine_m
+    from slicecli.rerank import select
+
+    import pandas as pd
+
+    notes = []
+    loc = d.loc
+    gt = d.gt.set_index("query_id")
+    top = loc[loc["rank"] == 1].copy()
+    qids = top["query_id"].to_numpy()
+    tlat, tlon = tile_centres_latlon(d.meta, top["ref_id"])
+    tile_err = haversine_m(tlat, tlon, gt.loc[qids, "lat"].to_numpy(), gt.loc[qids, "lon"].to_numpy())
+    right = top["right"].to_numpy()
+    sl_acc = top["lg_nfa"].to_numpy() < conf.tau
+    rows = [{"method": "Retrieval", **confusion(right, np.ones(len(top), bool), tile_err)}]
+    gps = _gps(conf, d)
+    if gps is None:
+        notes.append("No GPS information in the retrieval files: GPS rows omitted "
+                     "(retrieve with --gps or --gps-noise-m to get them).")
+    else:
+        top1_rej, per, how = gps
+        g_ok = ~pd.Series(top1_rej, dtype=bool).reindex(qids, fill_value=True).to_numpy(bool)
+        notes.append(f"GPS rejection: {how}.")
+        rows.append({"method": "GPS", **confusion(right, g_ok, tile_err)})
+    rows.append({"method": "Slice-Loc", **confusion(right, sl_acc, top["loc_err_m"])})
+    if gps is not None:
+        rows.append({"method": "GPS+Slice-Loc", **confusion(right, sl_acc & g_ok, top["loc_err_m"])})
+    K = int(loc["rank"].max())
+    if K > 1:
+        sel = select(loc, topk=None, rerank=True, tau=conf.tau)
+        rows.append({"method": f"Slice-Loc rerank@{K}",
+                     **confusion(sel["right"], sel["lg_nfa"].to_numpy() < conf.tau, sel["loc_err_m"])})
+        if gps is not None:
+            if per is None:
+                notes.append("No per-candidate GPS flag (gps_ok / gps_dist_m in the retrieval CSV): "
+                             "GPS+Slice-Loc rerank row omitted.")
+            else:
+                ok = per.reindex(pd.MultiIndex.from_arrays([loc["query_id"], loc["rank"].astype(int)]),
+                                 fill_value=False).to_numpy(bool)
+                cand = loc[ok]
+                s2 = select(cand, topk=None, rerank=True, tau=conf.tau) if len(cand) else cand.iloc[:0]
+                s2 = s2.set_index("query_id")
+                has = pd.Index(qids).isin(s2.index)
+                s2 = s2.reindex(qids)
+                # every candidate GPS-rejected: the rank-1 tile, rejected
+                pr = np.where(has, s2["right"].to_numpy(object), top["right"].to_numpy(object)).astype(bool)
+                pe = np.where(has, s2["loc_err_m"].to_numpy(float), top["loc_err_m"].to_numpy(float))
+                accepted = has & (np.where(has, s2["lg_nfa"].to_numpy(float), np.inf) < conf.tau)
+                rows.append({"method": f"GPS+Slice-Loc rerank@{K}", **confusion(pr, accepted, pe)})
+    return rows, notes
+
+
+def random_validation(conf: ReportConf, paths) -> list:
+    """Rows of random_validation.csv, one per random-reference LOC.csv of ``paths`` (its rank-1
+    rows; positive = its ``positive`` column, accepted = lg NFA < tau); ``split`` from the run's
+    LOC.meta.json (else the file's stem), ``_counts`` = (TP, FP, TN, FN) for report.md."""
+    rows = []
+    for p in paths:
+        p = Path(p)
+        loc = read_table(p, "random-reference localization CSV", required=("query_id", "ref_id", "lg_nfa", "positive"),
+                         numeric=("lg_nfa", "rank"), usecols=("query_id", "ref_id", "lg_nfa", "positive", "rank"))
+        if "rank" in loc.columns:
+            loc = loc[loc["rank"] == 1]
+        name = p.stem
+        meta_p = sidecar(p, ".meta.json")
+        if meta_p.exists():
+            try:
+                sp = json.loads(meta_p.read_text(encoding="utf-8")).get("split")
+                if sp:
+                    name = Path(str(sp)).stem if ("/" in str(sp) or str(sp).endswith(".txt")) else str(sp)
+            except (OSError, ValueError):
+                pass
+        c = confusion(flags(loc["positive"]), loc["lg_nfa"].to_numpy() < conf.tau)
+        rows.append({"split": name, **{k: c[k] for k in ("PoTN", "RoTN", "F1", "Acc")},
+                     "_counts": (c["TP"], c["FP"], c["TN"], c["FN"])})
+    return rows
+
+
+STEP1_CHUNK = 8192  # pairs per l1_camera call: ~50 MB per (pairs, 66, 12) float64 temporary
+
+
+def _step1(pop, poses, mpp):
+    """(loc_err_m, ori_err_deg) of the no-outlier-removal camera for the population's pairs.
+
+    Vectorised: the poses' rows are sorted once by (pair, slice); each pair's rows are then a
+    contiguous run, gathered per slice count n as one (pairs, n) index array."""
+    import pandas as pd
+
+    from slicecli.osa import l1_camera, mean_heading
+
+    pk = pair_keys(poses["query_id"].to_numpy(), poses["ref_id"].to_numpy())
+    codes, uniq = pd.factorize(pk, sort=False)
+    sl = poses["slice"].astype(int).to_numpy()
+    order = np.lexsort((sl, codes))
+    counts = np.bincount(codes, minlength=len(uniq))
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    want = pd.Index(uniq).get_indexer(pair_keys(pop["query_id"].to_numpy(), pop["ref_id"].to_numpy()))
+    if (want < 0).any():
+        i = int(np.flatnonzero(want < 0)[0])
+        return None, f"LOC.poses.csv lacks pair {(pop['query_id'].iloc[i], pop['ref_id'].iloc[i])}: no step-1 row."
+    x, y, hd_all = (poses[c].to_numpy(float)[order] for c in ("x", "y", "heading"))
+    le = np.full(len(pop), np.nan)
+    oe = np.full(len(pop), np.nan)
+    gx, gy, gh = (pop[c].to_numpy(float) for c in ("gt_x", "gt_y", "gt_heading"))
+    n_of = counts[want]
+    blocks = [(n, idx[a:a + STEP1_CHUNK]) for n in np.unique(n_of) for idx in [np.flatnonzero(n_of == n)]
+              for a in range(0, len(idx), STEP1_CHUNK)]
+    for n, idx in blocks:  # rows are independent: chunks bound the (pairs, candidates, n) temporaries
+        rows = start[want[idx]][:, None] + np.arange(n)[None, :]
+        xy = np.stack([x[rows], y[rows]], axis=-1)
+        hd = hd_all[rows]
+        cam = l1_camera(xy, hd)
+        h = mean_heading(hd)
+        le[idx] = np.hypot(cam[:, 0] - gx[idx], cam[:, 1] - gy[idx]) * mpp
+        d = np.abs(h - gh[idx]) % 360.0
+        oe[idx] = np.minimum(d, 360.0 - d)
+    return (le, oe), None
+
+
+def accuracy(conf: ReportConf, d: ReportData, inputs: ReportInputs):
+    """(rows of accuracy.csv, the population: the localized pairs whose reference is the
+    positive, one per query, notes). Read from ``inputs.accuracy_loc`` when given, else from
+    ``d.loc``; its sidecars (.single, .poses, .meta.json) give the single-shot and step-1 rows."""
+    notes = []
+    if inputs.accuracy_loc is not None:
+        ap = Path(inputs.accuracy_loc)
+        aloc = read_table(ap, "localization CSV", required=("query_id", "ref_id", "lg_nfa", "loc_err_m"),
+                          numeric=("lg_nfa", "rank", "loc_err_m", "ori_err_deg", "gt_x", "gt_y", "gt_heading"),
+                          usecols=LOC_USED)
+        unknown = sorted(set(aloc["query_id"]) - set(d.gt["query_id"]))
+        if unknown:
+            raise SlicecliError(f"{len(unknown)} query ids of {ap} are not in {inputs.gt} (e.g. {unknown[0]})")
+        pos = dict(zip(d.gt["query_id"], d.gt["positive"]))
+        aloc["right"] = (aloc["ref_id"] == aloc["query_id"].map(pos)).to_numpy()
+        meta_p = sidecar(ap, ".meta.json")
+        meta = json.loads(meta_p.read_text(encoding="utf-8")) if meta_p.exists() else {}
+        src = ap
+    else:
+        aloc, meta, src = d.loc, d.meta, Path(inputs.loc)
+    pop = aloc[aloc["right"]].drop_duplicates(["query_id", "ref_id"]).reset_index(drop=True)
+    n_q = d.gt["query_id"].nunique()
+    notes.append(f"Accuracy: {len(pop)} of {n_q} queries have their positive tile among the localized pairs of "
+                 f"{src.name} (all its rows whose reference is the positive, any rank).")
+    for c in ("ori_err_deg",):
+        if c not in pop.columns:
+            raise SlicecliError(f"missing column {c}", path=src)
+    le, oe = pop["loc_err_m"].to_numpy(float), pop["ori_err_deg"].to_numpy(float)
+    lg = pop["lg_nfa"].to_numpy(float)
+    N = len(pop)
+    acc = lg < conf.tau
+    allk = np.ones(N, bool)
+    rows = [accuracy_row("Slice-Loc", False, le, oe, allk), accuracy_row("Slice-Loc", True, le, oe, acc)]
+    single = read_table(sidecar(src, ".single"), "single-shot CSV", required=("query_id", "ref_id", "score",
+                        "loc_err_m", "ori_err_deg"), numeric=("score", "loc_err_m", "ori_err_deg"), optional=True,
+                        usecols=("query_id", "ref_id", "score", "loc_err_m", "ori_err_deg"))
+    if single is None:
+        notes.append(f"{sidecar(src, '.single').name} not found: no single-shot rows.")
+    else:
+        s = pop[["query_id", "ref_id"]].merge(single, on=["query_id", "ref_id"], how="left")
+        if s["score"].isna().all() and s["loc_err_m"].isna().all():
+            notes.append("LOC.single.csv has none of the positive pairs: no single-shot rows.")
+        elif s["loc_err_m"].isna().any():
+            notes.append("LOC.single.csv lacks some positive pairs: no single-shot rows.")
+        else:
+            sle, soe = s["loc_err_m"].to_numpy(float), s["ori_err_deg"].to_numpy(float)
+            rows.append(accuracy_row("single-shot", False, sle, soe, allk))
+            rows.append(accuracy_row("single-shot", True, sle, soe, most_confident(s["score"], int(acc.sum()))))
+    rows.append(accuracy_row(f"Slice-Loc tau{conf.tau_strict:g}", True, le, oe, lg < conf.tau_strict))
+    poses = read_table(sidecar(src, ".poses"), "slice-pose CSV", required=("query_id", "slice", "x", "y", "heading",
+                       "ref_id"), numeric=("x", "y", "heading"), optional=True,
+                       usecols=("query_id", "slice", "x", "y", "heading", "ref_id"))
+    mpp = meta.get("meters_per_pixel")
+    if poses is None:
+        notes.append(f"{sidecar(src, '.poses').name} not found: no step-1 row.")
+    elif mpp is None or not {"gt_x", "gt_y", "gt_heading"} <= set(pop.columns):
+        notes.append("no meters_per_pixel (LOC.meta.json) or gt_x/gt_y/gt_heading in LOC.csv: no step-1 row.")
+    elif N:
+        res, why = _step1(pop, poses, float(mpp))
+        if res is None:
+            notes.append(why)
+        else:
+            rows.append(accuracy_row("Slice-Loc step1", False, res[0], res[1], allk))
+    rows.append(accuracy_row("Slice-Loc step2", False, le, oe, allk))
+    return rows, pop, notes

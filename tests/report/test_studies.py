@@ -1,4 +1,6 @@
-"""report: closed-form validation / accuracy numbers on hand-made tables, bad inputs, end to end."""
+"""report studies: closed-form validation / accuracy / random-validation numbers of hand-made
+tables, through the stage's main. make_inputs builds those tables (tests/report/test_stage.py
+uses it too)."""
 import json
 import math
 from pathlib import Path
@@ -6,13 +8,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from _helpers import consistent_slices, run_cli
+from _helpers import consistent_slices
 
 from slicecli.geo import haversine_m
-from slicecli.report import (ACCURACY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS, ReportConf, ReportInputs,
-                             accuracy_row, confusion, main, most_confident)
+from slicecli.report import ACCURACY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS, ReportConf, ReportInputs, main
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "vigor_synth"
 T = {k: f"satellite_{40 + 0.001 * i:.6f}_-74.000000.png" for i, k in enumerate("ABCDEF")}
 LAT = {k: 40 + 0.001 * i for i, k in enumerate("ABCDEF")}
 POS = {"q1": "A", "q2": "B", "q3": "C", "q4": "D"}
@@ -159,106 +159,3 @@ def test_random_validation(tmp_path):
     assert r["split"] == "same_area_train"
     assert (r["PoTN"], r["RoTN"], r["Acc"]) == pytest.approx((200 / 3, 200 / 3, 60.0), abs=1e-3)
     assert r["F1"] == pytest.approx(200 / 3, abs=1e-3)
-
-
-def test_pure_helpers():
-    c = confusion([True, True, False, False, False], [True, False, True, False, False], [1, 2, 3, 4, 5])
-    assert (c["TP"], c["FN"], c["FP"], c["TN"]) == (1, 1, 1, 2) and c["avg_m"] == 2.0
-    assert math.isnan(confusion([True], [False], [1])["avg_m"])
-    assert most_confident([0.2, 0.9, 0.9, 0.1], 2).tolist() == [False, True, True, False]
-    assert most_confident([0.5, 0.5, 0.5], 1).tolist() == [True, False, False]  # ties: earlier first
-    r = accuracy_row("x", False, [1.0, 2.0], [0.5, 0.5], [True, True])
-    assert math.isnan(r["RoTN"]) and r["loc_lt3m"] == 100.0
-
-
-def _err(capsys, tmp_path, inp, out=None):
-    code, _, e = run_cli(capsys, "report", "--retrieval", inp.retrieval, "--loc", inp.loc, "--gt", inp.gt,
-                         "--out", out or tmp_path / "rep")
-    assert code == 2, e
-    assert len(e.strip().splitlines()) == 1, e
-    return e
-
-
-def test_bad_inputs(tmp_path, capsys):
-    inp = make_inputs(tmp_path / "in")
-    gt = inp.gt.read_text().splitlines()
-    inp.gt.write_text("\n".join(gt[:-1]) + "\n")  # q4 missing from the truth
-    e = _err(capsys, tmp_path, inp)
-    assert "query ids differ" in e and "gt.csv" in e and "RET.queries.csv" in e
-    inp = make_inputs(tmp_path / "in")
-    inp.loc.write_text("")
-    assert "empty" in _err(capsys, tmp_path, inp) and "LOC.csv" in _err(capsys, tmp_path, inp)
-    inp = make_inputs(tmp_path / "in")
-    inp.retrieval.write_text(inp.retrieval.read_text().replace("ref_id", "tile", 1))
-    e = _err(capsys, tmp_path, inp)
-    assert "missing column(s) ref_id" in e and "RET.csv" in e
-    inp = make_inputs(tmp_path / "in")
-    inp.loc.write_text(inp.loc.read_text().replace(T["E"], T["C"], 1))  # a pair the retrieval never gave
-    assert "is not in" in _err(capsys, tmp_path, inp)
-
-
-def test_failed_report_leaves_previous_one(tmp_path, capsys):
-    inp = make_inputs(tmp_path / "in")
-    out = main(ReportConf(), inp, tmp_path / "rep")
-    before = {p.name: p.read_bytes() for p in out.iterdir()}
-    inp.gt.write_text("query_id,positive,lat,lon\n")  # header only
-    e = _err(capsys, tmp_path, inp, out)
-    assert "no data rows" in e
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
-
-
-def test_end_to_end_sample(tmp_path, capsys):
-    common = ["--root", SAMPLE, "--city", "SynthB"]
-    ret, loc, gt = tmp_path / "RET.csv", tmp_path / "LOC.csv", tmp_path / "gt.csv"
-    steps = [["retrieve", *common, "--encoder", "polar", "--topk", "5", "--gps-noise-m", "200", "--no-progress",
-              "--out", ret],
-             ["localize", *common, "--retrieval", ret, "--topk", "5", "--estimator", "oracle", "--out", loc],
-             ["inspect", *common, "--split", "same_area_test", "--out", gt],
-             ["make-pairs", *common, "--mode", "random", "--seed", "1", "--out", tmp_path / "pairs.csv"],
-             ["localize", *common, "--pairs", tmp_path / "pairs.csv", "--estimator", "oracle",
-              "--out", tmp_path / "LOCR.csv"],
-             ["report", "--retrieval", ret, "--loc", loc, "--gt", gt, "--random-loc", tmp_path / "LOCR.csv",
-              "--out", tmp_path / "rep"]]
-    for s in steps:
-        code, _, e = run_cli(capsys, *s)
-        assert code == 0, (s[0], e)
-    rep = tmp_path / "rep"
-    for f in ("validation.csv", "random_validation.csv", "accuracy.csv", "nfa_vs_error.png", "theta_hist.png",
-              "recall.png", "report.md"):
-        assert (rep / f).stat().st_size > 0, f
-    v = pd.read_csv(rep / "validation.csv")
-    assert list(v.columns) == VALIDATION_COLUMNS
-    assert v["method"].tolist() == ["Retrieval", "GPS", "Slice-Loc", "GPS+Slice-Loc", "Slice-Loc rerank@5",
-                                    "GPS+Slice-Loc rerank@5"]
-    assert (v[["TP", "FP", "TN", "FN"]].sum(axis=1) == 12).all()
-    assert list(pd.read_csv(rep / "accuracy.csv").columns) == ACCURACY_COLUMNS
-    r = pd.read_csv(rep / "random_validation.csv")
-    assert list(r.columns) == RANDOM_COLUMNS and r["split"].tolist() == ["same_area_test"]
-
-
-def test_big_regular_tables_take_the_fast_reader_and_read_the_same(tmp_path, monkeypatch):
-    """Files over FAST_MIN_BYTES go through pandas' C reader when regular; the table equals the
-    checking reader's, and anything irregular (spaces to strip, quotes) or wrong (a non-number)
-    falls back to it, with its one-line error naming the line."""
-    import pandas as pd
-
-    from slicecli.report import tables as R
-    from slicecli.errors import SlicecliError
-
-    rows = [f"q{i},t{i},{i * 0.1!r},{-i}.5,true" for i in range(300)]
-    p = tmp_path / "t.csv"
-    p.write_text("query_id,ref_id,lg_nfa,x,accepted\n" + "\n".join(rows) + "\n\n")
-    kw = dict(required=("query_id", "lg_nfa"), numeric=("lg_nfa", "x"))
-    slow = R.read_table(p, "T", **kw)
-    monkeypatch.setattr(R, "FAST_MIN_BYTES", 0)
-    assert R.fast_frame(p) is not None
-    pd.testing.assert_frame_equal(R.read_table(p, "T", **kw), slow)
-    sub = R.read_table(p, "T", usecols=("query_id", "x"), **{"numeric": ("x",)})
-    assert list(sub.columns) == ["query_id", "x"] and sub.x.equals(slow.x)
-    spaced = tmp_path / "s.csv"
-    spaced.write_text(p.read_text().replace("q7,", " q7 ,"))
-    assert R.fast_frame(spaced) is None and R.read_table(spaced, "T", **kw).query_id[7] == "q7"
-    bad = tmp_path / "b.csv"
-    bad.write_text(p.read_text().replace("t9,0.9", "t9,zero"))
-    with pytest.raises(SlicecliError, match=r"b.csv, line 11: column lg_nfa is not a number \('zero'\)"):
-        R.read_table(bad, "T", **kw)

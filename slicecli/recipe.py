@@ -437,7 +437,7 @@ class Runner:
         rdir = self.out / f"report-{tag}-{self._digest(settings)}"
 
         def build():
-            from slicecli import sweep as sw
+            from slicecli.report import sweep as sw
 
             rdir.mkdir(parents=True, exist_ok=True)
             parts = []

@@ -11,6 +11,6 @@ import click
               help="Metres per tile pixel (errors in m, RoTN at 10 m).")
 def summary(loc, truth, meters_per_pixel):
     """One-screen summary of a localization CSV."""
-    from slicecli.summary import print_summary, summarize
+    from slicecli.report.summary import print_summary, summarize
 
     print_summary(summarize(loc, truth, meters_per_pixel))

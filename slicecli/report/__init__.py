@@ -55,7 +55,9 @@ Modules: :mod:`~slicecli.report.conf` (ReportConf, ReportInputs), :mod:`~slicecl
 :mod:`~slicecli.report.inputs` (reading and cross-checking the inputs),
 :mod:`~slicecli.report.metrics` (SPEC 6), :mod:`~slicecli.report.studies` (the rows of each
 table), :mod:`~slicecli.report.plots`, :mod:`~slicecli.report.markdown` (report.md) and
-:mod:`~slicecli.report.paper` (the paper's numbers).
+:mod:`~slicecli.report.paper` (the paper's numbers). Beside the stage:
+:mod:`~slicecli.report.sweep` (the slice-number study of a recipe's ``[sweep]``) and
+:mod:`~slicecli.report.summary` (``slicecli summary``: one screen on one LOC.csv).
 """
 
 from slicecli.report.conf import ReportConf, ReportInputs

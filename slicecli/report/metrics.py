@@ -17,7 +17,7 @@ ORI_THRESHOLDS_DEG = (1, 3, 5, 8, 10)
 ACCURACY_COLUMNS = (["method", "filtered", "count", "PoS", "loc_mean_m", "loc_median_m", "ori_mean_deg",
                      "ori_median_deg"] + [f"loc_lt{t}m" for t in LOC_THRESHOLDS_M]
                     + [f"ori_lt{t}deg" for t in ORI_THRESHOLDS_DEG] + ["share_gt10m", "RoTN"])
-NEGATIVE_M = 10.0
+NEGATIVE_M = 10.0  # m; SPEC 6: a localization with a larger error is a negative
 
 
 def _pct(num, den):

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.formats import float_text
+from slicecli.report.metrics import NEGATIVE_M
 
 SWEEP_COLUMNS = ("n", "count", "PoR", "loc_mean_m", "loc_median_m", "loc_mean_accepted_m", "ori_median_deg",
                  "share_lt10m", "share_lt10m_accepted", "RoTN", "ms_per_query")
@@ -25,7 +26,7 @@ def summarise(runs: dict, tau: float = 0.0) -> list:
         df = pd.read_csv(path, dtype={"query_id": str})
         acc = df["lg_nfa"].astype(float).to_numpy() < tau
         e = df["loc_err_m"].to_numpy(float)
-        neg = e > 10.0
+        neg = e > NEGATIVE_M
         tn, fp = int((neg & ~acc).sum()), int((neg & acc).sum())
         meta = json.loads(output_paths(path)["meta"].read_text())
         rows.append({"n": int(n), "count": len(df), "PoR": 100.0 * acc.mean(),

@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.report.metrics import NEGATIVE_M
 
 TRUTH_COLUMNS = ("query_id", "x", "y", "heading")
-NEGATIVE_M = 10.0  # SPEC 6: a localization with error > 10 m is a negative
 
 
 def _read_csv(path, need, kind):

@@ -11,7 +11,8 @@ from slicecli.report.metrics import RANDOM_COLUMNS, VALIDATION_COLUMNS
 from slicecli.report.paper import PAPER_ABLATION, PAPER_RANDOM, PAPER_RETRIEVED
 
 
-def _md_val(v, digits=2):
+def md_cell(v, digits=2):
+    """A value as report.md prints it: NaN/inf and None as ``-``, floats with ``digits`` decimals."""
     if v is None:
         return "-"
     if isinstance(v, (bool, np.bool_)):
@@ -23,12 +24,14 @@ def _md_val(v, digits=2):
     return str(v)
 
 
-def _md_table(rows, cols, headers=None) -> str:
+def md_table(rows, cols, headers=None) -> str:
+    """A markdown table (no trailing newline) of ``rows``: dicts read in columns ``cols``, or
+    lists/tuples in order; ``headers`` default to ``cols``."""
     headers = headers or cols
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
     for r in rows:
         vals = r if isinstance(r, (list, tuple)) else [r.get(c) for c in cols]
-        lines.append("| " + " | ".join(_md_val(v) for v in vals) + " |")
+        lines.append("| " + " | ".join(md_cell(v) for v in vals) + " |")
     return "\n".join(lines)
 
 
@@ -43,40 +46,42 @@ def report_md(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=No
     md = ["# slicecli report", ""]
     md.append(f"Inputs (paths relative to this report's folder): retrieval `{rel(inputs.retrieval)}`, "
               f"localization `{rel(inputs.loc)}`, truth `{rel(inputs.gt)}`"
-              + (f", random references {', '.join(f'`{rel(p)}`' for p in inputs.random_loc)}" if inputs.random_loc else "")
+              + (f", random references {', '.join(f'`{rel(p)}`' for p in inputs.random_loc)}"
+                 if inputs.random_loc else "")
               + (f", accuracy run `{rel(inputs.accuracy_loc)}`" if inputs.accuracy_loc else "") + ".")
     if meta:
         s = meta.get("settings", {})
         md.append(f"Dataset `{meta.get('city')}` / `{meta.get('split')}`, estimator `{s.get('estimator')}`, "
                   f"n = {s.get('slices')} slices, {meta.get('meters_per_pixel')} m/px; tau = {conf.tau:g}.")
     if retmetrics:
-        md.append("Retrieval: " + ", ".join(f"{k} {retmetrics[k]:.2f}" for k in ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
+        md.append("Retrieval: " + ", ".join(f"{k} {retmetrics[k]:.2f}"
+                                            for k in ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
                                             if isinstance(retmetrics.get(k), (int, float))) + " (%).")
     md += ["", "## Retrieved-reference validation (ours)", "",
            "Positive = the selected reference is the query's positive tile. Rates in %; `-` = undefined (0/0). "
            "Avg (m): estimated camera's error for Slice-Loc rows, tile-centre distance for Retrieval/GPS.", "",
-           _md_table(val, VALIDATION_COLUMNS, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1",
+           md_table(val, VALIDATION_COLUMNS, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1",
                                                "Avg (m)"]), "",
            "### Paper (VIGOR Chicago, Sample4Geo top-1) — not our results", "",
-           _md_table(PAPER_RETRIEVED, None, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "Acc", "R@1",
+           md_table(PAPER_RETRIEVED, None, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "Acc", "R@1",
                                             "Avg (m)"]), ""]
     md += ["## Random-reference validation (ours)", ""]
     if rand:
-        md += [_md_table([[r["split"], *r["_counts"], r["PoTN"], r["RoTN"], r["F1"], r["Acc"]] for r in rand], None,
+        md += [md_table([[r["split"], *r["_counts"], r["PoTN"], r["RoTN"], r["F1"], r["Acc"]] for r in rand], None,
                          ["split", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc"]), ""]
     else:
         md += ["Not run (give `--random-loc LOC.csv` from `make-pairs --mode random` -> `localize --pairs`).", ""]
     md += ["### Paper (DReSS same-area, random references) — not our results", "",
-           _md_table(PAPER_RANDOM, None, RANDOM_COLUMNS), ""]
+           md_table(PAPER_RANDOM, None, RANDOM_COLUMNS), ""]
     md += ["## Localization accuracy on the positive references (ours)", "",
            "Errors over the kept results; PoS = kept / all (%); shares in %; RoTN: negative = error > 10 m.", "",
-           _md_table(accu, ["method", "filtered", "count", "PoS", "loc_mean_m", "loc_median_m", "share_gt10m",
+           md_table(accu, ["method", "filtered", "count", "PoS", "loc_mean_m", "loc_median_m", "share_gt10m",
                             "ori_mean_deg", "ori_median_deg", "loc_lt1m", "loc_lt5m", "loc_lt10m", "ori_lt5deg",
                             "RoTN"],
                      ["method", "filtered", "count", "PoS", "loc mean (m)", "loc median (m)", ">10 m (%)",
                       "ori mean (deg)", "ori median (deg)", "<1 m", "<5 m", "<10 m", "<5 deg", "RoTN"]), "",
            "### Paper (DReSS same-area test, 45 deg noise, ablation table) — not our results", "",
-           _md_table(PAPER_ABLATION, None, ["stage", "loc mean (m)", "loc median (m)", ">10 m (%)", "ori mean (deg)",
+           md_table(PAPER_ABLATION, None, ["stage", "loc mean (m)", "loc median (m)", ">10 m (%)", "ori mean (deg)",
                                            "ori median (deg)", ">10 deg (%)", "PoR (%)"]), ""]
     md += ["## Plots", "", "![lg NFA vs localization error](nfa_vs_error.png)", "",
            "![theta histogram](theta_hist.png)", "", "![recall@k](recall.png)", ""]

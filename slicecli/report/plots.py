@@ -113,7 +113,8 @@ def plot_theta_hist(thetas, meta) -> tuple:
         try:
             f = fit(tw)
             a.plot(t, f.model.pdf(t), color="tab:red", ls="--", lw=1.2,
-                   label=f"fit to wrong refs (x1={f.model.x1:.1f}, x0={f.model.x0:.1f}; KS {f.ks:.3f}; used Q: KS {_ks(tw, used):.3f})")
+                   label=f"fit to wrong refs (x1={f.model.x1:.1f}, x0={f.model.x0:.1f}; KS {f.ks:.3f}; "
+                         f"used Q: KS {_ks(tw, used):.3f})")
         except SlicecliError as exc:
             note = f"theta fit skipped: {exc}"
     else:

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.formats import float_text
+from slicecli.report.markdown import md_table
 from slicecli.report.metrics import NEGATIVE_M
+from slicecli.report.tables import csv_text
 
 SWEEP_COLUMNS = ("n", "count", "PoR", "loc_mean_m", "loc_median_m", "loc_mean_accepted_m", "ori_median_deg",
                  "share_lt10m", "share_lt10m_accepted", "RoTN", "ms_per_query")
@@ -41,21 +42,18 @@ def summarise(runs: dict, tau: float = 0.0) -> list:
 
 
 def markdown(rows) -> str:
-    head = "| " + " | ".join(SWEEP_COLUMNS) + " |\n|" + "---|" * len(SWEEP_COLUMNS) + "\n"
-    fmt = lambda v: "-" if isinstance(v, float) and not np.isfinite(v) else (f"{v:.2f}" if isinstance(v, float) else str(v))  # noqa: E731
-    body = "".join("| " + " | ".join(fmt(r[c]) for c in SWEEP_COLUMNS) + " |\n" for r in rows)
+    """The study's section of report.md: the rows of :func:`summarise` as a table (2 decimals, NaN
+    as ``-``)."""
     return ("## Impact of the slice number (positives, bev)\n\nPoR = share accepted (lg NFA < tau); "
             "RoTN: a result > 10 m off is a negative; time = median per query (slicing, estimation, "
-            "single-shot baseline and I/O).\n\n" + head + body)
+            "single-shot baseline and I/O).\n\n" + md_table(rows, SWEEP_COLUMNS) + "\n")
 
 
 def write(rows, out_dir) -> Path:
+    """``out_dir/slices.csv``: the rows of :func:`summarise` (NaN as an empty cell)."""
     from slicecli.atomic import atomic_open
 
     out = Path(out_dir) / "slices.csv"
     with atomic_open(out) as fh:
-        fh.write(",".join(SWEEP_COLUMNS) + "\n")
-        for r in rows:
-            fh.write(",".join("" if isinstance(r[c], float) and not np.isfinite(r[c]) else
-                              (float_text(r[c]) if isinstance(r[c], float) else str(r[c])) for c in SWEEP_COLUMNS) + "\n")
+        fh.write(csv_text(rows, SWEEP_COLUMNS))
     return out

@@ -93,7 +93,8 @@ def main(conf, loc, query, out, ref=None) -> Path:
         for sp_ in ax.spines.values():
             sp_.set_color("tab:green" if inl[k] else "tab:red")
             sp_.set_linewidth(3)
-        th = side[(side.query_id == query) & (side.ref_id == row.ref_id) & (side.slice == k)] if side is not None else None
+        th = (side[(side.query_id == query) & (side.ref_id == row.ref_id) & (side.slice == k)]
+              if side is not None else None)
         ax.set_title(f"{k}" + (f"\n{float(th.theta.iloc[0]):.0f}°" if th is not None and len(th) else ""), fontsize=8)
     ax = fig.add_subplot(gs[1, :])
     ax.imshow(cv2.cvtColor(tile, cv2.COLOR_BGR2RGB))

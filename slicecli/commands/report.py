@@ -15,7 +15,8 @@ import click
 @click.option("--random-loc", "random_loc", type=click.Path(dir_okay=False), multiple=True,
               help="LOC.csv of a random-reference run (make-pairs --mode random); repeatable (e.g. test and train).")
 @click.option("--accuracy-loc", type=click.Path(dir_okay=False), default=None,
-              help="LOC.csv of a positives run for accuracy.csv (default: --loc's rows whose reference is the positive).")
+              help="LOC.csv of a positives run for accuracy.csv "
+                   "(default: --loc's rows whose reference is the positive).")
 @click.option("--tau", type=float, default=0.0, show_default=True, help="Accept iff lg NFA < tau.")
 @click.option("--gps-radius-m", type=float, default=None,
               help="Reject tiles farther than this from the GPS fix (default: the retrieval run's own gating, "

@@ -159,3 +159,23 @@ def test_random_validation(tmp_path):
     assert r["split"] == "same_area_train"
     assert (r["PoTN"], r["RoTN"], r["Acc"]) == pytest.approx((200 / 3, 200 / 3, 60.0), abs=1e-3)
     assert r["F1"] == pytest.approx(200 / 3, abs=1e-3)
+
+
+def test_tile_centres_latlon_both_layouts(tmp_path):
+    """The Retrieval/GPS rows' avg_m is measured from these centres: VIGOR parses the tile name,
+    DReSS-D reads each tile's tl_pos.txt (corners 'lon lat') and takes pixel (S/2, S/2)."""
+    from slicecli.report.studies import tile_centres_latlon
+
+    lat, lon = tile_centres_latlon({}, [T["B"], T["D"]])
+    assert lat.tolist() == pytest.approx([LAT["B"], LAT["D"]]) and lon.tolist() == [-74.0, -74.0]
+    S = 100
+    for flag, (tl, br) in {"f1": ((10.0, 50.0), (10.01, 49.99)), "f2": ((-3.0, -20.0), (-2.98, -20.02))}.items():
+        d = tmp_path / "Town" / "sat_img" / flag
+        d.mkdir(parents=True)
+        (d / "tl_pos.txt").write_text(f"{tl[0]} {tl[1]}\n{br[0]} {br[1]}\n")
+    meta = {"layout": "dress-d", "root": str(tmp_path), "city": "Town", "tile_size": S}
+    lat, lon = tile_centres_latlon(meta, ["f2/tile.png", "f1/tile.png", "f2/tile.png"])
+    # pixel centres at integers: pixel S/2 lies (S/2 + 0.5) pixels of (br - tl) / S from the corner
+    assert lon.tolist() == pytest.approx([-3.0 + 50.5 * 0.0002, 10.0 + 50.5 * 0.0001, -3.0 + 50.5 * 0.0002], abs=1e-12)
+    assert lat.tolist() == pytest.approx([-20.0 - 50.5 * 0.0002, 50.0 - 50.5 * 0.0001, -20.0 - 50.5 * 0.0002],
+                                         abs=1e-12)

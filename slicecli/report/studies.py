@@ -155,8 +155,11 @@ def random_validation(conf: ReportConf, paths) -> list:
 STEP1_CHUNK = 8192  # pairs per l1_camera call: ~50 MB per (pairs, 66, 12) float64 temporary
 
 
-def _step1(pop, poses, mpp):
-    """(loc_err_m, ori_err_deg) of the no-outlier-removal camera for the population's pairs.
+def step1_errors(pop, poses, mpp):
+    """((loc_err_m (P,) m, ori_err_deg (P,) deg), None) of the step-1 camera (Slice-Loc without
+    outlier removal: :func:`slicecli.osa.l1_camera` of all slices, heading their mean) for the P
+    pairs of ``pop`` (needs gt_x, gt_y in tile px, gt_heading in deg), from their rows of
+    ``poses`` (LOC.poses.csv); ``mpp``: m per tile px. ``(None, why)`` if a pair has no poses.
 
     Vectorised: the poses' rows are sorted once by (pair, slice); each pair's rows are then a
     contiguous run, gathered per slice count n as one (pairs, n) index array."""
@@ -251,7 +254,7 @@ def accuracy(conf: ReportConf, d: ReportData, inputs: ReportInputs):
     elif mpp is None or not {"gt_x", "gt_y", "gt_heading"} <= set(pop.columns):
         notes.append("no meters_per_pixel (LOC.meta.json) or gt_x/gt_y/gt_heading in LOC.csv: no step-1 row.")
     elif N:
-        res, why = _step1(pop, poses, float(mpp))
+        res, why = step1_errors(pop, poses, float(mpp))
         if res is None:
             notes.append(why)
         else:

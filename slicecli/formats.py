@@ -85,7 +85,8 @@ class SlicePoses:
     path: Path
 
 
-def _num(value: str, col: str, where: dict):
+def parse_number(value: str, col: str, where: dict) -> float:
+    """``value`` of column ``col`` as a finite float; else a SlicecliError at ``where`` (path, line, ...)."""
     try:
         v = float(value)
     except ValueError:
@@ -144,8 +145,8 @@ def read_slice_poses(path, *, skip_bad: bool = False) -> SlicePoses:
                 raise SlicecliError(f"column 'slice' is not an integer ({s_raw!r})", **where) from None
             if s < 0:
                 raise SlicecliError(f"column 'slice' is negative ({s})", **where)
-            vals = [_num(rec[col[c]], c, where) for c in ("x", "y", "heading")]
-            sc = _num(rec[col["score"]], "score", where) if has_score else math.nan
+            vals = [parse_number(rec[col[c]], c, where) for c in ("x", "y", "heading")]
+            sc = parse_number(rec[col["score"]], "score", where) if has_score else math.nan
         except SlicecliError as err:
             if not skip_bad:
                 raise

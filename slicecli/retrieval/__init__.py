@@ -382,7 +382,7 @@ def main(conf, root, city, split, out) -> Path:
 
 def read_retrieval(path):
     """Read ``RET.csv`` -> ``{query_id: [(ref_id, score), ...]}`` in rank order (for localization)."""
-    from slicecli.formats import _num, read_text_table
+    from slicecli.formats import parse_number, read_text_table
 
     path = Path(path)
     header, rows, lines, hl = read_text_table(path, kind="retrieval CSV")
@@ -400,7 +400,8 @@ def read_retrieval(path):
             rk = int(rec[c["rank"]])
         except ValueError:
             raise SlicecliError(f"column 'rank' is not an integer ({rec[c['rank']]!r})", **where) from None
-        out.setdefault(rec[c["query_id"]], []).append((rk, rec[c["ref_id"]], _num(rec[c["score"]], "score", where)))
+        out.setdefault(rec[c["query_id"]], []).append((rk, rec[c["ref_id"]],
+                                                     parse_number(rec[c["score"]], "score", where)))
     return {q: [(r, s) for _, r, s in sorted(v)] for q, v in out.items()}
 
 

@@ -33,7 +33,7 @@ def read_gps_csv(path, query_ids):
     Extra rows (queries not in the split) are ignored; a missing query, a duplicate, a
     non-number or an out-of-range coordinate is a one-line error naming the file and line.
     """
-    from slicecli.formats import _num, read_text_table
+    from slicecli.formats import parse_number, read_text_table
 
     path = Path(path)
     header, rows, lines, header_line = read_text_table(path, kind="GPS CSV")
@@ -49,8 +49,8 @@ def read_gps_csv(path, query_ids):
             raise SlicecliError(f"expected {len(header)} fields, got {len(rec)}", path=path, line=line)
         qid = rec[col["query_id"]]
         where = dict(path=path, line=line, query=qid)
-        lat = _num(rec[col["lat"]], "lat", where)
-        lon = _num(rec[col["lon"]], "lon", where)
+        lat = parse_number(rec[col["lat"]], "lat", where)
+        lon = parse_number(rec[col["lon"]], "lon", where)
         if not (-90 <= lat <= 90 and -180 <= lon <= 180):
             raise SlicecliError(f"lat/lon ({lat}, {lon}) out of range", **where)
         if qid in fixes:

@@ -117,15 +117,16 @@ def retrieval(root, cities, split, val_split, val_cities, val_root, config, sets
     from rich.console import Console
 
     from slicecli.config import parse_kv
-    from slicecli.retrieval import learned as lr
+    from slicecli.retrieval import train as retrieval_train
 
     con = Console(stderr=True, highlight=False, soft_wrap=True)
     overrides = parse_kv(sets, "--set")
     overrides.setdefault("epochs", epochs)
     if not resume:
         overrides.setdefault("seed", seed)
-    m = lr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
-                progress=not no_progress, console=con, val_root=val_root, val_cities=val_cities)
+    m = retrieval_train.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume,
+                             threads=threads, progress=not no_progress, console=con, val_root=val_root,
+                             val_cities=val_cities)
     val = m.get("val") or {}
     if val:
         con.print(f"final: val R@1 {val['R@1']:.2f}  R@5 {val['R@5']:.2f}  R@10 {val['R@10']:.2f}  "

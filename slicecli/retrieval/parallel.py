@@ -34,7 +34,7 @@ def encode(ex, enc, conf, context, kind: str, paths, ids, stats: dict, progress:
     from dataclasses import asdict
 
     from slicecli.execution import map_chunks
-    from slicecli.retrieval.encoders import progress_bar
+    from slicecli.retrieval.imageio import progress_bar
 
     paths, ids = [str(p) for p in paths], list(ids)
     b = max(1, int(getattr(enc, "batch_size", 1) or 1))

@@ -5,7 +5,7 @@ import pytest
 
 from slicecli.errors import SlicecliError
 from slicecli.retrieval.encoders import (EncoderContext, PolarEncoder, PolarSettings, Sample4GeoEncoder,
-                                         check_state_dict, key_report, load_strict, make_encoder,
+                                         diff_state_dict, key_report, load_strict, make_encoder,
                                          unwrap_state_dict)
 
 
@@ -112,16 +112,16 @@ def _ckpt(model, prefix="model."):
     return sd
 
 
-def test_check_state_dict_reports_every_problem():
+def test_diff_state_dict_reports_every_problem():
     torch = _torch()
     net = TinyNet()
     own = {k: tuple(v.shape) for k, v in net.state_dict().items()}
     sd = _ckpt(net)
-    assert check_state_dict(own, sd) == ([], [], [])
+    assert diff_state_dict(own, sd) == ([], [], [])
     del sd["model.head.bias"]
     sd["model.head.extra"] = torch.zeros(2)
     sd["model.stem.0.weight"] = torch.zeros(8, 3, 2, 2)
-    missing, unexpected, mism = check_state_dict(own, sd)
+    missing, unexpected, mism = diff_state_dict(own, sd)
     assert missing == ["model.head.bias"] and unexpected == ["model.head.extra"]
     assert mism == [("model.stem.0.weight", (8, 3, 2, 2), (8, 3, 4, 4))]
     rep = key_report(missing, unexpected, mism)

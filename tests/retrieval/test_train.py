@@ -15,7 +15,8 @@ torch = pytest.importorskip("torch")
 from _helpers import run_cli  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
 from slicecli.learned.runtime import imagenet_tensor  # noqa: E402
-from slicecli.retrieval import learned as L  # noqa: E402
+from slicecli.retrieval import net, train  # noqa: E402
+from slicecli.retrieval.imageio import read_rgb, resize_rgb  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 ROOT = REPO / "sample_data" / "vigor_synth"
@@ -31,7 +32,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 def _model(**kw):
     torch.manual_seed(0)
-    return L.make_model(L.make_conf("tiny", {**SMALL, **kw}))
+    return net.make_model(net.make_conf("tiny", {**SMALL, **kw}))
 
 
 def _batch(conf, n=4, seed=0):
@@ -47,7 +48,7 @@ def test_shapes_unit_norm_and_gradients_reach_every_parameter():
     q, t = m(imagenet_tensor(P)), m(imagenet_tensor(T))
     assert q.shape == (4, 16) and t.shape == (4, 16)
     assert torch.allclose(q.norm(dim=1), torch.ones(4), atol=1e-5)
-    loss = L.symmetric_infonce(q, t, m.logit_scale, 0.1)
+    loss = train.symmetric_infonce(q, t, m.logit_scale, 0.1)
     loss.backward()
     for name, p in m.named_parameters():
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
@@ -58,7 +59,7 @@ def test_loss_matches_the_closed_form_on_a_2x2_case():
     # q t^T = [[0.6, 0], [0.8, 1]]; scale 10 -> logits [[6, 0], [8, 10]]
     q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
     t = torch.tensor([[0.6, 0.8], [0.0, 1.0]])
-    got = float(L.symmetric_infonce(q, t, torch.tensor(math.log(10.0)), 0.1))
+    got = float(train.symmetric_infonce(q, t, torch.tensor(math.log(10.0)), 0.1))
     sp = lambda x: math.log1p(math.exp(-x))  # noqa: E731  -log p of the class ahead by margin x
     # label smoothing 0.1 over 2 classes: weight 0.95 on the target, 0.05 on the other;
     # -log p(other) = margin + sp(margin)
@@ -77,17 +78,17 @@ def test_one_step_lowers_the_loss_on_a_fixed_batch():
     def loss():
         m.eval()
         with torch.no_grad():
-            return float(L.symmetric_infonce(m(imagenet_tensor(P)), m(imagenet_tensor(T)), m.logit_scale, 0.1))
+            return float(train.symmetric_infonce(m(imagenet_tensor(P)), m(imagenet_tensor(T)), m.logit_scale, 0.1))
 
     before = loss()
-    L.train_step(m, opt, P, T, m.conf)
+    train.train_step(m, opt, P, T, m.conf)
     assert loss() < before
 
 
 def test_augmentation_keeps_the_pair_consistent():
     """A red mark north of the tile centre and at the panorama's centre column (azimuth 0)
     must stay at the same azimuth in both views after flip / rotation."""
-    conf = L.make_conf("tiny", {**SMALL, "jitter": 0.0})
+    conf = net.make_conf("tiny", {**SMALL, "jitter": 0.0})
     H, W = conf.pano_size
     T = conf.tile_size
     for seed in range(12):
@@ -95,7 +96,7 @@ def test_augmentation_keeps_the_pair_consistent():
         tile = np.zeros((T, T, 3), np.uint8)
         pano[:, W // 2 + 3] = 255  # a little east of north: flips are visible
         tile[2, T // 2 + 3] = 255
-        p, t = L.augment_pair(pano, tile, conf, np.random.default_rng(seed))
+        p, t = train.augment_pair(pano, tile, conf, np.random.default_rng(seed))
         u = int(np.flatnonzero(p[0, :, 0])[0])
         az_p = 360.0 * (u + 0.5 - W / 2) / W
         r, c = np.argwhere(t[..., 0])[0]
@@ -108,12 +109,12 @@ def test_gps_batches_are_neighbours_without_duplicate_positives():
     xy = rng.uniform(0, 1000, (50, 2))
     pos = np.arange(50)
     pos[1] = pos[0]  # two queries with one positive
-    b = L.make_batches(50, 8, np.random.default_rng(1), positives=pos, xy=xy, neighbours=7)
+    b = train.make_batches(50, 8, np.random.default_rng(1), positives=pos, xy=xy, neighbours=7)
     flat = [i for bb in b for i in bb]
     assert sorted(flat) == list(range(50)) and all(len(bb) >= 2 for bb in b)
     assert all(len({pos[i] for i in bb}) == len(bb) for bb in b)
     spread = np.mean([np.ptp(xy[bb], axis=0).max() for bb in b[:4]])
-    rand = L.make_batches(50, 8, np.random.default_rng(1), positives=pos)
+    rand = train.make_batches(50, 8, np.random.default_rng(1), positives=pos)
     assert spread < np.mean([np.ptp(xy[bb], axis=0).max() for bb in rand[:4]])
 
 
@@ -124,25 +125,25 @@ def test_gps_neighbours_equal_the_dense_stable_argsort(n, k, block, seed):
     xy = np.random.default_rng(seed).integers(0, 4, (n, 2)).astype(np.float64) * 7.5
     d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
     want = np.argsort(d, axis=1, kind="stable")[:, 1:k + 1]
-    got = L.gps_neighbours(xy, k, block=block)
+    got = train.gps_neighbours(xy, k, block=block)
     assert got.dtype == np.int64 and np.array_equal(got, want)
 
 
 def test_gps_neighbours_refuse_a_missing_position():
     with pytest.raises(SlicecliError, match="not finite"):
-        L.gps_neighbours(np.array([[0.0, 0.0], [np.nan, 1.0], [2.0, 2.0]]), 1)
+        train.gps_neighbours(np.array([[0.0, 0.0], [np.nan, 1.0], [2.0, 2.0]]), 1)
 
 
 def test_unknown_setting_and_paper_config_are_one_line_errors():
     with pytest.raises(SlicecliError, match="unknown retrieval setting.*learning_rate"):
-        L.make_conf("tiny", {"learning_rate": 1})
+        net.make_conf("tiny", {"learning_rate": 1})
     with pytest.raises(SlicecliError, match="not runnable"):
-        L.make_model(L.make_conf("paper"))
+        net.make_model(net.make_conf("paper"))
 
 
 def test_checkpoint_round_trip_and_strict_loading(tmp_path):
     from slicecli.learned.checkpoint import save_checkpoint
-    from slicecli.retrieval.encoders import make_encoder, read_rgb
+    from slicecli.retrieval.encoders import make_encoder
 
     m = _model()
     w = tmp_path / "w.pt"
@@ -152,10 +153,10 @@ def test_checkpoint_round_trip_and_strict_loading(tmp_path):
     a = enc.encode_tiles(imgs)
     assert a.shape == (3, 16) and a.dtype == np.float32
     assert np.allclose(np.linalg.norm(a, axis=1), 1, atol=1e-5)
-    ref = L.embed(m, np.stack([L.resize_rgb(read_rgb(p), (32, 32)) for p in imgs]))
+    ref = net.embed(m, np.stack([resize_rgb(read_rgb(p), (32, 32)) for p in imgs]))
     assert np.array_equal(a, ref)
     # a DDP-prefixed plain state_dict of the default tiny net loads too
-    big = L.make_model(L.make_conf("tiny"))
+    big = net.make_model(net.make_conf("tiny"))
     torch.save({f"module.{k}": v for k, v in big.state_dict().items()}, tmp_path / "ddp.pt")
     assert make_encoder("learned", weights=tmp_path / "ddp.pt", progress=False).dim == 128
     # wrong files: one line naming the file and the keys

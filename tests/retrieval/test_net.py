@@ -10,7 +10,8 @@ torch = pytest.importorskip("torch")
 
 from slicecli.errors import SlicecliError  # noqa: E402
 from slicecli.learned.runtime import imagenet_tensor  # noqa: E402
-from slicecli.retrieval import learned as L  # noqa: E402
+from slicecli.retrieval import net, train  # noqa: E402
+from slicecli.retrieval.imageio import read_rgb, resize_rgb  # noqa: E402
 
 # small, fast: 16 x 64 panorama grid, 32 px tiles
 SMALL = {"pano_size": [16, 64], "tile_size": 32, "widths": [8, 16], "depths": [1, 1], "groups": 4, "dim": 16,
@@ -21,12 +22,12 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _conf(**kw):
-    return L.make_conf("polar-tiny", {**SMALL, **kw})
+    return net.make_conf("polar-tiny", {**SMALL, **kw})
 
 
 def _model(**kw):
     torch.manual_seed(0)
-    return L.make_model(_conf(**kw))
+    return net.make_model(_conf(**kw))
 
 
 def _polar(m, tile):
@@ -40,7 +41,7 @@ def test_polar_pixels_closed_form():
     c = _conf()
     H, W = c.pano_size
     T = c.tile_size
-    x, y = L.polar_pixels(c)
+    x, y = net.polar_pixels(c)
     assert x.shape == (H, W) and y.shape == (H, W)
     # column j looks at 360 (j + 0.5 - W/2) / W deg; row i at radius (T/2)(1 - (i + 0.5)/H)
     j_east = W // 2 + W // 4  # azimuth 90 + 360 * 0.5 / W (half a column east of due east)
@@ -54,11 +55,11 @@ def test_polar_pixels_closed_form():
     # the two columns either side of the centre column straddle north (y < T/2, x = T/2 +- eps)
     assert y[0, W // 2] < T / 2 and x[0, W // 2] > T / 2 and x[0, W // 2 - 1] < T / 2
     assert x[0, W // 2] - T / 2 == pytest.approx(T / 2 - x[0, W // 2 - 1])
-    g = L.polar_grid(c)
+    g = net.polar_grid(c)
     assert g.shape == (H, W, 2) and g.dtype == np.float32
     assert np.allclose(g[..., 0], 2 * x / T - 1, atol=1e-6) and np.abs(g).max() < 1
     # polar_r_max scales the radii
-    x2, y2 = L.polar_pixels(_conf(polar_r_max=0.5))
+    x2, y2 = net.polar_pixels(_conf(polar_r_max=0.5))
     assert np.allclose(np.hypot(x2 - T / 2, y2 - T / 2), rr / 2)
 
 
@@ -66,7 +67,7 @@ def test_ground_rows_follow_the_panorama_geometry():
     c = _conf(polar_rows="ground", tile_span_m=64.0, camera_height_m=2.0)  # 2 m/px in the 32 px tile
     H, W = c.pano_size
     T = c.tile_size
-    x, y = L.polar_pixels(c)
+    x, y = net.polar_pixels(c)
     r = np.hypot(x - T / 2, y - T / 2)[:, 0]
     for i in range(H):
         e = 90.0 - 180.0 * (i + 0.5) / H
@@ -108,7 +109,7 @@ def test_tile_rotation_and_flip_are_column_rolls_and_mirrors_of_the_polar_image(
     # when the pano IS the tile's polar image
     pano = np.clip(p, 0, 255).round().astype(np.uint8)
     for seed in range(8):
-        pa, ta = L.augment_pair(pano, tile, m.conf, np.random.default_rng(seed))
+        pa, ta = train.augment_pair(pano, tile, m.conf, np.random.default_rng(seed))
         assert np.abs(_polar(m, ta) - pa.astype(np.float32)).max() <= 1.0, seed
 
 
@@ -125,7 +126,7 @@ def test_two_backbones_flatten_head_and_gradients():
     q, t = m(imagenet_tensor(P), "pano"), m(imagenet_tensor(T), "tile")
     assert q.shape == (4, 16) and t.shape == (4, 16)
     assert torch.allclose(t.norm(dim=1), torch.ones(4), atol=1e-5)
-    L.symmetric_infonce(q, t, m.logit_scale).backward()
+    train.symmetric_infonce(q, t, m.logit_scale).backward()
     for name, p in m.named_parameters():
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
     # the views differ: the same tensor through the tile path is not the pano path's result
@@ -149,7 +150,7 @@ def test_bad_layout_settings_are_errors():
         _conf(polar_size=[8, 8])
     # the tiny config keeps its layout: stem/stages at the top level (the shipped checkpoint's keys)
     torch.manual_seed(0)
-    tiny = L.make_model(L.make_conf("tiny"))
+    tiny = net.make_model(net.make_conf("tiny"))
     assert {k.split(".")[0] for k in tiny.state_dict()} == {"stem", "stages", "head", "logit_scale"}
 
 
@@ -157,7 +158,7 @@ def test_learned_encoder_encodes_tiles_through_the_polar_tile_path(tmp_path):
     from pathlib import Path
 
     from slicecli.learned.checkpoint import save_checkpoint
-    from slicecli.retrieval.encoders import make_encoder, read_rgb
+    from slicecli.retrieval.encoders import make_encoder
 
     m = _model()
     w = tmp_path / "w.pt"
@@ -169,8 +170,8 @@ def test_learned_encoder_encodes_tiles_through_the_polar_tile_path(tmp_path):
     assert enc.conf.name == "polar-tiny" and enc.conf.tile_polar
     t = enc.encode_tiles(tiles)
     q = enc.encode_queries(panos)
-    ref_t = L.embed(m, np.stack([L.resize_rgb(read_rgb(p), (32, 32)) for p in tiles]), view="tile")
-    ref_q = L.embed(m, np.stack([L.resize_rgb(read_rgb(p), (16, 64)) for p in panos]), view="pano")
+    ref_t = net.embed(m, np.stack([resize_rgb(read_rgb(p), (32, 32)) for p in tiles]), view="tile")
+    ref_q = net.embed(m, np.stack([resize_rgb(read_rgb(p), (16, 64)) for p in panos]), view="pano")
     assert np.allclose(t, ref_t, atol=1e-6) and np.allclose(q, ref_q, atol=1e-6)  # (re-normalised rows)
 
 

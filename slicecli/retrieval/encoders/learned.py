@@ -1,0 +1,86 @@
+"""The ``learned`` encoder: a checkpoint of ``slicecli train retrieval`` (the network of
+:mod:`slicecli.retrieval.net`; needs torch only)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.formats import file_digest
+from slicecli.learned.runtime import imagenet_tensor, resolve_device
+from slicecli.retrieval.encoders.base import Encoder, l2_normalise
+from slicecli.retrieval.imageio import progress_bar, read_rgb, resize_rgb
+
+
+@dataclass
+class LearnedSettings:
+    """The ``--encoder-opt`` settings of :class:`LearnedEncoder`: ``device`` cpu | cuda[:N] |
+    auto; ``batch_size`` images per forward pass; ``threads`` torch CPU threads (None: torch's)."""
+
+    device: str = "cpu"
+    batch_size: int = 64
+    threads: int | None = None
+
+
+class LearnedEncoder(Encoder):
+    """A retrieval encoder trained by ``slicecli train retrieval`` (one backbone for both views,
+    :mod:`slicecli.retrieval.net`).
+
+    Panoramas are resized to the checkpoint's ``pano_size`` (H x W), tiles to ``tile_size``
+    squared, by the same resize the trainer used; batches of ``batch_size`` images; rows are
+    L2-normalised, (N, dim) float32. Loading is strict (a wrong file is a one-line error listing
+    missing / unexpected / mismatched keys); DDP ``module.`` prefixes are accepted. The
+    fingerprint holds the SHA-256 of the whole checkpoint file, so an index built with any
+    other weights is refused.
+    """
+
+    name = "learned"
+
+    def __init__(self, weights, *, device: str = LearnedSettings.device, batch_size: int = LearnedSettings.batch_size,
+                 threads: int | None = LearnedSettings.threads):
+        if weights is None:
+            raise SlicecliError("encoder 'learned' needs --weights W.pt (a checkpoint of slicecli train retrieval)")
+        self.path = Path(weights)
+        if not self.path.is_file():
+            raise SlicecliError("retrieval checkpoint not found", path=self.path)
+        from slicecli.retrieval.net import load_retrieval_model  # first: without torch, a one-line error
+
+        import torch
+
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.model, _ = load_retrieval_model(self.path)
+        self.device = resolve_device(device)
+        self.model.to(self.device)
+        self.conf = self.model.conf
+        self.dim = int(self.conf.dim)
+        self.batch_size = max(1, int(batch_size))
+        self._digest = file_digest(self.path)
+
+    def fingerprint(self) -> str:
+        c = self.conf
+        return (f"learned:{c.name}:{c.backbone}:dim={self.dim}:ckpt-sha256={self._digest}:"
+                f"ground={c.pano_size[0]}x{c.pano_size[1]}:sat={c.tile_size}x{c.tile_size}")
+
+    def _encode(self, paths, size, desc, view):
+        import torch
+
+        paths = list(paths)
+        out = np.empty((len(paths), self.dim), np.float32)
+        self.model.eval()
+        with progress_bar(desc, len(paths), self.progress) as adv, torch.no_grad():
+            for a in range(0, len(paths), self.batch_size):
+                chunk = paths[a:a + self.batch_size]
+                x = imagenet_tensor(np.stack([resize_rgb(read_rgb(p), size) for p in chunk])).to(self.device)
+                out[a:a + len(chunk)] = self.model(x, view).float().cpu().numpy()
+                adv(len(chunk))
+        return l2_normalise(out, what="learned embeddings", path=self.path)
+
+    def encode_queries(self, paths, ids=None):
+        return self._encode(paths, self.conf.pano_size, "learned: panoramas", "pano")
+
+    def encode_tiles(self, paths, ids=None):
+        return self._encode(paths, (self.conf.tile_size, self.conf.tile_size), "learned: tiles", "tile")

@@ -186,8 +186,8 @@ def train_step(model, optimizer, panos, tiles, conf: RetrievalConf) -> float:
     """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    loss = symmetric_infonce(model(imagenet_tensor(panos), "pano"), model(imagenet_tensor(tiles), "tile"), model.logit_scale,
-                             conf.label_smoothing)
+    loss = symmetric_infonce(model(imagenet_tensor(panos), "pano"), model(imagenet_tensor(tiles), "tile"),
+                             model.logit_scale, conf.label_smoothing)
     loss.backward()
     optimizer.step()
     return float(loss.detach())
@@ -349,6 +349,68 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
                console=con)
 
 
+class RetrievalEpochs:
+    """What is retrieval-specific in one training run, as the hooks of a plain epoch loop
+    (:func:`fit`; resume, progress and checkpoints stay in the loop, so a shared trainer can
+    drive these hooks unchanged): :meth:`batches` the seeded index batches of an epoch,
+    :meth:`step` one optimiser step -> loss, :meth:`validate` the epoch's R@k,
+    :meth:`line` its one-line summary.
+
+    Seeding: epoch e's batches draw from ``rng(seed, e)``, step s's augmentation from
+    ``rng(seed, e, 1, s)``, so any epoch can be rebuilt without replaying earlier ones
+    (``--resume`` equals the uninterrupted run)."""
+
+    def __init__(self, conf: RetrievalConf, model, optimizer, train: RetrievalData, val: RetrievalData | None):
+        self.conf, self.model, self.optimizer, self.train, self.val = conf, model, optimizer, train, val
+        self.near = (gps_neighbours(train.xy, conf.gps_neighbours) if conf.gps_sampling and conf.gps_neighbours > 0
+                     else None)
+        # epoch 0's batches (its RNG is (seed, 0)) fix the steps per epoch of the learning-rate schedule
+        self.first = self._make_batches(0)
+        self.steps = len(self.first)
+
+    def _make_batches(self, epoch: int) -> list:
+        return make_batches(len(self.train.panos), self.conf.batch_size,
+                            np.random.default_rng([int(self.conf.seed), epoch]), positives=self.train.positive,
+                            near=self.near)
+
+    def batches(self, epoch: int) -> list:
+        """Index batches (lists of training query indices) of ``epoch``."""
+        return self.first if epoch == 0 else self._make_batches(epoch)
+
+    def step(self, epoch: int, s: int, idx) -> float:
+        """Step ``s`` of ``epoch`` on the queries ``idx``: schedule, augmentation, one AdamW step; the loss."""
+        conf, train = self.conf, self.train
+        for gr in self.optimizer.param_groups:
+            gr["lr"] = lr_at(conf, epoch * self.steps + s, self.steps)
+        arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
+        pairs = [augment_pair(train.panos[i], train.tiles[train.positive[i]], conf, arng) for i in idx]
+        return train_step(self.model, self.optimizer, np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]),
+                          conf)
+
+    def train_metrics(self, losses: list) -> dict:
+        return {"loss": float(np.mean(losses)) if losses else float("nan"), "steps": len(losses),
+                "logit_scale": float(self.model.logit_scale.detach().exp())}
+
+    def validate(self, epoch: int) -> tuple:
+        """(val metrics, training-set metrics) after ``epoch``: both empty except every
+        ``val_every`` epochs and the last (and only with a validation set)."""
+        conf, train, val = self.conf, self.train, self.val
+        if val is None or not ((epoch + 1) % conf.val_every == 0 or epoch + 1 == conf.epochs):
+            return {}, {}
+        val_m, t_emb = evaluate(self.model, val)
+        fit_m, _ = evaluate(self.model, fit_subset(train, conf.fit_limit), t_emb if train.tiles is val.tiles else None)
+        return val_m, fit_m
+
+    def line(self, epoch: int, train_m: dict, val_m: dict, fit_m: dict) -> str:
+        conf = self.conf
+        line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"
+        if val_m:
+            line += (f"; val R@1 {val_m['R@1']:.2f} R@5 {val_m['R@5']:.2f} R@10 {val_m['R@10']:.2f} "
+                     f"R@1% {val_m['R@1%']:.2f} (of {val_m['tiles']} tiles); train R@1 {fit_m['R@1']:.2f} "
+                     f"R@1% {fit_m['R@1%']:.2f}")
+        return line
+
+
 def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start_epoch=0, config_d=None,
         progress=True, console=None) -> dict:
     """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
@@ -377,45 +439,25 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
     metrics = (ckpt or {}).get("metrics") or {}
     if start_epoch >= conf.epochs:
         return metrics
-    near = gps_neighbours(train.xy, conf.gps_neighbours) if conf.gps_sampling and conf.gps_neighbours > 0 else None
-    # epoch 0's batches (its RNG is (seed, 0)) fix the steps per epoch of the learning-rate schedule
-    first = make_batches(len(train.panos), conf.batch_size, np.random.default_rng([int(conf.seed), 0]),
-                         positives=train.positive, near=near)
-    steps = len(first)
+    run = RetrievalEpochs(conf, model, optimizer, train, val)
     bar, _ = training_progress(progress, con)
     try:
         if bar:
             bar.start()
-            task = bar.add_task("train", total=(conf.epochs - start_epoch) * steps, info="")
+            task = bar.add_task("train", total=(conf.epochs - start_epoch) * run.steps, info="")
         for epoch in range(start_epoch, conf.epochs):
             t0 = time.perf_counter()
-            batches = first if epoch == 0 else make_batches(
-                len(train.panos), conf.batch_size, np.random.default_rng([int(conf.seed), epoch]),
-                positives=train.positive, near=near)
             losses = []
-            for s, idx in enumerate(batches):
-                for gr in optimizer.param_groups:
-                    gr["lr"] = lr_at(conf, epoch * steps + s, steps)
-                arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
-                pairs = [augment_pair(train.panos[i], train.tiles[train.positive[i]], conf, arng) for i in idx]
-                loss = train_step(model, optimizer, np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]),
-                                  conf)
+            for s, idx in enumerate(run.batches(epoch)):
+                loss = run.step(epoch, s, idx)
                 losses.append(loss)
                 if bar:
                     bar.update(task, advance=1, info=f"epoch {epoch + 1}/{conf.epochs} loss {loss:.3f}")
-            train_m = {"loss": float(np.mean(losses)) if losses else float("nan"), "steps": len(losses),
-                       "logit_scale": float(model.logit_scale.detach().exp())}
-            val_m, fit_m = {}, {}
-            if val is not None and ((epoch + 1) % conf.val_every == 0 or epoch + 1 == conf.epochs):
-                val_m, t_emb = evaluate(model, val)
-                fit_m, _ = evaluate(model, fit_subset(train, conf.fit_limit), t_emb if train.tiles is val.tiles else None)
+            train_m = run.train_metrics(losses)
+            val_m, fit_m = run.validate(epoch)
             metrics = {"epoch": epoch, "train": {**train_m, **{f"fit_{k}": v for k, v in fit_m.items()}},
                        "val": val_m, "seconds": time.perf_counter() - t0, "parameters": n_parameters(model)}
-            line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"
-            if val_m:
-                line += (f"; val R@1 {val_m['R@1']:.2f} R@5 {val_m['R@5']:.2f} R@10 {val_m['R@10']:.2f} "
-                         f"R@1% {val_m['R@1%']:.2f} (of {val_m['tiles']} tiles); train R@1 {fit_m['R@1']:.2f} "
-                         f"R@1% {fit_m['R@1%']:.2f}")
+            line = run.line(epoch, train_m, val_m, fit_m)
             metrics = end_epoch(out, model, optimizer, config_d, metrics, history, line, bar.console if bar else con)
     finally:
         if bar:

@@ -8,7 +8,7 @@ px square) go through the same conv net, a global average pool and a linear proj
 ``dim``; rows are L2-normalised, so the inner product of a query and a tile is their cosine
 similarity. The ``tiny`` backbone is pure torch (residual conv stages, GroupNorm: batch
 statistics would differ between the two views and between training batches and single-image
-inference). The ``polar-tiny`` config changes the layout (SAFA): see :class:`RetrievalConf`.
+inference). The ``polar-tiny`` config changes the layout (SAFA): see :class:`RetrievalNetConf`.
 
 Configs (:data:`CONFIGS`): ``tiny`` (CPU, this module's network), ``polar-tiny`` and ``paper``
 (the fields Sample4Geo uses on VIGOR: timm ``convnext_base`` at 384 x 384 tiles / 384 x 768
@@ -18,7 +18,7 @@ runnable here**: it needs timm (which does not import in this environment) and a
 its name. Public Sample4Geo weights are served by the ``sample4geo`` encoder.
 
 Checkpoints: :mod:`slicecli.learned.checkpoint` format, ``config["kind"] = "retrieval"``,
-``config["model"]`` = :meth:`RetrievalConf.to_dict`.
+``config["model"]`` = :meth:`RetrievalNetConf.to_dict`.
 
 Importing this module needs torch (the optional extra ``learned``); without it the import
 raises a one-line SlicecliError.
@@ -46,8 +46,9 @@ KIND = "retrieval"
 
 
 @dataclass
-class RetrievalConf:
-    """Network and training settings (units: px, deg, m).
+class RetrievalNetConf:
+    """Network and training settings of the learned retrieval encoder, one record as stored in
+    its checkpoints (units: px, deg, m; not the stage's ``RetrieveConf``).
 
     Network: ``backbone`` tiny | convnext_base (paper, not runnable here); ``pano_size`` (H, W)
     px of the resized panorama; ``tile_size`` px of the resized tile; ``widths`` / ``depths``
@@ -161,13 +162,13 @@ CONFIGS = {
 }
 
 
-def make_conf(name: str = "tiny", sets: dict | None = None) -> RetrievalConf:
+def make_conf(name: str = "tiny", sets: dict | None = None) -> RetrievalNetConf:
     """Named config ``name`` with ``sets`` overrides; unknown names or keys are errors."""
     if name not in CONFIGS:
         raise SlicecliError(f"unknown retrieval config {name!r}; choose one of {', '.join(CONFIGS)}")
     d = {**CONFIGS[name], **dict(sets or {})}
     d.setdefault("name", name)
-    return RetrievalConf.from_dict(d)
+    return RetrievalNetConf.from_dict(d)
 
 
 # --------------------------------------------------------------------------------------------
@@ -227,7 +228,7 @@ class RetrievalNet(nn.Module):
     (``tile_backbone``); with ``pool="flatten"`` the final (C, h, w) feature map is flattened
     into the head instead of averaged."""
 
-    def __init__(self, conf: RetrievalConf):
+    def __init__(self, conf: RetrievalNetConf):
         super().__init__()
         self.conf = conf
         self._legacy = conf.shared and not conf.tile_polar and conf.pool == "avg"
@@ -270,7 +271,7 @@ class RetrievalNet(nn.Module):
         return torch.nn.functional.normalize(self.head(f), dim=-1)
 
 
-def make_model(conf: RetrievalConf):
+def make_model(conf: RetrievalNetConf):
     """A :class:`RetrievalNet` for ``conf`` (seed torch first for a reproducible init)."""
     if conf.backbone != "tiny":
         raise SlicecliError(f"retrieval backbone {conf.backbone!r} (config {conf.name!r}) needs timm and a GPU and is "
@@ -279,7 +280,7 @@ def make_model(conf: RetrievalConf):
     return RetrievalNet(conf)
 
 
-def polar_pixels(conf: RetrievalConf) -> tuple:
+def polar_pixels(conf: RetrievalNetConf) -> tuple:
     """(x, y) px of the tile sample behind each cell of the (H, W) = ``pano_size`` polar grid,
     in the resized ``tile_size`` px tile (continuous coordinates, pixel k spans [k, k+1), x east,
     y south, the tile centre at T/2).
@@ -307,7 +308,7 @@ def polar_pixels(conf: RetrievalConf) -> tuple:
     return x, y
 
 
-def polar_grid(conf: RetrievalConf) -> np.ndarray:
+def polar_grid(conf: RetrievalNetConf) -> np.ndarray:
     """(H, W, 2) float32 ``grid_sample`` grid (align_corners=False: -1 and 1 are the tile's outer
     edges) of :func:`polar_pixels`."""
     x, y = polar_pixels(conf)
@@ -344,7 +345,7 @@ def load_retrieval_model(path, map_location="cpu"):
     cfg = obj.get("config")
     if isinstance(cfg, dict) and cfg.get("kind") == KIND and isinstance(cfg.get("model"), dict):
         try:
-            conf = RetrievalConf.from_dict(cfg["model"])
+            conf = RetrievalNetConf.from_dict(cfg["model"])
         except SlicecliError as exc:
             raise SlicecliError(f"bad config in retrieval checkpoint: {exc}", path=path) from None
     else:  # not ours, or a plain state_dict: the key check below says what does not fit

@@ -42,13 +42,13 @@ import numpy as np
 from slicecli.errors import SlicecliError
 from slicecli.learned.runtime import imagenet_tensor
 from slicecli.retrieval.imageio import load_images
-from slicecli.retrieval.net import KIND, RetrievalConf, embed, make_conf, make_model, n_parameters
+from slicecli.retrieval.net import KIND, RetrievalNetConf, embed, make_conf, make_model, n_parameters
 
 
 # --------------------------------------------------------------------------------------------
 # augmentation, loss, batches, schedule
 
-def augment_pair(pano: np.ndarray, tile: np.ndarray, conf: RetrievalConf, rng) -> tuple:
+def augment_pair(pano: np.ndarray, tile: np.ndarray, conf: RetrievalNetConf, rng) -> tuple:
     """A consistently augmented (panorama (H, W, 3), tile (T, T, 3)) uint8 pair.
 
     Flip: tile mirrored left-right (x -> T-1-x: azimuth a -> -a about north) and the panorama
@@ -172,7 +172,7 @@ def make_batches(n: int, batch_size: int, rng, *, positives=None, xy=None, neigh
     return batches
 
 
-def lr_at(conf: RetrievalConf, step: int, steps_per_epoch: int) -> float:
+def lr_at(conf: RetrievalNetConf, step: int, steps_per_epoch: int) -> float:
     """Linear warm-up over ``warmup_epochs``, then cosine from ``lr`` to ``lr_min_frac * lr``."""
     total = max(1, conf.epochs * steps_per_epoch)
     warm = conf.warmup_epochs * steps_per_epoch
@@ -182,7 +182,7 @@ def lr_at(conf: RetrievalConf, step: int, steps_per_epoch: int) -> float:
     return conf.lr * (conf.lr_min_frac + (1.0 - conf.lr_min_frac) * f)
 
 
-def train_step(model, optimizer, panos, tiles, conf: RetrievalConf) -> float:
+def train_step(model, optimizer, panos, tiles, conf: RetrievalNetConf) -> float:
     """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
@@ -227,7 +227,7 @@ def read_queries(root, cities, split, limit=None):
     return out
 
 
-def build_data(root, cities, split, conf: RetrievalConf, *, limit=None, tile_cache=None, progress=True):
+def build_data(root, cities, split, conf: RetrievalNetConf, *, limit=None, tile_cache=None, progress=True):
     """:class:`RetrievalData` for ``split``; ``tile_cache`` {city: (names, resized tiles)} shares
     the decoded tiles between the training and validation sets."""
     root = Path(root)
@@ -311,7 +311,7 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
         d = dict(cfg["model"])
         if "epochs" in sets:
             d["epochs"] = sets["epochs"]
-        conf = RetrievalConf.from_dict(d)
+        conf = RetrievalNetConf.from_dict(d)
         start_epoch = int(ckpt.get("epoch", -1)) + 1
     else:
         conf = make_conf(config, sets)
@@ -360,7 +360,7 @@ class RetrievalEpochs:
     ``rng(seed, e, 1, s)``, so any epoch can be rebuilt without replaying earlier ones
     (``--resume`` equals the uninterrupted run)."""
 
-    def __init__(self, conf: RetrievalConf, model, optimizer, train: RetrievalData, val: RetrievalData | None):
+    def __init__(self, conf: RetrievalNetConf, model, optimizer, train: RetrievalData, val: RetrievalData | None):
         self.conf, self.model, self.optimizer, self.train, self.val = conf, model, optimizer, train, val
         self.near = (gps_neighbours(train.xy, conf.gps_neighbours) if conf.gps_sampling and conf.gps_neighbours > 0
                      else None)
@@ -411,7 +411,7 @@ class RetrievalEpochs:
         return line
 
 
-def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start_epoch=0, config_d=None,
+def fit(conf: RetrievalNetConf, train: RetrievalData, val, out, *, ckpt=None, start_epoch=0, config_d=None,
         progress=True, console=None) -> dict:
     """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
     from rich.console import Console

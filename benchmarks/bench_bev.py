@@ -32,8 +32,8 @@ import numpy as np  # noqa: E402
 cv2.setNumThreads(1)
 
 from slicecli import slicing  # noqa: E402
-from slicecli.estimators import BevEstimator, PairInput  # noqa: E402
-from slicecli.estimators.bev import BevConf, _channels, _local_normalise, slice_bev_maps  # noqa: E402
+from slicecli.estimators import PairInput  # noqa: E402
+from slicecli.estimators.bev import BevConf, BevEstimator, _channels, _local_normalise, slice_bev_maps  # noqa: E402
 from slicecli.slicing import SliceConf  # noqa: E402
 from slicecli.synth import flat  # noqa: E402
 

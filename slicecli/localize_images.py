@@ -177,7 +177,7 @@ def _read_image(path: Path, kind: str):
 
 def process_batch(state, tasks):
     """Worker: a chunk of pairs -> one record (or ``{"error": ...}``) per task, in order.
-    Estimators with ``run_many`` (the learned ones) see the whole chunk at once, so a network
+    Batched estimators (``est.batched``: the learned ones) see the whole chunk at once, so a network
     runs one forward pass for all its slices; the others run pair by pair."""
     conf, est, info = state["conf"], state["est"], state["info"]
     out, ready = [None] * len(tasks), []
@@ -191,7 +191,7 @@ def process_batch(state, tasks):
     items = [p[1][0] for p in ready]
     t_est = time.perf_counter()
     try:
-        if hasattr(est, "run_many"):
+        if est.batched:
             results = est.run_many(items, single_shot=conf.single_shot)
         else:
             results = [est.run(it, single_shot=conf.single_shot) for it in items]
@@ -443,11 +443,11 @@ def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, 
               "depth_unit_m": info.depth_unit_m, "layout": info.layout}
     conf_d = asdict(conf)
     errors = []
-    from slicecli.estimators import BATCHED
+    from slicecli.estimators import estimator_class
 
     # pairs per worker call: a batching estimator runs them in one forward pass; the others run
     # them one by one (a chunk then only saves round trips to a Ray actor)
-    chunk = max(1, conf.batch or (_auto_batch(conf) if conf.estimator in BATCHED else 1))
+    chunk = max(1, conf.batch or (_auto_batch(conf) if estimator_class(conf.estimator).batched else 1))
     stats = {}
     # the journal is opened at the first finished pair: a run that fails before (a bad setting,
     # a checkpoint that does not fit) writes nothing and leaves an earlier journal as it was

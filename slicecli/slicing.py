@@ -156,7 +156,7 @@ def _base_map(W: int, H: int, size: int, hfov: float, vfov: float, pitch: float)
 @lru_cache(maxsize=256)
 def slice_maps(W: int, H: int, conf: SliceConf, i: int):
     """cv2.remap tables ``(map_x, map_y)`` (S, S) float32 of slice ``i`` into a ``W x H``
-    panorama padded with one wrapped column on each side (see :func:`_pad`)."""
+    panorama padded with one wrapped column on each side (see :func:`pad_wrapped`)."""
     mx, my = _base_map(W, H, conf.size, conf.hfov, conf.vfov, conf.pitch)
     shift = W * i / conf.n
     # +1: the padded panorama starts with a copy of the last column
@@ -174,7 +174,9 @@ def _all_maps_fixed(W: int, H: int, conf: SliceConf):
     return cv2.convertMaps(mx, my, cv2.CV_16SC2)
 
 
-def _pad(img):
+def pad_wrapped(img):
+    """(H, W[, C]) panorama -> (H, W + 2[, C]) with one wrapped column on each side, so that
+    interpolating remap tables read across the azimuth seam (0 = 360 deg)."""
     return np.concatenate([img[:, -1:], img, img[:, :1]], axis=1)
 
 
@@ -196,7 +198,7 @@ def make_slices(pano, conf: SliceConf, interpolation=None, rotation: float = 0.0
     if rotation:
         raise SlicecliError("slicing: rotation is a slice-loc convention setting; roll the panorama instead")
     H, W = pano.shape[:2]
-    padded = np.ascontiguousarray(_pad(pano))
+    padded = np.ascontiguousarray(pad_wrapped(pano))
     out = cv2.remap(padded, *_all_maps_fixed(W, H, conf), interpolation, borderMode=cv2.BORDER_REPLICATE)
     return out.reshape((conf.n, conf.size, conf.size) + pano.shape[2:])
 
@@ -240,7 +242,7 @@ def scene_offsets(depth, conf: SliceConf, psi: float = 0.0, rotation: float = 0.
 
     H, W = depth.shape
     d = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-    src = np.ascontiguousarray(d if conf.convention == "slice-loc" else _pad(d))
+    src = np.ascontiguousarray(d if conf.convention == "slice-loc" else pad_wrapped(d))
     out = np.full((conf.n, 2), np.nan)
     count = np.zeros(conf.n, dtype=np.int64)
     for i in range(conf.n):

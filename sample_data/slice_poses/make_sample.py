@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.formats import float_text, write_slice_poses
-from slicecli.oracle import OracleConf, oracle_slice_poses
+from slicecli.estimators.oracle import OracleConf, oracle_slice_poses
 
 HERE = Path(__file__).resolve().parent
 

@@ -31,6 +31,7 @@ from functools import lru_cache
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.estimators.base import Estimator, PairInput, SingleShot, SlicePoses
 
 
 @dataclass(frozen=True)
@@ -226,7 +227,7 @@ class BevMatcher:
     def _bevs(self, images, maps_for, pad):
         import cv2
 
-        from slicecli.slicing import _pad
+        from slicecli.slicing import pad_wrapped
 
         out = {}
         for lvl, res, R, mode in (("coarse", self.res_c, self.R_c, self.conf.coarse_channels),
@@ -234,7 +235,7 @@ class BevMatcher:
             mx, my, mask = maps_for(R, res)
             t = []
             for img in images:
-                src = np.ascontiguousarray(_pad(img)) if pad else img
+                src = np.ascontiguousarray(pad_wrapped(img)) if pad else img
                 bev = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 t.append(_local_normalise(_channels(bev, mode), mask, self.conf.norm_sigma_m / res))
             out[lvl] = (np.stack(t), mask)
@@ -384,3 +385,40 @@ def _parabola(loc):
         return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
 
     return off(loc[0, 1], loc[1, 1], loc[2, 1]), off(loc[1, 0], loc[1, 1], loc[1, 2])
+
+
+class BevEstimator(Estimator):
+    """The ``bev`` estimator: one :class:`BevMatcher` per (metres per pixel, camera height)."""
+
+    name = "bev"
+    needs_images = True
+
+    def __init__(self, conf=None):
+        self.conf = conf if isinstance(conf, BevConf) else BevConf.from_dict(conf)
+        self._matchers = {}
+
+    def _matcher(self, item):
+        key = (item.meters_per_pixel, item.cam_height_m)
+        if key not in self._matchers:
+            self._matchers[key] = BevMatcher(self.conf, *key)
+        return self._matchers[key]
+
+    def run(self, item: PairInput, single_shot: bool = True):
+        from dataclasses import replace
+
+        from slicecli.slicing import make_slices
+
+        m = self._matcher(item)
+        tf = m.tile_features(item.tile)
+        sc = replace(item.slicing, size=self.conf.slice_size)
+        slices = make_slices(item.pano, sc)
+        tm = m.slice_templates(slices, sc.hfov, sc.vfov, sc.pitch)
+        offs = 360.0 * np.arange(sc.n) / sc.n
+        r = m.match(tf, tm, offs, item.prior_heading, item.window_deg)
+        cam = np.stack([r["x"], r["y"]], axis=1)
+        poses = SlicePoses(cam + r["centroid"], r["heading"], r["score"], {"camera": cam})
+        ss = None
+        if single_shot:
+            s = m.match(tf, m.pano_template(item.pano), np.zeros(1), item.prior_heading, item.window_deg)
+            ss = SingleShot(float(s["x"][0]), float(s["y"][0]), float(s["heading"][0]), float(s["score"][0]))
+        return poses, ss

@@ -67,6 +67,7 @@ def restore(xy_out, azimuth, angles, n: int, S: int, net):
 class LearnedSliceEstimator:
     name = "ccvpe"
     needs_images = True
+    batched = True
 
     def __init__(self, conf=None):
         d = dict(conf or {})

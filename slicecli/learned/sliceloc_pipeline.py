@@ -93,6 +93,7 @@ class SliceLocEstimator:
 
     name = "slice-loc"
     needs_images = True
+    batched = True
 
     def __init__(self, conf=None):
         from slicecli.learned.sliceloc import load_sliceloc

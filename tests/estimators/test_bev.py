@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from slicecli import osa
-from slicecli.estimators import BevEstimator, PairInput
-from slicecli.estimators.bev import BevConf
+from slicecli.estimators import PairInput
+from slicecli.estimators.bev import BevConf, BevEstimator
 from slicecli.slicing import SliceConf
 from slicecli.synth import flat
 

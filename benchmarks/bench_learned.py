@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from slicecli.estimators import PairInput  # noqa: E402
-from slicecli.learned.estimator import LearnedSliceEstimator  # noqa: E402
+from slicecli.learned.ccvpe.estimator import CCVPEEstimator  # noqa: E402
 from slicecli.slicing import SliceConf  # noqa: E402
 
 
@@ -40,7 +40,7 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     a = ap.parse_args()
-    est = LearnedSliceEstimator({"weights": a.weights, "threads": a.threads, "device": a.device})
+    est = CCVPEEstimator({"weights": a.weights, "threads": a.threads, "device": a.device})
     rng = np.random.default_rng(0)
     items = [PairInput(f"q{i}", "t", rng.integers(0, 255, (512, 1024, 3), dtype=np.uint8),
                        rng.integers(0, 255, (640, 640, 3), dtype=np.uint8), 0.11, 2.5, 0.0, 50.0, SliceConf())

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import torch  # noqa: E402
 
 from sliceloc_loop import loop_forward  # noqa: E402
-from slicecli.learned.sliceloc import SliceLocNet  # noqa: E402
+from slicecli.learned.sliceloc.model import SliceLocNet  # noqa: E402
 
 
 def timed(fn, repeats):

@@ -33,11 +33,11 @@ def _loop_cells(net, vol):
 
 def loop_forward(net, grd, sat):
     """Outputs of ``net(grd, sat)`` computed the loop way (same tuple order)."""
-    from slicecli.learned.sliceloc import _features
+    from slicecli.learned.backbones import efficientnet_features
 
-    f, _ = _features(net.grd_efficientnet, grd)
+    f, _ = efficientnet_features(net.grd_efficientnet, grd)
     g = [getattr(net, f"grd_feature_to_descriptor{k}")(f) for k in range(1, 7)]
-    vol, blocks = _features(net.sat_efficientnet, sat, keep=True)
+    vol, blocks = efficientnet_features(net.sat_efficientnet, sat, keep=True)
     a = _loop_cells(net, vol)
     steps = (128, 64, 32, 16, 8, 8)
     skips = (blocks[15], blocks[10], blocks[4], blocks[2], blocks[0])

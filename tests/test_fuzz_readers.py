@@ -235,13 +235,13 @@ def test_tile_png_and_panorama_jpeg(tmp_path, edit):
 @given(edit=edits())
 def test_checkpoint(tmp_path, edit):
     torch = pytest.importorskip("torch")
-    from slicecli.learned.checkpoint import load_model
+    from slicecli.learned.ccvpe.model import load_ccvpe
 
     p = tmp_path / "w.pt"
     src = Path(__file__).resolve().parents[1] / "sample_data" / "models" / "slice_tiny.pt"
     p.write_bytes(edit(src.read_bytes()))
     del torch
-    _check(lambda: load_model(p), p)
+    _check(lambda: load_ccvpe(p), p)
 
 
 def test_a_json_journal_line_torn_anywhere_is_tolerated_or_named(tmp_path):

@@ -205,12 +205,12 @@ def test_learned_estimator_batches_pairs_and_a_bad_pair_skips_alone(tmp_path, ca
 
     from learned._small import small_conf
     from slicecli.learned.checkpoint import save_checkpoint
-    from slicecli.learned.model import SliceNet
+    from slicecli.learned.ccvpe.model import CCVPENet
 
     torch.manual_seed(0)
     w, ws = tmp_path / "slice.pt", tmp_path / "pano.pt"
     for path, conf in ((w, small_conf()), (ws, small_conf(ground="panorama", ground_cols=4))):
-        save_checkpoint(path, SliceNet(conf), config={"model": conf.to_dict()}, epoch=0)
+        save_checkpoint(path, CCVPENet(conf), config={"model": conf.to_dict()}, epoch=0)
     args = ["localize", "--root", city_copy, "--city", CITY, "--estimator", "ccvpe", "--estimator-set", f"weights={w}",
             "--estimator-set", f"single_weights={ws}", "--estimator-set", "threads=1", "--estimator-set", "precision=float64", "--limit", 5]
     runs = {}

@@ -1,4 +1,5 @@
-"""``slicecli train``: train learned models (``slice``: the CCVPE-style slice-pose network;
+"""``slicecli train``: train learned models (``slice``: a slice-pose network of either learned
+family, :mod:`slicecli.learned.families`;
 ``retrieval``: the Sample4Geo-style retrieval encoder)."""
 
 from __future__ import annotations
@@ -48,42 +49,23 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
     from rich.console import Console
 
     from slicecli.config import parse_kv
-    from slicecli.errors import SlicecliError
 
     con = Console(stderr=True, highlight=False, soft_wrap=True)
     overrides = parse_kv(sets, "--set")
     supervision = supervision or ("camera" if config == "tiny-pano" else "scene")
     for k, v in (("supervision", supervision), ("epochs", epochs), ("seed", seed)):
         overrides.setdefault(k, v)
-    if config == "slice-loc" or (resume and _is_sliceloc_checkpoint(out)):
-        from slicecli.learned import sliceloc_train as tr
+    from slicecli.learned.families import trainer_for
 
-        m = tr.main(root, cities, split, val_split, out, sets=overrides, init=init, resume=resume, threads=threads,
-                    device=device, progress=not no_progress, console=con)
-    else:
-        from slicecli.learned import train as tr
-
-        if init:
-            raise SlicecliError("--init is for --config slice-loc (a checkpoint of the published model)")
-        m = tr.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume, threads=threads,
-                    device=device, progress=not no_progress, console=con)
+    tr = trainer_for(config, out if resume else None)
+    m = tr.main(root, cities, split, val_split, out, config=config, sets=overrides, init=init, resume=resume,
+                threads=threads, device=device, progress=not no_progress, console=con)
     val = m.get("val") or {}
     if val:
         what = "camera" if m.get("ground") == "panorama" else "slice scene-position"
         con.print(f"final: median {what} error {val['median_err_m']:.2f} m "
                   f"({100 * val['share_lt3m']:.1f} % < 3 m), median heading error {val['median_ori_deg']:.1f} deg")
     con.print(f"wrote {out}")
-
-
-def _is_sliceloc_checkpoint(path) -> bool:
-    from pathlib import Path
-
-    if not Path(path).is_file():
-        return False
-    from slicecli.learned.checkpoint import read_checkpoint
-
-    c = read_checkpoint(path).get("config") or {}
-    return isinstance(c, dict) and (c.get("model") or {}).get("name") == "slice-loc"
 
 
 @train.command("retrieval")

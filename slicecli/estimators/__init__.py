@@ -26,8 +26,8 @@ REGISTRY = {
     "bev": "slicecli.estimators.bev:BevEstimator",
     "csv": "slicecli.estimators.csv:CsvEstimator",
     "oracle": "slicecli.estimators.oracle:OracleEstimator",
-    "ccvpe": "slicecli.learned.estimator:LearnedSliceEstimator",
-    "slice-loc": "slicecli.learned.sliceloc_pipeline:SliceLocEstimator",
+    "ccvpe": "slicecli.learned.ccvpe.estimator:CCVPEEstimator",
+    "slice-loc": "slicecli.learned.sliceloc.estimator:SliceLocEstimator",
 }
 
 

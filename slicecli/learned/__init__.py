@@ -1,8 +1,18 @@
 """Learned slice-pose models (torch; imported lazily, never by ``slicecli --help``).
 
-* :mod:`slicecli.learned.model`      ``SliceNet`` (CCVPE-style) and its named configs
-* :mod:`slicecli.learned.data`       training samples: slices, rotated/shifted tiles, targets
-* :mod:`slicecli.learned.train`      losses, the training loop (``slicecli train slice``)
-* :mod:`slicecli.learned.checkpoint` save / strict load (project checkpoints, plain and DDP state_dicts)
-* :mod:`slicecli.learned.estimator`  ``LearnedSliceEstimator`` (``--estimator ccvpe``)
+Two model families, one name each across CLI, classes, modules and docs
+(:mod:`slicecli.learned.families`):
+
+* :mod:`slicecli.learned.ccvpe`    the project's CCVPE-style network ``CCVPENet`` (``--estimator
+  ccvpe``, ``train slice --config tiny|tiny-pano|paper``)
+* :mod:`slicecli.learned.sliceloc` the published Slice-Loc network ``SliceLocNet``
+  (``--estimator slice-loc``, ``train slice --config slice-loc``)
+
+and what they share:
+
+* :mod:`slicecli.learned.backbones`  EfficientNet-B0 construction and feature taps
+* :mod:`slicecli.learned.checkpoint` save / read / strict state-dict loads (plain and DDP), no model
+* :mod:`slicecli.learned.records`    the training panoramas of a split
+* :mod:`slicecli.learned.trainer`    the one training loop (resume, seeded epochs, progress, checkpoints, validation)
+* :mod:`slicecli.learned.runtime`    device, threads, precision, ImageNet normalisation
 """

@@ -1,12 +1,13 @@
-"""Slice-net checkpoints: save (atomically) and strict load.
+"""Checkpoints of every learned model: save (atomically), read, and strict state-dict loads.
 
-A project checkpoint is a ``torch.save`` of ``{"config": {"model": SliceNetConf dict,
-"train": TrainConf dict}, "state_dict", "epoch", "optimizer", "metrics"}``. :func:`load_model`
-also takes a plain ``state_dict`` (or ``{"state_dict": ...}`` / ``{"model": ...}``), e.g. from
-DDP training (a ``module.`` prefix is stripped), given the config it was trained with.
-Loading is always strict: a file that does not fit the network raises a one-line
+A project checkpoint is a ``torch.save`` of ``{"config": {"model": ..., "train": ...},
+"state_dict", "epoch", "optimizer", "metrics"}`` (:func:`save_checkpoint`; each family says
+what its ``config`` holds). :func:`extract_state_dict` also takes a plain ``state_dict`` (or
+``{"state_dict": ...}`` / ``{"model": ...}``), e.g. from DDP training (a ``module.`` prefix is
+stripped). Loading is always strict: a file that does not fit the network raises a one-line
 :class:`SlicecliError` listing the first missing, unexpected and shape-mismatched keys with
-their counts — never a silent ``strict=False``.
+their counts — never a silent ``strict=False``. This module builds no model: the families
+(:mod:`slicecli.learned.ccvpe`, :mod:`slicecli.learned.sliceloc`) build theirs and call it.
 """
 
 from __future__ import annotations
@@ -74,8 +75,15 @@ def extract_state_dict(obj: dict, path=None) -> dict:
     return sd
 
 
-def check_state_dict(model, sd: dict, path=None, what: str = "slice net"):
-    """Raise SlicecliError unless ``sd`` has exactly the model's keys and shapes."""
+def read_state_dict(path, map_location="cpu") -> dict:
+    """The state_dict in a checkpoint file: a project checkpoint, plain, DDP (``module.`` keys),
+    or wrapped in a dict under ``state_dict`` / ``model``."""
+    return extract_state_dict(read_checkpoint(path, map_location), path)
+
+
+def check_state_dict(model, sd: dict, path, what: str):
+    """Raise SlicecliError unless ``sd`` has exactly the model's keys and shapes; the message
+    says the file (``path``) does not fit ``what`` (e.g. "slice net")."""
     own = model.state_dict()
     missing = [k for k in own if k not in sd]
     unexpected = [k for k in sd if k not in own]
@@ -95,45 +103,11 @@ def check_state_dict(model, sd: dict, path=None, what: str = "slice net"):
     raise SlicecliError(f"checkpoint does not fit the {what}: " + "; ".join(parts), path=path)
 
 
-def model_conf_of(obj: dict, config=None):
-    """The SliceNetConf of a checkpoint: ``config`` (a name, a dict or a SliceNetConf) wins,
-    else the checkpoint's own ``config['model']``."""
-    from slicecli.learned.model import SliceNetConf, make_conf
-
-    if isinstance(config, SliceNetConf):
-        return config
-    if isinstance(config, str):
-        return make_conf(config)
-    if isinstance(config, dict):
-        return SliceNetConf.from_dict(config)
-    c = obj.get("config")
-    if isinstance(c, dict) and isinstance(c.get("model"), dict):
-        return SliceNetConf.from_dict(c["model"])
-    return None
-
-
-def load_model(path, config=None, map_location="cpu"):
-    """(SliceNet in eval mode, the checkpoint dict) from ``path``.
-
-    config: needed for plain state_dicts (``tiny``, ``paper``, a dict or a SliceNetConf); a
-    project checkpoint carries its own.
-    """
-    from slicecli.learned.model import SliceNet
-
-    obj = read_checkpoint(path, map_location)
-    try:
-        conf = model_conf_of(obj, config)
-    except SlicecliError as exc:
-        raise SlicecliError(f"bad config in checkpoint: {exc}", path=path) from None
-    if conf is None:
-        raise SlicecliError("checkpoint has no config (a plain state_dict): give the one it was trained with, "
-                            "e.g. --estimator-set config=tiny", path=path)
-    sd = extract_state_dict(obj, path)
-    model = SliceNet(conf)
-    check_state_dict(model, sd, path)
+def load_state_dict_strict(model, sd: dict, path, what: str):
+    """:func:`check_state_dict`, then ``model.load_state_dict(sd, strict=True)``; returns ``model``."""
+    check_state_dict(model, sd, path, what)
     model.load_state_dict(sd, strict=True)
-    model.eval()
-    return model, obj
+    return model
 
 
 def strip_checkpoint(src, dst) -> Path:

@@ -684,7 +684,7 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
 
     With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
     from slicecli.learned.checkpoint import read_checkpoint
-    from slicecli.learned.train import set_deterministic
+    from slicecli.learned.trainer import set_deterministic
 
     _torch()  # a missing torch is a one-line error before anything else
     sets = dict(sets or {})
@@ -743,7 +743,7 @@ def fit(conf: RetrievalConf, train: RetrievalData, val, out, *, ckpt=None, start
     from rich.console import Console
 
     from slicecli.learned.checkpoint import check_state_dict, extract_state_dict
-    from slicecli.learned.train import end_epoch, training_progress
+    from slicecli.learned.trainer import end_epoch, training_progress
 
     torch = _torch()
     con = console or Console(stderr=True, highlight=False, soft_wrap=True)

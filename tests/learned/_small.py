@@ -1,4 +1,4 @@
-"""A very small SliceNet config and a fixed random batch for fast tests (importable by the
+"""A very small CCVPENet config and a fixed random batch for fast tests (importable by the
 tests in this folder via tests/ on pythonpath: ``from learned._small import ...``)."""
 import numpy as np
 
@@ -7,7 +7,7 @@ SMALL = dict(tile_size=32, slice_size=16, out_size=32, widths=(8, 8, 16, 16), de
 
 
 def small_conf(**kw):
-    from slicecli.learned.model import make_conf
+    from slicecli.learned.ccvpe.model import make_conf
 
     return make_conf("tiny", {**SMALL, **kw})
 

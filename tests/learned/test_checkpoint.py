@@ -5,15 +5,15 @@ torch = pytest.importorskip("torch")
 
 from learned._small import fixed_batch, small_conf  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
-from slicecli.learned.checkpoint import load_model, save_checkpoint  # noqa: E402
-from slicecli.learned.model import SliceNet  # noqa: E402
-from slicecli.learned.train import TrainConf, make_optimizer, train_step  # noqa: E402
+from slicecli.learned.ccvpe.model import CCVPENet, load_ccvpe  # noqa: E402
+from slicecli.learned.ccvpe.train import CCVPETrainConf, make_optimizer, train_step  # noqa: E402
+from slicecli.learned.checkpoint import save_checkpoint  # noqa: E402
 
 
 def _trained(conf):
     torch.manual_seed(0)
-    net = SliceNet(conf)
-    tc = TrainConf()
+    net = CCVPENet(conf)
+    tc = CCVPETrainConf()
     opt = make_optimizer(net, tc)
     train_step(net, opt, fixed_batch(conf), tc)  # weights off their init
     return net.eval(), opt
@@ -25,7 +25,7 @@ def test_round_trip_gives_identical_outputs(tmp_path):
     p = save_checkpoint(tmp_path / "w.pt", net, config={"model": conf.to_dict(), "train": {}}, epoch=3,
                         optimizer=opt, metrics={"val": {"median_err_m": 1.5}})
     assert not list(tmp_path.glob(".*tmp"))  # atomic: no temporary left behind
-    back, ckpt = load_model(p)
+    back, ckpt = load_ccvpe(p)
     assert ckpt["epoch"] == 3 and ckpt["metrics"]["val"]["median_err_m"] == 1.5 and ckpt["optimizer"]
     assert back.conf == conf and not back.training
     s, t, _, _ = fixed_batch(conf, B=2, seed=3)
@@ -40,32 +40,32 @@ def test_plain_and_ddp_state_dicts_are_accepted(tmp_path):
     torch.save({"module." + k: v for k, v in net.state_dict().items()}, tmp_path / "ddp.pt")
     torch.save({"state_dict": net.state_dict()}, tmp_path / "wrapped.pt")
     for name in ("ddp.pt", "wrapped.pt"):
-        back, _ = load_model(tmp_path / name, config=conf)
+        back, _ = load_ccvpe(tmp_path / name, config=conf)
         assert all(torch.equal(back.state_dict()[k], v) for k, v in net.state_dict().items())
     with pytest.raises(SlicecliError, match="ddp.pt.*no config"):
-        load_model(tmp_path / "ddp.pt")
+        load_ccvpe(tmp_path / "ddp.pt")
 
 
 def test_wrong_file_names_missing_unexpected_and_shape_keys(tmp_path):
     conf = small_conf()
-    sd = SliceNet(conf).state_dict()
+    sd = CCVPENet(conf).state_dict()
     sd.pop("head_heatmap.weight")
     sd.pop("head_heatmap.bias")
     sd["extra.layer.weight"] = torch.zeros(3)
     sd["head_orientation.bias"] = torch.zeros(5)
     torch.save(sd, tmp_path / "bad.pt")
     with pytest.raises(SlicecliError) as exc:
-        load_model(tmp_path / "bad.pt", config=conf)
+        load_ccvpe(tmp_path / "bad.pt", config=conf)
     msg = str(exc.value)
     assert "bad.pt" in msg and "\n" not in msg
     assert "2 missing (head_heatmap.weight, head_heatmap.bias)" in msg
     assert "1 unexpected (extra.layer.weight)" in msg
     assert "head_orientation.bias (5,) vs (2,)" in msg
     # another architecture entirely: counts and the first few keys, not thousands of names
-    other = SliceNet(small_conf(descriptor_dim=4, widths=(8, 8, 16, 24))).state_dict()
+    other = CCVPENet(small_conf(descriptor_dim=4, widths=(8, 8, 16, 24))).state_dict()
     torch.save({"state_dict": other}, tmp_path / "other.pt")
     with pytest.raises(SlicecliError, match=r"shape mismatch.*\(\+\d+\)"):
-        load_model(tmp_path / "other.pt", config=conf)
+        load_ccvpe(tmp_path / "other.pt", config=conf)
 
 
 @pytest.mark.parametrize("content", [b"", b"not a checkpoint", None])
@@ -78,9 +78,9 @@ def test_unreadable_files(tmp_path, content):
         p.write_bytes(content)
         match = "not a readable torch checkpoint"
     with pytest.raises(SlicecliError, match=match):
-        load_model(p, config="tiny")
+        load_ccvpe(p, config="tiny")
     with pytest.raises(SlicecliError, match="checkpoint not found"):
-        load_model(tmp_path / "missing.pt")
+        load_ccvpe(tmp_path / "missing.pt")
 
 
 def test_strip_keeps_weights_and_drops_the_optimizer(tmp_path):
@@ -91,5 +91,5 @@ def test_strip_keeps_weights_and_drops_the_optimizer(tmp_path):
     full = save_checkpoint(tmp_path / "w.pt", net, config={"model": conf.to_dict(), "train": {}}, epoch=0, optimizer=opt)
     small = strip_checkpoint(full, tmp_path / "s.pt")
     assert small.stat().st_size < full.stat().st_size
-    back, ck = load_model(small)
+    back, ck = load_ccvpe(small)
     assert ck["optimizer"] is None and all(torch.equal(back.state_dict()[k], v) for k, v in net.state_dict().items())

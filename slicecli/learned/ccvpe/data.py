@@ -1,4 +1,4 @@
-"""Network inputs and training targets for the slice network.
+"""Network inputs and training targets of the CCVPE family (:class:`~slicecli.learned.ccvpe.model.CCVPENet`).
 
 **The rotated frame.** Slice ``i`` of a panorama with prior heading ``prior`` looks along
 ``prior + 360 i / n`` (the true heading differs by the orientation noise). Before the network
@@ -23,11 +23,12 @@ noise, as CCVPE) and, in training only, an integer shift of the network tile wit
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.images import read_image
+from slicecli.learned.records import PanoRecord
 
 
 def to_net(xy, src: float, dst: float):
@@ -69,61 +70,7 @@ def shift_image(img, dx: int, dy: int):
     return out
 
 
-@dataclass
-class PanoRecord:
-    """What a training panorama needs: paths, camera pixel (px of the stored tile), tile size,
-    metres per pixel, the panorama's heading (deg) and the depth unit."""
-
-    query_id: str
-    pano_path: str
-    tile_path: str
-    depth_path: str | None
-    cam_x: float
-    cam_y: float
-    tile_size: int
-    meters_per_pixel: float
-    heading: float
-    depth_unit_m: float
-    city: str
-
-
-def records_from_split(root, city, split) -> list:
-    """One :class:`PanoRecord` per query of ``split`` with its positive tile."""
-    from slicecli.datasets import read_split
-
-    sp = read_split(root, city, split)
-    info = sp.info
-    # the camera in the raw tile (DReSS-D's evaluation shift is not applied in training, which
-    # shifts tiles itself)
-    return [PanoRecord(q.query_id, str(q.pano_path), str(q.positive.path), str(q.depth_path) if q.depth_path else None,
-                       q.gt_x - q.tile_shift[0], q.gt_y - q.tile_shift[1], info.tile_size, q.meters_per_pixel or info.meters_per_pixel, q.heading_deg,
-                       info.depth_unit_m, city)
-            for q in sp.queries]
-
-
-def training_records(root, cities, split, val_split, limit=None, val_limit=None):
-    """``(train, val)`` record lists of both trainers: the first ``limit`` / ``val_limit``
-    panoramas of each city's split (``val_split`` None or "none": no validation)."""
-    def load(sp, lim):
-        out = []
-        for c in cities:
-            r = records_from_split(root, c, sp)
-            out += r[:lim] if lim else r
-        return out
-
-    records = load(split, limit)
-    if not records:
-        raise SlicecliError(f"no training panoramas in split {split} of {', '.join(cities)}")
-    return records, (load(val_split, val_limit) if val_split and val_split != "none" else [])
-
-
-def read_image(path, kind="image"):
-    from slicecli.images import read_image as _read
-
-    return _read(path, kind)
-
-
-def pano_samples(rec: PanoRecord, slicing, net, *, rotation: float, supervision: str = "scene",
+def slice_samples(rec: PanoRecord, slicing, net, *, rotation: float, supervision: str = "scene",
                  shift_frac: float = 0.0, rng=None, scene_size: int = 256):
     """The ``n`` training samples of one panorama.
 
@@ -192,7 +139,7 @@ def panorama_inputs(pano, tile, prior: float, net):
 
 def panorama_sample(rec: PanoRecord, net, *, rotation: float, shift_frac: float = 0.0, rng=None):
     """The one training sample of a panorama for the whole-panorama (single-shot) network,
-    supervised by the camera position (CCVPE). Same keys and frames as :func:`pano_samples`
+    supervised by the camera position (CCVPE). Same keys and frames as :func:`slice_samples`
     with ``n = 1``; ``slices`` holds the (1, s, 2s, 3) panorama."""
     from slicecli.slicing import roll_panorama, rotate_points
 

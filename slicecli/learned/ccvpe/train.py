@@ -1,10 +1,11 @@
-"""Stage: train the slice network (``slicecli train slice``).
+"""Stage: train the CCVPE family's network (``slicecli train slice --config tiny|tiny-pano|paper``)
+on the one training loop (:mod:`slicecli.learned.trainer`).
 
 Data: every panorama of the training split(s) with its positive tile; per epoch ``e`` a seeded
 RNG ``(seed, e)`` draws the panorama order, each panorama's orientation noise (a roll of
 ``U(+-rotation_noise)`` deg, as ``slicecli localize`` simulates it) and every slice's tile shift
 (``+-shift_frac`` of the tile); the ``n`` slices come from :func:`slicecli.slicing.make_slices`
-and each sees the tile rotated to the reference direction (frame: :mod:`slicecli.learned.data`).
+and each sees the tile rotated to the reference direction (frame: :mod:`slicecli.learned.ccvpe.data`).
 Targets: the slice's **scene position** from depth (default, the paper's) or the **camera
 position** (``supervision = camera``, the ablation), and its viewing azimuth.
 
@@ -32,18 +33,19 @@ loops (no DataLoader workers). A checkpoint is written atomically after every ep
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import resolve_device
+from slicecli.learned.trainer import TrainingFamily, n_parameters, panorama_epoch, slice_line, slice_metrics, train
 
 
 @dataclass
-class TrainConf:
+class CCVPETrainConf:
     """Training settings (units: deg, px, m)."""
 
     supervision: str = "scene"  # scene | camera
@@ -86,15 +88,12 @@ class TrainConf:
 
 def split_overrides(sets: dict):
     """``--set`` pairs -> (model overrides, train overrides); unknown keys are errors."""
-    from dataclasses import fields
+    from slicecli.config import check_keys
+    from slicecli.learned.ccvpe.model import CCVPEConf
 
-    from slicecli.learned.model import SliceNetConf
-
-    mk = {f.name for f in fields(SliceNetConf)} - {"name"}
-    tk = {f.name for f in fields(TrainConf)}
-    unknown = sorted(set(sets) - mk - tk)
-    if unknown:
-        raise SlicecliError(f"unknown train setting(s) {', '.join(unknown)}; known: {', '.join(sorted(mk | tk))}")
+    mk = {f.name for f in fields(CCVPEConf)} - {"name"}
+    tk = {f.name for f in fields(CCVPETrainConf)}
+    sets = check_keys(CCVPETrainConf, sets, "train", extra=mk)
     return {k: v for k, v in sets.items() if k in mk}, {k: v for k, v in sets.items() if k in tk}
 
 
@@ -111,7 +110,7 @@ def gaussian_targets(target, H: int, W: int, sigma: float):
     return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
 
 
-def compute_losses(out: dict, target, azimuth, conf: TrainConf, net):
+def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net):
     """Loss terms of one batch.
 
     out: SliceNet outputs; target (B, 2) output px (float tensor); azimuth (B,) deg (rotated
@@ -152,10 +151,10 @@ def compute_losses(out: dict, target, azimuth, conf: TrainConf, net):
 
 
 def batch_tensors(samples):
-    """Concatenate :func:`pano_samples` dicts -> (slices, tiles, target, azimuth) tensors."""
+    """Concatenate :func:`~slicecli.learned.ccvpe.data.slice_samples` dicts -> (slices, tiles, target, azimuth) tensors."""
     import torch
 
-    from slicecli.learned.data import image_tensor
+    from slicecli.learned.ccvpe.data import image_tensor
 
     slices = image_tensor(np.concatenate([s["slices"] for s in samples]))
     tiles = image_tensor(np.concatenate([s["tiles"] for s in samples]))
@@ -164,7 +163,7 @@ def batch_tensors(samples):
     return slices, tiles, target, az
 
 
-def train_step(model, optimizer, batch, conf: TrainConf):
+def train_step(model, optimizer, batch, conf: CCVPETrainConf):
     """One optimisation step on ``batch`` = (slices, tiles, target, azimuth); returns the terms."""
     dev = next(model.parameters()).device
     slices, tiles, target, az = (t.to(dev) for t in batch)
@@ -178,24 +177,13 @@ def train_step(model, optimizer, batch, conf: TrainConf):
     return terms
 
 
-def set_deterministic(seed: int, threads: int | None = None, device: str = "cpu"):
-    """Seeded and bitwise reproducible on the CPU. On CUDA only seeded: some kernels used here
-    (bilinear upsampling's backward) have no deterministic CUDA version, so warn instead."""
-    import torch
-
-    if threads:
-        torch.set_num_threads(int(threads))
-    torch.manual_seed(int(seed))
-    torch.use_deterministic_algorithms(True, warn_only=not str(device).startswith("cpu"))
-
-
-def make_optimizer(model, conf: TrainConf):
+def make_optimizer(model, conf: CCVPETrainConf):
     import torch
 
     return torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
 
 
-def lr_at(conf: TrainConf, epoch: int) -> float:
+def lr_at(conf: CCVPETrainConf, epoch: int) -> float:
     """Cosine decay from ``lr`` (epoch 0) towards 5 % of it (last epoch)."""
     f = 0.5 * (1.0 + math.cos(math.pi * epoch / max(conf.epochs, 1)))
     return conf.lr * (0.05 + 0.95 * f)
@@ -203,11 +191,12 @@ def lr_at(conf: TrainConf, epoch: int) -> float:
 
 # --------------------------------------------------------------------------------------------
 # validation
-def validation_set(records, conf: TrainConf, net):
+def validation_set(records, conf: CCVPETrainConf, net):
     """Fixed inputs of the held-out panoramas: per panorama the estimator's inputs and truth."""
     from slicecli.datasets import load_depth
+    from slicecli.images import read_image
+    from slicecli.learned.ccvpe.data import rotated_tiles
     from slicecli.localize_images import rotation_for
-    from slicecli.learned.data import read_image, rotated_tiles
     from slicecli.slicing import make_slices, reference_rotation_deg, roll_panorama, scene_positions
 
     sc = conf.slicing()
@@ -215,7 +204,7 @@ def validation_set(records, conf: TrainConf, net):
     out = []
     for rec in records:
         if net.ground == "panorama":  # the single-shot net: truth is the camera
-            from slicecli.learned.data import panorama_inputs
+            from slicecli.learned.ccvpe.data import panorama_inputs
 
             rot = rotation_for(rec.query_id, rconf)
             pano, heading = roll_panorama(read_image(rec.pano_path, "panorama"), rot)
@@ -240,7 +229,7 @@ def validation_set(records, conf: TrainConf, net):
 def evaluate(model, vset, net, device="cpu") -> dict:
     """Median slice scene-position error (m), share < 3 m, median heading error (deg); for a
     whole-panorama net the same keys hold the camera position error."""
-    from slicecli.learned.estimator import predict_slices, restore
+    from slicecli.learned.ccvpe.estimator import predict_slices, restore
 
     if not vset:
         return {}
@@ -253,24 +242,80 @@ def evaluate(model, vset, net, device="cpu") -> dict:
         errs.append(np.hypot(*(pts - v["truth"]).T) * v["mpp"])
         d = np.abs(hd - v["heading"]) % 360.0
         oris.append(np.minimum(d, 360.0 - d))
-    e, o = np.concatenate(errs), np.concatenate(oris)
-    return {"slices": int(e.size), "median_err_m": float(np.median(e)), "share_lt3m": float(np.mean(e < 3.0)),
-            "mean_err_m": float(np.mean(e)), "median_ori_deg": float(np.median(o))}
+    return slice_metrics(errs, oris)
 
 
 # --------------------------------------------------------------------------------------------
-def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dict | None = None,
+class CCVPEFamily(TrainingFamily):
+    """The CCVPE family on :func:`slicecli.learned.trainer.train`: AdamW with a cosine learning
+    rate per epoch; a step sees the slices (or the whole panorama) of ``batch_panos`` panoramas."""
+
+    what = "slice net"
+
+    def __init__(self, net, conf: CCVPETrainConf):
+        if net.ground == "panorama" and conf.supervision != "camera":
+            raise SlicecliError("a whole-panorama network (ground = panorama) predicts the camera: "
+                                "train it with --supervision camera")
+        self.net, self.conf, self.slicing = net, conf, conf.slicing()
+
+    def model_config(self):
+        return self.net.to_dict()
+
+    def build_model(self, device):
+        from slicecli.learned.ccvpe.model import CCVPENet
+
+        return CCVPENet(self.net).to(device)
+
+    def make_optimizer(self, model):
+        return make_optimizer(model, self.conf)
+
+    def lr_at(self, epoch):
+        return lr_at(self.conf, epoch)
+
+    def validation_set(self, records):
+        return validation_set(records, self.conf, self.net)
+
+    def steps_per_epoch(self, records):
+        return math.ceil(len(records) / self.conf.batch_panos)
+
+    def epoch_steps(self, records, epoch):
+        c = self.conf
+        return panorama_epoch(c.seed, epoch, len(records), c.batch_panos, c.rotation_noise)
+
+    def step(self, model, optimizer, records, step, device):
+        from slicecli.learned.ccvpe.data import panorama_sample, slice_samples
+
+        c, net = self.conf, self.net
+        if net.ground == "panorama":
+            samples = [panorama_sample(records[i], net, rotation=rot, shift_frac=c.shift_frac, rng=r)
+                       for i, rot, r in step]
+        else:
+            samples = [slice_samples(records[i], self.slicing, net, rotation=rot, supervision=c.supervision,
+                                     shift_frac=c.shift_frac, rng=r, scene_size=c.scene_size) for i, rot, r in step]
+        return train_step(model, optimizer, batch_tensors(samples), c)
+
+    def evaluate(self, model, vset, device):
+        return evaluate(model, vset, self.net, device)
+
+    def epoch_metrics(self, model, epoch, train_m, val_m, seconds, steps):
+        metrics = {"epoch": epoch, "train": train_m, "val": val_m, "seconds": seconds,
+                   "parameters": n_parameters(model), "ground": self.net.ground}
+        what = "camera" if self.net.ground == "panorama" else "slice"
+        return metrics, slice_line(epoch, self.conf.epochs, train_m, val_m, what)
+
+
+def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dict | None = None, init=None,
          resume: bool = False, threads: int | None = None, device: str = "cpu", progress: bool = True,
          console=None) -> dict:
     """Train; returns the last epoch's metrics. ``sets``: ``--set`` overrides of the model
-    config and the TrainConf (``supervision``, ``epochs``, ``seed`` are TrainConf fields);
-    ``device``: cpu (deterministic), cuda..., or auto (CUDA when available)."""
-    import torch
-
+    config and the CCVPETrainConf (``supervision``, ``epochs``, ``seed`` are CCVPETrainConf fields);
+    ``device``: cpu (deterministic), cuda..., or auto (CUDA when available). ``init`` is the
+    Slice-Loc family's (an error here)."""
+    from slicecli.learned.ccvpe.model import CCVPEConf, make_conf
     from slicecli.learned.checkpoint import read_checkpoint
-    from slicecli.learned.data import pano_samples, panorama_sample, training_records
-    from slicecli.learned.model import SliceNet, SliceNetConf, make_conf, n_parameters
 
+    if init:
+        raise SlicecliError("--init is for --config slice-loc (a checkpoint of the published model)")
     out = Path(out)
     m_over, t_over = split_overrides(dict(sets or {}))
     start_epoch, ckpt = 0, None
@@ -279,110 +324,12 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
         c = ckpt.get("config") or {}
         if not (isinstance(c.get("model"), dict) and isinstance(c.get("train"), dict)):
             raise SlicecliError("--resume needs a checkpoint written by `slicecli train slice`", path=out)
-        net = SliceNetConf.from_dict(c["model"])
-        tconf = TrainConf(**{**c["train"], **{k: v for k, v in t_over.items() if k == "epochs"}})
+        net = CCVPEConf.from_dict(c["model"])
+        tconf = CCVPETrainConf(**{**c["train"], **{k: v for k, v in t_over.items() if k == "epochs"}})
         start_epoch = int(ckpt.get("epoch", -1)) + 1
     else:
         net = make_conf(config, m_over)
-        tconf = TrainConf(**t_over)
-    if net.ground == "panorama" and tconf.supervision != "camera":
-        raise SlicecliError("a whole-panorama network (ground = panorama) predicts the camera: "
-                            "train it with --supervision camera")
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    set_deterministic(tconf.seed, threads, device)
-    cities = list(cities)
-    records, vrecords = training_records(root, cities, split, val_split, tconf.limit, tconf.val_limit)
-    model = SliceNet(net).to(device)
-    optimizer = make_optimizer(model, tconf)
-    history = []
-    if ckpt is not None:
-        from slicecli.learned.checkpoint import check_state_dict, extract_state_dict
-
-        sd = extract_state_dict(ckpt, out)
-        check_state_dict(model, sd, out)
-        model.load_state_dict(sd)
-        if ckpt.get("optimizer"):
-            optimizer.load_state_dict(ckpt["optimizer"])
-        else:  # a stripped checkpoint (strip_checkpoint): weights only
-            (console or training_progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
-        history = list((ckpt.get("metrics") or {}).get("history", []))
-    sc = tconf.slicing()
-    vset = validation_set(vrecords, tconf, net) if vrecords else []
-    config_d = {"model": net.to_dict(), "train": asdict(tconf),
-                "data": {"root": str(root), "cities": cities, "split": split, "val_split": val_split,
-                         "panoramas": len(records), "val_panoramas": len(vset)}}
-    bar, con = training_progress(progress, console)
-    steps = math.ceil(len(records) / tconf.batch_panos)
-    metrics = (ckpt or {}).get("metrics") or {}
-    if start_epoch >= tconf.epochs:
-        return metrics
-    try:
-        if bar:
-            bar.start()
-            task = bar.add_task("train", total=(tconf.epochs - start_epoch) * steps, info="")
-        for epoch in range(start_epoch, tconf.epochs):
-            t0 = time.perf_counter()
-            for gr in optimizer.param_groups:
-                gr["lr"] = lr_at(tconf, epoch)
-            rng = np.random.default_rng([int(tconf.seed), epoch])
-            order = rng.permutation(len(records))
-            rots = rng.uniform(-tconf.rotation_noise, tconf.rotation_noise, len(records)) if tconf.rotation_noise > 0 \
-                else np.zeros(len(records))
-            sums, count = {}, 0
-            for s in range(steps):
-                idx = order[s * tconf.batch_panos:(s + 1) * tconf.batch_panos]
-                rngs = [np.random.default_rng([int(tconf.seed), epoch, int(i)]) for i in idx]
-                if net.ground == "panorama":
-                    samples = [panorama_sample(records[i], net, rotation=float(rots[i]), shift_frac=tconf.shift_frac,
-                                               rng=r) for i, r in zip(idx, rngs)]
-                else:
-                    samples = [pano_samples(records[i], sc, net, rotation=float(rots[i]), supervision=tconf.supervision,
-                                            shift_frac=tconf.shift_frac, rng=r, scene_size=tconf.scene_size)
-                               for i, r in zip(idx, rngs)]
-                terms = train_step(model, optimizer, batch_tensors(samples), tconf)
-                for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                count += 1
-                if bar:
-                    bar.update(task, advance=1, info=f"epoch {epoch + 1}/{tconf.epochs} loss {terms['loss']:.3f}")
-            train_m = {k: v / max(count, 1) for k, v in sums.items()}
-            val_m = evaluate(model, vset, net, device)
-            metrics = {"epoch": epoch, "train": train_m, "val": val_m, "seconds": time.perf_counter() - t0,
-                       "parameters": n_parameters(model), "ground": net.ground}
-            line = f"epoch {epoch + 1}/{tconf.epochs}: loss {train_m.get('loss', float('nan')):.4f}"
-            if val_m:
-                what = "camera" if net.ground == "panorama" else "slice"
-                line += (f"; val median {what} error {val_m['median_err_m']:.2f} m, < 3 m {100 * val_m['share_lt3m']:.1f} %, "
-                         f"median heading error {val_m['median_ori_deg']:.1f} deg")
-            metrics = end_epoch(out, model, optimizer, config_d, metrics, history, line, bar.console if bar else con)
-    finally:
-        if bar:
-            bar.stop()
-    return metrics
-
-
-def end_epoch(out, model, optimizer, config_d, metrics, history, line, printer):
-    """What both trainers do after an epoch: append ``metrics`` to ``history``, write the
-    checkpoint atomically, print ``line`` (+ time and path) on ``printer`` (the bar's console,
-    so it appears above the bar). Returns the metrics with the history, as stored."""
-    from slicecli.learned.checkpoint import save_checkpoint
-
-    history.append(metrics)
-    metrics = {**metrics, "history": history}
-    save_checkpoint(out, model, config=config_d, epoch=metrics["epoch"], optimizer=optimizer, metrics=metrics)
-    printer.print(f"{line} ({metrics['seconds']:.0f} s) -> {out}")
-    return metrics
-
-
-def training_progress(progress, console):
-    """``(bar or None, console)``: the trainers' progress bar on stderr (None when off)."""
-    from rich.console import Console
-
-    con = console or Console(stderr=True, highlight=False, soft_wrap=True)
-    if not progress:
-        return None, con
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress(TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                    TimeElapsedColumn(), TimeRemainingColumn(), console=con, transient=False), con
+        tconf = CCVPETrainConf(**t_over)
+    family = CCVPEFamily(net, tconf)
+    return train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
+                 device=resolve_device(device), progress=progress, console=console)

@@ -11,29 +11,30 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("efficientnet_pytorch")
 
 from _helpers import run_cli  # noqa: E402
-from slicecli.learned import sliceloc_train as T  # noqa: E402
+from slicecli.learned.sliceloc import data as D  # noqa: E402
+from slicecli.learned.sliceloc import train as T  # noqa: E402
 
-SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+SAMPLE = Path(__file__).resolve().parents[3] / "sample_data" / "vigor_synth"
 
 
 def test_orientation_bins_public_layout():
     # 90 + 0: floor(90 / 22.5) = 4 -> bins 12 (all of it) and 11 (ratio 0)
-    np.testing.assert_allclose(T.orientation_bins(90.0)[[12, 11]], [1.0, 0.0])
-    w = T.orientation_bins(100.0)  # index 4, ratio 10 / 22.5
+    np.testing.assert_allclose(D.orientation_bins(90.0)[[12, 11]], [1.0, 0.0])
+    w = D.orientation_bins(100.0)  # index 4, ratio 10 / 22.5
     assert w[12] == pytest.approx(1 - 10 / 22.5) and w[11] == pytest.approx(10 / 22.5) and w.sum() == pytest.approx(1)
-    w = T.orientation_bins(10.0)  # index 0: bins 0 and 15
+    w = D.orientation_bins(10.0)  # index 0: bins 0 and 15
     assert w[0] == pytest.approx(1 - 10 / 22.5) and w[15] == pytest.approx(10 / 22.5)
-    assert T.wrap_orientation(90 - 135.0) == 315.0 and T.wrap_orientation(90 + 300.0) == 30.0
+    assert D.wrap_orientation(90 - 135.0) == 315.0 and D.wrap_orientation(90 + 300.0) == 30.0
 
 
 def test_location_target_and_rotation():
-    g = T.location_target((40.0, -20.0), crop=640.0, sigma=4.0)
+    g = D.location_target((40.0, -20.0), crop=640.0, sigma=4.0)
     r, c = np.unravel_index(g.argmax(), g.shape)
     # o = int(-d 512/640): (-32, 16); the grid is linspace(-256 + o, 256 + o, 512) -> zero near 256 - o
     # the peak sits within a pixel of that zero: > exp(-(0.5^2 + 0.5^2) / (2 * 4^2))
     assert (c, r) == (round((256 + 32) * 511 / 512), round((256 - 16) * 511 / 512)) and g.max() > math.exp(-0.5 / 32)
     # the public rotate_point turns counter-clockwise on screen: east (+x) goes to north (-y) at 90 deg
-    np.testing.assert_allclose(T.public_rotate([330.0, 320.0], 320.0, 90.0), [320.0, 310.0], atol=1e-12)
+    np.testing.assert_allclose(D.public_rotate([330.0, 320.0], 320.0, 90.0), [320.0, 310.0], atol=1e-12)
 
 
 def test_losses_closed_form():

@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 
 from _helpers import run_cli  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 WEIGHTS = REPO / "sample_data" / "models" / "slice_tiny.pt"
 CARD = REPO / "sample_data" / "models" / "slice_tiny.md"
 ROOT = REPO / "sample_data" / "vigor_synth"

@@ -1,8 +1,8 @@
-"""``--estimator ccvpe``: per-slice poses from a trained :class:`~slicecli.learned.model.SliceNet`.
+"""``--estimator ccvpe``: per-slice poses from a trained :class:`~slicecli.learned.ccvpe.model.CCVPENet`.
 
 Per pair: cut the ``n`` slices at the net's slice size, rotate the tile once per slice to the
-reference direction (see :mod:`slicecli.learned.data` for the frame), run all ``n`` slices in
-one forward pass (several pairs at once with :meth:`LearnedSliceEstimator.run_batch`), read the
+reference direction (see :mod:`slicecli.learned.ccvpe.data` for the frame), run all ``n`` slices in
+one forward pass (several pairs at once with :meth:`CCVPEEstimator.run_batch`), read the
 heatmap argmax and the orientation there, and map them back: scene point ``(x, y)`` in the
 original tile (px), camera heading of slice ``i`` = its viewing azimuth - ``360 i / n`` (deg),
 score = the softmax peak. GPU when ``torch.cuda.is_available()`` (or ``device=...``).
@@ -22,14 +22,25 @@ numbers no longer depend on which convolution kernels the CPU's library picks fo
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.estimators.base import Estimator, SingleShot, SlicePoses
 from slicecli.learned.runtime import runtime_settings
 
-KNOWN = ("weights", "config", "single_weights", "device", "threads", "precision")
+
+@dataclass
+class CCVPESettings:
+    """``--estimator-set`` keys of the ccvpe estimator (module doc)."""
+
+    weights: str | None = None
+    config: str | None = None
+    single_weights: str | None = None
+    device: str | None = None
+    threads: int | None = None
+    precision: str | None = None
 
 
 def predict_slices(model, slices, tiles, device="cpu"):
@@ -38,8 +49,8 @@ def predict_slices(model, slices, tiles, device="cpu"):
     the model's parameters (float64 models run in float64)."""
     import torch
 
-    from slicecli.learned.data import image_tensor
-    from slicecli.learned.model import decode
+    from slicecli.learned.ccvpe.data import image_tensor
+    from slicecli.learned.ccvpe.model import decode
 
     p0 = next(model.parameters(), None)  # stand-in models in tests have none
     dtype = torch.float32 if p0 is None else p0.dtype
@@ -55,7 +66,7 @@ def restore(xy_out, azimuth, angles, n: int, S: int, net):
     xy_out (n, 2) output px, azimuth (n,) deg (rotated frame), angles (n,) the reference
     rotations (deg). Returns ``xy (n, 2)`` tile px and per-slice camera headings ``(n,)`` deg.
     """
-    from slicecli.learned.data import from_net
+    from slicecli.learned.ccvpe.data import from_net
     from slicecli.slicing import restore_points
 
     rot = from_net(xy_out, S, net.out_size)  # output px -> rotated-tile px (S frame)
@@ -64,22 +75,22 @@ def restore(xy_out, azimuth, angles, n: int, S: int, net):
     return xy, heading
 
 
-class LearnedSliceEstimator:
+class CCVPEEstimator(Estimator):
+    """The CCVPE family as a slice-pose estimator (module doc)."""
+
     name = "ccvpe"
     needs_images = True
     batched = True
 
     def __init__(self, conf=None):
-        d = dict(conf or {})
-        unknown = sorted(set(d) - set(KNOWN))
-        if unknown:
-            raise SlicecliError(f"unknown ccvpe estimator setting(s) {', '.join(unknown)}; known: {', '.join(KNOWN)}")
+        from slicecli.config import check_keys
+        from slicecli.learned.ccvpe.model import load_ccvpe
+
+        d = check_keys(CCVPESettings, conf, "ccvpe estimator")
         if not d.get("weights"):
             raise SlicecliError("the ccvpe estimator needs --estimator-set weights=W.pt")
         self.device, dtype = runtime_settings(d, "ccvpe")
-        from slicecli.learned.checkpoint import load_model
-
-        self.model, ckpt = load_model(d["weights"], d.get("config"), map_location="cpu")
+        self.model, ckpt = load_ccvpe(d["weights"], d.get("config"), map_location="cpu")
         if self.model.conf.ground != "slice":
             raise SlicecliError("weights= is a whole-panorama network; give it as single_weights= and a slice "
                                 "network as weights=", path=d["weights"])
@@ -89,7 +100,7 @@ class LearnedSliceEstimator:
         self.metrics = ckpt.get("metrics", {}) if isinstance(ckpt, dict) else {}
         self.single = None
         if d.get("single_weights"):
-            self.single, _ = load_model(d["single_weights"], None, map_location="cpu")
+            self.single, _ = load_ccvpe(d["single_weights"], None, map_location="cpu")
             if self.single.conf.ground != "panorama":
                 raise SlicecliError("single_weights= must be a whole-panorama network (ground = panorama), "
                                     "this one is a slice network", path=d["single_weights"])
@@ -104,7 +115,7 @@ class LearnedSliceEstimator:
         return self
 
     def _inputs(self, item):
-        from slicecli.learned.data import rotated_tiles
+        from slicecli.learned.ccvpe.data import rotated_tiles
         from slicecli.slicing import make_slices, reference_rotation_deg
 
         if item.pano is None or item.tile is None:
@@ -116,8 +127,6 @@ class LearnedSliceEstimator:
 
     def run_batch(self, items):
         """Several pairs in one forward pass: list of PairInput -> list of SlicePoses."""
-        from slicecli.estimators import SlicePoses
-
         prepared = [self._inputs(it) for it in items]
         if not prepared:
             return []
@@ -133,8 +142,7 @@ class LearnedSliceEstimator:
 
     def single_shots(self, items):
         """Whole-panorama poses of several pairs in one forward pass -> list of SingleShot."""
-        from slicecli.estimators import SingleShot
-        from slicecli.learned.data import panorama_inputs
+        from slicecli.learned.ccvpe.data import panorama_inputs
 
         net = self.single.conf
         prepared = [panorama_inputs(it.pano, it.tile, it.prior_heading, net) for it in items]

@@ -20,9 +20,9 @@ pytest.importorskip("efficientnet_pytorch")
 
 from _helpers import run_cli  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
-from slicecli.learned import sliceloc  # noqa: E402
+from slicecli.learned.sliceloc import model as sliceloc  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 FIXTURE = Path(__file__).parent / "fixtures" / "sliceloc_state_dict.json"
 SAMPLE = ROOT / "sample_data" / "vigor_synth"
 F64_REL = 1e-9  # see the module doc
@@ -175,7 +175,7 @@ def test_prepared_tile_puts_a_point_where_the_restoration_reads_it_back():
     <= 0.5 px of nearest-neighbour rotation of the block: 2.5 px bounds it. The network learned
     these same conventions (its targets are made with them), so they are kept."""
     from slicecli.interop import restore_slice_loc
-    from slicecli.learned.sliceloc_pipeline import prepare_tile
+    from slicecli.learned.sliceloc.data import prepare_tile
 
     tile = np.zeros((640, 640, 3), np.uint8)
     c = np.array([400.0, 200.0])
@@ -194,7 +194,7 @@ def test_prepared_tile_puts_a_point_where_the_restoration_reads_it_back():
 
 
 def test_prepared_tile_shift_and_crop():
-    from slicecli.learned.sliceloc_pipeline import prepare_tile, tile_rotation
+    from slicecli.learned.sliceloc.data import prepare_tile, tile_rotation
 
     assert tile_rotation(0, 12) == 90.0 and tile_rotation(9, 12) == 0.0 and tile_rotation(3, 12, 30.0) == 210.0
     tile = np.zeros((800, 800, 3), np.uint8)
@@ -213,7 +213,7 @@ def test_estimator_conversion_equals_import_poses(net, tmp_path, capsys):
     import cv2
 
     from slicecli.estimators import PairInput
-    from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
+    from slicecli.learned.sliceloc.estimator import SliceLocEstimator
     from slicecli.slicing import SliceConf
 
     pano = cv2.imread(str(next((SAMPLE / "SynthA" / "panorama").glob("*.jpg"))))
@@ -258,7 +258,7 @@ def test_cuda_forward_and_estimator_match_the_cpu(net, ddp_checkpoint):
     import cv2
 
     from slicecli.estimators import PairInput
-    from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
+    from slicecli.learned.sliceloc.estimator import SliceLocEstimator
     from slicecli.slicing import SliceConf
 
     g = torch.Generator().manual_seed(3)

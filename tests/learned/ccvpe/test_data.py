@@ -9,11 +9,12 @@ import pytest
 pytest.importorskip("torch")
 
 from learned._small import small_conf  # noqa: E402
-from slicecli.learned.data import pano_samples, records_from_split, shift_image  # noqa: E402
-from slicecli.learned.estimator import restore  # noqa: E402
+from slicecli.learned.ccvpe.data import slice_samples, shift_image  # noqa: E402
+from slicecli.learned.ccvpe.estimator import restore  # noqa: E402
+from slicecli.learned.records import records_from_split  # noqa: E402
 from slicecli.slicing import SliceConf  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+ROOT = Path(__file__).resolve().parents[3] / "sample_data" / "vigor_synth"
 
 
 @pytest.mark.parametrize("rotation", [0.0, 30.0, -44.0])
@@ -21,7 +22,7 @@ def test_slice_targets_read_back_to_the_truth(rotation):
     rec = records_from_split(ROOT, "SynthA", "same_area_train")[1]
     net = small_conf(out_size=64)
     sc = SliceConf(n=6)
-    s = pano_samples(rec, sc, net, rotation=rotation, supervision="scene")
+    s = slice_samples(rec, sc, net, rotation=rotation, supervision="scene")
     assert s["slices"].shape == (6, net.slice_size, net.slice_size, 3) and s["tiles"].shape[0] == 6
     xy, heading = restore(s["target"], s["azimuth"], s["angles"], 6, rec.tile_size, net)
     assert np.allclose(xy, s["truth_xy"], atol=1e-9)
@@ -35,7 +36,7 @@ def test_slice_targets_read_back_to_the_truth(rotation):
 def test_camera_supervision_targets_are_the_camera_for_every_slice():
     rec = records_from_split(ROOT, "SynthA", "same_area_train")[0]
     net = small_conf(out_size=64)
-    s = pano_samples(rec, SliceConf(n=4), net, rotation=10.0, supervision="camera")
+    s = slice_samples(rec, SliceConf(n=4), net, rotation=10.0, supervision="camera")
     xy, _ = restore(s["target"], s["azimuth"], s["angles"], 4, rec.tile_size, net)
     assert np.allclose(xy, [[rec.cam_x, rec.cam_y]] * 4, atol=1e-9)
 
@@ -43,8 +44,8 @@ def test_camera_supervision_targets_are_the_camera_for_every_slice():
 def test_tile_shift_moves_target_and_content_together():
     rec = records_from_split(ROOT, "SynthA", "same_area_train")[0]
     net = small_conf(out_size=32)  # out_size == tile_size: output px = net-tile px
-    a = pano_samples(rec, SliceConf(n=4), net, rotation=0.0)
-    b = pano_samples(rec, SliceConf(n=4), net, rotation=0.0, shift_frac=0.25, rng=np.random.default_rng(3))
+    a = slice_samples(rec, SliceConf(n=4), net, rotation=0.0)
+    b = slice_samples(rec, SliceConf(n=4), net, rotation=0.0, shift_frac=0.25, rng=np.random.default_rng(3))
     assert np.abs(b["shifts"]).max() > 0 and np.abs(b["shifts"]).max() <= 8
     assert np.allclose(b["target"] - a["target"], b["shifts"], atol=1e-9)
     for i, (dx, dy) in enumerate(b["shifts"]):
@@ -59,7 +60,7 @@ def test_training_scene_targets_match_localize_truth():
     from slicecli.slicing import roll_panorama, scene_positions
 
     rec = records_from_split(ROOT, "SynthA", "same_area_train")[2]
-    s = pano_samples(rec, SliceConf(n=12), small_conf(), rotation=20.0, supervision="scene")
+    s = slice_samples(rec, SliceConf(n=12), small_conf(), rotation=20.0, supervision="scene")
     depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m), 20.0)
     full, _ = scene_positions(depth, SliceConf(n=12), (rec.cam_x, rec.cam_y), rec.meters_per_pixel, s["heading"],
                               rec.tile_size)

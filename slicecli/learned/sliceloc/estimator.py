@@ -2,16 +2,13 @@
 
 Per pair (facts of the public datasets.py / Sliced_Pose_Estimation.py, SPEC 5.6):
 
-1. the ``n`` slices of the ``slice-loc`` preset (:data:`SLICING`: 512 x 512, FoV 90, 30 deg
-   down, slice ``i`` centred on panorama column ``i W / n``), RGB, ImageNet-normalised;
-2. per slice, the tile as the public ``SkyMapLocation`` prepares it (:func:`prepare_tile`):
-   translated by the experiment's shift (PIL affine, bilinear), rotated counter-clockwise by
-   ``90 + 360 i / n`` (+ the prior heading; PIL ``rotate``: nearest, same size, about the
-   centre), centre-cropped to ``crop`` px (640), resized to 512 (PIL bilinear), normalised;
-3. one forward pass for the ``n`` slices (several pairs per pass with ``--batch``), the public
-   read-out (:func:`slicecli.learned.sliceloc.read_out`: heatmap argmax as (col, row), the
+1. the ``n`` slices of the ``slice-loc`` preset and, per slice, the tile as the public
+   ``SkyMapLocation`` prepares it (:func:`slicecli.learned.sliceloc.data.pair_inputs`), RGB,
+   ImageNet-normalised;
+2. one forward pass for the ``n`` slices (several pairs per pass with ``--batch``), the public
+   read-out (:func:`slicecli.learned.sliceloc.model.read_out`: heatmap argmax as (col, row), the
    orientation field there) -> the public ``(n, 4)`` Pose3DoF array;
-4. :func:`slicecli.interop.slice_loc_poses`, the same conversion as ``import-poses``: tile px, this
+3. :func:`slicecli.interop.slice_loc_poses`, the same conversion as ``import-poses``: tile px, this
    project's slice order and heading.
 
 Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint, required), ``device``
@@ -22,55 +19,25 @@ smaller than that; a number; ``tile`` = the whole tile).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.estimators.base import Estimator, SlicePoses
 from slicecli.learned.runtime import imagenet_tensor, runtime_settings
-from slicecli.slicing import SliceConf
-
-SLICING = SliceConf(n=12, hfov=90.0, vfov=90.0, pitch=30.0, size=512, convention="slice-loc")
-PUBLIC_CROP = 640  # px of the (shifted, rotated) raw tile the public dataset keeps
-KNOWN = ("weights", "device", "threads", "precision", "crop")
+from slicecli.learned.sliceloc.data import PUBLIC_CROP, pair_inputs
 
 
-def tile_rotation(i: int, n: int, prior: float = 0.0) -> float:
-    """Counter-clockwise rotation (deg) of slice ``i``'s tile: the slice then looks east."""
-    return (90.0 + 360.0 * i / n + prior) % 360.0
+@dataclass
+class SliceLocSettings:
+    """``--estimator-set`` keys of the slice-loc estimator (module doc)."""
 
-
-def prepare_tile(tile, i: int, n: int, prior: float = 0.0, shift=(0.0, 0.0), crop: int = PUBLIC_CROP,
-                 out: int = 512):
-    """Slice ``i``'s network tile as the public dataset makes it.
-
-    tile: (S, S, 3) uint8 BGR; shift: the experiment's translation (px of the raw tile; the
-    camera then sits ``shift`` from where it was). Returns (out, out, 3) uint8 RGB.
-    """
-    from PIL import Image
-
-    from slicecli.interop import centre_crop_offset
-
-    img = Image.fromarray(np.ascontiguousarray(tile[..., ::-1]))
-    sx, sy = float(shift[0]), float(shift[1])
-    if sx or sy:
-        img = img.transform(img.size, Image.AFFINE, (1, 0, -sx, 0, 1, -sy), resample=Image.BILINEAR)
-    img = img.rotate(tile_rotation(i, n, prior))  # nearest, same size, counter-clockwise
-    o = centre_crop_offset(img.size[0], crop)
-    img = img.crop((o, o, o + crop, o + crop))  # outside the tile: zeros, as torchvision pads
-    return np.asarray(img.resize((out, out), Image.BILINEAR))
-
-
-def pair_inputs(pano, tile, n: int, prior: float = 0.0, shift=(0.0, 0.0), crop: int = PUBLIC_CROP):
-    """One pair's network inputs: ``(slices (n, 512, 512, 3), tiles (n, 512, 512, 3))`` uint8 RGB.
-
-    pano: (H, W, 3) uint8 BGR, north-centred and rolled by the orientation noise (its centre
-    column faces the unknown true heading, ``prior`` +- the noise)."""
-    from dataclasses import replace
-
-    from slicecli.slicing import make_slices
-
-    slices = make_slices(pano, replace(SLICING, n=n))[..., ::-1]
-    tiles = np.stack([prepare_tile(tile, i, n, prior, shift, crop) for i in range(n)])
-    return slices, tiles
+    weights: str | None = None
+    device: str | None = None
+    threads: int | None = None
+    precision: str | None = None
+    crop: str = "auto"
 
 
 def predict(net, slices, tiles, device="cpu"):
@@ -78,7 +45,7 @@ def predict(net, slices, tiles, device="cpu"):
     ``x, y, cos, sin`` (512-frame px) and the softmax peak (B,)."""
     import torch
 
-    from slicecli.learned.sliceloc import read_out
+    from slicecli.learned.sliceloc.model import read_out
 
     p0 = next(net.parameters(), None)
     dtype = torch.float32 if p0 is None else p0.dtype
@@ -88,7 +55,7 @@ def predict(net, slices, tiles, device="cpu"):
         return read_out(heatmap, ori), peak
 
 
-class SliceLocEstimator:
+class SliceLocEstimator(Estimator):
     """The published Slice-Loc model as a slice-pose estimator (module doc)."""
 
     name = "slice-loc"
@@ -96,12 +63,10 @@ class SliceLocEstimator:
     batched = True
 
     def __init__(self, conf=None):
-        from slicecli.learned.sliceloc import load_sliceloc
+        from slicecli.config import check_keys
+        from slicecli.learned.sliceloc.model import load_sliceloc
 
-        d = dict(conf or {})
-        unknown = sorted(set(d) - set(KNOWN))
-        if unknown:
-            raise SlicecliError(f"unknown slice-loc estimator setting(s) {', '.join(unknown)}; known: {', '.join(KNOWN)}")
+        d = check_keys(SliceLocSettings, conf, "slice-loc estimator")
         if not d.get("weights"):
             raise SlicecliError("the slice-loc estimator needs --estimator-set weights=model.pt "
                                 "(a released Slice-Loc checkpoint or one from slicecli train slice --config slice-loc)")
@@ -138,7 +103,6 @@ class SliceLocEstimator:
     def run_many(self, items, single_shot: bool = True):
         """list of PairInput -> list of (SlicePoses, None): all slices of all pairs in one pass.
         The public model has no whole-panorama (single-shot) pose."""
-        from slicecli.estimators import SlicePoses
         from slicecli.interop import slice_loc_poses
 
         prepared = []

@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 from learned._small import small_conf  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
 from slicecli.estimators import PairInput, get_estimator  # noqa: E402
-from slicecli.learned.estimator import LearnedSliceEstimator  # noqa: E402
+from slicecli.learned.ccvpe.estimator import CCVPEEstimator  # noqa: E402
 from slicecli.slicing import SliceConf  # noqa: E402
 
 
@@ -43,7 +43,7 @@ def test_peak_in_the_rotated_frame_is_restored_to_the_tile():
     # i.e. (32.5, 0.5) from the centre (64, 64), "ahead" (east) of the camera in the rotated frame.
     conf = small_conf(out_size=64)
     net = PeakNet(conf, (48, 32), 100.0)
-    est = LearnedSliceEstimator.from_model(net)
+    est = CCVPEEstimator.from_model(net)
     poses, ss = est.run(_item(), single_shot=True)
     assert ss is None
     assert net.calls == [((4, 3, 16, 16), (4, 3, 32, 32))]  # the n slices in one pass
@@ -57,7 +57,7 @@ def test_peak_in_the_rotated_frame_is_restored_to_the_tile():
 
 def test_prior_heading_rotates_the_frame_too():
     conf = small_conf(out_size=64)
-    est = LearnedSliceEstimator.from_model(PeakNet(conf, (48, 32), 90.0))
+    est = CCVPEEstimator.from_model(PeakNet(conf, (48, 32), 90.0))
     poses, _ = est.run(_item(n=4, prior=90.0))
     # prior 90: slice 0 looks east, 1 south, ...
     assert np.allclose(poses.xy[0], [96.5, 64.5]) and np.allclose(poses.xy[1], [63.5, 96.5])
@@ -67,7 +67,7 @@ def test_prior_heading_rotates_the_frame_too():
 def test_batches_pairs_in_one_pass():
     conf = small_conf(out_size=64)
     net = PeakNet(conf, (48, 32), 90.0)
-    est = LearnedSliceEstimator.from_model(net)
+    est = CCVPEEstimator.from_model(net)
     res = est.run_batch([_item(n=4), _item(n=6)])
     assert [len(r.xy) for r in res] == [4, 6] and len(net.calls) == 1
     assert np.allclose(res[1].xy[0], [64.5, 31.5])

@@ -3,11 +3,12 @@
 Same parameter names and shapes as the public model (818 tensors), so its released checkpoints
 load with a strict key check (:func:`load_sliceloc`). Inputs: ``grd (B, 3, 512, 512)`` (one
 perspective slice per row) and ``sat (B, 3, 512, 512)`` (the aerial tile rotated so that the slice
-looks east, see :mod:`slicecli.learned.sliceloc_pipeline`), both ImageNet-normalised RGB.
+looks east, see :mod:`slicecli.learned.sliceloc.data`), both ImageNet-normalised RGB.
 
 Architecture (facts of the public model):
 
-* two EfficientNet-B0 encoders (``grd_efficientnet``, ``sat_efficientnet``; no weight sharing);
+* two EfficientNet-B0 encoders (``grd_efficientnet``, ``sat_efficientnet``; no weight sharing;
+  :mod:`slicecli.learned.backbones`);
 * six ground descriptors from the ``(1280, 16, 16)`` ground feature map: a 1x1 conv to ``c_l``
   channels (16, 8, 4, 2, 1, 1), then a 1x1 conv across the 16 feature rows; the descriptor is the
   flattened ``(16 columns, c_l)`` map, length 256, 128, 64, 32, 16, 16;
@@ -31,47 +32,16 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from slicecli.errors import SlicecliError
+from slicecli.learned.backbones import B0_STAGE_ENDS, efficientnet_b0, efficientnet_features
 from slicecli.learned.runtime import resolve_device
 
 SIZE = 512  # input side of both views and of the output fields (px)
 N_BINS = 16  # orientation bins of every matching level
 GROUND_CHANNELS = (16, 8, 4, 2, 1, 1)  # c_l of the six ground descriptor heads
 WINDOW_STEPS = (128, 64, 32, 16, 8, 8)  # channel step between two bins' windows, per level
-SAT_BLOCKS = (15, 10, 4, 2, 0)  # EfficientNet block outputs fed to the decoders (coarse first)
+SAT_BLOCKS = tuple(reversed(B0_STAGE_ENDS))  # (15, 10, 4, 2, 0): B0 stage ends fed to the decoders, coarse first
 N_TENSORS = 818  # state_dict entries of the public model
-
-
-def _efficientnet_b0():
-    try:
-        from efficientnet_pytorch import EfficientNet
-    except ImportError as exc:
-        raise SlicecliError(f"the Slice-Loc model needs efficientnet-pytorch (pip install 'slicecli[learned]'): {exc}") from None
-    # random init: the public code starts from ImageNet weights, which cannot be downloaded here;
-    # a released checkpoint overwrites every tensor anyway
-    net = EfficientNet.from_name("efficientnet-b0")
-    # x * sigmoid(x) as one fused kernel instead of the package's two-op autograd function: the
-    # same function (float rounding apart), no parameters, ~10 % of a CPU forward saved
-    net._swish = nn.SiLU()
-    for block in net._blocks:
-        block._swish = nn.SiLU()
-    return net
-
-
-def _features(net, x, keep: bool = False):
-    """EfficientNet feature extraction; with ``keep`` also every block's output (the public
-    ``extract_features_multiscale``, which the PyPI package lacks). Same drop-connect schedule."""
-    x = net._swish(net._bn0(net._conv_stem(x)))
-    blocks = []
-    n = len(net._blocks)
-    for idx, block in enumerate(net._blocks):
-        rate = net._global_params.drop_connect_rate
-        if rate:
-            rate *= float(idx) / n
-        x = block(x, drop_connect_rate=rate)
-        if keep:
-            blocks.append(x)
-    return net._swish(net._bn1(net._conv_head(x))), blocks
+WHAT = "published Slice-Loc model (CVM_Slice_Loc)"  # the network's name in state-dict errors
 
 
 class _RowsToChannels(nn.Module):
@@ -116,10 +86,10 @@ class SliceLocNet(nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.grd_efficientnet = _efficientnet_b0()
+        self.grd_efficientnet = efficientnet_b0()
         for k, c in enumerate(GROUND_CHANNELS, 1):
             setattr(self, f"grd_feature_to_descriptor{k}", _ground_head(c))
-        self.sat_efficientnet = _efficientnet_b0()
+        self.sat_efficientnet = efficientnet_b0()
         self.sat_feature_to_descriptors = nn.Sequential(nn.Flatten(start_dim=1), nn.Linear(1280 * 2 * 2, 2048))
         # location decoder: every level sees its matching maximum (+1 channel)
         self.deconv6, self.conv6 = nn.ConvTranspose2d(2048 + 1, 1024, 2, 2), _double_conv(1024 + 320, 512)
@@ -141,7 +111,7 @@ class SliceLocNet(nn.Module):
 
     def ground_descriptors(self, grd):
         """(B, 3, 512, W) -> six descriptors (B, 16 c_l W/512) (the public heads need 16 feature rows)."""
-        f, _ = _features(self.grd_efficientnet, grd)
+        f, _ = efficientnet_features(self.grd_efficientnet, grd)
         return [getattr(self, f"grd_feature_to_descriptor{k}")(f) for k in range(1, 7)]
 
     def aerial_descriptors(self, vol):
@@ -158,7 +128,7 @@ class SliceLocNet(nn.Module):
         cl = torch.channels_last
         grd, sat = grd.contiguous(memory_format=cl), sat.contiguous(memory_format=cl)
         g = self.ground_descriptors(grd)
-        vol, blocks = _features(self.sat_efficientnet, sat, keep=True)
+        vol, blocks = efficientnet_features(self.sat_efficientnet, sat, keep=True)
         skips = [blocks[i] for i in SAT_BLOCKS]
         a = self.aerial_descriptors(vol)
 
@@ -199,27 +169,18 @@ def read_out(heatmap, ori):
     return out.detach().cpu().double().numpy().astype(np.float64)
 
 
-def state_dict_of(path, map_location="cpu") -> dict:
-    """The state_dict in a Slice-Loc checkpoint file: plain, DDP (``module.`` keys), or wrapped
-    in a dict under ``state_dict`` / ``model``."""
-    from slicecli.learned.checkpoint import extract_state_dict, read_checkpoint
-
-    return extract_state_dict(read_checkpoint(path, map_location), path)
-
-
 def load_sliceloc(path, device=None) -> SliceLocNet:
     """A released (or our trained) Slice-Loc checkpoint -> eval-mode :class:`SliceLocNet`.
 
     Strict: a file whose keys or shapes differ from the public model raises a one-line
     :class:`SlicecliError` naming the file and the first missing / unexpected / mis-shaped keys
     with their counts (the public script's ``strict=False`` silently loads nothing from a plain
-    checkpoint). device: None = CUDA when available, else the CPU.
+    checkpoint). Plain, DDP (``module.`` keys) and wrapped (``state_dict`` / ``model``) files
+    load. device: None = CUDA when available, else the CPU.
     """
-    from slicecli.learned.checkpoint import check_state_dict
+    from slicecli.learned.checkpoint import load_state_dict_strict, read_state_dict
 
-    sd = state_dict_of(path)
-    net = SliceLocNet()
-    check_state_dict(net, sd, path, what="published Slice-Loc model (CVM_Slice_Loc)")
-    net.load_state_dict(sd, strict=True)
+    sd = read_state_dict(path)
+    net = load_state_dict_strict(SliceLocNet(), sd, path, WHAT)
     device = resolve_device(device)
     return net.to(device).eval()

@@ -11,13 +11,15 @@ torch = pytest.importorskip("torch")
 from learned._small import SMALL, fixed_batch, small_conf  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
 from slicecli.estimators import PairInput  # noqa: E402
-from slicecli.learned import model as M  # noqa: E402
-from slicecli.learned import train as T  # noqa: E402
-from slicecli.learned.data import PanoRecord, panorama_sample, to_net  # noqa: E402
-from slicecli.learned.estimator import LearnedSliceEstimator  # noqa: E402
+from slicecli.learned.ccvpe import model as M  # noqa: E402
+from slicecli.learned.ccvpe import train as T  # noqa: E402
+from slicecli.learned.ccvpe.data import panorama_sample, to_net  # noqa: E402
+from slicecli.learned.ccvpe.estimator import CCVPEEstimator  # noqa: E402
+from slicecli.learned.records import PanoRecord  # noqa: E402
+from slicecli.learned.trainer import set_deterministic  # noqa: E402
 from slicecli.slicing import SliceConf, restore_points  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+ROOT = Path(__file__).resolve().parents[3] / "sample_data" / "vigor_synth"
 
 
 def pano_conf(**kw):
@@ -26,7 +28,7 @@ def pano_conf(**kw):
 
 def test_panorama_net_shapes_and_every_parameter_gets_a_gradient():
     conf = pano_conf()
-    net = M.SliceNet(conf)
+    net = M.CCVPENet(conf)
     g = torch.Generator().manual_seed(0)
     ground = torch.randn(3, 3, conf.slice_size, 2 * conf.slice_size, generator=g)
     tiles = torch.randn(3, 3, conf.tile_size, conf.tile_size, generator=g)
@@ -48,7 +50,7 @@ def test_sector_descriptor_sees_which_way_the_view_looks():
     f = torch.randn(2, C, 2, 8)
     rolled = torch.roll(f, shifts=2, dims=-1)
     for cols in (1, 4):
-        net = M.SliceNet(pano_conf(ground_cols=cols)).eval()
+        net = M.CCVPENet(pano_conf(ground_cols=cols)).eval()
         with torch.no_grad():
             d = float((net.ground_descriptor(f, 2) - net.ground_descriptor(rolled, 2)).norm())
         assert (d < 1e-6) if cols == 1 else (d > 0.1), (cols, d)
@@ -64,9 +66,9 @@ def test_bad_ground_settings():
 
 def test_one_training_step_lowers_the_panorama_loss():
     conf = pano_conf()
-    T.set_deterministic(0)
-    net = M.SliceNet(conf)
-    tc = T.TrainConf(lr=1e-3, supervision="camera")
+    set_deterministic(0)
+    net = M.CCVPENet(conf)
+    tc = T.CCVPETrainConf(lr=1e-3, supervision="camera")
     opt = T.make_optimizer(net, tc)
     _, tiles, target, az = fixed_batch(conf, B=4)
     ground = torch.randn(4, 3, conf.slice_size, 2 * conf.slice_size, generator=torch.Generator().manual_seed(1))
@@ -82,7 +84,7 @@ def test_one_training_step_lowers_the_panorama_loss():
 
 
 def _record(query=0):
-    from slicecli.learned.data import records_from_split
+    from slicecli.learned.records import records_from_split
 
     return records_from_split(ROOT, "SynthA", "same_area_train")[query]
 
@@ -139,7 +141,7 @@ def test_single_shot_pose_is_restored_from_the_rotated_frame():
     # i.e. 32.5 px north of it in the original tile; 100 deg in the rotated frame = heading 10.
     slice_net = PeakNet(small_conf(out_size=64), (32, 32), 90.0)
     single = PeakNet(pano_conf(out_size=64), (48, 32), 100.0)
-    est = LearnedSliceEstimator.from_model(slice_net, single=single)
+    est = CCVPEEstimator.from_model(slice_net, single=single)
     res = est.run_many([_item(), _item(prior=90.0)], single_shot=True)
     assert single.calls == [(2, 3, 16, 32)] and len(slice_net.calls) == 1  # one pass for both pairs
     ss0, ss1 = res[0][1], res[1][1]
@@ -155,11 +157,11 @@ def test_weights_of_the_wrong_kind_are_refused(tmp_path):
 
     pano_w, slice_w = tmp_path / "pano.pt", tmp_path / "slice.pt"
     for path, conf in ((pano_w, pano_conf()), (slice_w, small_conf())):
-        save_checkpoint(path, M.SliceNet(conf), config={"model": conf.to_dict()}, epoch=0)
+        save_checkpoint(path, M.CCVPENet(conf), config={"model": conf.to_dict()}, epoch=0)
     with pytest.raises(SlicecliError, match="whole-panorama network.*single_weights") as e:
-        LearnedSliceEstimator({"weights": str(pano_w)})
+        CCVPEEstimator({"weights": str(pano_w)})
     assert str(pano_w) in str(e.value)
     with pytest.raises(SlicecliError, match="must be a whole-panorama network"):
-        LearnedSliceEstimator({"weights": str(slice_w), "single_weights": str(slice_w)})
-    est = LearnedSliceEstimator({"weights": str(slice_w), "single_weights": str(pano_w), "device": "cpu"})
+        CCVPEEstimator({"weights": str(slice_w), "single_weights": str(slice_w)})
+    est = CCVPEEstimator({"weights": str(slice_w), "single_weights": str(pano_w), "device": "cpu"})
     assert est.single.conf.ground == "panorama"

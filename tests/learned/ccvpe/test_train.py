@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 from _helpers import run_cli  # noqa: E402
 from learned._small import SMALL  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+ROOT = Path(__file__).resolve().parents[3] / "sample_data" / "vigor_synth"
 SETS = [a for k, v in SMALL.items() for a in ("--set", f"{k}={list(v) if isinstance(v, tuple) else v}")]
 
 

@@ -1,4 +1,4 @@
-"""SliceNet shapes and gradients, configs, the loss terms, one training step, determinism."""
+"""CCVPENet shapes and gradients, configs, the loss terms, one training step, determinism."""
 import numpy as np
 import pytest
 
@@ -6,8 +6,9 @@ torch = pytest.importorskip("torch")
 
 from learned._small import fixed_batch, small_conf  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
-from slicecli.learned import model as M  # noqa: E402
-from slicecli.learned import train as T  # noqa: E402
+from slicecli.learned.ccvpe import model as M  # noqa: E402
+from slicecli.learned.ccvpe import train as T  # noqa: E402
+from slicecli.learned.trainer import set_deterministic  # noqa: E402
 
 
 def test_mbconv_and_encoder_shapes_and_gradients():
@@ -31,7 +32,7 @@ def test_mbconv_and_encoder_shapes_and_gradients():
 def test_slicenet_shapes_and_every_parameter_gets_a_gradient(out_size):
     conf = small_conf(out_size=out_size)
     torch.manual_seed(0)
-    net = M.SliceNet(conf)
+    net = M.CCVPENet(conf)
     slices, tiles, target, az = fixed_batch(conf, B=3)
     target = target.clamp(0, out_size - 1)
     out = net(slices, tiles)
@@ -39,7 +40,7 @@ def test_slicenet_shapes_and_every_parameter_gets_a_gradient(out_size):
     assert out["orientation"].shape == (3, 2, out_size, out_size)
     assert [tuple(m.shape) for m in out["matching"]] == [(3, 4, 8, 8), (3, 4, 4, 4), (3, 4, 2, 2)]
     assert all(float(m.detach().abs().max()) <= 1.0 + 1e-5 for m in out["matching"])  # cosine similarities
-    loss, terms = T.compute_losses(out, target, az, T.TrainConf(), conf)
+    loss, terms = T.compute_losses(out, target, az, T.CCVPETrainConf(), conf)
     loss.backward()
     missing = [n for n, p in net.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
     assert not missing
@@ -73,13 +74,13 @@ def test_configs_and_unknown_keys():
         T.split_overrides({"lr": 1e-3, "typo_lr": 1})
     mo, to = T.split_overrides({"lr": 1e-3, "descriptor_dim": 4})
     assert mo == {"descriptor_dim": 4} and to == {"lr": 1e-3}
-    c = M.SliceNetConf.from_dict(M.CONFIGS["tiny"].to_dict())
+    c = M.CCVPEConf.from_dict(M.CONFIGS["tiny"].to_dict())
     assert c == M.CONFIGS["tiny"]
 
 
 def test_paper_config_refuses_imagenet_weights_it_cannot_download():
     with pytest.raises(SlicecliError, match="pretrained=true"):
-        M.SliceNet(M.make_conf("paper", {"pretrained": True}))
+        M.CCVPENet(M.make_conf("paper", {"pretrained": True}))
 
 
 def test_gaussian_target_is_normalised_and_peaks_at_target():
@@ -92,25 +93,25 @@ def test_gaussian_target_is_normalised_and_peaks_at_target():
 def test_targets_outside_the_grid_are_left_out():
     conf = small_conf()
     torch.manual_seed(0)
-    net = M.SliceNet(conf)
+    net = M.CCVPENet(conf)
     slices, tiles, target, az = fixed_batch(conf, B=4)
     out = net(slices, tiles)
     out2 = {k: (v[:2] if k != "matching" else [m[:2] for m in v]) for k, v in out.items()}
-    l_in, _ = T.compute_losses(out2, target[:2], az[:2], T.TrainConf(), conf)
+    l_in, _ = T.compute_losses(out2, target[:2], az[:2], T.CCVPETrainConf(), conf)
     far = target[:2].clone()
     far[1] = torch.tensor([-50.0, 10.0])
-    l_one, _ = T.compute_losses(out2, far, az[:2], T.TrainConf(), conf)
+    l_one, _ = T.compute_losses(out2, far, az[:2], T.CCVPETrainConf(), conf)
     out1 = {k: (v[:1] if k != "matching" else [m[:1] for m in v]) for k, v in out.items()}
-    l_first, _ = T.compute_losses(out1, target[:1], az[:1], T.TrainConf(), conf)
+    l_first, _ = T.compute_losses(out1, target[:1], az[:1], T.CCVPETrainConf(), conf)
     l_one, l_first, l_in = (float(v.detach()) for v in (l_one, l_first, l_in))
     assert np.isclose(l_one, l_first, rtol=1e-5) and l_in != l_one
 
 
 def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
     conf = small_conf()
-    T.set_deterministic(0)
-    net = M.SliceNet(conf)
-    tc = T.TrainConf(lr=1e-3)
+    set_deterministic(0)
+    net = M.CCVPENet(conf)
+    tc = T.CCVPETrainConf(lr=1e-3)
     opt = T.make_optimizer(net, tc)
     batch = fixed_batch(conf, B=6)
 
@@ -129,14 +130,14 @@ def test_same_seed_same_weights_after_a_step():
     conf = small_conf()
     states = []
     for _ in range(2):
-        T.set_deterministic(7)
-        net = M.SliceNet(conf)
-        tc = T.TrainConf()
+        set_deterministic(7)
+        net = M.CCVPENet(conf)
+        tc = T.CCVPETrainConf()
         T.train_step(net, T.make_optimizer(net, tc), fixed_batch(conf), tc)
         states.append({k: v.clone() for k, v in net.state_dict().items()})
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
-    T.set_deterministic(8)
-    other = M.SliceNet(conf).state_dict()
+    set_deterministic(8)
+    other = M.CCVPENet(conf).state_dict()
     assert not all(torch.equal(states[0][k], other[k]) for k in other if other[k].is_floating_point())
 
 
@@ -144,7 +145,7 @@ def test_lr_schedule():
     """Cosine decay from lr to a 5 % floor: lr (0.05 + 0.95 (1 + cos(pi e / E)) / 2)."""
     import math
 
-    tc = T.TrainConf(lr=2.0, epochs=4)
+    tc = T.CCVPETrainConf(lr=2.0, epochs=4)
     for e, f in ((0, 1.0), (1, 0.5 + 0.5 * math.cos(math.pi / 4)), (2, 0.5), (3, 0.5 - 0.5 * math.cos(math.pi / 4)),
                  (4, 0.0)):
         assert T.lr_at(tc, e) == pytest.approx(2.0 * (0.05 + 0.95 * f), rel=1e-12), e
@@ -156,7 +157,7 @@ def test_paper_net_on_efficientnet_pytorch():
     strides 4..32, 16 bins, decoder to out_size) trains end to end."""
     pytest.importorskip("efficientnet_pytorch")
     conf = M.make_conf("paper", {"tile_size": 64, "slice_size": 64, "out_size": 64})
-    net = M.SliceNet(conf)
+    net = M.CCVPENet(conf)
     feats = net.tile_encoder(torch.randn(1, 3, 64, 64))
     assert [(f.shape[1], 64 // f.shape[-1]) for f in feats] == [(16, 2), (24, 4), (40, 8), (112, 16), (320, 32)]
     out = net(torch.randn(2, 3, 64, 64), torch.randn(2, 3, 64, 64))

@@ -1,13 +1,15 @@
-"""SliceNet: a CCVPE-style slice-pose network (SPEC 5.5; paper, "Supervision for Training").
+"""CCVPENet: the project's CCVPE-style slice-pose network (``--estimator ccvpe``; SPEC 5.5;
+Slice-Loc paper, "Supervision for Training").
 
 Inputs: a batch of perspective slices ``(B, 3, s, s)`` and, per slice, the aerial tile already
 rotated so that the slice looks along a fixed azimuth (the paper's reference rotation, see
-:mod:`slicecli.learned.data`) and resized to ``(B, 3, T, T)``; both ImageNet-normalised RGB.
+:mod:`slicecli.learned.ccvpe.data`) and resized to ``(B, 3, T, T)``; both ImageNet-normalised RGB.
 
 Architecture (widths, resolutions, levels and bins are configuration):
 
 1. two encoders of the same family (EfficientNet-B0-like MBConv stacks: a small pure-torch
-   version for ``tiny``, efficientnet-pytorch's B0 pyramid for ``paper``), one for the slice
+   version for ``tiny``, efficientnet-pytorch's B0 pyramid (:mod:`slicecli.learned.backbones`)
+   for the EfficientNet config, CLI name ``paper``), one for the slice
    and one for the tile (no weight sharing: the two views look nothing alike);
 2. per matching level ``l`` (an encoder stage): the slice feature map is global-average pooled
    and projected to a descriptor ``g_l (D_l,)``; the tile feature map is projected to
@@ -33,12 +35,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from slicecli.errors import SlicecliError
-
-# ImageNet statistics: EfficientNet-B0 weights expect them; tiny uses the same input.
+from slicecli.learned.backbones import EfficientNetPyramid
 
 
 @dataclass(frozen=True)
-class SliceNetConf:
+class CCVPEConf:
     """Network shape. Sizes in px; ``levels``: encoder stages (0-based) used for matching,
     finest first; ``descriptor_dim``: D per level; ``widths``/``depths``: the tiny backbone's
     stage widths and MBConv block counts (stage ``j`` has stride ``2 ** (j + 1)``)."""
@@ -91,7 +92,7 @@ class SliceNetConf:
             raise SlicecliError(f"slice net: slice_size {self.slice_size} is smaller than the coarsest stride")
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "SliceNetConf":
+    def from_dict(cls, d: dict | None) -> "CCVPEConf":
         from slicecli.config import check_keys
 
         return cls(**check_keys(cls, d, "slice net"))
@@ -100,26 +101,28 @@ class SliceNetConf:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
-# Named configs. `paper` follows the public Slice-Loc / CCVPE models: EfficientNet-B0 on both
-# views, 512 x 512 slices and tiles, a 512 x 512 heatmap, 16 orientation bins at 4 levels.
-CONFIGS = {
-    "tiny": SliceNetConf(),
-    "paper": SliceNetConf(name="paper", backbone="efficientnet_b0", pretrained=False, tile_size=512, slice_size=512,
-                          out_size=512, levels=(1, 2, 3, 4), descriptor_dim=64, orientation_bins=16,
-                          decoder_width=64),
-    # the single-shot learned baseline (CCVPE proper): the tiny net on the whole panorama
-    # (64 x 128 px), the ground descriptor keeping 8 azimuth sectors
-    "tiny-pano": SliceNetConf(name="tiny-pano", ground="panorama", ground_cols=8),
-}
+# Named configs (CLI ``--config``; the name is stored in checkpoints).
+TINY = CCVPEConf()
+# the EfficientNet config (CLI and checkpoint name ``paper``: the sizes of the public Slice-Loc /
+# CCVPE models): EfficientNet-B0 on both views, 512 x 512 slices and tiles, a 512 x 512
+# heatmap, 16 orientation bins at 4 levels
+EFFICIENTNET_512 = CCVPEConf(name="paper", backbone="efficientnet_b0", pretrained=False, tile_size=512,
+                             slice_size=512, out_size=512, levels=(1, 2, 3, 4), descriptor_dim=64,
+                             orientation_bins=16, decoder_width=64)
+# the single-shot learned baseline (CCVPE proper): the tiny net on the whole panorama
+# (64 x 128 px), the ground descriptor keeping 8 azimuth sectors
+TINY_PANO = CCVPEConf(name="tiny-pano", ground="panorama", ground_cols=8)
+WHAT = "slice net"  # the family's name in error messages (state-dict checks)
+CONFIGS = {"tiny": TINY, "paper": EFFICIENTNET_512, "tiny-pano": TINY_PANO}
 
 
-def make_conf(name: str, overrides: dict | None = None) -> SliceNetConf:
+def make_conf(name: str, overrides: dict | None = None) -> CCVPEConf:
     """A named config with ``overrides`` (unknown keys are errors)."""
     if name not in CONFIGS:
         raise SlicecliError(f"unknown slice net config {name!r}; known: {', '.join(CONFIGS)}")
     from slicecli.config import check_keys
 
-    return replace(CONFIGS[name], **check_keys(SliceNetConf, overrides, "slice net"))
+    return replace(CONFIGS[name], **check_keys(CCVPEConf, overrides, "slice net"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -176,36 +179,11 @@ class TinyEncoder(nn.Module):
         return out
 
 
-class EfficientNetEncoder(nn.Module):
-    """EfficientNet-B0 feature pyramid on ``efficientnet-pytorch`` (the public Slice-Loc/CCVPE
-    backbone): the outputs of blocks 0, 2, 4, 10 and 15 end the stages of strides 2, 4, 8, 16, 32,
-    with 16, 24, 40, 112 and 320 channels (timm's ``features_only`` pyramid of the same net)."""
-
-    STAGE_ENDS = (0, 2, 4, 10, 15)
-    channels = (16, 24, 40, 112, 320)
-
-    def __init__(self, pretrained: bool):
-        super().__init__()
-        from slicecli.learned.sliceloc import _efficientnet_b0
-
-        if pretrained:
-            raise SlicecliError("pretrained=true: efficientnet-pytorch downloads ImageNet weights at build time, "
-                                "which cannot be done here; start from random weights (pretrained=false) or "
-                                "from a checkpoint (--init)")
-        self.net = _efficientnet_b0()
-        self.channels = list(self.channels)
-
-    def forward(self, x):
-        from slicecli.learned.sliceloc import _features
-
-        _, blocks = _features(self.net, x, keep=True)
-        return [blocks[i] for i in self.STAGE_ENDS]
-
-
-def make_encoder(conf: SliceNetConf):
+def make_backbone(conf: CCVPEConf):
+    """One view's encoder: :class:`TinyEncoder` or the EfficientNet-B0 pyramid."""
     if conf.backbone == "tiny":
         return TinyEncoder(conf.widths, conf.depths, conf.expand, conf.norm)
-    return EfficientNetEncoder(conf.pretrained)
+    return EfficientNetPyramid(conf.pretrained)
 
 
 # --------------------------------------------------------------------------------------------
@@ -215,7 +193,7 @@ def conv_block(cin, cout, norm="batch"):
                          nn.Conv2d(cout, cout, 3, 1, 1, bias=False), N(cout), nn.SiLU())
 
 
-class SliceNet(nn.Module):
+class CCVPENet(nn.Module):
     """forward(slices (B, 3, s, s), tiles (B, 3, T, T)) -> dict:
 
     * ``heatmap (B, H, W)`` location logits, ``H = W = out_size``;
@@ -223,11 +201,11 @@ class SliceNet(nn.Module):
     * ``matching``: list per level of ``(B, K, h_l, w_l)`` cosine similarities (the InfoNCE logits).
     """
 
-    def __init__(self, conf: SliceNetConf | None = None):
+    def __init__(self, conf: CCVPEConf | None = None):
         super().__init__()
-        self.conf = conf = conf or SliceNetConf()
-        self.slice_encoder = make_encoder(conf)
-        self.tile_encoder = make_encoder(conf)
+        self.conf = conf = conf or CCVPEConf()
+        self.slice_encoder = make_backbone(conf)
+        self.tile_encoder = make_backbone(conf)
         K, D = conf.orientation_bins, conf.descriptor_dim
         cs, ct = self.slice_encoder.channels, self.tile_encoder.channels
         self.slice_proj = nn.ModuleList(nn.Linear(cs[l] * conf.ground_cols, D) for l in conf.levels)
@@ -303,9 +281,42 @@ def decode(out: dict):
     return torch.stack([c, r], dim=1).to(hm.dtype), az, score
 
 
-def n_parameters(model) -> int:
-    return sum(p.numel() for p in model.parameters())
+def ccvpe_conf_of(obj: dict, config=None):
+    """The CCVPEConf of a checkpoint: ``config`` (a name, a dict or a CCVPEConf) wins, else the
+    checkpoint's own ``config['model']``; None when neither says."""
+    if isinstance(config, CCVPEConf):
+        return config
+    if isinstance(config, str):
+        return make_conf(config)
+    if isinstance(config, dict):
+        return CCVPEConf.from_dict(config)
+    c = obj.get("config")
+    if isinstance(c, dict) and isinstance(c.get("model"), dict):
+        return CCVPEConf.from_dict(c["model"])
+    return None
 
 
-__all__ = ["SliceNetConf", "CONFIGS", "make_conf", "SliceNet", "decode", "MBConv", "TinyEncoder",
-           "EfficientNetEncoder", "n_parameters"]
+def load_ccvpe(path, config=None, map_location="cpu"):
+    """(CCVPENet in eval mode, the checkpoint dict) from ``path`` (strict key and shape check).
+
+    config: needed for plain state_dicts (``tiny``, ``paper``, a dict or a CCVPEConf); a
+    project checkpoint carries its own.
+    """
+    from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict, read_checkpoint
+
+    obj = read_checkpoint(path, map_location)
+    try:
+        conf = ccvpe_conf_of(obj, config)
+    except SlicecliError as exc:
+        raise SlicecliError(f"bad config in checkpoint: {exc}", path=path) from None
+    if conf is None:
+        raise SlicecliError("checkpoint has no config (a plain state_dict): give the one it was trained with, "
+                            "e.g. --estimator-set config=tiny", path=path)
+    sd = extract_state_dict(obj, path)
+    model = load_state_dict_strict(CCVPENet(conf), sd, path, WHAT)
+    model.eval()
+    return model, obj
+
+
+__all__ = ["CCVPEConf", "CONFIGS", "TINY", "EFFICIENTNET_512", "TINY_PANO", "make_conf", "CCVPENet", "decode",
+           "MBConv", "TinyEncoder", "make_backbone", "ccvpe_conf_of", "load_ccvpe", "WHAT"]

@@ -1,0 +1,214 @@
+"""The one training loop of the learned models (``slicecli train slice``, both families).
+
+:func:`train` runs a :class:`TrainingFamily` (what a model family brings: its network, optimiser,
+learning-rate schedule, per-epoch steps, one optimisation step, validation and the epoch's
+report) through the shared skeleton:
+
+1. seeded and deterministic (:func:`set_deterministic`: ``torch.manual_seed(seed)`` before the
+   network is built; bitwise reproducible on the CPU);
+2. the training / validation records (:func:`slicecli.learned.records.training_records`);
+3. the family's network and optimiser; on ``resume`` the checkpoint's weights (strict check),
+   optimiser state (a stripped checkpoint: a fresh optimiser) and history;
+4. per epoch ``e``: the family's learning rate, its steps for ``e`` (:meth:`TrainingFamily.epoch_steps`:
+   for the slice families :func:`panorama_epoch`, one RNG ``(seed, e)`` for the panorama order
+   and orientation noise and one ``(seed, e, i)`` per panorama ``i``, so a resumed run equals an
+   uninterrupted one), the progress bar, the mean of the step terms, the validation hook, and
+   :func:`end_epoch` (history, atomic checkpoint, one line per epoch).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.learned.records import training_records
+
+
+def set_deterministic(seed: int, threads: int | None = None, device: str = "cpu"):
+    """Seeded and bitwise reproducible on the CPU. On CUDA only seeded: some kernels used here
+    (bilinear upsampling's backward) have no deterministic CUDA version, so warn instead."""
+    import torch
+
+    if threads:
+        torch.set_num_threads(int(threads))
+    torch.manual_seed(int(seed))
+    torch.use_deterministic_algorithms(True, warn_only=not str(device).startswith("cpu"))
+
+
+def n_parameters(model) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def training_progress(progress, console):
+    """``(bar or None, console)``: the trainers' progress bar on stderr (None when off)."""
+    from rich.console import Console
+
+    con = console or Console(stderr=True, highlight=False, soft_wrap=True)
+    if not progress:
+        return None, con
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=con, transient=False), con
+
+
+def end_epoch(out, model, optimizer, config_d, metrics, history, line, printer):
+    """What every trainer does after an epoch: append ``metrics`` to ``history``, write the
+    checkpoint atomically, print ``line`` (+ time and path) on ``printer`` (the bar's console,
+    so it appears above the bar). Returns the metrics with the history, as stored."""
+    from slicecli.learned.checkpoint import save_checkpoint
+
+    history.append(metrics)
+    metrics = {**metrics, "history": history}
+    save_checkpoint(out, model, config=config_d, epoch=metrics["epoch"], optimizer=optimizer, metrics=metrics)
+    printer.print(f"{line} ({metrics['seconds']:.0f} s) -> {out}")
+    return metrics
+
+
+def panorama_epoch(seed: int, epoch: int, n: int, batch: int, rotation_noise: float):
+    """Epoch ``epoch``'s steps over ``n`` training panoramas: a list of ``[(i, rotation deg,
+    rng)]`` per step of ``batch`` panoramas, in the order of RNG ``(seed, epoch)``'s permutation,
+    with its ``U(+-rotation_noise)`` orientation noise per panorama (none when 0) and one RNG
+    ``(seed, epoch, i)`` per panorama for the family's own draws (tile shifts)."""
+    rng = np.random.default_rng([int(seed), epoch])
+    order = rng.permutation(n)
+    rots = rng.uniform(-rotation_noise, rotation_noise, n) if rotation_noise > 0 else np.zeros(n)
+    return [[(int(i), float(rots[i]), np.random.default_rng([int(seed), epoch, int(i)]))
+             for i in order[s * batch:(s + 1) * batch]] for s in range(math.ceil(n / batch))]
+
+
+def slice_metrics(errs, oris) -> dict:
+    """Validation metrics of the slice families from per-pair errors: ``errs`` (m) and ``oris``
+    (deg) lists of arrays -> slices, median / mean error (m), share < 3 m, median heading error."""
+    e, o = np.concatenate(errs), np.concatenate(oris)
+    return {"slices": int(e.size), "median_err_m": float(np.median(e)), "share_lt3m": float(np.mean(e < 3.0)),
+            "mean_err_m": float(np.mean(e)), "median_ori_deg": float(np.median(o))}
+
+
+def slice_line(epoch: int, epochs: int, train_m: dict, val_m: dict, what: str = "slice") -> str:
+    """The per-epoch line of the slice families (``what``: slice or camera error)."""
+    line = f"epoch {epoch + 1}/{epochs}: loss {train_m.get('loss', float('nan')):.4f}"
+    if val_m:
+        line += (f"; val median {what} error {val_m['median_err_m']:.2f} m, < 3 m {100 * val_m['share_lt3m']:.1f} %, "
+                 f"median heading error {val_m['median_ori_deg']:.1f} deg")
+    return line
+
+
+class TrainingFamily:
+    """What a model family brings to :func:`train` (subclass it).
+
+    ``conf``: its training settings (a dataclass with ``seed``, ``epochs``, ``limit`` and
+    ``val_limit``, stored as ``config["train"]``); ``what``: the network's name in state-dict
+    errors; ``bar_mean``: the progress bar shows the epoch's running mean loss (else the last
+    step's).
+    """
+
+    conf = None
+    what = "network"
+    bar_mean = False
+
+    def model_config(self) -> dict:
+        """``config["model"]`` of the checkpoints."""
+        raise NotImplementedError
+
+    def data_config(self) -> dict:
+        """Extra ``config["data"]`` entries (after the records' counts)."""
+        return {}
+
+    def build_model(self, device):
+        """The network on ``device`` (built after the seed is set: its init draws from it)."""
+        raise NotImplementedError
+
+    def make_optimizer(self, model):
+        raise NotImplementedError
+
+    def lr_at(self, epoch: int) -> float:
+        raise NotImplementedError
+
+    def validation_set(self, records) -> list:
+        """Fixed inputs of the held-out records (built once)."""
+        return []
+
+    def steps_per_epoch(self, records) -> int:
+        raise NotImplementedError
+
+    def epoch_steps(self, records, epoch: int) -> list:
+        """The steps of ``epoch`` (each handed to :meth:`step`)."""
+        raise NotImplementedError
+
+    def step(self, model, optimizer, records, step, device) -> dict | None:
+        """One optimisation step: its loss terms (with ``loss``), or None when it had no samples."""
+        raise NotImplementedError
+
+    def evaluate(self, model, vset, device) -> dict:
+        raise NotImplementedError
+
+    def epoch_metrics(self, model, epoch: int, train_m: dict, val_m: dict, seconds: float, steps: int):
+        """``(metrics dict stored in the checkpoint, the epoch's line)``."""
+        raise NotImplementedError
+
+
+def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=None, start_epoch: int = 0,
+          threads=None, device: str = "cpu", progress: bool = True, console=None) -> dict:
+    """Run ``family`` (see the module doc); returns the last epoch's metrics. ``ckpt``: the
+    checkpoint dict to resume from (read from ``out``), ``start_epoch`` the first epoch to run."""
+    from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict
+
+    out = Path(out)
+    conf = family.conf
+    set_deterministic(conf.seed, threads, device)
+    cities = list(cities)
+    records, vrecords = training_records(root, cities, split, val_split, conf.limit, conf.val_limit)
+    model = family.build_model(device)
+    optimizer = family.make_optimizer(model)
+    history = []
+    if ckpt is not None:
+        load_state_dict_strict(model, extract_state_dict(ckpt, out), out, family.what)
+        if ckpt.get("optimizer"):
+            optimizer.load_state_dict(ckpt["optimizer"])
+        else:  # a stripped checkpoint (strip_checkpoint): weights only
+            (console or training_progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
+        history = list((ckpt.get("metrics") or {}).get("history", []))
+    vset = family.validation_set(vrecords) if vrecords else []
+    config_d = {"model": family.model_config(), "train": asdict(conf),
+                "data": {"root": str(root), "cities": cities, "split": split, "val_split": val_split,
+                         "panoramas": len(records), "val_panoramas": len(vset), **family.data_config()}}
+    bar, con = training_progress(progress, console)
+    steps = family.steps_per_epoch(records)
+    metrics = (ckpt or {}).get("metrics") or {}
+    if start_epoch >= conf.epochs:
+        return metrics
+    try:
+        if bar:
+            bar.start()
+            task = bar.add_task("train", total=(conf.epochs - start_epoch) * steps, info="")
+        for epoch in range(start_epoch, conf.epochs):
+            t0 = time.perf_counter()
+            for gr in optimizer.param_groups:
+                gr["lr"] = family.lr_at(epoch)
+            sums, count = {}, 0
+            for step in family.epoch_steps(records, epoch):
+                terms = family.step(model, optimizer, records, step, device)
+                if terms is not None:
+                    for k, v in terms.items():
+                        sums[k] = sums.get(k, 0.0) + v
+                    count += 1
+                if bar:
+                    info = f"epoch {epoch + 1}/{conf.epochs}"
+                    if family.bar_mean and count:
+                        info += f" loss {sums['loss'] / count:.3f}"
+                    elif not family.bar_mean and terms is not None:
+                        info += f" loss {terms['loss']:.3f}"
+                    bar.update(task, advance=1, info=info)
+            train_m = {k: v / max(count, 1) for k, v in sums.items()}
+            val_m = family.evaluate(model, vset, device)
+            m, line = family.epoch_metrics(model, epoch, train_m, val_m, time.perf_counter() - t0, count)
+            metrics = end_epoch(out, model, optimizer, config_d, m, history, line, bar.console if bar else con)
+    finally:
+        if bar:
+            bar.stop()
+    return metrics

@@ -1,0 +1,27 @@
+"""The one training loop's epoch plan: the seeded draws both slice families train on."""
+import numpy as np
+
+from slicecli.learned.trainer import panorama_epoch, slice_line, slice_metrics
+
+
+def test_panorama_epoch_is_the_seeded_permutation_with_its_noise_and_per_panorama_rngs():
+    steps = panorama_epoch(3, 2, 5, 2, 45.0)
+    rng = np.random.default_rng([3, 2])
+    order = rng.permutation(5)
+    rots = rng.uniform(-45.0, 45.0, 5)
+    assert [[i for i, _, _ in s] for s in steps] == [list(order[:2]), list(order[2:4]), list(order[4:])]
+    for s in steps:
+        for i, rot, r in s:
+            assert rot == rots[i]
+            assert r.random() == np.random.default_rng([3, 2, i]).random()
+    # no orientation noise: zeros, and the permutation is the same draw
+    quiet = panorama_epoch(3, 2, 5, 5, 0.0)
+    assert [i for i, _, _ in quiet[0]] == list(order) and all(rot == 0.0 for _, rot, _ in quiet[0])
+
+
+def test_slice_metrics_and_line():
+    m = slice_metrics([np.array([1.0, 4.0]), np.array([2.0])], [np.array([10.0, 30.0]), np.array([20.0])])
+    assert m == {"slices": 3, "median_err_m": 2.0, "share_lt3m": 2 / 3, "mean_err_m": 7 / 3, "median_ori_deg": 20.0}
+    assert slice_line(0, 2, {"loss": 1.5}, m, "camera") == ("epoch 1/2: loss 1.5000; val median camera error 2.00 m, "
+                                                            "< 3 m 66.7 %, median heading error 20.0 deg")
+    assert slice_line(1, 2, {}, {}) == "epoch 2/2: loss nan"

@@ -105,8 +105,10 @@ def wrap_orientation(a: float) -> float:
     return a + 360.0 if a < 0 else (a - 360.0 if a > 360 else a)
 
 
-def sliceloc_samples(rec, conf: SliceLocTrainConf, *, rotation: float, rng):
-    """The ``n`` samples of one panorama (dict of numpy arrays, only the slices whose target
+def sliceloc_samples(rec, conf, *, rotation: float, rng):
+    """The ``n`` samples of one panorama ``rec`` (a :class:`~slicecli.learned.records.PanoRecord`)
+    under ``conf`` (a :class:`~slicecli.learned.sliceloc.train.SliceLocTrainConf`), rolled by
+    ``rotation`` deg, tile shifts drawn from ``rng`` (dict of numpy arrays, only the slices whose target
     lies in the 512 frame): ``slices, tiles (k, 512, 512, 3)`` uint8 RGB, ``gauss (k, 512, 512)``,
     ``bins (k, 16)``, ``ori (k, 2)``."""
     from slicecli.datasets import load_depth

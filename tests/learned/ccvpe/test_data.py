@@ -1,6 +1,5 @@
 """Training targets and inference read-out must use one frame: a perfect prediction of a
 training sample's target, read back by the estimator's restore, gives the truth."""
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np

@@ -15,7 +15,6 @@ from slicecli.learned.ccvpe import model as M  # noqa: E402
 from slicecli.learned.ccvpe import train as T  # noqa: E402
 from slicecli.learned.ccvpe.data import panorama_sample, to_net  # noqa: E402
 from slicecli.learned.ccvpe.estimator import CCVPEEstimator  # noqa: E402
-from slicecli.learned.records import PanoRecord  # noqa: E402
 from slicecli.learned.trainer import set_deterministic  # noqa: E402
 from slicecli.slicing import SliceConf, restore_points  # noqa: E402
 

@@ -33,7 +33,7 @@ cv2.setNumThreads(1)
 
 from slicecli import slicing  # noqa: E402
 from slicecli.estimators import PairInput  # noqa: E402
-from slicecli.estimators.bev import BevConf, BevEstimator, _channels, _local_normalise, slice_bev_maps  # noqa: E402
+from slicecli.estimators.bev import BevConf, BevEstimator, local_normalise, match_channels, slice_bev_maps  # noqa: E402
 from slicecli.slicing import SliceConf  # noqa: E402
 from slicecli.synth import flat  # noqa: E402
 
@@ -79,7 +79,7 @@ def naive_bev(pano, tile, conf: BevConf, sc: SliceConf, window=50.0, step=5.0):
     S = tile.shape[0]
     Sc = int(round(S / (res / MPP)))
     small = cv2.resize(tile, (Sc, Sc), interpolation=cv2.INTER_AREA)
-    img = np.ascontiguousarray(_local_normalise(_channels(small, conf.channels), np.ones((Sc, Sc), np.float32),
+    img = np.ascontiguousarray(local_normalise(match_channels(small, conf.channels), np.ones((Sc, Sc), np.float32),
                                                 conf.norm_sigma_m / res).transpose(1, 2, 0))
     img = cv2.copyMakeBorder(img, R, R, R, R, cv2.BORDER_CONSTANT)
     from dataclasses import replace
@@ -90,7 +90,7 @@ def naive_bev(pano, tile, conf: BevConf, sc: SliceConf, window=50.0, step=5.0):
     cams = []
     for i in range(sc.n):
         bev = cv2.remap(cv2.GaussianBlur(sl[i], (0, 0), 0.5), mx, my, cv2.INTER_LINEAR)
-        t = np.ascontiguousarray(_local_normalise(_channels(bev, conf.channels), mask, conf.norm_sigma_m / res).transpose(1, 2, 0))
+        t = np.ascontiguousarray(local_normalise(match_channels(bev, conf.channels), mask, conf.norm_sigma_m / res).transpose(1, 2, 0))
         best = (-np.inf, None)
         for h in np.arange(-window, window + 1e-9, step):
             M = cv2.getRotationMatrix2D((R, R), -(h + 360.0 * i / sc.n), 1.0)

@@ -63,7 +63,7 @@ class BevConf:
 
 # --------------------------------------------------------------------------------------------
 # images -> feature channels
-def _channels(img_u8, mode):
+def match_channels(img_u8, mode):
     """(H, W, 3) uint8 BGR -> (C, H, W) float32 (C = 1 or 3)."""
     import cv2
 
@@ -73,7 +73,7 @@ def _channels(img_u8, mode):
     return np.ascontiguousarray(lab.transpose(2, 0, 1))
 
 
-def _local_normalise(x, mask, sigma_px):
+def local_normalise(x, mask, sigma_px):
     """Zero local mean, unit local variance under ``mask`` (normalised convolution).
 
     x: (C, H, W); mask: (H, W) float (1 = valid). Invalid cells come out 0.
@@ -206,7 +206,7 @@ class BevMatcher:
         scale = res_m / self.mpp
         Sc = max(8, int(round(S / scale)))
         small = cv2.resize(tile_u8, (Sc, Sc), interpolation=cv2.INTER_AREA)
-        feat = _local_normalise(_channels(small, mode), np.ones((Sc, Sc), np.float32),
+        feat = local_normalise(match_channels(small, mode), np.ones((Sc, Sc), np.float32),
                                 self.conf.norm_sigma_m / res_m)
         padded = np.pad(feat, ((0, 0), (R, R), (R, R)))
         lev = Level(feat, padded, R, res_m, S / Sc)
@@ -237,7 +237,7 @@ class BevMatcher:
             for img in images:
                 src = np.ascontiguousarray(pad_wrapped(img)) if pad else img
                 bev = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                t.append(_local_normalise(_channels(bev, mode), mask, self.conf.norm_sigma_m / res))
+                t.append(local_normalise(match_channels(bev, mode), mask, self.conf.norm_sigma_m / res))
             out[lvl] = (np.stack(t), mask)
         return Templates(out["coarse"][0], out["coarse"][1], out["fine"][0], out["fine"][1])
 

@@ -1,5 +1,5 @@
 """A literal loop form of the Slice-Loc forward (the baseline of bench_sliceloc.py and the
-independent transcription the tests compare :class:`slicecli.learned.sliceloc.SliceLocNet` with).
+independent transcription the tests compare :class:`slicecli.learned.sliceloc.model.SliceLocNet` with).
 
 Same modules and weights as the network; only the two batched steps are written out as the
 public model describes them: the 2048-d aerial descriptor of each of the 8 x 8 cells one cell at

@@ -113,7 +113,7 @@ def gaussian_targets(target, H: int, W: int, sigma: float):
 def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net):
     """Loss terms of one batch.
 
-    out: SliceNet outputs; target (B, 2) output px (float tensor); azimuth (B,) deg (rotated
+    out: CCVPENet outputs; target (B, 2) output px (float tensor); azimuth (B,) deg (rotated
     frame). Returns ``(total, {name: float})``; samples with a target outside the grid are
     left out (all out: a zero loss that still has a graph).
     """

@@ -339,7 +339,7 @@ def load_retrieval_model(path, map_location="cpu"):
     checkpoint of this network (a slice-net checkpoint, a random dict, another size) raises a
     one-line SlicecliError naming the file and the missing / unexpected / mismatched keys. A
     plain state_dict (also DDP ``module.``-prefixed) is read with the ``tiny`` config."""
-    from slicecli.learned.checkpoint import check_state_dict, extract_state_dict, read_checkpoint
+    from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict, read_checkpoint
 
     obj = read_checkpoint(path, map_location)
     cfg = obj.get("config")
@@ -352,7 +352,6 @@ def load_retrieval_model(path, map_location="cpu"):
         conf = make_conf("tiny")
     sd = extract_state_dict(obj, path)
     model = make_model(conf)
-    check_state_dict(model, sd, path, what=f"retrieval encoder ({conf.name})")
-    model.load_state_dict(sd, strict=True)
+    load_state_dict_strict(model, sd, path, f"retrieval encoder ({conf.name})")
     model.eval()
     return model, obj

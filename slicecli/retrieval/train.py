@@ -297,7 +297,7 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
 
     With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
     from slicecli.learned.checkpoint import read_checkpoint
-    from slicecli.learned.train import set_deterministic
+    from slicecli.learned.trainer import set_deterministic
 
     sets = dict(sets or {})
     ckpt = None
@@ -416,8 +416,8 @@ def fit(conf: RetrievalNetConf, train: RetrievalData, val, out, *, ckpt=None, st
     """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
     from rich.console import Console
 
-    from slicecli.learned.checkpoint import check_state_dict, extract_state_dict
-    from slicecli.learned.train import end_epoch, training_progress
+    from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict
+    from slicecli.learned.trainer import end_epoch, training_progress
 
     import torch
 
@@ -428,9 +428,7 @@ def fit(conf: RetrievalNetConf, train: RetrievalData, val, out, *, ckpt=None, st
     optimizer = torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
     history = []
     if ckpt is not None:
-        sd = extract_state_dict(ckpt, out)
-        check_state_dict(model, sd, out, what="retrieval encoder")
-        model.load_state_dict(sd)
+        load_state_dict_strict(model, extract_state_dict(ckpt, out), out, "retrieval encoder")
         if ckpt.get("optimizer"):
             optimizer.load_state_dict(ckpt["optimizer"])
         else:

@@ -316,10 +316,6 @@ def polar_grid(conf: RetrievalNetConf) -> np.ndarray:
     return np.stack([2.0 * x / T - 1.0, 2.0 * y / T - 1.0], axis=-1).astype(np.float32)
 
 
-def n_parameters(model) -> int:
-    return int(sum(p.numel() for p in model.parameters()))
-
-
 def embed(model, imgs: np.ndarray, batch_size: int = 64, advance=None, view: str = "pano") -> np.ndarray:
     """(N, H, W, 3) uint8 -> (N, dim) float32 L2-normalised rows of ``view`` (pano | tile), in
     eval mode, batched."""

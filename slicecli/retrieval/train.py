@@ -41,8 +41,9 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.learned.runtime import imagenet_tensor
+from slicecli.learned.trainer import end_epoch, n_parameters, set_deterministic, training_progress
 from slicecli.retrieval.imageio import load_images
-from slicecli.retrieval.net import KIND, RetrievalNetConf, embed, make_conf, make_model, n_parameters
+from slicecli.retrieval.net import KIND, RetrievalNetConf, embed, make_conf, make_model
 
 
 # --------------------------------------------------------------------------------------------
@@ -297,7 +298,6 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
 
     With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
     from slicecli.learned.checkpoint import read_checkpoint
-    from slicecli.learned.trainer import set_deterministic
 
     sets = dict(sets or {})
     ckpt = None
@@ -414,12 +414,10 @@ class RetrievalEpochs:
 def fit(conf: RetrievalNetConf, train: RetrievalData, val, out, *, ckpt=None, start_epoch=0, config_d=None,
         progress=True, console=None) -> dict:
     """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
+    import torch
     from rich.console import Console
 
     from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict
-    from slicecli.learned.trainer import end_epoch, training_progress
-
-    import torch
 
     con = console or Console(stderr=True, highlight=False, soft_wrap=True)
     config_d = config_d or {"kind": KIND, "model": conf.to_dict()}

@@ -1,0 +1,335 @@
+"""Stage: train the CCVPE family's network (``slicecli train slice --config tiny|tiny-pano|paper``)
+on the one training loop (:mod:`slicecli.learned.trainer`).
+
+Data: every panorama of the training split(s) with its positive tile; per epoch ``e`` a seeded
+RNG ``(seed, e)`` draws the panorama order, each panorama's orientation noise (a roll of
+``U(+-rotation_noise)`` deg, as ``slicecli localize`` simulates it) and every slice's tile shift
+(``+-shift_frac`` of the tile); the ``n`` slices come from :func:`slicecli.slicing.make_slices`
+and each sees the tile rotated to the reference direction (frame: :mod:`slicecli.learned.ccvpe.data`).
+Targets: the slice's **scene position** from depth (default, the paper's) or the **camera
+position** (``supervision = camera``, the ablation), and its viewing azimuth.
+
+Losses (weights are config), per sample, averaged over the batch:
+
+* heatmap: cross-entropy of ``softmax(heatmap)`` against a Gaussian of ``sigma_px`` output px
+  around the target, normalised over the grid;
+* InfoNCE per matching level: the cosine similarity (/ ``nce_temperature``) at the target cell
+  in the target's orientation bin against every other cell of that bin;
+* orientation: ``1 - cos(pred - target)`` of the normalised (cos, sin) field around the
+  target pixel (weights: a normalised Gaussian of ``ori_sigma_px``).
+
+A sample whose target falls outside the tile contributes nothing.
+
+Validation (per epoch, on a held-out split): the estimator's own inference path on each
+panorama with the orientation noise ``localize --seed val_seed`` would use; metrics are the
+median slice scene-position error (m, against depth truth at full slice size, as localize
+computes it), the share below 3 m, and the median camera-heading error (deg).
+
+Deterministic on the CPU (on CUDA: seeded, not bitwise reproducible): seeded init (``torch.manual_seed``), deterministic algorithms, plain
+loops (no DataLoader workers). A checkpoint is written atomically after every epoch;
+``resume`` continues from it (per-epoch RNGs make the result equal to an uninterrupted run).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import resolve_device
+from slicecli.learned.trainer import TrainingFamily, n_parameters, panorama_epoch, slice_line, slice_metrics, train
+
+
+@dataclass
+class CCVPETrainConf:
+    """Training settings (units: deg, px, m)."""
+
+    supervision: str = "scene"  # scene | camera
+    epochs: int = 10
+    batch_panos: int = 2  # panoramas per step; a step sees their n slices each
+    lr: float = 2e-3  # AdamW, cosine decay over `epochs`
+    weight_decay: float = 1e-4
+    sigma_px: float = 2.0  # heatmap target Gaussian, output px
+    w_heatmap: float = 1.0
+    w_nce: float = 0.2
+    w_ori: float = 1.0
+    ori_sigma_px: float = 4.0  # orientation loss weights: Gaussian around the target, output px
+    nce_temperature: float = 0.1
+    rotation_noise: float = 45.0  # +- deg, training augmentation and validation prior
+    shift_frac: float = 0.25  # tile shift within +- this share of the tile side
+    slices: int = 12
+    hfov: float = 90.0
+    vfov: float = 90.0
+    pitch: float = 30.0
+    scene_window_m: float | None = 20.0
+    scene_size: int = 256  # slice side (px) at which training scene targets are averaged
+    seed: int = 0
+    val_seed: int = 0  # validation orientation noise: as `slicecli localize --seed`
+    limit: int | None = None  # first N training panoramas per city (quick runs)
+    val_limit: int | None = None
+
+    def __post_init__(self):
+        if self.supervision not in ("scene", "camera"):
+            raise SlicecliError(f"train: supervision must be scene or camera, got {self.supervision!r}")
+        if self.epochs < 1 or self.batch_panos < 1:
+            raise SlicecliError("train: epochs and batch_panos must be >= 1")
+        if not 0 <= self.shift_frac < 0.5:
+            raise SlicecliError(f"train: shift_frac must be in [0, 0.5), got {self.shift_frac}")
+
+    def slicing(self):
+        from slicecli.slicing import SliceConf
+
+        return SliceConf(n=self.slices, hfov=self.hfov, vfov=self.vfov, pitch=self.pitch, window_m=self.scene_window_m)
+
+
+def split_overrides(sets: dict):
+    """``--set`` pairs -> (model overrides, train overrides); unknown keys are errors."""
+    from slicecli.config import check_keys
+    from slicecli.learned.ccvpe.model import CCVPEConf
+
+    mk = {f.name for f in fields(CCVPEConf)} - {"name"}
+    tk = {f.name for f in fields(CCVPETrainConf)}
+    sets = check_keys(CCVPETrainConf, sets, "train", extra=mk)
+    return {k: v for k, v in sets.items() if k in mk}, {k: v for k, v in sets.items() if k in tk}
+
+
+# --------------------------------------------------------------------------------------------
+# losses
+def gaussian_targets(target, H: int, W: int, sigma: float):
+    """target (B, 2) output px (col, row) -> (B, H, W) Gaussians normalised to sum 1."""
+    import torch
+
+    ys = torch.arange(H, dtype=torch.float32, device=target.device).view(1, H, 1)
+    xs = torch.arange(W, dtype=torch.float32, device=target.device).view(1, 1, W)
+    t = target.float()
+    g = torch.exp(-((xs - t[:, 0, None, None]) ** 2 + (ys - t[:, 1, None, None]) ** 2) / (2.0 * sigma ** 2))
+    return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+
+
+def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net):
+    """Loss terms of one batch.
+
+    out: CCVPENet outputs; target (B, 2) output px (float tensor); azimuth (B,) deg (rotated
+    frame). Returns ``(total, {name: float})``; samples with a target outside the grid are
+    left out (all out: a zero loss that still has a graph).
+    """
+    import torch
+    import torch.nn.functional as F
+
+    hm = out["heatmap"]
+    B, H, W = hm.shape
+    valid = (target[:, 0] >= 0) & (target[:, 0] <= W - 1) & (target[:, 1] >= 0) & (target[:, 1] <= H - 1)
+    w = valid.float() / valid.float().sum().clamp_min(1.0)
+    logp = F.log_softmax(hm.reshape(B, -1), dim=1)
+    g = gaussian_targets(target.clamp(0, W - 1), H, W, conf.sigma_px).reshape(B, -1)
+    l_hm = -(g * logp).sum(dim=1)
+    K = net.orientation_bins
+    k_t = torch.round(azimuth / (360.0 / K)).long() % K
+    l_nce = torch.zeros(B, device=hm.device)
+    for m in out["matching"]:
+        h, ww = m.shape[-2:]
+        # the target's cell at this level (pixel-centre aligned like the resize)
+        c = ((target[:, 0] + 0.5) * ww / W - 0.5).round().long().clamp(0, ww - 1)
+        r = ((target[:, 1] + 0.5) * h / H - 0.5).round().long().clamp(0, h - 1)
+        logits = m[torch.arange(B, device=hm.device), k_t].reshape(B, -1) / conf.nce_temperature
+        l_nce = l_nce + F.cross_entropy(logits, r * ww + c, reduction="none")
+    l_nce = l_nce / len(out["matching"])
+    # orientation: around the target, Gaussian-weighted (ori_sigma_px), not at one pixel: the
+    # field is read at the argmax, which lands near the target, rarely on it
+    o = F.normalize(out["orientation"], dim=1)
+    a = torch.deg2rad(azimuth.float())
+    cos_d = o[:, 0] * torch.cos(a)[:, None, None] + o[:, 1] * torch.sin(a)[:, None, None]
+    g_o = gaussian_targets(target.clamp(0, W - 1), H, W, conf.ori_sigma_px)
+    l_ori = (g_o * (1.0 - cos_d)).sum(dim=(1, 2))
+    total = (w * (conf.w_heatmap * l_hm + conf.w_nce * l_nce + conf.w_ori * l_ori)).sum()
+    terms = {k: float((w * v).sum().detach()) for k, v in (("heatmap", l_hm), ("nce", l_nce), ("ori", l_ori))}
+    return total, terms
+
+
+def batch_tensors(samples):
+    """Concatenate :func:`~slicecli.learned.ccvpe.data.slice_samples` dicts -> (slices, tiles, target, azimuth) tensors."""
+    import torch
+
+    from slicecli.learned.ccvpe.data import image_tensor
+
+    slices = image_tensor(np.concatenate([s["slices"] for s in samples]))
+    tiles = image_tensor(np.concatenate([s["tiles"] for s in samples]))
+    target = torch.from_numpy(np.concatenate([s["target"] for s in samples])).float()
+    az = torch.from_numpy(np.concatenate([s["azimuth"] for s in samples])).float()
+    return slices, tiles, target, az
+
+
+def train_step(model, optimizer, batch, conf: CCVPETrainConf):
+    """One optimisation step on ``batch`` = (slices, tiles, target, azimuth); returns the terms."""
+    dev = next(model.parameters()).device
+    slices, tiles, target, az = (t.to(dev) for t in batch)
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    out = model(slices, tiles)
+    loss, terms = compute_losses(out, target, az, conf, model.conf)
+    loss.backward()
+    optimizer.step()
+    terms["loss"] = float(loss.detach())
+    return terms
+
+
+def make_optimizer(model, conf: CCVPETrainConf):
+    import torch
+
+    return torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+
+
+def lr_at(conf: CCVPETrainConf, epoch: int) -> float:
+    """Cosine decay from ``lr`` (epoch 0) towards 5 % of it (last epoch)."""
+    f = 0.5 * (1.0 + math.cos(math.pi * epoch / max(conf.epochs, 1)))
+    return conf.lr * (0.05 + 0.95 * f)
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+def validation_set(records, conf: CCVPETrainConf, net):
+    """Fixed inputs of the held-out panoramas: per panorama the estimator's inputs and truth."""
+    from slicecli.datasets import load_depth
+    from slicecli.images import read_image
+    from slicecli.learned.ccvpe.data import rotated_tiles
+    from slicecli.localize_images import rotation_for
+    from slicecli.slicing import make_slices, reference_rotation_deg, roll_panorama, scene_positions
+
+    sc = conf.slicing()
+    rconf = SimpleNamespace(rotation_noise=conf.rotation_noise, seed=conf.val_seed)
+    out = []
+    for rec in records:
+        if net.ground == "panorama":  # the single-shot net: truth is the camera
+            from slicecli.learned.ccvpe.data import panorama_inputs
+
+            rot = rotation_for(rec.query_id, rconf)
+            pano, heading = roll_panorama(read_image(rec.pano_path, "panorama"), rot)
+            ground, tiles, angles = panorama_inputs(pano, read_image(rec.tile_path, "tile"), rec.heading, net)
+            out.append({"slices": ground, "tiles": tiles, "angles": angles, "truth": np.array([[rec.cam_x, rec.cam_y]]),
+                        "heading": (heading + rec.heading) % 360.0, "S": rec.tile_size, "mpp": rec.meters_per_pixel})
+            continue
+        if not rec.depth_path:
+            continue  # the metric is the scene-position error: no depth, no truth
+        rot = rotation_for(rec.query_id, rconf)
+        pano, heading = roll_panorama(read_image(rec.pano_path, "panorama"), rot)
+        heading = (heading + rec.heading) % 360.0
+        depth, _ = roll_panorama(load_depth(rec.depth_path, rec.depth_unit_m, pano.shape), rot)
+        truth, _ = scene_positions(depth, sc, (rec.cam_x, rec.cam_y), rec.meters_per_pixel, heading, rec.tile_size)
+        angles = np.array([reference_rotation_deg(i, sc.n, rec.heading) for i in range(sc.n)])
+        tiles = rotated_tiles(read_image(rec.tile_path, "tile"), angles, net.tile_size)
+        out.append({"slices": make_slices(pano, replace(sc, size=net.slice_size)), "tiles": tiles, "angles": angles,
+                    "truth": truth, "heading": heading, "S": rec.tile_size, "mpp": rec.meters_per_pixel})
+    return out
+
+
+def evaluate(model, vset, net, device="cpu") -> dict:
+    """Median slice scene-position error (m), share < 3 m, median heading error (deg); for a
+    whole-panorama net the same keys hold the camera position error."""
+    from slicecli.learned.ccvpe.estimator import predict_slices, restore
+
+    if not vset:
+        return {}
+    model.eval()
+    errs, oris = [], []
+    for v in vset:
+        xy, az, _ = predict_slices(model, v["slices"], v["tiles"], device)
+        n = len(v["angles"])
+        pts, hd = restore(xy, az, v["angles"], n, v["S"], net)
+        errs.append(np.hypot(*(pts - v["truth"]).T) * v["mpp"])
+        d = np.abs(hd - v["heading"]) % 360.0
+        oris.append(np.minimum(d, 360.0 - d))
+    return slice_metrics(errs, oris)
+
+
+# --------------------------------------------------------------------------------------------
+class CCVPEFamily(TrainingFamily):
+    """The CCVPE family on :func:`slicecli.learned.trainer.train`: AdamW with a cosine learning
+    rate per epoch; a step sees the slices (or the whole panorama) of ``batch_panos`` panoramas."""
+
+    what = "slice net"
+
+    def __init__(self, net, conf: CCVPETrainConf):
+        if net.ground == "panorama" and conf.supervision != "camera":
+            raise SlicecliError("a whole-panorama network (ground = panorama) predicts the camera: "
+                                "train it with --supervision camera")
+        self.net, self.conf, self.slicing = net, conf, conf.slicing()
+
+    def model_config(self):
+        return self.net.to_dict()
+
+    def build_model(self, device):
+        from slicecli.learned.ccvpe.model import CCVPENet
+
+        return CCVPENet(self.net).to(device)
+
+    def make_optimizer(self, model):
+        return make_optimizer(model, self.conf)
+
+    def lr_at(self, epoch):
+        return lr_at(self.conf, epoch)
+
+    def validation_set(self, records):
+        return validation_set(records, self.conf, self.net)
+
+    def steps_per_epoch(self, records):
+        return math.ceil(len(records) / self.conf.batch_panos)
+
+    def epoch_steps(self, records, epoch):
+        c = self.conf
+        return panorama_epoch(c.seed, epoch, len(records), c.batch_panos, c.rotation_noise)
+
+    def step(self, model, optimizer, records, step, device):
+        from slicecli.learned.ccvpe.data import panorama_sample, slice_samples
+
+        c, net = self.conf, self.net
+        if net.ground == "panorama":
+            samples = [panorama_sample(records[i], net, rotation=rot, shift_frac=c.shift_frac, rng=r)
+                       for i, rot, r in step]
+        else:
+            samples = [slice_samples(records[i], self.slicing, net, rotation=rot, supervision=c.supervision,
+                                     shift_frac=c.shift_frac, rng=r, scene_size=c.scene_size) for i, rot, r in step]
+        return train_step(model, optimizer, batch_tensors(samples), c)
+
+    def evaluate(self, model, vset, device):
+        return evaluate(model, vset, self.net, device)
+
+    def epoch_metrics(self, model, epoch, train_m, val_m, seconds, steps):
+        metrics = {"epoch": epoch, "train": train_m, "val": val_m, "seconds": seconds,
+                   "parameters": n_parameters(model), "ground": self.net.ground}
+        what = "camera" if self.net.ground == "panorama" else "slice"
+        return metrics, slice_line(epoch, self.conf.epochs, train_m, val_m, what)
+
+
+def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dict | None = None, init=None,
+         resume: bool = False, threads: int | None = None, device: str = "cpu", progress: bool = True,
+         console=None) -> dict:
+    """Train; returns the last epoch's metrics. ``sets``: ``--set`` overrides of the model
+    config and the CCVPETrainConf (``supervision``, ``epochs``, ``seed`` are CCVPETrainConf fields);
+    ``device``: cpu (deterministic), cuda..., or auto (CUDA when available). ``init`` is the
+    Slice-Loc family's (an error here)."""
+    from slicecli.learned.ccvpe.model import CCVPEConf, make_conf
+    from slicecli.learned.checkpoint import read_checkpoint
+
+    if init:
+        raise SlicecliError("--init is for --config slice-loc (a checkpoint of the published model)")
+    out = Path(out)
+    m_over, t_over = split_overrides(dict(sets or {}))
+    start_epoch, ckpt = 0, None
+    if resume and out.exists():
+        ckpt = read_checkpoint(out)
+        c = ckpt.get("config") or {}
+        if not (isinstance(c.get("model"), dict) and isinstance(c.get("train"), dict)):
+            raise SlicecliError("--resume needs a checkpoint written by `slicecli train slice`", path=out)
+        net = CCVPEConf.from_dict(c["model"])
+        tconf = CCVPETrainConf(**{**c["train"], **{k: v for k, v in t_over.items() if k == "epochs"}})
+        start_epoch = int(ckpt.get("epoch", -1)) + 1
+    else:
+        net = make_conf(config, m_over)
+        tconf = CCVPETrainConf(**t_over)
+    family = CCVPEFamily(net, tconf)
+    return train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
+                 device=resolve_device(device), progress=progress, console=console)

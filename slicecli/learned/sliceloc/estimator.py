@@ -1,0 +1,129 @@
+"""``--estimator slice-loc``: the public Slice-Loc inference pipeline around :class:`SliceLocNet`.
+
+Per pair (facts of the public datasets.py / Sliced_Pose_Estimation.py, SPEC 5.6):
+
+1. the ``n`` slices of the ``slice-loc`` preset and, per slice, the tile as the public
+   ``SkyMapLocation`` prepares it (:func:`slicecli.learned.sliceloc.data.pair_inputs`), RGB,
+   ImageNet-normalised;
+2. one forward pass for the ``n`` slices (several pairs per pass with ``--batch``), the public
+   read-out (:func:`slicecli.learned.sliceloc.model.read_out`: heatmap argmax as (col, row), the
+   orientation field there) -> the public ``(n, 4)`` Pose3DoF array;
+3. :func:`slicecli.interop.slice_loc_poses`, the same conversion as ``import-poses``: tile px, this
+   project's slice order and heading.
+
+Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint, required), ``device``
+(auto|cpu|cuda...), ``threads`` (CPU threads), ``precision`` (float32 | float64), ``crop`` (px
+of the tile the network sees: ``auto`` = 640 as the public code, or the whole tile when it is
+smaller than that; a number; ``tile`` = the whole tile).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.estimators.base import Estimator, SlicePoses
+from slicecli.learned.runtime import imagenet_tensor, runtime_settings
+from slicecli.learned.sliceloc.data import PUBLIC_CROP, pair_inputs
+
+
+@dataclass
+class SliceLocSettings:
+    """``--estimator-set`` keys of the slice-loc estimator (module doc)."""
+
+    weights: str | None = None
+    device: str | None = None
+    threads: int | None = None
+    precision: str | None = None
+    crop: str = "auto"
+
+
+def predict(net, slices, tiles, device="cpu"):
+    """Forward + public read-out. slices, tiles (B, 512, 512, 3) uint8 RGB -> (B, 4) float64
+    ``x, y, cos, sin`` (512-frame px) and the softmax peak (B,)."""
+    import torch
+
+    from slicecli.learned.sliceloc.model import read_out
+
+    p0 = next(net.parameters(), None)
+    dtype = torch.float32 if p0 is None else p0.dtype
+    with torch.inference_mode():
+        _, heatmap, ori = net(imagenet_tensor(slices, dtype).to(device), imagenet_tensor(tiles, dtype).to(device))[:3]
+        peak = heatmap.flatten(1).amax(dim=1).double().cpu().numpy()
+        return read_out(heatmap, ori), peak
+
+
+class SliceLocEstimator(Estimator):
+    """The published Slice-Loc model as a slice-pose estimator (module doc)."""
+
+    name = "slice-loc"
+    needs_images = True
+    batched = True
+
+    def __init__(self, conf=None):
+        from slicecli.config import check_keys
+        from slicecli.learned.sliceloc.model import load_sliceloc
+
+        d = check_keys(SliceLocSettings, conf, "slice-loc estimator")
+        if not d.get("weights"):
+            raise SlicecliError("the slice-loc estimator needs --estimator-set weights=model.pt "
+                                "(a released Slice-Loc checkpoint or one from slicecli train slice --config slice-loc)")
+        self.device, dtype = runtime_settings(d, "slice-loc")
+        self.crop = self._crop_setting(d.get("crop", "auto"))
+        self.weights = str(d["weights"])
+        self.net = load_sliceloc(self.weights, device=self.device).to(dtype)
+
+    @staticmethod
+    def _crop_setting(v):
+        v = str(v).strip().lower()
+        if v in ("auto", "tile"):
+            return v
+        try:
+            c = int(float(v))
+        except ValueError:
+            c = 0
+        if c < 8:
+            raise SlicecliError(f"slice-loc crop must be auto, tile or a size in px >= 8, got {v!r}")
+        return c
+
+    def crop_for(self, tile_size: int) -> int:
+        if self.crop == "tile" or (self.crop == "auto" and tile_size < PUBLIC_CROP):
+            return int(tile_size)
+        return PUBLIC_CROP if self.crop == "auto" else int(self.crop)
+
+    @classmethod
+    def from_net(cls, net, device: str = "cpu", crop="auto"):
+        """An estimator around an in-memory network (tests, notebooks): no checkpoint file."""
+        self = cls.__new__(cls)
+        self.net, self.device, self.weights, self.crop = net, device, None, cls._crop_setting(crop)
+        return self
+
+    def run_many(self, items, single_shot: bool = True):
+        """list of PairInput -> list of (SlicePoses, None): all slices of all pairs in one pass.
+        The public model has no whole-panorama (single-shot) pose."""
+        from slicecli.interop import slice_loc_poses
+
+        prepared = []
+        for it in items:
+            if it.pano is None or it.tile is None:
+                raise SlicecliError("the slice-loc estimator needs the panorama and the tile", query=it.query_id)
+            prepared.append(pair_inputs(it.pano, it.tile, it.slicing.n, it.prior_heading,
+                                        crop=self.crop_for(it.tile.shape[0])))
+        if not prepared:
+            return []
+        arr, peak = predict(self.net, np.concatenate([p[0] for p in prepared]),
+                            np.concatenate([p[1] for p in prepared]), self.device)
+        out, k = [], 0
+        for it in items:
+            n, S = it.slicing.n, it.tile.shape[0]
+            a = arr[k:k + n]
+            xy, heading = slice_loc_poses(a, 512.0, S, self.crop_for(S), it.prior_heading)
+            order = (np.arange(n) + n // 2) % n  # the same relabelling as the poses
+            out.append((SlicePoses(xy, heading, peak[k:k + n][order], {"pose3dof": a}), None))
+            k += n
+        return out
+
+    def run(self, item, single_shot: bool = True):
+        return self.run_many([item], single_shot)[0]

@@ -1,0 +1,461 @@
+"""The trainer of the learned retrieval encoder (``slicecli train retrieval``): the Sample4Geo
+recipe on the network of :mod:`slicecli.retrieval.net`.
+
+**Loss** (:func:`symmetric_infonce`). For a batch of B (panorama, positive tile) pairs the
+logits are ``exp(logit_scale) * Q @ T.T`` (B x B); the loss is the mean of the query->tile and
+tile->query cross-entropies against the diagonal, with label smoothing 0.1. ``logit_scale`` is
+learnable, initialised to ``log(1 / 0.07)`` (CLIP, Sample4Geo) and clamped at ``log(100)``.
+
+**Batches.** With ``gps_sampling`` (Sample4Geo's "GPS-sampling") a batch is built from a seeded
+random seed query plus its geographically nearest training queries, so each batch holds
+neighbouring places whose tiles overlap: hard negatives. A batch never holds two queries
+with the same positive tile (that would be a false negative on the diagonal's row).
+
+**Augmentation** (training only, seeded per epoch and sample), both views changed together so
+the pair stays a true match: a horizontal flip of the tile with the panorama mirrored (azimuth
+``a -> -a`` in both), and, with ``rot90``, a rotation of the tile by ``k * 90`` deg clockwise
+with the panorama rolled by ``k * W / 4`` columns (azimuth ``a -> a + 90 k`` in both; exact on a
+square pixel grid, the camera stays in the tile). Optional brightness / contrast jitter per view.
+
+**Data handling.** Every image is decoded and resized ONCE at start-up to uint8 arrays
+(:func:`load_images`; the same resize the encoder uses at inference), so an epoch never decodes
+a PNG. Validation: every ``val_every`` epochs (and the last) R@1/5/10/1% of the held-out split's
+queries against ALL tiles of the city's ``satellite_list.txt`` (also tiles positive for no
+query), computed by :mod:`slicecli.retrieval.metrics` as ``slicecli retrieve`` does; the same
+numbers on the training queries show over-fitting.
+
+Deterministic on the CPU: seeded init, ``torch.use_deterministic_algorithms(True)``, per-epoch
+RNGs ``(seed, epoch)`` (so ``--resume`` gives the uninterrupted run's result), plain loops.
+A checkpoint (:mod:`slicecli.retrieval.net` describes its format) is written atomically after
+every epoch with config and metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.learned.runtime import imagenet_tensor
+from slicecli.learned.trainer import end_epoch, n_parameters, set_deterministic, training_progress
+from slicecli.retrieval.imageio import load_images
+from slicecli.retrieval.net import KIND, RetrievalNetConf, embed, make_conf, make_model
+
+
+# --------------------------------------------------------------------------------------------
+# augmentation, loss, batches, schedule
+
+def augment_pair(pano: np.ndarray, tile: np.ndarray, conf: RetrievalNetConf, rng) -> tuple:
+    """A consistently augmented (panorama (H, W, 3), tile (T, T, 3)) uint8 pair.
+
+    Flip: tile mirrored left-right (x -> T-1-x: azimuth a -> -a about north) and the panorama
+    mirrored (column u -> W-1-u; its centre column looks north, so also a -> -a). Rotation by
+    k * 90 deg clockwise: tile ``rot90(k=-k)`` (north goes to east: a -> a + 90 k) and the
+    panorama rolled right by k * W/4 columns (the content at azimuth a moves to a + 90 k).
+    """
+    if conf.flip and rng.random() < 0.5:
+        pano, tile = pano[:, ::-1], tile[:, ::-1]
+    if conf.rot90:
+        k = int(rng.integers(0, 4))
+        if k:
+            W = pano.shape[1]
+            if W % 4:
+                raise SlicecliError(f"retrieval: rot90 needs a panorama width divisible by 4, got {W}")
+            tile = np.rot90(tile, k=-k)
+            pano = np.roll(pano, k * W // 4, axis=1)
+    if conf.jitter > 0:
+        out = []
+        for img in (pano, tile):  # each view on its own: the two cameras differ in exposure
+            b = 1.0 + rng.uniform(-conf.jitter, conf.jitter)
+            c = 1.0 + rng.uniform(-conf.jitter, conf.jitter)
+            f = img.astype(np.float32)
+            m = f.mean()
+            out.append(np.clip((f - m) * c + m * b, 0, 255).astype(np.uint8))
+        pano, tile = out
+    return np.ascontiguousarray(pano), np.ascontiguousarray(tile)
+
+
+def symmetric_infonce(q, t, logit_scale, label_smoothing: float = 0.1):
+    """Sample4Geo / CLIP loss. q, t: (B, D) L2-normalised; logit_scale: scalar tensor (log of the
+    inverse temperature, clamped at log 100). Returns the mean of the two cross-entropies of
+    ``exp(logit_scale) q t^T`` (rows: query->tile; columns: tile->query) against the diagonal."""
+    import torch
+
+    F = torch.nn.functional
+    scale = logit_scale.clamp(max=math.log(100.0)).exp()
+    logits = scale * (q @ t.T)
+    target = torch.arange(len(q), device=q.device)
+    return 0.5 * (F.cross_entropy(logits, target, label_smoothing=label_smoothing)
+                  + F.cross_entropy(logits.T, target, label_smoothing=label_smoothing))
+
+
+NEAR_BLOCK = 512  # query rows per block of the neighbour search: (512, n) float64 distances
+
+
+def gps_neighbours(xy: np.ndarray, k: int, block: int = NEAR_BLOCK) -> np.ndarray:
+    """(n, min(k, n - 1)) int64: row i lists the queries nearest to query i (``xy`` (n, 2), m),
+    nearest first, ties in index order, the first of the sorted row (query i itself) left out:
+    exactly ``np.argsort(D, axis=1, kind="stable")[:, 1:k + 1]`` of the full (n, n) distance
+    matrix D, but in row blocks (memory O(block n), not O(n^2): the dense version peaked at 17.8 GiB
+    for 24,000 queries) and selecting the k + 1 smallest per row instead of sorting whole rows."""
+    xy = np.asarray(xy, np.float64)
+    if not np.isfinite(xy).all():
+        raise SlicecliError("a query position is not finite (GPS sampling needs every query's lat/lon)")
+    n = len(xy)
+    m = max(min(int(k), n - 1), 0) + 1  # the k nearest plus the row's first entry (itself)
+    out = np.empty((n, m - 1), np.int64)
+    for a in range(0, n, block):
+        b = min(n, a + block)
+        d = np.hypot(xy[a:b, None, 0] - xy[None, :, 0], xy[a:b, None, 1] - xy[None, :, 1])
+        # the m-th smallest distance per row; every entry up to it (ties included) is a candidate
+        thr = np.partition(d, m - 1, axis=1)[:, m - 1] if m < n else d.max(axis=1)
+        rows, cols = np.nonzero(d <= thr[:, None])
+        order = np.lexsort((cols, d[rows, cols], rows))  # by row, then distance, then index (= stable)
+        rows, cols = rows[order], cols[order]
+        start = np.searchsorted(rows, np.arange(b - a))
+        out[a:b] = cols[start[:, None] + np.arange(1, m)]
+    return out
+
+
+def make_batches(n: int, batch_size: int, rng, *, positives=None, xy=None, neighbours: int = 0,
+                 near: np.ndarray | None = None) -> list:
+    """Index batches of one epoch, each of >= 2 queries (a single leftover query is dropped:
+    InfoNCE needs a negative).
+
+    positives: (n,) positive-tile ids; two queries with the same positive never share a batch.
+    xy: (n, 2) local metric positions (m); with ``neighbours`` > 0 (GPS sampling) a batch is
+    filled from a random unused seed query's ``neighbours`` nearest unused queries before the
+    next seed is drawn. ``near``: those neighbours already computed (:func:`gps_neighbours`; they
+    do not change between epochs).
+    """
+    order = [int(i) for i in rng.permutation(n)]
+    pos = np.arange(n) if positives is None else np.asarray(positives)
+    if near is None and xy is not None and neighbours > 0:
+        near = gps_neighbours(xy, neighbours)
+    used = np.zeros(n, bool)
+    batches, cur, cur_pos = [], [], set()
+
+    def add(i):
+        if used[i] or pos[i] in cur_pos:
+            return False
+        used[i] = True
+        cur.append(i)
+        cur_pos.add(pos[i])
+        return True
+
+    for s in order:
+        if used[s]:
+            continue
+        if not add(s):
+            continue  # same positive as one already in the batch: a later batch takes it
+        if near is not None:
+            for j in near[s]:
+                if len(cur) >= batch_size:
+                    break
+                add(int(j))
+        if len(cur) >= batch_size:
+            batches.append(cur)
+            cur, cur_pos = [], set()
+    # queries left out by the duplicate-positive rule: their own batches
+    rest = [i for i in order if not used[i]]
+    for i in rest:
+        if len(cur) >= batch_size or pos[i] in cur_pos:
+            if len(cur) >= 2:
+                batches.append(cur)
+            cur, cur_pos = [], set()
+        add(i)
+    if len(cur) >= 2:
+        batches.append(cur)
+    return batches
+
+
+def lr_at(conf: RetrievalNetConf, step: int, steps_per_epoch: int) -> float:
+    """Linear warm-up over ``warmup_epochs``, then cosine from ``lr`` to ``lr_min_frac * lr``."""
+    total = max(1, conf.epochs * steps_per_epoch)
+    warm = conf.warmup_epochs * steps_per_epoch
+    if step < warm:
+        return conf.lr * (step + 1) / warm
+    f = 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+    return conf.lr * (conf.lr_min_frac + (1.0 - conf.lr_min_frac) * f)
+
+
+def train_step(model, optimizer, panos, tiles, conf: RetrievalNetConf) -> float:
+    """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss."""
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    loss = symmetric_infonce(model(imagenet_tensor(panos), "pano"), model(imagenet_tensor(tiles), "tile"),
+                             model.logit_scale, conf.label_smoothing)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
+# --------------------------------------------------------------------------------------------
+# data
+
+@dataclass
+class RetrievalData:
+    """Pre-resized images of one training or validation set: ``panos`` (N, H, W, 3) and the index
+    of each query's positive in ``tiles`` (M, T, T, 3, all tiles of its city; several cities are
+    concatenated), ``semi`` (N, 3) semi-positive indices (-1 = none), ``xy`` (N, 2) query
+    positions (m, local equirectangular; cities are set 1e7 m apart), ``query_ids``."""
+
+    panos: np.ndarray
+    positive: np.ndarray
+    semi: np.ndarray
+    xy: np.ndarray
+    query_ids: list
+    tiles: np.ndarray | None = None
+    n_tiles: int = 0
+    cities: list = field(default_factory=list)
+
+
+def read_queries(root, cities, split, limit=None):
+    """[(city, queries, tile names)] of ``split`` for each city, first ``limit`` queries each."""
+    from slicecli.datasets.vigor import read_satellite_list, read_split
+
+    out = []
+    for city in cities:
+        sp = read_split(root, city, split)
+        qs = sp.queries[:limit] if limit else sp.queries
+        if not qs:
+            raise SlicecliError("no usable query in the split", path=sp.path)
+        out.append((city, qs, read_satellite_list(root, city)))
+    return out
+
+
+def build_data(root, cities, split, conf: RetrievalNetConf, *, limit=None, tile_cache=None, progress=True):
+    """:class:`RetrievalData` for ``split``; ``tile_cache`` {city: (names, resized tiles)} shares
+    the decoded tiles between the training and validation sets."""
+    root = Path(root)
+    tile_cache = {} if tile_cache is None else tile_cache
+    panos, pos, semi, xy, qids, tiles, offset = [], [], [], [], [], [], 0
+    for ci, (city, qs, names) in enumerate(read_queries(root, cities, split, limit)):
+        if city not in tile_cache:
+            tile_cache[city] = (names, load_images([root / city / "satellite" / n for n in names],
+                                                   (conf.tile_size, conf.tile_size), desc=f"{city}: tiles",
+                                                   progress=progress))
+        names, timgs = tile_cache[city]
+        where = {n: i for i, n in enumerate(names)}
+        lst = root / "splits" / city / "satellite_list.txt"
+        for q in qs:
+            if q.positive.name not in where:
+                raise SlicecliError(f"positive tile {q.positive.name} of query {q.query_id} is not in {lst}",
+                                    line=q.line)
+        panos.append(load_images([q.pano_path for q in qs], conf.pano_size, desc=f"{city}: panoramas",
+                                 progress=progress))
+        pos.append(np.array([where[q.positive.name] + offset for q in qs], np.int64))
+        semi.append(np.array([[where[t.name] + offset if t.name in where else -1 for t in q.semi_positives[:3]]
+                              + [-1] * (3 - len(q.semi_positives[:3])) for q in qs], np.int64))
+        lat = np.array([q.lat for q in qs])
+        lon = np.array([q.lon for q in qs])
+        lat0 = float(np.mean(lat))
+        xy.append(np.stack([(lon - lon.mean()) * 111195.0 * math.cos(math.radians(lat0)),
+                            (lat - lat0) * 111195.0 + 1e7 * ci], axis=1))
+        qids += [q.query_id for q in qs]
+        tiles.append(timgs)
+        offset += len(names)
+    return RetrievalData(np.concatenate(panos), np.concatenate(pos), np.concatenate(semi), np.concatenate(xy), qids,
+                         np.concatenate(tiles) if len(tiles) > 1 else tiles[0], offset, list(cities))
+
+
+def fit_subset(data: RetrievalData, n) -> RetrievalData:
+    """``n`` evenly spaced queries of ``data`` (all its tiles); ``data`` itself if n is None or >= its size."""
+    if n is None or n >= len(data.panos):
+        return data
+    idx = np.unique(np.linspace(0, len(data.panos) - 1, max(1, int(n))).round().astype(np.int64))
+    return RetrievalData(data.panos[idx], data.positive[idx], data.semi[idx], data.xy[idx],
+                         [data.query_ids[i] for i in idx], data.tiles, data.n_tiles, list(data.cities))
+
+
+def evaluate(model, data: RetrievalData, t_emb=None) -> tuple:
+    """(metrics, tile embeddings): R@1/5/10/1% and hit rate (percent) of ``data``'s queries
+    against all its tiles, as :mod:`slicecli.retrieval.metrics` computes them."""
+    from slicecli.retrieval.metrics import positive_ranks, recall_metrics
+
+    if t_emb is None:
+        t_emb = embed(model, data.tiles, view="tile")
+    q_emb = embed(model, data.panos, view="pano")
+    rank, rank_hit = positive_ranks(q_emb, t_emb, data.positive, data.semi)
+    m = recall_metrics(rank, rank_hit, len(t_emb))
+    m["median_rank"] = float(np.median(rank))
+    return m, t_emb
+
+
+# --------------------------------------------------------------------------------------------
+# training
+
+def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resume=False, threads=None,
+         progress=True, console=None, val_root=None, val_cities=None) -> dict:
+    """Train (or continue) the retrieval encoder; returns the last epoch's metrics.
+
+    Validation runs on ``val_split`` of the training ``cities``, or, with ``val_cities``, of
+    those cities under ``val_root`` (default ``root``): a city the model never trains on.
+
+    With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
+    from slicecli.learned.checkpoint import read_checkpoint
+
+    sets = dict(sets or {})
+    ckpt = None
+    if resume:
+        if not Path(out).exists():
+            raise SlicecliError("--resume: no checkpoint to resume from", path=out)
+        ckpt = read_checkpoint(out)
+        cfg = ckpt.get("config") or {}
+        if cfg.get("kind") != KIND:
+            raise SlicecliError("--resume: not a retrieval-encoder checkpoint", path=out)
+        d = dict(cfg["model"])
+        if "epochs" in sets:
+            d["epochs"] = sets["epochs"]
+        conf = RetrievalNetConf.from_dict(d)
+        start_epoch = int(ckpt.get("epoch", -1)) + 1
+    else:
+        conf = make_conf(config, sets)
+        start_epoch = 0
+    set_deterministic(conf.seed, threads)
+    root = Path(root)
+    val_root = Path(val_root) if val_root else root
+    val_cities = list(val_cities or [])
+    for r, cs in ((root, cities), (val_root, val_cities)):
+        for city in cs:
+            if not (r / city).is_dir():
+                raise SlicecliError(f"no city directory {city}", path=r)
+    make_model(conf)  # refuses a non-runnable config before minutes of image decoding
+    from rich.console import Console
+
+    con = console or Console(stderr=True, highlight=False, soft_wrap=True)
+    t_load = time.perf_counter()
+    cache = {}
+    train = build_data(root, cities, split, conf, limit=conf.limit, tile_cache=cache, progress=progress)
+    val = None
+    if val_split and str(val_split).lower() != "none":
+        if val_cities:
+            val = build_data(val_root, val_cities, val_split, conf, limit=conf.val_limit, progress=progress)
+        else:
+            val = build_data(root, cities, val_split, conf, limit=conf.val_limit, tile_cache=cache, progress=progress)
+    con.print(f"loaded {len(train.panos)} training panoramas, {len(val.panos) if val else 0} validation panoramas, "
+              f"{train.n_tiles} tiles in {time.perf_counter() - t_load:.0f} s")
+
+    config_d = {"kind": KIND, "model": conf.to_dict(),
+                "data": {"root": str(root), "cities": list(cities), "split": split, "val_split": val_split,
+                         **({"val_root": str(val_root), "val_cities": val_cities} if val_cities else {}),
+                         "panoramas": len(train.panos), "val_panoramas": len(val.panos) if val else 0,
+                         "tiles": int(train.n_tiles)}}
+    return fit(conf, train, val, out, ckpt=ckpt, start_epoch=start_epoch, config_d=config_d, progress=progress,
+               console=con)
+
+
+class RetrievalEpochs:
+    """What is retrieval-specific in one training run, as the hooks of a plain epoch loop
+    (:func:`fit`; resume, progress and checkpoints stay in the loop, so a shared trainer can
+    drive these hooks unchanged): :meth:`batches` the seeded index batches of an epoch,
+    :meth:`step` one optimiser step -> loss, :meth:`validate` the epoch's R@k,
+    :meth:`line` its one-line summary.
+
+    Seeding: epoch e's batches draw from ``rng(seed, e)``, step s's augmentation from
+    ``rng(seed, e, 1, s)``, so any epoch can be rebuilt without replaying earlier ones
+    (``--resume`` equals the uninterrupted run)."""
+
+    def __init__(self, conf: RetrievalNetConf, model, optimizer, train: RetrievalData, val: RetrievalData | None):
+        self.conf, self.model, self.optimizer, self.train, self.val = conf, model, optimizer, train, val
+        self.near = (gps_neighbours(train.xy, conf.gps_neighbours) if conf.gps_sampling and conf.gps_neighbours > 0
+                     else None)
+        # epoch 0's batches (its RNG is (seed, 0)) fix the steps per epoch of the learning-rate schedule
+        self.first = self._make_batches(0)
+        self.steps = len(self.first)
+
+    def _make_batches(self, epoch: int) -> list:
+        return make_batches(len(self.train.panos), self.conf.batch_size,
+                            np.random.default_rng([int(self.conf.seed), epoch]), positives=self.train.positive,
+                            near=self.near)
+
+    def batches(self, epoch: int) -> list:
+        """Index batches (lists of training query indices) of ``epoch``."""
+        return self.first if epoch == 0 else self._make_batches(epoch)
+
+    def step(self, epoch: int, s: int, idx) -> float:
+        """Step ``s`` of ``epoch`` on the queries ``idx``: schedule, augmentation, one AdamW step; the loss."""
+        conf, train = self.conf, self.train
+        for gr in self.optimizer.param_groups:
+            gr["lr"] = lr_at(conf, epoch * self.steps + s, self.steps)
+        arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
+        pairs = [augment_pair(train.panos[i], train.tiles[train.positive[i]], conf, arng) for i in idx]
+        return train_step(self.model, self.optimizer, np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]),
+                          conf)
+
+    def train_metrics(self, losses: list) -> dict:
+        return {"loss": float(np.mean(losses)) if losses else float("nan"), "steps": len(losses),
+                "logit_scale": float(self.model.logit_scale.detach().exp())}
+
+    def validate(self, epoch: int) -> tuple:
+        """(val metrics, training-set metrics) after ``epoch``: both empty except every
+        ``val_every`` epochs and the last (and only with a validation set)."""
+        conf, train, val = self.conf, self.train, self.val
+        if val is None or not ((epoch + 1) % conf.val_every == 0 or epoch + 1 == conf.epochs):
+            return {}, {}
+        val_m, t_emb = evaluate(self.model, val)
+        fit_m, _ = evaluate(self.model, fit_subset(train, conf.fit_limit), t_emb if train.tiles is val.tiles else None)
+        return val_m, fit_m
+
+    def line(self, epoch: int, train_m: dict, val_m: dict, fit_m: dict) -> str:
+        conf = self.conf
+        line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"
+        if val_m:
+            line += (f"; val R@1 {val_m['R@1']:.2f} R@5 {val_m['R@5']:.2f} R@10 {val_m['R@10']:.2f} "
+                     f"R@1% {val_m['R@1%']:.2f} (of {val_m['tiles']} tiles); train R@1 {fit_m['R@1']:.2f} "
+                     f"R@1% {fit_m['R@1%']:.2f}")
+        return line
+
+
+def fit(conf: RetrievalNetConf, train: RetrievalData, val, out, *, ckpt=None, start_epoch=0, config_d=None,
+        progress=True, console=None) -> dict:
+    """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
+    import torch
+    from rich.console import Console
+
+    from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict
+
+    con = console or Console(stderr=True, highlight=False, soft_wrap=True)
+    config_d = config_d or {"kind": KIND, "model": conf.to_dict()}
+    torch.manual_seed(int(conf.seed))
+    model = make_model(conf)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+    history = []
+    if ckpt is not None:
+        load_state_dict_strict(model, extract_state_dict(ckpt, out), out, "retrieval encoder")
+        if ckpt.get("optimizer"):
+            optimizer.load_state_dict(ckpt["optimizer"])
+        else:
+            con.print(f"{out}: no optimizer state, resuming with a fresh optimizer")
+        history = list((ckpt.get("metrics") or {}).get("history", []))
+    metrics = (ckpt or {}).get("metrics") or {}
+    if start_epoch >= conf.epochs:
+        return metrics
+    run = RetrievalEpochs(conf, model, optimizer, train, val)
+    bar, _ = training_progress(progress, con)
+    try:
+        if bar:
+            bar.start()
+            task = bar.add_task("train", total=(conf.epochs - start_epoch) * run.steps, info="")
+        for epoch in range(start_epoch, conf.epochs):
+            t0 = time.perf_counter()
+            losses = []
+            for s, idx in enumerate(run.batches(epoch)):
+                loss = run.step(epoch, s, idx)
+                losses.append(loss)
+                if bar:
+                    bar.update(task, advance=1, info=f"epoch {epoch + 1}/{conf.epochs} loss {loss:.3f}")
+            train_m = run.train_metrics(losses)
+            val_m, fit_m = run.validate(epoch)
+            metrics = {"epoch": epoch, "train": {**train_m, **{f"fit_{k}": v for k, v in fit_m.items()}},
+                       "val": val_m, "seconds": time.perf_counter() - t0, "parameters": n_parameters(model)}
+            line = run.line(epoch, train_m, val_m, fit_m)
+            metrics = end_epoch(out, model, optimizer, config_d, metrics, history, line, bar.console if bar else con)
+    finally:
+        if bar:
+            bar.stop()
+    return metrics

@@ -6,7 +6,8 @@ report) through the shared skeleton:
 
 1. seeded and deterministic (:func:`set_deterministic`: ``torch.manual_seed(seed)`` before the
    network is built; bitwise reproducible on the CPU);
-2. the training / validation records (:func:`slicecli.learned.records.training_records`);
+2. the training / validation records (:meth:`TrainingFamily.load_records`; by default
+   :func:`slicecli.learned.records.training_records`);
 3. the family's network and optimiser; on ``resume`` the checkpoint's weights (strict check),
    optimiser state (a stripped checkpoint: a fresh optimiser) and history;
 4. per epoch ``e``: the family's learning rate, its steps for ``e`` (:meth:`TrainingFamily.epoch_steps`:
@@ -101,15 +102,25 @@ def slice_line(epoch: int, epochs: int, train_m: dict, val_m: dict, what: str = 
 class TrainingFamily:
     """What a model family brings to :func:`train` (subclass it).
 
-    ``conf``: its training settings (a dataclass with ``seed``, ``epochs``, ``limit`` and
-    ``val_limit``, stored as ``config["train"]``); ``what``: the network's name in state-dict
-    errors; ``bar_mean``: the progress bar shows the epoch's running mean loss (else the last
-    step's).
+    ``conf``: its training settings (a dataclass with ``seed`` and ``epochs``, stored as
+    ``config["train"]``; ``limit`` and ``val_limit`` for the default :meth:`load_records`);
+    ``what``: the network's name in state-dict errors; ``bar_mean``: the progress bar shows the
+    epoch's running mean loss (else the last step's).
+
+    A trainer with other data and schedules (the retrieval encoder's: per-step learning rate,
+    validation every few epochs) fits the same hooks: :meth:`load_records`, :meth:`epoch_steps`
+    (its batches), :meth:`step` (which may set the step's learning rate), :meth:`evaluate`
+    (``{}`` on epochs without validation) and :meth:`epoch_metrics`.
     """
 
     conf = None
     what = "network"
     bar_mean = False
+
+    def load_records(self, root, cities, split, val_split):
+        """``(train records, validation records)``: the panoramas of the splits (first ``limit``
+        / ``val_limit`` per city). A family with other training data overrides it."""
+        return training_records(root, cities, split, val_split, self.conf.limit, self.conf.val_limit)
 
     def model_config(self) -> dict:
         """``config["model"]`` of the checkpoints."""
@@ -144,7 +155,8 @@ class TrainingFamily:
         """One optimisation step: its loss terms (with ``loss``), or None when it had no samples."""
         raise NotImplementedError
 
-    def evaluate(self, model, vset, device) -> dict:
+    def evaluate(self, model, vset, device, epoch: int) -> dict:
+        """Validation metrics after ``epoch`` ({}: none this epoch)."""
         raise NotImplementedError
 
     def epoch_metrics(self, model, epoch: int, train_m: dict, val_m: dict, seconds: float, steps: int):
@@ -162,7 +174,7 @@ def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=N
     conf = family.conf
     set_deterministic(conf.seed, threads, device)
     cities = list(cities)
-    records, vrecords = training_records(root, cities, split, val_split, conf.limit, conf.val_limit)
+    records, vrecords = family.load_records(root, cities, split, val_split)
     model = family.build_model(device)
     optimizer = family.make_optimizer(model)
     history = []
@@ -205,7 +217,7 @@ def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=N
                         info += f" loss {terms['loss']:.3f}"
                     bar.update(task, advance=1, info=info)
             train_m = {k: v / max(count, 1) for k, v in sums.items()}
-            val_m = family.evaluate(model, vset, device)
+            val_m = family.evaluate(model, vset, device, epoch)
             m, line = family.epoch_metrics(model, epoch, train_m, val_m, time.perf_counter() - t0, count)
             metrics = end_epoch(out, model, optimizer, config_d, m, history, line, bar.console if bar else con)
     finally:

@@ -294,7 +294,7 @@ class CCVPEFamily(TrainingFamily):
                                      shift_frac=c.shift_frac, rng=r, scene_size=c.scene_size) for i, rot, r in step]
         return train_step(model, optimizer, batch_tensors(samples), c)
 
-    def evaluate(self, model, vset, device):
+    def evaluate(self, model, vset, device, epoch):
         return evaluate(model, vset, self.net, device)
 
     def epoch_metrics(self, model, epoch, train_m, val_m, seconds, steps):

@@ -229,7 +229,7 @@ class SliceLocFamily(TrainingFamily):
         terms["loss"] = float(loss.detach())
         return terms
 
-    def evaluate(self, model, vset, device):
+    def evaluate(self, model, vset, device, epoch):
         return evaluate(model, vset, device)
 
     def epoch_metrics(self, model, epoch, train_m, val_m, seconds, steps):

@@ -90,3 +90,73 @@ def test_train_cli_then_localize_with_the_checkpoint(tmp_path, capsys):
     code, _, err = run_cli(capsys, "train", "slice", "--root", SAMPLE, "--city", "SynthA", "--config", "tiny",
                            "--init", w, "--epochs", 1, "--out", tmp_path / "t.pt")
     assert code != 0 and "--init is for --config slice-loc" in err
+
+
+# --- the samples the trainer builds -----------------------------------------------------------
+def _marker_record(tmp_path, heading=30.0, cam=(460.0, 350.0), S=800, W=720):
+    """A panorama W px wide (0.5 deg per column at 720: every roll below is a whole column) and an
+    S px tile, black but for a 5 x 5 white marker centred on the camera pixel."""
+    import cv2
+
+    from slicecli.learned.data import PanoRecord
+
+    pano = np.random.default_rng(1).integers(0, 255, (W // 2, W, 3), dtype=np.uint8)
+    tile = np.zeros((S, S, 3), np.uint8)
+    cx, cy = int(cam[0]), int(cam[1])
+    tile[cy - 2:cy + 3, cx - 2:cx + 3] = 255
+    cv2.imwrite(str(tmp_path / "p.png"), pano)
+    cv2.imwrite(str(tmp_path / "t.png"), tile)
+    return PanoRecord("q", str(tmp_path / "p.png"), str(tmp_path / "t.png"), None, cam[0], cam[1], S, 0.3,
+                      heading, 1.0, "C")
+
+
+def _expected_bins(roll):
+    """Closed form of the public orientation target for a roll r: the angle a = 90 + r (deg, in
+    [0, 360)) lies a fraction f = a / 22.5 - k past bin boundary k = floor(a / 22.5); the public
+    layout counts bins backwards (bin 16 - k, mod 16, takes 1 - f, the next one down f)."""
+    a = (90.0 + roll) % 360.0
+    k = math.floor(a / 22.5)
+    f = a / 22.5 - k
+    w = np.zeros(16)
+    w[(16 - k) % 16] += 1.0 - f
+    w[(15 - k) % 16] += f
+    return w, a
+
+
+@pytest.mark.parametrize("rotation, seed", [(30.0, 0), (-45.0, 1), (-100.0, 2)])
+def test_samples_put_the_target_on_the_marker_and_bin_the_roll(tmp_path, rotation, seed):
+    """Camera supervision: the marker painted at the camera pixel of the tile must sit, in every
+    slice's network tile (shifted, turned, cropped 640 of 800 px, resized to 512), under the
+    Gaussian target's peak. Bound 3.5 px of the 512 frame: the target grid's integer offset
+    (< 1 px) and linspace spacing 512/511 (< 0.5 px), the public rotate_point turning about tile
+    px S/2 while PIL turns about the continuous centre (0.5 sqrt 2 raw px off: <= 1.41 raw =
+    1.13 net px under a turn), the bilinear resize's half-pixel alignment (0.125 raw px) and the
+    nearest-neighbour turn of the marker (<= 0.5 px): 3.3 px."""
+    rec = _marker_record(tmp_path)
+    conf = T.SliceLocTrainConf(supervision="camera", slices=4)
+    s = T.pano_samples(rec, conf, rotation=rotation, rng=np.random.default_rng(seed))
+    assert s["tiles"].shape == (4, 512, 512, 3) and s["gauss"].shape == (4, 512, 512)  # every slice kept
+    for i in range(4):
+        w = s["tiles"][i, ..., 0].astype(float)
+        ys, xs = np.nonzero(w > 0)
+        assert xs.size > 0, i  # the marker is in the frame
+        marker = np.array([(xs * w[ys, xs]).sum(), (ys * w[ys, xs]).sum()]) / w[ys, xs].sum()
+        r, c = np.unravel_index(s["gauss"][i].argmax(), (512, 512))
+        assert np.hypot(c - marker[0], r - marker[1]) < 3.5, (i, (c, r), marker)
+        assert s["gauss"][i].max() > math.exp(-0.5 / 32)  # a peak on the grid, not a tail
+    want, a = _expected_bins(rotation)
+    np.testing.assert_allclose(s["bins"], np.tile(want, (4, 1)), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(s["ori"], np.tile([math.cos(math.radians(a)), math.sin(math.radians(a))], (4, 1)),
+                               rtol=0, atol=1e-12)
+
+
+def test_expected_bins_by_hand():
+    # the closed form above on three rolls worked out by hand: 90 + 30 = 120 = 5 * 22.5 + 7.5
+    # -> bins 11 (2/3) and 10 (1/3); 90 - 45 = 45 -> bin 14 whole; 90 - 100 = -10 = 350 = 15 *
+    # 22.5 + 12.5 -> bins 1 (4/9) and 0 (5/9)
+    for roll, want in ((30.0, {11: 2 / 3, 10: 1 / 3}), (-45.0, {14: 1.0}), (-100.0, {1: 4 / 9, 0: 5 / 9})):
+        w, _ = _expected_bins(roll)
+        full = np.zeros(16)
+        for k, v in want.items():
+            full[k] = v
+        np.testing.assert_allclose(w, full, atol=1e-12)

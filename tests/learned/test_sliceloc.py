@@ -1,5 +1,5 @@
-"""The published Slice-Loc model: key layout, strict loading, the batched forward against its
-literal loop form, the read-out, the public input pipeline and the estimator through localize.
+"""The published Slice-Loc model: key layout, strict loading, the forward against stored outputs
+of the public code, the read-out, the public input pipeline and the estimator through localize.
 
 Float comparisons run in float64 where two computations differ only in summation order: their
 gap is then bounded by ~K * 2.2e-16 relative (K = the longest accumulation, <= 12,096 terms of a
@@ -25,11 +25,14 @@ from slicecli.learned import sliceloc  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURE = Path(__file__).parent / "fixtures" / "sliceloc_state_dict.json"
 SAMPLE = ROOT / "sample_data" / "vigor_synth"
+PUBLIC = Path(__file__).parent / "data"  # outputs of the public model, see its README
 F64_REL = 1e-9  # see the module doc
 
 
-def _loop_module():
-    spec = importlib.util.spec_from_file_location("sliceloc_loop", ROOT / "benchmarks" / "sliceloc_loop.py")
+def _public():
+    """The fixture script (tests/learned/data/make_public_sliceloc.py): the seeded weights and
+    inputs of the stored public outputs, and how they were sampled. It imports nothing of slicecli."""
+    spec = importlib.util.spec_from_file_location("make_public_sliceloc", PUBLIC / "make_public_sliceloc.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -56,15 +59,21 @@ def test_state_dict_is_the_public_layout(net):
     assert ours == fx["tensors"]  # names, shapes and order
 
 
-def test_window_cosine_equals_the_roll_loop_at_every_level():
-    loop = _loop_module()
+def test_window_cosine_equals_the_cosine_of_each_window_at_every_level():
+    """Every bin k of every level against the definition written out in numpy: the cosine of
+    g and the aerial channels (step k + j) mod C, j < L, at each cell."""
     g = torch.Generator().manual_seed(0)
     for L, C, step in zip((256, 128, 64, 32, 16, 16), (2048, 512, 256, 128, 128, 32), sliceloc.WINDOW_STEPS):
         gd = torch.randn(2, L, generator=g, dtype=torch.float64)
         x = torch.randn(2, C, 3, 2, generator=g, dtype=torch.float64)
-        ours, ref = sliceloc.window_cosine(gd, x, step), loop._loop_match(gd, x, step)
+        ours = sliceloc.window_cosine(gd, x, step).numpy()
         assert ours.shape == (2, 16, 3, 2)
-        np.testing.assert_allclose(ours.numpy(), ref.numpy(), rtol=0, atol=C * 2.3e-16 * 4)
+        xn, gn = x.numpy(), gd.numpy()
+        for k in range(16):
+            win = xn[:, (step * k + np.arange(L)) % C]  # (2, L, 3, 2)
+            want = np.einsum("bl,blhw->bhw", gn, win) / (np.linalg.norm(win, axis=1) * np.linalg.norm(gn, axis=1)[:, None, None])
+            # two L-term dot products in different orders: |gap| <= 2 L eps (cosines are <= 1)
+            np.testing.assert_allclose(ours[:, k], want, rtol=0, atol=2 * L * 2.3e-16)
     # closed form: a ground descriptor equal (up to scale) to bin 3's window scores 1 there
     x = torch.randn(1, 32, 1, 1, generator=g, dtype=torch.float64)
     gd = 2.5 * x[0, [(24 + j) % 32 for j in range(16)], 0, 0][None]
@@ -74,33 +83,49 @@ def test_window_cosine_equals_the_roll_loop_at_every_level():
     np.testing.assert_array_equal(s[:, :4].numpy(), s[:, 4:8].numpy())
 
 
-def test_aerial_cells_unfold_equals_the_cell_loop(net):
-    loop = _loop_module()
+def test_aerial_cells_are_the_linear_layer_on_each_2x2_cell():
+    """Cell (i, j) of the aerial map = W vec(vol[:, 2i:2i+2, 2j:2j+2]) + b, the public
+    Flatten + Linear on that chunk (its (C, 2, 2) flattened C-major), written out cell by cell."""
     n64 = sliceloc.SliceLocNet().double().eval()  # cheap: only the linear layer is used
     vol = torch.randn(2, 1280, 16, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    lin = n64.sat_feature_to_descriptors[1]
+    W, b = lin.weight.detach(), lin.bias.detach()
     with torch.no_grad():
-        ours, ref = n64.aerial_descriptors(vol), loop._loop_cells(n64, vol)
+        ours = n64.aerial_descriptors(vol)
     assert ours.shape == (2, 2048, 8, 8)
-    np.testing.assert_allclose(ours.numpy(), ref.numpy(), rtol=0, atol=5120 * 2.3e-16 * ref.abs().max().item())
+    want = torch.empty_like(ours)
+    Wt = W.t().contiguous()
+    for i in range(8):
+        for j in range(8):
+            want[:, :, i, j] = vol[:, :, 2 * i:2 * i + 2, 2 * j:2 * j + 2].reshape(2, -1) @ Wt + b
+    # 5120-term dot products summed in other orders: |gap| <= 5120 eps sum |w x|
+    bound = 5120 * 2.3e-16 * (vol.abs().max() * W.abs().sum(dim=1).max() + b.abs().max()).item()
+    np.testing.assert_allclose(ours.numpy(), want.numpy(), rtol=0, atol=bound)
 
 
-def test_forward_equals_the_literal_loop_form(net):
-    """One 512 x 512 pair in float64: every output of the batched forward equals the loop form."""
-    import copy
-
-    loop = _loop_module()
-    n64 = copy.deepcopy(net).double()
-    g = torch.Generator().manual_seed(2)
-    grd = torch.randn(1, 3, 512, 512, generator=g, dtype=torch.float64)
-    sat = torch.randn(1, 3, 512, 512, generator=g, dtype=torch.float64)
+def test_forward_equals_the_stored_outputs_of_the_public_code():
+    """One 512 x 512 pair in float64 through our network with the seeded weights: every output
+    equals what the public CVM_Slice_Loc (its own models.py and efficientnet_pytorch) computed
+    on the same weights and inputs (tests/learned/data/README.md). Both sides do the same
+    arithmetic in other summation orders (batched matrix products vs rolled windows, unfold vs
+    a loop over cells, oneDNN vs the reference kernels, SiLU vs x sigmoid(x)): F64_REL."""
+    pub = _public()
+    stored = np.load(PUBLIC / "public_sliceloc_outputs.npz")
+    assert int(stored["seed"]) == pub.SEED
+    n64 = sliceloc.SliceLocNet().double().eval()
+    n64.load_state_dict(pub.seeded_state_dict(pub.layout()), strict=True)
+    grd, sat = pub.seeded_inputs()
     with torch.no_grad():
-        ours, ref = n64(grd, sat), loop.loop_forward(n64, grd, sat)
-    shapes = [(1, 512 * 512), (1, 1, 512, 512), (1, 2, 512, 512)] + [(1, 16, s, s) for s in (8, 16, 32, 64, 128, 256)]
-    assert [tuple(t.shape) for t in ours] == shapes
-    for a, b in zip(ours, ref):
-        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=F64_REL * b.abs().max().item())
+        ours = n64(grd, sat)
+    assert [list(t.shape) + [0] * (4 - t.dim()) for t in ours] == stored["shapes"].tolist()
+    for k, name in enumerate(pub.NAMES):
+        a, b = pub.sample(k, ours[k]), stored[name]
+        assert a.shape == b.shape, name
+        np.testing.assert_allclose(a, b, rtol=0, atol=F64_REL * np.abs(b).max(), err_msg=name)
+    assert int(ours[0].argmax()) == int(stored["logits_argmax"])
+    assert float(ours[0].max()) == pytest.approx(float(stored["logits_max"]), rel=F64_REL)
     heat, ori = ours[1], ours[2]
-    assert heat.sum().item() == pytest.approx(1.0, abs=1e-12)  # a softmax over the 512 x 512 cells
+    assert heat.sum().item() == pytest.approx(float(stored["heatmap_sum"]), abs=1e-12)  # a softmax
     np.testing.assert_allclose(torch.linalg.vector_norm(ori, dim=1).numpy(), 1.0, atol=1e-12)  # unit (cos, sin)
     np.testing.assert_array_equal(ours[8][:, :4].numpy(), ours[8][:, 4:8].numpy())
 

@@ -273,6 +273,74 @@ def test_localize_with_a_released_style_checkpoint(ddp_checkpoint, tmp_path, cap
     assert meta["settings"]["estimator"] == "slice-loc"
 
 
+class MixNet(torch.nn.Module):
+    """A stand-in for SliceLocNet with its input and output contract (the real net takes ~20 s
+    per float64 forward of a few slices on a CPU): one seeded 1 x 1 conv over both views, so
+    every output pixel depends on the pair; per-sample kernels only (a matrix product per
+    image for float64 convolutions, row-wise softmax)."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(5)
+        self.conv = torch.nn.Conv2d(6, 3, 1)
+
+    def forward(self, grd, sat):
+        y = self.conv(torch.cat([grd, sat], dim=1))
+        logits = y[:, 0].flatten(1)
+        heat = torch.softmax(logits, dim=-1).reshape(y.shape[0], 1, *y.shape[2:])
+        return logits, heat, torch.nn.functional.normalize(y[:, 1:3], p=2, dim=1)
+
+
+def _pairs():
+    """Three different pairs: other panoramas and tiles, slice counts 4 / 6 / 4, priors, and one
+    700 px tile (the 640 px public crop) among 256 px ones (the whole tile)."""
+    import cv2
+
+    from slicecli.estimators import PairInput
+    from slicecli.slicing import SliceConf
+
+    panos = sorted((SAMPLE / "SynthA" / "panorama").glob("*.jpg"))[:3]
+    tiles = sorted((SAMPLE / "SynthA" / "satellite").glob("*.png"))[:3]
+    out = []
+    for k, (p, t, n, prior) in enumerate(zip(panos, tiles, (4, 6, 4), (0.0, 30.0, -50.0))):
+        tile = cv2.imread(str(t))
+        if k == 1:
+            tile = cv2.resize(tile, (700, 700), interpolation=cv2.INTER_LINEAR)
+        out.append(PairInput(f"q{k}", f"t{k}", cv2.imread(str(p)), tile, 0.275, 2.5, prior, 50.0, SliceConf(n=n)))
+    return out
+
+
+def test_precision_float64_setting_gives_a_float64_net(ddp_checkpoint):
+    from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
+
+    est = SliceLocEstimator({"weights": str(ddp_checkpoint), "device": "cpu", "precision": "float64"})
+    assert {p.dtype for p in est.net.parameters()} == {torch.float64}
+
+
+def test_run_many_equals_one_pair_at_a_time_in_float64():
+    """Several pairs in one forward (the default on a GPU) = each pair alone, in the items'
+    order: every array of every pair. In float64 with per-sample kernels the batched and the
+    single forward do the same operations on each image, so the outputs are bitwise equal (the
+    read-out and the conversion are per pair numpy)."""
+    from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
+
+    est = SliceLocEstimator.from_net(MixNet().double().eval())
+    items = _pairs()
+    many = est.run_many(items)
+    one = [est.run(it) for it in items]
+    assert len(many) == len(items)
+    for k, ((a, sa), (b, sb)) in enumerate(zip(many, one)):
+        assert sa is None and sb is None
+        assert a.xy.shape == (items[k].slicing.n, 2), k
+        np.testing.assert_array_equal(a.xy, b.xy, err_msg=str(k))
+        np.testing.assert_array_equal(a.heading, b.heading, err_msg=str(k))
+        np.testing.assert_array_equal(a.score, b.score, err_msg=str(k))
+        np.testing.assert_array_equal(a.extra["pose3dof"], b.extra["pose3dof"], err_msg=str(k))
+    # the pairs differ, so a swap or a shifted slice range would show
+    assert not np.allclose(one[0][0].xy, one[2][0].xy)
+    assert not np.allclose(one[0][0].score, one[2][0].score)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_cuda_forward_and_estimator_match_the_cpu(net, ddp_checkpoint):
     """On a GPU: the same outputs as on the CPU (float32; cuDNN's kernels sum in other orders,

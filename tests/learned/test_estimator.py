@@ -80,3 +80,31 @@ def test_registry_settings_and_errors(tmp_path):
         get_estimator("ccvpe", {"wieghts": "x"})
     with pytest.raises(SlicecliError, match="checkpoint not found"):
         get_estimator("ccvpe", {"weights": str(tmp_path / "none.pt")})
+
+
+def test_run_many_equals_one_pair_at_a_time_in_float64():
+    """Several pairs in one forward pass (the default on a GPU) = each pair alone, in the items'
+    order, with a real (small, seeded) SliceNet in float64: every array of every pair. The batch
+    size changes only how some kernels block their sums (measured: a score 2 ulp apart), so
+    the fields agree to float64 rounding compounded over the net (sums of a few hundred terms
+    in the convolutions, 1,024 in the softmax, ~20 layers: ~1e-11 relative); 1e-9 bounds it. The heatmap argmax is then the same
+    cell (a flip would need two logits within that of each other), so the points are exact."""
+    from slicecli.learned.model import SliceNet
+
+    torch.manual_seed(0)
+    est = LearnedSliceEstimator.from_model(SliceNet(small_conf()).double().eval())
+    rng = np.random.default_rng(3)
+    items = [PairInput(f"q{k}", f"t{k}", rng.integers(0, 255, (64, 128, 3), dtype=np.uint8),
+                       rng.integers(0, 255, (S, S, 3), dtype=np.uint8), 0.5, 2.5, prior, 50.0, SliceConf(n=n))
+             for k, (n, prior, S) in enumerate(((4, 0.0, 128), (6, 30.0, 96), (4, -50.0, 128)))]
+    many = est.run_many(items)
+    one = [est.run(it) for it in items]
+    assert len(many) == 3
+    for k, ((a, _), (b, _)) in enumerate(zip(many, one)):
+        assert a.xy.shape == (items[k].slicing.n, 2)
+        np.testing.assert_array_equal(a.xy, b.xy, err_msg=str(k))
+        np.testing.assert_array_equal(a.extra["rotated_xy"], b.extra["rotated_xy"], err_msg=str(k))
+        np.testing.assert_array_equal(a.extra["angles"], b.extra["angles"], err_msg=str(k))
+        np.testing.assert_allclose(a.heading, b.heading, rtol=0, atol=1e-9 * 360, err_msg=str(k))
+        np.testing.assert_allclose(a.score, b.score, rtol=1e-9, atol=0, err_msg=str(k))
+    assert not np.allclose(one[0][0].score, one[2][0].score)  # different pairs: a swap would show

@@ -232,30 +232,86 @@ def test_prepared_tile_shift_and_crop():
     assert out[ys[0], xs[0]].tolist()[1:] == [0, 0]  # RGB out: the red channel only
 
 
-def test_estimator_conversion_equals_import_poses(net, tmp_path, capsys):
-    """The estimator's public-format arrays, written as Pose3DoF files and run through
-    import-poses, give exactly the estimator's slice poses (one conversion)."""
-    import cv2
+# four colours, BGR in the images; our slice k looks along heading + 90 k and sees colour k
+COLOURS_BGR = np.array([[0, 0, 255], [0, 255, 0], [255, 0, 0], [255, 255, 255]], np.uint8)
 
+
+class ColourNet(torch.nn.Module):
+    """A stand-in that does the Slice-Loc task on a toy world: it reads which of four colours its
+    ground slice mostly shows, puts the heatmap peak on the tile pixel of that colour and
+    answers the trained orientation ``o = 90 + r`` everywhere (the target the trainer makes for a
+    panorama rolled by r, :func:`slicecli.learned.sliceloc_train.pano_samples`)."""
+
+    def __init__(self, r_deg):
+        super().__init__()
+        self.o = np.radians(90.0 + r_deg)
+
+    def forward(self, grd, sat):
+        from slicecli.learned.runtime import IMAGENET_MEAN, IMAGENET_STD
+
+        mean, std = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+        g, t = grd * std + mean, sat * std + mean  # back to [0, 1] RGB
+        protos = torch.from_numpy(COLOURS_BGR[:, ::-1] / 255.0).float()  # (4, 3) RGB
+        m = g.mean(dim=(2, 3))
+        k = torch.nn.functional.cosine_similarity(m[:, None], protos[None], dim=2).argmax(dim=1)
+        logits = -50.0 * ((t - protos[k][:, :, None, None]) ** 2).sum(dim=1)  # (B, 512, 512)
+        B, H, W = logits.shape
+        heat = torch.softmax(logits.flatten(1), dim=1).reshape(B, 1, H, W)
+        ori = torch.tensor([np.cos(self.o), np.sin(self.o)], dtype=torch.float32).view(1, 2, 1, 1).expand(B, 2, H, W)
+        return logits.flatten(1), heat, ori
+
+
+def _colour_world(S, heading, cam, R=60.0):
+    """A panorama whose centre faces ``heading`` coloured by the nearest of the four directions
+    heading + 90 k, and an S px black tile with a Gaussian blob of colour k at ``cam`` + R px
+    along azimuth heading + 90 k (x east, y south). Returns pano, tile, markers (4, 2) tile px."""
+    W = 1024
+    rel = (np.arange(W) + 0.5) / W * 360.0 - 180.0  # azimuth of each column from the centre's
+    k = np.round(rel / 90.0).astype(int) % 4
+    pano = np.broadcast_to(COLOURS_BGR[k][None], (W // 2, W, 3)).copy()
+    az = np.radians(heading + 90.0 * np.arange(4))
+    markers = np.asarray(cam, float) + R * np.stack([np.sin(az), -np.cos(az)], axis=1)
+    yy, xx = np.mgrid[:S, :S]
+    tile = np.zeros((S, S, 3))
+    for c, (mx, my) in zip(COLOURS_BGR, markers):
+        tile += np.exp(-((xx - mx) ** 2 + (yy - my) ** 2) / (2 * 2.0 ** 2))[..., None] * c
+    return pano, np.clip(tile + 0.5, 0, 255).astype(np.uint8), markers
+
+
+@pytest.mark.parametrize("S", [700, 400])
+def test_estimator_and_import_poses_find_the_marker_each_slice_sees(S, tmp_path, capsys):
+    """Each side against the toy world's truth, not against each other: our slice k must come
+    back at the marker of the direction it looks along (heading + 90 k), with the panorama's
+    heading, through the estimator (prior 30, true heading 50: a roll of 20) and through its
+    Pose3DoF arrays read by import-poses (prior 0, heading 20; the CLI has no prior). 700 px:
+    the public 640 px crop; 400: the whole tile. Bound 3.5 tile px: the prepared tile's
+    half-pixel conventions (2.5 px, see test_prepared_tile_puts_a_point_where_the_restoration_
+    reads_it_back) plus the argmax on whole frame px (0.5 sqrt 2 frame px = 0.88 tile px at the
+    640 crop). Headings: (cos, sin) in float32, 1e-4 deg."""
     from slicecli.estimators import PairInput
     from slicecli.learned.sliceloc_pipeline import SliceLocEstimator
     from slicecli.slicing import SliceConf
 
-    pano = cv2.imread(str(next((SAMPLE / "SynthA" / "panorama").glob("*.jpg"))))
-    tile = cv2.imread(str(next((SAMPLE / "SynthA" / "satellite").glob("*.png"))))
-    est = SliceLocEstimator.from_net(net)
-    item = PairInput("q0", "t0", pano, tile, 0.275, 2.5, 0.0, 50.0, SliceConf(n=4))
-    poses, single = est.run(item)
-    assert single is None and poses.xy.shape == (4, 2) and np.all((poses.score > 0) & (poses.score <= 1))
+    cam = (S / 2 + 15.0, S / 2 - 20.0)
+    for prior, heading in ((30.0, 50.0), (0.0, 20.0)):
+        pano, tile, markers = _colour_world(S, heading, cam)
+        est = SliceLocEstimator.from_net(ColourNet(heading - prior))
+        poses, _ = est.run(PairInput("q0", "t0", pano, tile, 0.275, 2.5, prior, 50.0, SliceConf(n=4)))
+        err = np.hypot(*(poses.xy - markers).T)
+        assert np.all(err < 3.5), (prior, err)
+        np.testing.assert_allclose(poses.heading, heading, rtol=0, atol=1e-4)
+    # import-poses on the prior-0 run's arrays (the last loop pass)
     src = tmp_path / "Pose3DoF"
     src.mkdir()
     np.save(src / "q0.npy", poses.extra["pose3dof"])
     out = tmp_path / "imported.csv"
-    code, _, err = run_cli(capsys, "import-poses", src, "--tile-size", tile.shape[0], "--out", out)
+    args = ["import-poses", src, "--tile-size", S, "--out", out] + (["--crop-size", 640] if S > 640 else [])
+    code, _, err = run_cli(capsys, *args)
     assert code == 0, err
     df = pd.read_csv(out).sort_values("slice")
-    np.testing.assert_allclose(df[["x", "y"]].to_numpy(), poses.xy, rtol=0, atol=5e-7)  # the CSV's 6 decimals
-    np.testing.assert_allclose(df["heading"].to_numpy(), poses.heading, rtol=0, atol=5e-7)
+    assert df["slice"].tolist() == [0, 1, 2, 3]
+    assert np.all(np.hypot(*(df[["x", "y"]].to_numpy() - markers).T) < 3.5)
+    np.testing.assert_allclose(df["heading"].to_numpy(), heading, rtol=0, atol=1e-4)
 
 
 def test_localize_with_a_released_style_checkpoint(ddp_checkpoint, tmp_path, capsys):

@@ -13,9 +13,11 @@ from slicecli.learned.train import TrainConf, make_optimizer, train_step  # noqa
 def _trained(conf):
     torch.manual_seed(0)
     net = SliceNet(conf)
+    init = {k: v.clone() for k, v in net.state_dict().items()}
     tc = TrainConf()
     opt = make_optimizer(net, tc)
     train_step(net, opt, fixed_batch(conf), tc)  # weights off their init
+    assert not all(torch.equal(init[k], v) for k, v in net.state_dict().items())
     return net.eval(), opt
 
 

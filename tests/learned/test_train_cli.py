@@ -37,11 +37,18 @@ def test_train_one_epoch_then_localize_with_it(capsys, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "loc.poses.csv")))
     assert len(rows) == 24 and all(np.isfinite(float(r["slice_err_m"])) for r in rows)
     assert all(0 <= float(r["score"]) <= 1 for r in rows)
-    # resume with a larger total continues at epoch 2, from the saved state
+    # resume with a larger total continues at epoch 2, from the saved state: the same weights
+    # as two epochs in one run (seeded epochs; the saved optimiser state carries Adam's moments)
     code, out, err = _train(capsys, w, "--resume", "--epochs", 2)
     assert code == 0, err
     assert "epoch 2/2" in err and "epoch 1/2" not in err
-    assert torch.load(w, weights_only=True)["epoch"] == 1
+    resumed = torch.load(w, weights_only=True)
+    assert resumed["epoch"] == 1
+    code, out, err = _train(capsys, tmp_path / "two.pt", "--epochs", 2)
+    assert code == 0, err
+    straight = torch.load(tmp_path / "two.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(resumed["state_dict"][k], v) for k, v in straight.items())
+    assert not all(torch.equal(ck["state_dict"][k], v) for k, v in straight.items())  # epoch 2 changed them
 
 
 def test_same_seed_same_checkpoint_and_camera_supervision(capsys, tmp_path):

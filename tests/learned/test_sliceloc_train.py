@@ -73,15 +73,32 @@ def test_conf_checks():
 
 
 def test_train_cli_then_localize_with_the_checkpoint(tmp_path, capsys):
+    """One step from a known start (--init): the loss terms are finite and every weight moved
+    (Adam moves each parameter with a non-zero gradient by about lr; a step that is skipped, or
+    an optimiser over the wrong parameters, leaves them equal) but the four the forward never
+    uses; then the checkpoint localizes."""
+    from slicecli.learned.sliceloc import SliceLocNet
+
+    torch.manual_seed(0)
+    start = SliceLocNet()
+    init = tmp_path / "init.pt"
+    torch.save(start.state_dict(), init)
     w = tmp_path / "w.pt"
     args = ["train", "slice", "--root", SAMPLE, "--city", "SynthA", "--config", "slice-loc", "--set", "limit=1",
-            "--set", "slices=4", "--set", "val_limit=1", "--epochs", 1, "--no-progress", "--out", w]
+            "--set", "slices=4", "--set", "val_limit=1", "--epochs", 1, "--no-progress", "--init", init, "--out", w]
     code, _, err = run_cli(capsys, *args)
     assert code == 0, err
     assert "val median slice error" in err and "wrote" in err
     ckpt = torch.load(w, weights_only=True)
     assert ckpt["config"]["model"]["name"] == "slice-loc" and ckpt["epoch"] == 0
-    assert ckpt["metrics"]["steps"] == 1 and math.isfinite(ckpt["metrics"]["train"]["loss"])
+    train = ckpt["metrics"]["train"]
+    assert ckpt["metrics"]["steps"] == 1 and all(math.isfinite(train[k]) for k in ("loss", "ce", "nce", "ori"))
+    sd = ckpt["state_dict"]
+    names = [n for n, _ in start.named_parameters()]
+    assert all(torch.isfinite(sd[n]).all() for n in names)
+    unchanged = [n for n, p in start.named_parameters() if torch.equal(sd[n], p.detach())]
+    # the EfficientNets' classifier heads are part of the public layout but not of its forward
+    assert unchanged == [f"{v}_efficientnet._fc.{k}" for v in ("grd", "sat") for k in ("weight", "bias")]
     # the trained checkpoint is a Slice-Loc checkpoint: --init and --estimator slice-loc take it
     code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", "SynthA", "--estimator", "slice-loc",
                            "--estimator-set", f"weights={w}", "--slices", 4, "--limit", 1, "--no-progress",

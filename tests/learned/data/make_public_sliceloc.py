@@ -8,10 +8,10 @@ are the public code's own)::
 
     python tests/learned/data/make_public_sliceloc.py --public /tmp/tests-public
 
-Weights and inputs are not stored (the model has ~30 M parameters): :func:`seeded_state_dict`
-and :func:`seeded_inputs` regenerate them from ``SEED`` (numpy's PCG64 streams, stable across
-platforms and numpy versions), and the test builds the same ones. The whole computation runs in
-float64. The 512 x 512 fields and the three finest score levels are stored on a strided grid
+Weights and inputs are not stored (60.5 M numbers: 484 MB in float64): :func:`seeded_state_dict`
+and :func:`seeded_inputs` regenerate them from ``SEED`` (numpy's PCG64 streams: the same on
+every platform, and unchanged since numpy 1.17), and the test builds the same ones. The whole
+computation runs in float64. The 512 x 512 fields and the three finest score levels are stored on a strided grid
 (odd offsets, so an off-by-one pixel or cell shows), the three coarsest score levels whole.
 """
 

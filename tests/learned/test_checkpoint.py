@@ -13,9 +13,11 @@ from slicecli.learned.checkpoint import save_checkpoint  # noqa: E402
 def _trained(conf):
     torch.manual_seed(0)
     net = CCVPENet(conf)
+    init = {k: v.clone() for k, v in net.state_dict().items()}
     tc = CCVPETrainConf()
     opt = make_optimizer(net, tc)
     train_step(net, opt, fixed_batch(conf), tc)  # weights off their init
+    assert not all(torch.equal(init[k], v) for k, v in net.state_dict().items())
     return net.eval(), opt
 
 

@@ -1,5 +1,5 @@
-"""The published Slice-Loc model: key layout, strict loading, the batched forward against its
-literal loop form, the read-out, the public input pipeline and the estimator through localize.
+"""The published Slice-Loc model: key layout, strict loading, the forward against stored outputs
+of the public code, the read-out, the public input pipeline and the estimator through localize.
 
 Float comparisons run in float64 where two computations differ only in summation order: their
 gap is then bounded by ~K * 2.2e-16 relative (K = the longest accumulation, <= 12,096 terms of a
@@ -25,11 +25,14 @@ from slicecli.learned.sliceloc import model as sliceloc  # noqa: E402
 ROOT = Path(__file__).resolve().parents[3]
 FIXTURE = Path(__file__).parent / "fixtures" / "sliceloc_state_dict.json"
 SAMPLE = ROOT / "sample_data" / "vigor_synth"
+PUBLIC = Path(__file__).parent / "data"  # outputs of the public model, see its README
 F64_REL = 1e-9  # see the module doc
 
 
-def _loop_module():
-    spec = importlib.util.spec_from_file_location("sliceloc_loop", ROOT / "benchmarks" / "sliceloc_loop.py")
+def _public():
+    """The fixture script (tests/learned/sliceloc/data/make_public_sliceloc.py): the seeded weights and
+    inputs of the stored public outputs, and how they were sampled. It imports nothing of slicecli."""
+    spec = importlib.util.spec_from_file_location("make_public_sliceloc", PUBLIC / "make_public_sliceloc.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -56,15 +59,21 @@ def test_state_dict_is_the_public_layout(net):
     assert ours == fx["tensors"]  # names, shapes and order
 
 
-def test_window_cosine_equals_the_roll_loop_at_every_level():
-    loop = _loop_module()
+def test_window_cosine_equals_the_cosine_of_each_window_at_every_level():
+    """Every bin k of every level against the definition written out in numpy: the cosine of
+    g and the aerial channels (step k + j) mod C, j < L, at each cell."""
     g = torch.Generator().manual_seed(0)
     for L, C, step in zip((256, 128, 64, 32, 16, 16), (2048, 512, 256, 128, 128, 32), sliceloc.WINDOW_STEPS):
         gd = torch.randn(2, L, generator=g, dtype=torch.float64)
         x = torch.randn(2, C, 3, 2, generator=g, dtype=torch.float64)
-        ours, ref = sliceloc.window_cosine(gd, x, step), loop._loop_match(gd, x, step)
+        ours = sliceloc.window_cosine(gd, x, step).numpy()
         assert ours.shape == (2, 16, 3, 2)
-        np.testing.assert_allclose(ours.numpy(), ref.numpy(), rtol=0, atol=C * 2.3e-16 * 4)
+        xn, gn = x.numpy(), gd.numpy()
+        for k in range(16):
+            win = xn[:, (step * k + np.arange(L)) % C]  # (2, L, 3, 2)
+            want = np.einsum("bl,blhw->bhw", gn, win) / (np.linalg.norm(win, axis=1) * np.linalg.norm(gn, axis=1)[:, None, None])
+            # two L-term dot products in different orders: |gap| <= 2 L eps (cosines are <= 1)
+            np.testing.assert_allclose(ours[:, k], want, rtol=0, atol=2 * L * 2.3e-16)
     # closed form: a ground descriptor equal (up to scale) to bin 3's window scores 1 there
     x = torch.randn(1, 32, 1, 1, generator=g, dtype=torch.float64)
     gd = 2.5 * x[0, [(24 + j) % 32 for j in range(16)], 0, 0][None]
@@ -74,33 +83,49 @@ def test_window_cosine_equals_the_roll_loop_at_every_level():
     np.testing.assert_array_equal(s[:, :4].numpy(), s[:, 4:8].numpy())
 
 
-def test_aerial_cells_unfold_equals_the_cell_loop(net):
-    loop = _loop_module()
+def test_aerial_cells_are_the_linear_layer_on_each_2x2_cell():
+    """Cell (i, j) of the aerial map = W vec(vol[:, 2i:2i+2, 2j:2j+2]) + b, the public
+    Flatten + Linear on that chunk (its (C, 2, 2) flattened C-major), written out cell by cell."""
     n64 = sliceloc.SliceLocNet().double().eval()  # cheap: only the linear layer is used
     vol = torch.randn(2, 1280, 16, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    lin = n64.sat_feature_to_descriptors[1]
+    W, b = lin.weight.detach(), lin.bias.detach()
     with torch.no_grad():
-        ours, ref = n64.aerial_descriptors(vol), loop._loop_cells(n64, vol)
+        ours = n64.aerial_descriptors(vol)
     assert ours.shape == (2, 2048, 8, 8)
-    np.testing.assert_allclose(ours.numpy(), ref.numpy(), rtol=0, atol=5120 * 2.3e-16 * ref.abs().max().item())
+    want = torch.empty_like(ours)
+    Wt = W.t().contiguous()
+    for i in range(8):
+        for j in range(8):
+            want[:, :, i, j] = vol[:, :, 2 * i:2 * i + 2, 2 * j:2 * j + 2].reshape(2, -1) @ Wt + b
+    # 5120-term dot products summed in other orders: |gap| <= 5120 eps sum |w x|
+    bound = 5120 * 2.3e-16 * (vol.abs().max() * W.abs().sum(dim=1).max() + b.abs().max()).item()
+    np.testing.assert_allclose(ours.numpy(), want.numpy(), rtol=0, atol=bound)
 
 
-def test_forward_equals_the_literal_loop_form(net):
-    """One 512 x 512 pair in float64: every output of the batched forward equals the loop form."""
-    import copy
-
-    loop = _loop_module()
-    n64 = copy.deepcopy(net).double()
-    g = torch.Generator().manual_seed(2)
-    grd = torch.randn(1, 3, 512, 512, generator=g, dtype=torch.float64)
-    sat = torch.randn(1, 3, 512, 512, generator=g, dtype=torch.float64)
+def test_forward_equals_the_stored_outputs_of_the_public_code():
+    """One 512 x 512 pair in float64 through our network with the seeded weights: every output
+    equals what the public CVM_Slice_Loc (its own models.py and efficientnet_pytorch) computed
+    on the same weights and inputs (tests/learned/sliceloc/data/README.md). Both sides do the same
+    arithmetic in other summation orders (batched matrix products vs rolled windows, unfold vs
+    a loop over cells, oneDNN vs the reference kernels, SiLU vs x sigmoid(x)): F64_REL."""
+    pub = _public()
+    stored = np.load(PUBLIC / "public_sliceloc_outputs.npz")
+    assert int(stored["seed"]) == pub.SEED
+    n64 = sliceloc.SliceLocNet().double().eval()
+    n64.load_state_dict(pub.seeded_state_dict(pub.layout()), strict=True)
+    grd, sat = pub.seeded_inputs()
     with torch.no_grad():
-        ours, ref = n64(grd, sat), loop.loop_forward(n64, grd, sat)
-    shapes = [(1, 512 * 512), (1, 1, 512, 512), (1, 2, 512, 512)] + [(1, 16, s, s) for s in (8, 16, 32, 64, 128, 256)]
-    assert [tuple(t.shape) for t in ours] == shapes
-    for a, b in zip(ours, ref):
-        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=F64_REL * b.abs().max().item())
+        ours = n64(grd, sat)
+    assert [list(t.shape) + [0] * (4 - t.dim()) for t in ours] == stored["shapes"].tolist()
+    for k, name in enumerate(pub.NAMES):
+        a, b = pub.sample(k, ours[k]), stored[name]
+        assert a.shape == b.shape, name
+        np.testing.assert_allclose(a, b, rtol=0, atol=F64_REL * np.abs(b).max(), err_msg=name)
+    assert int(ours[0].argmax()) == int(stored["logits_argmax"])
+    assert float(ours[0].max()) == pytest.approx(float(stored["logits_max"]), rel=F64_REL)
     heat, ori = ours[1], ours[2]
-    assert heat.sum().item() == pytest.approx(1.0, abs=1e-12)  # a softmax over the 512 x 512 cells
+    assert heat.sum().item() == pytest.approx(float(stored["heatmap_sum"]), abs=1e-12)  # a softmax
     np.testing.assert_allclose(torch.linalg.vector_norm(ori, dim=1).numpy(), 1.0, atol=1e-12)  # unit (cos, sin)
     np.testing.assert_array_equal(ours[8][:, :4].numpy(), ours[8][:, 4:8].numpy())
 
@@ -207,30 +232,86 @@ def test_prepared_tile_shift_and_crop():
     assert out[ys[0], xs[0]].tolist()[1:] == [0, 0]  # RGB out: the red channel only
 
 
-def test_estimator_conversion_equals_import_poses(net, tmp_path, capsys):
-    """The estimator's public-format arrays, written as Pose3DoF files and run through
-    import-poses, give exactly the estimator's slice poses (one conversion)."""
-    import cv2
+# four colours, BGR in the images; our slice k looks along heading + 90 k and sees colour k
+COLOURS_BGR = np.array([[0, 0, 255], [0, 255, 0], [255, 0, 0], [255, 255, 255]], np.uint8)
 
+
+class ColourNet(torch.nn.Module):
+    """A stand-in that does the Slice-Loc task on a toy world: it reads which of four colours its
+    ground slice mostly shows, puts the heatmap peak on the tile pixel of that colour and
+    answers the trained orientation ``o = 90 + r`` everywhere (the target the trainer makes for a
+    panorama rolled by r, :func:`slicecli.learned.sliceloc.data.sliceloc_samples`)."""
+
+    def __init__(self, r_deg):
+        super().__init__()
+        self.o = np.radians(90.0 + r_deg)
+
+    def forward(self, grd, sat):
+        from slicecli.learned.runtime import IMAGENET_MEAN, IMAGENET_STD
+
+        mean, std = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+        g, t = grd * std + mean, sat * std + mean  # back to [0, 1] RGB
+        protos = torch.from_numpy(COLOURS_BGR[:, ::-1] / 255.0).float()  # (4, 3) RGB
+        m = g.mean(dim=(2, 3))
+        k = torch.nn.functional.cosine_similarity(m[:, None], protos[None], dim=2).argmax(dim=1)
+        logits = -50.0 * ((t - protos[k][:, :, None, None]) ** 2).sum(dim=1)  # (B, 512, 512)
+        B, H, W = logits.shape
+        heat = torch.softmax(logits.flatten(1), dim=1).reshape(B, 1, H, W)
+        ori = torch.tensor([np.cos(self.o), np.sin(self.o)], dtype=torch.float32).view(1, 2, 1, 1).expand(B, 2, H, W)
+        return logits.flatten(1), heat, ori
+
+
+def _colour_world(S, heading, cam, R=60.0):
+    """A panorama whose centre faces ``heading`` coloured by the nearest of the four directions
+    heading + 90 k, and an S px black tile with a Gaussian blob of colour k at ``cam`` + R px
+    along azimuth heading + 90 k (x east, y south). Returns pano, tile, markers (4, 2) tile px."""
+    W = 1024
+    rel = (np.arange(W) + 0.5) / W * 360.0 - 180.0  # azimuth of each column from the centre's
+    k = np.round(rel / 90.0).astype(int) % 4
+    pano = np.broadcast_to(COLOURS_BGR[k][None], (W // 2, W, 3)).copy()
+    az = np.radians(heading + 90.0 * np.arange(4))
+    markers = np.asarray(cam, float) + R * np.stack([np.sin(az), -np.cos(az)], axis=1)
+    yy, xx = np.mgrid[:S, :S]
+    tile = np.zeros((S, S, 3))
+    for c, (mx, my) in zip(COLOURS_BGR, markers):
+        tile += np.exp(-((xx - mx) ** 2 + (yy - my) ** 2) / (2 * 2.0 ** 2))[..., None] * c
+    return pano, np.clip(tile + 0.5, 0, 255).astype(np.uint8), markers
+
+
+@pytest.mark.parametrize("S", [700, 400])
+def test_estimator_and_import_poses_find_the_marker_each_slice_sees(S, tmp_path, capsys):
+    """Each side against the toy world's truth, not against each other: our slice k must come
+    back at the marker of the direction it looks along (heading + 90 k), with the panorama's
+    heading, through the estimator (prior 30, true heading 50: a roll of 20) and through its
+    Pose3DoF arrays read by import-poses (prior 0, heading 20; the CLI has no prior). 700 px:
+    the public 640 px crop; 400: the whole tile. Bound 3.5 tile px: the prepared tile's
+    half-pixel conventions (2.5 px, see test_prepared_tile_puts_a_point_where_the_restoration_
+    reads_it_back) plus the argmax on whole frame px (0.5 sqrt 2 frame px = 0.88 tile px at the
+    640 crop). Headings: (cos, sin) in float32, 1e-4 deg."""
     from slicecli.estimators import PairInput
     from slicecli.learned.sliceloc.estimator import SliceLocEstimator
     from slicecli.slicing import SliceConf
 
-    pano = cv2.imread(str(next((SAMPLE / "SynthA" / "panorama").glob("*.jpg"))))
-    tile = cv2.imread(str(next((SAMPLE / "SynthA" / "satellite").glob("*.png"))))
-    est = SliceLocEstimator.from_net(net)
-    item = PairInput("q0", "t0", pano, tile, 0.275, 2.5, 0.0, 50.0, SliceConf(n=4))
-    poses, single = est.run(item)
-    assert single is None and poses.xy.shape == (4, 2) and np.all((poses.score > 0) & (poses.score <= 1))
+    cam = (S / 2 + 15.0, S / 2 - 20.0)
+    for prior, heading in ((30.0, 50.0), (0.0, 20.0)):
+        pano, tile, markers = _colour_world(S, heading, cam)
+        est = SliceLocEstimator.from_net(ColourNet(heading - prior))
+        poses, _ = est.run(PairInput("q0", "t0", pano, tile, 0.275, 2.5, prior, 50.0, SliceConf(n=4)))
+        err = np.hypot(*(poses.xy - markers).T)
+        assert np.all(err < 3.5), (prior, err)
+        np.testing.assert_allclose(poses.heading, heading, rtol=0, atol=1e-4)
+    # import-poses on the prior-0 run's arrays (the last loop pass)
     src = tmp_path / "Pose3DoF"
     src.mkdir()
     np.save(src / "q0.npy", poses.extra["pose3dof"])
     out = tmp_path / "imported.csv"
-    code, _, err = run_cli(capsys, "import-poses", src, "--tile-size", tile.shape[0], "--out", out)
+    args = ["import-poses", src, "--tile-size", S, "--out", out] + (["--crop-size", 640] if S > 640 else [])
+    code, _, err = run_cli(capsys, *args)
     assert code == 0, err
     df = pd.read_csv(out).sort_values("slice")
-    np.testing.assert_allclose(df[["x", "y"]].to_numpy(), poses.xy, rtol=0, atol=5e-7)  # the CSV's 6 decimals
-    np.testing.assert_allclose(df["heading"].to_numpy(), poses.heading, rtol=0, atol=5e-7)
+    assert df["slice"].tolist() == [0, 1, 2, 3]
+    assert np.all(np.hypot(*(df[["x", "y"]].to_numpy() - markers).T) < 3.5)
+    np.testing.assert_allclose(df["heading"].to_numpy(), heading, rtol=0, atol=1e-4)
 
 
 def test_localize_with_a_released_style_checkpoint(ddp_checkpoint, tmp_path, capsys):
@@ -246,6 +327,74 @@ def test_localize_with_a_released_style_checkpoint(ddp_checkpoint, tmp_path, cap
     assert len(loc) == 1 and len(poses) == 4 and poses[["x", "y", "heading"]].notna().all().all()
     meta = json.loads((tmp_path / "LOC.meta.json").read_text())
     assert meta["settings"]["estimator"] == "slice-loc"
+
+
+class MixNet(torch.nn.Module):
+    """A stand-in for SliceLocNet with its input and output contract (the real net takes ~20 s
+    per float64 forward of a few slices on a CPU): one seeded 1 x 1 conv over both views, so
+    every output pixel depends on the pair; per-sample kernels only (a matrix product per
+    image for float64 convolutions, row-wise softmax)."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(5)
+        self.conv = torch.nn.Conv2d(6, 3, 1)
+
+    def forward(self, grd, sat):
+        y = self.conv(torch.cat([grd, sat], dim=1))
+        logits = y[:, 0].flatten(1)
+        heat = torch.softmax(logits, dim=-1).reshape(y.shape[0], 1, *y.shape[2:])
+        return logits, heat, torch.nn.functional.normalize(y[:, 1:3], p=2, dim=1)
+
+
+def _pairs():
+    """Three different pairs: other panoramas and tiles, slice counts 4 / 6 / 4, priors, and one
+    700 px tile (the 640 px public crop) among 256 px ones (the whole tile)."""
+    import cv2
+
+    from slicecli.estimators import PairInput
+    from slicecli.slicing import SliceConf
+
+    panos = sorted((SAMPLE / "SynthA" / "panorama").glob("*.jpg"))[:3]
+    tiles = sorted((SAMPLE / "SynthA" / "satellite").glob("*.png"))[:3]
+    out = []
+    for k, (p, t, n, prior) in enumerate(zip(panos, tiles, (4, 6, 4), (0.0, 30.0, -50.0))):
+        tile = cv2.imread(str(t))
+        if k == 1:
+            tile = cv2.resize(tile, (700, 700), interpolation=cv2.INTER_LINEAR)
+        out.append(PairInput(f"q{k}", f"t{k}", cv2.imread(str(p)), tile, 0.275, 2.5, prior, 50.0, SliceConf(n=n)))
+    return out
+
+
+def test_precision_float64_setting_gives_a_float64_net(ddp_checkpoint):
+    from slicecli.learned.sliceloc.estimator import SliceLocEstimator
+
+    est = SliceLocEstimator({"weights": str(ddp_checkpoint), "device": "cpu", "precision": "float64"})
+    assert {p.dtype for p in est.net.parameters()} == {torch.float64}
+
+
+def test_run_many_equals_one_pair_at_a_time_in_float64():
+    """Several pairs in one forward (the default on a GPU) = each pair alone, in the items'
+    order: every array of every pair. In float64 with per-sample kernels the batched and the
+    single forward do the same operations on each image, so the outputs are bitwise equal (the
+    read-out and the conversion are per pair numpy)."""
+    from slicecli.learned.sliceloc.estimator import SliceLocEstimator
+
+    est = SliceLocEstimator.from_net(MixNet().double().eval())
+    items = _pairs()
+    many = est.run_many(items)
+    one = [est.run(it) for it in items]
+    assert len(many) == len(items)
+    for k, ((a, sa), (b, sb)) in enumerate(zip(many, one)):
+        assert sa is None and sb is None
+        assert a.xy.shape == (items[k].slicing.n, 2), k
+        np.testing.assert_array_equal(a.xy, b.xy, err_msg=str(k))
+        np.testing.assert_array_equal(a.heading, b.heading, err_msg=str(k))
+        np.testing.assert_array_equal(a.score, b.score, err_msg=str(k))
+        np.testing.assert_array_equal(a.extra["pose3dof"], b.extra["pose3dof"], err_msg=str(k))
+    # the pairs differ, so a swap or a shifted slice range would show
+    assert not np.allclose(one[0][0].xy, one[2][0].xy)
+    assert not np.allclose(one[0][0].score, one[2][0].score)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -149,7 +149,6 @@ def package():
     return mods, *imports(mods, "slicecli")
 
 
-@LANDING
 def test_no_import_circle(package):
     mods, edges, _ = package
     assert cycles(edges) == []

@@ -32,3 +32,52 @@ def run_cli(capsys, *args):
 def write_poses(path, rows, header="query_id,slice,x,y,heading"):
     path.write_text(header + "\n" + "\n".join(",".join(map(str, r)) for r in rows) + "\n")
     return path
+
+
+def tagged_call(call, barrier, state, chunk):
+    """``(pid, call(state, chunk))``: which worker ran a chunk. With ``barrier`` (a folder), a
+    worker's first chunk waits (up to 10 s) until two workers have each started one, so a pool of
+    two provably shares the work however fast the first worker is."""
+    import os
+    import time
+    from pathlib import Path
+
+    mark = Path(barrier, str(os.getpid())) if barrier else None
+    if mark is not None and not mark.exists():
+        mark.touch()
+        t0 = time.time()
+        while len(list(mark.parent.iterdir())) < 2 and time.time() - t0 < 10:
+            time.sleep(0.01)
+    return os.getpid(), call(state, chunk)
+
+
+def record_workers(monkeypatch, barrier=None, by_value=False):
+    """Route every :func:`slicecli.execution.map_chunks` call's chunks through
+    :func:`tagged_call`; returns the list of (chunk index, worker pid) it fills as chunks come back.
+    ``by_value``: Ray's pickle sends this module's functions by value (its workers cannot import
+    ``_helpers``; the registration stays for the session, harmlessly)."""
+    import functools
+    import sys
+
+    import slicecli.execution as execution
+
+    if by_value:
+        import ray.cloudpickle
+
+        ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    if barrier is not None:
+        barrier.mkdir(parents=True, exist_ok=True)
+        barrier = str(barrier)
+    real, seen = execution.map_chunks, []
+
+    def wrapped(ex, init, init_args, call, chunks, stats=None):
+        it = real(ex, init, init_args, functools.partial(tagged_call, call, barrier), chunks, stats)
+
+        def unwrap():
+            for i, (pid, result) in it:
+                seen.append((i, pid))
+                yield i, result
+        return unwrap()
+
+    monkeypatch.setattr(execution, "map_chunks", wrapped)
+    return seen

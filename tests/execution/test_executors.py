@@ -127,3 +127,30 @@ def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys):
     code, _, err = run_cli(capsys, "localize", "--slice-poses", out[1] / "LOC.poses.csv", "--out", tmp_path / "x.csv",
                            "--workers", 2)
     assert code != 0 and "--slice-poses runs OSA-CVL in this process" in err
+
+
+def test_local_retrieval_in_several_chunks_on_two_workers_writes_the_one_process_bytes(tmp_path, monkeypatch):
+    """Chunks of 16 images (the sample: 144 tiles, 12 queries -> 9 + 1 chunks) on a pool of two
+    forked workers: the rows are put back in order (bytes equal to one process) and both workers
+    encoded chunks."""
+    import json
+    import os
+    from pathlib import Path
+
+    from _helpers import record_workers
+    from slicecli.retrieval import RetrieveConf, main as retrieve_main
+    from slicecli.retrieval import parallel
+
+    root = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+    monkeypatch.setattr(parallel, "CHUNK_IMAGES", 16)
+    a, b = tmp_path / "a" / "RET.csv", tmp_path / "b" / "RET.csv"
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False), root, "SynthB", "same_area_test", a)
+    seen = record_workers(monkeypatch, tmp_path / "barrier")
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, workers=2), root, "SynthB", "same_area_test", b)
+    assert len(seen) == 9 + 1  # tiles then queries, every chunk once
+    assert sorted(i for i, _ in seen[:9]) == list(range(9)) and [i for i, _ in seen[9:]] == [0]
+    pids = {p for _, p in seen[:9]}  # (each kind gets its own pool)
+    assert len(pids) == 2 and os.getpid() not in pids  # two forked workers shared the tile chunks
+    for name in ("RET.csv", "RET.queries.csv"):
+        assert (a.parent / name).read_bytes() == (b.parent / name).read_bytes(), name
+    assert json.loads((b.parent / "RET.metrics.json").read_text())["execution"]["workers"] == 2

@@ -108,6 +108,26 @@ def test_retrieve_on_ray_ranks_as_local(ray_session, tmp_path):
     assert m["execution"]["executor"] == "ray" and m["execution"]["workers"] == 2
 
 
+def test_retrieve_on_ray_in_several_chunks_uses_both_actors(ray_session, tmp_path, monkeypatch):
+    """Chunks of 16 images (144 tiles -> 9 chunks, 12 queries -> 1) on two actors: the rows come
+    back in order (the bytes of one process) and both actors encoded tile chunks."""
+    from _helpers import record_workers
+    from slicecli.retrieval import RetrieveConf, main as retrieve_main
+    from slicecli.retrieval import parallel
+
+    monkeypatch.setattr(parallel, "CHUNK_IMAGES", 16)
+    a, b = tmp_path / "a" / "RET.csv", tmp_path / "b" / "RET.csv"
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False), SAMPLE, CITY, "same_area_test", a)
+    seen = record_workers(monkeypatch, tmp_path / "barrier", by_value=True)
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, executor="ray", workers=2), SAMPLE, CITY,
+                  "same_area_test", b)
+    assert sorted(i for i, _ in seen[:9]) == list(range(9)) and [i for i, _ in seen[9:]] == [0]
+    pids = {p for _, p in seen[:9]}
+    assert len(pids) == 2 and os.getpid() not in pids
+    for name in ("RET.csv", "RET.queries.csv"):
+        assert (a.parent / name).read_bytes() == (b.parent / name).read_bytes(), name
+
+
 def _ray_pids():
     out = subprocess.run(["ps", "-eo", "pid,cmd"], capture_output=True, text=True).stdout.splitlines()[1:]
     return {int(line.split()[0]) for line in out if "ray::" in line or "raylet" in line or "gcs_server" in line}

@@ -81,3 +81,27 @@ def record_workers(monkeypatch, barrier=None, by_value=False):
 
     monkeypatch.setattr(execution, "map_chunks", wrapped)
     return seen
+
+
+def assert_latlon_is_the_error(loc, truth, mpp_rel=0.0):
+    """Every row's estimated ``lat, lon`` lies ``loc_err_m`` from the camera's true lat/lon.
+
+    ``loc``: a LOC-like table (query_id, lat, lon, loc_err_m); ``truth``: {query_id: (lat, lon)}
+    as the panorama names give them (6 decimals). ``loc_err_m`` is a pixel distance times the
+    tile's m/px, the lat/lon come from the tile's geography, so they agree to: the names'
+    rounding (half a unit of 1e-6 deg on each axis, <= 0.071 m at any latitude), plus a relative
+    ``mpp_rel`` (the tile's m/px against the metres the world was laid out in; DReSS-D: UTM's)
+    plus 1e-4 (the local projection against the sphere over a few hundred metres)."""
+    import math
+
+    from slicecli.geo import EARTH_RADIUS_M, haversine_m
+
+    assert len(loc), "no rows to check"
+    lat_t = np.array([truth[q][0] for q in loc["query_id"]])
+    lon_t = np.array([truth[q][1] for q in loc["query_id"]])
+    d = haversine_m(loc["lat"].to_numpy(float), loc["lon"].to_numpy(float), lat_t, lon_t)
+    err = loc["loc_err_m"].to_numpy(float)
+    rounding = math.hypot(1.0, 1.0) * 0.5e-6 * math.pi / 180 * EARTH_RADIUS_M
+    tol = rounding + err * (mpp_rel + 1e-4)
+    bad = np.flatnonzero(~(np.abs(d - err) <= tol))
+    assert not len(bad), [(loc["query_id"].iloc[i], float(d[i]), float(err[i]), float(tol[i])) for i in bad[:5]]

@@ -260,3 +260,31 @@ def test_outputs_written_in_chunks_from_the_journal_equal_one_chunk(tmp_path, ca
     for key in ("loc", "slices", "poses", "single", "rerank"):
         a, b = output_paths(outs[10 ** 6])[key], output_paths(outs[7])[key]
         assert a.read_bytes() == b.read_bytes(), key
+
+
+def test_estimated_lat_lon_lie_loc_err_m_from_the_truth(tmp_path, capsys):
+    """The LOC.csv / LOC.single.csv lat, lon of the estimate against the panorama's lat/lon:
+    their distance is loc_err_m, for the positive tile, a semi-positive (a tile of the query's
+    own four) and another query's tile (hundreds of metres off: direction and scale count)."""
+    from _helpers import assert_latlon_is_the_error
+    from slicecli.datasets import read_split
+
+    sp = read_split(SAMPLE, CITY, "same_area_test")
+    qs = sp.queries
+    pairs = tmp_path / "pairs.csv"
+    rows = []
+    for i, q in enumerate(qs[:6]):
+        own = {t.name for t in q.tiles}
+        far = next(o.positive.name for o in qs[i + 5:] + qs[:i + 5] if o.positive.name not in own)
+        rows += [f"{q.query_id},{q.positive.name},1", f"{q.query_id},{q.semi_positives[0].name},2",
+                 f"{q.query_id},{far},3"]
+    pairs.write_text("query_id,ref_id,rank\n" + "\n".join(rows) + "\n")
+    out = tmp_path / "loc.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--pairs", pairs, "--estimator", "oracle",
+                           "--out", out, "--no-progress")
+    assert code == 0, err
+    truth = {q.query_id: (q.lat, q.lon) for q in qs}
+    df = _loc(out)
+    assert len(df) == 3 * 6 and df.loc_err_m.max() > 100  # the far tiles are checked too
+    assert_latlon_is_the_error(df, truth)
+    assert_latlon_is_the_error(_loc(output_paths(out)["single"]), truth)

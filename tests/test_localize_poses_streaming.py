@@ -40,16 +40,40 @@ def _poses(path, q=600, seed=0, mixed=False, refs=True, score=False, quoted=Fals
     return write_slice_poses(path, recs)
 
 
-def _both(tmp_path, poses, *extra):
+@pytest.fixture
+def whole_file_reads(monkeypatch):
+    """How often the whole-file (checking) reader ran: the streaming path never calls it, its
+    fallback always does, so a count tells which path wrote the outputs."""
+    from slicecli import formats
+
+    calls = []
+    real = formats.read_slice_poses
+
+    def counting(*a, **kw):
+        calls.append(a[0] if a else kw.get("path"))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(formats, "read_slice_poses", counting)
+    return calls
+
+
+def _both(tmp_path, poses, *extra, reads=None, streams=True):
+    """The outputs with streaming allowed, then with SLICECLI_NO_STREAM; with ``reads`` (the
+    :func:`whole_file_reads` list), asserts the first run streamed (``streams``) or fell back
+    to the checking reader, and the second read the whole file."""
     outs = []
     for name, env in (("s", None), ("o", "1")):
         if env:
             os.environ["SLICECLI_NO_STREAM"] = env
+        n0 = len(reads) if reads is not None else 0
         try:
             out = tmp_path / name / "LOC.csv"
             outs.append(_run(poses, out, extra))
         finally:
             os.environ.pop("SLICECLI_NO_STREAM", None)
+        if reads is not None:
+            whole = len(reads) - n0
+            assert whole == (0 if env is None and streams else 1), (name, whole)
     return outs
 
 
@@ -69,23 +93,25 @@ def _run(poses, out, extra):
     ({"refs": False}, ["--filter"]),
     ({"quoted": True}, ["--tau", "-1"]),
 ])
-def test_streaming_writes_the_same_bytes(tmp_path, capsys, always_stream, kw, extra):
+def test_streaming_writes_the_same_bytes(tmp_path, capsys, always_stream, whole_file_reads, kw, extra):
     poses = _poses(tmp_path / "p.csv", **kw)
-    (c1, _, a), (c2, _, b) = _both(tmp_path, poses, *extra)
+    (c1, _, a), (c2, _, b) = _both(tmp_path, poses, *extra, reads=whole_file_reads)
     capsys.readouterr()
     assert c1 in (0, None) and c2 in (0, None)
     for f in ("LOC.csv", "LOC.slices.csv"):
         assert filecmp.cmp(a.parent / f, b.parent / f, shallow=False), f
 
 
-def test_irregular_files_go_to_the_checking_reader(tmp_path, capsys, always_stream):
+def test_irregular_files_go_to_the_checking_reader(tmp_path, capsys, always_stream, whole_file_reads):
     poses = _poses(tmp_path / "p.csv", q=40)
     lines = poses.read_text().splitlines()
-    # rows of q3 moved to the end: not contiguous, still a valid file
-    q3 = [l for l in lines if l.startswith("q3,")]
+    _both(tmp_path / "regular", poses, reads=whole_file_reads)  # as written, a file of this size streams
+    # the last four rows of q3 moved to the end: its rows not contiguous, still a valid file (moving
+    # all of them, as this test once did, leaves them contiguous: the file streamed)
+    q3 = [l for l in lines if l.startswith("q3,")][-4:]
     moved = tmp_path / "moved.csv"
-    moved.write_text("\n".join([l for l in lines if not l.startswith("q3,")] + q3) + "\n")
-    (c1, _, a), (c2, _, b) = _both(tmp_path, moved)
+    moved.write_text("\n".join([l for l in lines if l not in q3] + q3) + "\n")
+    (c1, _, a), (c2, _, b) = _both(tmp_path, moved, reads=whole_file_reads, streams=False)
     assert c1 in (0, None) and filecmp.cmp(a, b, shallow=False)
     capsys.readouterr()
     # a malformed number: the same one-line error naming the line either way
@@ -95,11 +121,13 @@ def test_irregular_files_go_to_the_checking_reader(tmp_path, capsys, always_stre
     for env in (None, "1"):
         if env:
             os.environ["SLICECLI_NO_STREAM"] = env
+        n0 = len(whole_file_reads)
         try:
             code, _, err = run_cli(capsys, "localize", "--slice-poses", bad, "--out", tmp_path / "e.csv")
         finally:
             os.environ.pop("SLICECLI_NO_STREAM", None)
         errs.append((code, err))
+        assert len(whole_file_reads) == n0 + 1  # streaming handed the file over: the checking reader named it
     assert errs[0] == errs[1] and errs[0][0] != 0 and "line 21" in errs[0][1]
     assert not (tmp_path / "e.csv").exists()
 

@@ -215,3 +215,80 @@ def test_printed_report_names_each_plot_file_and_keeps_the_tables(tmp_path):
     out = terminal_report(text, tmp_path / "rep")
     assert out.splitlines() == ["## Plots", "", f"- lg NFA vs error: {tmp_path / 'rep' / 'nfa_vs_error.png'}", "",
                                 "| a | b |", "|---|---|", "| 1 | ![x](y) |"]
+
+
+# every file a stage reads (slicecli.recipe.file_digests' callers): (recipe section, key, whether
+# the setting is a folder, the stage whose output name must change)
+STAGE_FILES = [
+    ("retrieve", "weights", False, "retrieve-"),  # a checkpoint (learned, sample4geo)
+    ("retrieve", "weights", True, "retrieve-"),  # a folder (precomputed embeddings)
+    ("retrieve", "gps_csv", False, "retrieve-"),
+    ("localize.estimator_conf", "weights", False, "loc-"),
+    ("localize.estimator_conf", "single_weights", False, "loc-"),
+    ("localize.estimator_conf", "path", False, "loc-"),  # the csv estimator's poses
+    ("localize", "null", False, "loc-"),
+]
+
+
+@pytest.mark.parametrize("section, key, folder, stage", STAGE_FILES,
+                         ids=[f"{s}.{k}{'/' if f else ''}" for s, k, f, _ in STAGE_FILES])
+def test_every_file_a_stage_reads_is_in_its_name(tmp_path, monkeypatch, section, key, folder, stage):
+    """A file replaced in place under the same name (same size, other bytes) renames the stage
+    that reads it (and the stages fed by it), never the others; unchanged, every stage is
+    skipped. The stages' work is stubbed (each writes its output): the names are under test."""
+    import slicecli.localize_images as li
+    import slicecli.report as rep
+    import slicecli.retrieval as retrieval
+    from slicecli.recipe import Runner
+
+    calls = []
+
+    def fake(kind):
+        def run(*args, **kw):
+            out = Path(args[2] if kind == "report" else args[4])
+            out = out / "report.md" if kind == "report" else out
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(kind + "\n")
+            calls.append(kind)
+        return run
+
+    monkeypatch.setattr(retrieval, "main", fake("retrieve"))
+    monkeypatch.setattr(li, "run", fake("localize"))
+    monkeypatch.setattr(rep, "main", fake("report"))
+    monkeypatch.setattr(Runner, "check", lambda self: None)
+    target = tmp_path / "inputs" / (key + ("" if folder else ".bin"))
+    if folder:
+        target.mkdir(parents=True)
+        (target / "a_tiles.npy").write_bytes(b"tiles v1")
+        edited = target / "b_queries.npy"  # not the first file in order: every file counts
+    else:
+        target.parent.mkdir(parents=True)
+        edited = target
+    edited.write_bytes(b"content v1")
+    root = Path(__file__).resolve().parents[1] / "sample_data" / "vigor_synth"
+    sections = {"retrieve": {"encoder": '"polar"', "topk": "2"}, "localize": {"estimator": '"bev"', "topk": "2"},
+                "localize.estimator_conf": {}}
+    sections[section][key] = f'"{target}"'
+    text = f'[dataset]\nroot = "{root}"\ncity = "SynthB"\n' + "".join(
+        f"[{s}]\n" + "".join(f"{k} = {v}\n" for k, v in kv.items()) for s, kv in sections.items())
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(text)
+    out = tmp_path / "study"
+
+    def run():
+        n = len(calls)
+        Runner(load(recipe), out).run()
+        return sorted(p.name for p in out.glob("*.csv") if not p.name.startswith("gt-")), calls[n:]
+
+    first, ran = run()
+    assert sorted(ran) == ["localize", "localize", "report", "retrieve"]
+    assert run() == (first, [])  # the same file: every stage skipped, the same names
+    edited.write_bytes(b"content v2")  # replaced in place: same name, same size
+    now, ran = run()
+    new = sorted(n.rsplit("-", 1)[0] for n in set(now) - set(first))  # the stage names without digests
+    if stage == "retrieve-":  # retrieval renamed; the retrieved pairs' localization follows, positives do not
+        assert new == ["loc-bev-n12-rot45-retrieved-top2", "retrieve-polar-k2"]
+        assert sorted(ran) == ["localize", "report", "retrieve"]
+    else:  # both localizations renamed, retrieval skipped
+        assert new == ["loc-bev-n12-rot45-positives", "loc-bev-n12-rot45-retrieved-top2"]
+        assert sorted(ran) == ["localize", "localize", "report"]

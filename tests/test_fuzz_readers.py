@@ -3,11 +3,17 @@ parse or a SlicecliError naming the file -- never another exception, never a han
 
 Each reader gets a valid file of its format; hypothesis draws an edit (cut at a position,
 overwrite a few bytes, insert a few bytes, duplicate a line); the reader must return, or raise
-SlicecliError whose message names the file, within the deadline.
+SlicecliError whose message names the file, within :data:`HANG_S` seconds (hypothesis'
+``deadline`` only reports a slow example once it has finished, so it cannot catch a hang).
 """
 
+import contextlib
+import faulthandler
 import json
 import shutil
+import signal
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -51,12 +57,77 @@ def edits(draw):
     return apply
 
 
-def _check(fn, path):
-    """Run the reader: fine, or a SlicecliError that names ``path``."""
+#: Seconds one reader call may take (each returns in milliseconds on the files below).
+HANG_S = 10.0
+
+
+class ReaderHang(BaseException):
+    """A reader ran past HANG_S. A BaseException, like KeyboardInterrupt, so that a reader's own
+    ``except Exception`` cannot turn it into a SlicecliError and hide the hang."""
+
+
+@contextlib.contextmanager
+def hang_guard():
+    """Fail with ReaderHang once the body has run :data:`HANG_S` s (SIGALRM: the Python code of a
+    reader is interrupted between bytecodes; a flag catches a reader that swallows even that).
+    A hang inside C code holding the interpreter cannot be interrupted: for it, faulthandler
+    prints every thread's stack and ends the run at 3 x HANG_S, instead of a silent hang."""
+    fired = []
+
+    def fire(signum, frame):
+        fired.append(True)
+        raise ReaderHang(f"the reader still ran after {HANG_S:g} s")
+
+    old = signal.signal(signal.SIGALRM, fire)
+    signal.setitimer(signal.ITIMER_REAL, HANG_S)
+    faulthandler.dump_traceback_later(3 * HANG_S, exit=True, file=sys.__stderr__)
     try:
-        fn()
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        faulthandler.cancel_dump_traceback_later()
+        signal.signal(signal.SIGALRM, old)
+    if fired:
+        raise ReaderHang(f"the reader still ran after {HANG_S:g} s (and swallowed the alarm)")
+
+
+def _check(fn, path):
+    """Run the reader under :func:`hang_guard`: fine, or a SlicecliError that names ``path``."""
+    try:
+        with hang_guard():
+            fn()
     except SlicecliError as exc:
         assert Path(path).name in str(exc), str(exc)
+
+
+def test_the_hang_guard_fails_a_reader_that_sleeps_or_spins(monkeypatch):
+    """A reader that sleeps, one that loops in Python, and one that turns every Exception into
+    a SlicecliError naming the file: each fails with ReaderHang at HANG_S, not at its end."""
+    monkeypatch.setattr(sys.modules[__name__], "HANG_S", 0.3)
+
+    def spin():
+        while True:
+            pass
+
+    def hides():
+        try:
+            time.sleep(30)
+        except Exception:  # noqa: BLE001 - what a careless reader does
+            raise SlicecliError("could not read x.csv") from None
+
+    def swallows():
+        try:
+            time.sleep(30)
+        except BaseException:  # noqa: BLE001
+            pass
+
+    for reader in (lambda: time.sleep(30), spin, hides, swallows):
+        t0 = time.monotonic()
+        with pytest.raises(ReaderHang):
+            _check(reader, "x.csv")
+        assert time.monotonic() - t0 < 5
+    _check(lambda: None, "x.csv")  # a reader that returns: no alarm left behind
+    time.sleep(0.5)
 
 
 # ------------------------------------------------------------------ the dataset

@@ -262,3 +262,96 @@ def test_big_regular_tables_take_the_fast_reader_and_read_the_same(tmp_path, mon
     bad.write_text(p.read_text().replace("t9,0.9", "t9,zero"))
     with pytest.raises(SlicecliError, match=r"b.csv, line 11: column lg_nfa is not a number \('zero'\)"):
         R.read_table(bad, "T", **kw)
+
+
+def make_chunky_inputs(d: Path, nq=12, k=3):
+    """Report inputs where every pair has its own numbers (camera offset, heading, slice count
+    8 or 12, thetas, inlier count, errors, scores): a chunk read or computed against the wrong
+    pair changes a table or a plot. Query i has its positive at rank i % 4 + 1 (none at 4)."""
+    d.mkdir(parents=True, exist_ok=True)
+    tiles = [f"satellite_{40 + 0.0007 * i:.6f}_{-74 - 0.0005 * (i % 5):.6f}.png" for i in range(nq + 6)]
+    latlon = {t: (40 + 0.0007 * i, -74 - 0.0005 * (i % 5)) for i, t in enumerate(tiles)}
+    qs = [f"q{i:02d}" for i in range(nq)]
+    pos = dict(zip(qs, tiles))
+    _write(d / "gt.csv", "query_id,pano,positive,gt_x,gt_y,lat,lon",
+           [(q, f"{q}.jpg", pos[q], 100, 120, latlon[pos[q]][0] + 1e-5 * i, latlon[pos[q]][1]) for i, q in enumerate(qs)])
+    cands = []  # (query, rank, tile, pair index)
+    for i, q in enumerate(qs):
+        for r in range(1, k + 1):
+            cands.append((q, r, pos[q] if r == i % (k + 1) + 1 else tiles[nq + (i + r) % 6], len(cands)))
+    dist = {(q, r): 10.0 + 37 * ((j * 5) % 9) for q, r, _, j in cands}
+    _write(d / "RET.csv", "query_id,rank,ref_id,score,gps_dist_m,gps_ok",
+           [(q, r, t, f"{1 / r - 0.003 * j!r}", dist[q, r], "true" if dist[q, r] <= 200 else "false")
+            for q, r, t, j in cands])
+    _write(d / "RET.queries.csv", "query_id,positive,pos_rank,hit_rank,gps_lat,gps_lon,gps_error_m,top1_gps_dist_m,"
+           "gps_rejected", [(q, pos[q], i % (k + 1) if i % (k + 1) < k else 10 + i, i % (k + 1), 40, -74, 5 + i,
+                            dist[q, 1], "true" if dist[q, 1] > 200 else "false") for i, q in enumerate(qs)])
+    loc, single, poses, slices = [], [], [], []
+    for q, r, t, j in cands:
+        right = t == pos[q]
+        lg = -3.0 + 0.37 * j - (6.0 if right else 0.0)
+        gx, gy, gh = 100 + 0.5 * j, 120 - 0.25 * j, (10 + 3.0 * j) % 360
+        err = 0.5 + 1.3 * j if right else 100 + 7.0 * j
+        loc.append((q, t, 0, 0, 0, f"{lg!r}", 3, "0;1;2", "true" if lg < 0 else "false", 0, 0, gx, gy, gh,
+                    f"{err!r}", f"{0.2 * j!r}", "true" if right else "false", r, f"{1 / r!r}"))
+        single.append((q, t, 0, 0, 0, f"{(j * 0.37) % 1!r}", 0, 0, f"{0.3 + 0.11 * j!r}", f"{0.05 * j!r}",
+                       "true" if right else "false"))
+        n = 8 if int(q[1:]) % 2 else 12
+        cam = (gx + 1 + 0.3 * (j % 7), gy - 0.2 * (j % 5))
+        p = consistent_slices(cam, 13.0 + 2.1 * j, n, np.linspace(20 + j % 9, 60 + j % 5, n))
+        for s in range(n):
+            poses.append((q, s, f"{p[s, 0]:.9f}", f"{p[s, 1]:.9f}", f"{(13.0 + 2.1 * j) % 360:.6f}", t, 0, "", "", ""))
+            slices.append((q, t, s, f"{(1.7 * j + 9.1 * s) % 130:.3f}", "true" if s < 3 + j % 4 else "false", "false"))
+    _write(d / "LOC.csv", "query_id,ref_id,x,y,heading,lg_nfa,n_inliers,inliers,accepted,lat,lon,gt_x,gt_y,"
+           "gt_heading,loc_err_m,ori_err_deg,positive,rank,retrieval_score", loc)
+    _write(d / "LOC.single.csv", "query_id,ref_id,x,y,heading,score,lat,lon,loc_err_m,ori_err_deg,positive", single)
+    _write(d / "LOC.poses.csv", "query_id,slice,x,y,heading,ref_id,score,scene_x,scene_y,slice_err_m", poses)
+    _write(d / "LOC.slices.csv", "query_id,ref_id,slice,theta,inlier,accepted", slices)
+    (d / "LOC.meta.json").write_text(json.dumps({"meters_per_pixel": MPP, "split": "same_area_test", "city": "X",
+                                                 "settings": {}}))
+    return ReportInputs(retrieval=d / "RET.csv", loc=d / "LOC.csv", gt=d / "gt.csv", random_loc=[d / "LOC.csv"])
+
+
+def test_the_chunked_fast_paths_write_the_checking_path_s_report(tmp_path, monkeypatch):
+    """Every table through the fast reader (FAST_MIN_BYTES = 0) with its regularity check in
+    blocks of 53 bytes (lines cut across blocks, lines longer than a block), the slices sidecar
+    in chunks of 11 rows (pairs cut across chunks, categories per chunk), the step-1 camera in
+    chunks of 2 pairs: every output byte equals the checking reader's in one piece (what
+    SLICECLI_REPORT_SLOW selects), and each chunked path did run in pieces."""
+    from slicecli import osa
+    from slicecli import report as R
+
+    inp = make_chunky_inputs(tmp_path / "in")
+    assert (tmp_path / "in" / "LOC.poses.csv").stat().st_size > 20 * 53
+    monkeypatch.setenv("SLICECLI_REPORT_SLOW", "1")
+    slow = main(ReportConf(), inp, tmp_path / "slow")
+    monkeypatch.delenv("SLICECLI_REPORT_SLOW")
+    calls = {"theta_parts": 0, "l1_camera": 0, "regular": 0}
+
+    def counted(name, fn):
+        def wrapper(*a, **kw):
+            out = fn(*a, **kw)
+            calls[name] += 1 if name != "regular" or out is not None else 0
+            return out
+        return wrapper
+
+    monkeypatch.setattr(R, "FAST_MIN_BYTES", 0)
+    monkeypatch.setattr(R, "_BLOCK", 53)
+    monkeypatch.setattr(R, "SLICES_CHUNK_ROWS", 11)
+    monkeypatch.setattr(R, "STEP1_CHUNK", 2)
+    monkeypatch.setattr(R, "_theta_parts", counted("theta_parts", R._theta_parts))
+    monkeypatch.setattr(R, "_regular", counted("regular", R._regular))
+    monkeypatch.setattr(osa, "l1_camera", counted("l1_camera", osa.l1_camera))
+    fast = main(ReportConf(), inp, tmp_path / "fast")
+    n_slices = len((tmp_path / "in" / "LOC.slices.csv").read_text().splitlines()) - 1
+    loc = pd.read_csv(tmp_path / "in" / "LOC.csv")
+    right = loc["positive"].to_numpy(bool)
+    n8 = int(right[loc["query_id"].str[1:].astype(int) % 2 == 1].sum())  # odd queries' pairs have 8 slices
+    assert calls["theta_parts"] == -(-n_slices // 11)  # one per chunk: the chunked reader took the file
+    assert calls["regular"] >= 7  # every table (and the sidecars) passed the blocked check
+    assert n8 > 2 and right.sum() - n8 > 2  # several chunks of each slice count
+    assert calls["l1_camera"] == -(-n8 // 2) + -(-(right.sum() - n8) // 2)  # chunks of 2 per slice count
+    names = sorted(p.name for p in slow.iterdir())
+    assert names == sorted(p.name for p in fast.iterdir()) and "theta_hist.png" in names
+    for name in names:
+        assert (slow / name).read_bytes() == (fast / name).read_bytes(), name

@@ -355,3 +355,29 @@ def test_the_chunked_fast_paths_write_the_checking_path_s_report(tmp_path, monke
     assert names == sorted(p.name for p in fast.iterdir()) and "theta_hist.png" in names
     for name in names:
         assert (slow / name).read_bytes() == (fast / name).read_bytes(), name
+
+
+def test_the_blocked_regularity_check_sees_a_flaw_wherever_a_block_cuts(tmp_path, monkeypatch):
+    """The fast reader's regularity check reads 53-byte blocks cut at line ends (a line longer
+    than a block is read on): a space around a field, a quote, a tab or a comma-only line is
+    found at every line of the file, whichever block holds it (a comma-only line by the parsed
+    table's check)."""
+    from slicecli import report as R
+
+    rows = [f"q{i},satellite_{i}_{i * 7}.png,{i * 0.37!r},{'true' if i % 3 else 'false'}" for i in range(40)]
+    rows[6] = "q6," + "s" * 120 + ",0.5,true"  # a line longer than a block
+    clean = "query_id,ref_id,lg_nfa,accepted\n" + "\n".join(rows) + "\n"
+    monkeypatch.setattr(R, "_BLOCK", 53)
+    p = tmp_path / "t.csv"
+    p.write_text(clean)
+    assert R._regular(p) == "query_id,ref_id,lg_nfa,accepted" and R._fast_frame(p) is not None
+    flaws = [(", ", ","), (" ,", ","), ('"', ""), ("\t,", ",")]
+    lines = clean.splitlines(keepends=True)
+    for i in range(1, len(lines)):
+        for flaw, at in flaws:
+            j = lines[i].index(",")
+            text = "".join(lines[:i]) + lines[i][:j] + flaw + lines[i][j + len(at):] + "".join(lines[i + 1:])
+            p.write_text(text)
+            assert R._regular(p) is None, (i, flaw)
+        p.write_text("".join(lines[:i]) + ",,,\n" + "".join(lines[i:]))
+        assert R._fast_frame(p) is None, (i, "comma-only line")  # found in the parsed table

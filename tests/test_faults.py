@@ -27,8 +27,8 @@ def cli(*args):
 
 
 def kill_when(cmd, appears, timeout=300):
-    """Start ``cmd``; SIGKILL it once ``appears()`` is true. Returns True if it was killed (False:
-    it finished first)."""
+    """Start ``cmd``; SIGKILL it once ``appears()`` is true. Returns True if the SIGKILL ended it
+    (its return code says so), False if it finished first (even between the check and the kill)."""
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO,
                          env={**os.environ, "PYTHONPATH": str(REPO)})
     t0 = time.time()
@@ -37,7 +37,7 @@ def kill_when(cmd, appears, timeout=300):
             if appears():
                 p.send_signal(signal.SIGKILL)
                 p.wait()
-                return True
+                return p.returncode == -signal.SIGKILL
             if time.time() - t0 > timeout:
                 raise TimeoutError(cmd)
             time.sleep(0.01)
@@ -75,6 +75,7 @@ def test_synth_killed_then_rerun_equals_an_uninterrupted_run(tmp_path):
         d = tmp_path / name.replace(" ", "_")
         killed = kill_when(cli(*SYNTH, "--out", d), lambda: appears(d))
         assert killed, f"synth finished before the kill point ({name})"
+        assert digest(d) != digest(ref), name  # a partial world is left: the rerun has work to do
         run(cli(*SYNTH, "--out", d))
         assert digest(d) == digest(ref), name
 
@@ -86,30 +87,31 @@ def test_retrieve_killed_then_rerun_equals_an_uninterrupted_run(tmp_path):
     d.mkdir()
     killed = kill_when(cli(*args, "--out", d / "RET.csv", "--index", d / "t.faiss"),
                        lambda: (d / "t.faiss").exists())
+    assert killed, "retrieve finished before it was killed"
     run(cli(*args, "--out", d / "RET.csv", "--index", d / "t.faiss"))
     ref = digest(tmp_path / "ref", skip=(".faiss",))
     got = digest(d, skip=(".faiss",))
-    assert killed, "retrieve finished before its index was written"
     # (metrics.json holds the run's timings; everything else must match byte for byte)
     assert {k: v for k, v in got.items() if "metrics" not in k} == {k: v for k, v in ref.items() if "metrics" not in k}
 
 
 def test_train_killed_then_rerun_equals_an_uninterrupted_run(tmp_path):
-    pytest.importorskip("torch")
+    torch = pytest.importorskip("torch")
     args = ["train", "slice", "--root", SAMPLE, "--city", "SynthA", "--epochs", 3, "--set", "limit=4",
             "--set", "val_limit=2", "--threads", 1, "--no-progress"]
     run(cli(*args, "--out", tmp_path / "ref.pt"))
     w = tmp_path / "k.pt"
     assert kill_when(cli(*args, "--out", w), lambda: w.exists()), "training finished before its first checkpoint"
+    assert torch.load(w, weights_only=True)["epoch"] < 2  # (checkpoints are atomic) the resume has epochs to do
     run(cli(*args, "--out", w, "--resume"))  # resume continues the per-epoch RNGs
-    import torch
 
     a, b = torch.load(w, weights_only=True), torch.load(tmp_path / "ref.pt", weights_only=True)
     assert a["epoch"] == b["epoch"] == 2
     assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"])
     # without --resume the same command starts over and ends the same
     w2 = tmp_path / "k2.pt"
-    kill_when(cli(*args, "--out", w2), lambda: w2.exists())
+    assert kill_when(cli(*args, "--out", w2), lambda: w2.exists()), "training finished before its first checkpoint"
+    assert torch.load(w2, weights_only=True)["epoch"] < 2  # the kill left an unfinished training
     run(cli(*args, "--out", w2))
     c = torch.load(w2, weights_only=True)
     assert all(torch.equal(c["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"])
@@ -124,7 +126,8 @@ def test_run_killed_then_rerun_equals_an_uninterrupted_run(tmp_path):
     for name, appears in (("after retrieval", lambda d: any(d.glob("retrieve-*.stage.json"))),
                           ("inside localization", lambda d: any(d.glob("loc-*.journal.jsonl")))):
         d = tmp_path / name.replace(" ", "_")
-        kill_when(cli("run", recipe, "--out", d, *fast), lambda: appears(d))
+        assert kill_when(cli("run", recipe, "--out", d, *fast), lambda: appears(d)), f"run finished first ({name})"
+        assert not (d / "report.md").exists(), name  # killed before its end
         run(cli("run", recipe, "--out", d, *fast))
         got = digest(d, skip=(".stage.json", ".meta.json", ".png", "metrics.json", "journal"))
         assert got == ref, name

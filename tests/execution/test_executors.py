@@ -101,24 +101,31 @@ def test_the_execution_table_reaches_both_heavy_stages_and_not_the_stage_names(t
         _runner(tmp_path, DS.format(root=root) + '[execution]\nnodes = 2\n')
 
 
-def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys):
-    """localize --workers 2 and retrieve --workers 2 (forked pools) against one process."""
+def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys, monkeypatch):
+    """localize --workers 2 and retrieve --workers 2 (forked pools) against one process; the 8
+    pairs (one chunk each) were localized by both workers."""
+    import os
     from pathlib import Path
 
-    from _helpers import run_cli
+    from _helpers import record_workers, run_cli
 
     root = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
     out = {}
+    seen = []
     for w in (1, 2):
         d = tmp_path / f"w{w}"
         ret = d / "RET.csv"
         assert run_cli(capsys, "retrieve", "--root", root, "--city", "SynthB", "--topk", 2, "--out", ret,
                        "--workers", w, "--no-progress")[0] == 0
+        if w == 2:
+            seen = record_workers(monkeypatch, tmp_path / "barrier")
         code, _, err = run_cli(capsys, "localize", "--root", root, "--city", "SynthB", "--retrieval", ret, "--topk", 2,
                                "--estimator", "bev", "--limit", 8, "--workers", w, "--out", d / "LOC.csv",
                                "--no-progress")
         assert code == 0, err
         out[w] = d
+    assert sorted(i for i, _ in seen) == list(range(8))
+    assert len({p for _, p in seen}) == 2 and os.getpid() not in {p for _, p in seen}
     for name in ("RET.csv", "RET.queries.csv", "LOC.csv", "LOC.slices.csv", "LOC.poses.csv", "LOC.single.csv"):
         assert (out[1] / name).read_bytes() == (out[2] / name).read_bytes(), name
     import json

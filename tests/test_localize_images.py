@@ -69,7 +69,12 @@ def test_bev_end_to_end_outputs(tmp_path, capsys):
         assert r.gt_heading == pytest.approx((360 * k / 1024) % 360, abs=1e-6)
 
 
-def test_resume_after_a_torn_write_neither_loses_nor_duplicates(tmp_path, capsys):
+def test_resume_after_a_torn_write_neither_loses_nor_duplicates(tmp_path, capsys, monkeypatch):
+    import slicecli.localize_images as L
+
+    done = []  # the pairs each run localized (a run that started over would redo all six)
+    real = L.process_batch
+    monkeypatch.setattr(L, "process_batch", lambda state, tasks: done.extend(tasks) or real(state, tasks))
     args = ["localize", "--root", SAMPLE, "--city", CITY, "--estimator", "oracle", "--limit", 6]
     full = tmp_path / "full.csv"
     assert run_cli(capsys, *args, "--out", full)[0] == 0
@@ -82,16 +87,19 @@ def test_resume_after_a_torn_write_neither_loses_nor_duplicates(tmp_path, capsys
     j.write_bytes(b"".join(lines[:4]) + lines[4][: len(lines[4]) // 2])
     for f in ("loc", "slices", "poses", "single", "meta"):
         output_paths(part)[f].unlink()
+    del done[:]
     code, _, err = run_cli(capsys, *args, "--out", part, "--resume")
     assert code == 0, err
+    assert len(done) == 3  # only the pairs after the last whole record
     recs = [json.loads(x) for x in j.read_bytes().splitlines()][1:]
     keys = [(r["query_id"], r["ref_id"]) for r in recs]
     assert len(keys) == 6 and len(set(keys)) == 6
     pd.testing.assert_frame_equal(_loc(part), _loc(full))
     # resuming a finished run does no work and changes nothing
     before = j.read_bytes()
+    del done[:]
     assert run_cli(capsys, *args, "--out", part, "--resume")[0] == 0
-    assert j.read_bytes() == before
+    assert j.read_bytes() == before and not done
     assert len(read_journal(j)) == 6
     # resuming with settings that change the records is refused, and nothing is lost
     code, _, err = run_cli(capsys, *args, "--out", part, "--resume", "--slices", 8)

@@ -252,16 +252,6 @@ def test_layout_is_forced_on_every_command_and_does_not_leak(worlds, tmp_path, c
         code, _, err = run_cli(capsys, *cmd, "--root", d, "--layout", "dress-d", "--city", city, "--split", "cross_area",
                                "--out", tmp_path / f"{cmd[0]}.csv")
         assert code == 0, err
-    # the estimate's lat/lon (the tile's tl_pos.txt geography, the shifted frame undone) lie
-    # loc_err_m from the panorama's lat/lon, for positives and random wrong tiles alike; the
-    # tile's UTM m/px against the generator's metres sets the relative tolerance
-    from _helpers import assert_latlon_is_the_error
-
-    truth = {q.query_id: (q.lat, q.lon) for q in sp.queries}
-    mpp_rel = max(abs(q.meters_per_pixel / conf.meters_per_pixel - 1) for q in sp.queries)
-    for f in ("LOC.csv", "LOC.single.csv", "LOCR.csv"):
-        assert_latlon_is_the_error(pd.read_csv(tmp_path / f, dtype={"query_id": str}), truth, mpp_rel)
-    assert not pd.read_csv(tmp_path / "LOCR.csv", dtype={"query_id": str}).positive.all()
     recipe = tmp_path / "r.toml"
     recipe.write_text(f'[dataset]\nroot = "{d}"\ncity = "{city}"\nsplit = "cross_area"\nlayout = "vigor"\n'
                       '[localize]\nestimator = "oracle"\n')

@@ -101,24 +101,31 @@ def test_the_execution_table_reaches_both_heavy_stages_and_not_the_stage_names(t
         _runner(tmp_path, DS.format(root=root) + '[execution]\nnodes = 2\n')
 
 
-def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys):
-    """localize --workers 2 and retrieve --workers 2 (forked pools) against one process."""
+def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys, monkeypatch):
+    """localize --workers 2 and retrieve --workers 2 (forked pools) against one process; the 8
+    pairs (one chunk each) were localized by both workers."""
+    import os
     from pathlib import Path
 
-    from _helpers import run_cli
+    from _helpers import record_workers, run_cli
 
     root = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
     out = {}
+    seen = []
     for w in (1, 2):
         d = tmp_path / f"w{w}"
         ret = d / "RET.csv"
         assert run_cli(capsys, "retrieve", "--root", root, "--city", "SynthB", "--topk", 2, "--out", ret,
                        "--workers", w, "--no-progress")[0] == 0
+        if w == 2:
+            seen = record_workers(monkeypatch, tmp_path / "barrier")
         code, _, err = run_cli(capsys, "localize", "--root", root, "--city", "SynthB", "--retrieval", ret, "--topk", 2,
                                "--estimator", "bev", "--limit", 8, "--workers", w, "--out", d / "LOC.csv",
                                "--no-progress")
         assert code == 0, err
         out[w] = d
+    assert sorted(i for i, _ in seen) == list(range(8))
+    assert len({p for _, p in seen}) == 2 and os.getpid() not in {p for _, p in seen}
     for name in ("RET.csv", "RET.queries.csv", "LOC.csv", "LOC.slices.csv", "LOC.poses.csv", "LOC.single.csv"):
         assert (out[1] / name).read_bytes() == (out[2] / name).read_bytes(), name
     import json
@@ -127,3 +134,30 @@ def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys):
     code, _, err = run_cli(capsys, "localize", "--slice-poses", out[1] / "LOC.poses.csv", "--out", tmp_path / "x.csv",
                            "--workers", 2)
     assert code != 0 and "--slice-poses runs OSA-CVL in this process" in err
+
+
+def test_local_retrieval_in_several_chunks_on_two_workers_writes_the_one_process_bytes(tmp_path, monkeypatch):
+    """Chunks of 16 images (the sample: 144 tiles, 12 queries -> 9 + 1 chunks) on a pool of two
+    forked workers: the rows are put back in order (bytes equal to one process) and both workers
+    encoded chunks."""
+    import json
+    import os
+    from pathlib import Path
+
+    from _helpers import record_workers
+    from slicecli.retrieval import RetrieveConf, main as retrieve_main
+    from slicecli.retrieval import parallel
+
+    root = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
+    monkeypatch.setattr(parallel, "CHUNK_IMAGES", 16)
+    a, b = tmp_path / "a" / "RET.csv", tmp_path / "b" / "RET.csv"
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False), root, "SynthB", "same_area_test", a)
+    seen = record_workers(monkeypatch, tmp_path / "barrier")
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, workers=2), root, "SynthB", "same_area_test", b)
+    assert len(seen) == 9 + 1  # tiles then queries, every chunk once
+    assert sorted(i for i, _ in seen[:9]) == list(range(9)) and [i for i, _ in seen[9:]] == [0]
+    pids = {p for _, p in seen[:9]}  # (each kind gets its own pool)
+    assert len(pids) == 2 and os.getpid() not in pids  # two forked workers shared the tile chunks
+    for name in ("RET.csv", "RET.queries.csv"):
+        assert (a.parent / name).read_bytes() == (b.parent / name).read_bytes(), name
+    assert json.loads((b.parent / "RET.metrics.json").read_text())["execution"]["workers"] == 2

@@ -1,6 +1,7 @@
 """Dataset readers behind one door: the layout of ``--root`` is detected (or forced), and every
-stage gets the same :class:`slicecli.datasets.vigor.Split`.
+stage gets the same :class:`slicecli.datasets.types.Split`.
 
+* :mod:`slicecli.datasets.types`  the shared types (Split, Query, TileRef, CityInfo)
 * :mod:`slicecli.datasets.vigor`  the VIGOR layout (real and synthetic)
 * :mod:`slicecli.datasets.dress`  the DReSS-D layout (the Slice-Loc paper's dataset)
 
@@ -30,13 +31,23 @@ def detect_layout(root, layout: str | None = None) -> str:
     return "dress-d" if is_dress(root) else "vigor"
 
 
+def get_layout(name: str):
+    """The layout object of ``name`` (``vigor`` | ``dress-d``): how its cities are read
+    (``read_split``, ``list_tiles``) and its geometry (``camera_pixel``, ``pixel_latlon``,
+    ``tile_centres``, ``scene_points``); see :class:`slicecli.datasets.vigor.VigorLayout` and
+    :class:`slicecli.datasets.dress.DressLayout`."""
+    if name == "dress-d":
+        from slicecli.datasets.dress import LAYOUT
+    elif name == "vigor":
+        from slicecli.datasets.vigor import LAYOUT
+    else:
+        raise SlicecliError(f"unknown dataset layout {name!r}; known: {', '.join(LAYOUTS)}")
+    return LAYOUT
+
+
 def read_split(root, city, split="same_area_test", *, layout: str | None = None, **kw):
     """The split of ``city`` under ``root`` in its layout (see the module doc)."""
-    if detect_layout(root, layout) == "dress-d":
-        from slicecli.datasets.dress import read_split as rs
-    else:
-        from slicecli.datasets.vigor import read_split as rs
-    return rs(root, city, split, **kw)
+    return get_layout(detect_layout(root, layout)).read_split(root, city, split, **kw)
 
 
 def load_depth(path, unit_m: float = 0.01, shape=None):
@@ -54,26 +65,14 @@ def load_depth(path, unit_m: float = 0.01, shape=None):
 def tile_ids(root, city, layout: str | None = None):
     """Every reference tile of a city: ``(ids, paths, centre lat, centre lon)`` (VIGOR: the
     satellite list; DReSS-D: all ``sat_img`` tiles)."""
-    import numpy as np
+    return get_layout(detect_layout(root, layout)).list_tiles(root, city)
 
-    if detect_layout(root, layout) == "dress-d":
-        from slicecli.datasets.dress import list_tiles
 
-        return list_tiles(root, city)
-    from slicecli.datasets.vigor import parse_tile_name, read_satellite_list
-
-    root = Path(root)
-    names = read_satellite_list(root, city)
-    lst = root / "splits" / city / "satellite_list.txt"
-    if not names:
-        raise SlicecliError("satellite list is empty", path=lst)
-    lat, lon, seen = np.empty(len(names)), np.empty(len(names)), {}
-    for i, n in enumerate(names):
-        if n in seen:
-            raise SlicecliError(f"tile {n} listed twice (entries {seen[n] + 1} and {i + 1})", path=lst)
-        seen[n] = i
-        lat[i], lon[i] = parse_tile_name(n, path=lst, line=i + 1)
-    return names, [root / city / "satellite" / n for n in names], lat, lon
+def tile_centres(ref_ids, layout: str = "vigor", *, root=None, city=None, tile_size=None):
+    """Tile-centre ``(lat, lon)``, each an ``(N,)`` float array (deg), of the reference ids
+    ``ref_ids`` of a run: VIGOR from the names; DReSS-D (``root``, ``city`` and ``tile_size``
+    px needed, as in a LOC.meta.json) through each tile's ``tl_pos.txt``."""
+    return get_layout(layout).tile_centres(ref_ids, root=root, city=city, tile_size=tile_size)
 
 
 class forced_layout:

@@ -182,14 +182,15 @@ def _image_size(path: Path):
 
 def read_split(root, city, split="same_area_test", *, skip_bad: bool = False, check_files: bool = True,
                check_images: bool = True):
-    """A DReSS-D split -> :class:`slicecli.datasets.vigor.Split` (the same queries every stage
+    """A DReSS-D split -> :class:`slicecli.datasets.types.Split` (the same queries every stage
     reads): per query its own tile (shifted camera truth), depth map, o_rand and metres per pixel.
 
     Bad lines (not four fields, a panorama name that is not six comma-separated fields, a missing
     panorama, tile or ``tl_pos.txt``, a tile of another size than the city's, a wrongly sized
     depth map) raise one-line errors naming the file and line; ``skip_bad`` skips and counts them.
     """
-    from slicecli.datasets.vigor import CityInfo, Query, Split, TileRef, _read_lines, read_meta
+    from slicecli.datasets.types import CityInfo, Query, Split, TileRef, read_lines
+    from slicecli.datasets.vigor import read_meta
     from slicecli.images import image_problem
 
     root = Path(root)
@@ -197,7 +198,7 @@ def read_split(root, city, split="same_area_test", *, skip_bad: bool = False, ch
     if not city_dir.is_dir():
         raise SlicecliError(f"city {city!r}: no such folder", path=city_dir)
     path = split_path(root, city, split)
-    lines = _read_lines(path)
+    lines = read_lines(path)
     meta = read_meta(root, city)
     queries, skipped, sizes, mpps = [], [], {}, []
     counts = {"missing_panoramas": 0, "missing_tiles": 0, "bad_images": 0, "malformed_lines": 0}
@@ -376,3 +377,72 @@ def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: flo
             pt = (math.cos(a) * dx + math.sin(a) * dy + c, -math.sin(a) * dx + math.cos(a) * dy + c)
         out[i] = pt
     return out
+
+
+class DressLayout:
+    """The DReSS-D layout's geometry: every tile has its own ``tl_pos.txt`` corners (and so its
+    own m/px), a reference id ``<flag>/satellite.jpg`` names its folder, and a query's truth lies
+    in its own tile translated by the query's ``tile_shift`` (raw px)."""
+
+    name = "dress-d"
+
+    def read_split(self, root, city, split="same_area_test", **kw):
+        return read_split(root, city, split, **kw)
+
+    def list_tiles(self, root, city):
+        return list_tiles(root, city)
+
+    @staticmethod
+    def geo(info, ref_id: str) -> TileGeo:
+        """The geography of tile ``ref_id`` of the city of ``info`` (its ``tl_pos.txt``)."""
+        return tile_geo(info.tile_dir / Path(ref_id).parent / "tl_pos.txt", info.tile_size)
+
+    def camera_pixel(self, info, query, ref_id: str, tile_path) -> tuple:
+        """Camera pixel ``(x, y)`` (px) of ``query`` in tile ``ref_id`` (its own: the split's
+        truth; another query's: the camera's lat/lon through that tile's corners, shifted as
+        the query's tile is)."""
+        if ref_id == query.positive.name:
+            return query.positive.x, query.positive.y
+        geo = tile_geo(Path(tile_path).parent / "tl_pos.txt", info.tile_size)
+        px, py = geo.to_pixel(query.lon, query.lat)
+        return float(px) + query.tile_shift[0], float(py) + query.tile_shift[1]
+
+    def pixel_latlon(self, info, ref_id: str, x: float, y: float, *, mpp=None, tile_shift=(0.0, 0.0)):
+        """``(lat, lon)`` (deg) of pixel ``(x, y)`` of tile ``ref_id`` in the frame shifted by
+        ``tile_shift`` (px): the tile's own corners (``mpp``: not used)."""
+        sx, sy = tile_shift
+        lon, lat = self.geo(info, ref_id).to_lonlat(x - sx, y - sy)
+        return float(lat), float(lon)
+
+    def tile_centres(self, ref_ids, *, root, city, tile_size):
+        """``(lat, lon)``, each ``(N,)`` deg, of the centres of tiles ``ref_ids`` of ``city`` under
+        ``root`` (tiles of ``tile_size`` px), through each tile's ``tl_pos.txt``."""
+        base = Path(root) / city / "sat_img"
+        S = int(tile_size)
+        out = []
+        for n in ref_ids:
+            lon, lat = tile_geo(base / Path(n).parent / "tl_pos.txt", S).to_lonlat(S / 2.0, S / 2.0)
+            out.append((float(lat), float(lon)))
+        out = np.array(out, float).reshape(-1, 2)
+        return out[:, 0], out[:, 1]
+
+    def scene_points(self, info, *, depth_path, pano, rotation: float, slicing, heading: float, camera_xy,
+                     mpp: float, tile_path, camera_lonlat, tile_shift, own_tile: bool):
+        """Per-slice scene-point truth ``(n, 2)`` (tile px) of one pair. On the query's own tile:
+        the public ``find_coor`` on the original panorama (it reads the depth map itself; camera
+        at ``camera_lonlat`` = (lon, lat) deg), then the evaluation's ``tile_shift`` (px), in this
+        project's slice order; on another tile: the depth map back-projected as on VIGOR."""
+        if own_tile:
+            geo = tile_geo(Path(tile_path).parent / "tl_pos.txt", info.tile_size)
+            n = slicing.n
+            pub = find_coor_scene(depth_path, pano.shape, geo, camera_lonlat[0], camera_lonlat[1], rotation, n,
+                                  slicing.hfov, slicing.pitch, slicing.size) + np.asarray(tile_shift)
+            return pub[(np.arange(n) + n // 2) % n]
+        from slicecli.datasets.vigor import depth_scene_points
+
+        depth = load_depth(depth_path, pano.shape)
+        return depth_scene_points(depth, pano.shape, rotation, slicing, camera_xy, mpp, heading, info.tile_size,
+                                  depth_path)
+
+
+LAYOUT = DressLayout()

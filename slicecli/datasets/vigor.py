@@ -27,11 +27,11 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from slicecli.datasets.types import CityInfo, Query, Split, TileRef, read_lines
 from slicecli.errors import SlicecliError
 from slicecli.geo import latlon_to_tile_pixel
 
@@ -46,118 +46,6 @@ SPLIT_FILES = {
     "same_area_test": "same_area_balanced_test.txt",
     "cross_area": "pano_label_balanced.txt",
 }
-
-
-@dataclass(frozen=True)
-class TileRef:
-    """One tile of a query: file name and path, centre lat/lon (deg), the split file's offsets
-    ``d0, d1`` (px of the stored tile) and the camera pixel ``x, y`` they give (px)."""
-
-    name: str
-    path: Path
-    lat: float
-    lon: float
-    d0: float
-    d1: float
-    x: float
-    y: float
-
-
-@dataclass(frozen=True)
-class Query:
-    """One panorama of a split.
-
-    ``query_id`` is the panoid; ``pano`` the file name; ``lat, lon`` the camera (deg) from the name;
-    ``positive`` the tile whose central quarter holds the camera, ``semi_positives`` the other
-    three; ``gt_x, gt_y`` the camera pixel in the positive (px); ``depth_path`` the per-pixel range
-    map if the dataset has one (see :func:`load_depth`); ``heading_deg`` the panorama's heading
-    (VIGOR panoramas are north-aligned: 0); ``line`` the 1-based line in the split file.
-    """
-
-    query_id: str
-    pano: str
-    pano_path: Path
-    lat: float
-    lon: float
-    positive: TileRef
-    semi_positives: tuple
-    depth_path: Path | None
-    heading_deg: float
-    line: int
-    # DReSS-D (slicecli.datasets.dress): the experiment's translation of the tile (raw px; the
-    # camera then sits at the tile centre + shift), its orientation-noise draw o_rand (the
-    # rotation is o_rand * rotation_noise) and the tile's own metres per pixel
-    tile_shift: tuple = (0.0, 0.0)
-    o_rand: float | None = None
-    meters_per_pixel: float | None = None
-
-    @property
-    def gt_x(self) -> float:
-        return self.positive.x
-
-    @property
-    def gt_y(self) -> float:
-        return self.positive.y
-
-    @property
-    def tiles(self) -> tuple:
-        """(positive, *semi_positives)."""
-        return (self.positive,) + tuple(self.semi_positives)
-
-
-@dataclass
-class CityInfo:
-    """Per-city facts: tile size (px), metres per pixel (and where that number came from),
-    the synthetic ``meta.json`` if any, and the depth encoding."""
-
-    root: Path
-    city: str
-    tile_size: int
-    meters_per_pixel: float
-    mpp_source: str
-    synthetic: bool
-    meta: dict | None = None
-    offset_scale: float = 1.0  # stored px per split-file px (real tiles resized from 640)
-    depth_unit_m: float = 0.01
-    layout: str = "vigor"  # vigor | dress-d
-
-    @property
-    def city_dir(self) -> Path:
-        return self.root / self.city
-
-    @property
-    def tile_dir(self) -> Path:
-        """Where a reference id (tile name) is found: ``satellite/<name>`` (VIGOR) or
-        ``sat_img/<flag>/satellite.jpg`` with the id ``<flag>/satellite.jpg`` (DReSS-D)."""
-        return self.city_dir / ("sat_img" if self.layout == "dress-d" else "satellite")
-
-
-@dataclass
-class Split:
-    """A parsed split file: the queries, the lines skipped (with ``skip_bad``) and file counts."""
-
-    info: CityInfo
-    path: Path
-    queries: list
-    skipped: list = field(default_factory=list)  # (line, reason)
-    missing_panoramas: int = 0
-    missing_tiles: int = 0
-    bad_images: int = 0
-    malformed_lines: int = 0
-
-    def __len__(self):
-        return len(self.queries)
-
-    def __iter__(self):
-        return iter(self.queries)
-
-    @property
-    def tile_size(self) -> int:
-        return self.info.tile_size
-
-    @property
-    def meters_per_pixel(self) -> float:
-        return self.info.meters_per_pixel
 
 
 # --------------------------------------------------------------------------------------------
@@ -273,22 +161,7 @@ def read_satellite_list(root, city) -> list:
     p = Path(root) / "splits" / city / "satellite_list.txt"
     if not p.exists():
         raise SlicecliError("satellite list not found", path=p)
-    return [t.strip() for t in _read_lines(p) if t.strip()]
-
-
-def _read_lines(path: Path):
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise SlicecliError("split file not found", path=path) from None
-    except IsADirectoryError:
-        raise SlicecliError("split file is a directory", path=path) from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise SlicecliError("not UTF-8 text", path=path, line=line) from None
-    return text.splitlines()  # handles CRLF, LF and a missing final newline
+    return [t.strip() for t in read_lines(p) if t.strip()]
 
 
 def read_split(root, city, split="same_area_test", *, skip_bad: bool = False,
@@ -303,7 +176,7 @@ def read_split(root, city, split="same_area_test", *, skip_bad: bool = False,
     root = Path(root)
     info = city_info(root, city)
     path = split_path(root, city, split)
-    lines = _read_lines(path)
+    lines = read_lines(path)
     S = info.tile_size
     city_dir = root / city
     res = Split(info=info, path=path, queries=[])
@@ -438,3 +311,86 @@ def write_ground_truth(split: Split, out) -> Path:
     with atomic_open(out, "w", encoding="utf-8", newline="") as fh:
         fh.write(buf.getvalue())
     return Path(out)
+
+
+def list_tiles(root, city):
+    """Every reference tile of a city's ``satellite_list.txt``: ``(ids, paths, centre lat, centre
+    lon)`` (deg, from the names)."""
+    root = Path(root)
+    names = read_satellite_list(root, city)
+    lst = root / "splits" / city / "satellite_list.txt"
+    if not names:
+        raise SlicecliError("satellite list is empty", path=lst)
+    lat, lon, seen = np.empty(len(names)), np.empty(len(names)), {}
+    for i, n in enumerate(names):
+        if n in seen:
+            raise SlicecliError(f"tile {n} listed twice (entries {seen[n] + 1} and {i + 1})", path=lst)
+        seen[n] = i
+        lat[i], lon[i] = parse_tile_name(n, path=lst, line=i + 1)
+    return names, [root / city / "satellite" / n for n in names], lat, lon
+
+
+def depth_scene_points(depth, pano_shape, rotation: float, slicing, camera_xy, mpp: float, heading: float,
+                       tile_size: int, depth_path=None):
+    """Per-slice scene points (n, 2) (tile px) from a depth map (H, W) (m) of the north-aligned
+    panorama of shape ``pano_shape``: the depth is rolled by ``rotation`` (deg) as the panorama
+    was, then :func:`slicecli.slicing.scene_positions` at the camera pixel ``camera_xy`` (px),
+    ``mpp`` (m/px) and the rolled panorama's ``heading`` (deg)."""
+    from slicecli.slicing import roll_panorama, scene_positions
+
+    if depth.shape[:2] != pano_shape[:2]:
+        raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
+                            f"{pano_shape[1]} x {pano_shape[0]}", path=depth_path)
+    depth, _ = roll_panorama(depth, rotation)
+    scene, _ = scene_positions(depth, slicing, camera_xy, mpp, heading, tile_size)
+    return scene
+
+
+class VigorLayout:
+    """The VIGOR layout's geometry: tiles named by their centre lat/lon, north-up, one m/px per
+    city (:class:`CityInfo`), a tile's local frame around its centre (SPEC tile frame: x east,
+    y south, centre ``S/2``)."""
+
+    name = "vigor"
+
+    def read_split(self, root, city, split="same_area_test", **kw) -> Split:
+        return read_split(root, city, split, **kw)
+
+    def list_tiles(self, root, city):
+        return list_tiles(root, city)
+
+    def camera_pixel(self, info: CityInfo, query: Query, ref_id: str, tile_path) -> tuple:
+        """Camera pixel ``(x, y)`` (px) of ``query`` in tile ``ref_id``: the split file's offsets
+        for one of its four tiles, else from the lat/lon in the names."""
+        tref = next((t for t in query.tiles if t.name == ref_id), None)
+        if tref is not None:
+            return tref.x, tref.y
+        lat, lon = parse_tile_name(ref_id)
+        return camera_pixel_from_latlon(query, TileRef(ref_id, Path(tile_path), lat, lon, 0, 0, 0, 0), info)
+
+    def pixel_latlon(self, info: CityInfo, ref_id: str, x: float, y: float, *, mpp: float, tile_shift=(0.0, 0.0)):
+        """``(lat, lon)`` (deg) of pixel ``(x, y)`` of tile ``ref_id`` at ``mpp`` (m/px): the local
+        projection around the tile centre named in ``ref_id`` (``tile_shift``: not used)."""
+        from slicecli.geo import local_to_latlon
+
+        S = info.tile_size
+        lat0, lon0 = parse_tile_name(ref_id)
+        return local_to_latlon((x - S / 2) * mpp, (S / 2 - y) * mpp, lat0, lon0)
+
+    def tile_centres(self, ref_ids, *, root=None, city=None, tile_size=None):
+        """``(lat, lon)``, each ``(N,)`` deg, of the tile centres named in ``ref_ids``."""
+        out = np.array([parse_tile_name(n) for n in ref_ids], float).reshape(-1, 2)
+        return out[:, 0], out[:, 1]
+
+    def scene_points(self, info: CityInfo, *, depth_path, pano, rotation: float, slicing, heading: float,
+                     camera_xy, mpp: float, **_):
+        """Per-slice scene-point truth ``(n, 2)`` (tile px) of one pair: the panorama's depth map
+        (``pano``: the north-aligned panorama, (H, W, 3), that was rolled by ``rotation`` deg to
+        ``heading`` deg), back-projected from the camera pixel ``camera_xy`` (px) at ``mpp`` (m/px).
+        The keywords only another layout needs are accepted and not used."""
+        depth = load_depth(depth_path, info.depth_unit_m)
+        return depth_scene_points(depth, pano.shape, rotation, slicing, camera_xy, mpp, heading, info.tile_size,
+                                  depth_path)
+
+
+LAYOUT = VigorLayout()

@@ -133,10 +133,11 @@ if mode == "old":  # the stage at a90a596: every record in memory, then its writ
     write_outputs(list(done.values()), ImageLocalizeConf(), sp.info, output_paths(out), sp, sys.argv[4], "SynthB",
                   "same_area_test", None, [], 0.0)
 else:
-    from slicecli.localize_images import ImageLocalizeConf, index_journal, output_paths, write_outputs
+    from slicecli.localize import ImageLocalizeConf, index_journal, output_paths
+    from slicecli.localize.outputs import RunOutputs, write_outputs
     index = index_journal(journal)
-    write_outputs(journal, index, list(index), ImageLocalizeConf(), sp.info, output_paths(out), sp, sys.argv[4], "SynthB",
-                  "same_area_test", None, [], 0.0)
+    write_outputs(RunOutputs(journal, index, list(index), ImageLocalizeConf(), sp, output_paths(out),
+                             {"root": sys.argv[4], "city": "SynthB", "split": "same_area_test", "pairs": None}))
 """
 
 

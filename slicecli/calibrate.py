@@ -142,7 +142,7 @@ def null_thetas(loc_csv, *, use_all: bool = False):
     """
     import pandas as pd
 
-    from slicecli.localize_images import output_paths
+    from slicecli.localize.conf import output_paths
     from slicecli.formats import read_text_table
 
     loc_csv = Path(loc_csv)

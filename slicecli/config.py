@@ -3,15 +3,16 @@ are errors (a typo must never fall back to a default silently)."""
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import fields, is_dataclass
 
 
 def check_keys(cls, d: dict, what: str, extra=()) -> dict:
-    """Raise SlicecliError naming ``what`` if ``d`` has keys that are not fields of ``cls``."""
+    """Raise SlicecliError naming ``what`` if ``d`` has keys that are not fields of ``cls`` (a
+    dataclass, or the collection of the names a flat table of settings knows) or ``extra``."""
     from slicecli.errors import SlicecliError
 
     d = dict(d or {})
-    known = {f.name for f in fields(cls)} | set(extra)
+    known = ({f.name for f in fields(cls)} if is_dataclass(cls) else set(cls)) | set(extra)
     unknown = sorted(set(d) - known)
     if unknown:
         raise SlicecliError(f"unknown {what} setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
@@ -26,19 +27,24 @@ def check_types(obj, what: str):
     """Raise SlicecliError naming ``what`` and the field if a dataclass instance holds a value
     of the wrong type (a recipe's ``slices = "twelve"``): ints for int fields (not bools),
     numbers for floats, ``None`` only where the field is optional."""
+    for f in fields(obj):
+        check_value(getattr(obj, f.name), str(f.type), f"{what} setting {f.name}")
+
+
+def check_value(v, annotation: str, label: str):
+    """Raise SlicecliError ``"<label>: expected <type>, got <v>"`` if ``v`` does not fit the
+    annotation text (``"int"``, ``"float | None"``; types this check does not know pass)."""
     from slicecli.errors import SlicecliError
 
-    for f in fields(obj):
-        names = str(f.type).replace(" ", "").split("|")
-        allowed = tuple(t for n in names for t in _TYPES.get(n, ()))
-        if not allowed:
-            continue  # a type this check does not know (objects, paths)
-        v = getattr(obj, f.name)
-        if v is None and "None" in names:
-            continue
-        if v is None or (isinstance(v, bool) and bool not in allowed) or not isinstance(v, allowed):
-            want = " or ".join(n for n in names if n in _TYPES) + (" or none" if "None" in names else "")
-            raise SlicecliError(f"{what} setting {f.name}: expected {want}, got {v!r}")
+    names = annotation.replace(" ", "").split("|")
+    allowed = tuple(t for n in names for t in _TYPES.get(n, ()))
+    if not allowed:
+        return  # a type this check does not know (objects, paths)
+    if v is None and "None" in names:
+        return
+    if v is None or (isinstance(v, bool) and bool not in allowed) or not isinstance(v, allowed):
+        want = " or ".join(n for n in names if n in _TYPES) + (" or none" if "None" in names else "")
+        raise SlicecliError(f"{label}: expected {want}, got {v!r}")
 
 
 def parse_kv(items, flag: str) -> dict:

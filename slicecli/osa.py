@@ -310,7 +310,7 @@ def _estimate_chunk(p, h, null, tau, heading_from, refine):
 NUMBA_MIN_QUERIES = 512
 
 
-def _numba_available() -> bool:
+def numba_available() -> bool:
     try:
         import numba  # noqa: F401  (availability probe)
     except ImportError:
@@ -374,7 +374,7 @@ def estimate(xy, heading, *, null: BackgroundModel | None = None, tau: float = 0
     if backend not in ("auto", "numpy", "numba"):
         raise ValueError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}")
     if backend == "auto":
-        backend = "numba" if Q >= NUMBA_MIN_QUERIES and _numba_available() else "numpy"
+        backend = "numba" if Q >= NUMBA_MIN_QUERIES and numba_available() else "numpy"
     if backend == "numba":
         from slicecli import _osa_numba
 

@@ -7,7 +7,7 @@ Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys ar
                 layout = "vigor" | "dress-d")
     [dataset]   root, city, split (paths relative to the recipe file; with [synth], root = DIR/data)
     [retrieve]  slicecli.retrieval.RetrieveConf fields (encoder, topk, gps_noise_m, ...)
-    [localize]  slicecli.localize_images.ImageLocalizeConf fields (estimator, slices, rotation_noise, ...)
+    [localize]  slicecli.localize.ImageLocalizeConf settings (estimator, slices, rotation_noise, ...)
                 plus topk = K: how many retrieved candidates are validated (and re-ranked)
     [random]    the random-reference study: enabled, seed
     [report]    tau, gps_radius_m
@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from slicecli.errors import SlicecliError
+from slicecli.execution import STAGE_SETTINGS
 
 SECTIONS = {"name", "description", "synth", "dataset", "execution", "retrieve", "localize", "random", "report",
             "sweep"}
@@ -37,10 +38,10 @@ DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m"}
 SWEEP_KEYS = {"slices"}
-# [execution] key -> the stage settings it sets (slicecli.execution: where retrieval's encoding and
-# image localization run); none of them changes a result, so none is part of a stage's name
-EXECUTION_KEYS = {"executor": "executor", "address": "ray_address", "workers": "workers",
-                  "gpus_per_worker": "gpus_per_worker"}
+# [execution] key (an ExecConf field) -> the stage setting it sets (slicecli.execution: where
+# retrieval's encoding and image localization run); none of them changes a result, so none is
+# part of a stage's name
+EXECUTION_KEYS = {field: flat for flat, field in STAGE_SETTINGS.items()}
 NOT_IN_NAMES = ("resume", "progress", *EXECUTION_KEYS.values())
 
 
@@ -166,12 +167,12 @@ class Runner:
 
     def _stage(self, name, settings, output: Path, fn):
         """Run ``fn()`` unless ``output`` and a matching ``.stage.json`` exist."""
-        from slicecli import __version__
+        import slicecli
 
         settings = self._portable(settings)
         rec = output.with_name(output.name + ".stage.json")
         # the package version is part of what made an output: an upgrade recomputes
-        settings = {"settings": settings, "slicecli": __version__}
+        settings = {"settings": settings, "slicecli": slicecli.__version__}
         want = {"stage": name, "settings": settings}
         if output.exists() and rec.exists():
             try:
@@ -294,7 +295,7 @@ class Runner:
         make_encoder(rc.encoder, weights=rc.weights, context=EncoderContext(), options=rc.encoder_opts, progress=False)
 
     def _localize_conf(self):
-        from slicecli.localize_images import ImageLocalizeConf
+        from slicecli.localize.conf import ImageLocalizeConf
 
         lconf = dict(self.r.get("localize", {}))
         topk = lconf.pop("topk", 1)
@@ -311,16 +312,13 @@ class Runner:
         return ImageLocalizeConf.from_dict({**lconf, **self._execution("localize"), "resume": True}), topk
 
     def _check_localize(self):
-        from slicecli.config import check_types
         from slicecli.estimators import get_estimator
 
-        conf, _ = self._localize_conf()
-        check_types(conf, "localize")
-        conf.slicing()
-        if conf.null:
+        conf, _ = self._localize_conf()  # names, types and the slicing settings are checked here
+        if conf.osa.null:
             from slicecli.nullmodel import BackgroundModel
 
-            BackgroundModel.load(conf.null)
+            BackgroundModel.load(conf.osa.null)
         get_estimator(conf.estimator, dict(conf.estimator_conf))  # settings, and checkpoints load
 
     def _check_random(self):
@@ -389,20 +387,20 @@ class Runner:
                         lambda: retrieve_main(rc, root, city, split, ret))
             outputs["retrieval"] = ret
 
-        from slicecli.localize_images import run as loc_run
+        from slicecli.localize.stage import run as loc_run
 
         base_conf, topk = self._localize_conf()
-        tag = f"{base_conf.estimator}-n{base_conf.slices}-rot{base_conf.rotation_noise:g}"
+        tag = f"{base_conf.estimator}-n{base_conf.slicing.n}-rot{base_conf.rotation_noise:g}"
 
         def localize(kind, pairs=None, k=None, conf=base_conf):
-            settings = {"conf": {kk: v for kk, v in vars(conf).items() if kk not in NOT_IN_NAMES},
+            settings = {"conf": {kk: v for kk, v in conf.to_dict().items() if kk not in NOT_IN_NAMES},
                         "root": str(root), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
                         "topk": k}
             est = conf.estimator_conf or {}
-            files = file_digests([est.get("weights"), est.get("single_weights"), est.get("path"), conf.null])
+            files = file_digests([est.get("weights"), est.get("single_weights"), est.get("path"), conf.osa.null])
             if files:
                 settings["files"] = files
-            out = self.out / f"loc-{conf.estimator}-n{conf.slices}-rot{conf.rotation_noise:g}-{kind}-{self._digest(settings)}.csv"
+            out = self.out / f"loc-{conf.estimator}-n{conf.slicing.n}-rot{conf.rotation_noise:g}-{kind}-{self._digest(settings)}.csv"
             return self._stage(f"localize ({kind})", settings, out,
                                lambda: loc_run(conf, root, city, split, out, pairs=pairs, topk=k, console=self.con))
 
@@ -411,7 +409,7 @@ class Runner:
             outputs["loc_retrieved"] = localize(f"retrieved-top{topk}", pairs=ret, k=topk)
         rnd = self.r.get("random", {})
         if rnd.get("enabled", False):
-            from slicecli.pairs import main as pairs_main
+            from slicecli.localize.pairs import main as pairs_main
 
             seed = int(rnd.get("seed", 0))
             pairs = self.out / f"pairs-random-s{seed}-{city}.csv"
@@ -420,9 +418,7 @@ class Runner:
             outputs["loc_random"] = localize(f"random-s{seed}", pairs=pairs)
         sweep = self.r.get("sweep", {}).get("slices")
         if sweep:
-            from dataclasses import replace
-
-            outputs["sweep"] = {int(n): localize("positives", conf=replace(base_conf, slices=int(n))) for n in sweep}
+            outputs["sweep"] = {int(n): localize("positives", conf=base_conf.replace(slices=int(n))) for n in sweep}
         self.report(outputs, tag)
         return outputs
 

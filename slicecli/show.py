@@ -34,7 +34,7 @@ def main(conf, loc, query, out, ref=None) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from slicecli.localize_images import ImageLocalizeConf, output_paths, rotation_for
+    from slicecli.localize.conf import ImageLocalizeConf, output_paths, rotation_for
     from slicecli.images import read_image
     from slicecli.slicing import make_slices, roll_panorama
 
@@ -78,7 +78,7 @@ def main(conf, loc, query, out, ref=None) -> Path:
         tile = shift_tile(tile, *q.tile_shift)
     pano = read_image(q.pano_path, "panorama")
     pano, _ = roll_panorama(pano, rotation_for(query, settings, q.o_rand))
-    sc = settings.slicing()
+    sc = settings.slicing
     from dataclasses import replace
 
     slices = make_slices(pano, replace(sc, size=160))

@@ -18,7 +18,7 @@ def summarise(runs: dict, tau: float = 0.0) -> list:
     """runs: {n: LOC.csv path}. Returns one dict per n (shares and rates in %)."""
     import pandas as pd
 
-    from slicecli.localize_images import output_paths
+    from slicecli.localize.conf import output_paths
 
     rows = []
     for n, path in sorted(runs.items()):

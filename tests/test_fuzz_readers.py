@@ -145,7 +145,7 @@ def test_gps_csv(tmp_path, edit):
 @given(edit=edits())
 def test_pairs_csv(city, tmp_path, edit):
     from slicecli.datasets.vigor import read_split
-    from slicecli.localize_images import read_pairs
+    from slicecli.localize.pairs import read_pairs
 
     sp = read_split(city, "SynthB", "same_area_test", check_images=False)
     p = tmp_path / "pairs.csv"
@@ -246,7 +246,7 @@ def test_checkpoint(tmp_path, edit):
 
 def test_a_json_journal_line_torn_anywhere_is_tolerated_or_named(tmp_path):
     """The journal is read on --resume: every prefix of a valid journal reads."""
-    from slicecli.localize_images import read_journal
+    from slicecli.localize.journal import read_journal
 
     p = tmp_path / "LOC.journal.jsonl"
     lines = [json.dumps({"journal_settings": {"a": 1}})] + [json.dumps({"query_id": f"q{i}", "ref_id": "t", "xy": [[1.0, 2.0]]})

@@ -2,7 +2,7 @@ import numpy as np
 import pandas as pd
 
 from _helpers import run_cli
-from test_localize_images import SAMPLE, CITY
+from localize.test_stage import SAMPLE, CITY
 
 
 def test_show_draws_a_figure(tmp_path, capsys):

@@ -72,7 +72,7 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
         raise SlicecliError("give either --pairs or --retrieval, not both")
     pairs = pairs or retrieval
     if slice_poses:
-        from slicecli.localize_poses import LocalizeConf, localize_poses
+        from slicecli.localize import LocalizeConf, localize_poses
 
         if rerank:
             raise SlicecliError("--rerank needs image localization with --retrieval (ranks per reference)")
@@ -94,12 +94,13 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
     if not (root and city):
         raise SlicecliError("give --slice-poses, or --root and --city for images")
     from slicecli.config import parse_kv
-    from slicecli.localize_images import ImageLocalizeConf, run
+    from slicecli.localize import ImageLocalizeConf, run
 
-    conf = ImageLocalizeConf(estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
-                             rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, batch=batch, **execution,
-                             skip_bad=skip_bad, resume=resume, tau=tau, filter=filter_, null=null,
-                             heading_from=heading_from, limit=limit, rerank=rerank, layout=layout)
+    conf = ImageLocalizeConf.from_dict(dict(
+        estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
+        rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, batch=batch, **execution, skip_bad=skip_bad,
+        resume=resume, tau=tau, filter=filter_, null=null, heading_from=heading_from, limit=limit, rerank=rerank,
+        layout=layout))
     res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con, progress=not no_progress)
     s = res["summary"]
     _report_skipped(con, res["skipped"])

@@ -21,7 +21,7 @@ from slicecli.commands import layout_option
 @layout_option
 def make_pairs(root, city, split, mode, seed, out):
     """Pairs CSV for `slicecli localize --pairs` (paper: NFA and reference validation)."""
-    from slicecli.pairs import main
+    from slicecli.localize.pairs import main
 
     res = main(root, city, split, out, mode=mode, seed=seed)
     extra = f" (seed {res.seed})" if res.seed is not None else ""

@@ -29,6 +29,13 @@ from slicecli.errors import SlicecliError
 
 EXECUTORS = ("local", "ray")
 
+#: A stage's flat execution settings (the CLI's ``--executor``, ``--workers``, ``--ray-address``,
+#: ``--gpus-per-worker``; the ``[localize]`` / ``[retrieve]`` keys of a recipe) -> the
+#: :class:`ExecConf` field each one sets. The one place ``ray_address`` meets ``address`` (the
+#: name in ExecConf and in a recipe's ``[execution]`` table).
+STAGE_SETTINGS = {"executor": "executor", "workers": "workers", "ray_address": "address",
+                  "gpus_per_worker": "gpus_per_worker"}
+
 
 @dataclass
 class ExecConf:
@@ -66,6 +73,16 @@ class ExecConf:
         from slicecli.config import check_keys
 
         return cls(**check_keys(cls, d, what))
+
+    @classmethod
+    def from_stage_settings(cls, d: dict) -> "ExecConf":
+        """The conf of a stage's flat settings ``d`` (names of :data:`STAGE_SETTINGS`; other keys
+        are not looked at, missing ones take the defaults)."""
+        return cls(**{f: d[k] for k, f in STAGE_SETTINGS.items() if k in d})
+
+    def stage_settings(self) -> dict:
+        """The flat settings of :data:`STAGE_SETTINGS` (``ray_address``, not ``address``)."""
+        return {k: getattr(self, f) for k, f in STAGE_SETTINGS.items()}
 
     def to_dict(self) -> dict:
         return asdict(self)

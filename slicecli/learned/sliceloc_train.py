@@ -195,7 +195,7 @@ def pano_samples(rec, conf: SliceLocTrainConf, *, rotation: float, rng):
 def validation_pairs(records, conf: SliceLocTrainConf):
     """Held-out panoramas as the estimator sees them, with their per-slice scene truth (our order)."""
     from slicecli.datasets import load_depth
-    from slicecli.localize_images import rotation_for
+    from slicecli.localize.conf import rotation_for
     from slicecli.estimators import PairInput
     from slicecli.learned.data import read_image
     from slicecli.slicing import SliceConf, roll_panorama, scene_positions

@@ -206,7 +206,7 @@ def lr_at(conf: TrainConf, epoch: int) -> float:
 def validation_set(records, conf: TrainConf, net):
     """Fixed inputs of the held-out panoramas: per panorama the estimator's inputs and truth."""
     from slicecli.datasets import load_depth
-    from slicecli.localize_images import rotation_for
+    from slicecli.localize.conf import rotation_for
     from slicecli.learned.data import read_image, rotated_tiles
     from slicecli.slicing import make_slices, reference_rotation_deg, roll_panorama, scene_positions
 

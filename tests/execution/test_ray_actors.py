@@ -16,7 +16,7 @@ import pytest
 import ray
 
 from slicecli.errors import SlicecliError
-from slicecli.localize_images import ImageLocalizeConf, index_journal, output_paths, run
+from slicecli.localize import ImageLocalizeConf, index_journal, output_paths, run
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "sample_data" / "vigor_synth"
@@ -53,7 +53,7 @@ def _journal_keys(out):
 
 def test_ray_rows_equal_local_rows(ray_session, local_run, tmp_path):
     out = tmp_path / "loc.csv"
-    res = run(ImageLocalizeConf(estimator="bev", executor="ray", workers=2, batch=2), SAMPLE, CITY, "same_area_test",
+    res = run(ImageLocalizeConf.from_dict(dict(estimator="bev", executor="ray", workers=2, batch=2)), SAMPLE, CITY, "same_area_test",
               out, progress=False)
     _same_tables(local_run, out)
     meta = json.loads(res["meta"].read_text())
@@ -65,7 +65,7 @@ def test_a_killed_actor_s_chunk_is_retried_nothing_lost_or_duplicated(ray_sessio
     mark = tmp_path / "died"
     monkeypatch.setenv("SLICECLI_FAULT_ACTOR_DIE", str(mark))
     out = tmp_path / "loc.csv"
-    res = run(ImageLocalizeConf(estimator="bev", executor="ray", workers=2, batch=3), SAMPLE, CITY, "same_area_test",
+    res = run(ImageLocalizeConf.from_dict(dict(estimator="bev", executor="ray", workers=2, batch=3)), SAMPLE, CITY, "same_area_test",
               out, progress=False)
     assert mark.exists()  # an actor did die, at the start of a chunk
     meta = json.loads(res["meta"].read_text())
@@ -85,9 +85,9 @@ def test_a_bad_pair_inside_a_ray_chunk_is_skipped_alone(ray_session, local_run, 
     bad.write_bytes(b"not an image at all")
     conf = dict(estimator="bev", executor="ray", workers=2, batch=4)
     with pytest.raises(SlicecliError, match=bad.name):
-        run(ImageLocalizeConf(**conf), root, CITY, "same_area_test", tmp_path / "stop.csv", progress=False)
+        run(ImageLocalizeConf.from_dict(conf), root, CITY, "same_area_test", tmp_path / "stop.csv", progress=False)
     out = tmp_path / "loc.csv"
-    res = run(ImageLocalizeConf(**conf, skip_bad=True), root, CITY, "same_area_test", out, progress=False)
+    res = run(ImageLocalizeConf.from_dict({**conf, "skip_bad": True}), root, CITY, "same_area_test", out, progress=False)
     assert len(res["skipped"]) == 1 and bad.name in res["skipped"][0]
     ref = local_run.read_text().splitlines()
     got = out.read_text().splitlines()

@@ -7,9 +7,9 @@ from _helpers import run_cli
 
 from slicecli.datasets.vigor import read_satellite_list, read_split
 from slicecli.errors import SlicecliError
-from slicecli.pairs import make_pairs
+from slicecli.localize.pairs import make_pairs
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "vigor_synth"
+SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
 
 
 def _read(path):

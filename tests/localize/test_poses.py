@@ -10,7 +10,7 @@ import pytest
 
 from _helpers import consistent_slices, run_cli, write_poses
 from slicecli import osa
-from slicecli.localize_poses import LocalizeConf, main, sidecar_path
+from slicecli.localize.poses import LocalizeConf, main, sidecar_path
 
 
 def good_rows(qid="q1", cam=(300, 300), psi=20.0, n=8, seed=0, ref=None):

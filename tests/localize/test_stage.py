@@ -10,9 +10,10 @@ import pandas as pd
 import pytest
 
 from _helpers import run_cli
-from slicecli.localize_images import output_paths, read_journal, rotation_for, ImageLocalizeConf
+from slicecli.localize.conf import ImageLocalizeConf, output_paths, rotation_for
+from slicecli.localize.journal import read_journal
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "vigor_synth"
+SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
 CITY = "SynthB"
 
 
@@ -240,7 +241,7 @@ def test_outputs_written_in_chunks_from_the_journal_equal_one_chunk(tmp_path, ca
     """The outputs are written from the journal a chunk of pairs at a time (memory bounded by the
     chunk, not the run): chunks of 7 pairs (cutting queries apart) give the bytes of one chunk,
     --filter and --rerank included; the records are not kept in memory between chunks."""
-    import slicecli.localize_images as L
+    import slicecli.localize.outputs as L
 
     ret = tmp_path / "ret.csv"
     assert run_cli(capsys, "retrieve", "--root", city_copy, "--city", CITY, "--encoder", "polar", "--topk", 3,

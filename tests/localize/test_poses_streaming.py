@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from _helpers import run_cli
-from slicecli import localize_poses as L
+from slicecli.localize import poses as L
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture

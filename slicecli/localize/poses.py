@@ -271,7 +271,7 @@ def _localize_streaming(conf: LocalizeConf, slice_poses, out, t0) -> LocalizeSta
     def backend_for(n):  # the whole-file rule of osa.estimate's "auto", per slice count
         if conf.backend != "auto":
             return conf.backend
-        return "numba" if total_by_n[n] >= osa.NUMBA_MIN_QUERIES and osa._numba_available() else "numpy"
+        return "numba" if total_by_n[n] >= osa.NUMBA_MIN_QUERIES and osa.numba_available() else "numpy"
 
     cols = ["query_id", "slice", "x", "y", "heading"] + (["ref_id"] if has_ref else [])
     dtypes = {"query_id": str, "ref_id": str, "slice": np.int64, "x": np.float64, "y": np.float64,

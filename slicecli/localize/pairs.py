@@ -1,4 +1,7 @@
-"""Stage: make-pairs -- (query, reference) pair lists for the localization studies.
+"""(query, reference) pairs: the make-pairs stage (:func:`main`) and the pairs file that
+``localize --pairs`` reads (:func:`read_pairs`, :class:`Pair`).
+
+Stage make-pairs -- (query, reference) pair lists for the localization studies.
 
 * ``positives``: every query of the split with its positive tile (the localization study).
 * ``random``: the paper's random-reference study ("NFA and Reference Validation", 1): a seeded
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +42,7 @@ class PairsResult:
 
 
 def make_pairs(split, tiles: list, *, mode: str = "random", seed: int = 0):
-    """Pairs for a parsed split (``slicecli.datasets.vigor.Split``) and the city's tile names.
+    """Pairs for a parsed split (``slicecli.datasets.types.Split``) and the city's tile names.
 
     Returns a list of ``(query_id, ref_id, is_positive)`` in split order.
     """
@@ -96,3 +100,58 @@ def main(root, city, split, out, *, mode: str = "random", seed: int = 0) -> Pair
         fh.write(buf.getvalue())
     return PairsResult(Path(out), len(rows), sum(not p for _, _, p in rows), mode,
                        seed if mode == "random" else None)
+
+
+# --------------------------------------------------------------------------------------------
+# the pairs localize reads
+@dataclass
+class Pair:
+    query: object  # slicecli.datasets.types.Query
+    ref_id: str
+    tile_path: Path
+    rank: int = 1
+    retrieval_score: float = math.nan
+
+
+def default_pairs(split):
+    """Each query of ``split`` with its positive tile (rank 1)."""
+    return [Pair(q, q.positive.name, q.positive.path) for q in split.queries]
+
+
+def read_pairs(path, split, *, topk: int | None = None, skip_bad: bool = False):
+    """Pairs from a CSV with ``query_id,ref_id`` (+ optional ``rank``, ``score``: a retrieval
+    file ``RET.csv`` works as is). ``ref_id`` is a tile file name of the city."""
+    from slicecli.formats import read_text_table
+
+    header, rows, lines, hline = read_text_table(path, kind="pairs CSV")
+    for c in ("query_id", "ref_id"):
+        if c not in header:
+            raise SlicecliError(f"missing column {c} (need query_id,ref_id[,rank,score])", path=path, line=hline)
+    col = {c: header.index(c) for c in header}
+    by_id = {q.query_id: q for q in split.queries}
+    sat_dir = split.info.tile_dir
+    pairs, skipped = [], []
+    for rec, line in zip(rows, lines):
+        try:
+            if len(rec) != len(header):
+                raise SlicecliError(f"expected {len(header)} fields, got {len(rec)}", path=path, line=line)
+            qid, rid = rec[col["query_id"]], rec[col["ref_id"]]
+            rank = int(rec[col["rank"]]) if "rank" in col else 1
+            score = float(rec[col["score"]]) if "score" in col else math.nan
+            if topk is not None and rank > topk:
+                continue
+            if qid not in by_id:
+                raise SlicecliError(f"unknown query id {qid!r} (not in {split.path.name})", path=path, line=line)
+            tp = sat_dir / rid
+            if not rid or not tp.exists():
+                raise SlicecliError(f"unknown tile {rid!r} (no {tp})", path=path, line=line)
+        except (SlicecliError, ValueError) as exc:
+            err = exc if isinstance(exc, SlicecliError) else SlicecliError(f"bad number ({exc})", path=path, line=line)
+            if not skip_bad:
+                raise err from None
+            skipped.append(str(err))
+            continue
+        pairs.append(Pair(by_id[qid], rid, tp, rank, score))
+    if not pairs:
+        raise SlicecliError("no pairs to localize", path=path)
+    return pairs, skipped

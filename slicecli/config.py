@@ -6,16 +6,18 @@ from __future__ import annotations
 from dataclasses import fields, is_dataclass
 
 
-def check_keys(cls, d: dict, what: str, extra=()) -> dict:
-    """Raise SlicecliError naming ``what`` if ``d`` has keys that are not fields of ``cls`` (a
-    dataclass, or the collection of the names a flat table of settings knows) or ``extra``."""
+def check_keys(cls, d: dict, what: str, extra=(), *, noun: str = "setting", path=None) -> dict:
+    """Raise SlicecliError ``"unknown <what> <noun>(s) ...; known: ..."`` (at ``path``, if given)
+    if ``d`` has keys that are not fields of ``cls`` (a dataclass, or the collection of the names
+    a table of settings knows) or ``extra``; returns a copy of ``d``."""
     from slicecli.errors import SlicecliError
 
     d = dict(d or {})
     known = ({f.name for f in fields(cls)} if is_dataclass(cls) else set(cls)) | set(extra)
     unknown = sorted(set(d) - known)
     if unknown:
-        raise SlicecliError(f"unknown {what} setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        raise SlicecliError(f"unknown {what + ' ' if what else ''}{noun}(s) {', '.join(unknown)}; "
+                            f"known: {', '.join(sorted(known))}", path=path)
     return d
 
 

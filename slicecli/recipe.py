@@ -28,6 +28,7 @@ import json
 import time
 from pathlib import Path
 
+from slicecli.config import check_keys
 from slicecli.errors import SlicecliError
 from slicecli.execution import STAGE_SETTINGS
 
@@ -94,14 +95,13 @@ def apply_sets(recipe: dict, sets, source="--set") -> dict:
 def load(path, sets=()) -> dict:
     path = Path(path)
     recipe = apply_sets(_load_toml(path), sets)
-    unknown = sorted(set(recipe) - SECTIONS)
-    if unknown:
-        raise SlicecliError(f"unknown recipe section(s) {', '.join(unknown)}; known: {', '.join(sorted(SECTIONS))}", path=path)
+    check_keys(SECTIONS, recipe, "recipe", noun="section", path=path)
     for sec, keys in (("synth", SYNTH_KEYS), ("dataset", DATASET_KEYS), ("random", RANDOM_KEYS),
                       ("report", REPORT_KEYS), ("sweep", SWEEP_KEYS), ("execution", set(EXECUTION_KEYS))):
-        bad = sorted(set(recipe.get(sec, {})) - keys)
-        if bad:
-            raise SlicecliError(f"[{sec}]: unknown key(s) {', '.join(bad)}; known: {', '.join(sorted(keys))}", path=path)
+        try:
+            check_keys(keys, recipe.get(sec, {}), "", noun="key")
+        except SlicecliError as exc:
+            raise SlicecliError(f"[{sec}]: {exc.message}", path=path) from None
     if "dataset" not in recipe and "synth" not in recipe:
         raise SlicecliError("a recipe needs a [dataset] or a [synth] section", path=path)
     recipe["_path"] = str(path.resolve())

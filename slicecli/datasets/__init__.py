@@ -20,12 +20,18 @@ from slicecli.errors import SlicecliError
 LAYOUTS = ("vigor", "dress-d")
 
 
+def check_layout(name: str) -> str:
+    """``name`` if it is one of :data:`LAYOUTS`, else a one-line SlicecliError."""
+    if name not in LAYOUTS:
+        raise SlicecliError(f"unknown dataset layout {name!r}; known: {', '.join(LAYOUTS)}")
+    return name
+
+
 def detect_layout(root, layout: str | None = None) -> str:
+    """``layout`` (or ``SLICECLI_LAYOUT``) if given, else the layout ``root`` is laid out in."""
     layout = layout or os.environ.get("SLICECLI_LAYOUT") or None
     if layout is not None:
-        if layout not in LAYOUTS:
-            raise SlicecliError(f"unknown dataset layout {layout!r}; known: {', '.join(LAYOUTS)}")
-        return layout
+        return check_layout(layout)
     from slicecli.datasets.dress import is_dress
 
     return "dress-d" if is_dress(root) else "vigor"
@@ -36,12 +42,10 @@ def get_layout(name: str):
     (``read_split``, ``list_tiles``) and its geometry (``camera_pixel``, ``pixel_latlon``,
     ``tile_centres``, ``scene_points``); see :class:`slicecli.datasets.vigor.VigorLayout` and
     :class:`slicecli.datasets.dress.DressLayout`."""
-    if name == "dress-d":
+    if check_layout(name) == "dress-d":
         from slicecli.datasets.dress import LAYOUT
-    elif name == "vigor":
-        from slicecli.datasets.vigor import LAYOUT
     else:
-        raise SlicecliError(f"unknown dataset layout {name!r}; known: {', '.join(LAYOUTS)}")
+        from slicecli.datasets.vigor import LAYOUT
     return LAYOUT
 
 
@@ -80,9 +84,7 @@ class forced_layout:
     change); the previous setting comes back afterwards (commands run in-process stay apart)."""
 
     def __init__(self, layout: str | None):
-        if layout is not None and layout not in LAYOUTS:
-            raise SlicecliError(f"unknown dataset layout {layout!r}; known: {', '.join(LAYOUTS)}")
-        self.layout = layout
+        self.layout = layout if layout is None else check_layout(layout)
 
     def __enter__(self):
         self.old = os.environ.get("SLICECLI_LAYOUT")

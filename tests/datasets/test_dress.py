@@ -247,3 +247,34 @@ def test_layout_is_forced_on_every_command_and_does_not_leak(worlds, tmp_path, c
                       '[localize]\nestimator = "oracle"\n')
     code, _, err = run_cli(capsys, "run", recipe, "--out", tmp_path / "s")
     assert code != 0 and "not found" in err and "SLICECLI_LAYOUT" not in os.environ
+
+
+def test_layout_geometry_agrees_between_layouts(worlds):
+    """Each layout's geometry (datasets.get_layout): the camera pixel of a query in its positive
+    tile maps back to the query's lat/lon (within 0.5 px, UTM's scale against the generator's
+    local metres), the camera pixel in another query's tile inverts pixel_latlon, and the tile
+    centres of tile_centres are list_tiles' (DReSS-D: through tl_pos.txt) and the names'
+    (VIGOR)."""
+    from slicecli.datasets import get_layout, tile_centres, tile_ids
+    from slicecli.geo import haversine_m
+
+    conf, v, d = worlds
+    city = conf.cities[-1]
+    for root, name in ((v, "vigor"), (d, "dress-d")):
+        sp = read_split(root, city, "cross_area")
+        lay = get_layout(sp.info.layout)
+        assert lay.name == name == sp.info.layout
+        info = sp.info
+        for i, q in enumerate(sp.queries):
+            mpp = q.meters_per_pixel or info.meters_per_pixel
+            lat, lon = lay.pixel_latlon(info, q.positive.name, q.gt_x, q.gt_y, mpp=mpp, tile_shift=q.tile_shift)
+            assert float(haversine_m(lat, lon, q.lat, q.lon)) < 0.5 * mpp
+            other = sp.queries[(i + 1) % len(sp.queries)].positive
+            x, y = lay.camera_pixel(info, q, other.name, other.path)
+            lat2, lon2 = lay.pixel_latlon(info, other.name, x, y, mpp=mpp, tile_shift=q.tile_shift)
+            assert float(haversine_m(lat2, lon2, q.lat, q.lon)) < 0.5 * mpp
+        ids, _, lat, lon = tile_ids(root, city)
+        clat, clon = tile_centres(ids, name, root=root, city=city, tile_size=info.tile_size)
+        assert clat.shape == (len(ids),) and clon.shape == (len(ids),)
+        np.testing.assert_array_equal(clat, lat)
+        np.testing.assert_array_equal(clon, lon)

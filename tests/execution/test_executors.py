@@ -127,3 +127,15 @@ def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys):
     code, _, err = run_cli(capsys, "localize", "--slice-poses", out[1] / "LOC.poses.csv", "--out", tmp_path / "x.csv",
                            "--workers", 2)
     assert code != 0 and "--slice-poses runs OSA-CVL in this process" in err
+
+
+def test_stage_settings_name_the_ray_address_ray_address_and_map_it_to_address():
+    from slicecli.execution import STAGE_SETTINGS, ExecConf
+
+    ex = ExecConf.from_stage_settings({"executor": "ray", "workers": 4, "ray_address": "auto",
+                                       "gpus_per_worker": 0.25, "estimator": "bev"})
+    assert ex == ExecConf(executor="ray", workers=4, address="auto", gpus_per_worker=0.25)
+    assert ex.stage_settings() == {"executor": "ray", "workers": 4, "ray_address": "auto", "gpus_per_worker": 0.25}
+    assert ExecConf.from_stage_settings(ex.stage_settings()) == ex
+    assert ExecConf.from_stage_settings({}) == ExecConf()
+    assert set(STAGE_SETTINGS.values()) <= set(ExecConf().to_dict())

@@ -13,7 +13,6 @@ stage gets the same :class:`slicecli.datasets.types.Split`.
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 from slicecli.errors import SlicecliError
 

@@ -260,7 +260,7 @@ def _localize_streaming(conf: LocalizeConf, slice_poses, out, t0) -> LocalizeSta
     header = _header(path)
     if any(c not in header for c in SLICE_POSE_COLUMNS) or len(set(header)) != len(header):
         raise _Irregular
-    has_ref, has_score = "ref_id" in header, "score" in header
+    has_ref = "ref_id" in header
     sizes = _group_sizes(path, has_ref)
     if (sizes < 3).any():
         raise _Irregular

@@ -1,9 +1,7 @@
 """DReSS-D: the reader, one synthetic world written in both layouts read alike, geography
 (UTM zones), the whole chain on the layout, export-poses, and every bad input named."""
 
-import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pandas as pd

@@ -3,7 +3,6 @@ the same errors (it hands irregular files to the checking reader), bounded memor
 
 import filecmp
 import os
-import subprocess
 import sys
 from pathlib import Path
 

@@ -1,7 +1,6 @@
 """`slicecli localize --root --city`: image pairs -> slice poses -> OSA-CVL, journal and resume."""
 
 import json
-import math
 import shutil
 from pathlib import Path
 

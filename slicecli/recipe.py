@@ -43,7 +43,8 @@ SWEEP_KEYS = {"slices"}
 # retrieval's encoding and image localization run); none of them changes a result, so none is
 # part of a stage's name
 EXECUTION_KEYS = {field: flat for flat, field in STAGE_SETTINGS.items()}
-NOT_IN_NAMES = ("resume", "progress", *EXECUTION_KEYS.values())
+# "execution": a stage conf that nests its ExecConf under that name keeps it out of its stage name too
+NOT_IN_NAMES = ("resume", "progress", "execution", *EXECUTION_KEYS.values())
 
 
 def _load_toml(path: Path) -> dict:

@@ -79,7 +79,6 @@ def write_outputs(run: RunOutputs) -> dict:
             self.query_id, self.ref_id = r["query_id"], r["ref_id"]
             self.xy, self.heading = np.asarray(r["xy"], float), np.asarray(r["heading"], float)
 
-    S = info.tile_size
     layout = get_layout(info.layout)
     shifts = {q.query_id: q.tile_shift for q in sp.queries}
 
@@ -144,25 +143,9 @@ def write_outputs(run: RunOutputs) -> dict:
                 ranks[a:b] = [r["rank"] for r in records]
                 loc.write(qs, res, keep=accepted[a:b].tolist() if conf.osa.filter else None, extra_columns=extra)
                 for r, m in zip(records, mpp):
-                    sc = r["scene"]
-                    for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
-                        s = r["score"][k]
-                        if sc is not None:
-                            e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * m
-                            tail = [float_text(sc[k][0]), float_text(sc[k][1]), float_text(e)]
-                        else:
-                            tail = ["", "", ""]
-                        wp.writerow([r["query_id"], k, float_text(p[0]), float_text(p[1]), float_text(h), r["ref_id"],
-                                     "" if s is None else float_text(s)] + tail)
-                    s = r.get("single")
-                    if s is None:
-                        continue
-                    la, lo = latlon(r, s["x"], s["y"], m)
-                    ws.writerow([r["query_id"], r["ref_id"], float_text(s["x"]), float_text(s["y"]),
-                                 float_text(s["heading"]), float_text(s["score"]), float_text(la), float_text(lo),
-                                 float_text(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * m),
-                                 float_text(float(_ori_err(s["heading"], r["gt_heading"]))),
-                                 "true" if r["positive"] else "false"])
+                    wp.writerows(_pose_rows(r, m))
+                    if r.get("single") is not None:
+                        ws.writerow(_single_row(r, m, latlon))
                 a = b
         summary = {"pairs": n, "accepted": int(accepted.sum()), "skipped": len(skipped),
                    "loc_err_m_median": float(np.median(loc_err_all)), "seconds": run.seconds,
@@ -186,11 +169,47 @@ def write_outputs(run: RunOutputs) -> dict:
                     rer.write(qs, res, keep=keep_r[a:a + len(qs)].tolist(), extra_columns=extra)
                     a += len(qs)
             summary["rerank_picks"] = int(picked.sum())
-        pairs = run.inputs.get("pairs")
-        meta = {"root": str(Path(run.inputs["root"]).resolve()), "city": run.inputs["city"],
-                "split": str(run.inputs["split"]), "pairs": str(pairs) if pairs else None,
-                "meters_per_pixel": info.meters_per_pixel, "meters_per_pixel_source": info.mpp_source,
-                "layout": info.layout, "tile_size": S, "settings": conf.to_dict(), "summary": summary,
-                "execution": run.execution or {}, "skipped": skipped[:100]}
-        Path(tmps[-1]).write_text(json.dumps(meta, indent=2) + "\n")
+        Path(tmps[-1]).write_text(json.dumps(_meta(run, summary), indent=2) + "\n")
     return summary
+
+
+def _pose_rows(r, m) -> list:
+    """LOC.poses.csv rows of one record: each slice's pose, score, scene-point truth (px) and
+    its error (m, at ``m`` m/px)."""
+    from slicecli.formats import float_text
+
+    rows, sc = [], r["scene"]
+    for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
+        s = r["score"][k]
+        if sc is not None:
+            e = math.hypot(p[0] - sc[k][0], p[1] - sc[k][1]) * m
+            tail = [float_text(sc[k][0]), float_text(sc[k][1]), float_text(e)]
+        else:
+            tail = ["", "", ""]
+        rows.append([r["query_id"], k, float_text(p[0]), float_text(p[1]), float_text(h), r["ref_id"],
+                     "" if s is None else float_text(s)] + tail)
+    return rows
+
+
+def _single_row(r, m, latlon) -> list:
+    """The LOC.single.csv row of one record: the single-shot pose (px, deg), its lat/lon and its
+    errors (m at ``m`` m/px, deg)."""
+    from slicecli.formats import float_text
+
+    s = r["single"]
+    la, lo = latlon(r, s["x"], s["y"], m)
+    return [r["query_id"], r["ref_id"], float_text(s["x"]), float_text(s["y"]),
+            float_text(s["heading"]), float_text(s["score"]), float_text(la), float_text(lo),
+            float_text(math.hypot(s["x"] - r["gt_x"], s["y"] - r["gt_y"]) * m),
+            float_text(float(_ori_err(s["heading"], r["gt_heading"]))),
+            "true" if r["positive"] else "false"]
+
+
+def _meta(run: RunOutputs, summary: dict) -> dict:
+    """LOC.meta.json: inputs, the city's scale, settings (flat), summary, execution, skipped."""
+    info, pairs = run.split.info, run.inputs.get("pairs")
+    return {"root": str(Path(run.inputs["root"]).resolve()), "city": run.inputs["city"],
+            "split": str(run.inputs["split"]), "pairs": str(pairs) if pairs else None,
+            "meters_per_pixel": info.meters_per_pixel, "meters_per_pixel_source": info.mpp_source,
+            "layout": info.layout, "tile_size": info.tile_size, "settings": run.conf.to_dict(), "summary": summary,
+            "execution": run.execution or {}, "skipped": run.skipped[:100]}

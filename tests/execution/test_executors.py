@@ -84,9 +84,12 @@ def test_the_execution_table_reaches_both_heavy_stages_and_not_the_stage_names(t
     r.check()
     lc, _ = r._localize_conf()
     rc = r._retrieve_conf()
-    for c in (lc, rc):
-        assert (c.executor, c.workers, c.ray_address, c.gpus_per_worker) == ("ray", 3, "auto", 0.5)
-        assert c.execution() == ExecConf("ray", 3, "auto", 0.5)
+    # localize nests its ExecConf; retrieval (slicecli.retrieval) still copies the four fields
+    assert lc.execution == ExecConf("ray", 3, "auto", 0.5)
+    assert {k: lc.to_dict()[k] for k in ("executor", "workers", "ray_address", "gpus_per_worker")} == \
+        {"executor": "ray", "workers": 3, "ray_address": "auto", "gpus_per_worker": 0.5}
+    assert (rc.executor, rc.workers, rc.ray_address, rc.gpus_per_worker) == ("ray", 3, "auto", 0.5)
+    assert rc.execution() == ExecConf("ray", 3, "auto", 0.5)
     from slicecli.recipe import NOT_IN_NAMES
 
     assert {"executor", "workers", "ray_address", "gpus_per_worker"} <= set(NOT_IN_NAMES)

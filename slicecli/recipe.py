@@ -366,7 +366,7 @@ class Runner:
 
     def _run(self):
         from slicecli.datasets import read_split
-        from slicecli.datasets.vigor import write_ground_truth
+        from slicecli.datasets import write_ground_truth
 
         root, city, split = self.dataset()
         gt = self.out / f"gt-{city}-{Path(str(split)).stem}.csv"

@@ -18,7 +18,7 @@ import click
 def inspect(root, city, split, out, skip_bad, no_image_check, layout):
     """Ground truth per panorama (query_id,pano,positive,gt_x,gt_y,lat,lon) and a summary."""
     from slicecli.datasets import read_split, tile_ids
-    from slicecli.datasets.vigor import write_ground_truth
+    from slicecli.datasets import write_ground_truth
 
     sp = read_split(root, city, split, skip_bad=skip_bad, check_images=not no_image_check, layout=layout)
     if out:

@@ -293,26 +293,6 @@ def cross_area_cities(root) -> dict:
     return out
 
 
-def write_ground_truth(split: Split, out) -> Path:
-    """One row per panorama: ``query_id,pano,positive,gt_x,gt_y,lat,lon,meters_per_pixel``
-    (``slicecli inspect``; the same columns for every layout, m/px per query)."""
-    import csv
-    import io
-
-    from slicecli.atomic import atomic_open
-    from slicecli.formats import float_text
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["query_id", "pano", "positive", "gt_x", "gt_y", "lat", "lon", "meters_per_pixel"])
-    for q in split.queries:
-        w.writerow([q.query_id, q.pano, q.positive.name, float_text(q.gt_x), float_text(q.gt_y), float_text(q.lat),
-                    float_text(q.lon), float_text(q.meters_per_pixel or split.info.meters_per_pixel)])
-    with atomic_open(out, "w", encoding="utf-8", newline="") as fh:
-        fh.write(buf.getvalue())
-    return Path(out)
-
-
 def list_tiles(root, city):
     """Every reference tile of a city's ``satellite_list.txt``: ``(ids, paths, centre lat, centre
     lon)`` (deg, from the names)."""

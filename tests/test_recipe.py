@@ -236,7 +236,7 @@ def test_every_file_a_stage_reads_is_in_its_name(tmp_path, monkeypatch, section,
     """A file replaced in place under the same name (same size, other bytes) renames the stage
     that reads it (and the stages fed by it), never the others; unchanged, every stage is
     skipped. The stages' work is stubbed (each writes its output): the names are under test."""
-    import slicecli.localize_images as li
+    import slicecli.localize.stage as li
     import slicecli.report as rep
     import slicecli.retrieval as retrieval
     from slicecli.recipe import Runner

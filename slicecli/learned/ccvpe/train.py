@@ -196,7 +196,7 @@ def validation_set(records, conf: CCVPETrainConf, net):
     from slicecli.datasets import load_depth
     from slicecli.images import read_image
     from slicecli.learned.ccvpe.data import rotated_tiles
-    from slicecli.localize_images import rotation_for
+    from slicecli.localize.conf import rotation_for
     from slicecli.slicing import make_slices, reference_rotation_deg, roll_panorama, scene_positions
 
     sc = conf.slicing()

@@ -122,7 +122,7 @@ def validation_pairs(records, conf: SliceLocTrainConf):
     from slicecli.datasets import load_depth
     from slicecli.estimators import PairInput
     from slicecli.images import read_image
-    from slicecli.localize_images import rotation_for
+    from slicecli.localize.conf import rotation_for
     from slicecli.slicing import SliceConf, roll_panorama, scene_positions
 
     sc = SliceConf(n=conf.slices, window_m=conf.scene_window_m)

@@ -260,7 +260,7 @@ def _localize_streaming(conf: LocalizeConf, slice_poses, out, t0) -> LocalizeSta
     header = _header(path)
     if any(c not in header for c in SLICE_POSE_COLUMNS) or len(set(header)) != len(header):
         raise _Irregular
-    has_ref, has_score = "ref_id" in header, "score" in header
+    has_ref = "ref_id" in header
     sizes = _group_sizes(path, has_ref)
     if (sizes < 3).any():
         raise _Irregular
@@ -271,7 +271,7 @@ def _localize_streaming(conf: LocalizeConf, slice_poses, out, t0) -> LocalizeSta
     def backend_for(n):  # the whole-file rule of osa.estimate's "auto", per slice count
         if conf.backend != "auto":
             return conf.backend
-        return "numba" if total_by_n[n] >= osa.NUMBA_MIN_QUERIES and osa._numba_available() else "numpy"
+        return "numba" if total_by_n[n] >= osa.NUMBA_MIN_QUERIES and osa.numba_available() else "numpy"
 
     cols = ["query_id", "slice", "x", "y", "heading"] + (["ref_id"] if has_ref else [])
     dtypes = {"query_id": str, "ref_id": str, "slice": np.int64, "x": np.float64, "y": np.float64,

@@ -1,7 +1,6 @@
 """`slicecli localize --root --city`: image pairs -> slice poses -> OSA-CVL, journal and resume."""
 
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -10,9 +9,10 @@ import pandas as pd
 import pytest
 
 from _helpers import run_cli
-from slicecli.localize_images import output_paths, read_journal, rotation_for, ImageLocalizeConf
+from slicecli.localize.conf import ImageLocalizeConf, output_paths, rotation_for
+from slicecli.localize.journal import read_journal
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_data" / "vigor_synth"
+SAMPLE = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"
 CITY = "SynthB"
 
 
@@ -70,7 +70,7 @@ def test_bev_end_to_end_outputs(tmp_path, capsys):
 
 
 def test_resume_after_a_torn_write_neither_loses_nor_duplicates(tmp_path, capsys, monkeypatch):
-    import slicecli.localize_images as L
+    import slicecli.localize.stage as L
 
     done = []  # the pairs each run localized (a run that started over would redo all six)
     real = L.process_batch
@@ -248,7 +248,7 @@ def test_outputs_written_in_chunks_from_the_journal_equal_one_chunk(tmp_path, ca
     """The outputs are written from the journal a chunk of pairs at a time (memory bounded by the
     chunk, not the run): chunks of 7 pairs (cutting queries apart) give the bytes of one chunk,
     --filter and --rerank included; the records are not kept in memory between chunks."""
-    import slicecli.localize_images as L
+    import slicecli.localize.outputs as L
 
     ret = tmp_path / "ret.csv"
     assert run_cli(capsys, "retrieve", "--root", city_copy, "--city", CITY, "--encoder", "polar", "--topk", 3,

@@ -79,7 +79,9 @@ class QueryPoses:
 
 
 @dataclass
-class SlicePoses:
+class SlicePosesFile:
+    """What a slice-poses CSV (SPEC 5.2) holds: its queries in file order and the skipped ones."""
+
     queries: list  # list[QueryPoses], in order of first appearance
     skipped: list  # list[str]: one message per skipped query (only with skip_bad)
     path: Path
@@ -97,7 +99,7 @@ def parse_number(value: str, col: str, where: dict) -> float:
     return v
 
 
-def read_slice_poses(path, *, skip_bad: bool = False) -> SlicePoses:
+def read_slice_poses(path, *, skip_bad: bool = False) -> SlicePosesFile:
     """Read a slice-pose CSV (SPEC 5.2): ``query_id,slice,x,y,heading`` [+ ``ref_id``, ``score``].
 
     Every query (with its ``ref_id``, if present) must list slices ``0..n-1`` exactly once,
@@ -173,7 +175,7 @@ def read_slice_poses(path, *, skip_bad: bool = False) -> SlicePoses:
     if not queries:
         raise SlicecliError(f"no usable query ({len(skipped)} skipped; first: {skipped[0]})"
                             if skipped else "no usable query", path=path)
-    return SlicePoses(queries=queries, skipped=skipped, path=path)
+    return SlicePosesFile(queries=queries, skipped=skipped, path=path)
 
 
 def _make_query(qid, rid, items, path, label, has_score):

@@ -139,10 +139,6 @@ def long_modules(mods: dict) -> list:
     return [(m, n) for m, (path, _) in mods.items() if (n := len(path.read_text().splitlines())) > MAX_LINES]
 
 
-# strict: the moment the redesign of issue 19 makes them pass, this marker must go
-LANDING = pytest.mark.xfail(strict=True, reason="issue 19: the redesign has not landed on main yet")
-
-
 @pytest.fixture(scope="module")
 def package():
     mods = modules(PACKAGE)
@@ -154,18 +150,15 @@ def test_no_import_circle(package):
     assert cycles(edges) == []
 
 
-@LANDING
 def test_no_private_name_crosses_a_module(package):
     _, _, private = package
     assert private == []
 
 
-@LANDING
 def test_no_module_over_600_lines(package):
     assert long_modules(package[0]) == []
 
 
-@LANDING
 def test_package_inits_only_re_export(package):
     assert init_code(package[0]) == []
 

@@ -73,7 +73,7 @@ def test_synth_killed_then_rerun_equals_an_uninterrupted_run(tmp_path):
                            if (d / "SynthA" / "satellite").exists() else False),
                           ("second city", lambda d: (d / "SynthB").exists())):
         d = tmp_path / name.replace(" ", "_")
-        killed = kill_when(cli(*SYNTH, "--out", d), lambda: appears(d))
+        killed = kill_when(cli(*SYNTH, "--out", d), lambda: appears(d))  # noqa: B023 (called in this iteration)
         assert killed, f"synth finished before the kill point ({name})"
         assert digest(d) != digest(ref), name  # a partial world is left: the rerun has work to do
         run(cli(*SYNTH, "--out", d))
@@ -126,7 +126,7 @@ def test_run_killed_then_rerun_equals_an_uninterrupted_run(tmp_path):
     for name, appears in (("after retrieval", lambda d: any(d.glob("retrieve-*.stage.json"))),
                           ("inside localization", lambda d: any(d.glob("loc-*.journal.jsonl")))):
         d = tmp_path / name.replace(" ", "_")
-        assert kill_when(cli("run", recipe, "--out", d, *fast), lambda: appears(d)), f"run finished first ({name})"
+        assert kill_when(cli("run", recipe, "--out", d, *fast), lambda: appears(d)), f"run finished first ({name})"  # noqa: B023
         assert not (d / "report.md").exists(), name  # killed before its end
         run(cli("run", recipe, "--out", d, *fast))
         got = digest(d, skip=(".stage.json", ".meta.json", ".png", "metrics.json", "journal"))

@@ -299,7 +299,7 @@ def test_tile_png_and_panorama_jpeg(tmp_path, edit):
         p = tmp_path / name
         cv2.imwrite(str(p), rng.integers(0, 255, (16, 32, 3), dtype=np.uint8))
         p.write_bytes(edit(p.read_bytes()))
-        _check(lambda: read_image(p, "tile"), p)
+        _check(lambda: read_image(p, "tile"), p)  # noqa: B023 (called in this iteration)
 
 
 @settings(max_examples=25, deadline=10000, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -1,5 +1,4 @@
 import json
-import math
 
 import numpy as np
 import pytest
@@ -15,7 +14,7 @@ def test_derived_constants_match_spec():
     k = (Y1 - Y2) / (X1 - X2)
     b = Y1 - k * X1
     assert m.k == pytest.approx(-6.6868e-5, rel=1e-4) and m.k == pytest.approx(k, rel=1e-15)
-    assert m.b == pytest.approx(8.8163e-3, rel=1e-4)
+    assert m.b == pytest.approx(8.8163e-3, rel=1e-4) and m.b == pytest.approx(b, rel=1e-12)
     assert m.x0 == pytest.approx(131.848, abs=1e-3)
     assert m.int0 == pytest.approx(0.498221, abs=1e-6)
 

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import click
 
-from slicecli.commands import execution_options
+from slicecli.commands.options import execution_options
 
 
 @click.command()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from slicecli.commands import layout_option
+from slicecli.commands.options import layout_option
 
 
 @click.command("make-pairs")

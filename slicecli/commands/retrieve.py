@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from slicecli.commands import execution_options, layout_option
+from slicecli.commands.options import execution_options, layout_option
 
 
 def _parse_opts(items):

@@ -194,7 +194,7 @@ def read_split(root, city, split="same_area_test", *, skip_bad: bool = False,
             pano, groups = parse_split_line(text, path=path, line=no)
             panoid, lat, lon = parse_pano_name(pano, path=path, line=no)
             tiles = []
-            for g, (sat, d0, d1) in enumerate(groups):
+            for sat, d0, d1 in groups:
                 tlat, tlon = parse_tile_name(sat, path=path, line=no)
                 d0s, d1s = d0 * info.offset_scale, d1 * info.offset_scale
                 x, y = S / 2 - d1s, S / 2 + d0s

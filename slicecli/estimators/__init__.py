@@ -17,31 +17,7 @@ ones need torch); resolving a name imports that estimator's module only.
 
 from __future__ import annotations
 
-from importlib import import_module
-
-from slicecli.errors import SlicecliError
 from slicecli.estimators.base import Estimator, PairInput, SingleShot, SlicePoses
-
-REGISTRY = {
-    "bev": "slicecli.estimators.bev:BevEstimator",
-    "csv": "slicecli.estimators.csv:CsvEstimator",
-    "oracle": "slicecli.estimators.oracle:OracleEstimator",
-    "ccvpe": "slicecli.learned.ccvpe.estimator:CCVPEEstimator",
-    "slice-loc": "slicecli.learned.sliceloc.estimator:SliceLocEstimator",
-}
-
-
-def estimator_class(name: str) -> type:
-    """The class registered as ``name`` (its module imported now); unknown names are errors."""
-    if name not in REGISTRY:
-        raise SlicecliError(f"unknown estimator {name!r}; known: {', '.join(sorted(REGISTRY))}")
-    module, cls = REGISTRY[name].split(":")
-    return getattr(import_module(module), cls)
-
-
-def get_estimator(name: str, conf: dict | None = None):
-    """The estimator ``name`` built from its ``--estimator-set`` settings ``conf``."""
-    return estimator_class(name)(conf)
-
+from slicecli.estimators.registry import REGISTRY, estimator_class, get_estimator
 
 __all__ = ["Estimator", "PairInput", "SingleShot", "SlicePoses", "REGISTRY", "estimator_class", "get_estimator"]

@@ -76,7 +76,7 @@ def run_osa(queries, conf: LocalizeConf):
     by_n: dict = {}
     for i, q in enumerate(queries):
         by_n.setdefault(len(q.heading), []).append(i)
-    for n, idx in by_n.items():
+    for idx in by_n.values():
         xy = np.stack([queries[i].xy for i in idx])
         hd = np.stack([queries[i].heading for i in idx])
         r = osa.estimate(xy, hd, null=null, tau=conf.tau, heading_from=conf.heading_from,

@@ -78,7 +78,7 @@ def process_batch(state, tasks):
         # a bigger chunk must not sink for one bad pair: run it one by one to find it
         results = [exc] if len(items) == 1 else [_run_one(est, it, conf) for it in items]
     share = (time.perf_counter() - t_est) / len(ready)  # the estimator's time, shared evenly
-    for (k, (item, rec, prep_s)), res in zip(ready, results):
+    for (k, (_, rec, prep_s)), res in zip(ready, results):
         if isinstance(res, SlicecliError):
             out[k] = {"query_id": rec["query_id"], "ref_id": rec["ref_id"], "error": str(res)}
             continue

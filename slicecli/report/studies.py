@@ -12,32 +12,10 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.report.conf import ReportConf, ReportInputs
+from slicecli.datasets import tile_centres
 from slicecli.report.inputs import LOC_USED, ReportData
 from slicecli.report.metrics import accuracy_row, confusion, most_confident
 from slicecli.report.tables import flags, pair_keys, read_table, sidecar
-
-
-def tile_centres_latlon(meta, names):
-    """(lat (N,), lon (N,)) in deg of the centres of the reference tiles ``names`` (N ids): from
-    VIGOR names ``satellite_<lat>_<lon>.png``, or, where ``meta`` (a LOC.meta.json: layout, root,
-    city, tile_size) says the layout is DReSS-D, from each tile's ``tl_pos.txt``. The one place
-    the report depends on the dataset layout."""
-    meta = meta or {}
-    if meta.get("layout") == "dress-d":
-        from slicecli.datasets.dress import tile_geo
-
-        base = Path(meta["root"]) / meta["city"] / "sat_img"
-        S = int(meta["tile_size"])
-        out = []
-        for n in names:
-            lon, lat = tile_geo(base / Path(n).parent / "tl_pos.txt", S).to_lonlat(S / 2.0, S / 2.0)
-            out.append((float(lat), float(lon)))
-        out = np.array(out, float).reshape(-1, 2)
-        return out[:, 0], out[:, 1]
-    from slicecli.datasets.vigor import parse_tile_name
-
-    out = np.array([parse_tile_name(n) for n in names], float).reshape(-1, 2)
-    return out[:, 0], out[:, 1]
 
 
 def _gps(conf: ReportConf, d: ReportData):
@@ -84,7 +62,9 @@ def validation(conf: ReportConf, d: ReportData):
     gt = d.gt.set_index("query_id")
     top = loc[loc["rank"] == 1].copy()
     qids = top["query_id"].to_numpy()
-    tlat, tlon = tile_centres_latlon(d.meta, top["ref_id"])
+    meta = d.meta or {}
+    tlat, tlon = tile_centres(top["ref_id"], meta.get("layout") or "vigor", root=meta.get("root"),
+                              city=meta.get("city"), tile_size=meta.get("tile_size"))
     tile_err = haversine_m(tlat, tlon, gt.loc[qids, "lat"].to_numpy(), gt.loc[qids, "lon"].to_numpy())
     right = top["right"].to_numpy()
     sl_acc = top["lg_nfa"].to_numpy() < conf.tau

@@ -80,7 +80,10 @@ def recall_metrics(rank, rank_hit, n_tiles: int) -> dict:
     rank_hit = np.asarray(rank_hit)
     n = len(rank)
     k1p = one_percent_k(n_tiles)
-    pct = (lambda x: float(100.0 * np.mean(x)) if n else float("nan"))
+
+    def pct(x):
+        return float(100.0 * np.mean(x)) if n else float("nan")
+
     out = {f"R@{k}": pct(rank < k) for k in RECALL_KS}
     out["R@1%"] = pct(rank < k1p)
     out["R@1%_k"] = k1p

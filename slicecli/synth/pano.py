@@ -76,7 +76,7 @@ def _faces(world, cam, radius):
     near_b = ((bb[:, 0] <= cam[0] + radius) & (bb[:, 2] >= cam[0] - radius)
               & (bb[:, 1] <= cam[1] + radius) & (bb[:, 3] >= cam[1] - radius))
     wsel = np.nonzero(near_b[world.wall_bld])[0] if len(world.wall_bld) else np.zeros(0, int)
-    p0, p1 = world.wall_p0[wsel], world.wall_p1[wsel]
+    p0 = world.wall_p0[wsel]
     n = world.wall_normal[wsel]
     front = np.einsum("ij,ij->i", cam - p0, n) > 0  # back faces are always behind a front face
     wsel = wsel[front]

@@ -36,6 +36,7 @@ def test_outputs_match_the_core_and_schema(tmp_path, capsys):
     # the values are the core's
     for qid, n in (("a", 8), ("b", 12), ("c", 6)):
         sub = [r for r in rows if r[0] == qid]
+        assert len(sub) == n  # every slice of the query has its row
         xy = np.array([[float(r[2]), float(r[3])] for r in sub])
         hd = np.array([float(r[4]) for r in sub])
         res = osa.estimate(xy, hd)

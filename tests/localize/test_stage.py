@@ -258,7 +258,7 @@ def test_outputs_written_in_chunks_from_the_journal_equal_one_chunk(tmp_path, ca
     for chunk in (10 ** 6, 7):
         monkeypatch.setattr(L, "WRITE_CHUNK", chunk)
         seen = []
-        monkeypatch.setattr(L, "read_records", lambda fh, index, keys: seen.append(len(keys)) or real(fh, index, keys))
+        monkeypatch.setattr(L, "read_records", lambda fh, index, keys: seen.append(len(keys)) or real(fh, index, keys))  # noqa: B023
         out = tmp_path / f"c{chunk}" / "loc.csv"
         code, _, err = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
                                "--retrieval", ret, "--topk", 3, "--rerank", "--filter", "--out", out, "--no-progress")

@@ -47,7 +47,7 @@ def make_inputs(d: Path, gps=True, poses=True):
                                                      "false" if top1[q] else "true") if gps else ())
             for q, t in POS.items()])
     loc = []
-    for q, r, t, ok, lg, err in CANDS:
+    for q, r, t, _ok, lg, err in CANDS:
         right = POS[q] == t
         loc.append((q, T[t], 0, 0, 0, lg, 3, "0;1;2", "true" if lg < 0 else "false", 0, 0, *GT_XY, 10.0, err,
                     ORI.get(q, 50.0) if right else 90.0, "true" if right else "false", r, 1.0 / r))
@@ -60,7 +60,7 @@ def make_inputs(d: Path, gps=True, poses=True):
              "true" if POS[q] == t else "false") for q, r, t, *_ in CANDS])
     if poses:  # consistent slices around a camera 2 px east of the truth, heading 3 deg off
         rows = []
-        for q, r, t, *_ in CANDS:
+        for q, _r, t, *_ in CANDS:
             cam = (GT_XY[0] + 2.0, GT_XY[1])
             p = consistent_slices(cam, 13.0, 12, np.linspace(20, 60, 12))
             for k in range(12):
@@ -159,23 +159,3 @@ def test_random_validation(tmp_path):
     assert r["split"] == "same_area_train"
     assert (r["PoTN"], r["RoTN"], r["Acc"]) == pytest.approx((200 / 3, 200 / 3, 60.0), abs=1e-3)
     assert r["F1"] == pytest.approx(200 / 3, abs=1e-3)
-
-
-def test_tile_centres_latlon_both_layouts(tmp_path):
-    """The Retrieval/GPS rows' avg_m is measured from these centres: VIGOR parses the tile name,
-    DReSS-D reads each tile's tl_pos.txt (corners 'lon lat') and takes pixel (S/2, S/2)."""
-    from slicecli.report.studies import tile_centres_latlon
-
-    lat, lon = tile_centres_latlon({}, [T["B"], T["D"]])
-    assert lat.tolist() == pytest.approx([LAT["B"], LAT["D"]]) and lon.tolist() == [-74.0, -74.0]
-    S = 100
-    for flag, (tl, br) in {"f1": ((10.0, 50.0), (10.01, 49.99)), "f2": ((-3.0, -20.0), (-2.98, -20.02))}.items():
-        d = tmp_path / "Town" / "sat_img" / flag
-        d.mkdir(parents=True)
-        (d / "tl_pos.txt").write_text(f"{tl[0]} {tl[1]}\n{br[0]} {br[1]}\n")
-    meta = {"layout": "dress-d", "root": str(tmp_path), "city": "Town", "tile_size": S}
-    lat, lon = tile_centres_latlon(meta, ["f2/tile.png", "f1/tile.png", "f2/tile.png"])
-    # pixel centres at integers: pixel S/2 lies (S/2 + 0.5) pixels of (br - tl) / S from the corner
-    assert lon.tolist() == pytest.approx([-3.0 + 50.5 * 0.0002, 10.0 + 50.5 * 0.0001, -3.0 + 50.5 * 0.0002], abs=1e-12)
-    assert lat.tolist() == pytest.approx([-20.0 - 50.5 * 0.0002, 50.0 - 50.5 * 0.0001, -20.0 - 50.5 * 0.0002],
-                                         abs=1e-12)

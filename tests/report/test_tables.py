@@ -50,7 +50,7 @@ def _own_offsets(inp):
     from report.test_studies import CANDS, GT_XY, T
 
     rows, want = [], {}
-    for i, (q, r, t, *_) in enumerate(CANDS):
+    for i, (q, _r, t, *_) in enumerate(CANDS):
         n = 8 if q == "q2" else 12
         p = consistent_slices((GT_XY[0] + 1.0 + i, GT_XY[1]), 13.0 + i, n, np.linspace(20, 60, n))
         want[(q, T[t])] = (1.0 + i, 3.0 + i)

@@ -13,7 +13,10 @@ def test_roof_ground_and_shadow_pixels():
     np.testing.assert_allclose(sun_shadow_vector((180.0, 45.0)), [0.0, -1.0], atol=1e-12)
     S, mpp = 200, 0.25
     img = render_tile(world, (0.0, 0.0), S, mpp, texture=0.0, shadow_strength=0.5).astype(int)
-    px = lambda x, y: img[int(round(S / 2 + y / mpp)), int(round(S / 2 + x / mpp))]
+
+    def px(x, y):
+        return img[int(round(S / 2 + y / mpp)), int(round(S / 2 + x / mpp))]
+
     roof = np.round(world.bld_roof[0]).astype(int)
     np.testing.assert_array_equal(px(5, 0), roof)  # inside the footprint
     np.testing.assert_array_equal(px(2, 3), roof)

@@ -1,0 +1,43 @@
+"""Click options that several commands share."""
+
+
+def layout_option(f):
+    """``--layout vigor|dress-d`` for a command that reads ``--root``: every reader inside the
+    command takes it (default: detected from the folder)."""
+    import functools
+
+    import click
+
+    @click.option("--layout", type=click.Choice(["vigor", "dress-d"]), default=None,
+                  help="Dataset layout of --root [default: detected].")
+    @functools.wraps(f)
+    def wrapper(*args, layout=None, **kw):
+        from slicecli.datasets import forced_layout
+
+        with forced_layout(layout):
+            return f(*args, **kw)
+
+    return wrapper
+
+
+def execution_options(f):
+    """``--executor local|ray``, ``--workers``, ``--ray-address``, ``--gpus-per-worker``
+    (:mod:`slicecli.execution`); the command receives them as one dict ``execution``."""
+    import functools
+
+    import click
+
+    @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                  help="Where the heavy work runs: local processes, or Ray actors (pip install 'slicecli[ray]').")
+    @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+                  help="Worker processes (local) or actors (ray).")
+    @click.option("--ray-address", default=None,
+                  help="ray: join this running cluster (auto | HOST:PORT) [default: start a local Ray for the run].")
+    @click.option("--gpus-per-worker", type=click.FloatRange(min=0), default=0.0, show_default=True,
+                  help="ray: GPUs each actor reserves (fractions share a GPU).")
+    @functools.wraps(f)
+    def wrapper(*args, executor="local", workers=1, ray_address=None, gpus_per_worker=0.0, **kw):
+        return f(*args, execution={"executor": executor, "workers": workers, "ray_address": ray_address,
+                                   "gpus_per_worker": gpus_per_worker}, **kw)
+
+    return wrapper

@@ -21,6 +21,7 @@ import numpy as np
 
 from slicecli.config import check_keys, check_types
 from slicecli.errors import SlicecliError
+from slicecli.execution import STAGE_SETTINGS, ExecConf
 from slicecli.retrieval.outputs import write_outputs
 
 #: Budget of the one (chunk, n_tiles) float32 score buffer when ``chunk = 0`` (auto).
@@ -45,9 +46,9 @@ class RetrieveConf:
     gps_radius_m:  gating radius (m); gps_mode: reject | restrict (see slicecli.retrieval.gps)
     skip_bad:      skip (and count) bad split lines instead of stopping
     progress:      rich progress bars on stderr while encoding
-    executor:      where images are encoded: local | ray (slicecli.execution); workers: processes
-                   or actors (1 with local: this process); ray_address: a Ray cluster to join
-                   (None: start one); gpus_per_worker: GPUs per actor
+    execution:     where images are encoded (:class:`slicecli.execution.ExecConf`); in a flat
+                   dict (recipe, CLI) its stage settings ``executor``, ``workers``, ``ray_address``,
+                   ``gpus_per_worker`` (:data:`slicecli.execution.STAGE_SETTINGS`)
     """
 
     encoder: str = "polar"
@@ -66,17 +67,19 @@ class RetrieveConf:
     gps_mode: str = "reject"
     skip_bad: bool = False
     progress: bool = True
-    executor: str = "local"
-    workers: int = 1
-    ray_address: str | None = None
-    gpus_per_worker: float = 0.0
+    execution: ExecConf = field(default_factory=ExecConf)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "RetrieveConf":
-        d = check_keys(cls, d, "retrieve")
+        d = check_keys(cls, d, "retrieve", extra=STAGE_SETTINGS)
         if d.get("weights") == "":
             d["weights"] = None
-        conf = cls(**d)
+        ex = d.pop("execution", None)
+        flat = {k: d.pop(k) for k in STAGE_SETTINGS if k in d}
+        if ex is not None and flat:
+            raise SlicecliError(f"retrieve: give execution or {', '.join(flat)}, not both")
+        ex = ex if isinstance(ex, ExecConf) else ExecConf.from_dict(ex) if ex else ExecConf.from_stage_settings(flat)
+        conf = cls(**d, execution=ex)
         check_types(conf, "retrieve")
         conf.check()
         return conf
@@ -102,13 +105,6 @@ class RetrieveConf:
             raise SlicecliError(f"gps_noise_m must be a number >= 0, got {self.gps_noise_m}")
         if self.gps_csv and self.gps_noise_m is not None:
             raise SlicecliError("give either a GPS CSV or --gps-noise-m (simulated fixes), not both")
-        self.execution()
-
-    def execution(self):
-        from slicecli.execution import ExecConf
-
-        return ExecConf(executor=self.executor, workers=self.workers, address=self.ray_address,
-                        gpus_per_worker=self.gpus_per_worker)
 
     @property
     def uses_gps(self) -> bool:
@@ -197,7 +193,7 @@ def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
     enc = make_encoder(conf.encoder, weights=conf.weights, context=ctx, options=conf.encoder_opts,
                        progress=conf.progress)
     fp = enc.fingerprint()
-    ex = conf.execution()
+    ex = conf.execution
     ex_stats = {"executor": ex.executor, "workers": ex.workers}
     # the precomputed "encoder" only reads arrays: nothing to spread over workers
     parallel = conf.encoder != "precomputed" and (ex.executor != "local" or ex.workers > 1)

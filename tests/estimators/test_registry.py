@@ -13,7 +13,8 @@ def test_importing_the_registry_imports_no_estimator():
     code = ("import sys, slicecli.estimators as e; "
             "print(sorted(m for m in sys.modules if m.startswith(('slicecli.learned', 'slicecli.estimators.', 'torch'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert out.strip() == "['slicecli.estimators.base']"
+    # the protocol and the registry's names, and no estimator module, learned code or torch
+    assert out.strip() == "['slicecli.estimators.base', 'slicecli.estimators.registry']"
 
 
 @pytest.mark.parametrize("name", ["bev", "csv", "oracle"])

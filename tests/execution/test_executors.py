@@ -84,12 +84,10 @@ def test_the_execution_table_reaches_both_heavy_stages_and_not_the_stage_names(t
     r.check()
     lc, _ = r._localize_conf()
     rc = r._retrieve_conf()
-    # localize nests its ExecConf; retrieval (slicecli.retrieval) still copies the four fields
-    assert lc.execution == ExecConf("ray", 3, "auto", 0.5)
+    # both stages nest an ExecConf; localize's flat settings name it as the recipe does
+    assert lc.execution == ExecConf("ray", 3, "auto", 0.5) and rc.execution == ExecConf("ray", 3, "auto", 0.5)
     assert {k: lc.to_dict()[k] for k in ("executor", "workers", "ray_address", "gpus_per_worker")} == \
         {"executor": "ray", "workers": 3, "ray_address": "auto", "gpus_per_worker": 0.5}
-    assert (rc.executor, rc.workers, rc.ray_address, rc.gpus_per_worker) == ("ray", 3, "auto", 0.5)
-    assert rc.execution() == ExecConf("ray", 3, "auto", 0.5)
     from slicecli.recipe import NOT_IN_NAMES
 
     assert {"executor", "workers", "ray_address", "gpus_per_worker"} <= set(NOT_IN_NAMES)
@@ -156,7 +154,8 @@ def test_local_retrieval_in_several_chunks_on_two_workers_writes_the_one_process
     a, b = tmp_path / "a" / "RET.csv", tmp_path / "b" / "RET.csv"
     retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False), root, "SynthB", "same_area_test", a)
     seen = record_workers(monkeypatch, tmp_path / "barrier")
-    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, workers=2), root, "SynthB", "same_area_test", b)
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, execution=ExecConf(workers=2)), root, "SynthB",
+                  "same_area_test", b)
     assert len(seen) == 9 + 1  # tiles then queries, every chunk once
     assert sorted(i for i, _ in seen[:9]) == list(range(9)) and [i for i, _ in seen[9:]] == [0]
     pids = {p for _, p in seen[:9]}  # (each kind gets its own pool)

@@ -16,6 +16,7 @@ import pytest
 import ray
 
 from slicecli.errors import SlicecliError
+from slicecli.execution import ExecConf
 from slicecli.localize import ImageLocalizeConf, index_journal, output_paths, run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -100,7 +101,7 @@ def test_retrieve_on_ray_ranks_as_local(ray_session, tmp_path):
 
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
     retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False), SAMPLE, CITY, "same_area_test", a)
-    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, executor="ray", workers=2), SAMPLE, CITY,
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, execution=ExecConf("ray", 2)), SAMPLE, CITY,
                   "same_area_test", b)
     assert a.read_bytes() == b.read_bytes()
     assert Path(str(a)[:-4] + ".queries.csv").read_bytes() == Path(str(b)[:-4] + ".queries.csv").read_bytes()
@@ -119,7 +120,7 @@ def test_retrieve_on_ray_in_several_chunks_uses_both_actors(ray_session, tmp_pat
     a, b = tmp_path / "a" / "RET.csv", tmp_path / "b" / "RET.csv"
     retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False), SAMPLE, CITY, "same_area_test", a)
     seen = record_workers(monkeypatch, tmp_path / "barrier", by_value=True)
-    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, executor="ray", workers=2), SAMPLE, CITY,
+    retrieve_main(RetrieveConf(encoder="polar", topk=5, progress=False, execution=ExecConf("ray", 2)), SAMPLE, CITY,
                   "same_area_test", b)
     assert sorted(i for i, _ in seen[:9]) == list(range(9)) and [i for i, _ in seen[9:]] == [0]
     pids = {p for _, p in seen[:9]}

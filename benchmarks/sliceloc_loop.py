@@ -1,5 +1,6 @@
-"""A literal loop form of the Slice-Loc forward (the baseline of bench_sliceloc.py and the
-independent transcription the tests compare :class:`slicecli.learned.sliceloc.model.SliceLocNet` with).
+"""A literal loop form of the Slice-Loc forward: the baseline bench_sliceloc.py times
+:class:`slicecli.learned.sliceloc.model.SliceLocNet` against. (The tests compare the network with
+stored outputs of the public code instead: tests/learned/sliceloc/data/README.md.)
 
 Same modules and weights as the network; only the two batched steps are written out as the
 public model describes them: the 2048-d aerial descriptor of each of the 8 x 8 cells one cell at

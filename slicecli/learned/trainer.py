@@ -164,6 +164,18 @@ class TrainingFamily:
         raise NotImplementedError
 
 
+class PanoramaFamily(TrainingFamily):
+    """A family whose steps are batches of ``conf.batch_panos`` training panoramas, each with its
+    orientation noise, drawn by :func:`panorama_epoch` (both slice families)."""
+
+    def steps_per_epoch(self, records) -> int:
+        return math.ceil(len(records) / self.conf.batch_panos)
+
+    def epoch_steps(self, records, epoch: int) -> list:
+        c = self.conf
+        return panorama_epoch(c.seed, epoch, len(records), c.batch_panos, c.rotation_noise)
+
+
 def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=None, start_epoch: int = 0,
           threads=None, device: str = "cpu", progress: bool = True, console=None) -> dict:
     """Run ``family`` (see the module doc); returns the last epoch's metrics. ``ckpt``: the

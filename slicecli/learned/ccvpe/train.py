@@ -41,7 +41,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.learned.runtime import resolve_device
-from slicecli.learned.trainer import TrainingFamily, n_parameters, panorama_epoch, slice_line, slice_metrics, train
+from slicecli.learned.trainer import PanoramaFamily, n_parameters, slice_line, slice_metrics, train
 
 
 @dataclass
@@ -246,7 +246,7 @@ def evaluate(model, vset, net, device="cpu") -> dict:
 
 
 # --------------------------------------------------------------------------------------------
-class CCVPEFamily(TrainingFamily):
+class CCVPEFamily(PanoramaFamily):
     """The CCVPE family on :func:`slicecli.learned.trainer.train`: AdamW with a cosine learning
     rate per epoch; a step sees the slices (or the whole panorama) of ``batch_panos`` panoramas."""
 
@@ -274,13 +274,6 @@ class CCVPEFamily(TrainingFamily):
 
     def validation_set(self, records):
         return validation_set(records, self.conf, self.net)
-
-    def steps_per_epoch(self, records):
-        return math.ceil(len(records) / self.conf.batch_panos)
-
-    def epoch_steps(self, records, epoch):
-        c = self.conf
-        return panorama_epoch(c.seed, epoch, len(records), c.batch_panos, c.rotation_noise)
 
     def step(self, model, optimizer, records, step, device):
         from slicecli.learned.ccvpe.data import panorama_sample, slice_samples

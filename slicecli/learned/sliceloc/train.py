@@ -28,7 +28,6 @@ the whole step on the NaN it makes). Validation: the estimator's own inference p
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -39,7 +38,7 @@ from slicecli.errors import SlicecliError
 from slicecli.learned.runtime import resolve_device
 from slicecli.learned.sliceloc.data import sliceloc_samples
 from slicecli.learned.sliceloc.model import WHAT
-from slicecli.learned.trainer import TrainingFamily, n_parameters, panorama_epoch, slice_line, slice_metrics, train
+from slicecli.learned.trainer import PanoramaFamily, n_parameters, slice_line, slice_metrics, train
 
 
 @dataclass
@@ -170,7 +169,7 @@ def _batch(samples, device, dtype):
             torch.from_numpy(cat["ori"]).to(device, dtype))
 
 
-class SliceLocFamily(TrainingFamily):
+class SliceLocFamily(PanoramaFamily):
     """The Slice-Loc family on :func:`slicecli.learned.trainer.train`: Adam, the learning rate
     times ``lr_decay`` per epoch; a step sees the in-frame slices of ``batch_panos`` panoramas
     (none: no step). ``init``: a Slice-Loc checkpoint to start from (loaded strictly unless
@@ -207,13 +206,6 @@ class SliceLocFamily(TrainingFamily):
 
     def validation_set(self, records):
         return validation_pairs(records, self.conf)
-
-    def steps_per_epoch(self, records):
-        return math.ceil(len(records) / self.conf.batch_panos)
-
-    def epoch_steps(self, records, epoch):
-        c = self.conf
-        return panorama_epoch(c.seed, epoch, len(records), c.batch_panos, c.rotation_noise)
 
     def step(self, model, optimizer, records, step, device):
         samples = [sliceloc_samples(records[i], self.conf, rotation=rot, rng=r) for i, rot, r in step]

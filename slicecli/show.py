@@ -72,10 +72,9 @@ def main(conf, loc, query, out, ref=None) -> Path:
     q = next((qq for qq in sp.queries if qq.query_id == query), None)
     if tile is None or q is None:
         raise SlicecliError(f"cannot find the tile or panorama of query {query} under {root / city}")
-    if any(q.tile_shift):  # DReSS-D: the poses live in the shifted tile the estimator saw
-        from slicecli.datasets.dress import shift_tile
+    from slicecli.datasets import evaluated_tile
 
-        tile = shift_tile(tile, *q.tile_shift)
+    tile = evaluated_tile(tile, q.tile_shift)  # the poses live in the tile the estimator saw
     pano = read_image(q.pano_path, "panorama")
     pano, _ = roll_panorama(pano, rotation_for(query, settings, q.o_rand))
     sc = settings.slicing

@@ -11,8 +11,9 @@ forced), and every stage gets the same :class:`slicecli.datasets.types.Split`.
 (``--layout`` on ``inspect`` and ``localize`` sets it).
 """
 
+from slicecli.datasets.types import evaluated_tile
 from slicecli.datasets.layouts import (LAYOUTS, check_layout, detect_layout, forced_layout, get_layout, load_depth,
                                        read_split, tile_centres, tile_ids, write_ground_truth)
 
-__all__ = ["LAYOUTS", "check_layout", "detect_layout", "forced_layout", "get_layout", "load_depth", "read_split",
+__all__ = ["LAYOUTS", "check_layout", "detect_layout", "evaluated_tile", "forced_layout", "get_layout", "load_depth", "read_split",
            "tile_centres", "tile_ids", "write_ground_truth"]

@@ -319,16 +319,6 @@ def list_tiles(root, city):
     return ids, paths, np.array(lat), np.array(lon)
 
 
-def shift_tile(tile, sx: float, sy: float):
-    """The public evaluation's translation of a tile by ``(sx, sy)`` px (PIL affine, bilinear, the
-    uncovered border black): a point at ``p`` moves to ``p + (sx, sy)``. tile: (S, S, 3) uint8 BGR."""
-    from PIL import Image
-
-    img = Image.fromarray(np.ascontiguousarray(tile[..., ::-1]))
-    img = img.transform(img.size, Image.AFFINE, (1, 0, -float(sx), 0, 1, -float(sy)), resample=Image.BILINEAR)
-    return np.ascontiguousarray(np.asarray(img)[..., ::-1])
-
-
 def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: float, rand: float, n: int = 12,
                     fov: float = 90.0, pitch: float = 30.0, size: int = 512) -> np.ndarray:
     """Per-slice scene points (raw-tile px, the public slice order) as the public preprocessing's

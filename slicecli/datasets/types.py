@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from slicecli.errors import SlicecliError
 
 
@@ -138,3 +140,19 @@ def read_lines(path: Path) -> list:
         line = data[: exc.start].count(b"\n") + 1
         raise SlicecliError("not UTF-8 text", path=path, line=line) from None
     return text.splitlines()  # handles CRLF, LF and a missing final newline
+
+
+def shift_tile(tile, sx: float, sy: float):
+    """The public evaluation's translation of a tile by ``(sx, sy)`` px (PIL affine, bilinear, the
+    uncovered border black): a point at ``p`` moves to ``p + (sx, sy)``. tile: (S, S, 3) uint8 BGR."""
+    from PIL import Image
+
+    img = Image.fromarray(np.ascontiguousarray(tile[..., ::-1]))
+    img = img.transform(img.size, Image.AFFINE, (1, 0, -float(sx), 0, 1, -float(sy)), resample=Image.BILINEAR)
+    return np.ascontiguousarray(np.asarray(img)[..., ::-1])
+
+
+def evaluated_tile(tile, tile_shift):
+    """The tile as the estimator sees it for a query: shifted by the query's ``tile_shift`` (px;
+    DReSS-D's evaluation protocol, :func:`shift_tile`), unchanged where it is zero (VIGOR)."""
+    return shift_tile(tile, *tile_shift) if any(tile_shift or ()) else tile

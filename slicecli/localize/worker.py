@@ -119,10 +119,9 @@ def _prepare(task, conf, est, info):
         tile = _read_image(Path(task["tile_path"]), "tile")
         if tile.shape[0] != S or tile.shape[1] != S:
             raise SlicecliError(f"tile is {tile.shape[1]} x {tile.shape[0]} px, expected {S} x {S}", path=task["tile_path"])
-        if any(task.get("tile_shift") or ()):
-            from slicecli.datasets.dress import shift_tile
+        from slicecli.datasets import evaluated_tile
 
-            tile = shift_tile(tile, *task["tile_shift"])
+        tile = evaluated_tile(tile, task.get("tile_shift"))
     truth = {"x": task["gt_x"], "y": task["gt_y"], "heading": heading, "tile_size": S}
     scene = None
     if task.get("depth_path"):

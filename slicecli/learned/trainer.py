@@ -1,8 +1,9 @@
-"""The one training loop of the learned models (``slicecli train slice``, both families).
+"""The one training loop of the learned models (``slicecli train slice``, both slice families,
+and ``slicecli train retrieval``).
 
-:func:`train` runs a :class:`TrainingFamily` (what a model family brings: its network, optimiser,
-learning-rate schedule, per-epoch steps, one optimisation step, validation and the epoch's
-report) through the shared skeleton:
+:func:`train` runs a :class:`TrainingFamily` (what a model family brings: its data, network,
+optimiser, learning-rate schedule, per-epoch steps, one optimisation step, validation, the
+checkpoint's config and the epoch's report) through the shared skeleton:
 
 1. seeded and deterministic (:func:`set_deterministic`: ``torch.manual_seed(seed)`` before the
    network is built; bitwise reproducible on the CPU);
@@ -10,11 +11,14 @@ report) through the shared skeleton:
    :func:`slicecli.learned.records.training_records`);
 3. the family's network and optimiser; on ``resume`` the checkpoint's weights (strict check),
    optimiser state (a stripped checkpoint: a fresh optimiser) and history;
-4. per epoch ``e``: the family's learning rate, its steps for ``e`` (:meth:`TrainingFamily.epoch_steps`:
+4. per epoch ``e``: the family's learning rate (once per epoch, or before every step with
+   :attr:`TrainingFamily.lr_per_step`), its steps for ``e`` (:meth:`TrainingFamily.epoch_steps`:
    for the slice families :func:`panorama_epoch`, one RNG ``(seed, e)`` for the panorama order
    and orientation noise and one ``(seed, e, i)`` per panorama ``i``, so a resumed run equals an
-   uninterrupted one), the progress bar, the mean of the step terms, the validation hook, and
-   :func:`end_epoch` (history, atomic checkpoint, one line per epoch).
+   uninterrupted one), the progress bar, the epoch's training metrics from the step terms
+   (:meth:`TrainingFamily.train_metrics`; by default their means), the validation hook, and
+   :func:`end_epoch` (history, atomic checkpoint with :meth:`TrainingFamily.checkpoint_config`,
+   one line per epoch).
 """
 
 from __future__ import annotations
@@ -102,20 +106,23 @@ def slice_line(epoch: int, epochs: int, train_m: dict, val_m: dict, what: str = 
 class TrainingFamily:
     """What a model family brings to :func:`train` (subclass it).
 
-    ``conf``: its training settings (a dataclass with ``seed`` and ``epochs``, stored as
-    ``config["train"]``; ``limit`` and ``val_limit`` for the default :meth:`load_records`);
-    ``what``: the network's name in state-dict errors; ``bar_mean``: the progress bar shows the
-    epoch's running mean loss (else the last step's).
+    ``conf``: its training settings (with ``seed`` and ``epochs``; a dataclass stored as
+    ``config["train"]`` by the default :meth:`checkpoint_config`; ``limit`` and ``val_limit`` for
+    the default :meth:`load_records`); ``what``: the network's name in state-dict errors;
+    ``bar_mean``: the progress bar shows the epoch's running mean loss (else the last step's);
+    ``lr_per_step``: :meth:`lr_at` is asked before every step (else once per epoch).
 
-    A trainer with other data and schedules (the retrieval encoder's: per-step learning rate,
-    validation every few epochs) fits the same hooks: :meth:`load_records`, :meth:`epoch_steps`
-    (its batches), :meth:`step` (which may set the step's learning rate), :meth:`evaluate`
-    (``{}`` on epochs without validation) and :meth:`epoch_metrics`.
+    A trainer with other data and schedules (the retrieval encoder's: its own data and
+    validation cities, a per-step learning rate, validation every few epochs, its own config
+    and loss mean) overrides :meth:`load_records`, :meth:`checkpoint_config`, :meth:`lr_at`
+    with ``lr_per_step``, :meth:`evaluate` (``{}`` on epochs without validation) and
+    :meth:`train_metrics`.
     """
 
     conf = None
     what = "network"
     bar_mean = False
+    lr_per_step = False
 
     def load_records(self, root, cities, split, val_split):
         """``(train records, validation records)``: the panoramas of the splits (first ``limit``
@@ -130,6 +137,15 @@ class TrainingFamily:
         """Extra ``config["data"]`` entries (after the records' counts)."""
         return {}
 
+    def checkpoint_config(self, root, cities: list, split, val_split, records, vset) -> dict:
+        """The checkpoints' ``config``: by default ``model`` (:meth:`model_config`), ``train``
+        (``conf`` as a dict) and ``data`` (the arguments of :func:`train`, the training records'
+        and validation set's sizes, :meth:`data_config`). A family whose checkpoints have
+        another layout builds its own."""
+        return {"model": self.model_config(), "train": asdict(self.conf),
+                "data": {"root": str(root), "cities": cities, "split": split, "val_split": val_split,
+                         "panoramas": len(records), "val_panoramas": len(vset), **self.data_config()}}
+
     def build_model(self, device):
         """The network on ``device`` (built after the seed is set: its init draws from it)."""
         raise NotImplementedError
@@ -137,7 +153,9 @@ class TrainingFamily:
     def make_optimizer(self, model):
         raise NotImplementedError
 
-    def lr_at(self, epoch: int) -> float:
+    def lr_at(self, epoch: int, step: int | None = None) -> float:
+        """The learning rate of ``epoch``, set on every parameter group before its first step;
+        with ``lr_per_step`` the one of the epoch's step ``step`` (0, 1, ...), set before it."""
         raise NotImplementedError
 
     def validation_set(self, records) -> list:
@@ -154,6 +172,16 @@ class TrainingFamily:
     def step(self, model, optimizer, records, step, device) -> dict | None:
         """One optimisation step: its loss terms (with ``loss``), or None when it had no samples."""
         raise NotImplementedError
+
+    def train_metrics(self, model, terms: list) -> dict:
+        """The epoch's training metrics from its steps' loss terms (``terms``: one dict per step
+        that had samples, in step order): by default each term's mean (summed in step order;
+        an epoch without any: {})."""
+        sums = {}
+        for t in terms:
+            for k, v in t.items():
+                sums[k] = sums.get(k, 0.0) + v
+        return {k: v / max(len(terms), 1) for k, v in sums.items()}
 
     def evaluate(self, model, vset, device, epoch: int) -> dict:
         """Validation metrics after ``epoch`` ({}: none this epoch)."""
@@ -174,6 +202,12 @@ class PanoramaFamily(TrainingFamily):
     def epoch_steps(self, records, epoch: int) -> list:
         c = self.conf
         return panorama_epoch(c.seed, epoch, len(records), c.batch_panos, c.rotation_noise)
+
+
+def set_lr(optimizer, lr: float):
+    """``lr`` on every parameter group of ``optimizer``."""
+    for gr in optimizer.param_groups:
+        gr["lr"] = lr
 
 
 def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=None, start_epoch: int = 0,
@@ -198,39 +232,38 @@ def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=N
             (console or training_progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
         history = list((ckpt.get("metrics") or {}).get("history", []))
     vset = family.validation_set(vrecords) if vrecords else []
-    config_d = {"model": family.model_config(), "train": asdict(conf),
-                "data": {"root": str(root), "cities": cities, "split": split, "val_split": val_split,
-                         "panoramas": len(records), "val_panoramas": len(vset), **family.data_config()}}
+    config_d = family.checkpoint_config(root, cities, split, val_split, records, vset)
     bar, con = training_progress(progress, console)
-    steps = family.steps_per_epoch(records)
     metrics = (ckpt or {}).get("metrics") or {}
     if start_epoch >= conf.epochs:
         return metrics
+    steps = family.steps_per_epoch(records)
     try:
         if bar:
             bar.start()
             task = bar.add_task("train", total=(conf.epochs - start_epoch) * steps, info="")
         for epoch in range(start_epoch, conf.epochs):
             t0 = time.perf_counter()
-            for gr in optimizer.param_groups:
-                gr["lr"] = family.lr_at(epoch)
-            sums, count = {}, 0
-            for step in family.epoch_steps(records, epoch):
+            if not family.lr_per_step:
+                set_lr(optimizer, family.lr_at(epoch))
+            done, loss_sum = [], 0.0
+            for i, step in enumerate(family.epoch_steps(records, epoch)):
+                if family.lr_per_step:
+                    set_lr(optimizer, family.lr_at(epoch, i))
                 terms = family.step(model, optimizer, records, step, device)
                 if terms is not None:
-                    for k, v in terms.items():
-                        sums[k] = sums.get(k, 0.0) + v
-                    count += 1
+                    done.append(terms)
+                    loss_sum += terms["loss"]
                 if bar:
                     info = f"epoch {epoch + 1}/{conf.epochs}"
-                    if family.bar_mean and count:
-                        info += f" loss {sums['loss'] / count:.3f}"
+                    if family.bar_mean and done:
+                        info += f" loss {loss_sum / len(done):.3f}"
                     elif not family.bar_mean and terms is not None:
                         info += f" loss {terms['loss']:.3f}"
                     bar.update(task, advance=1, info=info)
-            train_m = {k: v / max(count, 1) for k, v in sums.items()}
+            train_m = family.train_metrics(model, done)
             val_m = family.evaluate(model, vset, device, epoch)
-            m, line = family.epoch_metrics(model, epoch, train_m, val_m, time.perf_counter() - t0, count)
+            m, line = family.epoch_metrics(model, epoch, train_m, val_m, time.perf_counter() - t0, len(done))
             metrics = end_epoch(out, model, optimizer, config_d, m, history, line, bar.console if bar else con)
     finally:
         if bar:

@@ -24,10 +24,12 @@ queries against ALL tiles of the city's ``satellite_list.txt`` (also tiles posit
 query), computed by :mod:`slicecli.retrieval.metrics` as ``slicecli retrieve`` does; the same
 numbers on the training queries show over-fitting.
 
-Deterministic on the CPU: seeded init, ``torch.use_deterministic_algorithms(True)``, per-epoch
-RNGs ``(seed, epoch)`` (so ``--resume`` gives the uninterrupted run's result), plain loops.
-A checkpoint (:mod:`slicecli.retrieval.net` describes its format) is written atomically after
-every epoch with config and metrics.
+**Loop.** :class:`RetrievalFamily` runs on the learned models' one training loop
+(:func:`slicecli.learned.trainer.train`: resume, seeded epochs, progress, validation hook,
+checkpoints). Deterministic on the CPU: seeded init, ``torch.use_deterministic_algorithms(True)``,
+per-epoch RNGs ``(seed, epoch)`` (so ``--resume`` gives the uninterrupted run's result), plain
+loops. A checkpoint (:mod:`slicecli.retrieval.net` describes its format) is written atomically
+after every epoch with config and metrics.
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.learned.runtime import imagenet_tensor
-from slicecli.learned.trainer import end_epoch, n_parameters, set_deterministic, training_progress
+from slicecli.learned.trainer import TrainingFamily, n_parameters
+from slicecli.learned.trainer import train as train_loop
 from slicecli.retrieval.imageio import load_images
 from slicecli.retrieval.net import KIND, RetrievalNetConf, embed, make_conf, make_model
 
@@ -287,7 +290,152 @@ def evaluate(model, data: RetrievalData, t_emb=None) -> tuple:
 
 
 # --------------------------------------------------------------------------------------------
-# training
+# training: the retrieval family on the one loop (slicecli.learned.trainer.train)
+
+def check_cities(root: Path, cities) -> None:
+    """Refuses a city without its directory under ``root``."""
+    for city in cities:
+        if not (root / city).is_dir():
+            raise SlicecliError(f"no city directory {city}", path=root)
+
+
+class RetrievalFamily(TrainingFamily):
+    """The retrieval encoder on :func:`slicecli.learned.trainer.train` (its hooks; resume,
+    seeding, progress, checkpoints and the epoch loop are the trainer's).
+
+    Data (:meth:`load_records`): the pre-resized training set and the validation set of
+    ``val_split`` on the training cities, or on ``val_cities`` under ``val_root``. Steps: the
+    seeded index batches of :func:`make_batches`, epoch e's from ``rng(seed, e)``, step s's
+    augmentation from ``rng(seed, e, 1, s)``, so any epoch can be rebuilt without replaying
+    earlier ones (``--resume`` equals the uninterrupted run). Learning rate: :func:`lr_at`
+    before every step, over the steps per epoch that epoch 0's batches fix. Validation every
+    ``val_every`` epochs and after the last; the checkpoint's config is ``kind`` / ``model`` /
+    ``data`` (the format :mod:`slicecli.retrieval.net` reads)."""
+
+    what = "retrieval encoder"
+    lr_per_step = True
+
+    def __init__(self, conf: RetrievalNetConf, *, val_root=None, val_cities=None, progress=True, console=None):
+        self.conf, self.progress, self.console = conf, progress, console
+        self.val_root = Path(val_root) if val_root else None
+        self.val_cities = list(val_cities or [])
+        self.train = self.near = self.first = None
+        self.fit_m = {}
+
+    def load_records(self, root, cities, split, val_split):
+        """``(training RetrievalData, validation RetrievalData or None)``, decoded and resized once
+        (:func:`build_data`; the training and validation sets of one city share its tiles). The
+        cities are checked and the network built once (a non-runnable config is refused before
+        minutes of image decoding)."""
+        conf, progress = self.conf, self.progress
+        root = Path(root)
+        val_root = self.val_root or root
+        check_cities(root, cities)
+        check_cities(val_root, self.val_cities)
+        make_model(conf)
+        t_load = time.perf_counter()
+        cache = {}
+        self.train = build_data(root, cities, split, conf, limit=conf.limit, tile_cache=cache, progress=progress)
+        val = None
+        if val_split and str(val_split).lower() != "none":
+            if self.val_cities:
+                val = build_data(val_root, self.val_cities, val_split, conf, limit=conf.val_limit, progress=progress)
+            else:
+                val = build_data(root, cities, val_split, conf, limit=conf.val_limit, tile_cache=cache,
+                                 progress=progress)
+        self.console.print(f"loaded {len(self.train.panos)} training panoramas, {len(val.panos) if val else 0} "
+                           f"validation panoramas, {self.train.n_tiles} tiles in {time.perf_counter() - t_load:.0f} s")
+        return self.train, val
+
+    def checkpoint_config(self, root, cities, split, val_split, records, vset):
+        """``kind`` (:data:`~slicecli.retrieval.net.KIND`), ``model`` (the whole conf, training
+        settings included) and ``data`` (with the validation cities when they are others)."""
+        val_cities = self.val_cities
+        return {"kind": KIND, "model": self.conf.to_dict(),
+                "data": {"root": str(Path(root)), "cities": list(cities), "split": split, "val_split": val_split,
+                         **({"val_root": str(self.val_root or Path(root)), "val_cities": val_cities}
+                            if val_cities else {}),
+                         "panoramas": len(records.panos), "val_panoramas": len(vset.panos) if vset else 0,
+                         "tiles": int(records.n_tiles)}}
+
+    def build_model(self, device):
+        """The encoder, seeded anew (``torch.manual_seed(seed)``: :meth:`load_records` built one)."""
+        import torch
+
+        torch.manual_seed(int(self.conf.seed))
+        return make_model(self.conf)
+
+    def make_optimizer(self, model):
+        import torch
+
+        return torch.optim.AdamW(model.parameters(), lr=self.conf.lr, weight_decay=self.conf.weight_decay)
+
+    def validation_set(self, records):
+        """The validation :class:`RetrievalData` itself."""
+        return records
+
+    def _batches(self, records, epoch: int) -> list:
+        return make_batches(len(records.panos), self.conf.batch_size,
+                            np.random.default_rng([int(self.conf.seed), epoch]), positives=records.positive,
+                            near=self.near)
+
+    def steps_per_epoch(self, records) -> int:
+        """The number of epoch 0's batches (its RNG is ``(seed, 0)``): the schedule's steps per epoch.
+        Computes the GPS neighbours once (with ``gps_sampling``)."""
+        if self.first is None:
+            c = self.conf
+            self.near = gps_neighbours(records.xy, c.gps_neighbours) if c.gps_sampling and c.gps_neighbours > 0 else None
+            self.first = self._batches(records, 0)
+        return len(self.first)
+
+    def lr_at(self, epoch, step=None):
+        """:func:`lr_at` of the run's step ``epoch * steps per epoch + step``."""
+        n = len(self.first)
+        return lr_at(self.conf, epoch * n + step, n)
+
+    def epoch_steps(self, records, epoch):
+        """``(epoch, s, query indices)`` per step ``s`` of ``epoch``."""
+        batches = self.first if epoch == 0 else self._batches(records, epoch)
+        return [(epoch, s, idx) for s, idx in enumerate(batches)]
+
+    def step(self, model, optimizer, records, step, device):
+        """Augmentation (``rng(seed, epoch, 1, s)``) and one AdamW step: ``{"loss": loss}``."""
+        epoch, s, idx = step
+        conf = self.conf
+        arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
+        pairs = [augment_pair(records.panos[i], records.tiles[records.positive[i]], conf, arng) for i in idx]
+        return {"loss": train_step(model, optimizer, np.stack([p for p, _ in pairs]),
+                                   np.stack([t for _, t in pairs]), conf)}
+
+    def train_metrics(self, model, terms):
+        """``loss`` (``np.mean`` of the steps' losses), ``steps`` and the temperature's inverse ``logit_scale``."""
+        losses = [t["loss"] for t in terms]
+        return {"loss": float(np.mean(losses)) if losses else float("nan"), "steps": len(losses),
+                "logit_scale": float(model.logit_scale.detach().exp())}
+
+    def evaluate(self, model, vset, device, epoch):
+        """R@k of the validation set every ``val_every`` epochs and after the last (else, or
+        without a validation set, {}); the same of the training set (``fit_limit`` queries) are
+        kept in ``fit_m`` for :meth:`epoch_metrics`."""
+        conf, train = self.conf, self.train
+        self.fit_m = {}
+        if not vset or not ((epoch + 1) % conf.val_every == 0 or epoch + 1 == conf.epochs):
+            return {}
+        val_m, t_emb = evaluate(model, vset)
+        self.fit_m, _ = evaluate(model, fit_subset(train, conf.fit_limit), t_emb if train.tiles is vset.tiles else None)
+        return val_m
+
+    def epoch_metrics(self, model, epoch, train_m, val_m, seconds, steps):
+        fit_m, conf = self.fit_m, self.conf
+        metrics = {"epoch": epoch, "train": {**train_m, **{f"fit_{k}": v for k, v in fit_m.items()}},
+                   "val": val_m, "seconds": seconds, "parameters": n_parameters(model)}
+        line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"
+        if val_m:
+            line += (f"; val R@1 {val_m['R@1']:.2f} R@5 {val_m['R@5']:.2f} R@10 {val_m['R@10']:.2f} "
+                     f"R@1% {val_m['R@1%']:.2f} (of {val_m['tiles']} tiles); train R@1 {fit_m['R@1']:.2f} "
+                     f"R@1% {fit_m['R@1%']:.2f}")
+        return metrics, line
+
 
 def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resume=False, threads=None,
          progress=True, console=None, val_root=None, val_cities=None) -> dict:
@@ -297,6 +445,8 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
     those cities under ``val_root`` (default ``root``): a city the model never trains on.
 
     With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
+    from rich.console import Console
+
     from slicecli.learned.checkpoint import read_checkpoint
 
     sets = dict(sets or {})
@@ -316,146 +466,7 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
     else:
         conf = make_conf(config, sets)
         start_epoch = 0
-    set_deterministic(conf.seed, threads)
-    root = Path(root)
-    val_root = Path(val_root) if val_root else root
-    val_cities = list(val_cities or [])
-    for r, cs in ((root, cities), (val_root, val_cities)):
-        for city in cs:
-            if not (r / city).is_dir():
-                raise SlicecliError(f"no city directory {city}", path=r)
-    make_model(conf)  # refuses a non-runnable config before minutes of image decoding
-    from rich.console import Console
-
     con = console or Console(stderr=True, highlight=False, soft_wrap=True)
-    t_load = time.perf_counter()
-    cache = {}
-    train = build_data(root, cities, split, conf, limit=conf.limit, tile_cache=cache, progress=progress)
-    val = None
-    if val_split and str(val_split).lower() != "none":
-        if val_cities:
-            val = build_data(val_root, val_cities, val_split, conf, limit=conf.val_limit, progress=progress)
-        else:
-            val = build_data(root, cities, val_split, conf, limit=conf.val_limit, tile_cache=cache, progress=progress)
-    con.print(f"loaded {len(train.panos)} training panoramas, {len(val.panos) if val else 0} validation panoramas, "
-              f"{train.n_tiles} tiles in {time.perf_counter() - t_load:.0f} s")
-
-    config_d = {"kind": KIND, "model": conf.to_dict(),
-                "data": {"root": str(root), "cities": list(cities), "split": split, "val_split": val_split,
-                         **({"val_root": str(val_root), "val_cities": val_cities} if val_cities else {}),
-                         "panoramas": len(train.panos), "val_panoramas": len(val.panos) if val else 0,
-                         "tiles": int(train.n_tiles)}}
-    return fit(conf, train, val, out, ckpt=ckpt, start_epoch=start_epoch, config_d=config_d, progress=progress,
-               console=con)
-
-
-class RetrievalEpochs:
-    """What is retrieval-specific in one training run, as the hooks of a plain epoch loop
-    (:func:`fit`; resume, progress and checkpoints stay in the loop, so a shared trainer can
-    drive these hooks unchanged): :meth:`batches` the seeded index batches of an epoch,
-    :meth:`step` one optimiser step -> loss, :meth:`validate` the epoch's R@k,
-    :meth:`line` its one-line summary.
-
-    Seeding: epoch e's batches draw from ``rng(seed, e)``, step s's augmentation from
-    ``rng(seed, e, 1, s)``, so any epoch can be rebuilt without replaying earlier ones
-    (``--resume`` equals the uninterrupted run)."""
-
-    def __init__(self, conf: RetrievalNetConf, model, optimizer, train: RetrievalData, val: RetrievalData | None):
-        self.conf, self.model, self.optimizer, self.train, self.val = conf, model, optimizer, train, val
-        self.near = (gps_neighbours(train.xy, conf.gps_neighbours) if conf.gps_sampling and conf.gps_neighbours > 0
-                     else None)
-        # epoch 0's batches (its RNG is (seed, 0)) fix the steps per epoch of the learning-rate schedule
-        self.first = self._make_batches(0)
-        self.steps = len(self.first)
-
-    def _make_batches(self, epoch: int) -> list:
-        return make_batches(len(self.train.panos), self.conf.batch_size,
-                            np.random.default_rng([int(self.conf.seed), epoch]), positives=self.train.positive,
-                            near=self.near)
-
-    def batches(self, epoch: int) -> list:
-        """Index batches (lists of training query indices) of ``epoch``."""
-        return self.first if epoch == 0 else self._make_batches(epoch)
-
-    def step(self, epoch: int, s: int, idx) -> float:
-        """Step ``s`` of ``epoch`` on the queries ``idx``: schedule, augmentation, one AdamW step; the loss."""
-        conf, train = self.conf, self.train
-        for gr in self.optimizer.param_groups:
-            gr["lr"] = lr_at(conf, epoch * self.steps + s, self.steps)
-        arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
-        pairs = [augment_pair(train.panos[i], train.tiles[train.positive[i]], conf, arng) for i in idx]
-        return train_step(self.model, self.optimizer, np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]),
-                          conf)
-
-    def train_metrics(self, losses: list) -> dict:
-        return {"loss": float(np.mean(losses)) if losses else float("nan"), "steps": len(losses),
-                "logit_scale": float(self.model.logit_scale.detach().exp())}
-
-    def validate(self, epoch: int) -> tuple:
-        """(val metrics, training-set metrics) after ``epoch``: both empty except every
-        ``val_every`` epochs and the last (and only with a validation set)."""
-        conf, train, val = self.conf, self.train, self.val
-        if val is None or not ((epoch + 1) % conf.val_every == 0 or epoch + 1 == conf.epochs):
-            return {}, {}
-        val_m, t_emb = evaluate(self.model, val)
-        fit_m, _ = evaluate(self.model, fit_subset(train, conf.fit_limit), t_emb if train.tiles is val.tiles else None)
-        return val_m, fit_m
-
-    def line(self, epoch: int, train_m: dict, val_m: dict, fit_m: dict) -> str:
-        conf = self.conf
-        line = f"epoch {epoch + 1}/{conf.epochs}: loss {train_m['loss']:.4f}"
-        if val_m:
-            line += (f"; val R@1 {val_m['R@1']:.2f} R@5 {val_m['R@5']:.2f} R@10 {val_m['R@10']:.2f} "
-                     f"R@1% {val_m['R@1%']:.2f} (of {val_m['tiles']} tiles); train R@1 {fit_m['R@1']:.2f} "
-                     f"R@1% {fit_m['R@1%']:.2f}")
-        return line
-
-
-def fit(conf: RetrievalNetConf, train: RetrievalData, val, out, *, ckpt=None, start_epoch=0, config_d=None,
-        progress=True, console=None) -> dict:
-    """The training loop on pre-resized data (:func:`build_data`); a checkpoint every epoch."""
-    import torch
-    from rich.console import Console
-
-    from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict
-
-    con = console or Console(stderr=True, highlight=False, soft_wrap=True)
-    config_d = config_d or {"kind": KIND, "model": conf.to_dict()}
-    torch.manual_seed(int(conf.seed))
-    model = make_model(conf)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
-    history = []
-    if ckpt is not None:
-        load_state_dict_strict(model, extract_state_dict(ckpt, out), out, "retrieval encoder")
-        if ckpt.get("optimizer"):
-            optimizer.load_state_dict(ckpt["optimizer"])
-        else:
-            con.print(f"{out}: no optimizer state, resuming with a fresh optimizer")
-        history = list((ckpt.get("metrics") or {}).get("history", []))
-    metrics = (ckpt or {}).get("metrics") or {}
-    if start_epoch >= conf.epochs:
-        return metrics
-    run = RetrievalEpochs(conf, model, optimizer, train, val)
-    bar, _ = training_progress(progress, con)
-    try:
-        if bar:
-            bar.start()
-            task = bar.add_task("train", total=(conf.epochs - start_epoch) * run.steps, info="")
-        for epoch in range(start_epoch, conf.epochs):
-            t0 = time.perf_counter()
-            losses = []
-            for s, idx in enumerate(run.batches(epoch)):
-                loss = run.step(epoch, s, idx)
-                losses.append(loss)
-                if bar:
-                    bar.update(task, advance=1, info=f"epoch {epoch + 1}/{conf.epochs} loss {loss:.3f}")
-            train_m = run.train_metrics(losses)
-            val_m, fit_m = run.validate(epoch)
-            metrics = {"epoch": epoch, "train": {**train_m, **{f"fit_{k}": v for k, v in fit_m.items()}},
-                       "val": val_m, "seconds": time.perf_counter() - t0, "parameters": n_parameters(model)}
-            line = run.line(epoch, train_m, val_m, fit_m)
-            metrics = end_epoch(out, model, optimizer, config_d, metrics, history, line, bar.console if bar else con)
-    finally:
-        if bar:
-            bar.stop()
-    return metrics
+    family = RetrievalFamily(conf, val_root=val_root, val_cities=val_cities, progress=progress, console=con)
+    return train_loop(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch,
+                      threads=threads, progress=progress, console=con)

@@ -20,7 +20,7 @@ def test_sample_recipe_end_to_end_and_rerun_skips(tmp_path, capsys):
     rdirs = [p for p in out.iterdir() if p.is_dir() and p.name.startswith("report-")]
     assert len(rdirs) == 1
     for f in ("validation.csv", "accuracy.csv", "random_validation.csv", "report.md", "nfa_vs_error.png",
-              "theta_hist.png", "recall.png"):
+              "theta_hist.png", "recall.png", "precision_share.png"):
         assert (rdirs[0] / f).exists(), f
     assert "Slice-Loc rerank@2" in (rdirs[0] / "validation.csv").read_text()
     assert "| method |" in stdout  # the tables are printed

@@ -29,4 +29,4 @@ def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m)
     inputs = ReportInputs(retrieval=retrieval, loc=loc, gt=gt, random_loc=list(random_loc), accuracy_loc=accuracy_loc)
     d = main(conf, inputs, out)
     click.echo(f"wrote {d}/validation.csv, accuracy.csv{', random_validation.csv' if random_loc else ''}, "
-               f"nfa_vs_error.png, theta_hist.png, recall.png, report.md")
+               f"nfa_vs_error.png, theta_hist.png, recall.png, precision_share.png, report.md")

@@ -7,7 +7,7 @@ ground truth of ``slicecli inspect`` and optionally random-reference runs (``mak
 random`` -> ``localize --pairs``). Outputs (all written together and atomically: a failure
 leaves an earlier report untouched):
 
-``validation.csv``  ``method,TP,FP,TN,FN,PoTN,RoTN,F1,Acc,R@1,avg_m`` -- retrieved-reference
+``validation.csv``  ``method,TP,FP,TN,FN,PoTN,RoTN,F1,Acc,R@1,avg_m,SR@1,LS@10m,LS@5m`` -- retrieved-reference
     validation (SPEC 6, paper table "Retrieved Reference Validation"). Positive = the selected
     reference is the query's positive tile. TP = right & accepted, FP = wrong & accepted,
     TN = wrong & rejected, FN = right & rejected; PoTN = TN/(TN+FN), RoTN = TN/(TN+FP),
@@ -26,9 +26,24 @@ leaves an earlier report untouched):
       ``gps_dist_m`` beyond an explicit radius) are dropped *before* the selection; a query with
       no candidate left keeps its rank-1 tile and is rejected.
 
+    * ``oracle@K``: only ``SR@1`` = % of queries whose positive tile is among their top K
+      candidates of LOC.csv; ``oracle-loc@K``: only ``LS@10m`` / ``LS@5m`` = % of queries with
+      some top-K candidate whose ``loc_err_m`` is below 10 / 5 m, accepted or not (lg NFA not
+      looked at). What a perfect selection (and acceptance) could reach; other cells empty.
+
     avg_m: rows with a localization use the estimated camera's error ``loc_err_m``; the
     ``Retrieval`` and ``GPS`` rows (no localization) use the haversine distance from the
     retrieved tile's centre (from its name ``satellite_<lat>_<lon>.png``) to the true camera.
+
+    SR@1, LS@10m, LS@5m (SPEC 6, re-ranking; :func:`~slicecli.report.metrics.query_rates`) are
+    over ALL queries: the denominator is the number of query ids of RET.queries.csv (= the
+    truth's), so a query without a retrieved tile (GPS restrict) or without a LOC.csv candidate
+    counts as a miss, while TP..avg_m stay over the queries with a selection. SR@1 = % whose
+    selected reference is the positive tile, accepted or not (Retrieval, GPS, Slice-Loc,
+    GPS+Slice-Loc: the rank-1 tile, so all four equal the raw R@1 over all queries); LS@X m = %
+    accepted with an error below X m, the error of avg_m (``loc_err_m``: the estimate's world
+    distance to the camera, whatever tile was selected, so a semi-positive localized within X m
+    counts; Retrieval/GPS: the tile-centre distance).
 
 ``random_validation.csv``  ``split,PoTN,RoTN,F1,Acc`` per ``--random-loc`` run (rank-1 rows,
     positive = the LOC file's ``positive`` column, accepted = lg NFA < tau).
@@ -47,7 +62,11 @@ leaves an earlier report untouched):
       heading = their mean (no outlier removal, no filtering). ``Slice-Loc step2``: the robust
       estimate without filtering (= Slice-Loc filtered false; its own row for the ablation table).
 
-Plots: ``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``recall.png``; and
+Plots: ``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``recall.png``,
+``precision_share.png`` (precision = R@1 after filtering against accepted share = accepted / all
+queries, over every threshold of the Slice-Loc row's lg NFA and of a re-ranked row's
+``posterior`` when its selection has one; the row's own threshold marked, oracle@K as the point
+(oracle@K, 100 %)); and
 ``report.md`` with the tables, the plots and the paper's numbers in separate, labelled tables.
 
 Modules: :mod:`~slicecli.report.conf` (ReportConf, ReportInputs), :mod:`~slicecli.report.stage`
@@ -61,12 +80,14 @@ table), :mod:`~slicecli.report.plots`, :mod:`~slicecli.report.markdown` (report.
 """
 
 from slicecli.report.conf import ReportConf, ReportInputs
-from slicecli.report.metrics import (ACCURACY_COLUMNS, LOC_THRESHOLDS_M, NEGATIVE_M, ORI_THRESHOLDS_DEG,
-                                     RANDOM_COLUMNS, VALIDATION_COLUMNS, accuracy_row, confusion, f1,
-                                     most_confident)
+from slicecli.report.metrics import (ACCURACY_COLUMNS, LOC_THRESHOLDS_M, LS_THRESHOLDS_M, NEGATIVE_M,
+                                     ORI_THRESHOLDS_DEG, QUERY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS,
+                                     accuracy_row, confusion, f1, most_confident, oracle_rows, precision_curve,
+                                     query_rates, selection_metrics)
 from slicecli.report.stage import OUTPUTS, main
 from slicecli.report.tables import read_table
 
-__all__ = ["ACCURACY_COLUMNS", "LOC_THRESHOLDS_M", "NEGATIVE_M", "ORI_THRESHOLDS_DEG", "OUTPUTS", "RANDOM_COLUMNS",
-           "VALIDATION_COLUMNS", "ReportConf", "ReportInputs", "accuracy_row", "confusion", "f1", "main",
-           "most_confident", "read_table"]
+__all__ = ["ACCURACY_COLUMNS", "LOC_THRESHOLDS_M", "LS_THRESHOLDS_M", "NEGATIVE_M", "ORI_THRESHOLDS_DEG", "OUTPUTS",
+           "QUERY_COLUMNS", "RANDOM_COLUMNS", "VALIDATION_COLUMNS", "ReportConf", "ReportInputs", "accuracy_row",
+           "confusion", "f1", "main", "most_confident", "oracle_rows", "precision_curve", "query_rates",
+           "read_table", "selection_metrics"]

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from slicecli.report.metrics import RANDOM_COLUMNS, VALIDATION_COLUMNS
+from slicecli.report.metrics import QUERY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS
 from slicecli.report.paper import PAPER_ABLATION, PAPER_RANDOM, PAPER_RETRIEVED
 
 
@@ -59,9 +59,14 @@ def report_md(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=No
                                             if isinstance(retmetrics.get(k), (int, float))) + " (%).")
     md += ["", "## Retrieved-reference validation (ours)", "",
            "Positive = the selected reference is the query's positive tile. Rates in %; `-` = undefined (0/0). "
-           "Avg (m): estimated camera's error for Slice-Loc rows, tile-centre distance for Retrieval/GPS.", "",
+           "Avg (m): estimated camera's error for Slice-Loc rows, tile-centre distance for Retrieval/GPS. "
+           "SR@1, LS@10m, LS@5m: % of all queries (those without a retrieved tile or candidate count as misses) "
+           "whose selected reference is the positive tile (accepted or not) / that are accepted with an error "
+           "below 10 / 5 m (world position, whatever tile: a localized semi-positive counts; Retrieval/GPS: the "
+           "tile centre). oracle@K: the positive is in the top K; oracle-loc@K: some top-K candidate is "
+           "localized within 10 / 5 m, accepted or not.", "",
            md_table(val, VALIDATION_COLUMNS, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1",
-                                               "Avg (m)"]), "",
+                                               "Avg (m)", *QUERY_COLUMNS]), "",
            "### Paper (VIGOR Chicago, Sample4Geo top-1) — not our results", "",
            md_table(PAPER_RETRIEVED, None, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "Acc", "R@1",
                                             "Avg (m)"]), ""]
@@ -84,7 +89,8 @@ def report_md(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=No
            md_table(PAPER_ABLATION, None, ["stage", "loc mean (m)", "loc median (m)", ">10 m (%)", "ori mean (deg)",
                                            "ori median (deg)", ">10 deg (%)", "PoR (%)"]), ""]
     md += ["## Plots", "", "![lg NFA vs localization error](nfa_vs_error.png)", "",
-           "![theta histogram](theta_hist.png)", "", "![recall@k](recall.png)", ""]
+           "![theta histogram](theta_hist.png)", "", "![recall@k](recall.png)", "",
+           "![precision against accepted share](precision_share.png)", ""]
     if notes:
         md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     return "\n".join(md)

@@ -1,5 +1,6 @@
 """The report's figures as PNG bytes, drawn on an Agg canvas (no pyplot state):
-``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``recall.png``."""
+``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``recall.png``,
+``precision_share.png`` (precision against accepted share of the validation rows' selections)."""
 
 from __future__ import annotations
 
@@ -157,4 +158,42 @@ def plot_recall(retq, n_tiles=None) -> bytes:
     a.set_ylim(0, 102)
     a.set_title(f"Retrieval recall@k ({len(r)} queries)")
     a.grid(alpha=0.3)
+    return _png(fig)
+
+
+def plot_precision_share(rows) -> bytes:
+    """PNG bytes of precision (% right among the accepted) against accepted share (% of all
+    queries) for each validation row (dicts of :func:`slicecli.report.studies.validation`) with a
+    ``"_curve"`` (:func:`slicecli.report.metrics.selection_metrics`): one line over the
+    thresholds of its score (lg NFA for top-1 validation, the posterior for a re-ranker's rows),
+    its operating point (the row's own threshold) marked; an ``oracle@K`` row as the point
+    (SR@1, 100 %) with a dotted line at its share: no selection accepts more right ones."""
+    import math
+
+    fig, (a,) = _fig(6.5, 4.2)
+    curves = [r for r in rows if "_curve" in r]
+    colors = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink"]
+    for i, r in enumerate(curves):
+        c, col = r["_curve"], colors[i % len(colors)]
+        what = "lg NFA" if c["score"] == "lg_nfa" else c["score"]
+        a.plot(c["share"], c["precision"], color=col, lw=1.2, label=f"{r['method']} ({what} threshold)")
+        s_, p_ = c["point"]
+        if math.isfinite(s_) and math.isfinite(p_):
+            a.plot(s_, p_, "o", color=col, ms=6)
+            a.annotate(f"{s_:.1f} %, {p_:.1f} %", (s_, p_), textcoords="offset points", xytext=(4, -10),
+                       fontsize=7, color=col)
+    for r in rows:
+        if str(r["method"]).startswith("oracle@") and math.isfinite(r.get("SR@1", math.nan)):
+            a.axvline(r["SR@1"], color="k", lw=0.8, ls=":")
+            a.plot(r["SR@1"], 100.0, "*", color="k", ms=10, label=f"{r['method']}: positive in the top {str(r['method']).split('@', 1)[1]}")
+    if not curves:
+        a.text(0.5, 0.5, "no scores to sweep", ha="center", transform=a.transAxes)
+    a.set_xlim(0, 102)
+    a.set_ylim(0, 104)
+    a.set_xlabel("accepted (% of all queries)")
+    a.set_ylabel("precision: right among accepted (%)")
+    a.set_title("Precision against accepted share")
+    a.grid(alpha=0.3)
+    if a.get_legend_handles_labels()[0]:
+        a.legend(fontsize=7, loc="lower left")
     return _png(fig)

@@ -14,7 +14,7 @@ from slicecli.errors import SlicecliError
 from slicecli.report.conf import ReportConf, ReportInputs
 from slicecli.datasets import tile_centres
 from slicecli.report.inputs import LOC_USED, ReportData
-from slicecli.report.metrics import accuracy_row, confusion, most_confident
+from slicecli.report.metrics import accuracy_row, confusion, most_confident, oracle_rows, selection_metrics
 from slicecli.report.tables import flags, pair_keys, read_table, sidecar
 
 
@@ -51,7 +51,9 @@ def _gps(conf: ReportConf, d: ReportData):
 
 
 def validation(conf: ReportConf, d: ReportData):
-    """Rows of validation.csv (list of dicts) and notes."""
+    """Rows of validation.csv (list of dicts) and notes. Every row's SR@1 / LS columns are over
+    all queries of RET.queries.csv (= the truth's), those without a retrieved tile included; the
+    Slice-Loc row, and a selection with a ``posterior`` column, carry the plot's ``"_curve"``."""
     from slicecli.geo import haversine_m
     from slicecli.rerank import select
 
@@ -59,6 +61,7 @@ def validation(conf: ReportConf, d: ReportData):
 
     notes = []
     loc = d.loc
+    allq = d.retq["query_id"].to_numpy()
     gt = d.gt.set_index("query_id")
     top = loc[loc["rank"] == 1].copy()
     qids = top["query_id"].to_numpy()
@@ -66,9 +69,12 @@ def validation(conf: ReportConf, d: ReportData):
     tlat, tlon = tile_centres(top["ref_id"], meta.get("layout") or "vigor", root=meta.get("root"),
                               city=meta.get("city"), tile_size=meta.get("tile_size"))
     tile_err = haversine_m(tlat, tlon, gt.loc[qids, "lat"].to_numpy(), gt.loc[qids, "lon"].to_numpy())
-    right = top["right"].to_numpy()
     sl_acc = top["lg_nfa"].to_numpy() < conf.tau
-    rows = [{"method": "Retrieval", **confusion(right, np.ones(len(top), bool), tile_err)}]
+
+    def row(method, sel, accepted, **kw):
+        return {"method": method, **selection_metrics(sel, loc, allq, accepted, **kw)}
+
+    rows = [row("Retrieval", top, np.ones(len(top), bool), err_m=tile_err)]
     gps = _gps(conf, d)
     if gps is None:
         notes.append("No GPS information in the retrieval files: GPS rows omitted "
@@ -77,15 +83,15 @@ def validation(conf: ReportConf, d: ReportData):
         top1_rej, per, how = gps
         g_ok = ~pd.Series(top1_rej, dtype=bool).reindex(qids, fill_value=True).to_numpy(bool)
         notes.append(f"GPS rejection: {how}.")
-        rows.append({"method": "GPS", **confusion(right, g_ok, tile_err)})
-    rows.append({"method": "Slice-Loc", **confusion(right, sl_acc, top["loc_err_m"])})
+        rows.append(row("GPS", top, g_ok, err_m=tile_err))
+    rows.append(row("Slice-Loc", top, sl_acc, score="lg_nfa"))
     if gps is not None:
-        rows.append({"method": "GPS+Slice-Loc", **confusion(right, sl_acc & g_ok, top["loc_err_m"])})
+        rows.append(row("GPS+Slice-Loc", top, sl_acc & g_ok))
     K = int(loc["rank"].max())
     if K > 1:
         sel = select(loc, topk=None, rerank=True, tau=conf.tau)
-        rows.append({"method": f"Slice-Loc rerank@{K}",
-                     **confusion(sel["right"], sel["lg_nfa"].to_numpy() < conf.tau, sel["loc_err_m"])})
+        rows.append(row(f"Slice-Loc rerank@{K}", sel, sel["lg_nfa"].to_numpy() < conf.tau,
+                        score="posterior" if "posterior" in sel.columns else None))
         if gps is not None:
             if per is None:
                 notes.append("No per-candidate GPS flag (gps_ok / gps_dist_m in the retrieval CSV): "
@@ -99,10 +105,15 @@ def validation(conf: ReportConf, d: ReportData):
                 has = pd.Index(qids).isin(s2.index)
                 s2 = s2.reindex(qids)
                 # every candidate GPS-rejected: the rank-1 tile, rejected
-                pr = np.where(has, s2["right"].to_numpy(object), top["right"].to_numpy(object)).astype(bool)
-                pe = np.where(has, s2["loc_err_m"].to_numpy(float), top["loc_err_m"].to_numpy(float))
+                pick = pd.DataFrame({"query_id": qids, "ref_id": np.where(has, s2["ref_id"].to_numpy(object),
+                                                                          top["ref_id"].to_numpy(object))})
                 accepted = has & (np.where(has, s2["lg_nfa"].to_numpy(float), np.inf) < conf.tau)
-                rows.append({"method": f"GPS+Slice-Loc rerank@{K}", **confusion(pr, accepted, pe)})
+                rows.append(row(f"GPS+Slice-Loc rerank@{K}", pick, accepted))
+    rows += oracle_rows(loc, allq, K)
+    n_out = len(set(allq) - set(qids))
+    if n_out:
+        notes.append(f"SR@1, LS and oracle columns are over all {len(set(allq))} queries; the {n_out} without a "
+                     "retrieved tile count as misses.")
     return rows, notes
 
 

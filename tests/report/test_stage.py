@@ -64,13 +64,14 @@ def test_end_to_end_sample(tmp_path, capsys):
         assert code == 0, (s[0], e)
     rep = tmp_path / "rep"
     for f in ("validation.csv", "random_validation.csv", "accuracy.csv", "nfa_vs_error.png", "theta_hist.png",
-              "recall.png", "report.md"):
+              "recall.png", "precision_share.png", "report.md"):
         assert (rep / f).stat().st_size > 0, f
     v = pd.read_csv(rep / "validation.csv")
     assert list(v.columns) == VALIDATION_COLUMNS
     assert v["method"].tolist() == ["Retrieval", "GPS", "Slice-Loc", "GPS+Slice-Loc", "Slice-Loc rerank@5",
-                                    "GPS+Slice-Loc rerank@5"]
-    assert (v[["TP", "FP", "TN", "FN"]].sum(axis=1) == 12).all()
+                                    "GPS+Slice-Loc rerank@5", "oracle@5", "oracle-loc@5"]
+    assert (v[["TP", "FP", "TN", "FN"]].iloc[:6].sum(axis=1) == 12).all()
+    assert v[["TP", "FP", "TN", "FN"]].iloc[6:].isna().all().all(), "oracle rows have no confusion counts"
     assert list(pd.read_csv(rep / "accuracy.csv").columns) == ACCURACY_COLUMNS
     r = pd.read_csv(rep / "random_validation.csv")
     assert list(r.columns) == RANDOM_COLUMNS and r["split"].tolist() == ["same_area_test"]

@@ -93,7 +93,7 @@ def test_validation_closed_form(tmp_path):
     assert list(pd.read_csv(out / "validation.csv").columns) == VALIDATION_COLUMNS
     v = _rows(out / "validation.csv")
     assert list(v) == ["Retrieval", "GPS", "Slice-Loc", "GPS+Slice-Loc", "Slice-Loc rerank@2",
-                       "GPS+Slice-Loc rerank@2"]
+                       "GPS+Slice-Loc rerank@2", "oracle@2", "oracle-loc@2"]
     d = {q: float(haversine_m(LAT[t], -74.0, LAT[POS[q]], -74.0)) for q, r, t, *_ in CANDS if r == 1}
     _check(v["Retrieval"], TP=2, FP=2, TN=0, FN=0, PoTN=None, RoTN=0, F1=None, Acc=50, **{"R@1": 50},
            avg_m=np.mean(list(d.values())))
@@ -106,11 +106,34 @@ def test_validation_closed_form(tmp_path):
     # GPS first: q3 has no candidate left -> its rank-1 tile, rejected (TN)
     _check(v["GPS+Slice-Loc rerank@2"], TP=2, FP=0, TN=1, FN=1, PoTN=50, RoTN=100, F1=200 / 3, Acc=75,
            **{"R@1": 100}, avg_m=1.5)
+    # over all 4 queries: SR@1 = right selections, LS = accepted within 10 / 5 m (Retrieval/GPS: the
+    # tile centre, 0 m from the camera on the positive tiles of this table)
+    for m, sr, ls10, ls5 in (("Retrieval", 50, 50, 50), ("GPS", 50, 50, 50), ("Slice-Loc", 50, 25, 25),
+                             ("GPS+Slice-Loc", 50, 25, 25), ("Slice-Loc rerank@2", 75, 50, 50),
+                             ("GPS+Slice-Loc rerank@2", 75, 50, 50)):
+        _check(v[m], **{"SR@1": sr, "LS@10m": ls10, "LS@5m": ls5})
+    # positive in the top 2: q1, q2, q4; a candidate within 10 m: q1 (1 m), q2 (2 m), not q4 (12 m)
+    _check(v["oracle@2"], TP=None, avg_m=None, **{"SR@1": 75, "LS@10m": None, "LS@5m": None})
+    _check(v["oracle-loc@2"], TP=None, **{"R@1": None, "SR@1": None, "LS@10m": 50, "LS@5m": 50})
     md = (out / "report.md").read_text()
     assert "| Retrieval | 2 | 2 | 0 | 0 | - | 0.00 | - |" in md
+    assert "| oracle@2 | - | - | - | - | - | - | - | - | - | - | 75.00 | - | - |" in md
+    assert "![precision against accepted share](precision_share.png)" in md
     assert "Paper (VIGOR Chicago, Sample4Geo top-1) — not our results" in md
-    for f in ("nfa_vs_error.png", "theta_hist.png", "recall.png"):
+    for f in ("nfa_vs_error.png", "theta_hist.png", "recall.png", "precision_share.png"):
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_query_columns_count_queries_without_retrieval(tmp_path):
+    """q3 retrieved nothing (a GPS restrict): it stays in the SR@1 / LS / oracle denominator."""
+    inp = make_inputs(tmp_path / "in")
+    for p in (inp.retrieval, inp.loc):
+        lines = p.read_text().splitlines(keepends=True)
+        p.write_text("".join(ln for ln in lines if not ln.startswith("q3,")))
+    v = _rows(main(ReportConf(), inp, tmp_path / "rep") / "validation.csv")
+    _check(v["Retrieval"], TP=2, FP=1, **{"SR@1": 50, "LS@10m": 50})  # 2 of 4, not 2 of 3
+    _check(v["Slice-Loc rerank@2"], **{"SR@1": 75, "LS@10m": 50})
+    _check(v["oracle@2"], **{"SR@1": 75})
 
 
 def test_gps_radius_override(tmp_path):
@@ -120,7 +143,8 @@ def test_gps_radius_override(tmp_path):
 
 def test_no_gps_rows_without_gps(tmp_path):
     out = main(ReportConf(), make_inputs(tmp_path / "in", gps=False), tmp_path / "rep")
-    assert list(_rows(out / "validation.csv")) == ["Retrieval", "Slice-Loc", "Slice-Loc rerank@2"]
+    assert list(_rows(out / "validation.csv")) == ["Retrieval", "Slice-Loc", "Slice-Loc rerank@2", "oracle@2",
+                                                   "oracle-loc@2"]
     assert "No GPS information" in (out / "report.md").read_text()
 
 

@@ -162,8 +162,13 @@ def plot_recall(retq, n_tiles=None) -> bytes:
 
 
 def plot_precision_share(rows) -> bytes:
-    """PNG bytes of precision (% right among the accepted) against accepted share (% of all
-    queries) for each validation row (dicts of :func:`slicecli.report.studies.validation`) with a
+    """PNG bytes of :func:`precision_share_figure`."""
+    return _png(precision_share_figure(rows))
+
+
+def precision_share_figure(rows):
+    """The matplotlib Figure of precision (% right among the accepted) against accepted share
+    (% of all queries) for each validation row (dicts of :func:`slicecli.report.studies.validation`) with a
     ``"_curve"`` (:func:`slicecli.report.metrics.selection_metrics`): one line over the
     thresholds of its score (lg NFA for top-1 validation, the posterior for a re-ranker's rows),
     its operating point (the row's own threshold) marked; an ``oracle@K`` row as the point
@@ -184,8 +189,9 @@ def plot_precision_share(rows) -> bytes:
                        fontsize=7, color=col)
     for r in rows:
         if str(r["method"]).startswith("oracle@") and math.isfinite(r.get("SR@1", math.nan)):
+            k = str(r["method"]).split("@", 1)[1]
             a.axvline(r["SR@1"], color="k", lw=0.8, ls=":")
-            a.plot(r["SR@1"], 100.0, "*", color="k", ms=10, label=f"{r['method']}: positive in the top {str(r['method']).split('@', 1)[1]}")
+            a.plot(r["SR@1"], 100.0, "*", color="k", ms=10, label=f"{r['method']}: positive in the top {k}")
     if not curves:
         a.text(0.5, 0.5, "no scores to sweep", ha="center", transform=a.transAxes)
     a.set_xlim(0, 102)
@@ -196,4 +202,4 @@ def plot_precision_share(rows) -> bytes:
     a.grid(alpha=0.3)
     if a.get_legend_handles_labels()[0]:
         a.legend(fontsize=7, loc="lower left")
-    return _png(fig)
+    return fig

@@ -12,6 +12,8 @@ from _helpers import consistent_slices
 
 from slicecli.geo import haversine_m
 from slicecli.report import ACCURACY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS, ReportConf, ReportInputs, main
+from slicecli.report.inputs import load_inputs
+from slicecli.report.studies import validation
 
 T = {k: f"satellite_{40 + 0.001 * i:.6f}_-74.000000.png" for i, k in enumerate("ABCDEF")}
 LAT = {k: 40 + 0.001 * i for i, k in enumerate("ABCDEF")}
@@ -130,10 +132,12 @@ def test_query_columns_count_queries_without_retrieval(tmp_path):
     for p in (inp.retrieval, inp.loc):
         lines = p.read_text().splitlines(keepends=True)
         p.write_text("".join(ln for ln in lines if not ln.startswith("q3,")))
-    v = _rows(main(ReportConf(), inp, tmp_path / "rep") / "validation.csv")
+    rows, notes = validation(ReportConf(), load_inputs(inp))  # the rows alone: no plots to draw
+    v = {r["method"]: r for r in rows}
     _check(v["Retrieval"], TP=2, FP=1, **{"SR@1": 50, "LS@10m": 50})  # 2 of 4, not 2 of 3
     _check(v["Slice-Loc rerank@2"], **{"SR@1": 75, "LS@10m": 50})
     _check(v["oracle@2"], **{"SR@1": 75})
+    assert any("the 1 without a retrieved tile count as misses" in n for n in notes)
 
 
 def test_gps_radius_override(tmp_path):

@@ -65,10 +65,10 @@ def main(conf, loc, query, out, ref=None) -> Path:
 
     settings = ImageLocalizeConf.from_dict(meta["settings"])
     root, city = Path(meta["root"]), meta["city"]
-    from slicecli.datasets import read_split
+    from slicecli.datasets import get_layout, read_split
 
-    sp = read_split(root, city, meta["split"], check_images=False)
-    tile = read_image(sp.info.tile_dir / row.ref_id, "tile")
+    sp = read_split(root, city, meta["split"], check_images=False, layout=meta.get("layout"))
+    tile = read_image(get_layout(sp.info.layout).tile_path(sp.info, row.ref_id), "tile")
     q = next((qq for qq in sp.queries if qq.query_id == query), None)
     if tile is None or q is None:
         raise SlicecliError(f"cannot find the tile or panorama of query {query} under {root / city}")

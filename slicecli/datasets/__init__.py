@@ -5,9 +5,10 @@ forced), and every stage gets the same :class:`slicecli.datasets.types.Split`.
 * :mod:`slicecli.datasets.layouts`  detection, the readers by layout, each layout's geometry
 * :mod:`slicecli.datasets.vigor`    the VIGOR layout (real and synthetic)
 * :mod:`slicecli.datasets.dress`    the DReSS-D layout (the Slice-Loc paper's dataset)
+* :mod:`slicecli.datasets.table`    the table layout (any dataset as queries.csv + tiles.csv)
 
-``layout``: ``vigor`` | ``dress-d`` | None (detect: a ``split_slice_loc`` folder or a city with
-``sat_img`` is DReSS-D). The ``SLICECLI_LAYOUT`` environment variable forces it for every command
+``layout``: ``vigor`` | ``dress-d`` | ``table`` | None (detect: a folder holding ``queries.csv``
+is a table dataset; a ``split_slice_loc`` folder or a city with ``sat_img`` is DReSS-D). The ``SLICECLI_LAYOUT`` environment variable forces it for every command
 (``--layout`` on ``inspect`` and ``localize`` sets it).
 """
 

@@ -387,6 +387,15 @@ class DressLayout:
         """The geography of tile ``ref_id`` of the city of ``info`` (its ``tl_pos.txt``)."""
         return tile_geo(info.tile_dir / Path(ref_id).parent / "tl_pos.txt", info.tile_size)
 
+    def tile_path(self, info, ref_id: str) -> Path:
+        """The image of tile ``ref_id`` (``<flag>/satellite.jpg`` under ``sat_img``)."""
+        return info.tile_dir / ref_id
+
+    def pair_meters_per_pixel(self, info, query, ref_id: str):
+        """Metres per pixel of the pair ``(query, ref_id)``: the query's own tile's (the public
+        code's one value per city, here per query)."""
+        return query.meters_per_pixel
+
     def camera_pixel(self, info, query, ref_id: str, tile_path) -> tuple:
         """Camera pixel ``(x, y)`` (px) of ``query`` in tile ``ref_id`` (its own: the split's
         truth; another query's: the camera's lat/lon through that tile's corners, shifted as

@@ -2,8 +2,9 @@
 stage gets the same :class:`slicecli.datasets.types.Split`; the layout's geometry is reached
 through :func:`get_layout`.
 
-``layout``: ``vigor`` | ``dress-d`` | None (detect: a ``split_slice_loc`` folder or a city with
-``sat_img`` is DReSS-D). The ``SLICECLI_LAYOUT`` environment variable forces it for every command
+``layout``: ``vigor`` | ``dress-d`` | ``table`` | None (detect: a folder with ``queries.csv``, or
+holding one, is a table dataset; a ``split_slice_loc`` folder or a city with ``sat_img`` is
+DReSS-D). The ``SLICECLI_LAYOUT`` environment variable forces it for every command
 (``--layout`` on ``inspect`` and ``localize`` sets it).
 """
 
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from slicecli.errors import SlicecliError
 
-LAYOUTS = ("vigor", "dress-d")
+LAYOUTS = ("vigor", "dress-d", "table")
 
 
 def check_layout(name: str) -> str:
@@ -30,17 +31,24 @@ def detect_layout(root, layout: str | None = None) -> str:
     if layout is not None:
         return check_layout(layout)
     from slicecli.datasets.dress import is_dress
+    from slicecli.datasets.table import is_table
 
+    if is_table(root):
+        return "table"
     return "dress-d" if is_dress(root) else "vigor"
 
 
 def get_layout(name: str):
-    """The layout object of ``name`` (``vigor`` | ``dress-d``): how its cities are read
-    (``read_split``, ``list_tiles``) and its geometry (``camera_pixel``, ``pixel_latlon``,
-    ``tile_centres``, ``scene_points``); see :class:`slicecli.datasets.vigor.VigorLayout` and
-    :class:`slicecli.datasets.dress.DressLayout`."""
-    if check_layout(name) == "dress-d":
+    """The layout object of ``name`` (``vigor`` | ``dress-d`` | ``table``): how its cities are
+    read (``read_split``, ``list_tiles``), where a tile is (``tile_path``) and its geometry
+    (``camera_pixel``, ``pair_meters_per_pixel``, ``pixel_latlon``, ``tile_centres``,
+    ``scene_points``); see :class:`slicecli.datasets.vigor.VigorLayout`,
+    :class:`slicecli.datasets.dress.DressLayout` and :class:`slicecli.datasets.table.TableLayout`."""
+    name = check_layout(name)
+    if name == "dress-d":
         from slicecli.datasets.dress import LAYOUT
+    elif name == "table":
+        from slicecli.datasets.table import LAYOUT
     else:
         from slicecli.datasets.vigor import LAYOUT
     return LAYOUT
@@ -65,7 +73,7 @@ def load_depth(path, unit_m: float = 0.01, shape=None):
 
 def tile_ids(root, city, layout: str | None = None):
     """Every reference tile of a city: ``(ids, paths, centre lat, centre lon)`` (VIGOR: the
-    satellite list; DReSS-D: all ``sat_img`` tiles)."""
+    satellite list; DReSS-D: all ``sat_img`` tiles; table: tiles.csv)."""
     return get_layout(detect_layout(root, layout)).list_tiles(root, city)
 
 

@@ -339,6 +339,14 @@ class VigorLayout:
     def list_tiles(self, root, city):
         return list_tiles(root, city)
 
+    def tile_path(self, info: CityInfo, ref_id: str) -> Path:
+        """The image of tile ``ref_id``: ``satellite/<ref_id>`` of the city."""
+        return info.tile_dir / ref_id
+
+    def pair_meters_per_pixel(self, info: CityInfo, query: Query, ref_id: str):
+        """Metres per pixel of the pair ``(query, ref_id)``: None (the city's, one for all tiles)."""
+        return query.meters_per_pixel
+
     def camera_pixel(self, info: CityInfo, query: Query, ref_id: str, tile_path) -> tuple:
         """Camera pixel ``(x, y)`` (px) of ``query`` in tile ``ref_id``: the split file's offsets
         for one of its four tiles, else from the lat/lon in the names."""

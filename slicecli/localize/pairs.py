@@ -81,16 +81,16 @@ def make_pairs(split, tiles: list, *, mode: str = "random", seed: int = 0):
 def main(root, city, split, out, *, mode: str = "random", seed: int = 0) -> PairsResult:
     """Write the pairs CSV ``out`` for ``split`` of ``city``; returns counts."""
     from slicecli.atomic import atomic_open
-    from slicecli.datasets import read_split, tile_ids
+    from slicecli.datasets import get_layout, read_split, tile_ids
 
     sp = read_split(root, city, split, check_images=False)
     tiles = list(tile_ids(root, city)[0]) if mode == "random" else []
     rows = make_pairs(sp, tiles, mode=mode, seed=seed)
-    sat = sp.info.tile_dir
+    layout = get_layout(sp.info.layout)
     for qid, rid, pos in rows:
-        if not pos and not (sat / rid).exists():
+        if not pos and not layout.tile_path(sp.info, rid).exists():
             raise SlicecliError(f"tile {rid!r} drawn for query {qid} is listed in satellite_list.txt but "
-                                f"missing ({sat / rid})")
+                                f"missing ({layout.tile_path(sp.info, rid)})")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["query_id", "ref_id", "rank"])
@@ -128,8 +128,10 @@ def read_pairs(path, split, *, topk: int | None = None, skip_bad: bool = False):
         if c not in header:
             raise SlicecliError(f"missing column {c} (need query_id,ref_id[,rank,score])", path=path, line=hline)
     col = {c: header.index(c) for c in header}
+    from slicecli.datasets import get_layout
+
     by_id = {q.query_id: q for q in split.queries}
-    sat_dir = split.info.tile_dir
+    layout = get_layout(split.info.layout)
     pairs, skipped = [], []
     for rec, line in zip(rows, lines):
         try:
@@ -142,7 +144,7 @@ def read_pairs(path, split, *, topk: int | None = None, skip_bad: bool = False):
                 continue
             if qid not in by_id:
                 raise SlicecliError(f"unknown query id {qid!r} (not in {split.path.name})", path=path, line=line)
-            tp = sat_dir / rid
+            tp = layout.tile_path(split.info, rid)
             if not rid or not tp.exists():
                 raise SlicecliError(f"unknown tile {rid!r} (no {tp})", path=path, line=line)
         except (SlicecliError, ValueError) as exc:

@@ -19,20 +19,24 @@ from slicecli.localize.conf import ImageLocalizeConf, rotation_for
 def make_task(pair, info, cam_h) -> dict:
     """What a worker needs of one pair (plain values: it travels to a process or a Ray actor):
     the files, the camera pixel in the reference tile (px; another query's tile: from the
-    layout's geometry), heading (deg), camera height (m), rank, score, DReSS-D's shift and draw."""
+    layout's geometry) and its m/px (None: the city's), heading (deg), camera height (m), rank,
+    score, DReSS-D's shift and draw."""
     from slicecli.datasets import get_layout
 
     q = pair.query
+    mpp = q.meters_per_pixel
     if pair.ref_id == q.positive.name:
         gx, gy = q.positive.x, q.positive.y
     else:
-        gx, gy = get_layout(info.layout).camera_pixel(info, q, pair.ref_id, pair.tile_path)
+        layout = get_layout(info.layout)
+        gx, gy = layout.camera_pixel(info, q, pair.ref_id, pair.tile_path)
+        mpp = layout.pair_meters_per_pixel(info, q, pair.ref_id)
     return {"query_id": q.query_id, "ref_id": pair.ref_id, "pano_path": str(q.pano_path),
             "tile_path": str(pair.tile_path), "depth_path": str(q.depth_path) if q.depth_path else None,
             "gt_x": float(gx), "gt_y": float(gy), "pano_heading": float(q.heading_deg), "cam_h": cam_h,
             "positive": pair.ref_id == q.positive.name, "rank": pair.rank,
             "retrieval_score": None if not math.isfinite(pair.retrieval_score) else pair.retrieval_score,
-            "tile_shift": [float(v) for v in q.tile_shift], "o_rand": q.o_rand, "mpp": q.meters_per_pixel,
+            "tile_shift": [float(v) for v in q.tile_shift], "o_rand": q.o_rand, "mpp": mpp,
             "lat": q.lat, "lon": q.lon}
 
 

@@ -218,8 +218,9 @@ class RetrievalData:
 
 
 def read_queries(root, cities, split, limit=None):
-    """[(city, queries, tile names)] of ``split`` for each city, first ``limit`` queries each."""
-    from slicecli.datasets.vigor import read_satellite_list, read_split
+    """[(city, queries, tile names, tile paths)] of ``split`` for each city (any layout), first
+    ``limit`` queries each."""
+    from slicecli.datasets import read_split, tile_ids
 
     out = []
     for city in cities:
@@ -227,7 +228,8 @@ def read_queries(root, cities, split, limit=None):
         qs = sp.queries[:limit] if limit else sp.queries
         if not qs:
             raise SlicecliError("no usable query in the split", path=sp.path)
-        out.append((city, qs, read_satellite_list(root, city)))
+        names, paths = tile_ids(root, city)[:2]
+        out.append((city, qs, list(names), list(paths)))
     return out
 
 
@@ -237,9 +239,9 @@ def build_data(root, cities, split, conf: RetrievalNetConf, *, limit=None, tile_
     root = Path(root)
     tile_cache = {} if tile_cache is None else tile_cache
     panos, pos, semi, xy, qids, tiles, offset = [], [], [], [], [], [], 0
-    for ci, (city, qs, names) in enumerate(read_queries(root, cities, split, limit)):
+    for ci, (city, qs, names, paths) in enumerate(read_queries(root, cities, split, limit)):
         if city not in tile_cache:
-            tile_cache[city] = (names, load_images([root / city / "satellite" / n for n in names],
+            tile_cache[city] = (names, load_images(paths,
                                                    (conf.tile_size, conf.tile_size), desc=f"{city}: tiles",
                                                    progress=progress))
         names, timgs = tile_cache[city]

@@ -15,10 +15,12 @@ import click
 # name -> "module:attribute". One line per subcommand; keep alphabetical.
 COMMANDS = {
     "calibrate": "slicecli.commands.calibrate:calibrate",
+    "dataset": "slicecli.commands.dataset:dataset",
     "export-poses": "slicecli.commands.export_poses:export_poses",
     "import-poses": "slicecli.commands.import_poses:import_poses",
     "inspect": "slicecli.commands.inspect:inspect",
     "localize": "slicecli.commands.localize:localize",
+    "locate": "slicecli.commands.locate:locate",
     "make-pairs": "slicecli.commands.make_pairs:make_pairs",
     "report": "slicecli.commands.report:report",
     "retrieve": "slicecli.commands.retrieve:retrieve",

@@ -10,8 +10,8 @@ from slicecli.commands.options import execution_options
               help="Slice-pose CSV: query_id,slice,x,y,heading[,ref_id,score] (tile px, deg). "
                    "Runs OSA-CVL only.")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
-              help="Dataset root (VIGOR or DReSS-D layout, detected; --layout forces it).")
-@click.option("--layout", type=click.Choice(["vigor", "dress-d"]), default=None, help="Dataset layout [default: detected].")
+              help="Dataset root (VIGOR, DReSS-D or table layout, detected; --layout forces it).")
+@click.option("--layout", type=click.Choice(["vigor", "dress-d", "table"]), default=None, help="Dataset layout [default: detected].")
 @click.option("--city", default=None, help="City folder under --root.")
 @click.option("--split", "split", default="same_area_test", show_default=True,
               help="same_area_test | same_area_train | cross_area | a split file.")

@@ -8,7 +8,7 @@ from slicecli.commands.options import layout_option
 
 
 @click.command("make-pairs")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR, DReSS-D or table layout).")
 @click.option("--city", required=True, help="City directory name.")
 @click.option("--split", "split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")

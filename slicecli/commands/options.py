@@ -8,7 +8,7 @@ def layout_option(f):
 
     import click
 
-    @click.option("--layout", type=click.Choice(["vigor", "dress-d"]), default=None,
+    @click.option("--layout", type=click.Choice(["vigor", "dress-d", "table"]), default=None,
                   help="Dataset layout of --root [default: detected].")
     @functools.wraps(f)
     def wrapper(*args, layout=None, **kw):

@@ -32,7 +32,7 @@ def _parse_opts(items):
 
 
 @click.command("retrieve")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR, DReSS-D or table layout).")
 @click.option("--city", required=True, help="City directory name, e.g. Chicago or SynthA.")
 @click.option("--split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")

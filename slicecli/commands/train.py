@@ -15,7 +15,7 @@ def train():
 
 
 @train.command("slice")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout, with depth).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR, DReSS-D or table layout, with depth).")
 @click.option("--city", "cities", multiple=True, required=True, help="City folder under --root; repeatable.")
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
@@ -69,7 +69,7 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
 
 
 @train.command("retrieval")
-@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR or DReSS-D layout).")
+@click.option("--root", type=click.Path(file_okay=False), required=True, help="Dataset root (VIGOR, DReSS-D or table layout).")
 @click.option("--city", "cities", multiple=True, required=True, help="City folder under --root; repeatable.")
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,

@@ -342,9 +342,9 @@ def parse_query(row: Row, base: Path, tiles: Tiles, locator: Locator):
         if tid not in tiles.by_id:
             raise row.error("tile", f"unknown tile {tid!r} (not in {TILES})")
         t = tiles.by_id[tid]
-        if x is None:
-            if not known:
-                raise row.error("lat", "empty: without lat/lon give the camera pixel x, y")
+        if x is None and not known:
+            x = y = math.nan  # the camera's position is unknown (slicecli locate): no truth
+        elif x is None:
             if not math.isfinite(t.lat):
                 raise row.error("x", f"tile {tid!r} has no lat/lon: give the camera pixel x, y")
             x, y = (float(v) for v in tile_pixel(t, q["lat"], q["lon"], S))

@@ -423,7 +423,7 @@ def read_split(root, city, split="same_area_test", *, skip_bad: bool = False, ch
                         (None if p.exists() else "missing")
                     if why:
                         kind = missing if why == "missing" else "bad_images"
-                        raise row.error(col, f"{p}: {why}")
+                        raise row.error(col, f"{p}: {'not found' if why == 'missing' else why}")
         except SlicecliError as exc:
             if not skip_bad:
                 raise

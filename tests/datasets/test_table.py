@@ -234,3 +234,33 @@ def test_unknown_table_folder_and_empty_split(tmp_path):
     with pytest.raises(SlicecliError, match="no table folder 'other'"):
         read_split(tmp_path, "other", "all", layout="table")
     assert math.isfinite(read_split(tmp_path, "city", "same_area_train").queries[0].lat)
+
+
+@pytest.mark.slow
+def test_converted_dress_city_keeps_the_raw_tiles(tmp_path, capsys):
+    """DReSS-D -> tables: the same queries at their own raw tile's centre (the evaluation shift
+    and o_rand are the layout's protocol, not carried), the tiles' UTM m/px, and the camera's
+    lat/lon lands on that centre through the tables' corners within 0.5 px (UTM's scale factor
+    against the local projection, as between the two layouts of one world)."""
+    from slicecli import synth
+    from slicecli.synth.config import make_config
+
+    conf = make_config("sample", "medium", {"world_size_m": 200.0, "panos_per_city": 2, "pano_width": 256,
+                                            "pano_height": 128, "seed": 5, "cities": ["D"]})
+    synth.main(conf, tmp_path / "dress", progress=False, layout="dress-d")
+    code, _, err = run_cli(capsys, "dataset", "convert", "--from", "dress-d", tmp_path / "dress", "--out", tmp_path / "t")
+    assert code == 0, err
+    assert run_cli(capsys, "dataset", "check", tmp_path / "t")[0] == 0
+    sd = read_split(tmp_path / "dress", "D", "cross_area")
+    st = read_split(tmp_path / "t", "D", "cross_area")
+    assert [q.query_id for q in st.queries] == [q.query_id for q in sd.queries]
+    S = st.tile_size
+    for qd, qt in zip(sd.queries, st.queries):
+        assert (qt.lat, qt.lon, qt.positive.name) == (qd.lat, qd.lon, qd.positive.name)
+        assert (qt.gt_x, qt.gt_y) == (S / 2, S / 2) and qt.tile_shift == (0.0, 0.0) and qt.o_rand is None
+        assert qt.meters_per_pixel == qd.meters_per_pixel
+        x, y = latlon_to_tile_pixel(qt.lat, qt.lon, qt.positive.lat, qt.positive.lon, qt.meters_per_pixel, S)
+        assert abs(x - S / 2) < 0.5 and abs(y - S / 2) < 0.5, (x, y)
+    code, _, err = run_cli(capsys, "localize", "--root", tmp_path / "t", "--city", "D", "--split", "all",
+                           "--estimator", "oracle", "--limit", 1, "--out", tmp_path / "loc.csv", "--no-progress")
+    assert code == 0, err

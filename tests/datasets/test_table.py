@@ -264,3 +264,24 @@ def test_converted_dress_city_keeps_the_raw_tiles(tmp_path, capsys):
     code, _, err = run_cli(capsys, "localize", "--root", tmp_path / "t", "--city", "D", "--split", "all",
                            "--estimator", "oracle", "--limit", 1, "--out", tmp_path / "loc.csv", "--no-progress")
     assert code == 0, err
+
+
+def test_a_pair_with_another_tile_takes_that_tiles_scale(tmp_path):
+    """Tiles of one table may differ in m/px: a pair with a tile other than the query's positive
+    is localized at that tile's own scale, its camera pixel through that tile's geometry."""
+    from slicecli.localize import Pair
+    from slicecli.localize.worker import make_task
+
+    lat, lon = grid_latlon(0, 0)
+    rows = ["id,image,lat,lon,meters_per_pixel"] + [
+        f"t{i}{j},img/t{i}{j}.png,{grid_latlon(i, j)[0]!r},{grid_latlon(i, j)[1]!r},{MPP if (i, j) != (2, 2) else 0.25}"
+        for i in range(3) for j in range(3)]
+    make_table(tmp_path / "city", [("q0", *offset(1, 1, 1.0, -1.0), "test")], tiles=rows)
+    sp = read_split(tmp_path, "city")
+    q = sp.queries[0]
+    assert q.positive.name == "t11" and q.meters_per_pixel == MPP
+    far = make_task(Pair(q, "t22", LAYOUT.tile_path(sp.info, "t22")), sp.info, 2.5)
+    assert far["mpp"] == 0.25, "the pair must use tile t22's own m/px"
+    # 1 m east, 1 m south of t11's centre = 7 m west, 7 m north of t22's: 16 -/+ 7 / 0.25 px
+    assert (far["gt_x"], far["gt_y"]) == pytest.approx((16 - 28, 16 - 28), abs=1e-3)
+    assert make_task(Pair(q, "t11", q.positive.path), sp.info, 2.5)["mpp"] == MPP

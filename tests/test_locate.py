@@ -82,7 +82,9 @@ def test_locate_without_geography_or_truth_prints_a_table(tmp_path, capsys, pair
     assert code == 0, err
     got = json.loads(so)
     assert got["lat"] is None and got["lon"] is None, "no tile geography: no lat/lon"
-    assert got["gt_x"] is None and got["loc_err_m"] is None, "no camera given: no truth"
+    # no camera given: no truth (the heading "truth" would be the prior itself, its "error" the
+    # distance to the prior)
+    assert all(got[c] is None for c in ("gt_x", "gt_y", "gt_heading", "loc_err_m", "ori_err_deg")), got
     assert math.isfinite(got["x"]) and got["n_inliers"] >= 0
     assert len(made) == 1 and not Path(made[0].name).exists(), "the temporary dataset must be removed"
     code, so, err = run_cli(capsys, "locate", "--pano", pair["pano"], "--tile", pair["tile"], "--mpp", 0.275,

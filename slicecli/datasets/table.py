@@ -180,6 +180,8 @@ def parse_tile(row: Row, base: Path, size_of) -> Tile:
         raise row.error("meters_per_pixel", "must be > 0")
     corners = [row.number(c, *((-90, 90) if c.endswith("lat") else (-180, 180))) for c in CORNERS]
     if any(v is not None for v in corners):
+        if row.text("lat") or row.text("lon"):
+            raise row.error("lat", "give the centre (lat, lon) or the corners, not both")
         if any(v is None for v in corners):
             raise row.error(CORNERS[[v is None for v in corners].index(True)], "empty (give all four corners)")
         tl_lat, tl_lon, br_lat, br_lon = corners

@@ -79,8 +79,11 @@ def test_positive_is_the_nearest_containing_tile_and_the_pixel_is_closed_form(tm
     # pixel -> lat/lon is the inverse (the estimate's lat/lon in LOC.csv)
     la, lo = LAYOUT.pixel_latlon(sp.info, "t11", q.gt_x, q.gt_y)
     assert la == pytest.approx(lat, abs=1e-12) and lo == pytest.approx(lon, abs=1e-12)
-    # every split name without a split filter
+    # every row with "all"; a .csv name is a queries table of its own
     assert len(read_split(tmp_path, "city", "all")) == 2
+    q1 = (tmp_path / "city" / "queries.csv").read_text().splitlines()[2]
+    (tmp_path / "city" / "val.csv").write_text("id,pano,lat,lon,split\n" + q1 + "\n")
+    assert [q.query_id for q in read_split(tmp_path, "city", "val.csv").queries] == ["q1"]
     ids, paths, tlat, _ = tile_ids(tmp_path, "city")
     assert ids[0] == "t00" and paths[0] == tmp_path / "city" / "img" / "t00.png" and tlat[0] == grid_latlon(0, 0)[0]
 

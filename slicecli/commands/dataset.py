@@ -14,14 +14,27 @@ def dataset():
 @dataset.command("check")
 @click.argument("folder", type=click.Path(file_okay=False))
 @click.option("--headers-only", is_flag=True, help="Read image headers only, do not decode every pixel.")
-def check(folder, headers_only):
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def check(folder, headers_only, no_progress):
     """Validate a table folder (or every table folder in FOLDER): one line per problem."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
     from slicecli.datasets.table_tools import check as run_check, table_folders
     from slicecli.errors import SlicecliError
 
     total = 0
     for d in table_folders(folder):
-        problems = run_check(d, decode=not headers_only)
+        rows = sum(max(0, len((d / f).read_bytes().splitlines()) - 1) for f in ("tiles.csv", "queries.csv")
+                   if (d / f).is_file())
+        bar = None if no_progress else Progress(TextColumn(f"checking {d.name}"), BarColumn(), MofNCompleteColumn(),
+                                                TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+        if bar:
+            with bar:
+                task = bar.add_task("", total=rows)
+                problems = run_check(d, decode=not headers_only, progress=lambda n, b=bar, t=task: b.advance(t, n))
+        else:
+            problems = run_check(d, decode=not headers_only)
         for p in problems:
             click.echo(p)
         click.echo(f"{d}: {len(problems)} problem{'s' if len(problems) != 1 else ''}", err=True)

@@ -51,6 +51,30 @@ def tagged_call(call, barrier, state, chunk):
     return os.getpid(), call(state, chunk)
 
 
+def held_on_node(call, node_id, marks, state, chunk):
+    """``(Ray node id, call(state, chunk))``. On Ray node ``node_id`` the first chunk runs as
+    usual (it creates ``marks/first``); every later one creates ``marks/held-<pid>-<n>`` and waits
+    (up to 60 s, then runs as usual) for its node to be removed, which ends its process: a test
+    removes the node at a known point, after one of its chunks came back and while another one
+    is running there."""
+    import os
+    import time
+    from pathlib import Path
+
+    import ray
+
+    here = ray.get_runtime_context().get_node_id()
+    if here == node_id:
+        try:
+            os.close(os.open(Path(marks, "first"), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            Path(marks, f"held-{os.getpid()}-{time.monotonic_ns()}").touch()
+            t0 = time.time()
+            while time.time() - t0 < 60:
+                time.sleep(0.05)
+    return here, call(state, chunk)
+
+
 def record_workers(monkeypatch, barrier=None, by_value=False):
     """Route every :func:`slicecli.execution.map_chunks` call's chunks through
     :func:`tagged_call`; returns the list of (chunk index, worker pid) it fills as chunks come back.

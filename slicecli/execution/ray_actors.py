@@ -2,9 +2,13 @@
 network loaded once, an encoder); the driver hands out chunks, at most two in flight per actor
 so none waits between chunks, and is the only one that sees results.
 
-A chunk whose actor died (the process was killed, the node went away) is handed again to a
-fresh actor, up to ``retries`` times; results are only yielded once they are back on the
-driver, so a retried chunk is neither lost nor duplicated. An error raised by the stage's
+A chunk whose actor died (the process was killed, the node went away) goes back to the queue,
+up to ``retries`` times, and the dead actor is replaced; the queue is served only by actors
+known to be alive (a replacement first answers a ping), so when the node that is gone held
+the cluster's room for the replacement, the surviving actors take its chunks. Results are only
+yielded once they are back on the driver, so a retried chunk is neither lost nor duplicated.
+Each result comes back with the Ray node id of the actor that made it: ``stats`` counts nodes
+by node id (two nodes on one host are two nodes). An error raised by the stage's
 own code (a bad pair without ``--skip-bad``, a checkpoint that does not fit) comes back as
 that error, not as a Ray wrapper.
 
@@ -17,8 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
-from collections import deque
+from collections import Counter, deque
 
 from slicecli.errors import SlicecliError
 
@@ -26,6 +29,13 @@ FAULT_ENV = "SLICECLI_FAULT_ACTOR_DIE"
 #: Object store of a Ray started for one run: the chunks and results are small.
 LOCAL_OBJECT_STORE_BYTES = 128 << 20
 IN_FLIGHT_PER_ACTOR = 2
+LOOPBACK = "127.0.0.1"
+#: Ray's switch between a cluster node (its servers on every interface) and a single machine's
+#: node on loopback (named for the platforms where that is its default).
+SINGLE_NODE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+#: How long the driver waits, with no chunk in flight, for a replacement actor to start before
+#: it gives up (no node has room for it: the cluster lost the nodes that had).
+ACTOR_START_TIMEOUT_S = 300.0
 
 
 def _import_ray():
@@ -40,15 +50,19 @@ class _Worker:
     """Actor body (decorated with ``ray.remote`` on first use: Ray stays optional)."""
 
     def __init__(self, init, init_args, die_once=None):
+        import ray
+
         self.die_once = die_once
         self.error = None
+        self.node_id = ray.get_runtime_context().get_node_id()
         try:
             self.state = init(*init_args)
         except SlicecliError as exc:  # reported by the first chunk, as the local executor would
             self.state, self.error = None, exc
 
-    def where(self):
-        return socket.gethostname(), os.getpid()
+    def node(self):
+        """The Ray node id (hex) this actor runs on; answering it says the actor is alive."""
+        return self.node_id
 
     def run(self, call, chunk):
         if self.die_once:
@@ -61,7 +75,27 @@ class _Worker:
                 os._exit(17)
         if self.error is not None:
             raise self.error
-        return call(self.state, chunk)
+        return self.node_id, call(self.state, chunk)
+
+
+@contextlib.contextmanager
+def _loopback_only(ray):
+    """While a Ray for this run alone starts: its node on 127.0.0.1, so its GCS, raylet, workers
+    and agents bind loopback only. On Linux Ray swaps a loopback node address for the machine's
+    reachable one and its servers then bind every interface, unless it is told that the node
+    is no cluster member: ``ENABLE_RAY_CLUSTER``, read by ``ray.init`` in this process, and the
+    environment variable it comes from, for the processes Ray starts."""
+    constants = ray._private.ray_constants
+    env_before, flag_before = os.environ.get(SINGLE_NODE_ENV), constants.ENABLE_RAY_CLUSTER
+    os.environ[SINGLE_NODE_ENV], constants.ENABLE_RAY_CLUSTER = "0", False
+    try:
+        yield
+    finally:
+        constants.ENABLE_RAY_CLUSTER = flag_before
+        if env_before is None:
+            os.environ.pop(SINGLE_NODE_ENV, None)
+        else:
+            os.environ[SINGLE_NODE_ENV] = env_before
 
 
 def _connect(ray, ex):
@@ -74,7 +108,10 @@ def _connect(ray, ex):
         if ex.address:
             ray.init(address=ex.address, **kw)
         else:
-            ray.init(num_cpus=ex.workers, object_store_memory=LOCAL_OBJECT_STORE_BYTES, **kw)
+            with _loopback_only(ray):
+                # "local": a new Ray even where RAY_ADDRESS or a `ray start` of this machine is found
+                ray.init(address="local", num_cpus=ex.workers, object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                         _node_ip_address=LOOPBACK, **kw)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = f"the Ray cluster at {ex.address}" if ex.address else "a local Ray"
         raise SlicecliError(f"could not start or join {where}: {str(exc).splitlines()[0] if str(exc) else exc}") from None
@@ -110,33 +147,66 @@ def map_chunks(ex, init, init_args, call, chunks, stats):
     started, address = _connect(ray, ex)
     actor_cls = ray.remote(num_cpus=1, num_gpus=float(ex.gpus_per_worker), max_restarts=0)(_Worker)
     die_once = os.environ.get(FAULT_ENV) or None
-    slots, gen = [], []
-    pending = {}  # ObjectRef -> (slot, generation, chunk index)
+    # per slot: the actor, its generation (bumped on each replacement), whether it may be given
+    # chunks (the first actors at once, as the resource check found room; a replacement once it
+    # answered a ping), how many replacements in a row died before answering
+    slots, gen, live, failed_starts = [], [], [], []
+    pending = {}  # chunk ObjectRef -> (slot, generation, chunk index)
+    pings = {}  # ping ObjectRef -> (slot, generation)
     attempts = [0] * len(chunks)
     queue = deque(range(len(chunks)))
+    per_node = Counter()  # Ray node id -> chunks whose results came back from it
     retried = 0
 
-    def new_actor():
-        return actor_cls.remote(init, init_args, die_once)
+    def submit():
+        for slot in range(len(slots)):
+            while live[slot] and queue and sum(1 for s, _, _ in pending.values() if s == slot) < IN_FLIGHT_PER_ACTOR:
+                i = queue.popleft()
+                pending[slots[slot].run.remote(call, chunks[i])] = (slot, gen[slot], i)
 
-    def submit(slot):
-        while queue and sum(1 for s, _, _ in pending.values() if s == slot) < IN_FLIGHT_PER_ACTOR:
-            i = queue.popleft()
-            pending[slots[slot].run.remote(call, chunks[i])] = (slot, gen[slot], i)
+    def replace(slot):
+        ray.kill(slots[slot], no_restart=True)
+        slots[slot] = actor_cls.remote(init, init_args, die_once)
+        gen[slot] += 1
+        live[slot] = False
+        pings[slots[slot].node.remote()] = (slot, gen[slot])
 
     try:
         _check_resources(ray, ex)
         for _ in range(min(ex.workers, len(chunks))):
-            slots.append(new_actor())
+            slots.append(actor_cls.remote(init, init_args, die_once))
             gen.append(0)
-        for s in range(len(slots)):
-            submit(s)
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            live.append(True)
+            failed_starts.append(0)
+        submit()
+        while queue or pending:
+            if not pending and not pings:
+                raise SlicecliError(f"ray: every worker died and none could be restarted ({ex.retries} tries each); "
+                                    f"{len(queue)} chunks not done")
+            # with no chunk in flight only replacements are awaited: they may never find room
+            ready, _ = ray.wait(list(pending) + list(pings), num_returns=1,
+                                timeout=None if pending else ACTOR_START_TIMEOUT_S)
+            if not ready:
+                raise SlicecliError(f"ray: no worker could start for {ACTOR_START_TIMEOUT_S:g} s (no node of the cluster "
+                                    f"has 1 free CPU and {ex.gpus_per_worker:g} GPUs); {len(queue)} chunks not done")
             ref = ready[0]
+            if ref in pings:
+                slot, g = pings.pop(ref)
+                if g != gen[slot]:
+                    continue
+                try:
+                    ray.get(ref)
+                except RayActorError:
+                    failed_starts[slot] += 1
+                    if failed_starts[slot] <= ex.retries:
+                        replace(slot)
+                    continue
+                live[slot], failed_starts[slot] = True, 0
+                submit()
+                continue
             slot, g, i = pending.pop(ref)
             try:
-                result = ray.get(ref)
+                node, result = ray.get(ref)
             except RayActorError as exc:
                 attempts[i] += 1
                 retried += 1
@@ -145,23 +215,19 @@ def map_chunks(ex, init, init_args, call, chunks, stats):
                                         f"(last: {str(exc).splitlines()[0]})") from None
                 queue.appendleft(i)
                 if g == gen[slot]:  # first news of this death: replace the actor once
-                    ray.kill(slots[slot], no_restart=True)
-                    slots[slot] = new_actor()
-                    gen[slot] += 1
-                submit(slot)
+                    replace(slot)
+                submit()
                 continue
             except RayTaskError as exc:
                 cause = getattr(exc, "cause", None)
                 if isinstance(cause, Exception):
                     raise cause from None
                 raise
+            per_node[node] += 1
             yield i, result
-            submit(slot)
-        try:
-            stats["nodes"] = len({h for h, _ in ray.get([a.where.remote() for a in slots])})
-        except RayActorError:
-            stats["nodes"] = None
-        stats.update(address=address, retried_chunks=retried, gpus_per_worker=float(ex.gpus_per_worker))
+            submit()
+        stats.update(address=address, nodes=len(per_node), chunks_per_node=dict(sorted(per_node.items())),
+                     retried_chunks=retried, gpus_per_worker=float(ex.gpus_per_worker))
     finally:
         for a in slots:
             try:

@@ -15,9 +15,9 @@ Executors (:data:`EXECUTORS`):
 
 * ``local`` (:mod:`.local`): ``workers <= 1`` runs in this process; more forks a process pool.
 * ``ray`` (:mod:`.ray_actors`): one Ray actor per worker holding the state; a chunk whose actor
-  dies is retried on a fresh actor (``retries`` times), nothing lost or duplicated, since only
-  results that came back are handed to the stage. Without ``address`` a local Ray with
-  ``workers`` CPUs is started and shut down; with one (``auto`` or ``HOST:PORT``) the run joins
+  dies is retried on a live actor (``retries`` times; the dead one is replaced), nothing lost or
+  duplicated, since only results that came back are handed to the stage. Without ``address`` a
+  local Ray with ``workers`` CPUs is started for the run on loopback and shut down; with one (``auto`` or ``HOST:PORT``) the run joins
   that cluster. Needs the optional extra ``slicecli[ray]``.
 """
 

@@ -226,8 +226,11 @@ def map_chunks(ex, init, init_args, call, chunks, stats):
             per_node[node] += 1
             yield i, result
             submit()
+        # a stage that maps several times (retrieval: tiles, then queries) reports them together
+        per_node.update(stats.get("chunks_per_node") or {})
         stats.update(address=address, nodes=len(per_node), chunks_per_node=dict(sorted(per_node.items())),
-                     retried_chunks=retried, gpus_per_worker=float(ex.gpus_per_worker))
+                     retried_chunks=stats.get("retried_chunks", 0) + retried,
+                     gpus_per_worker=float(ex.gpus_per_worker))
     finally:
         for a in slots:
             try:

@@ -127,6 +127,8 @@ def test_retrieve_on_ray_in_several_chunks_uses_both_actors(ray_session, tmp_pat
     assert len(pids) == 2 and os.getpid() not in pids
     for name in ("RET.csv", "RET.queries.csv"):
         assert (a.parent / name).read_bytes() == (b.parent / name).read_bytes(), name
+    ex = json.loads((b.parent / "RET.metrics.json").read_text())["execution"]
+    assert ex["nodes"] == 1 and sum(ex["chunks_per_node"].values()) == 10, "the tiles' and queries' chunks, together"
 
 
 def _ray_pids():

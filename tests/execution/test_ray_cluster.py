@@ -7,6 +7,7 @@ only. The cluster tests start the cluster once for the module (~15 s on 2 cores)
 import contextlib
 import functools
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ SAMPLE = REPO / "sample_data" / "vigor_synth"
 CITY = "SynthB"
 NODE_ARGS = dict(num_cpus=1, object_store_memory=80 << 20)
 LOOPBACK = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
+RUN_LIMIT_S = 180
 
 
 @pytest.fixture(scope="module")
@@ -81,12 +83,21 @@ def cluster():
 
 @pytest.fixture
 def two_nodes(cluster):
-    """The cluster with its head and exactly one worker node (a fresh one if a test removed it)."""
+    """The cluster with its head and exactly one worker node (a fresh one if a test removed it);
+    the test is stopped with an error after RUN_LIMIT_S (a run waiting forever on a lost node)."""
     if len(cluster.worker_nodes) == 0:
         cluster.add_node(**NODE_ARGS)
     cluster.wait_for_nodes()
     (worker,) = cluster.worker_nodes
-    return cluster, worker
+
+    def stop(signum, frame):
+        raise TimeoutError(f"the run took over {RUN_LIMIT_S} s")
+
+    before = signal.signal(signal.SIGALRM, stop)
+    signal.alarm(RUN_LIMIT_S)  # ray.wait and ray.get see signals, as they do Ctrl-C
+    yield cluster, worker
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, before)
 
 
 def _journal_keys(out):

@@ -7,8 +7,8 @@ only. The cluster tests start the cluster once for the module (~15 s on 2 cores)
 import contextlib
 import functools
 import json
-import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -83,21 +83,32 @@ def cluster():
 
 @pytest.fixture
 def two_nodes(cluster):
-    """The cluster with its head and exactly one worker node (a fresh one if a test removed it);
-    the test is stopped with an error after RUN_LIMIT_S (a run waiting forever on a lost node)."""
+    """The cluster with its head and exactly one worker node (a fresh one if a test removed it)."""
     if len(cluster.worker_nodes) == 0:
         cluster.add_node(**NODE_ARGS)
     cluster.wait_for_nodes()
     (worker,) = cluster.worker_nodes
+    return cluster, worker
 
-    def stop(signum, frame):
-        raise TimeoutError(f"the run took over {RUN_LIMIT_S} s")
 
-    before = signal.signal(signal.SIGALRM, stop)
-    signal.alarm(RUN_LIMIT_S)  # ray.wait and ray.get see signals, as they do Ctrl-C
-    yield cluster, worker
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, before)
+def _in_time(fn, *args):
+    """``fn(*args)`` in a daemon thread, failing the test after RUN_LIMIT_S (a run that waits
+    forever for a lost node must not hang the suite; SIGALRM did not stop one blocked in ray.wait)."""
+    box = {}
+
+    def target():
+        try:
+            box["value"] = fn(*args)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the test's thread
+            box["error"] = exc
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    t.join(RUN_LIMIT_S)
+    assert not t.is_alive(), f"the run did not end in {RUN_LIMIT_S} s"
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
 
 
 def _journal_keys(out):
@@ -118,7 +129,7 @@ def test_two_nodes_on_one_host_run_actors_on_both_and_the_local_rows(two_nodes, 
     node id, so the one host counts twice), the rows are the local run's bytes."""
     cluster, worker = two_nodes
     out = tmp_path / "loc.csv"
-    ex = _localize_on(capsys, cluster.address, out)
+    ex = _in_time(_localize_on, capsys, cluster.address, out)
     assert not ray.is_initialized()  # the driver left the cluster, the cluster stays
     assert set(ex["chunks_per_node"]) == {cluster.head_node.node_id, worker.node_id}, "an actor ran on no node"
     assert sum(ex["chunks_per_node"].values()) == 6 and ex["nodes"] == 2 and ex["retried_chunks"] == 0
@@ -162,7 +173,7 @@ def test_a_worker_node_removed_mid_run_has_its_chunks_retried_nothing_lost(two_n
     cluster, worker = two_nodes
     seen = _removing_node_after_its_first_chunk(monkeypatch, cluster, worker, tmp_path / "marks")
     out = tmp_path / "loc.csv"
-    ex = _localize_on(capsys, cluster.address, out)
+    ex = _in_time(_localize_on, capsys, cluster.address, out)
     assert worker not in cluster.worker_nodes, "the node was never removed"
     assert seen.count(worker.node_id) == 1 and len(seen) == 6, seen
     assert ex["retried_chunks"] >= 1

@@ -85,13 +85,17 @@ def _loopback_only(ray):
     reachable one and its servers then bind every interface, unless it is told that the node
     is no cluster member: ``ENABLE_RAY_CLUSTER``, read by ``ray.init`` in this process, and the
     environment variable it comes from, for the processes Ray starts."""
-    constants = ray._private.ray_constants
-    env_before, flag_before = os.environ.get(SINGLE_NODE_ENV), constants.ENABLE_RAY_CLUSTER
-    os.environ[SINGLE_NODE_ENV], constants.ENABLE_RAY_CLUSTER = "0", False
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    flag_before = getattr(constants, "ENABLE_RAY_CLUSTER", None)  # None: a Ray without the switch
+    env_before = os.environ.get(SINGLE_NODE_ENV)
+    os.environ[SINGLE_NODE_ENV] = "0"
+    if flag_before is not None:
+        constants.ENABLE_RAY_CLUSTER = False
     try:
         yield
     finally:
-        constants.ENABLE_RAY_CLUSTER = flag_before
+        if flag_before is not None:
+            constants.ENABLE_RAY_CLUSTER = flag_before
         if env_before is None:
             os.environ.pop(SINGLE_NODE_ENV, None)
         else:

@@ -27,8 +27,10 @@ TABLES = (".csv", ".slices.csv", ".poses.csv", ".single.csv")
 
 @pytest.fixture(scope="module")
 def ray_session():
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 << 20, log_to_driver=False,
-             configure_logging=False)
+    # "local": not the cluster a ray.cluster_utils.Cluster of this machine has announced in
+    # /tmp/ray/ray_current_cluster (test_ray_cluster's, another checkout's or a stale one)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=128 << 20,
+             log_to_driver=False, configure_logging=False)
     yield
     ray.shutdown()
 

@@ -27,8 +27,10 @@ TABLES = (".csv", ".slices.csv", ".poses.csv", ".single.csv")
 
 @pytest.fixture(scope="module")
 def ray_session():
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 << 20, log_to_driver=False,
-             configure_logging=False)
+    # "local": not the cluster a ray.cluster_utils.Cluster of this machine has announced in
+    # /tmp/ray/ray_current_cluster (test_ray_cluster's, another checkout's or a stale one)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=128 << 20,
+             log_to_driver=False, configure_logging=False)
     yield
     ray.shutdown()
 
@@ -127,6 +129,8 @@ def test_retrieve_on_ray_in_several_chunks_uses_both_actors(ray_session, tmp_pat
     assert len(pids) == 2 and os.getpid() not in pids
     for name in ("RET.csv", "RET.queries.csv"):
         assert (a.parent / name).read_bytes() == (b.parent / name).read_bytes(), name
+    ex = json.loads((b.parent / "RET.metrics.json").read_text())["execution"]
+    assert ex["nodes"] == 1 and sum(ex["chunks_per_node"].values()) == 10, "the tiles' and queries' chunks, together"
 
 
 def _ray_pids():

@@ -10,7 +10,8 @@ Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys ar
     [localize]  slicecli.localize.ImageLocalizeConf settings (estimator, slices, rotation_noise, ...)
                 plus topk = K: how many retrieved candidates are validated (and re-ranked)
     [random]    the random-reference study: enabled, seed
-    [report]    tau, gps_radius_m
+    [report]    tau, gps_radius_m, html = true (also html/index.html: tables, plots, failure gallery),
+                gallery_max (cards per gallery category, default 50; figures drawn on [execution])
     [sweep]     slices = [4, 6, 8, 12, 16]: the slice-number study on the positives
 
 Every stage writes its outputs under DIR with names that say what settings made them
@@ -37,7 +38,7 @@ SECTIONS = {"name", "description", "synth", "dataset", "execution", "retrieve", 
 SYNTH_KEYS = {"preset", "difficulty", "seed", "set", "layout"}
 DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
-REPORT_KEYS = {"tau", "gps_radius_m"}
+REPORT_KEYS = {"tau", "gps_radius_m", "html", "gallery_max"}
 SWEEP_KEYS = {"slices"}
 # [execution] key (an ExecConf field) -> the stage setting it sets (slicecli.execution: where
 # retrieval's encoding and image localization run); none of them changes a result, so none is
@@ -442,6 +443,10 @@ class Runner:
                 from slicecli.report import ReportConf, ReportInputs, main as report_main
 
                 conf = ReportConf(**{k: v for k, v in rep.items()})
+                if "execution" in self.r:  # the gallery's figures run where the other stages do
+                    from slicecli.execution import ExecConf
+
+                    conf.execution = ExecConf.from_dict(dict(self.r["execution"]))
                 report_main(conf, ReportInputs(retrieval=ins["retrieval"], loc=ins["loc_retrieved"], gt=ins["gt"],
                                                random_loc=[ins["loc_random"]] if ins["loc_random"] else [],
                                                accuracy_loc=ins["loc_positives"]), rdir)

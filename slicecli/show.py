@@ -4,12 +4,18 @@ Top: the panorama's slices as the estimator saw them (after the orientation nois
 green for inliers and red for outliers. Bottom: the tile with each slice's scene point and ray
 (from the estimated camera along the slice's azimuth), the estimate, the single-shot
 baseline and the truth.
+
+:func:`main` draws one pair of a LOC.csv; the pieces are public for drawing many (the HTML
+report's gallery): :func:`pair_rows` (a pair's rows of LOC.csv and its sidecars, as a
+:class:`ShowPair`), :func:`open_scene` (the dataset of a LOC.meta.json, opened once) and
+:func:`draw` (one figure to a file).
 """
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,23 +32,38 @@ def _read(path, kind):
     return pd.read_csv(path, dtype={"query_id": str, "ref_id": str}, keep_default_na=False)
 
 
-def main(conf, loc, query, out, ref=None) -> Path:
-    """Draw query ``query`` (and ``ref``, default its first row) of LOC.csv into ``out`` (PNG)."""
-    import cv2
-    import matplotlib
+@dataclass
+class ShowPair:
+    """What one figure draws of a (query, ref) pair: ``row`` its LOC.csv row (query_id, ref_id,
+    x, y in tile px, heading in deg, lg_nfa, n_inliers, inliers, accepted, loc_err_m, ori_err_deg,
+    gt_x, gt_y optional), ``poses`` its LOC.poses.csv rows sorted by slice (x, y in tile px),
+    ``side`` its LOC.slices.csv rows (theta, deg) or None, ``single`` its LOC.single.csv row or
+    None."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    row: object
+    poses: object
+    side: object = None
+    single: object = None
 
-    from slicecli.localize.conf import ImageLocalizeConf, output_paths, rotation_for
-    from slicecli.images import read_image
-    from slicecli.slicing import make_slices, roll_panorama
+
+@dataclass
+class Scene:
+    """The dataset a localization ran on (from LOC.meta.json): its settings, tile folder and
+    queries by id."""
+
+    settings: object
+    tile_dir: Path
+    queries: dict
+    where: str
+
+
+def pair_rows(loc, query, ref=None) -> ShowPair:
+    """The :class:`ShowPair` of ``query`` (and ``ref``, default its first row) in LOC.csv ``loc``."""
+    from slicecli.localize.conf import output_paths
 
     paths = output_paths(loc)
-    for k in ("meta", "poses"):
-        if not paths[k].exists():
-            raise SlicecliError(f"needs {paths[k].name} next to it (written by localize on images)", path=loc)
-    meta = json.loads(paths["meta"].read_text())
+    if not paths["poses"].exists():
+        raise SlicecliError(f"needs {paths['poses'].name} next to it (written by localize on images)", path=loc)
     df = _read(loc, "localization CSV")
     rows = df[df.query_id == query]
     if ref is not None:
@@ -52,38 +73,62 @@ def main(conf, loc, query, out, ref=None) -> Path:
     row = rows.iloc[0]
     poses = _read(paths["poses"], "slice-pose CSV")
     poses = poses[(poses.query_id == query) & (poses.ref_id == row.ref_id)].sort_values("slice")
-    side = _read(paths["slices"], "slice CSV") if paths["slices"].exists() else None
-    inl = np.zeros(len(poses), bool)
-    for k in str(row.inliers).split(";"):
-        if k != "":
-            inl[int(k)] = True
+    side = None
+    if paths["slices"].exists():
+        side = _read(paths["slices"], "slice CSV")
+        side = side[(side.query_id == query) & (side.ref_id == row.ref_id)]
     single = None
     if paths["single"].exists():
         s = _read(paths["single"], "single-shot CSV")
         s = s[(s.query_id == query) & (s.ref_id == row.ref_id)]
         single = s.iloc[0] if len(s) else None
+    return ShowPair(row, poses, side, single)
 
-    settings = ImageLocalizeConf.from_dict(meta["settings"])
-    root, city = Path(meta["root"]), meta["city"]
+
+def open_scene(meta: dict) -> Scene:
+    """The :class:`Scene` of a LOC.meta.json's content (``root``, ``city``, ``split``, ``settings``)."""
     from slicecli.datasets import read_split
+    from slicecli.localize.conf import ImageLocalizeConf
 
+    if not meta.get("root") or not meta.get("city") or "settings" not in meta:
+        raise SlicecliError("LOC.meta.json names no dataset (root, city, settings): localize on images writes them")
+    root, city = Path(meta["root"]), meta["city"]
     sp = read_split(root, city, meta["split"], check_images=False)
-    tile = read_image(sp.info.tile_dir / row.ref_id, "tile")
-    q = next((qq for qq in sp.queries if qq.query_id == query), None)
-    if tile is None or q is None:
-        raise SlicecliError(f"cannot find the tile or panorama of query {query} under {root / city}")
-    from slicecli.datasets import evaluated_tile
+    return Scene(ImageLocalizeConf.from_dict(meta["settings"]), sp.info.tile_dir,
+                 {q.query_id: q for q in sp.queries}, str(root / city))
 
+
+def figure(scene: Scene, pair: ShowPair):
+    """The matplotlib Figure (Agg canvas, no pyplot state) of ``pair`` in ``scene``."""
+    import cv2
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from slicecli.datasets import evaluated_tile
+    from slicecli.images import read_image
+    from slicecli.localize.conf import rotation_for
+    from slicecli.slicing import make_slices, roll_panorama
+
+    row, poses, side, single = pair.row, pair.poses, pair.side, pair.single
+    query = row.query_id
+    q = scene.queries.get(query)
+    tile = read_image(scene.tile_dir / row.ref_id, "tile")
+    if tile is None or q is None:
+        raise SlicecliError(f"cannot find the tile or panorama of query {query} under {scene.where}")
     tile = evaluated_tile(tile, q.tile_shift)  # the poses live in the tile the estimator saw
     pano = read_image(q.pano_path, "panorama")
-    pano, _ = roll_panorama(pano, rotation_for(query, settings, q.o_rand))
-    sc = settings.slicing
+    pano, _ = roll_panorama(pano, rotation_for(query, scene.settings, q.o_rand))
     from dataclasses import replace
 
-    slices = make_slices(pano, replace(sc, size=160))
+    slices = make_slices(pano, replace(scene.settings.slicing, size=160))
     n = len(poses)
+    inl = np.zeros(n, bool)
+    for k in str(row.inliers).split(";"):
+        if k != "":
+            inl[int(k)] = True
 
-    fig = plt.figure(figsize=(max(8, n * 0.9), 9.5))
+    fig = Figure(figsize=(max(8, n * 0.9), 9.5))
+    FigureCanvasAgg(fig)
     gs = fig.add_gridspec(2, n, height_ratios=[1, n / 1.6])
     for k in range(n):
         ax = fig.add_subplot(gs[0, k])
@@ -92,8 +137,7 @@ def main(conf, loc, query, out, ref=None) -> Path:
         for sp_ in ax.spines.values():
             sp_.set_color("tab:green" if inl[k] else "tab:red")
             sp_.set_linewidth(3)
-        th = (side[(side.query_id == query) & (side.ref_id == row.ref_id) & (side.slice == k)]
-              if side is not None else None)
+        th = side[side.slice.astype(int) == k] if side is not None else None
         ax.set_title(f"{k}" + (f"\n{float(th.theta.iloc[0]):.0f}°" if th is not None and len(th) else ""), fontsize=8)
     ax = fig.add_subplot(gs[1, :])
     ax.imshow(cv2.cvtColor(tile, cv2.COLOR_BGR2RGB))
@@ -102,11 +146,12 @@ def main(conf, loc, query, out, ref=None) -> Path:
     S = tile.shape[0]
     for k, (_, p) in enumerate(poses.iterrows()):
         a = math.radians(hd + 360.0 * k / n)
-        L = max(math.hypot(p.x - cx, p.y - cy), 0.15 * S)
+        px, py = float(p.x), float(p.y)
+        L = max(math.hypot(px - cx, py - cy), 0.15 * S)
         col = "tab:green" if inl[k] else "tab:red"
         ax.plot([cx, cx + L * math.sin(a)], [cy, cy - L * math.cos(a)], color=col, lw=1, alpha=0.7)
-        ax.plot(p.x, p.y, "o" if inl[k] else "x", color=col, ms=6, mew=2)
-        ax.annotate(str(k), (p.x, p.y), color="white", fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.plot(px, py, "o" if inl[k] else "x", color=col, ms=6, mew=2)
+        ax.annotate(str(k), (px, py), color="white", fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.plot(cx, cy, "*", color="tab:blue", ms=16, mec="white", label=f"Slice-Loc ({float(row.loc_err_m):.1f} m)")
     if "gt_x" in row:
         ax.plot(float(row.gt_x), float(row.gt_y), "*", color="gold", ms=16, mec="black", label="truth")
@@ -117,13 +162,29 @@ def main(conf, loc, query, out, ref=None) -> Path:
     ax.set_ylim(S - 0.5, -0.5)
     acc = str(row.accepted).lower() == "true"
     ax.set_title(f"{query} vs {row.ref_id}\nlg NFA {float(row.lg_nfa):.2f} -> {'accepted' if acc else 'rejected'}, "
-                 f"{int(row.n_inliers)}/{n} inliers, heading error {float(row.ori_err_deg):.1f}°", fontsize=10)
+                 f"{int(float(row.n_inliers))}/{n} inliers, heading error {float(row.ori_err_deg):.1f}°", fontsize=10)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    out = Path(out)
+    return fig
+
+
+def draw(scene: Scene, pair: ShowPair, out, dpi: float = 110, fmt: str = "png") -> Path:
+    """Draw ``pair`` into the image file ``out`` (``fmt``: png or jpg; written atomically)."""
     from slicecli.atomic import atomic_path
 
-    with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    fig = figure(scene, pair)
+    out = Path(out)
+    with atomic_path(out, suffix="." + fmt) as tmp:
+        fig.savefig(tmp, dpi=dpi, format=fmt, **({"pil_kwargs": {"quality": 80}} if fmt == "jpg" else {}))
     return out
+
+
+def main(conf, loc, query, out, ref=None) -> Path:
+    """Draw query ``query`` (and ``ref``, default its first row) of LOC.csv into ``out`` (PNG)."""
+    from slicecli.localize.conf import output_paths
+
+    meta_p = output_paths(loc)["meta"]
+    if not meta_p.exists():
+        raise SlicecliError(f"needs {meta_p.name} next to it (written by localize on images)", path=loc)
+    pair = pair_rows(loc, query, ref)
+    return draw(open_scene(json.loads(meta_p.read_text())), pair, out)

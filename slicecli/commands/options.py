@@ -20,17 +20,21 @@ def layout_option(f):
     return wrapper
 
 
-def execution_options(f):
+def execution_options(f=None, *, workers=1, workers_help="Worker processes (local) or actors (ray)."):
     """``--executor local|ray``, ``--workers``, ``--ray-address``, ``--gpus-per-worker``
-    (:mod:`slicecli.execution`); the command receives them as one dict ``execution``."""
+    (:mod:`slicecli.execution`); the command receives them as one dict ``execution``.
+    ``@execution_options(workers=None, workers_help=...)``: another ``--workers`` default."""
     import functools
 
     import click
 
+    if f is None:
+        return functools.partial(execution_options, workers=workers, workers_help=workers_help)
+
     @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
                   help="Where the heavy work runs: local processes, or Ray actors (pip install 'slicecli[ray]').")
-    @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-                  help="Worker processes (local) or actors (ray).")
+    @click.option("--workers", type=click.IntRange(min=1), default=workers, show_default=workers is not None,
+                  help=workers_help)
     @click.option("--ray-address", default=None,
                   help="ray: join this running cluster (auto | HOST:PORT) [default: start a local Ray for the run].")
     @click.option("--gpus-per-worker", type=click.FloatRange(min=0), default=0.0, show_default=True,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from slicecli.commands.options import execution_options
+
 
 @click.command()
 @click.option("--retrieval", type=click.Path(dir_okay=False), required=True,
@@ -21,12 +23,24 @@ import click
 @click.option("--gps-radius-m", type=float, default=None,
               help="Reject tiles farther than this from the GPS fix (default: the retrieval run's own gating, "
                    "whose default radius is 1000 m).")
-def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m):
+@click.option("--html", "html", is_flag=True,
+              help="Also write OUT/html/index.html: the tables (sortable), the plots and a failure gallery "
+                   "(false positives, false negatives, largest errors, re-ranking changes) with `show` figures; "
+                   "self-contained, opens with a double-click.")
+@click.option("--gallery-max", type=click.IntRange(min=0), default=50, show_default=True,
+              help="--html: at most this many gallery cards per category.")
+@execution_options(workers=None, workers_help="--html: processes (local) or actors (ray) drawing the gallery's "
+                                              "figures [default: min(4, CPUs)].")
+def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m, html, gallery_max, execution):
     """validation.csv, random_validation.csv, accuracy.csv, plots and report.md (paper figures beside ours)."""
+    from slicecli.execution import ExecConf
     from slicecli.report import ReportConf, ReportInputs, main
+    from slicecli.report.conf import gallery_execution
 
-    conf = ReportConf(tau=tau, gps_radius_m=gps_radius_m)
+    ex = ExecConf.from_stage_settings({**gallery_execution().stage_settings(),
+                                       **{k: v for k, v in execution.items() if v is not None}})
+    conf = ReportConf(tau=tau, gps_radius_m=gps_radius_m, html=html, gallery_max=gallery_max, execution=ex)
     inputs = ReportInputs(retrieval=retrieval, loc=loc, gt=gt, random_loc=list(random_loc), accuracy_loc=accuracy_loc)
     d = main(conf, inputs, out)
     click.echo(f"wrote {d}/validation.csv, accuracy.csv{', random_validation.csv' if random_loc else ''}, "
-               f"nfa_vs_error.png, theta_hist.png, recall.png, report.md")
+               f"nfa_vs_error.png, theta_hist.png, recall.png, report.md{', html/index.html' if html else ''}")

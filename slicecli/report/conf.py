@@ -3,17 +3,35 @@ input paths (:class:`ReportInputs`)."""
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from slicecli.execution.conf import ExecConf
+
+
+def gallery_execution() -> ExecConf:
+    """Where the HTML gallery's figures are drawn by default: a local pool of up to 4 processes."""
+    return ExecConf(workers=max(1, min(4, os.cpu_count() or 1)))
 
 
 @dataclass
 class ReportConf:
-    """Acceptance thresholds (lg NFA, dimensionless) and the GPS gate (m)."""
+    """Acceptance thresholds (lg NFA, dimensionless) and the GPS gate (m); the HTML page."""
 
     tau: float = 0.0  # accept iff lg NFA < tau
     tau_strict: float = -1.0  # the "Slice-Loc tau-1" row
     gps_radius_m: float | None = None  # None: the retrieval run's own gating columns
+    html: bool = False  # also write html/index.html: tables, plots, failure gallery (slicecli.report.html)
+    gallery_max: int = 50  # at most this many gallery cards per category
+    execution: ExecConf = field(default_factory=gallery_execution)  # where the gallery's figures are drawn
+
+    def __post_init__(self):
+        from slicecli.errors import SlicecliError
+
+        g = self.gallery_max
+        if isinstance(g, bool) or not isinstance(g, int) or g < 0:
+            raise SlicecliError(f"gallery_max must be an integer >= 0, got {g!r}")
 
 
 @dataclass

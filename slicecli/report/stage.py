@@ -54,7 +54,23 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
         files["random_validation.csv"] = csv_text(rand, RANDOM_COLUMNS).encode()
     out_dir.mkdir(parents=True, exist_ok=True)
     names = list(files)
-    with atomic_group([out_dir / n for n in names]) as tmps:
-        for n, t in zip(names, tmps):
-            Path(t).write_bytes(files[n])
+    # the html folder is drawn first and swapped in with the files: a failure leaves neither
+    with _html_dir(conf, out_dir) as hdir:
+        if hdir is not None:
+            from slicecli.report.html import write_html
+
+            write_html(conf, inputs, d, files, notes, hdir)
+        with atomic_group([out_dir / n for n in names]) as tmps:
+            for n, t in zip(names, tmps):
+                Path(t).write_bytes(files[n])
     return out_dir
+
+
+def _html_dir(conf: ReportConf, out_dir: Path):
+    """A temporary folder that replaces ``out_dir/html`` on success (``conf.html``), else None."""
+    import contextlib
+
+    from slicecli.atomic import atomic_dir
+    from slicecli.report.html import HTML_DIR
+
+    return atomic_dir(out_dir / HTML_DIR) if conf.html else contextlib.nullcontext()

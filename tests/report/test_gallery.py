@@ -1,0 +1,86 @@
+"""report gallery: which pairs get a card, worked out by hand on the tables of
+tests/report/test_studies.make_inputs, the cap per category, and safe figure names."""
+import pandas as pd
+import pytest
+from report.test_studies import T, make_inputs
+
+from slicecli.report.gallery import CATEGORIES, choose, figure_name
+from slicecli.report.inputs import load_inputs
+
+EVIL = "<img src=x onerror=alert(1)>"
+
+
+def _cards(cards, cat):
+    c = cards[cards["category"] == cat]
+    return list(zip(c["query_id"], c["ref_id"]))
+
+
+def test_categories_of_the_hand_made_study(tmp_path):
+    """tau 0 on make_inputs' candidates: rank 1 is q1/A (-5, right), q2/E (-2, wrong), q3/F (2, wrong),
+    q4/D (0.5, right): one FP (q2/E), one FN (q4/D); accepted right pairs q2/B (2 m) and q1/A (1 m);
+    the re-ranking (lowest meaningful lg NFA) moves q2 E -> B (wrong to right) and q3 F -> E (wrong to wrong)."""
+    d = load_inputs(make_inputs(tmp_path))
+    cards, totals = choose(d.loc, 0.0, 50)
+    assert _cards(cards, "false_positive") == [("q2", T["E"])], "a wrong rank-1 tile accepted is a false positive"
+    assert _cards(cards, "false_negative") == [("q4", T["D"])], "a right rank-1 tile rejected is a false negative"
+    assert _cards(cards, "largest_error") == [("q2", T["B"]), ("q1", T["A"])], "largest error first, any rank"
+    assert _cards(cards, "rerank_wrong_to_right") == [("q2", T["B"])]
+    assert _cards(cards, "rerank_wrong_to_wrong") == [("q3", T["E"])]
+    assert _cards(cards, "rerank_right_to_wrong") == []
+    r = cards[cards["category"] == "rerank_wrong_to_right"].iloc[0]
+    assert (r["from_ref"], r["from_rank"], r["from_lg_nfa"]) == (T["E"], 1, -2.0), "the rank-1 pair it replaced"
+    assert totals == {"false_positive": 1, "false_negative": 1, "largest_error": 2, "rerank_right_to_wrong": 0,
+                      "rerank_wrong_to_right": 1, "rerank_wrong_to_wrong": 1}
+    order = cards["category"].tolist()
+    assert order == sorted(order, key=list(CATEGORIES).index), "cards come in the page's category order"
+    # a stricter tau: q2/E (-2) is no longer accepted -> no FP; q1/A (-5) still accepted
+    cards, totals = choose(d.loc, -3.0, 50)
+    assert totals["false_positive"] == 0 and _cards(cards, "largest_error") == [("q2", T["B"]), ("q1", T["A"])]
+    assert _cards(cards, "false_negative") == [("q4", T["D"])]
+
+
+def _many(n_fp, n_flip):
+    """n_fp queries whose wrong rank-1 tile is accepted (lg NFA -1 - i/10), and n_flip queries
+    whose rejected right rank-1 tile (lg NFA 0.5) loses to an accepted wrong rank-2 one."""
+    rows = []
+    for i in range(n_fp):
+        rows.append((f"f{i:03d}", "w", 1, -1.0 - i / 10, 100.0 + i, False))
+    for i in range(n_flip):
+        rows += [(f"r{i:03d}", "p", 1, 0.5, 1.0, True), (f"r{i:03d}", "w2", 2, -2.0 - i, 300.0, False)]
+    return pd.DataFrame(rows, columns=["query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "right"])
+
+
+def test_cap_per_category():
+    """At most cap cards per category, the first ones in the category's order; totals count them all."""
+    loc = _many(120, 7)
+    cards, totals = choose(loc, 0.0, 50)
+    fp = cards[cards["category"] == "false_positive"]
+    assert len(fp) == 50 and totals["false_positive"] == 120, "the cap must cut a category to 50 cards"
+    assert fp["query_id"].tolist() == [f"f{i:03d}" for i in range(119, 69, -1)], "lowest lg NFA first"
+    rw = cards[cards["category"] == "rerank_right_to_wrong"]
+    assert totals["rerank_right_to_wrong"] == 7 and len(rw) == 7
+    assert rw["query_id"].tolist() == [f"r{i:03d}" for i in range(6, -1, -1)] and set(rw["ref_id"]) == {"w2"}
+    assert totals["false_negative"] == 7, "the rejected right rank-1 tiles are false negatives too"
+    cards, totals = choose(loc, 0.0, 3)
+    assert cards.groupby("category").size().to_dict() == {"false_negative": 3, "false_positive": 3,
+                                                           "rerank_right_to_wrong": 3}
+    cards, totals = choose(loc, 0.0, 0)
+    assert len(cards) == 0 and totals["false_positive"] == 120
+
+
+def test_figure_names_are_safe():
+    names = {figure_name(q, r) for q in (EVIL, "a/b", "../x", "q 1") for r in ("t.png", "../../etc")}
+    assert len(names) == 8, "one file per pair"
+    for n in names:
+        assert n.startswith("pair-") and n.endswith(".jpg") and all(c.isalnum() or c in "-." for c in n), n
+    assert figure_name("a", "bc") != figure_name("ab", "c")
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "50"])
+def test_gallery_max_is_checked(bad):
+    from slicecli.errors import SlicecliError
+    from slicecli.report import ReportConf
+
+    with pytest.raises(SlicecliError, match="gallery_max"):
+        ReportConf(gallery_max=bad)
+    assert ReportConf().gallery_max == 50

@@ -17,7 +17,7 @@ TIMM_VENV ?= .venv-timm
 TIMM_PY := $(TIMM_VENV)/bin/python
 TIMM_SPEC ?= torch==2.13.0 torchvision==0.28.0 timm
 
-.PHONY: install demo test test-all test-timm lint bench clean
+.PHONY: install demo test test-all test-timm test-browser lint bench clean
 
 install: $(STAMP)
 
@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade "pip>=23"
 	$(if $(TORCH),$(PY) -m pip install -q "$(TORCH)" "$(EFFNET)",@echo "TORCH empty: not installing torch")
-	$(PY) -m pip install -q -e ".[test,ray,lint]"
+	$(PY) -m pip install -q -e ".[test,ray,lint,browser]"
 	rm -f $(VENV)/.installed-*
 	touch $@
 
@@ -37,7 +37,15 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check slicecli tests benchmarks
 
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow and not timm" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not slow and not timm and not browser" $(PYTEST_ARGS)
+
+# the HTML report in headless Chromium (Debian: apt-get install chromium chromium-driver; .ci/run
+# installs them); skipped with the reason when they or selenium are missing, failed instead with
+# SLICECLI_REQUIRE_BROWSER=1. The screenshot is kept in $(ARTIFACTS).
+ARTIFACTS ?= $(CURDIR)/test-artifacts
+test-browser: $(STAMP)
+	SLICECLI_TEST_ARTIFACTS=$(ARTIFACTS) $(PY) -m pytest -q -m browser -rs tests/report/test_html_browser.py $(PYTEST_ARGS)
+	@echo "browser test artifacts: $(ARTIFACTS)"
 
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m "not timm" $(PYTEST_ARGS)
@@ -55,4 +63,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_osa.py
 
 clean:
-	rm -rf $(VENV) $(TIMM_VENV) demo_out .pytest_cache
+	rm -rf $(VENV) $(TIMM_VENV) demo_out .pytest_cache test-artifacts

@@ -208,7 +208,8 @@ def render_page(conf, inputs, meta, tables, plots, cards, data, notes, hdir) -> 
                "</header><main>")
     sec.append('<section id="tables"><h2>Tables</h2><p class="hint">Click a column header to sort.</p>')
     for name, text in tables:
-        sec.append(f'<h3>{esc(name)} <a class="raw" href="tables/{esc(name)}">csv</a></h3>{table_html(name, text)}')
+        sec.append(f'<h3>{esc(name)} <a class="raw" href="tables/{esc(name)}">csv</a></h3>'
+                   f'<div class="scroll">{table_html(name, text)}</div>')
     sec.append('</section><section id="plots"><h2>Plots</h2>')
     sec += [f'<figure><img src="plots/{esc(n)}" alt="{esc(n)}"><figcaption>{esc(n)}</figcaption></figure>'
             for n in plots]
@@ -258,7 +259,7 @@ table.sortable th[aria-sort=descending]::after{content:" \\25BC"}
 table.sortable td:first-child{text-align:left}
 figure{display:inline-block;margin:0 1em 1em 0}figure img{max-width:100%;border:1px solid #ddd}
 #controls{position:sticky;top:0;background:#fff;padding:.5em 0;border-bottom:1px solid #ddd;z-index:1}
-#controls label{margin-right:1em}
+#controls label{margin-right:1em}#controls input{width:6em}.scroll{overflow-x:auto}
 #cards{display:grid;grid-template-columns:repeat(auto-fill,minmax(330px,1fr));gap:12px;margin-top:12px}
 .card{border:1px solid #ccc;border-radius:4px;padding:6px;overflow-wrap:anywhere}
 .card[hidden]{display:none}.card img{width:100%;height:auto;display:block}

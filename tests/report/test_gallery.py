@@ -40,11 +40,12 @@ def test_categories_of_the_hand_made_study(tmp_path):
 
 
 def _many(n_fp, n_flip):
-    """n_fp queries whose wrong rank-1 tile is accepted (lg NFA -1 - i/10), and n_flip queries
-    whose rejected right rank-1 tile (lg NFA 0.5) loses to an accepted wrong rank-2 one."""
+    """n_fp queries whose wrong rank-1 tile is accepted (lg NFA -1 - i/10) before a rejected
+    right rank-2 one (not a false negative: not rank 1), and n_flip queries whose rejected right
+    rank-1 tile (lg NFA 0.5) loses to an accepted wrong rank-2 one."""
     rows = []
     for i in range(n_fp):
-        rows.append((f"f{i:03d}", "w", 1, -1.0 - i / 10, 100.0 + i, False))
+        rows += [(f"f{i:03d}", "w", 1, -1.0 - i / 10, 100.0 + i, False), (f"f{i:03d}", "p", 2, 1.0, 3.0, True)]
     for i in range(n_flip):
         rows += [(f"r{i:03d}", "p", 1, 0.5, 1.0, True), (f"r{i:03d}", "w2", 2, -2.0 - i, 300.0, False)]
     return pd.DataFrame(rows, columns=["query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "right"])

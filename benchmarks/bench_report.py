@@ -12,7 +12,10 @@ Then runs ``slicecli report`` in fresh processes, same run, on the same inputs: 
 code, and the baseline -- the report of another revision (``--baseline-rev``, default ``a90a596``:
 main before the report was made to stream, issue 12), extracted with ``git archive`` into a
 temporary folder -- or, with ``--baseline slow``, this code with the checking reader for every
-table (``SLICECLI_REPORT_SLOW=1``). Reports wall seconds, peak RSS (the child's ``ru_maxrss``),
+table (``SLICECLI_REPORT_SLOW=1``). ``--html``: this checkout's run also writes the HTML page
+(``report --html``; the replicated ids are not in the dataset, so its gallery cards say so instead
+of drawing figures: the page's selection, reading and writing cost without the drawing), and the
+page's size is printed. Reports wall seconds, peak RSS (the child's ``ru_maxrss``),
 their ratio, and whether the CSV tables are identical. Goals (issue 12): <= 30 s and <= 1 GiB at
 500k pairs.
 """
@@ -97,15 +100,23 @@ def main():
     ap.add_argument("--repeats", type=int, default=1, help="runs of each path (the median is printed)")
     ap.add_argument("--baseline", choices=["rev", "slow", "none"], default="rev")
     ap.add_argument("--baseline-rev", default="a90a596", help="git revision whose report is the baseline")
+    ap.add_argument("--html", action="store_true", help="this checkout's run writes the HTML page too")
     a = ap.parse_args()
     import statistics
 
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         args = build(tmp, a.pairs)
-        fast = [run(args, tmp / f"fast{i}", {}) for i in range(a.repeats)]
+        fast = [run(args + (["--html"] if a.html else []), tmp / f"fast{i}", {}) for i in range(a.repeats)]
         ws, rs = statistics.median(w for w, _ in fast), max(r for _, r in fast)
-        print(f"report (this checkout): {ws:6.1f} s, peak RSS {rs:7.0f} MiB (median of {a.repeats})")
+        print(f"report (this checkout{', --html' if a.html else ''}): {ws:6.1f} s, peak RSS {rs:7.0f} MiB "
+              f"(median of {a.repeats})")
+        if a.html:
+            h = tmp / "fast0" / "html"
+            cards = (h / "index.html").read_text().count('<article class="card"')
+            print(f"html/: {sum(f.stat().st_size for f in h.rglob('*') if f.is_file()) / 2**20:.1f} MiB, "
+                  f"index.html {(h / 'index.html').stat().st_size / 2**10:.0f} KiB, "
+                  f"{cards} cards")
         if a.baseline == "none":
             return
         env, code, name = {}, ROOT, ""

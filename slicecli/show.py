@@ -129,17 +129,18 @@ def figure(scene: Scene, pair: ShowPair):
 
     fig = Figure(figsize=(max(8, n * 0.9), 9.5))
     FigureCanvasAgg(fig)
-    gs = fig.add_gridspec(2, n, height_ratios=[1, n / 1.6])
+    gs = fig.add_gridspec(2, 1, height_ratios=[1, n / 1.6])
+    # the slices as one strip image (one axes, not n: a figure draws several times faster),
+    # each framed green (inlier) or red (outlier), its index and theta above it
+    ax = fig.add_subplot(gs[0, 0])
+    ax.imshow(_strip(slices, inl))
+    ax.set_axis_off()
+    w = slices[0].shape[1] + 2 * STRIP_FRAME + STRIP_GAP
     for k in range(n):
-        ax = fig.add_subplot(gs[0, k])
-        ax.imshow(cv2.cvtColor(slices[k], cv2.COLOR_BGR2RGB))
-        ax.set_xticks([]), ax.set_yticks([])
-        for sp_ in ax.spines.values():
-            sp_.set_color("tab:green" if inl[k] else "tab:red")
-            sp_.set_linewidth(3)
         th = side[side.slice.astype(int) == k] if side is not None else None
-        ax.set_title(f"{k}" + (f"\n{float(th.theta.iloc[0]):.0f}°" if th is not None and len(th) else ""), fontsize=8)
-    ax = fig.add_subplot(gs[1, :])
+        ax.text(k * w + w / 2, -4, f"{k}" + (f"\n{float(th.theta.iloc[0]):.0f}°" if th is not None and len(th) else ""),
+                ha="center", va="bottom", fontsize=8)
+    ax = fig.add_subplot(gs[1, 0])
     ax.imshow(cv2.cvtColor(tile, cv2.COLOR_BGR2RGB))
     cx, cy = float(row.x), float(row.y)
     hd = float(row.heading)
@@ -166,6 +167,26 @@ def figure(scene: Scene, pair: ShowPair):
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+STRIP_FRAME = 6  # px of each slice's inlier / outlier frame in the strip
+STRIP_GAP = 12  # px between two framed slices
+
+
+def _strip(slices, inl):
+    """(H + 2F, n (W + 2F + G), 3) uint8 RGB: the (H, W, 3) BGR ``slices`` side by side on white,
+    each framed green where ``inl`` (bool (n,)) is true, red elsewhere (F, G: :data:`STRIP_FRAME`,
+    :data:`STRIP_GAP`)."""
+    import cv2
+
+    h, w = slices[0].shape[:2]
+    F, G = STRIP_FRAME, STRIP_GAP
+    out = np.full((h + 2 * F, len(slices) * (w + 2 * F + G), 3), 255, np.uint8)
+    for k, s in enumerate(slices):
+        x = k * (w + 2 * F + G) + G // 2
+        out[:, x:x + w + 2 * F] = (44, 160, 44) if inl[k] else (214, 39, 40)  # matplotlib's tab:green / tab:red
+        out[F:F + h, x + F:x + F + w] = cv2.cvtColor(s, cv2.COLOR_BGR2RGB)
+    return out
 
 
 def draw(scene: Scene, pair: ShowPair, out, dpi: float = 110, fmt: str = "png") -> Path:

@@ -121,7 +121,8 @@ def rows_of_pairs(path, keys, usecols, chunk_rows: int = 500_000):
     try:
         for df in pd.read_csv(path, dtype=str, keep_default_na=False, chunksize=chunk_rows,
                               usecols=lambda c: c in usecols):
-            parts.append(df[np.isin(pair_keys(df["query_id"].to_numpy(), df["ref_id"].to_numpy()), list(keys))])
+            pk = pd.Series(pair_keys(df["query_id"].to_numpy(), df["ref_id"].to_numpy()), index=df.index)
+            parts.append(df[pk.isin(keys)])  # a hash look-up per row
     except (ValueError, pd.errors.ParserError, UnicodeDecodeError) as exc:
         raise SlicecliError(f"cannot read ({exc.__class__.__name__}: {exc})", path=path) from None
     return pd.concat(parts, ignore_index=True) if parts else None

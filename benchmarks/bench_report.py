@@ -13,9 +13,10 @@ code, and the baseline -- the report of another revision (``--baseline-rev``, de
 main before the report was made to stream, issue 12), extracted with ``git archive`` into a
 temporary folder -- or, with ``--baseline slow``, this code with the checking reader for every
 table (``SLICECLI_REPORT_SLOW=1``). ``--html``: this checkout's run also writes the HTML page
-(``report --html``; the replicated ids are not in the dataset, so its gallery cards say so instead
-of drawing figures: the page's selection, reading and writing cost without the drawing), and the
-page's size is printed. Reports wall seconds, peak RSS (the child's ``ru_maxrss``),
+(``report --html``) on a replica of the sample city whose panoramas ``q~r`` are links to ``q``'s
+file (so the gallery's figures are drawn: the page's whole cost; a replica's rotation noise is
+seeded by its own id, so its figure's slices are not the ones its poses were estimated on), and
+the page's size is printed. Reports wall seconds, peak RSS (the child's ``ru_maxrss``),
 their ratio, and whether the CSV tables are identical. Goals (issue 12): <= 30 s and <= 1 GiB at
 500k pairs.
 """
@@ -46,7 +47,34 @@ def replicate(src: Path, dst: Path, reps: int):
             fh.write("".join(f"{q}~{r},{rest}" for q, rest in split))
 
 
-def build(tmp: Path, pairs: int) -> list:
+def replicate_city(meta_p: Path, dst: Path, reps: int):
+    """A VIGOR replica of the city of LOC.meta.json ``meta_p`` under ``dst``: panorama ``q~r``
+    (r < ``reps``) a link to ``q``'s file, split lines repeated, tiles and meta.json shared; the
+    meta file is rewritten to point at it."""
+    import os
+
+    meta = json.loads(meta_p.read_text())
+    root, city = Path(meta["root"]), meta["city"]
+    from slicecli.datasets.vigor import split_path
+
+    sp = split_path(root, city, meta["split"])
+    (dst / city / "panorama").mkdir(parents=True)
+    (dst / "splits" / city).mkdir(parents=True)
+    for f in ("satellite", "meta.json"):
+        os.symlink(root / city / f, dst / city / f)
+    os.symlink(root / "splits" / city / "satellite_list.txt", dst / "splits" / city / "satellite_list.txt")
+    lines = [t for t in sp.read_text().splitlines() if t.strip()]
+    with open(dst / "splits" / city / sp.name, "w") as fh:
+        for r in range(reps):
+            for t in lines:
+                pano, rest = t.split(" ", 1)
+                pid, tail = pano.split(",", 1)
+                os.symlink(root / city / "panorama" / pano, dst / city / "panorama" / f"{pid}~{r},{tail}")
+                fh.write(f"{pid}~{r},{tail} {rest}\n")
+    meta_p.write_text(json.dumps({**meta, "root": str(dst), "split": str(dst / "splits" / city / sp.name)}))
+
+
+def build(tmp: Path, pairs: int, city: bool = False) -> list:
     study = tmp / "study"
     subprocess.run([str(ROOT / ".venv" / "bin" / "slicecli"), "run", str(ROOT / "recipes" / "sample.toml"),
                     "--out", str(study)], check=True, capture_output=True)
@@ -70,6 +98,8 @@ def build(tmp: Path, pairs: int) -> list:
             m = p.with_name(p.stem + side)
             if m.exists():
                 (data / m.name).write_text(m.read_text())
+        if city and key == "loc_retrieved":
+            replicate_city(data / (p.stem + ".meta.json"), tmp / "city", reps)
         out[key] = data / p.name
     print(f"inputs: {reps * n_ret} retrieved pairs ({reps} x {n_ret}), {sum(f.stat().st_size for f in data.iterdir()) / 2**20:.0f} MiB")
     return ["--retrieval", out["retrieval"], "--loc", out["loc_retrieved"], "--gt", out["gt"],
@@ -106,7 +136,7 @@ def main():
 
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        args = build(tmp, a.pairs)
+        args = build(tmp, a.pairs, city=a.html)
         fast = [run(args + (["--html"] if a.html else []), tmp / f"fast{i}", {}) for i in range(a.repeats)]
         ws, rs = statistics.median(w for w, _ in fast), max(r for _, r in fast)
         print(f"report (this checkout{', --html' if a.html else ''}): {ws:6.1f} s, peak RSS {rs:7.0f} MiB "

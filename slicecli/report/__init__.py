@@ -49,6 +49,8 @@ leaves an earlier report untouched):
 
 Plots: ``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``recall.png``; and
 ``report.md`` with the tables, the plots and the paper's numbers in separate, labelled tables.
+With ``conf.html`` also ``html/`` (:mod:`~slicecli.report.html`, docs/report.md): a self-contained
+page of the tables, the plots and a failure gallery (:mod:`~slicecli.report.gallery`).
 
 Modules: :mod:`~slicecli.report.conf` (ReportConf, ReportInputs), :mod:`~slicecli.report.stage`
 (main), :mod:`~slicecli.report.tables` (CSV readers, fast and checking, and the writer),

@@ -131,6 +131,7 @@ def main():
     ap.add_argument("--baseline", choices=["rev", "slow", "none"], default="rev")
     ap.add_argument("--baseline-rev", default="a90a596", help="git revision whose report is the baseline")
     ap.add_argument("--html", action="store_true", help="this checkout's run writes the HTML page too")
+    ap.add_argument("--keep-html", type=Path, default=None, help="--html: copy the page's folder here")
     a = ap.parse_args()
     import statistics
 
@@ -147,6 +148,10 @@ def main():
             print(f"html/: {sum(f.stat().st_size for f in h.rglob('*') if f.is_file()) / 2**20:.1f} MiB, "
                   f"index.html {(h / 'index.html').stat().st_size / 2**10:.0f} KiB, "
                   f"{cards} cards")
+            if a.keep_html:
+                import shutil
+
+                shutil.copytree(h, a.keep_html, dirs_exist_ok=True)
         if a.baseline == "none":
             return
         env, code, name = {}, ROOT, ""

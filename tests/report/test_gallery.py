@@ -85,3 +85,35 @@ def test_gallery_max_is_checked(bad):
     with pytest.raises(SlicecliError, match="gallery_max"):
         ReportConf(gallery_max=bad)
     assert ReportConf().gallery_max == 50
+
+
+def test_figures_drawn_from_a_real_run(tmp_path, capsys):
+    """show_pairs + draw_figures on one oracle-localized pair of the sample: a JPEG of the show
+    figure at the gallery's size, and a reason (not a crash) for a pair it cannot draw."""
+    import json
+
+    import cv2
+    from _helpers import run_cli
+    from localize.test_stage import CITY, SAMPLE
+
+    from slicecli.execution import ExecConf
+    from slicecli.report.gallery import FIGURE_DPI, draw_figures, show_pairs
+
+    out = tmp_path / "loc.csv"
+    assert run_cli(capsys, "localize", "--root", SAMPLE, "--city", CITY, "--estimator", "oracle", "--limit", 1,
+                   "--out", out)[0] == 0
+    loc = pd.read_csv(out, dtype=str)
+    cards = pd.DataFrame({"query_id": [loc.query_id[0], "nope"], "ref_id": [loc.ref_id[0], loc.ref_id[0]]})
+    pairs = show_pairs(out, cards)
+    assert set(pairs) == {(loc.query_id[0], loc.ref_id[0])}, "a pair not in LOC.csv has no rows"
+    row, sp = pairs[(loc.query_id[0], loc.ref_id[0])]
+    assert len(sp.poses) == 12 and sp.poses["slice"].tolist() == list(range(12)) and sp.single is not None
+    meta = json.loads((tmp_path / "loc.meta.json").read_text())
+    ghost = type(sp)(sp.row.copy(), sp.poses, sp.side, sp.single)
+    ghost.row["query_id"] = "nope"
+    done = draw_figures(ExecConf(), meta, [("a.jpg", sp), ("b.jpg", ghost)], tmp_path / "fig")
+    assert done["a.jpg"] is None and "cannot find the tile or panorama of query nope" in done["b.jpg"]
+    img = cv2.imread(str(tmp_path / "fig" / "a.jpg"))
+    assert img is not None and img.std() > 20
+    assert img.shape[:2] == (round(9.5 * FIGURE_DPI), round(10.8 * FIGURE_DPI)), "12 slices: 10.8 x 9.5 in"
+    assert not (tmp_path / "fig" / "b.jpg").exists()

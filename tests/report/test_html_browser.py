@@ -167,7 +167,7 @@ def test_table_sorting(driver, study):
     assert [float(v) for v in column() if v] == want[::-1], "a second click sorts descending"
 
 
-def test_filters_and_sorting(driver, study):
+def test_filters_and_sorting(driver, study, capsys):
     rep, d = study
     cards, _ = choose(d.loc, 0.0, 50)
     _open(driver, rep)
@@ -201,7 +201,8 @@ def test_filters_and_sorting(driver, study):
     driver.execute_script("document.getElementById('gallery').scrollIntoView();")
     shot = art / "report-html-gallery.png"
     assert driver.save_screenshot(str(shot)) and shot.stat().st_size > 10_000
-    print(f"screenshot: {shot}")
+    with capsys.disabled():  # the artifact's path on the terminal, whatever the capture mode
+        print(f"\nscreenshot: {shot}")
     assert _severe(driver) == []
 
 

@@ -76,7 +76,7 @@ def choose(loc, tau: float, cap: int):
              "false_negative": _ordered(loc[top & ~acc & right], "loc_err_m", True),
              "largest_error": _ordered(loc[acc & right].drop_duplicates(["query_id", "ref_id"]), "loc_err_m", False)}
     sel = select(loc, topk=None, rerank=True, tau=tau) if len(loc) else loc
-    first = loc[top].set_index("query_id")
+    first = loc[top].drop_duplicates("query_id").set_index("query_id")  # one rank-1 row per query
     sel = sel[sel["query_id"].isin(first.index)]
     f = first.loc[sel["query_id"]]
     changed = sel[(sel["ref_id"].to_numpy() != f["ref_id"].to_numpy())].copy()

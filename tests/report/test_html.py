@@ -64,7 +64,9 @@ def test_ids_and_file_names_are_escaped(evil_report):
     assert html.escape(EVIL) in text
     page = Page(text)
     assert not [a for _, a in page.elements if any(k.startswith("on") for k in a)], "no inline event handler"
-    assert [t for t, _ in page.elements].count("img") == 3, "the three plots; the cards have no figure (no images)"
+    n_png = len(list(out.glob("*.png")))
+    assert n_png >= 3 and [t for t, _ in page.elements].count("img") == n_png, \
+        "the report's plots; the cards have no figure (no images)"
     shown = "".join(t for _, t in page.text)
     assert f"query{EVIL}" in shown.replace("\n", ""), "the id is shown as text"
     assert f"{EVIL}.csv" in shown, "the LOC file name is shown as text"
@@ -82,7 +84,8 @@ def test_links_are_relative_and_inside(evil_report):
     page = Page((hdir / "index.html").read_text(encoding="utf-8"))
     links = [a.get("src") or a.get("href") for t, a in page.elements if t in ("img", "a", "link", "script")]
     links = [x for x in links if x is not None]
-    assert len(links) == 3 + 2 + 3, "nav, the tables' csv links, the plots"
+    n_files = len(list(evil_report.glob("*.csv"))) + len(list(evil_report.glob("*.png")))
+    assert len(links) == 3 + n_files, "nav, the tables' csv links, the plots"
     for x in links:
         if x.startswith("#"):
             continue

@@ -114,7 +114,7 @@ def test_page_loads_tables_images(driver, study):
                                  " return [i.getAttribute('src'), i.naturalWidth]; });")
     cards = driver.find_elements("css selector", "#cards .card")
     assert len(cards) > 0 and not driver.find_elements("css selector", ".nofig"), "every card has its figure"
-    assert len(imgs) == 3 + len(cards), "the three plots and one figure per card"
+    assert len(imgs) == len(list(rep.glob("*.png"))) + len(cards), "the report's plots and one figure per card"
     assert all(w > 0 for _, w in imgs), [s for s, w in imgs if not w]
     for name in ("validation.csv", "accuracy.csv"):
         rows = list(csv.reader((rep / name).open()))

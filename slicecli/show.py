@@ -48,13 +48,17 @@ class ShowPair:
 
 @dataclass
 class Scene:
-    """The dataset a localization ran on (from LOC.meta.json): its settings, tile folder and
-    queries by id."""
+    """The dataset a localization ran on (from LOC.meta.json): its settings, where its tiles are
+    and its queries by id."""
 
     settings: object
-    tile_dir: Path
+    info: object  # the split's CityInfo
     queries: dict
     where: str
+
+    def tile_path(self, ref_id) -> Path:
+        """The file of tile ``ref_id``."""
+        return self.info.tile_dir / ref_id
 
 
 def pair_rows(loc, query, ref=None) -> ShowPair:
@@ -94,8 +98,8 @@ def open_scene(meta: dict) -> Scene:
         raise SlicecliError("LOC.meta.json names no dataset (root, city, settings): localize on images writes them")
     root, city = Path(meta["root"]), meta["city"]
     sp = read_split(root, city, meta["split"], check_images=False)
-    return Scene(ImageLocalizeConf.from_dict(meta["settings"]), sp.info.tile_dir,
-                 {q.query_id: q for q in sp.queries}, str(root / city))
+    return Scene(ImageLocalizeConf.from_dict(meta["settings"]), sp.info, {q.query_id: q for q in sp.queries},
+                 str(root / city))
 
 
 def figure(scene: Scene, pair: ShowPair):
@@ -112,7 +116,7 @@ def figure(scene: Scene, pair: ShowPair):
     row, poses, side, single = pair.row, pair.poses, pair.side, pair.single
     query = row.query_id
     q = scene.queries.get(query)
-    tile = read_image(scene.tile_dir / row.ref_id, "tile")
+    tile = read_image(scene.tile_path(row.ref_id), "tile")
     if tile is None or q is None:
         raise SlicecliError(f"cannot find the tile or panorama of query {query} under {scene.where}")
     tile = evaluated_tile(tile, q.tile_shift)  # the poses live in the tile the estimator saw

@@ -68,6 +68,8 @@ queries, over every threshold of the Slice-Loc row's lg NFA and of a re-ranked r
 ``posterior`` when its selection has one; the row's own threshold marked, oracle@K as the point
 (oracle@K, 100 %)); and
 ``report.md`` with the tables, the plots and the paper's numbers in separate, labelled tables.
+With ``conf.html`` also ``html/`` (:mod:`~slicecli.report.html`, docs/report.md): a self-contained
+page of the tables, the plots and a failure gallery (:mod:`~slicecli.report.gallery`).
 
 Modules: :mod:`~slicecli.report.conf` (ReportConf, ReportInputs), :mod:`~slicecli.report.stage`
 (main), :mod:`~slicecli.report.tables` (CSV readers, fast and checking, and the writer),

@@ -8,6 +8,32 @@ import click
 
 from slicecli.commands.options import layout_option
 
+AMP_HELP = ("Mixed precision: bf16 (CUDA, or a CPU with bf16 units) or fp16 (CUDA only, with a grad scaler) "
+            "[default: fp32].")
+WORKERS_HELP = "DataLoader worker processes decoding and augmenting the training images (0: in this process)."
+
+
+def distributed_options(f):
+    """``--amp`` and ``--workers`` of both trainers."""
+    f = click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help=WORKERS_HELP)(f)
+    return click.option("--amp", type=click.Choice(["bf16", "fp16"]), default=None, help=AMP_HELP)(f)
+
+
+def rank_console():
+    """The trainers' stderr console: quiet on every rank but 0 under torchrun (one-line errors still
+    come from every rank), so a distributed run prints once."""
+    from rich.console import Console
+
+    from slicecli.learned.distributed import env_rank
+
+    return Console(stderr=True, highlight=False, soft_wrap=True, quiet=env_rank() != 0)
+
+
+def run_options(amp, workers) -> dict:
+    """The trainers' ``amp`` / ``workers`` arguments that differ from their defaults (a family's
+    ``main`` without them keeps working)."""
+    return {k: v for k, v in (("amp", amp), ("workers", workers)) if v}
+
 
 @click.group("train")
 def train():
@@ -39,18 +65,20 @@ def train():
 @click.option("--device", default="cpu", show_default=True,
               help="cpu (bitwise reproducible), cuda[:N], or auto (CUDA when available; seeded, not bitwise).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@distributed_options
 @layout_option
 def slice_(root, cities, split, val_split, config, sets, supervision, epochs, out, resume, init, seed, threads, device,
-           no_progress):
+           no_progress, amp, workers):
     """Train the slice-pose network; a checkpoint and a validation line after every epoch.
 
     --config slice-loc trains the published Slice-Loc architecture with the public losses
-    (InfoNCE at six levels, heatmap cross-entropy, orientation; Adam 1e-4 halved per epoch)."""
-    from rich.console import Console
+    (InfoNCE at six levels, heatmap cross-entropy, orientation; Adam 1e-4 halved per epoch).
 
+    Under torchrun (torchrun --nproc_per_node N -m slicecli train slice ...) the ranks share every
+    step of the global batch (batch_panos, divisible by N); rank 0 validates and writes --out."""
     from slicecli.config import parse_kv
 
-    con = Console(stderr=True, highlight=False, soft_wrap=True)
+    con = rank_console()
     overrides = parse_kv(sets, "--set")
     supervision = supervision or ("camera" if config == "tiny-pano" else "scene")
     for k, v in (("supervision", supervision), ("epochs", epochs), ("seed", seed)):
@@ -59,7 +87,7 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
 
     tr = trainer_for(config, out if resume else None)
     m = tr.main(root, cities, split, val_split, out, config=config, sets=overrides, init=init, resume=resume,
-                threads=threads, device=device, progress=not no_progress, console=con)
+                threads=threads, device=device, progress=not no_progress, console=con, **run_options(amp, workers))
     val = m.get("val") or {}
     if val:
         what = "camera" if m.get("ground") == "panorama" else "slice scene-position"
@@ -90,25 +118,26 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads for torch (default: torch's).")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
+@distributed_options
 @layout_option
 def retrieval(root, cities, split, val_split, val_cities, val_root, config, sets, epochs, out, resume, seed, threads,
-              no_progress):
+              no_progress, amp, workers):
     """Train the retrieval encoder (Sample4Geo recipe); a checkpoint and a validation line per epoch.
 
-    Use it with: slicecli retrieve --encoder learned --weights W.pt ..."""
-    from rich.console import Console
+    Use it with: slicecli retrieve --encoder learned --weights W.pt ...
 
+    Under torchrun the ranks share every step (batch_size, divisible by the number of ranks)."""
     from slicecli.config import parse_kv
     from slicecli.retrieval import train as retrieval_train
 
-    con = Console(stderr=True, highlight=False, soft_wrap=True)
+    con = rank_console()
     overrides = parse_kv(sets, "--set")
     overrides.setdefault("epochs", epochs)
     if not resume:
         overrides.setdefault("seed", seed)
     m = retrieval_train.main(root, cities, split, val_split, out, config=config, sets=overrides, resume=resume,
-                             threads=threads, progress=not no_progress, console=con, val_root=val_root,
-                             val_cities=val_cities)
+                             threads=threads, progress=not no_progress and con.quiet is False, console=con,
+                             val_root=val_root, val_cities=val_cities, **run_options(amp, workers))
     val = m.get("val") or {}
     if val:
         con.print(f"final: val R@1 {val['R@1']:.2f}  R@5 {val['R@5']:.2f}  R@10 {val['R@10']:.2f}  "

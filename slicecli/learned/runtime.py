@@ -47,3 +47,46 @@ def imagenet_tensor(rgb, dtype=None):
     x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float().div_(255.0)
     x = (x - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
     return x if dtype is None else x.to(dtype)
+
+
+AMP = ("bf16", "fp16")
+BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of CPUs with bf16 units
+
+
+def cpu_flags(path="/proc/cpuinfo") -> set:
+    """The CPU feature flags the kernel reports (empty where the file is missing)."""
+    try:
+        with open(path) as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def check_amp(amp, device: str, flags=None):
+    """The autocast dtype of ``--amp`` (None: fp32, no autocast) on ``device``; refuses, in one
+    line, fp16 off CUDA (it needs a grad scaler, CUDA only here) and bf16 where the hardware has
+    no bf16 units (a CPU without ``avx512_bf16`` / ``amx_bf16``: emulated bf16 is slower than
+    fp32; a GPU without bf16). ``flags``: the CPU flags (default :func:`cpu_flags`)."""
+    if amp is None:
+        return None
+    import torch
+
+    if amp not in AMP:
+        raise SlicecliError(f"--amp must be one of {', '.join(AMP)}, got {amp!r}")
+    cuda = str(device).startswith("cuda")
+    if amp == "fp16":
+        if not cuda:
+            raise SlicecliError(f"--amp fp16 needs a CUDA device (fp16 training with a grad scaler), not {device}")
+        return torch.float16
+    if cuda:
+        if not torch.cuda.is_bf16_supported():
+            raise SlicecliError(f"--amp bf16: the GPU {torch.cuda.get_device_name(torch.device(device))} has no bf16 support")
+    else:
+        have = cpu_flags() if flags is None else set(flags)
+        if not have & set(BF16_CPU_FLAGS):
+            raise SlicecliError("--amp bf16: this CPU has no bf16 units (neither avx512_bf16 nor amx_bf16 in "
+                                "/proc/cpuinfo flags); bf16 would be emulated, slower than fp32")
+    return torch.bfloat16

@@ -30,6 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from slicecli.errors import SlicecliError
+from slicecli.learned.distributed import (RankLost, broadcast_parameters, check_batch, is_main, session, shard,
+                                          sum_gradients, sum_terms, world_size)
 from slicecli.learned.records import training_records
 
 
@@ -103,6 +106,46 @@ def slice_line(epoch: int, epochs: int, train_m: dict, val_m: dict, what: str = 
     return line
 
 
+class Stepper:
+    """How a family's :meth:`TrainingFamily.step` runs its forward and its update (the trainer
+    sets ``family.stepper`` before the first step): :meth:`autocast` around the forward and the
+    loss (``--amp``: bf16 / fp16 autocast; otherwise nothing), :meth:`update` for the backward
+    (through a grad scaler with fp16), the gradients summed over the ranks
+    (:func:`~slicecli.learned.distributed.sum_gradients`; nothing in one process) and the
+    optimiser step. ``device``: the rank's device; ``amp``: the autocast dtype or None."""
+
+    def __init__(self, device: str = "cpu", amp=None):
+        self.device, self.amp, self.updates, self.scaler = str(device), amp, 0, None
+        if amp is not None:
+            import torch
+
+            if amp == torch.float16:
+                self.scaler = torch.amp.GradScaler("cuda")
+
+    def autocast(self):
+        import contextlib
+
+        if self.amp is None:
+            return contextlib.nullcontext()
+        import torch
+
+        return torch.autocast("cuda" if self.device.startswith("cuda") else "cpu", dtype=self.amp)
+
+    def update(self, model, optimizer, loss):
+        """Backward of ``loss`` (this rank's share of the global batch's loss, see
+        :mod:`slicecli.learned.distributed`; None: this rank had no samples in a step others
+        had), the gradients summed over the ranks, one optimiser step (every rank the same)."""
+        self.updates += 1
+        if loss is not None:
+            (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
+        sum_gradients(model)
+        if self.scaler is not None:
+            self.scaler.step(optimizer)
+            self.scaler.update()
+        else:
+            optimizer.step()
+
+
 class TrainingFamily:
     """What a model family brings to :func:`train` (subclass it).
 
@@ -123,6 +166,23 @@ class TrainingFamily:
     what = "network"
     bar_mean = False
     lr_per_step = False
+    stepper = Stepper()  # the trainer sets the run's own
+
+    def global_batch(self) -> int | None:
+        """The global batch that distributed training shards (panoramas, pairs, ...): every rank
+        takes ``batch / world`` of each step; None: the family cannot train distributed."""
+        return None
+
+    def shard_step(self, step):
+        """This rank's share of a global step (in a process group only): ``step[rank::world]``."""
+        return shard(step)
+
+    def prepare(self, records, step):
+        """The CPU-side inputs of a (sharded) step, handed to :meth:`step` in its place: decoded
+        and augmented images as numpy arrays. Runs in DataLoader worker processes with
+        ``workers`` > 0, so it must depend on nothing but ``records`` and ``step`` (its seeded
+        RNGs). By default the step itself (the family builds its inputs in :meth:`step`)."""
+        return step
 
     def load_records(self, root, cities, split, val_split):
         """``(train records, validation records)``: the panoramas of the splits (first ``limit``
@@ -170,7 +230,10 @@ class TrainingFamily:
         raise NotImplementedError
 
     def step(self, model, optimizer, records, step, device) -> dict | None:
-        """One optimisation step: its loss terms (with ``loss``), or None when it had no samples."""
+        """One optimisation step on ``step`` (what :meth:`prepare` made of it): its loss terms
+        (with ``loss``), or None when it had no samples. Forward under ``self.stepper.autocast()``,
+        backward and update by ``self.stepper.update(model, optimizer, loss)``; in a process group
+        the terms and the loss are this rank's shares (the trainer sums the terms over the ranks)."""
         raise NotImplementedError
 
     def train_metrics(self, model, terms: list) -> dict:
@@ -196,6 +259,9 @@ class PanoramaFamily(TrainingFamily):
     """A family whose steps are batches of ``conf.batch_panos`` training panoramas, each with its
     orientation noise, drawn by :func:`panorama_epoch` (both slice families)."""
 
+    def global_batch(self):
+        return self.conf.batch_panos
+
     def steps_per_epoch(self, records) -> int:
         return math.ceil(len(records) / self.conf.batch_panos)
 
@@ -210,18 +276,69 @@ def set_lr(optimizer, lr: float):
         gr["lr"] = lr
 
 
+def _identity(x):
+    return x
+
+
+class _Prepared:
+    """The epoch's sharded steps as a map-style dataset: item i is ``family.prepare(records, steps[i])``."""
+
+    def __init__(self, family, records, steps):
+        self.family, self.records, self.steps = family, records, steps
+
+    def __len__(self):
+        return len(self.steps)
+
+    def __getitem__(self, i):
+        return self.family.prepare(self.records, self.steps[i])
+
+
+def prepared_steps(family, records, steps, workers: int = 0):
+    """The steps' :meth:`TrainingFamily.prepare` results in step order: in this process (``workers``
+    0, or a family without its own ``prepare``), else in ``workers`` DataLoader worker processes
+    (fork; each prepares whole steps, two ahead), so image decoding overlaps the training."""
+    if not workers or type(family).prepare is TrainingFamily.prepare:
+        return (family.prepare(records, s) for s in steps)
+    from torch.utils.data import DataLoader
+
+    return iter(DataLoader(_Prepared(family, records, steps), batch_size=None, shuffle=False, num_workers=int(workers),
+                           collate_fn=_identity, multiprocessing_context="fork", prefetch_factor=2))
+
+
 def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=None, start_epoch: int = 0,
-          threads=None, device: str = "cpu", progress: bool = True, console=None) -> dict:
+          threads=None, device: str = "cpu", progress: bool = True, console=None, amp=None, workers: int = 0) -> dict:
     """Run ``family`` (see the module doc); returns the last epoch's metrics. ``ckpt``: the
-    checkpoint dict to resume from (read from ``out``), ``start_epoch`` the first epoch to run."""
+    checkpoint dict to resume from (read from ``out``), ``start_epoch`` the first epoch to run;
+    ``amp``: ``bf16`` | ``fp16`` autocast (:func:`slicecli.learned.runtime.check_amp`) or None;
+    ``workers``: DataLoader worker processes preparing the steps (:func:`prepared_steps`).
+
+    Launched by torchrun (:mod:`slicecli.learned.distributed`), every rank runs this with the same
+    arguments: each takes its share of every step, the gradients are summed over the ranks, and
+    rank 0 alone validates, writes the checkpoints, prints and shows the progress bar."""
+    with session(device) as dev:
+        return _train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
+                      device=dev, progress=progress, console=console, amp=amp, workers=workers)
+
+
+def _train(family, root, cities, split, val_split, out, *, ckpt, start_epoch, threads, device, progress, console,
+           amp, workers) -> dict:
+    from rich.console import Console
+
     from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict
+    from slicecli.learned.runtime import check_amp
 
     out = Path(out)
     conf = family.conf
+    world, main = world_size(), is_main()
+    if not main:
+        console, progress = Console(quiet=True), False
+    check_batch(family.global_batch(), type(family).__name__)
+    family.stepper = Stepper(device, check_amp(amp, device))
     set_deterministic(conf.seed, threads, device)
     cities = list(cities)
     records, vrecords = family.load_records(root, cities, split, val_split)
     model = family.build_model(device)
+    broadcast_parameters(model)
     optimizer = family.make_optimizer(model)
     history = []
     if ckpt is not None:
@@ -231,13 +348,14 @@ def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=N
         else:  # a stripped checkpoint (strip_checkpoint): weights only
             (console or training_progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
         history = list((ckpt.get("metrics") or {}).get("history", []))
-    vset = family.validation_set(vrecords) if vrecords else []
+    vset = family.validation_set(vrecords) if vrecords and main else []
     config_d = family.checkpoint_config(root, cities, split, val_split, records, vset)
     bar, con = training_progress(progress, console)
     metrics = (ckpt or {}).get("metrics") or {}
     if start_epoch >= conf.epochs:
         return metrics
     steps = family.steps_per_epoch(records)
+    saved = start_epoch - 1 if ckpt is not None else None
     try:
         if bar:
             bar.start()
@@ -247,10 +365,18 @@ def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=N
             if not family.lr_per_step:
                 set_lr(optimizer, family.lr_at(epoch))
             done, loss_sum = [], 0.0
-            for i, step in enumerate(family.epoch_steps(records, epoch)):
+            plan = family.epoch_steps(records, epoch)
+            if world > 1:
+                plan = [family.shard_step(s) for s in plan]
+            for i, step in enumerate(prepared_steps(family, records, plan, workers)):
                 if family.lr_per_step:
                     set_lr(optimizer, family.lr_at(epoch, i))
                 terms = family.step(model, optimizer, records, step, device)
+                if world > 1:
+                    terms = sum_terms(terms)
+                    if terms is not None and not family.stepper.updates:
+                        raise SlicecliError(f"{type(family).__name__} does not update through its stepper "
+                                            "(TrainingFamily.stepper.update): it cannot train distributed")
                 if terms is not None:
                     done.append(terms)
                     loss_sum += terms["loss"]
@@ -262,9 +388,17 @@ def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=N
                         info += f" loss {terms['loss']:.3f}"
                     bar.update(task, advance=1, info=info)
             train_m = family.train_metrics(model, done)
-            val_m = family.evaluate(model, vset, device, epoch)
+            val_m = family.evaluate(model, vset, device, epoch) if main else {}
             m, line = family.epoch_metrics(model, epoch, train_m, val_m, time.perf_counter() - t0, len(done))
-            metrics = end_epoch(out, model, optimizer, config_d, m, history, line, bar.console if bar else con)
+            if main:
+                metrics = end_epoch(out, model, optimizer, config_d, m, history, line, bar.console if bar else con)
+                saved = epoch
+            else:
+                metrics = m
+    except RankLost as exc:
+        last = (f"the last checkpoint {out} (epoch {saved + 1}) is intact" if main and saved is not None else
+                f"rank 0's last checkpoint {out} is intact" if not main else "no checkpoint was written")
+        raise RankLost(f"{exc}; {last}") from None
     finally:
         if bar:
             bar.stop()

@@ -42,8 +42,9 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.distributed import gather_rows, rank, shard, world_size
 from slicecli.learned.runtime import imagenet_tensor
-from slicecli.learned.trainer import TrainingFamily, n_parameters
+from slicecli.learned.trainer import Stepper, TrainingFamily, n_parameters
 from slicecli.learned.trainer import train as train_loop
 from slicecli.retrieval.imageio import load_images
 from slicecli.retrieval.net import KIND, RetrievalNetConf, embed, make_conf, make_model
@@ -186,15 +187,42 @@ def lr_at(conf: RetrievalNetConf, step: int, steps_per_epoch: int) -> float:
     return conf.lr * (conf.lr_min_frac + (1.0 - conf.lr_min_frac) * f)
 
 
-def train_step(model, optimizer, panos, tiles, conf: RetrievalNetConf) -> float:
-    """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss."""
+def train_step(model, optimizer, panos, tiles, conf: RetrievalNetConf, stepper: Stepper | None = None) -> float:
+    """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss.
+    ``stepper``: autocast and update (default plain fp32 backward and step)."""
+    stepper = stepper or Stepper()
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    loss = symmetric_infonce(model(imagenet_tensor(panos), "pano"), model(imagenet_tensor(tiles), "tile"),
-                             model.logit_scale, conf.label_smoothing)
-    loss.backward()
-    optimizer.step()
+    with stepper.autocast():
+        loss = symmetric_infonce(model(imagenet_tensor(panos), "pano"), model(imagenet_tensor(tiles), "tile"),
+                                 model.logit_scale, conf.label_smoothing)
+    stepper.update(model, optimizer, loss)
     return float(loss.detach())
+
+
+def shared_step(model, optimizer, panos, tiles, n: int, conf: RetrievalNetConf, stepper: Stepper) -> float:
+    """:func:`train_step` of a process group: this rank embeds its share of the step's ``n`` pairs
+    (``panos`` / ``tiles``, the rows :func:`~slicecli.learned.distributed.shard` gives it; None:
+    none), the embeddings of all ranks are gathered (the others' detached) and every rank computes
+    the whole step's loss, its gradient reaching this rank's rows only, the logit scale's on rank 0
+    only: the sum of the ranks' gradients is the one-process gradient of the step. Returns this
+    rank's share of the loss (the loss / world size)."""
+    import torch
+
+    w = world_size()
+    counts = [len(range(k, n, w)) for k in range(w)]
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    own = panos is not None
+    dev = model.logit_scale.device
+    with stepper.autocast():
+        q = model(imagenet_tensor(panos).to(dev), "pano") if own else torch.zeros((0, conf.dim), device=dev)
+        t = model(imagenet_tensor(tiles).to(dev), "tile") if own else torch.zeros((0, conf.dim), device=dev)
+        q, t = gather_rows(q, counts), gather_rows(t.to(q.dtype), counts)
+        scale = model.logit_scale if rank() == 0 else model.logit_scale.detach()
+        loss = symmetric_infonce(q, t, scale, conf.label_smoothing)
+    stepper.update(model, optimizer, loss if own or rank() == 0 else None)
+    return float(loss.detach()) / w
 
 
 # --------------------------------------------------------------------------------------------
@@ -398,14 +426,31 @@ class RetrievalFamily(TrainingFamily):
         batches = self.first if epoch == 0 else self._batches(records, epoch)
         return [(epoch, s, idx) for s, idx in enumerate(batches)]
 
-    def step(self, model, optimizer, records, step, device):
-        """Augmentation (``rng(seed, epoch, 1, s)``) and one AdamW step: ``{"loss": loss}``."""
+    def global_batch(self):
+        return self.conf.batch_size
+
+    def shard_step(self, step):
+        """The whole step: :meth:`prepare` draws every pair's augmentation in order (one RNG per
+        step) and keeps this rank's share."""
+        return step
+
+    def prepare(self, records, step):
+        """Augmentation (``rng(seed, epoch, 1, s)``, drawn for every pair of the step in order):
+        ``(panoramas, tiles, pairs in the step)`` of this rank's share (None, None: no pair here)."""
         epoch, s, idx = step
         conf = self.conf
         arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
-        pairs = [augment_pair(records.panos[i], records.tiles[records.positive[i]], conf, arng) for i in idx]
-        return {"loss": train_step(model, optimizer, np.stack([p for p, _ in pairs]),
-                                   np.stack([t for _, t in pairs]), conf)}
+        pairs = shard([augment_pair(records.panos[i], records.tiles[records.positive[i]], conf, arng) for i in idx])
+        if not pairs:
+            return None, None, len(idx)
+        return np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]), len(idx)
+
+    def step(self, model, optimizer, records, step, device):
+        """One AdamW step on the prepared pairs: ``{"loss": loss}`` (this rank's share in a group)."""
+        panos, tiles, n = step
+        if world_size() == 1:
+            return {"loss": train_step(model, optimizer, panos, tiles, self.conf, self.stepper)}
+        return {"loss": shared_step(model, optimizer, panos, tiles, n, self.conf, self.stepper)}
 
     def train_metrics(self, model, terms):
         """``loss`` (``np.mean`` of the steps' losses), ``steps`` and the temperature's inverse ``logit_scale``."""
@@ -438,7 +483,7 @@ class RetrievalFamily(TrainingFamily):
 
 
 def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resume=False, threads=None,
-         progress=True, console=None, val_root=None, val_cities=None) -> dict:
+         progress=True, console=None, val_root=None, val_cities=None, amp=None, workers=0) -> dict:
     """Train (or continue) the retrieval encoder; returns the last epoch's metrics.
 
     Validation runs on ``val_split`` of the training ``cities``, or, with ``val_cities``, of
@@ -469,4 +514,4 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
     con = console or Console(stderr=True, highlight=False, soft_wrap=True)
     family = RetrievalFamily(conf, val_root=val_root, val_cities=val_cities, progress=progress, console=con)
     return train_loop(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch,
-                      threads=threads, progress=progress, console=con)
+                      threads=threads, progress=progress, console=con, amp=amp, workers=workers)

@@ -25,8 +25,9 @@ panorama with the orientation noise ``localize --seed val_seed`` would use; metr
 median slice scene-position error (m, against depth truth at full slice size, as localize
 computes it), the share below 3 m, and the median camera-heading error (deg).
 
-Deterministic on the CPU (on CUDA: seeded, not bitwise reproducible): seeded init (``torch.manual_seed``), deterministic algorithms, plain
-loops (no DataLoader workers). A checkpoint is written atomically after every epoch;
+Deterministic on the CPU (on CUDA: seeded, not bitwise reproducible): seeded init (``torch.manual_seed``), deterministic algorithms, the
+samples drawn from per-panorama RNGs only (``--workers`` DataLoader processes give the same
+checkpoint). A checkpoint is written atomically after every epoch;
 ``resume`` continues from it (per-epoch RNGs make the result equal to an uninterrupted run).
 """
 
@@ -40,8 +41,9 @@ from types import SimpleNamespace
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.distributed import global_sum
 from slicecli.learned.runtime import resolve_device
-from slicecli.learned.trainer import PanoramaFamily, n_parameters, slice_line, slice_metrics, train
+from slicecli.learned.trainer import PanoramaFamily, Stepper, n_parameters, slice_line, slice_metrics, train
 
 
 @dataclass
@@ -115,7 +117,9 @@ def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net):
 
     out: CCVPENet outputs; target (B, 2) output px (float tensor); azimuth (B,) deg (rotated
     frame). Returns ``(total, {name: float})``; samples with a target outside the grid are
-    left out (all out: a zero loss that still has a graph).
+    left out (all out: a zero loss that still has a graph). In a process group the batch is this
+    rank's share of the step and the mean is over the step's valid samples on all ranks
+    (:func:`~slicecli.learned.distributed.global_sum`): total and terms are this rank's shares.
     """
     import torch
     import torch.nn.functional as F
@@ -123,7 +127,7 @@ def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net):
     hm = out["heatmap"]
     B, H, W = hm.shape
     valid = (target[:, 0] >= 0) & (target[:, 0] <= W - 1) & (target[:, 1] >= 0) & (target[:, 1] <= H - 1)
-    w = valid.float() / valid.float().sum().clamp_min(1.0)
+    w = valid.float() / global_sum(valid.float().sum()).clamp_min(1.0)
     logp = F.log_softmax(hm.reshape(B, -1), dim=1)
     g = gaussian_targets(target.clamp(0, W - 1), H, W, conf.sigma_px).reshape(B, -1)
     l_hm = -(g * logp).sum(dim=1)
@@ -163,16 +167,28 @@ def batch_tensors(samples):
     return slices, tiles, target, az
 
 
-def train_step(model, optimizer, batch, conf: CCVPETrainConf):
-    """One optimisation step on ``batch`` = (slices, tiles, target, azimuth); returns the terms."""
+def train_step(model, optimizer, batch, conf: CCVPETrainConf, stepper: Stepper | None = None):
+    """One optimisation step on ``batch`` = (slices, tiles, target, azimuth); returns the terms.
+    ``stepper``: autocast and update (:class:`~slicecli.learned.trainer.Stepper`; default plain
+    fp32 backward and step). ``batch`` None: this rank has no panorama in the step (a short last
+    step in a process group): it joins the step's collectives with nothing and returns None."""
+    import torch
+
+    stepper = stepper or Stepper()
+    if batch is None:
+        model.train()
+        optimizer.zero_grad(set_to_none=True)
+        global_sum(torch.zeros((), device=next(model.parameters()).device))  # the valid count: none here
+        stepper.update(model, optimizer, None)
+        return None
     dev = next(model.parameters()).device
     slices, tiles, target, az = (t.to(dev) for t in batch)
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    out = model(slices, tiles)
-    loss, terms = compute_losses(out, target, az, conf, model.conf)
-    loss.backward()
-    optimizer.step()
+    with stepper.autocast():
+        out = model(slices, tiles)
+        loss, terms = compute_losses(out, target, az, conf, model.conf)
+    stepper.update(model, optimizer, loss)
     terms["loss"] = float(loss.detach())
     return terms
 
@@ -275,17 +291,19 @@ class CCVPEFamily(PanoramaFamily):
     def validation_set(self, records):
         return validation_set(records, self.conf, self.net)
 
-    def step(self, model, optimizer, records, step, device):
+    def prepare(self, records, step):
+        """The step's samples (numpy): decoded panoramas cut into slices with their tiles and targets."""
         from slicecli.learned.ccvpe.data import panorama_sample, slice_samples
 
         c, net = self.conf, self.net
         if net.ground == "panorama":
-            samples = [panorama_sample(records[i], net, rotation=rot, shift_frac=c.shift_frac, rng=r)
-                       for i, rot, r in step]
-        else:
-            samples = [slice_samples(records[i], self.slicing, net, rotation=rot, supervision=c.supervision,
-                                     shift_frac=c.shift_frac, rng=r, scene_size=c.scene_size) for i, rot, r in step]
-        return train_step(model, optimizer, batch_tensors(samples), c)
+            return [panorama_sample(records[i], net, rotation=rot, shift_frac=c.shift_frac, rng=r)
+                    for i, rot, r in step]
+        return [slice_samples(records[i], self.slicing, net, rotation=rot, supervision=c.supervision,
+                              shift_frac=c.shift_frac, rng=r, scene_size=c.scene_size) for i, rot, r in step]
+
+    def step(self, model, optimizer, records, step, device):
+        return train_step(model, optimizer, batch_tensors(step) if step else None, self.conf, self.stepper)
 
     def evaluate(self, model, vset, device, epoch):
         return evaluate(model, vset, self.net, device)
@@ -299,7 +317,7 @@ class CCVPEFamily(PanoramaFamily):
 
 def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dict | None = None, init=None,
          resume: bool = False, threads: int | None = None, device: str = "cpu", progress: bool = True,
-         console=None) -> dict:
+         console=None, amp: str | None = None, workers: int = 0) -> dict:
     """Train; returns the last epoch's metrics. ``sets``: ``--set`` overrides of the model
     config and the CCVPETrainConf (``supervision``, ``epochs``, ``seed`` are CCVPETrainConf fields);
     ``device``: cpu (deterministic), cuda..., or auto (CUDA when available). ``init`` is the
@@ -325,4 +343,4 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
         tconf = CCVPETrainConf(**t_over)
     family = CCVPEFamily(net, tconf)
     return train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
-                 device=resolve_device(device), progress=progress, console=console)
+                 device=resolve_device(device), progress=progress, console=console, amp=amp, workers=workers)

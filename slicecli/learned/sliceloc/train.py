@@ -35,6 +35,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.distributed import global_sum, world_size
 from slicecli.learned.runtime import resolve_device
 from slicecli.learned.sliceloc.data import sliceloc_samples
 from slicecli.learned.sliceloc.model import WHAT
@@ -81,36 +82,61 @@ class SliceLocTrainConf:
 
 # --------------------------------------------------------------------------------------------
 # targets (numpy) and losses (torch)
-def info_nce(scores, labels, temperature: float = 0.1):
+SCORE_LEVELS = 6  # the published network's matching levels (its outputs after the first three)
+
+
+def info_nce(scores, labels, temperature: float = 0.1, den=None):
     """The public InfoNCE: scores, labels (B, K) -> scalar; positives are labels > 1e-2,
-    weighted by their label, over the whole batch."""
+    weighted by their label, over the whole batch. ``den``: the weights' sum to divide by
+    (default this batch's; in a process group the step's over all ranks)."""
     import torch
 
     logp = torch.log_softmax(scores / temperature, dim=1)
     mask = labels > 1e-2
     w = labels[mask]
-    return -(logp[mask] * w).sum() / w.sum()
+    return -(logp[mask] * w).sum() / (w.sum() if den is None else den)
 
 
-def losses(out, gauss, bins, ori_t, conf: SliceLocTrainConf):
-    """Loss terms of one batch. out: the net's outputs; gauss (B, 1, 512, 512) raw Gaussian
-    targets; bins (B, 16) orientation-bin weights; ori_t (B, 2) target (cos, sin).
-    Returns ``(total, {name: float})``."""
-    import torch
+def level_labels(out, gauss, bins):
+    """The InfoNCE labels (B, K) of each matching level: the orientation-bin weights times the
+    Gaussian max-pooled to the level."""
     import torch.nn.functional as F
 
-    logits, _, ori = out[:3]
-    B = logits.shape[0]
-    g = gauss.flatten(1)
-    ce = -(g / g.sum(dim=1, keepdim=True) * torch.log_softmax(logits, dim=1)).sum() / B
-    nce = []
+    labels = []
     for s in out[3:]:
         k = gauss.shape[-1] // s.shape[-1]
         pooled = F.max_pool2d(gauss, k, stride=k)  # max-pool of (w x g) = w x max-pool of g, w >= 0
-        lab = bins[:, :, None, None] * pooled
-        nce.append(info_nce(s.flatten(1), lab.flatten(1), conf.nce_temperature))
+        labels.append((bins[:, :, None, None] * pooled).flatten(1))
+    return labels
+
+
+def loss_normalisers(out, labels):
+    """``[slices, the positive label weights' sum of each level]``: the denominators of the losses
+    (one tensor, so a process group sums them in one all-reduce)."""
+    import torch
+
+    B = out[0].shape[0]
+    return torch.stack([torch.tensor(float(B), dtype=labels[0].dtype, device=labels[0].device),
+                        *(lab[lab > 1e-2].sum() for lab in labels)])
+
+
+def losses(out, gauss, bins, ori_t, conf: SliceLocTrainConf, den=None):
+    """Loss terms of one batch. out: the net's outputs; gauss (B, 1, 512, 512) raw Gaussian
+    targets; bins (B, 16) orientation-bin weights; ori_t (B, 2) target (cos, sin).
+    Returns ``(total, {name: float})``. ``den``: :func:`loss_normalisers` to divide by (default
+    this batch's; in a process group summed over the ranks, so total and terms are this rank's
+    shares of the step's)."""
+    import torch
+
+    logits, _, ori = out[:3]
+    labels = level_labels(out, gauss, bins)
+    den = loss_normalisers(out, labels) if den is None else den
+    g = gauss.flatten(1)
+    ce = -(g / g.sum(dim=1, keepdim=True) * torch.log_softmax(logits, dim=1)).sum() / den[0]
+    nce = [info_nce(s.flatten(1), lab, conf.nce_temperature, den[1 + j])
+           for j, (s, lab) in enumerate(zip(out[3:], labels, strict=True))]
     l_nce = torch.stack(nce).mean()
-    l_ori = (((ori_t[:, :, None, None] - ori) ** 2).sum(dim=1, keepdim=True) * gauss).sum() / B
+    l_ori = (((ori_t[:, :, None, None] - ori) ** 2).sum(dim=1, keepdim=True) * gauss).sum() / den[0]
     total = ce + conf.w_nce * l_nce + conf.w_ori * l_ori
     return total, {"ce": float(ce.detach()), "nce": float(l_nce.detach()), "ori": float(l_ori.detach())}
 
@@ -207,17 +233,34 @@ class SliceLocFamily(PanoramaFamily):
     def validation_set(self, records):
         return validation_pairs(records, self.conf)
 
-    def step(self, model, optimizer, records, step, device):
+    def prepare(self, records, step):
+        """The step's in-frame slice samples (numpy; panoramas without one left out)."""
         samples = [sliceloc_samples(records[i], self.conf, rotation=rot, rng=r) for i, rot, r in step]
-        samples = [x for x in samples if len(x["tiles"])]
+        return [x for x in samples if len(x["tiles"])]
+
+    def step(self, model, optimizer, records, step, device):
+        import torch
+
+        samples, stepper = step, self.stepper
+        dtype = next(model.parameters()).dtype
         if not samples:
+            if world_size() == 1:
+                return None
+            # a rank without slices in a step others have: it joins the step's collectives
+            model.train()
+            optimizer.zero_grad(set_to_none=True)
+            den = global_sum(torch.zeros(1 + SCORE_LEVELS, dtype=dtype, device=device))
+            if float(den[0]) > 0:
+                stepper.update(model, optimizer, None)
             return None
-        grd, sat, gauss, bins, ori = _batch(samples, device, next(model.parameters()).dtype)
+        grd, sat, gauss, bins, ori = _batch(samples, device, dtype)
         model.train()
         optimizer.zero_grad(set_to_none=True)
-        loss, terms = losses(model(grd, sat), gauss, bins, ori, self.conf)
-        loss.backward()
-        optimizer.step()
+        with stepper.autocast():
+            out = model(grd, sat)
+            den = global_sum(loss_normalisers(out, level_labels(out, gauss, bins)))
+            loss, terms = losses(out, gauss, bins, ori, self.conf, den)
+        stepper.update(model, optimizer, loss)
         terms["loss"] = float(loss.detach())
         return terms
 
@@ -232,7 +275,7 @@ class SliceLocFamily(PanoramaFamily):
 
 def main(root, cities, split, val_split, out, *, config: str = "slice-loc", sets: dict | None = None, init=None,
          resume: bool = False, threads: int | None = None, device: str = "cpu", progress: bool = True,
-         console=None) -> dict:
+         console=None, amp: str | None = None, workers: int = 0) -> dict:
     """Train; returns the last epoch's metrics (the same keys as the CCVPE family's).
     ``init``: a Slice-Loc checkpoint (released or ours) to start from, loaded strictly;
     ``config``: the CLI's ``--config`` (``slice-loc``, the family's one architecture)."""
@@ -253,4 +296,4 @@ def main(root, cities, split, val_split, out, *, config: str = "slice-loc", sets
         conf = SliceLocTrainConf.from_dict(sets)
     family = SliceLocFamily(conf, init, load_init=ckpt is None)
     return train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
-                 device=resolve_device(device), progress=progress, console=console)
+                 device=resolve_device(device), progress=progress, console=console, amp=amp, workers=workers)

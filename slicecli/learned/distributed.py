@@ -131,10 +131,11 @@ def _collective(what: str):
                        f"({_first_line(exc)})") from None
 
 
-def check_batch(batch: int | None, what: str) -> int:
-    """The per-rank batch ``batch / world``; refuses a batch the world size does not divide (and a
-    family without a shardable batch, ``batch`` None, in a group)."""
-    w = world_size()
+def check_batch(batch: int | None, what: str, w: int | None = None) -> int:
+    """The per-rank batch ``batch / world`` (``w``: the world size, default the group's); refuses a
+    batch the world size does not divide (and a family without a shardable batch, ``batch`` None,
+    in a group)."""
+    w = world_size() if w is None else w
     if w == 1:
         return batch
     if batch is None:

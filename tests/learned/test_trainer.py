@@ -25,3 +25,24 @@ def test_slice_metrics_and_line():
     assert slice_line(0, 2, {"loss": 1.5}, m, "camera") == ("epoch 1/2: loss 1.5000; val median camera error 2.00 m, "
                                                             "< 3 m 66.7 %, median heading error 20.0 deg")
     assert slice_line(1, 2, {}, {}) == "epoch 2/2: loss nan"
+
+
+def test_worker_processes_prepare_the_same_steps(tmp_path):
+    """--workers: the steps' samples built in 2 DataLoader processes train the same weights,
+    bitwise (a sample depends on its step's seeded RNGs only), in the same step order."""
+    import torch
+
+    from learned import _ddp_worker
+    from slicecli.learned.trainer import train
+
+    runs = []
+    for workers in (0, 2):
+        fam = _ddp_worker.family("ccvpe")
+        fam.conf.epochs = 1
+        train(fam, _ddp_worker.ROOT, ["SynthA"], "same_area_train", "none", tmp_path / f"w{workers}.pt", threads=1,
+              progress=False, workers=workers)
+        runs.append((torch.load(tmp_path / f"w{workers}.pt", weights_only=True), fam.sizes))
+    (a, sa), (b, sb) = runs
+    assert sa == [2, 1] and sb == []  # the panoramas per step: prepared here, then in the workers
+    assert all(torch.equal(a["state_dict"][k], v) for k, v in b["state_dict"].items())
+    assert a["metrics"]["train"] == b["metrics"]["train"]

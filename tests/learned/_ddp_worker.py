@@ -63,7 +63,7 @@ def family(kind):
             self.sizes.append(0 if out[0] is None else len(out[0]))
             return out
 
-    return Fam(make_conf("tiny", {**RETRIEVAL, "epochs": 2, "lr": 0.05}), console=Console(quiet=True))
+    return Fam(make_conf("tiny", {**RETRIEVAL, "epochs": 2, "lr": 0.05}), progress=False, console=Console(quiet=True))
 
 
 def main(kind, out, epochs, resume=False):

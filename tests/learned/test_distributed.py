@@ -77,7 +77,7 @@ def check_close(got: dict, want: dict, tol: float, what: str) -> float:
     # (4 slices each; the tile, 32 x 32 px, is the largest input)
     ("ccvpe", [[1, 1], [1, 0]], 8, 32 * 32),
     # 6 pairs, batch 4: steps of 4 and 2 pairs, half on each rank (the panorama is 32 x 64 px)
-    ("retrieval", [[2, 2], [1, 1]], 4, 32 * 64),
+    pytest.param("retrieval", [[2, 2], [1, 1]], 4, 32 * 64, marks=pytest.mark.slow),
 ])
 def test_two_ranks_two_steps_give_the_one_process_weights(tmp_path, kind, shares, samples, pixels):
     """Sharded steps with their loss shares summed over two gloo ranks = one process on the global

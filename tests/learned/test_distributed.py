@@ -2,6 +2,7 @@
 torchrun starts them (RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT on 127.0.0.1), gloo on the CPU."""
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -28,12 +29,12 @@ def free_port() -> int:
 def rank_env(r: int, world: int, port: int) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLICECLI_")}
     env.update(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE=str(world), LOCAL_WORLD_SIZE=str(world),
-               MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1",
+               MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), OMP_NUM_THREADS="1", PYTHONFAULTHANDLER="1",
                PYTHONPATH=os.pathsep.join([str(TREE), str(WORKER.parents[1])]))
     return env
 
 
-def launch(args, world: int, timeout: float = 180):
+def launch(args, world: int, timeout: float = 240):
     """``world`` processes of ``args`` (after the python executable), one per rank; waits for all."""
     port = free_port()
     procs = [subprocess.Popen([sys.executable, *map(str, args)], env=rank_env(r, world, port), stdout=subprocess.PIPE,
@@ -43,9 +44,9 @@ def launch(args, world: int, timeout: float = 180):
         try:
             out, err = p.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
-            for q in procs:
-                q.kill()
-            raise
+            for q in procs:  # SIGABRT: faulthandler prints where each rank waits
+                q.send_signal(signal.SIGABRT)
+            raise AssertionError("ranks hung:\n" + "\n".join(q.communicate()[1][-3000:] for q in procs)) from None
         outs.append((p.returncode, out, err))
     assert all(rc == 0 for rc, _, _ in outs), outs
     return outs

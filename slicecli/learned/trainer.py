@@ -276,8 +276,36 @@ def set_lr(optimizer, lr: float):
         gr["lr"] = lr
 
 
-def _identity(x):
+def _to_shared(x):
+    """numpy arrays -> torch tensors (no copy), so a worker hands them over in shared memory
+    instead of pickling their bytes through a pipe (Slice-Loc: ~30 MB per panorama)."""
+    import torch
+
+    if isinstance(x, np.ndarray) and x.dtype != object:
+        return _Shared(torch.from_numpy(np.ascontiguousarray(x)))
+    if isinstance(x, dict):
+        return {k: _to_shared(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_to_shared(v) for v in x)
     return x
+
+
+def _from_shared(x):
+    """The inverse of :func:`_to_shared`: the same numpy arrays (views of the shared tensors)."""
+    if isinstance(x, _Shared):
+        return x.tensor.numpy()
+    if isinstance(x, dict):
+        return {k: _from_shared(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_from_shared(v) for v in x)
+    return x
+
+
+class _Shared:
+    """A numpy array in transit as a tensor (tagged: the family's own tensors stay tensors)."""
+
+    def __init__(self, tensor):
+        self.tensor = tensor
 
 
 class _Prepared:
@@ -290,7 +318,7 @@ class _Prepared:
         return len(self.steps)
 
     def __getitem__(self, i):
-        return self.family.prepare(self.records, self.steps[i])
+        return _to_shared(self.family.prepare(self.records, self.steps[i]))
 
 
 def prepared_steps(family, records, steps, workers: int = 0):
@@ -301,8 +329,14 @@ def prepared_steps(family, records, steps, workers: int = 0):
         return (family.prepare(records, s) for s in steps)
     from torch.utils.data import DataLoader
 
-    return iter(DataLoader(_Prepared(family, records, steps), batch_size=None, shuffle=False, num_workers=int(workers),
-                           collate_fn=_identity, multiprocessing_context="fork", prefetch_factor=2))
+    return (_from_shared(x) for x in DataLoader(_Prepared(family, records, steps), batch_size=None, shuffle=False,
+                                                num_workers=int(workers), collate_fn=_as_is,
+                                                multiprocessing_context="fork", prefetch_factor=2))
+
+
+def _as_is(x):
+    """The DataLoader's per-item hook (in the worker): the item as it is (no default conversion)."""
+    return x
 
 
 def train(family: TrainingFamily, root, cities, split, val_split, out, *, ckpt=None, start_epoch: int = 0,

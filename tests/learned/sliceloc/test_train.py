@@ -178,3 +178,43 @@ def test_expected_bins_by_hand():
         for k, v in want.items():
             full[k] = v
         np.testing.assert_allclose(w, full, atol=1e-12)
+
+
+def test_loss_shares_of_two_ranks_sum_to_the_batch_loss():
+    """Data-parallel Slice-Loc: each rank's loss over the step's normalisers summed over the ranks
+    (slices, and each level's positive label weights) is its share; the shares of an uneven split
+    (2 + 1 slices) add up to the one-process loss of the 3 slices, value and gradient (float32
+    sums of at most 512 * 512 terms per slice regrouped: within 2 x 3 slices x 512^2 x eps of the
+    terms' magnitude); ranks normalising by their own counts would not."""
+    g = torch.Generator().manual_seed(0)
+    B, size = 3, 512
+    gauss = torch.from_numpy(np.stack([D.location_target((dx, dy), 640.0) for dx, dy in
+                                       ((0, 0), (40, -20), (-100, 60))]))[:, None]
+    bins = torch.from_numpy(np.stack([D.orientation_bins(a) for a in (90.0, 100.0, 10.0)])).float()
+    ori_t = torch.nn.functional.normalize(torch.randn(B, 2, generator=g), dim=1)
+    levels = [size // k for k in (64, 32, 16, 8, 4, 2)]
+    raw = [torch.randn(B, size * size, generator=g), torch.zeros(B, 1, size, size),
+           torch.nn.functional.normalize(torch.randn(B, 2, size, size, generator=g), dim=1),
+           *(torch.rand(B, 16, h, h, generator=g) * 2 - 1 for h in levels)]
+    conf = T.SliceLocTrainConf()
+
+    def loss_of(rows, den=None):
+        out = [t[rows].clone().requires_grad_(True) for t in raw]
+        loss, _ = T.losses(out, gauss[rows], bins[rows], ori_t[rows], conf, den)
+        loss.backward()
+        return float(loss.detach()), out
+
+    whole, out = loss_of(slice(0, 3))
+    parts = [slice(0, 2), slice(2, 3)]
+    dens = [T.loss_normalisers([raw[0][p], None, None, *raw[3:]], T.level_labels([None, None, None, *(t[p] for t in raw[3:])],
+                                                                                   gauss[p], bins[p])) for p in parts]
+    den = dens[0] + dens[1]
+    shares = [loss_of(p, den) for p in parts]
+    scale = 2 * B * size * size * float(torch.finfo(torch.float32).eps)
+    assert abs(sum(s for s, _ in shares) - whole) <= scale * abs(whole), (whole, [s for s, _ in shares])
+    for k in (0, 2, 3, 8):  # logits, orientation, the coarsest and the finest level
+        joined = torch.cat([o[k].grad for _, o in shares])
+        assert torch.allclose(joined, out[k].grad, rtol=0, atol=scale * float(out[k].grad.abs().max())), k
+    own = sum(loss_of(p)[0] for p in parts)  # each rank normalising by itself: not the batch loss
+    assert abs(own - whole) > 0.1 * abs(whole), (own, whole)
+    print(f"own-normalised / batch loss: {own / whole:.3f}")

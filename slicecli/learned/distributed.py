@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 from contextlib import contextmanager
 from datetime import timedelta
 
@@ -109,11 +110,13 @@ def session(device: str = "cpu"):
     except (RuntimeError, ValueError) as exc:
         raise SlicecliError(f"cannot join the process group at {os.environ['MASTER_ADDR']}:{os.environ['MASTER_PORT']} "
                             f"(rank {os.environ['RANK']} of {os.environ['WORLD_SIZE']}): {_first_line(exc)}") from None
-    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live there only
+    old = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
     try:
         yield device
     finally:
-        signal.signal(signal.SIGTERM, old)
+        if main_thread:
+            signal.signal(signal.SIGTERM, old)
         dist.destroy_process_group()
 
 

@@ -19,6 +19,12 @@ checkpoint's config and the epoch's report) through the shared skeleton:
    (:meth:`TrainingFamily.train_metrics`; by default their means), the validation hook, and
    :func:`end_epoch` (history, atomic checkpoint with :meth:`TrainingFamily.checkpoint_config`,
    one line per epoch).
+
+Each step's inputs are built by :meth:`TrainingFamily.prepare` (in ``workers`` DataLoader
+processes when asked) and the step runs its forward and update through the :class:`Stepper`
+(``--amp`` autocast, the gradient sum over ranks). Under torchrun every rank runs this loop on
+its share of each step (:mod:`slicecli.learned.distributed`); rank 0 alone validates, writes
+checkpoints and prints.
 """
 
 from __future__ import annotations

@@ -1,6 +1,5 @@
 """The one training loop's epoch plan: the seeded draws both slice families train on."""
 import numpy as np
-import pytest
 
 from slicecli.learned.trainer import panorama_epoch, slice_line, slice_metrics
 
@@ -28,7 +27,6 @@ def test_slice_metrics_and_line():
     assert slice_line(1, 2, {}, {}) == "epoch 2/2: loss nan"
 
 
-@pytest.mark.slow
 def test_worker_processes_prepare_the_same_steps(tmp_path):
     """--workers: the steps' samples built in 2 DataLoader processes train the same weights,
     bitwise (a sample depends on its step's seeded RNGs only), in the same step order."""

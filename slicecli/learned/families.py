@@ -7,7 +7,8 @@ name imports that family only).
   ``slice-loc``; ``--estimator slice-loc``.
 
 Each family's ``train`` module has the same ``main(root, cities, split, val_split, out, *,
-config, sets, init, resume, threads, device, progress, console) -> metrics``.
+config, sets, init, resume, threads, device, progress, console, amp=None, workers=0) -> metrics``
+(``train slice`` passes ``amp`` / ``workers`` only when given).
 """
 
 from __future__ import annotations

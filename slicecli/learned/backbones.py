@@ -71,3 +71,54 @@ class EfficientNetPyramid(nn.Module):
     def forward(self, x):
         _, blocks = efficientnet_features(self.net, x, keep=True)
         return [blocks[i] for i in B0_STAGE_ENDS]
+
+
+class _PixelLinear(nn.Module):
+    """A 1 x 1 conv on a (B, C, 1, 1) input (the squeeze-excitation's) as one matrix product: the
+    same sums; a convolution primitive costs ~100x more than its arithmetic at that size."""
+
+    def __init__(self, conv):
+        super().__init__()
+        self.weight = nn.Parameter(conv.weight.detach().flatten(1))
+        self.bias = None if conv.bias is None else nn.Parameter(conv.bias.detach())
+
+    def forward(self, x):
+        import torch.nn.functional as F
+
+        return F.linear(x.flatten(1), self.weight, self.bias)[:, :, None, None]
+
+
+def b0_for_inference(net):
+    """An eval-mode B0 rewritten in place for inference, the same function up to float rounding:
+    every batch norm folded into the conv before it (``w gamma / sqrt(var + eps)``, bias
+    ``beta - mean gamma / sqrt(var + eps)``; one pass over the activations less per conv),
+    the stride-1 'same' convs' explicit ``F.pad`` copy replaced by the conv's own zero padding
+    (odd kernels: the same ``(k - 1) / 2`` zeros each side), the squeeze-excitation's 1 x 1 convs
+    on 1 x 1 maps as matrix products, and in-place SiLU (inference only: autograd needs the
+    input). Returns net."""
+    import torch
+    from torch.nn.utils.fusion import fuse_conv_bn_weights
+
+    def fold(conv, bn):
+        w, b = fuse_conv_bn_weights(conv.weight, conv.bias, bn.running_mean, bn.running_var, bn.eps, bn.weight, bn.bias)
+        k, s = conv.kernel_size, tuple(conv.stride)
+        if s == (1, 1) and k[0] % 2 and k[1] % 2 and tuple(conv.dilation) == (1, 1):
+            conv = nn.Conv2d(conv.in_channels, conv.out_channels, k, 1, (k[0] // 2, k[1] // 2),
+                             groups=conv.groups, bias=True)
+        conv.weight, conv.bias = nn.Parameter(w.detach()), nn.Parameter(b.detach())
+        return conv.to(memory_format=torch.channels_last)
+
+    net.eval()
+    with torch.no_grad():
+        net._conv_stem, net._bn0 = fold(net._conv_stem, net._bn0), nn.Identity()
+        net._conv_head, net._bn1 = fold(net._conv_head, net._bn1), nn.Identity()
+        for blk in net._blocks:
+            if blk._block_args.expand_ratio != 1:
+                blk._expand_conv, blk._bn0 = fold(blk._expand_conv, blk._bn0), nn.Identity()
+            blk._depthwise_conv, blk._bn1 = fold(blk._depthwise_conv, blk._bn1), nn.Identity()
+            blk._project_conv, blk._bn2 = fold(blk._project_conv, blk._bn2), nn.Identity()
+            blk._swish = nn.SiLU(inplace=True)
+            if blk.has_se:
+                blk._se_reduce, blk._se_expand = _PixelLinear(blk._se_reduce), _PixelLinear(blk._se_expand)
+    net._swish = nn.SiLU(inplace=True)
+    return net

@@ -12,6 +12,8 @@ from slicecli.errors import SlicecliError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # RGB
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PRECISIONS = ("float32", "float64")
+BF16 = "bf16"  # float32 weights, bfloat16 autocast: only where the hardware has bf16 units
+CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of x86 bf16 units
 
 
 def resolve_device(spec=None) -> str:
@@ -25,18 +27,65 @@ def resolve_device(spec=None) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def runtime_settings(d: dict, what: str):
+def runtime_settings(d: dict, what: str, bf16: bool = False):
     """The settings every learned estimator takes: ``(device, dtype)`` from ``device`` (auto =
-    CUDA when available), ``precision`` (float32 | float64); ``threads`` sets torch's CPU threads."""
+    CUDA when available), ``precision`` (float32 | float64, and ``bf16`` where the caller runs
+    its forward under :func:`autocast`: then dtype is float32, the weights' type); ``threads``
+    sets torch's CPU threads. bf16 on hardware without bf16 units is refused
+    (:func:`check_bf16`): emulated, it is slower than float32 (measured 2x on an AVX-512 CPU)."""
     import torch
 
     device = resolve_device(d.get("device"))
     if d.get("threads"):
         torch.set_num_threads(int(d["threads"]))
     precision = str(d.get("precision") or "float32")
-    if precision not in PRECISIONS:
-        raise SlicecliError(f"{what} precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    allowed = PRECISIONS + ((BF16,) if bf16 else ())
+    if precision not in allowed:
+        raise SlicecliError(f"{what} precision must be one of {', '.join(allowed)}, got {precision!r}")
+    if precision == BF16:
+        check_bf16(device, what)
     return device, (torch.float64 if precision == "float64" else torch.float32)
+
+
+def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> set[str]:
+    """The CPU feature flags the kernel reports (the first ``flags`` line); empty when unknown."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def check_bf16(device: str, what: str, flags: set[str] | None = None) -> None:
+    """Refuse ``precision=bf16`` in one line where it has no hardware: a CPU whose flags have
+    none of :data:`CPU_BF16_FLAGS`, a CUDA GPU without bf16 (before Ampere)."""
+    import torch
+
+    if str(device).startswith("cuda"):
+        if not torch.cuda.is_bf16_supported():
+            raise SlicecliError(f"{what} precision=bf16: this GPU has no bf16 support; use precision=float32")
+        return
+    if str(device) != "cpu":
+        raise SlicecliError(f"{what} precision=bf16 runs on the CPU or CUDA, not on {device!r}")
+    flags = cpu_flags() if flags is None else flags
+    if not flags & set(CPU_BF16_FLAGS):
+        raise SlicecliError(f"{what} precision=bf16: this CPU has no bf16 units (/proc/cpuinfo flags lack "
+                            f"{' and '.join(CPU_BF16_FLAGS)}); use precision=float32")
+
+
+def autocast(device: str, precision: str | None):
+    """The context a forward runs in: bfloat16 autocast for ``precision=bf16`` on the device's
+    type (cpu / cuda), else nothing."""
+    import contextlib
+
+    import torch
+
+    if precision != BF16:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=str(device).split(":")[0], dtype=torch.bfloat16)
 
 
 def imagenet_tensor(rgb, dtype=None):

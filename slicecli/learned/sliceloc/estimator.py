@@ -12,9 +12,17 @@ Per pair (facts of the public datasets.py / Sliced_Pose_Estimation.py, SPEC 5.6)
    project's slice order and heading.
 
 Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint, required), ``device``
-(auto|cpu|cuda...), ``threads`` (CPU threads), ``precision`` (float32 | float64), ``crop`` (px
-of the tile the network sees: ``auto`` = 640 as the public code, or the whole tile when it is
-smaller than that; a number; ``tile`` = the whole tile).
+(auto|cpu|cuda...), ``threads`` (CPU threads), ``precision`` (float32 | float64 | bf16: bfloat16
+autocast, refused on hardware without bf16 units), ``crop`` (px of the tile the network sees:
+``auto`` = 640 as the public code, or the whole tile when it is smaller than that; a number;
+``tile`` = the whole tile), ``mode``:
+
+* ``fast`` (default): the same numbers as ``eager`` up to float rounding, at ~1/3 of its
+  arithmetic: the orientation decoder runs on the receptive field of the heatmap's peak only
+  (:meth:`SliceLocNet.locate`; the read-out reads nothing else of the field), on an
+  :func:`~slicecli.learned.sliceloc.model.inference_copy` of the net (batch norms folded into
+  the convs, the squeeze-excitations' 1 x 1 convs as matrix products);
+* ``eager``: the public forward as written (the whole orientation field), then the read-out.
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.estimators.base import Estimator, SlicePoses
-from slicecli.learned.runtime import imagenet_tensor, runtime_settings
+from slicecli.learned.runtime import autocast, imagenet_tensor, runtime_settings
 from slicecli.learned.sliceloc.data import PUBLIC_CROP, pair_inputs
 
 
@@ -38,21 +46,31 @@ class SliceLocSettings:
     threads: int | None = None
     precision: str | None = None
     crop: str = "auto"
+    mode: str = "fast"
 
 
-def predict(net, slices, tiles, device="cpu"):
+MODES = ("fast", "eager")
+
+
+def predict(net, slices, tiles, device="cpu", mode="eager", precision=None):
     """Forward + public read-out. slices, tiles (B, 512, 512, 3) uint8 RGB -> (B, 4) float64
-    ``x, y, cos, sin`` (512-frame px) and the softmax peak (B,)."""
+    ``x, y, cos, sin`` (512-frame px) and the softmax peak (B,). mode ``fast``: ``net`` has
+    :meth:`SliceLocNet.locate` (an :func:`inference_copy`), else its forward runs (module doc)."""
     import torch
 
-    from slicecli.learned.sliceloc.model import read_out
+    from slicecli.learned.sliceloc.model import read_out, read_out_at
 
     p0 = next(net.parameters(), None)
     dtype = torch.float32 if p0 is None else p0.dtype
-    with torch.inference_mode():
-        _, heatmap, ori = net(imagenet_tensor(slices, dtype).to(device), imagenet_tensor(tiles, dtype).to(device))[:3]
-        peak = heatmap.flatten(1).amax(dim=1).double().cpu().numpy()
-        return read_out(heatmap, ori), peak
+    grd, sat = imagenet_tensor(slices, dtype).to(device), imagenet_tensor(tiles, dtype).to(device)
+    with torch.inference_mode(), autocast(device, precision):
+        if mode == "fast":
+            heatmap, rows, cols, ori = net.locate(grd, sat)
+            arr = read_out_at(rows, cols, ori)
+        else:
+            _, heatmap, ori = net(grd, sat)[:3]
+            arr = read_out(heatmap, ori)
+        return arr, heatmap.flatten(1).amax(dim=1).double().cpu().numpy()
 
 
 class SliceLocEstimator(Estimator):
@@ -70,10 +88,23 @@ class SliceLocEstimator(Estimator):
         if not d.get("weights"):
             raise SlicecliError("the slice-loc estimator needs --estimator-set weights=model.pt "
                                 "(a released Slice-Loc checkpoint or one from slicecli train slice --config slice-loc)")
-        self.device, dtype = runtime_settings(d, "slice-loc")
+        self.device, dtype = runtime_settings(d, "slice-loc", bf16=True)
+        self.precision = d.get("precision")
         self.crop = self._crop_setting(d.get("crop", "auto"))
+        self.mode = str(d.get("mode", "fast"))
+        if self.mode not in MODES:
+            raise SlicecliError(f"slice-loc mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         self.weights = str(d["weights"])
         self.net = load_sliceloc(self.weights, device=self.device).to(dtype)
+        self.runner = self._runner()
+
+    def _runner(self):
+        """The module predict runs: the net itself (eager) or its inference copy (fast)."""
+        from slicecli.learned.sliceloc.model import inference_copy
+
+        if self.mode != "fast":
+            return self.net
+        return inference_copy(self.net)
 
     @staticmethod
     def _crop_setting(v):
@@ -94,10 +125,15 @@ class SliceLocEstimator(Estimator):
         return PUBLIC_CROP if self.crop == "auto" else int(self.crop)
 
     @classmethod
-    def from_net(cls, net, device: str = "cpu", crop="auto"):
-        """An estimator around an in-memory network (tests, notebooks): no checkpoint file."""
+    def from_net(cls, net, device: str = "cpu", crop="auto", mode="eager"):
+        """An estimator around an in-memory network (tests, notebooks, training's validation):
+        no checkpoint file. mode ``eager`` takes any module with the forward's outputs
+        (stand-ins); ``fast`` needs a :class:`SliceLocNet`."""
         self = cls.__new__(cls)
         self.net, self.device, self.weights, self.crop = net, device, None, cls._crop_setting(crop)
+        self.mode = mode
+        self.precision = None
+        self.runner = self._runner()
         return self
 
     def run_many(self, items, single_shot: bool = True):
@@ -113,8 +149,8 @@ class SliceLocEstimator(Estimator):
                                         crop=self.crop_for(it.tile.shape[0])))
         if not prepared:
             return []
-        arr, peak = predict(self.net, np.concatenate([p[0] for p in prepared]),
-                            np.concatenate([p[1] for p in prepared]), self.device)
+        arr, peak = predict(self.runner, np.concatenate([p[0] for p in prepared]),
+                            np.concatenate([p[1] for p in prepared]), self.device, self.mode, self.precision)
         out, k = [], 0
         for it in items:
             n, S = it.slicing.n, it.tile.shape[0]

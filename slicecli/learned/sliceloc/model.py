@@ -32,7 +32,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from slicecli.learned.backbones import B0_STAGE_ENDS, efficientnet_b0, efficientnet_features
+from slicecli.learned.backbones import B0_STAGE_ENDS, b0_for_inference, efficientnet_b0, efficientnet_features
 from slicecli.learned.runtime import resolve_device
 
 SIZE = 512  # input side of both views and of the output fields (px)
@@ -122,16 +122,20 @@ class SliceLocNet(nn.Module):
         d = self.sat_feature_to_descriptors[1](cells.transpose(1, 2))  # (B, 64, 2048)
         return d.transpose(1, 2).reshape(B, -1, 8, 8)
 
-    def forward(self, grd, sat):
+    def encode(self, grd, sat):
+        """Both encoders: ``(g, a, skips)``: the six ground descriptors, the aerial map
+        (B, 2048, 8, 8) and the five aerial skips, coarse first (B, c, 16 .. 256, 16 .. 256)."""
         # channels-last: oneDNN's fast convolution layout on the CPU, and contiguous per-pixel
         # channel reductions (the normalisations); measured 1.6x on a 12-slice CPU forward
         cl = torch.channels_last
         grd, sat = grd.contiguous(memory_format=cl), sat.contiguous(memory_format=cl)
         g = self.ground_descriptors(grd)
         vol, blocks = efficientnet_features(self.sat_efficientnet, sat, keep=True)
-        skips = [blocks[i] for i in SAT_BLOCKS]
-        a = self.aerial_descriptors(vol)
+        return g, self.aerial_descriptors(vol), [blocks[i] for i in SAT_BLOCKS]
 
+    def location_decoder(self, g, a, skips):
+        """-> ``(logits (B, 1, 512, 512), scores)``: the location decoder and the six levels'
+        matching scores (B, 16, 8 .. 256, 8 .. 256)."""
         scores = []
         x = a
         loc = [(self.deconv6, self.conv6), (self.deconv5, self.conv5), (self.deconv4, self.conv4),
@@ -143,30 +147,132 @@ class SliceLocNet(nn.Module):
             if lvl < 5:
                 x = torch.cat([x, skips[lvl]], dim=1)
             x = conv(x)
+        return x, scores
+
+    def _orientation_stages(self):
+        return [(self.conv6_ori, self.deconv5_ori), (self.conv5_ori, self.deconv4_ori), (self.conv4_ori, self.deconv3_ori),
+                (self.conv3_ori, self.deconv2_ori), (self.conv2_ori, self.deconv1_ori)]
+
+    def orientation_field(self, scores1, a, skips):
+        """The whole orientation field (B, 2, 512, 512), unit (cos, sin); scores1 (B, 16, 8, 8)."""
+        y = self.deconv6_ori(torch.cat([scores1, F.normalize(a, p=2, dim=1)], dim=1))
+        for lvl, (conv, deconv) in enumerate(self._orientation_stages()):
+            y = deconv(conv(torch.cat([y, skips[lvl]], dim=1)))
+        return F.normalize(self.conv1_ori(y), p=2, dim=1)
+
+    def orientation_at(self, scores1, a, skips, rows, cols):
+        """The orientation field at one output pixel per slice, (B, 2) unit (cos, sin): the same
+        numbers as ``orientation_field(...)[b, :, rows[b], cols[b]]`` (float rounding apart), on
+        the receptive field of that pixel only (module doc of :func:`receptive_window`)."""
+        B = rows.shape[0]
+        o8r, o8c = receptive_window(rows), receptive_window(cols)
+        bidx = torch.arange(B, device=rows.device)
+        x = torch.cat([scores1, F.normalize(a, p=2, dim=1)], dim=1)
+        y = self.deconv6_ori(_window(x, o8r, o8c, WINDOW_8))  # (B, 2064, 5, 5) -> (B, 1024, 10, 10)
+        o_r, o_c, n, size = 2 * o8r, 2 * o8c, 2 * WINDOW_8, 2 * a.shape[-1]
+        for lvl, (conv, deconv) in enumerate(self._orientation_stages()):
+            y = torch.cat([y, _window(skips[lvl], o_r, o_c, n)], dim=1)
+            y, o_r, o_c, n = _double_conv_window(conv, y, o_r, o_c, n, size)
+            y, o_r, o_c, n, size = deconv(y), 2 * o_r, 2 * o_c, 2 * n, 2 * size
+        y, o_r, o_c, n = _double_conv_window(self.conv1_ori, y, o_r, o_c, n, size)
+        return F.normalize(y[bidx, :, rows - o_r, cols - o_c], p=2, dim=1)
+
+    def forward(self, grd, sat):
+        g, a, skips = self.encode(grd, sat)
+        x, scores = self.location_decoder(g, a, skips)
         logits = torch.flatten(x, start_dim=1)
         heatmap = torch.softmax(logits, dim=-1).reshape(x.shape)
+        return (logits, heatmap, self.orientation_field(scores[0], a, skips), *scores)
 
-        y = self.deconv6_ori(torch.cat([scores[0], F.normalize(a, p=2, dim=1)], dim=1))
-        ori = [(self.conv6_ori, self.deconv5_ori), (self.conv5_ori, self.deconv4_ori), (self.conv4_ori, self.deconv3_ori),
-               (self.conv3_ori, self.deconv2_ori), (self.conv2_ori, self.deconv1_ori)]
-        for lvl, (conv, deconv) in enumerate(ori):
-            y = deconv(conv(torch.cat([y, skips[lvl]], dim=1)))
-        y = F.normalize(self.conv1_ori(y), p=2, dim=1)
-        return (logits, heatmap, y, *scores)
+    def locate(self, grd, sat):
+        """What the public read-out takes from :meth:`forward`, without the whole orientation
+        field: ``(heatmap (B, 1, 512, 512), rows (B,), cols (B,), ori (B, 2))``, the heatmap's
+        first maximum (row-major, as :func:`read_out`) and the orientation field there. Equal to
+        ``forward`` + :func:`read_out` up to float rounding at ~1/3 of its arithmetic."""
+        g, a, skips = self.encode(grd, sat)
+        x, scores = self.location_decoder(g, a, skips)
+        B, _, H, W = x.shape
+        logits = torch.flatten(x, start_dim=1)
+        heatmap = torch.softmax(logits, dim=-1)
+        flat = heatmap.argmax(dim=1)  # the heatmap's, not the logits': the same ties as read_out
+        rows, cols = flat // W, flat % W
+        return heatmap.reshape(x.shape), rows, cols, self.orientation_at(scores[0], a, skips, rows, cols)
+
+
+WINDOW_8 = 5  # aerial cells (of 8 x 8) whose orientation decoder output reaches one output pixel, per axis
+
+
+def receptive_window(p):
+    """First row (or column) of the 8 x 8 level whose ``WINDOW_8`` cells hold the receptive
+    field of output pixel ``p`` (LongTensor, 512 px) in the orientation decoder.
+
+    Each level is a 2 x 2 stride-2 transposed conv (output px q reads input px q // 2 only) and two
+    3 x 3 convs (one px of context each). Window origin ``o``, size ``n`` at 8 px: after the level
+    at 16 px ``(2 o + 2, 2 n - 4)``, ... at 512 px after ``conv1_ori`` ``(64 o + 126, 64 n - 252)``.
+    With ``o = p // 64 - 2`` that window starts at ``64 (p // 64) - 2 <= p`` and, n = 5, ends at
+    ``64 (p // 64) + 66 > p``: it holds p. Cells outside the map are zero padding's job
+    (:func:`_double_conv_window`).
+    """
+    return torch.div(p, 64, rounding_mode="floor") - 2
+
+
+def _window(x, o_r, o_c, n):
+    """x (B, C, S, S) -> (B, C, n, n): per slice b the rows o_r[b] .. + n, columns o_c[b] .. + n;
+    positions outside the map are clamped (any value: :func:`_double_conv_window` zeroes them)."""
+    B, _, S, _ = x.shape
+    ar = torch.arange(n, device=x.device)
+    r = (o_r[:, None] + ar).clamp_(0, S - 1)
+    c = (o_c[:, None] + ar).clamp_(0, S - 1)
+    b = torch.arange(B, device=x.device)[:, None, None]
+    return x[b, :, r[:, :, None], c[:, None, :]].permute(0, 3, 1, 2)  # (B, n, n, C) -> channels-last (B, C, n, n)
+
+
+def _inside(o_r, o_c, n, size, like):
+    ar = torch.arange(n, device=like.device)
+    r = ((o_r[:, None] + ar) >= 0) & ((o_r[:, None] + ar) < size)
+    c = ((o_c[:, None] + ar) >= 0) & ((o_c[:, None] + ar) < size)
+    return (r[:, :, None] & c[:, None, :])[:, None].to(like.dtype)  # (B, 1, n, n)
+
+
+def _double_conv_window(seq, y, o_r, o_c, n, size):
+    """A conv - ReLU - conv stack (3 x 3, padding 1) on windows: y (B, C, n, n) at rows/cols
+    o_r / o_c of a size x size map -> (B, C', n - 4, n - 4) at o + 2. Positions outside the map are
+    zeroed before each conv, which then runs without padding: exactly the padded conv's zeros."""
+    c1, relu, c2 = seq
+    y = F.conv2d(y * _inside(o_r, o_c, n, size, y), c1.weight, c1.bias)
+    y = relu(y)
+    y = F.conv2d(y * _inside(o_r + 1, o_c + 1, n - 2, size, y), c2.weight, c2.bias)
+    return y, o_r + 2, o_c + 2, n - 4
+
+
+def read_out_at(rows, cols, ori):
+    """:func:`read_out` from what :meth:`SliceLocNet.locate` gives: rows, cols (B,), ori (B, 2)
+    -> (B, 4) float64 numpy ``x, y, cos, sin`` (output px)."""
+    out = torch.cat([torch.stack([cols, rows], dim=1).to(ori.dtype), ori], dim=1)
+    return out.detach().cpu().double().numpy()
 
 
 def read_out(heatmap, ori):
     """The public read-out: heatmap argmax as (col, row) (first maximum on ties) and the
     orientation field there. heatmap (B, 1, H, W), ori (B, 2, H, W) -> (B, 4) float64 numpy
     ``x, y, cos, sin`` (output px): one row of a public ``Pose3DoF`` array per slice."""
-    import numpy as np
-
     B, _, H, W = heatmap.shape
     flat = heatmap.reshape(B, -1).argmax(dim=1)
     rows, cols = flat // W, flat % W
-    cs = ori[torch.arange(B, device=ori.device), :, rows, cols]  # (B, 2)
-    out = torch.cat([torch.stack([cols, rows], dim=1).to(cs.dtype), cs], dim=1)
-    return out.detach().cpu().double().numpy().astype(np.float64)
+    return read_out_at(rows, cols, ori[torch.arange(B, device=ori.device), :, rows, cols])
+
+
+def inference_copy(net: SliceLocNet) -> SliceLocNet:
+    """A copy of an eval-mode net for inference only, the same function up to float rounding:
+    both encoders' batch norms folded into their convs, in-place SiLU
+    (:func:`slicecli.learned.backbones.b0_for_inference`). Its state_dict is no longer the
+    public layout (no batch-norm tensors): keep ``net`` for saving."""
+    import copy
+
+    fast = copy.deepcopy(net).eval()
+    for enc in (fast.grd_efficientnet, fast.sat_efficientnet):
+        b0_for_inference(enc)
+    return fast
 
 
 def load_sliceloc(path, device=None) -> SliceLocNet:

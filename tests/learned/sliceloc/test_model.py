@@ -103,20 +103,27 @@ def test_aerial_cells_are_the_linear_layer_on_each_2x2_cell():
     np.testing.assert_allclose(ours.numpy(), want.numpy(), rtol=0, atol=bound)
 
 
-def test_forward_equals_the_stored_outputs_of_the_public_code():
-    """One 512 x 512 pair in float64 through our network with the seeded weights: every output
-    equals what the public CVM_Slice_Loc (its own models.py and efficientnet_pytorch) computed
-    on the same weights and inputs (tests/learned/sliceloc/data/README.md). Both sides do the same
-    arithmetic in other summation orders (batched matrix products vs rolled windows, unfold vs
-    a loop over cells, oneDNN vs the reference kernels, SiLU vs x sigmoid(x)): F64_REL."""
+@pytest.fixture(scope="module")
+def public_run():
+    """The seeded float64 net and pair of the stored public outputs, and our forward on them."""
     pub = _public()
-    stored = np.load(PUBLIC / "public_sliceloc_outputs.npz")
-    assert int(stored["seed"]) == pub.SEED
     n64 = sliceloc.SliceLocNet().double().eval()
     n64.load_state_dict(pub.seeded_state_dict(pub.layout()), strict=True)
     grd, sat = pub.seeded_inputs()
     with torch.no_grad():
         ours = n64(grd, sat)
+    return pub, n64, grd, sat, ours
+
+
+def test_forward_equals_the_stored_outputs_of_the_public_code(public_run):
+    """One 512 x 512 pair in float64 through our network with the seeded weights: every output
+    equals what the public CVM_Slice_Loc (its own models.py and efficientnet_pytorch) computed
+    on the same weights and inputs (tests/learned/sliceloc/data/README.md). Both sides do the same
+    arithmetic in other summation orders (batched matrix products vs rolled windows, unfold vs
+    a loop over cells, oneDNN vs the reference kernels, SiLU vs x sigmoid(x)): F64_REL."""
+    pub, _, _, _, ours = public_run
+    stored = np.load(PUBLIC / "public_sliceloc_outputs.npz")
+    assert int(stored["seed"]) == pub.SEED
     assert [list(t.shape) + [0] * (4 - t.dim()) for t in ours] == stored["shapes"].tolist()
     for k, name in enumerate(pub.NAMES):
         a, b = pub.sample(k, ours[k]), stored[name]
@@ -128,6 +135,54 @@ def test_forward_equals_the_stored_outputs_of_the_public_code():
     assert heat.sum().item() == pytest.approx(float(stored["heatmap_sum"]), abs=1e-12)  # a softmax
     np.testing.assert_allclose(torch.linalg.vector_norm(ori, dim=1).numpy(), 1.0, atol=1e-12)  # unit (cos, sin)
     np.testing.assert_array_equal(ours[8][:, :4].numpy(), ours[8][:, 4:8].numpy())
+
+
+@pytest.mark.slow
+def test_fast_locate_equals_the_stored_outputs_and_the_forward_read_out(public_run):
+    """The estimator's default path (``mode=fast``: :func:`inference_copy` with its batch norms
+    folded, then :meth:`SliceLocNet.locate`, the orientation decoder on the peak's receptive field
+    only) on the stored public pair: the heatmap equals the public one, the peak is the public
+    logits' argmax, and the orientation there equals the whole field's (our forward, checked
+    against the public code above). The folded weights and the windowed convs change only
+    summation orders and one rounding of each folded weight: F64_REL. A wrong receptive window,
+    border or fold shows as an O(1) error in (cos, sin)."""
+    pub, n64, grd, sat, ours = public_run
+    stored = np.load(PUBLIC / "public_sliceloc_outputs.npz")
+    with torch.no_grad():
+        heat, rows, cols, ori = sliceloc.inference_copy(n64).locate(grd, sat)
+    k = pub.NAMES.index("heatmap")
+    b = stored["heatmap"]
+    np.testing.assert_allclose(pub.sample(k, heat), b, rtol=0, atol=F64_REL * np.abs(b).max())
+    assert int(rows[0]) * 512 + int(cols[0]) == int(stored["logits_argmax"])
+    want = sliceloc.read_out(ours[1], ours[2])
+    got = sliceloc.read_out_at(rows, cols, ori)
+    np.testing.assert_array_equal(got[:, :2], want[:, :2])
+    np.testing.assert_allclose(got[:, 2:], want[:, 2:], rtol=0, atol=F64_REL)
+
+
+def test_orientation_at_equals_the_whole_field_at_borders_and_inside():
+    """The windowed orientation decoder against the whole field, float64, random decoder inputs
+    on a 6 x 6 aerial map (a 384 px field: the decoder's layers take any map size, and the
+    receptive window, 5 of 6 cells, then crops at every level): a corner, an edge and an inside pixel,
+    where the window hangs over the map (zero padding's zeros must be rebuilt) or not.
+    Same arithmetic in other summation orders: ~1e-13 of unit vectors."""
+    g = torch.Generator().manual_seed(3)
+    torch.manual_seed(0)
+    net = sliceloc.SliceLocNet().double().eval()
+    B, m = 3, 6
+    a = torch.randn(B, 2048, m, m, generator=g, dtype=torch.float64)
+    s1 = torch.randn(B, 16, m, m, generator=g, dtype=torch.float64)
+    skips = [torch.randn(B, c, m * 2 ** k, m * 2 ** k, generator=g, dtype=torch.float64)
+             for k, c in zip(range(1, 6), (320, 112, 40, 24, 16))]
+    rows, cols = torch.tensor([0, 383, 200]), torch.tensor([383, 64, 129])
+    with torch.no_grad():
+        field = net.orientation_field(s1, a, skips)
+        at = net.orientation_at(s1, a, skips, rows, cols)
+    assert field.shape == (B, 2, 64 * m, 64 * m) and at.shape == (B, 2)
+    want = field[torch.arange(B), :, rows, cols]
+    np.testing.assert_allclose(at.numpy(), want.numpy(), rtol=0, atol=1e-12)
+    # the field varies over a window: a neighbour's value would not pass
+    assert (field[torch.arange(B), :, rows, (cols + 1) % 384] - want).abs().max() > 1e-6
 
 
 def test_read_out_is_argmax_col_row_and_the_field_there():

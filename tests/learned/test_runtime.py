@@ -1,0 +1,49 @@
+"""The shared torch runtime: precision settings, bf16 refusal, autocast."""
+
+import contextlib
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from slicecli.errors import SlicecliError  # noqa: E402
+from slicecli.learned import runtime  # noqa: E402
+
+
+def test_cpu_flags_reads_the_first_flags_line(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512_bf16\nprocessor\t: 1\nflags\t\t: fpu\n")
+    assert runtime.cpu_flags(str(info)) == {"fpu", "avx2", "avx512_bf16"}
+    assert runtime.cpu_flags(str(tmp_path / "none")) == set()
+
+
+def test_bf16_is_refused_in_one_line_naming_the_missing_cpu_features():
+    with pytest.raises(SlicecliError) as e:
+        runtime.check_bf16("cpu", "slice-loc", flags={"fpu", "avx2", "avx512f"})
+    msg = str(e.value)
+    assert "\n" not in msg and "avx512_bf16" in msg and "amx_bf16" in msg and "slice-loc" in msg
+    for flag in runtime.CPU_BF16_FLAGS:  # either unit is enough
+        runtime.check_bf16("cpu", "slice-loc", flags={"fpu", flag})
+
+
+def test_precision_settings():
+    assert runtime.runtime_settings({"device": "cpu"}, "m") == ("cpu", torch.float32)
+    assert runtime.runtime_settings({"device": "cpu", "precision": "float64"}, "m") == ("cpu", torch.float64)
+    # a model whose forward does not run under autocast does not take bf16 at all
+    with pytest.raises(SlicecliError, match="float32, float64, got 'bf16'"):
+        runtime.runtime_settings({"device": "cpu", "precision": "bf16"}, "m")
+    with pytest.raises(SlicecliError, match="got 'half'"):
+        runtime.runtime_settings({"device": "cpu", "precision": "half"}, "m", bf16=True)
+    if not runtime.cpu_flags() & set(runtime.CPU_BF16_FLAGS):  # this machine: refused
+        with pytest.raises(SlicecliError, match="no bf16 units"):
+            runtime.runtime_settings({"device": "cpu", "precision": "bf16"}, "m", bf16=True)
+    else:  # float32 weights, bf16 autocast
+        assert runtime.runtime_settings({"device": "cpu", "precision": "bf16"}, "m", bf16=True)[1] == torch.float32
+
+
+def test_autocast_is_bf16_only_for_bf16():
+    assert isinstance(runtime.autocast("cpu", "float32"), contextlib.nullcontext)
+    assert isinstance(runtime.autocast("cpu", None), contextlib.nullcontext)
+    with runtime.autocast("cpu", "bf16"):
+        y = torch.ones(2, 2) @ torch.ones(2, 2)
+    assert y.dtype == torch.bfloat16

@@ -428,6 +428,20 @@ def test_precision_float64_setting_gives_a_float64_net(ddp_checkpoint):
     assert {p.dtype for p in est.net.parameters()} == {torch.float64}
 
 
+def test_mode_setting(net, ddp_checkpoint):
+    """mode=fast (the default) runs the inference copy (no batch norm left) and keeps the loaded
+    net in the public layout; mode=eager runs the net itself; anything else: one line."""
+    from slicecli.learned.sliceloc.estimator import SliceLocEstimator
+
+    est = SliceLocEstimator({"weights": str(ddp_checkpoint), "device": "cpu"})
+    assert est.mode == "fast" and est.runner is not est.net
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in est.runner.modules())
+    assert len(est.net.state_dict()) == sliceloc.N_TENSORS
+    assert SliceLocEstimator.from_net(net, mode="eager").runner is net
+    with pytest.raises(SlicecliError, match="mode must be one of fast, eager, got 'turbo'"):
+        SliceLocEstimator({"weights": str(ddp_checkpoint), "mode": "turbo"})
+
+
 def test_run_many_equals_one_pair_at_a_time_in_float64():
     """Several pairs in one forward (the default on a GPU) = each pair alone, in the items'
     order: every array of every pair. In float64 with per-sample kernels the batched and the

@@ -24,6 +24,11 @@ Architecture (facts of the public model):
 The public forward rolls the whole aerial map 16 times per level and slices 64 cells one at a
 time; here each level is two batched matrix products and the cells one ``unfold``: the same
 numbers up to float rounding (summation order), several times less memory traffic.
+
+:meth:`SliceLocNet.locate` is what the read-out needs of the forward (the heatmap, its argmax and
+the orientation there) at 2/3 of its arithmetic: the orientation decoder on the argmax's
+receptive field only (:func:`receptive_window`); :func:`inference_copy` folds the encoders'
+batch norms. Both are exact up to float rounding (``--estimator-set mode=fast``).
 """
 
 from __future__ import annotations

@@ -442,6 +442,22 @@ def test_mode_setting(net, ddp_checkpoint):
         SliceLocEstimator({"weights": str(ddp_checkpoint), "mode": "turbo"})
 
 
+def test_precision_bf16_is_refused_on_a_cpu_without_bf16_units(ddp_checkpoint, tmp_path, capsys):
+    """Emulated bf16 is slower than float32: localize stops in one line naming the missing flags,
+    before any pair is localized."""
+    from slicecli.learned.runtime import CPU_BF16_FLAGS, cpu_flags
+
+    if cpu_flags() & set(CPU_BF16_FLAGS):
+        pytest.skip("this CPU has bf16 units")
+    out = tmp_path / "LOC.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", "SynthA", "--estimator", "slice-loc",
+                           "--estimator-set", f"weights={ddp_checkpoint}", "--estimator-set", "device=cpu",
+                           "--estimator-set", "precision=bf16", "--limit", 1, "--no-progress", "--out", out)
+    lines = err.strip().splitlines()
+    assert code != 0 and len(lines) == 1 and "avx512_bf16" in lines[0] and "amx_bf16" in lines[0], err
+    assert "Traceback" not in err and not out.exists()
+
+
 def test_run_many_equals_one_pair_at_a_time_in_float64():
     """Several pairs in one forward (the default on a GPU) = each pair alone, in the items'
     order: every array of every pair. In float64 with per-sample kernels the batched and the

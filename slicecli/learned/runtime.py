@@ -12,6 +12,8 @@ from slicecli.errors import SlicecliError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # RGB
 IMAGENET_STD = (0.229, 0.224, 0.225)
 PRECISIONS = ("float32", "float64")
+BF16 = "bf16"  # float32 weights, bfloat16 autocast: only where the hardware has bf16 units
+CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of x86 bf16 units
 
 
 def resolve_device(spec=None) -> str:
@@ -25,18 +27,67 @@ def resolve_device(spec=None) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def runtime_settings(d: dict, what: str):
+def runtime_settings(d: dict, what: str, bf16: bool = False):
     """The settings every learned estimator takes: ``(device, dtype)`` from ``device`` (auto =
-    CUDA when available), ``precision`` (float32 | float64); ``threads`` sets torch's CPU threads."""
+    CUDA when available), ``precision`` (float32 | float64, and ``bf16`` where the caller runs
+    its forward under :func:`autocast`: then dtype is float32, the weights' type); ``threads``
+    sets torch's CPU threads. bf16 on hardware without bf16 units is refused
+    (:func:`check_bf16`): emulated, it is slower than float32 (measured 2x on an AVX-512 CPU)."""
     import torch
 
     device = resolve_device(d.get("device"))
     if d.get("threads"):
         torch.set_num_threads(int(d["threads"]))
     precision = str(d.get("precision") or "float32")
-    if precision not in PRECISIONS:
-        raise SlicecliError(f"{what} precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    allowed = PRECISIONS + ((BF16,) if bf16 else ())
+    if precision not in allowed:
+        raise SlicecliError(f"{what} precision must be one of {', '.join(allowed)}, got {precision!r}")
+    if precision == BF16:
+        check_bf16(device, f"{what} precision=bf16")
     return device, (torch.float64 if precision == "float64" else torch.float32)
+
+
+def cpu_flags(cpuinfo: str = "/proc/cpuinfo") -> set[str]:
+    """The CPU feature flags the kernel reports (the first ``flags`` line); empty when unknown."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def check_bf16(device: str, what: str, flags: set[str] | None = None) -> None:
+    """Refuse bf16 in one line where it has no hardware: a CPU whose flags have none of
+    :data:`CPU_BF16_FLAGS` (emulated bf16 is slower than float32), a CUDA GPU without bf16
+    (before Ampere). ``what`` names the setting in the message (``"slice-loc precision=bf16"``,
+    ``"--amp bf16"``); ``flags``: the CPU flags (default :func:`cpu_flags`)."""
+    import torch
+
+    if str(device).startswith("cuda"):
+        if not torch.cuda.is_bf16_supported():
+            raise SlicecliError(f"{what}: this GPU has no bf16 support; use float32")
+        return
+    if str(device) != "cpu":
+        raise SlicecliError(f"{what} runs on the CPU or CUDA, not on {device!r}")
+    flags = cpu_flags() if flags is None else set(flags)
+    if not flags & set(CPU_BF16_FLAGS):
+        raise SlicecliError(f"{what}: this CPU has no bf16 units (/proc/cpuinfo flags lack "
+                            f"{' and '.join(CPU_BF16_FLAGS)}); bf16 would be emulated, slower than float32")
+
+
+def autocast(device: str, precision: str | None):
+    """The context a forward runs in: bfloat16 autocast for ``precision=bf16`` on the device's
+    type (cpu / cuda), else nothing."""
+    import contextlib
+
+    import torch
+
+    if precision != BF16:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=str(device).split(":")[0], dtype=torch.bfloat16)
 
 
 def imagenet_tensor(rgb, dtype=None):
@@ -50,19 +101,6 @@ def imagenet_tensor(rgb, dtype=None):
 
 
 AMP = ("bf16", "fp16")
-BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of CPUs with bf16 units
-
-
-def cpu_flags(path="/proc/cpuinfo") -> set:
-    """The CPU feature flags the kernel reports (empty where the file is missing)."""
-    try:
-        with open(path) as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
 
 
 def check_amp(amp, device: str, flags=None):
@@ -81,12 +119,5 @@ def check_amp(amp, device: str, flags=None):
         if not cuda:
             raise SlicecliError(f"--amp fp16 needs a CUDA device (fp16 training with a grad scaler), not {device}")
         return torch.float16
-    if cuda:
-        if not torch.cuda.is_bf16_supported():
-            raise SlicecliError(f"--amp bf16: the GPU {torch.cuda.get_device_name(torch.device(device))} has no bf16 support")
-    else:
-        have = cpu_flags() if flags is None else set(flags)
-        if not have & set(BF16_CPU_FLAGS):
-            raise SlicecliError("--amp bf16: this CPU has no bf16 units (neither avx512_bf16 nor amx_bf16 in "
-                                "/proc/cpuinfo flags); bf16 would be emulated, slower than fp32")
+    check_bf16(device, "--amp bf16", flags)
     return torch.bfloat16

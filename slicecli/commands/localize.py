@@ -42,8 +42,15 @@ from slicecli.commands.options import execution_options
               help="Accept a result iff lg NFA < tau (0: 1-meaningful).")
 @click.option("--filter", "filter_", is_flag=True, help="Write only accepted results.")
 @click.option("--rerank", is_flag=True,
-              help="With several references per query: also write OUT.rerank.csv, per query the candidate "
-                   "with the lowest lg NFA (ties: better retrieval rank).")
+              help="With several references per query: also write OUT.rerank.csv, per query the re-ranked "
+                   "candidate (--rerank-mode) with its evidence columns.")
+@click.option("--rerank-model", "rerank_model", type=click.Path(dir_okay=False), default=None,
+              help="Re-ranking model JSON from `slicecli calibrate --rerank` (implies --rerank).")
+@click.option("--rerank-mode", "rerank_mode", type=click.Choice(["nfa", "posterior"]), default=None,
+              help="nfa: lowest meaningful lg NFA, else rank 1; posterior: the model's most probable candidate, "
+                   "rank 1 unless another beats it by the calibrated margin [default: posterior with a model].")
+@click.option("--min-posterior", "min_posterior", type=float, default=None,
+              help="Posterior mode: accept the selection iff its posterior >= this [default: the model's].")
 @click.option("--null", "null", type=click.Path(dir_okay=False), default=None,
               help="Background-model JSON (from `slicecli calibrate`); default: reference constants.")
 @click.option("--heading-from", type=click.Choice(["all", "inliers"]), default="all", show_default=True,
@@ -55,7 +62,7 @@ from slicecli.commands.options import execution_options
 @execution_options
 def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, estimator, estimator_set, slices, pitch,
              rotation_noise, seed, single_shot, execution, batch, resume, limit, out, tau, filter_, rerank, null, heading_from,
-             skip_bad, no_progress, backend):
+             skip_bad, no_progress, backend, rerank_model=None, rerank_mode=None, min_posterior=None):
     """Camera pose and lg NFA per query: OSA-CVL over per-slice poses.
 
     Either from a slice-pose CSV (--slice-poses), or from images (--root, --city): slice each
@@ -74,7 +81,7 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
     if slice_poses:
         from slicecli.localize import LocalizeConf, localize_poses
 
-        if rerank:
+        if rerank or rerank_model or rerank_mode:
             raise SlicecliError("--rerank needs image localization with --retrieval (ranks per reference)")
         if execution["executor"] != "local" or execution["workers"] > 1:
             raise SlicecliError("--slice-poses runs OSA-CVL in this process (it uses every core); --executor and "
@@ -100,7 +107,12 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
         estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
         rotation_noise=rotation_noise, seed=seed, single_shot=single_shot, batch=batch, **execution, skip_bad=skip_bad,
         resume=resume, tau=tau, filter=filter_, null=null, heading_from=heading_from, limit=limit, rerank=rerank,
-        layout=layout))
+        layout=layout, **{k: v for k, v in (("rerank_model", rerank_model), ("rerank_mode", rerank_mode),
+                                            ("min_posterior", min_posterior)) if v is not None}))
+    if conf.rerank_model:
+        from slicecli.rerank import RerankModel
+
+        RerankModel.load(conf.rerank_model)  # a bad model fails now, not after every pair ran
     res = run(conf, root, city, split, out, pairs=pairs, topk=topk, console=con, progress=not no_progress)
     s = res["summary"]
     _report_skipped(con, res["skipped"])
@@ -109,8 +121,9 @@ def localize(slice_poses, root, layout, city, split, pairs, retrieval, topk, est
               f"median error {s['loc_err_m_median']:.2f} m" + (f"; {len(res['skipped'])} skipped" if res["skipped"] else ""))
     if filter_:
         con.print(f"--filter: kept {s['accepted']}, dropped {s['pairs'] - s['accepted']}")
-    if rerank:
-        con.print(f"--rerank: {s['rerank_picks']} queries, picks in {res['rerank']}")
+    if conf.rerank:
+        con.print(f"--rerank ({s['rerank_mode']}): {s['rerank_picks']} queries, {s['rerank_accepted']} accepted, "
+                  f"picks in {res['rerank']}")
     con.print(f"wrote {res['loc']} (+ .slices.csv, .poses.csv, .single.csv, .meta.json, .journal.jsonl)")
 
 

@@ -50,7 +50,14 @@ FLAT_KEYS = {
     "rerank": None,
     "limit": None,
     "layout": None,
+    "rerank_model": None,
+    "rerank_mode": None,
+    "min_posterior": None,
 }
+
+#: Settings written (LOC.meta.json, stage names) only when not at their default: a run without
+#: them names and records its settings byte for byte as before they existed.
+OPTIONAL_KEYS = {"rerank_model": None, "rerank_mode": None, "min_posterior": None}
 
 
 @dataclass
@@ -65,7 +72,13 @@ class ImageLocalizeConf:
     camera_height_m: None = meta.json's value, else 2.5 m
     batch:          pairs per worker call (one forward pass of a batching estimator); None: 8 on
                     a GPU, else 1
-    rerank:         also write LOC.rerank.csv: per query the candidate with the lowest lg NFA
+    rerank:         also write LOC.rerank.csv: per query the re-ranked candidate
+                    (:mod:`slicecli.rerank`) with its evidence columns
+    rerank_model:   a re-ranking model JSON (``slicecli calibrate --rerank``); implies ``rerank``
+    rerank_mode:    nfa (lowest meaningful lg NFA, else rank 1) | posterior (the model's rule);
+                    None: posterior with a model, else nfa
+    min_posterior:  posterior mode: accept the selection iff its posterior >= this (None: the
+                    model's calibrated threshold)
     limit:          first N pairs only (quick looks); layout: vigor | dress-d | None = detect
     """
 
@@ -85,6 +98,29 @@ class ImageLocalizeConf:
     rerank: bool = False
     limit: int | None = None
     layout: str | None = None
+    rerank_model: str | None = None
+    rerank_mode: str | None = None
+    min_posterior: float | None = None
+
+    def __post_init__(self):
+        from slicecli.errors import SlicecliError
+        from slicecli.rerank import RERANK_MODES
+
+        if self.rerank_mode is not None and self.rerank_mode not in RERANK_MODES:
+            raise SlicecliError(f"localize setting rerank_mode: expected one of {', '.join(RERANK_MODES)}, "
+                                f"got {self.rerank_mode!r}")
+        if self.rerank_mode == "posterior" and not self.rerank_model:
+            raise SlicecliError("localize setting rerank_mode = posterior needs rerank_model "
+                                "(a model from `slicecli calibrate --rerank`)")
+        if self.min_posterior is not None and not 0.0 <= self.min_posterior <= 1.0:
+            raise SlicecliError(f"localize setting min_posterior: expected 0..1, got {self.min_posterior!r}")
+        if self.rerank_model:
+            self.rerank = True
+
+    @property
+    def rerank_rule(self) -> str:
+        """The re-ranking rule in effect: ``rerank_mode``, else posterior with a model, else nfa."""
+        return self.rerank_mode or ("posterior" if self.rerank_model else "nfa")
 
     @classmethod
     def from_dict(cls, d) -> "ImageLocalizeConf":
@@ -108,12 +144,15 @@ class ImageLocalizeConf:
 
     def to_dict(self) -> dict:
         """The flat settings, in the order of :data:`FLAT_KEYS` (what ``LOC.meta.json`` holds and
-        ``slicecli run`` names stages by): ``from_dict(conf.to_dict())`` is ``conf``."""
+        ``slicecli run`` names stages by), less the :data:`OPTIONAL_KEYS` at their default:
+        ``from_dict(conf.to_dict())`` is ``conf``."""
         import copy
 
         out = {}
         for k, target in FLAT_KEYS.items():
             v = getattr(self, k) if target is None else getattr(getattr(self, target[0]), target[1])
+            if k in OPTIONAL_KEYS and v == OPTIONAL_KEYS[k]:
+                continue
             out[k] = copy.deepcopy(v)
         return out
 

@@ -6,7 +6,8 @@ after every pair ran:
     LOC.poses.csv      SPEC 5.2 slice poses of every pair (``localize --slice-poses`` reruns OSA),
                        with the scene-point truth and each slice's error (m)
     LOC.single.csv     the single-shot baseline's pose, confidence and errors
-    LOC.rerank.csv     (``--rerank``) per query the candidate with the lowest lg NFA (+ sidecar)
+    LOC.rerank.csv     (``--rerank``) per query the re-ranked candidate (+ sidecar), with its
+                       world-coordinate evidence and posterior (:mod:`slicecli.rerank`)
     LOC.meta.json      settings, dataset, counts, timing (``slicecli show`` reads it)
 """
 
@@ -107,13 +108,15 @@ def write_outputs(run: RunOutputs) -> dict:
                  "rank": [str(r["rank"]) for r in records],
                  "retrieval_score": ["" if r["retrieval_score"] is None else float_text(r["retrieval_score"])
                                      for r in records]}
-        return qs, res, extra, mpp, loc_err
+        return qs, res, extra, mpp, loc_err, (np.asarray(lat, float), np.asarray(lon, float))
 
     spans = [keys[a:a + WRITE_CHUNK] for a in range(0, len(keys), WRITE_CHUNK)]
     n = len(keys)
     lg_nfa, accepted = np.empty(n), np.zeros(n, bool)
     loc_err_all, secs = np.empty(n), np.empty(n)
     ranks = np.empty(n, np.int64)
+    # what re-ranking reads of every pair (a few numbers each: the records are not kept)
+    cand = {c: np.empty(n) for c in ("x", "y", "lat", "lon", "n_inliers", "retrieval_score")}
     group = [paths["poses"], paths["single"], paths["loc"], sidecar_path(paths["loc"])]
     if conf.rerank:
         group += [paths["rerank"], sidecar_path(paths["rerank"])]
@@ -132,7 +135,7 @@ def write_outputs(run: RunOutputs) -> dict:
             a = 0
             for span in spans:
                 records = read_records(jfh, index, span)
-                qs, res, extra, mpp, loc_err = chunk_rows(records)
+                qs, res, extra, mpp, loc_err, (lat, lon) = chunk_rows(records)
                 if loc is None:
                     loc = LocalizationWriter(fo, fside, extra)
                 b = a + len(records)
@@ -141,6 +144,13 @@ def write_outputs(run: RunOutputs) -> dict:
                 loc_err_all[a:b] = loc_err
                 secs[a:b] = [r["seconds"] for r in records]
                 ranks[a:b] = [r["rank"] for r in records]
+                if conf.rerank:
+                    cand["x"][a:b] = [r_["xy"][0] for r_ in res]
+                    cand["y"][a:b] = [r_["xy"][1] for r_ in res]
+                    cand["lat"][a:b], cand["lon"][a:b] = lat, lon
+                    cand["n_inliers"][a:b] = [int(np.count_nonzero(r_["inliers"])) for r_ in res]
+                    cand["retrieval_score"][a:b] = [np.nan if r["retrieval_score"] is None else r["retrieval_score"]
+                                                    for r in records]
                 loc.write(qs, res, keep=accepted[a:b].tolist() if conf.osa.filter else None, extra_columns=extra)
                 for r, m in zip(records, mpp):
                     wp.writerows(_pose_rows(r, m))
@@ -151,26 +161,53 @@ def write_outputs(run: RunOutputs) -> dict:
                    "loc_err_m_median": float(np.median(loc_err_all)), "seconds": run.seconds,
                    "seconds_per_pair_median": float(np.median(secs))}
         if conf.rerank:
-            import pandas as pd
-
-            from slicecli.rerank import select
-
-            table = pd.DataFrame({"query_id": [k[0] for k in keys], "rank": ranks, "lg_nfa": lg_nfa,
-                                  "_i": np.arange(n)})
-            picked = np.zeros(n, bool)
-            picked[select(table, tau=conf.osa.tau)["_i"].to_numpy()] = True
-            keep_r = picked & (accepted if conf.osa.filter else True)
+            ranked = _rerank(conf, info, keys, ranks, lg_nfa, cand)
+            picked = ranked["selected"].to_numpy(bool)
+            keep_r = picked & (ranked["rerank_accepted"].to_numpy(bool) if conf.osa.filter else True)
+            cols = _rerank_text(ranked)
             with open(tmps[4], "w", newline="") as fo, open(tmps[5], "w", newline="") as fside:
                 rer, a = None, 0
                 for span in spans:  # OSA-CVL again, chunk by chunk: cheaper than keeping every result
-                    qs, res, extra, _, _ = chunk_rows(read_records(jfh, index, span))
+                    qs, res, extra, _, _, _ = chunk_rows(read_records(jfh, index, span))
+                    extra = {**extra, **{c: v[a:a + len(qs)] for c, v in cols.items()}}
                     if rer is None:
                         rer = LocalizationWriter(fo, fside, extra)
                     rer.write(qs, res, keep=keep_r[a:a + len(qs)].tolist(), extra_columns=extra)
                     a += len(qs)
+            summary["rerank_mode"] = conf.rerank_rule
+            summary["rerank_accepted"] = int((ranked["rerank_accepted"].to_numpy(bool) & picked).sum())
             summary["rerank_picks"] = int(picked.sum())
         Path(tmps[-1]).write_text(json.dumps(_meta(run, summary), indent=2) + "\n")
     return summary
+
+
+def _rerank(conf, info, keys, ranks, lg_nfa, cand):
+    """:func:`slicecli.rerank.rerank` over every pair of the run (arrays in ``keys`` order)."""
+    import pandas as pd
+
+    from slicecli.rerank import RerankModel, rerank
+
+    model = RerankModel.load(conf.rerank_model) if conf.rerank_model else None
+    table = pd.DataFrame({"query_id": [k[0] for k in keys], "rank": ranks, "lg_nfa": lg_nfa, **cand})
+    return rerank(table, mode=conf.rerank_rule, model=model, tau=conf.osa.tau, min_posterior=conf.min_posterior,
+                  tile_size=info.tile_size, n_slices=conf.slicing.n)
+
+
+def _rerank_text(ranked) -> dict:
+    """LOC.rerank.csv's evidence columns (:data:`slicecli.rerank.RERANK_COLUMNS`) as text."""
+    from slicecli.formats import float_text
+    from slicecli.rerank import RERANK_COLUMNS
+
+    out = {}
+    for c in RERANK_COLUMNS:
+        v = ranked[c].to_numpy()
+        if v.dtype == bool:
+            out[c] = ["true" if x else "false" for x in v]
+        elif np.issubdtype(v.dtype, np.integer):
+            out[c] = [str(int(x)) for x in v]
+        else:
+            out[c] = ["" if np.isnan(x) else float_text(x) for x in v]
+    return out
 
 
 def _pose_rows(r, m) -> list:

@@ -7,7 +7,7 @@ import pytest
 
 from slicecli.errors import SlicecliError
 from slicecli.execution import ExecConf
-from slicecli.localize.conf import FLAT_KEYS, ImageLocalizeConf
+from slicecli.localize.conf import FLAT_KEYS, OPTIONAL_KEYS, ImageLocalizeConf
 from slicecli.localize.poses import LocalizeConf
 from slicecli.slicing import SliceConf
 
@@ -32,7 +32,9 @@ def test_flat_settings_land_in_the_nested_confs_and_come_back_in_order():
     assert conf.osa == LocalizeConf(tau=-1.5, filter=True, null="null.json", heading_from="inliers")
     assert (conf.estimator, conf.seed, conf.batch, conf.limit, conf.layout) == ("oracle", 4, 2, 7, "dress-d")
     out = conf.to_dict()
-    assert list(out) == FLAT_ORDER == list(FLAT_KEYS)
+    # the optional (re-ranking) settings come last and only when set
+    assert list(out) == FLAT_ORDER == [k for k in FLAT_KEYS if k not in OPTIONAL_KEYS]
+    assert list(FLAT_KEYS) == FLAT_ORDER + list(OPTIONAL_KEYS)
     assert out == flat
     assert ImageLocalizeConf.from_dict(out) == conf
     # the defaults serialise as the flat conf's defaults did
@@ -67,3 +69,20 @@ def test_bad_flat_settings_are_named(flat, message):
     with pytest.raises(SlicecliError) as exc:
         ImageLocalizeConf.from_dict(flat)
     assert message in str(exc.value)
+
+
+def test_rerank_settings_are_written_only_when_set_and_checked():
+    """rerank_model / rerank_mode / min_posterior appear in the flat settings (LOC.meta.json,
+    stage names) only when set, after the others, and a model implies rerank; a wrong mode, a
+    posterior mode without a model or a threshold outside 0..1 is a one-line error."""
+    conf = ImageLocalizeConf.from_dict({"rerank_model": "m.json", "min_posterior": 0.7})
+    assert conf.rerank and conf.rerank_rule == "posterior"
+    out = conf.to_dict()
+    assert list(out)[-2:] == ["rerank_model", "min_posterior"] and "rerank_mode" not in out
+    assert ImageLocalizeConf.from_dict(out) == conf
+    assert ImageLocalizeConf.from_dict({"rerank": True}).rerank_rule == "nfa"
+    assert ImageLocalizeConf.from_dict({"rerank_model": "m.json", "rerank_mode": "nfa"}).rerank_rule == "nfa"
+    for bad, msg in (({"rerank_mode": "best"}, "rerank_mode"), ({"rerank_mode": "posterior"}, "needs rerank_model"),
+                     ({"rerank_model": "m.json", "min_posterior": 1.5}, "min_posterior")):
+        with pytest.raises(SlicecliError, match=msg):
+            ImageLocalizeConf.from_dict(bad)

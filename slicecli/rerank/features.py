@@ -1,0 +1,140 @@
+"""World-coordinate evidence of the candidates of each query (issue 21): where each candidate
+puts the camera, which candidates agree, and how far from its tile's centre it puts it.
+
+Input: a localization table (LOC.csv's columns) with several references per query --
+``query_id``, ``rank`` (1 = best retrieval score), ``lg_nfa``, ``n_inliers``, ``x``, ``y`` (px in
+the pair's tile frame), ``lat``, ``lon`` (deg, the estimate) and, where known,
+``retrieval_score``. Output: one row per candidate, in the input's order:
+
+    east_m, north_m  the estimate in local metres around the query's rank-1 estimate
+    hypothesis       1, 2, ... : the accepted candidates (lg NFA < tau) whose estimates agree
+                     within ``radius_m`` (single linkage: a chain of agreeing estimates is one
+                     hypothesis), numbered by their best retrieval rank; 0 for a rejected one
+    support          accepted candidates other than this one in its hypothesis; for a rejected
+                     candidate, the accepted ones within ``radius_m`` of its estimate
+    centrality       distance of the estimate from the tile-frame centre, in tile units
+                     (hypot(x - S/2, y - S/2) / S for an S-px tile: 0 at the centre, 0.5 at an
+                     edge's midpoint). Tiles overlap (VIGOR: stride S/2), so the camera lies in up
+                     to four tiles; the positive is the one whose centre is nearest, so among
+                     candidates that agree the most central one is the positive.
+
+Overlapping tiles that contain the camera localize it at the same place; wrong tiles scatter:
+the agreement of independent estimates is the evidence a single NFA cannot give. Pure numpy
+over padded (queries x candidates) arrays; no I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: The default agreement radius (m): a few times bev's median error on semi-positives (0.5 m).
+RADIUS_M = 5.0
+
+#: lg NFA is clipped to this range in the model's inputs (an unmeaningful candidate's lg NFA can
+#: be +inf; the strongest ones reach -40 and would dominate a linear model).
+LG_NFA_RANGE = (-20.0, 5.0)
+
+#: The model's inputs, in order, with what each means (docs/rerank.md repeats this table).
+MODEL_FEATURES = {
+    "lg_nfa": "lg NFA of the candidate, clipped to LG_NFA_RANGE",
+    "accepted": "1 if lg NFA < tau",
+    "rank1": "1 for the retrieval's rank-1 candidate",
+    "log_rank": "ln(retrieval rank)",
+    "score_gap": "rank-1 retrieval score minus this candidate's (0 where scores are unknown)",
+    "inlier_share": "OSA-CVL inliers / slices",
+    "support": "accepted candidates agreeing with this one (see module docstring)",
+    "centrality": "distance of the estimate from the tile centre, tile units",
+}
+
+#: Bumped whenever a feature's definition changes: a model fitted on other definitions is refused.
+FEATURES_VERSION = 1
+
+
+def padded(query_id, rank):
+    """Group rows by query: ``(q, pos, order)`` with ``q`` the query index of each row (order of
+    first appearance), ``pos`` its column in the padded (Q, K) arrays (candidates sorted by rank,
+    then row order) and ``K`` = the most candidates of one query."""
+    import pandas as pd
+
+    q, _ = pd.factorize(np.asarray(query_id), sort=False)
+    order = np.lexsort((np.arange(len(q)), np.asarray(rank, float), q))
+    pos = np.empty(len(q), np.int64)
+    qs = q[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(qs)) + 1]
+    counts = np.diff(np.r_[starts, len(qs)])
+    pos[order] = np.arange(len(qs)) - np.repeat(starts, counts)
+    return q, pos, int(counts.max()) if len(counts) else 0
+
+
+def agreement(east, north, accepted, valid, radius_m: float):
+    """Hypotheses and support of padded candidates (arrays (Q, K): metres, bools; ``valid``
+    marks real candidates). Returns ``(hypothesis, support)`` (Q, K) int arrays as the module
+    docstring defines them; candidate columns are in rank order, so hypotheses are numbered by
+    their best rank."""
+    Q, K = east.shape
+    d = np.hypot(east[:, :, None] - east[:, None, :], north[:, :, None] - north[:, None, :])
+    close = (d <= radius_m) & valid[:, :, None] & valid[:, None, :]
+    acc = accepted & valid
+    link = close & acc[:, :, None] & acc[:, None, :]
+    reach = link | (np.eye(K, dtype=bool)[None] & acc[:, :, None])
+    for _ in range(max(1, int(np.ceil(np.log2(max(K, 2)))))):  # squaring: paths of length 2^i
+        reach = np.matmul(reach.astype(np.float32), reach.astype(np.float32)) > 0
+    size = reach.sum(axis=2)
+    support = np.where(acc, size - 1, (close & acc[:, None, :] & ~np.eye(K, dtype=bool)[None]).sum(axis=2))
+    root = np.where(acc, np.argmax(reach, axis=2), -1)  # the best-ranked member names the hypothesis
+    is_root = acc & (root == np.arange(K)[None, :])
+    number = np.cumsum(is_root, axis=1)
+    hyp = np.where(acc, np.take_along_axis(number, np.maximum(root, 0), axis=1), 0)
+    return hyp.astype(np.int64), support.astype(np.int64)
+
+
+def centrality(x, y, tile_size):
+    """Distance of the estimate ``(x, y)`` (px) from the centre of an ``tile_size``-px tile frame,
+    in tile units."""
+    s = np.asarray(tile_size, float)
+    return np.hypot(np.asarray(x, float) - s / 2.0, np.asarray(y, float) - s / 2.0) / s
+
+
+def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius_m: float = RADIUS_M):
+    """Evidence of every candidate of ``df`` (a localization table, see the module docstring):
+    a DataFrame in ``df``'s row order with ``east_m``, ``north_m``, ``hypothesis``, ``support``,
+    ``centrality`` and the :data:`MODEL_FEATURES` columns. ``tile_size``: px (one number or one
+    per row); ``n_slices``: slices per panorama (for the inlier share)."""
+    import pandas as pd
+
+    from slicecli.geo import latlon_to_local
+
+    n = len(df)
+    q, pos, K = padded(df["query_id"].to_numpy(), df["rank"].to_numpy(float))
+    Q = int(q.max()) + 1 if n else 0
+    rank = df["rank"].to_numpy(float)
+    lg = df["lg_nfa"].to_numpy(float)
+    lat, lon = df["lat"].to_numpy(float), df["lon"].to_numpy(float)
+    first = pos == 0  # each query's best-ranked candidate
+    lat0 = np.full(Q, np.nan)
+    lon0 = np.full(Q, np.nan)
+    lat0[q[first]], lon0[q[first]] = lat[first], lon[first]
+    east, north = latlon_to_local(lat, lon, lat0[q], lon0[q])
+    accepted = lg < tau
+    valid = np.zeros((Q, K), bool)
+    valid[q, pos] = True
+    pe, pn = np.zeros((Q, K)), np.zeros((Q, K))
+    pe[q, pos], pn[q, pos] = east, north
+    pa = np.zeros((Q, K), bool)
+    pa[q, pos] = accepted
+    hyp, sup = agreement(pe, pn, pa, valid, radius_m)
+    if "retrieval_score" in df.columns:
+        score = pd.to_numeric(df["retrieval_score"], errors="coerce").to_numpy(float)
+    else:
+        score = np.full(n, np.nan)
+    top = np.full(Q, np.nan)
+    top[q[first]] = score[first]
+    gap = top[q] - score
+    gap = np.where(np.isfinite(gap), gap, 0.0)
+    cen = centrality(df["x"].to_numpy(float), df["y"].to_numpy(float), tile_size)
+    return pd.DataFrame({
+        "east_m": east, "north_m": north, "hypothesis": hyp[q, pos], "support": sup[q, pos], "centrality": cen,
+        "lg_nfa": np.clip(np.nan_to_num(lg, nan=LG_NFA_RANGE[1]), *LG_NFA_RANGE), "accepted": accepted.astype(float),
+        "rank1": (rank == 1).astype(float), "log_rank": np.log(np.maximum(rank, 1.0)), "score_gap": gap,
+        "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices),
+    }, index=df.index)

@@ -1,0 +1,241 @@
+"""The re-ranker's posterior: P(candidate is the positive tile | its evidence), a logistic
+regression over :data:`slicecli.rerank.features.MODEL_FEATURES`, small enough to read.
+
+Fit (:func:`fit`): the features are standardised (mean, scale of the calibration table), then
+the L2-penalised log-likelihood is maximised by Newton's method (IRLS; ``ridge`` on the
+standardised coefficients, never on the intercept). Two decision settings are calibrated on
+out-of-fold posteriors (``folds`` splits by query, each fold predicted by a model fitted on the
+others), so they measure what the model does on queries it has not seen:
+
+* ``margin``: the selection leaves the retrieval's rank 1 only for a candidate whose posterior
+  exceeds rank 1's by more than ``margin``. Each margin on the grid of the out-of-fold
+  differences is scored by its net gain (queries it turns right minus those it turns wrong); the
+  best is kept only if its net gain is at least ``z`` standard deviations of a sign test
+  (``net >= z * sqrt(changed)``); otherwise the margin is +inf and the re-ranker keeps rank 1 for
+  every query -- "never worse by construction" where the evidence cannot beat the retrieval.
+* ``min_posterior``: the lowest posterior threshold at which the accepted selections reach
+  ``target_precision`` (share of accepted whose tile is the positive), out of fold; 1.0 (accept
+  nothing) where no threshold does.
+
+The JSON (:meth:`RerankModel.save`) holds the features, coefficients, standardisation, the
+decision settings, the calibration table's summary and a fingerprint of the feature
+definitions; :meth:`RerankModel.load` refuses a model fitted on other features in one line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+from slicecli.rerank.features import FEATURES_VERSION, MODEL_FEATURES
+
+FORMAT = "slicecli-rerank-model"
+
+
+def fingerprint(features) -> str:
+    """What the feature definitions of this code are, for ``features`` (names, in order)."""
+    text = json.dumps({"features": list(features), "version": FEATURES_VERSION,
+                       "definitions": [MODEL_FEATURES.get(f) for f in features]}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass
+class RerankModel:
+    """A fitted posterior and its decision settings.
+
+    features:  model inputs (names of MODEL_FEATURES), in the order of ``coef``
+    coef, intercept: logistic coefficients on the standardised features
+    mean, scale:     the standardisation ((x - mean) / scale)
+    margin:    posterior gain over rank 1 needed to leave it (+inf: always keep rank 1)
+    min_posterior: accept a selection iff its posterior >= this
+    radius_m, tau: the agreement radius (m) and the NFA threshold the features were made with
+    summary:   what the calibration table gave (counts, out-of-fold SR@1 and R@1, ...)
+    """
+
+    features: list
+    coef: list
+    intercept: float
+    mean: list
+    scale: list
+    margin: float = math.inf
+    min_posterior: float = 0.5
+    radius_m: float = 5.0
+    tau: float = 0.0
+    summary: dict = field(default_factory=dict)
+
+    def posterior(self, X) -> np.ndarray:
+        """P(positive) of the rows of ``X`` ((N, F) in :attr:`features` order)."""
+        z = (np.asarray(X, float) - np.asarray(self.mean)) / np.asarray(self.scale)
+        return _sigmoid(z @ np.asarray(self.coef, float) + self.intercept)
+
+    def save(self, path) -> Path:
+        from slicecli.atomic import atomic_open
+
+        d = {"format": FORMAT, "fingerprint": fingerprint(self.features), **asdict(self)}
+        d["margin"] = None if math.isinf(self.margin) else self.margin  # JSON has no infinity
+        with atomic_open(path) as fh:
+            fh.write(json.dumps(d, indent=2) + "\n")
+        return Path(path)
+
+    @classmethod
+    def load(cls, path) -> "RerankModel":
+        """Read a model JSON; a wrong format, a feature this code does not know or a fingerprint
+        of other feature definitions is a one-line error naming the file."""
+        try:
+            d = json.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise SlicecliError("re-ranking model not found", path=path) from None
+        except (OSError, ValueError) as exc:
+            raise SlicecliError(f"not a re-ranking model JSON ({exc})", path=path) from None
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise SlicecliError(f"not a re-ranking model (format is not {FORMAT!r}; "
+                                f"write one with `slicecli calibrate --rerank`)", path=path)
+        feats = d.get("features")
+        unknown = [f for f in feats or [] if f not in MODEL_FEATURES]
+        if not isinstance(feats, list) or unknown or d.get("fingerprint") != fingerprint(feats):
+            raise SlicecliError(f"model fitted on other features ({', '.join(unknown) or 'fingerprint differs'}): "
+                                f"recalibrate with this version's `slicecli calibrate --rerank`", path=path)
+        d = {k: v for k, v in d.items() if k not in ("format", "fingerprint")}
+        d["margin"] = math.inf if d.get("margin") is None else float(d["margin"])
+        try:
+            m = cls(**d)
+        except TypeError as exc:
+            raise SlicecliError(f"not a re-ranking model ({exc})", path=path) from None
+        if not (len(m.coef) == len(m.mean) == len(m.scale) == len(feats)):
+            raise SlicecliError("coef, mean and scale must have one entry per feature", path=path)
+        return m
+
+
+def _sigmoid(t):
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(t, float)))  # stable for any |t|
+
+
+def logistic_fit(Z, y, *, ridge: float = 1e-2, iters: int = 50):
+    """(coef, intercept) maximising the L2-penalised log-likelihood of labels ``y`` (0/1) on
+    standardised features ``Z`` (N, F), by Newton steps; the intercept is not penalised."""
+    Z = np.asarray(Z, float)
+    y = np.asarray(y, float)
+    A = np.c_[Z, np.ones(len(Z))]
+    w = np.zeros(A.shape[1])
+    pen = np.full(A.shape[1], ridge * len(Z))
+    pen[-1] = 0.0
+    for _ in range(iters):
+        p = _sigmoid(A @ w)
+        g = A.T @ (p - y) + pen * w
+        H = (A * (p * (1 - p))[:, None]).T @ A + np.diag(pen) + 1e-9 * np.eye(len(w))
+        step = np.linalg.solve(H, g)
+        w -= step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    return w[:-1], float(w[-1])
+
+
+def standardise(X):
+    """(mean, scale) of the columns of ``X``; a constant column gets scale 1 (its coefficient
+    then only meets the penalty and stays 0)."""
+    X = np.asarray(X, float)
+    mean = X.mean(axis=0)
+    sd = X.std(axis=0)
+    return mean, np.where(sd > 0, sd, 1.0)
+
+
+def fold_of(query_ids, folds: int) -> np.ndarray:
+    """A fold per row from a hash of its query id: stable, and every candidate of a query in one
+    fold."""
+    import zlib
+
+    return np.array([zlib.crc32(str(q).encode()) % folds for q in query_ids])
+
+
+def pick(posterior, q, is_rank1, margin: float):
+    """Per query (``q``: query index 0..Q-1 of each row), the row selected: the most probable
+    candidate if its posterior exceeds rank 1's by more than ``margin``, else the rank-1 row.
+    Ties go to the earlier row (candidates come in rank order). Returns row indices (Q,)."""
+    posterior = np.asarray(posterior, float)
+    Q = int(q.max()) + 1 if len(q) else 0
+    order = np.lexsort((np.arange(len(q)), -posterior, q))
+    first = np.r_[0, np.flatnonzero(np.diff(q[order])) + 1] if len(q) else np.array([], int)
+    best = order[first]
+    r1 = np.full(Q, -1)
+    r1[q[is_rank1]] = np.flatnonzero(is_rank1)
+    has_r1 = r1 >= 0
+    keep = has_r1 & ~(posterior[best] - posterior[np.where(has_r1, r1, 0)] > margin)
+    return np.where(keep, r1, best)
+
+
+def choose_margin(posterior, q, is_rank1, y, *, z: float = 2.0):
+    """The margin of the module docstring from (out-of-fold) posteriors; returns (margin, net
+    gain, queries changed)."""
+    posterior = np.asarray(posterior, float)
+    base = pick(posterior, q, is_rank1, math.inf)
+    best = pick(posterior, q, is_rank1, -math.inf)
+    gain = posterior[best] - posterior[base]
+    delta = y[best].astype(int) - y[base].astype(int)  # +1 turned right, -1 turned wrong
+    moved = best != base
+    cands = np.unique(gain[moved])
+    top = (math.inf, 0, 0)
+    for m in cands:  # switch iff gain > m - tiny: m just below each observed gain
+        sw = moved & (gain >= m)
+        net, changed = int(delta[sw].sum()), int(np.count_nonzero(delta[sw]))
+        if net > top[1] and net >= z * math.sqrt(max(changed, 1)):
+            top = (float(np.nextafter(m, -math.inf)), net, changed)
+    return top
+
+
+def choose_min_posterior(post_sel, y_sel, target_precision: float) -> float:
+    """Lowest threshold t with precision(posterior >= t) >= target among the selections; 1.0 if
+    none."""
+    ps = np.asarray(post_sel, float)
+    ys = np.asarray(y_sel, bool)
+    t = np.unique(ps)[::-1]  # candidate thresholds, high to low
+    n_acc = np.searchsorted(np.sort(ps), t, side="left")  # rows below each t
+    n_acc = len(ps) - n_acc
+    tp = np.array([ys[ps >= v].sum() for v in t])
+    ok = np.flatnonzero(tp >= target_precision * n_acc)
+    return float(t[ok[-1]]) if len(ok) else 1.0
+
+
+def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 1e-2, z: float = 2.0,
+        target_precision: float = 0.9, radius_m: float = 5.0, tau: float = 0.0) -> RerankModel:
+    """Fit the posterior on a labelled candidate table and calibrate its decision settings.
+
+    X: (N, F) features (``features`` names, default MODEL_FEATURES' order); y: (N,) 1 iff the
+    candidate's tile is the positive; query_ids, rank: (N,). Rows of one query must be
+    contiguous or not, either works."""
+    import pandas as pd
+
+    features = list(features or MODEL_FEATURES)
+    X, y = np.asarray(X, float), np.asarray(y, bool)
+    q, _ = pd.factorize(np.asarray(query_ids), sort=False)
+    r1 = np.asarray(rank, float) == 1
+    fold = fold_of(query_ids, folds)
+    oof = np.empty(len(y))
+    for f in range(folds):
+        tr, te = fold != f, fold == f
+        if not te.any():
+            continue
+        mean, scale = standardise(X[tr])
+        coef, b = logistic_fit((X[tr] - mean) / scale, y[tr], ridge=ridge)
+        oof[te] = _sigmoid(((X[te] - mean) / scale) @ coef + b)
+    margin, net, changed = choose_margin(oof, q, r1, y, z=z)
+    sel = pick(oof, q, r1, margin)
+    min_post = choose_min_posterior(oof[sel], y[sel], target_precision)
+    mean, scale = standardise(X)
+    coef, b = logistic_fit((X - mean) / scale, y, ridge=ridge)
+    Q = int(q.max()) + 1 if len(q) else 0
+    r1_rows = pick(oof, q, r1, math.inf)
+    summary = {"queries": Q, "candidates": int(len(y)), "positives": int(y.sum()), "folds": folds, "ridge": ridge,
+               "z": z, "target_precision": target_precision,
+               "oof_R@1": 100.0 * float(y[r1_rows].mean()) if Q else 0.0,
+               "oof_SR@1": 100.0 * float(y[sel].mean()) if Q else 0.0,
+               "oof_changed": int((sel != r1_rows).sum()), "oof_net_gain": net, "oof_decisive_changes": changed,
+               "oof_accepted": int((oof[sel] >= min_post).sum())}
+    return RerankModel(features=features, coef=[float(c) for c in coef], intercept=b, mean=[float(v) for v in mean],
+                       scale=[float(v) for v in scale], margin=margin, min_posterior=min_post, radius_m=radius_m,
+                       tau=tau, summary=summary)

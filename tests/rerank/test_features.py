@@ -1,0 +1,76 @@
+"""World-coordinate evidence: closed-form centrality, agreement radius, hypotheses and support."""
+
+import numpy as np
+import pandas as pd
+from hypothesis import given, settings, strategies as st
+
+from slicecli.geo import local_to_latlon
+from slicecli.rerank.features import agreement, candidate_features, centrality
+
+LAT0, LON0 = 41.88, -87.63
+
+
+def test_centrality_is_distance_from_the_tile_centre_in_tile_units():
+    got = centrality([320, 640, 0, 320 + 64], [320, 320, 0, 320 - 48], 640)
+    # centre 0; an edge's midpoint 1/2; a corner sqrt(2)/2; a 3-4-5 offset of 80 px = 1/8
+    np.testing.assert_allclose(got, [0.0, 0.5, np.sqrt(2) / 2, 0.125], rtol=0, atol=1e-15)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0, 1000), st.floats(0, 1000), st.integers(1, 2048))
+def test_centrality_is_scale_free(x, y, s):
+    """Scaling the tile and the estimate together leaves the centrality unchanged."""
+    a = centrality(x, y, s)
+    b = centrality(2 * x, 2 * y, 2 * s)
+    assert abs(a - b) <= 1e-12 * max(1.0, a), "centrality must be in tile units, not px"
+
+
+def _table(east, lg, ranks=None):
+    lat, lon = local_to_latlon(np.asarray(east, float), np.zeros(len(east)), LAT0, LON0)
+    return pd.DataFrame({"query_id": "q", "rank": ranks or list(range(1, len(east) + 1)), "lg_nfa": lg,
+                         "n_inliers": 6, "x": 320.0, "y": 320.0, "lat": lat, "lon": lon})
+
+
+def test_agreeing_accepted_estimates_chain_into_one_hypothesis_within_the_radius():
+    """Estimates at 0, 4.9 and 9.8 m east, all accepted: with a 5-m radius each neighbour pair
+    agrees, so single linkage makes one hypothesis of three (support 2 each); with 2.5 m none
+    agree (three hypotheses, support 0). A rejected candidate 3 m east gets no hypothesis but
+    counts the accepted estimates within the radius (5 m: those at 0 and 4.9 m; 2.5 m: the one
+    at 4.9 m, 1.9 m away)."""
+    df = _table([0.0, 4.9, 9.8, 3.0], [-3.0, -2.0, -1.0, 2.0])
+    f = candidate_features(df, tile_size=640, n_slices=12, radius_m=5.0)
+    assert f["hypothesis"].tolist() == [1, 1, 1, 0]
+    assert f["support"].tolist() == [2, 2, 2, 2]
+    np.testing.assert_allclose(f["east_m"], [0.0, 4.9, 9.8, 3.0], rtol=0, atol=1e-6)
+    f = candidate_features(df, tile_size=640, n_slices=12, radius_m=2.5)
+    assert f["hypothesis"].tolist() == [1, 2, 3, 0]
+    assert f["support"].tolist() == [0, 0, 0, 1]
+
+
+def test_hypotheses_are_numbered_by_their_best_rank_whatever_the_row_order():
+    # rows out of rank order; ranks 3 and 1 agree (hypothesis 1), rank 2 stands alone (2)
+    df = _table([0.0, 500.0, 1.0], [-1.0, -1.0, -1.0], ranks=[3, 2, 1])
+    f = candidate_features(df, tile_size=640, n_slices=12)
+    assert f["hypothesis"].tolist() == [1, 2, 1]
+    assert f["support"].tolist() == [1, 0, 1]
+    # local metres are around the rank-1 estimate (the third row)
+    np.testing.assert_allclose(f["east_m"], [-1.0, 499.0, 0.0], rtol=0, atol=1e-6)
+
+
+def test_padded_agreement_ignores_padding_slots():
+    east = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    valid = np.array([[True, True, True], [True, False, False]])
+    hyp, sup = agreement(east, np.zeros_like(east), np.ones_like(valid), valid, 5.0)
+    assert hyp[1, 0] == 1 and sup[1, 0] == 0, "padding must not count as agreeing candidates"
+    assert sup[0].tolist() == [2, 2, 2]
+
+
+def test_model_features_are_clipped_and_scaled():
+    df = _table([0.0, 1.0], [np.inf, -99.0]).assign(retrieval_score=[0.9, 0.7], n_inliers=[3, 12])
+    f = candidate_features(df, tile_size=640, n_slices=12)
+    assert f["lg_nfa"].tolist() == [5.0, -20.0]
+    assert f["accepted"].tolist() == [0.0, 1.0]
+    np.testing.assert_allclose(f["score_gap"], [0.0, 0.2], rtol=0, atol=1e-15)
+    assert f["inlier_share"].tolist() == [0.25, 1.0]
+    assert f["rank1"].tolist() == [1.0, 0.0]
+    np.testing.assert_allclose(f["log_rank"], [0.0, np.log(2)], rtol=0, atol=0)

@@ -214,3 +214,75 @@ def main(loc_csv, out, *, use_all: bool = False, bin_deg: float = 2.0) -> Fit:
                         f"{what} of {Path(loc_csv).name}")
     f.model.save(out)
     return f
+
+
+# --- the re-ranker (``calibrate --rerank``, issue 21) -------------------------------------------
+
+#: LOC.csv columns the re-ranker's calibration reads.
+RERANK_NEEDS = ("query_id", "rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon", "positive")
+
+
+def read_candidates(loc_csv):
+    """A labelled localization run with several ranks per query: ``(table, tile_size (px),
+    slices, tau)``; the tile size, slice count and tau come from its LOC.meta.json."""
+    import json
+
+    import pandas as pd
+
+    loc_csv = Path(loc_csv)
+    meta_p = loc_csv.with_name(loc_csv.stem + ".meta.json")
+    try:
+        df = pd.read_csv(loc_csv, dtype={"query_id": str, "ref_id": str, "positive": str}, keep_default_na=False,
+                         na_values={"retrieval_score": [""]})
+    except FileNotFoundError:
+        raise SlicecliError("localization CSV not found", path=loc_csv) from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise SlicecliError(f"not a localization CSV ({str(exc).splitlines()[0]})", path=loc_csv) from None
+    miss = [c for c in RERANK_NEEDS if c not in df.columns]
+    if miss:
+        raise SlicecliError(f"missing column(s) {', '.join(miss)}: calibrate --rerank needs a localization of "
+                            f"retrieved candidates (localize --retrieval --topk K) with its truth", path=loc_csv)
+    if not len(df):
+        raise SlicecliError("no data rows", path=loc_csv)
+    for c in ("rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon"):
+        v = pd.to_numeric(df[c], errors="coerce")
+        if v.isna().any():
+            i = int(np.flatnonzero(v.isna().to_numpy())[0])
+            raise SlicecliError(f"column {c} is not numeric ({df[c].iloc[i]!r})", path=loc_csv, line=i + 2)
+        df[c] = v
+    pos = df["positive"].str.lower()
+    if not pos.isin(("true", "false")).all():
+        raise SlicecliError("column positive must be true or false", path=loc_csv)
+    df["positive"] = pos == "true"
+    if df["rank"].max() < 2:
+        raise SlicecliError("every candidate is rank 1: calibrate --rerank needs several ranks per query "
+                            "(localize --retrieval --topk K, K >= 2)", path=loc_csv)
+    try:
+        meta = json.loads(meta_p.read_text(encoding="utf-8"))
+        tile, slices, tau = int(meta["tile_size"]), int(meta["settings"]["slices"]), float(meta["settings"]["tau"])
+    except FileNotFoundError:
+        raise SlicecliError("LOC.meta.json not found (the tile size and slice count come from it)", path=meta_p) from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SlicecliError(f"no tile_size / settings.slices / settings.tau ({exc})", path=meta_p) from None
+    return df, tile, slices, tau
+
+
+def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, target_precision: float = 0.9,
+                z: float = 2.0):
+    """Fit the re-ranking posterior (:func:`slicecli.rerank.fit`) on a labelled localization run
+    of retrieved candidates (``positive`` = the tile is the query's positive) and write its JSON
+    to ``out``. Returns the :class:`~slicecli.rerank.RerankModel`."""
+    from slicecli.rerank import MODEL_FEATURES, RADIUS_M, candidate_features, fit as fit_rerank
+
+    df, tile, slices, tau = read_candidates(loc_csv)
+    radius_m = RADIUS_M if radius_m is None else float(radius_m)
+    ev = candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, radius_m=radius_m)
+    feats = list(MODEL_FEATURES)
+    if df["query_id"].nunique() < 2 * folds:
+        raise SlicecliError(f"{df['query_id'].nunique()} queries: too few to calibrate with {folds} folds", path=loc_csv)
+    model = fit_rerank(ev[feats].to_numpy(float), df["positive"].to_numpy(bool), df["query_id"].to_numpy(),
+                       df["rank"].to_numpy(float), features=feats, folds=folds, target_precision=target_precision,
+                       z=z, radius_m=radius_m, tau=tau)
+    model.summary["source"] = str(Path(loc_csv).resolve())
+    model.save(out)
+    return model

@@ -8,13 +8,21 @@ import click
 @click.command()
 @click.option("--loc", type=click.Path(dir_okay=False), required=True,
               help="Localization CSV of a run with wrong references (e.g. make-pairs --mode random); "
-                   "its LOC.slices.csv holds the slice errors.")
+                   "its LOC.slices.csv holds the slice errors. With --rerank: a localization of retrieved "
+                   "top-K candidates of a calibration city (localize --retrieval --topk K).")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
-              help="Background-model JSON to write (load with `localize --null`).")
+              help="Background-model JSON to write (load with `localize --null`); with --rerank the re-ranking "
+                   "model (load with `localize --rerank-model`).")
+@click.option("--rerank", is_flag=True,
+              help="Fit the re-ranker's posterior P(candidate is the positive | evidence) instead of the null model.")
+@click.option("--radius-m", type=float, default=None,
+              help="--rerank: agreement radius of a hypothesis, m [default: 5].")
+@click.option("--target-precision", type=float, default=0.9, show_default=True,
+              help="--rerank: the calibrated --min-posterior is the lowest that reaches this accepted precision.")
 @click.option("--all", "use_all", is_flag=True,
               help="Use every pair's slice errors, not only those of the wrong references.")
 @click.option("--bin-deg", type=float, default=2.0, show_default=True, help="Histogram bin width (deg) of the fit.")
-def calibrate(loc, out, use_all, bin_deg):
+def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
     Least squares on the theta histogram (the two camera-defining slices of each pair left out);
@@ -25,6 +33,8 @@ def calibrate(loc, out, use_all, bin_deg):
     from slicecli.errors import SlicecliError
     from slicecli.nullmodel import BackgroundModel
 
+    if rerank:
+        return _rerank(loc, out, radius_m, target_precision)
     if not bin_deg > 0:
         raise SlicecliError("--bin-deg must be positive")
     f = main(loc, out, use_all=use_all, bin_deg=bin_deg)
@@ -36,4 +46,27 @@ def calibrate(loc, out, use_all, bin_deg):
                    f"{m.y1 / m.int0:>11.5g}{ks:>8.4f}")
     click.echo("y1, y2 are unnormalised heights (Q divides by int0): compare y1/int0, the normalised flat density; "
                "KS = max |empirical CDF - Q|.")
+    click.echo(f"wrote {out}")
+
+
+def _rerank(loc, out, radius_m, target_precision):
+    from slicecli.calibrate import rerank_main
+    from slicecli.errors import SlicecliError
+
+    if radius_m is not None and not radius_m > 0:
+        raise SlicecliError("--radius-m must be positive")
+    if not 0 < target_precision <= 1:
+        raise SlicecliError("--target-precision must be in (0, 1]")
+    m = rerank_main(loc, out, radius_m=radius_m, target_precision=target_precision)
+    s = m.summary
+    click.echo(f"{s['queries']} queries, {s['candidates']} candidates ({s['positives']} positives), "
+               f"radius {m.radius_m:g} m, tau {m.tau:g}")
+    click.echo(f"{'feature':<14}{'coef':>10}{'mean':>12}{'scale':>12}")
+    for f, c, mu, sd in zip(m.features, m.coef, m.mean, m.scale):
+        click.echo(f"{f:<14}{c:>10.3f}{mu:>12.4g}{sd:>12.4g}")
+    click.echo(f"{'intercept':<14}{m.intercept:>10.3f}")
+    click.echo(f"out of fold ({s['folds']} folds): R@1 {s['oof_R@1']:.1f} %, re-ranked SR@1 {s['oof_SR@1']:.1f} % "
+               f"({s['oof_changed']} changed, net {s['oof_net_gain']:+d}); margin "
+               f"{'inf (keep rank 1)' if m.margin == float('inf') else f'{m.margin:.4f}'}, min posterior "
+               f"{m.min_posterior:.4f} (precision >= {100 * target_precision:g} %: {s['oof_accepted']} accepted)")
     click.echo(f"wrote {out}")

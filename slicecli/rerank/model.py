@@ -116,7 +116,7 @@ def _sigmoid(t):
     return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(t, float)))  # stable for any |t|
 
 
-def logistic_fit(Z, y, *, ridge: float = 1e-2, iters: int = 50):
+def logistic_fit(Z, y, *, ridge: float = 1e-3, iters: int = 50):
     """(coef, intercept) maximising the L2-penalised log-likelihood of labels ``y`` (0/1) on
     standardised features ``Z`` (N, F), by Newton steps; the intercept is not penalised."""
     Z = np.asarray(Z, float)
@@ -201,7 +201,7 @@ def choose_min_posterior(post_sel, y_sel, target_precision: float) -> float:
     return float(t[ok[-1]]) if len(ok) else 1.0
 
 
-def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 1e-2, z: float = 2.0,
+def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 1e-3, z: float = 2.0,
         target_precision: float = 0.9, radius_m: float = 5.0, tau: float = 0.0) -> RerankModel:
     """Fit the posterior on a labelled candidate table and calibrate its decision settings.
 

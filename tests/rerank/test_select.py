@@ -32,3 +32,73 @@ def test_min_mode_tau_no_rerank_and_topk():
     assert select(table(), topk=2)["ref_id"].tolist() == ["t2", "u1", "v1", "w1"]
     with pytest.raises(ValueError):
         select(table(), mode="max")
+
+
+# --- the posterior rule (issue 21) -------------------------------------------------------------
+
+import numpy as np  # noqa: E402
+
+from slicecli.geo import local_to_latlon  # noqa: E402
+from slicecli.rerank import MODEL_FEATURES, RerankModel, fit, rerank  # noqa: E402
+from slicecli.rerank.features import candidate_features  # noqa: E402
+
+
+def _consensus_model():
+    """A posterior that trusts agreement and centrality more than a single low NFA."""
+    coef = {"lg_nfa": -0.3, "accepted": 0.5, "rank1": 0.5, "log_rank": -0.2, "score_gap": 0.0,
+            "inlier_share": 0.0, "support": 3.0, "centrality": -6.0}
+    n = len(MODEL_FEATURES)
+    return RerankModel(features=list(MODEL_FEATURES), coef=[coef[f] for f in MODEL_FEATURES], intercept=-2.0,
+                       mean=[0.0] * n, scale=[1.0] * n, margin=0.0, min_posterior=0.5)
+
+
+def test_overlapping_tiles_that_agree_beat_a_lower_nfa_wrong_tile():
+    """Rank 1 is a wrong tile with the lowest lg NFA (-9); ranks 2 and 3 are the positive and an
+    overlapping semi-positive whose estimates agree within 1 m (one hypothesis, support 1 each).
+    The NFA rule takes the wrong tile; the posterior rule takes the consensus, and within it the
+    tile whose centre is nearest the estimate (the positive), and accepts it."""
+    e = np.array([400.0, 0.0, 0.8])
+    lat, lon = local_to_latlon(e, np.zeros(3), 41.88, -87.63)
+    df = pd.DataFrame({"query_id": "q", "ref_id": ["wrong", "pos", "semi"], "rank": [1, 2, 3],
+                       "lg_nfa": [-9.0, -2.0, -1.5], "n_inliers": [7, 6, 6], "x": [330.0, 330.0, 170.0],
+                       "y": [300.0, 330.0, 480.0], "lat": lat, "lon": lon, "tile_size": 640})
+    got = rerank(df, mode="nfa")
+    assert got.loc[got["selected"], "ref_id"].tolist() == ["wrong"]
+    got = rerank(df, mode="posterior", model=_consensus_model())
+    assert got["hypothesis"].tolist() == [1, 2, 2] and got["support"].tolist() == [0, 1, 1]
+    assert got.loc[got["selected"], "ref_id"].tolist() == ["pos"], got[["ref_id", "posterior"]]
+    assert got.loc[got["selected"], "rerank_accepted"].tolist() == [True]
+    # without the agreement (the semi-positive's estimate 300 m away) the low NFA wins again
+    lat2, lon2 = local_to_latlon(np.array([400.0, 0.0, 300.0]), np.zeros(3), 41.88, -87.63)
+    got = rerank(df.assign(lat=lat2, lon=lon2), mode="posterior", model=_consensus_model())
+    assert got.loc[got["selected"], "ref_id"].tolist() == ["wrong"]
+
+
+def _fit_on(df):
+    ev = candidate_features(df, tile_size=640, n_slices=12)
+    return fit(ev[list(MODEL_FEATURES)].to_numpy(float), df["positive"].to_numpy(bool), df["query_id"].to_numpy(),
+               df["rank"].to_numpy(float))
+
+
+def test_where_nfa_carries_no_information_the_posterior_keeps_rank1(loc_table):
+    """Calibrated on a run whose lg NFA, inliers, estimates and centrality are noise, the margin
+    is +inf, so on another such run every selection is the rank-1 tile: SR@1 == R@1 exactly."""
+    model = _fit_on(loc_table(400, seed=1))
+    assert model.margin == math.inf, f"a margin of {model.margin} on noise: the sign test let chance through"
+    test = loc_table(300, seed=2)
+    got = rerank(test, mode="posterior", model=model)
+    sel = got[got["selected"]]
+    assert (sel["rank"] == 1).all()
+    r1 = test[test["rank"] == 1]["positive"].mean()
+    assert sel["positive"].mean() == r1
+
+
+def test_where_nfa_is_informative_the_posterior_raises_sr1(loc_table):
+    """Calibrated on a run where the positive's lg NFA is lower, the re-ranker leaves rank 1 for
+    better candidates and its SR@1 on another run exceeds R@1 (and the NFA rule's)."""
+    model = _fit_on(loc_table(400, seed=3, nfa_informative=True))
+    assert math.isfinite(model.margin)
+    test = loc_table(300, seed=4, nfa_informative=True)
+    sel = rerank(test, mode="posterior", model=model).query("selected")
+    r1 = test[test["rank"] == 1]["positive"].mean()
+    assert sel["positive"].mean() > r1 + 0.05, (sel["positive"].mean(), r1)

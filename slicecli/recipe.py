@@ -10,6 +10,10 @@ Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys ar
     [localize]  slicecli.localize.ImageLocalizeConf settings (estimator, slices, rotation_noise, ...)
                 plus topk = K: how many retrieved candidates are validated (and re-ranked)
     [random]    the random-reference study: enabled, seed
+    [rerank]    calibrate the re-ranker (slicecli.rerank) on another generated city: seed (the
+                [synth] city with this seed: neither trained on nor tested), radius_m,
+                target_precision; the retrieved-candidate localization then selects with it
+                (``[localize] rerank_model = FILE`` instead: a model calibrated elsewhere)
     [report]    tau, gps_radius_m
     [sweep]     slices = [4, 6, 8, 12, 16]: the slice-number study on the positives
 
@@ -33,12 +37,13 @@ from slicecli.errors import SlicecliError
 from slicecli.execution import STAGE_SETTINGS
 
 SECTIONS = {"name", "description", "synth", "dataset", "execution", "retrieve", "localize", "random", "report",
-            "sweep"}
+            "sweep", "rerank"}
 SYNTH_KEYS = {"preset", "difficulty", "seed", "set", "layout"}
 DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m"}
 SWEEP_KEYS = {"slices"}
+RERANK_KEYS = {"seed", "radius_m", "target_precision"}
 # [execution] key (an ExecConf field) -> the stage setting it sets (slicecli.execution: where
 # retrieval's encoding and image localization run); none of them changes a result, so none is
 # part of a stage's name
@@ -98,7 +103,8 @@ def load(path, sets=()) -> dict:
     recipe = apply_sets(_load_toml(path), sets)
     check_keys(SECTIONS, recipe, "recipe", noun="section", path=path)
     for sec, keys in (("synth", SYNTH_KEYS), ("dataset", DATASET_KEYS), ("random", RANDOM_KEYS),
-                      ("report", REPORT_KEYS), ("sweep", SWEEP_KEYS), ("execution", set(EXECUTION_KEYS))):
+                      ("report", REPORT_KEYS), ("sweep", SWEEP_KEYS), ("execution", set(EXECUTION_KEYS)),
+                      ("rerank", RERANK_KEYS)):
         try:
             check_keys(keys, recipe.get(sec, {}), "", noun="key")
         except SlicecliError as exc:
@@ -192,15 +198,18 @@ class Runner:
         return output
 
     # --- stages -----------------------------------------------------------------------------
-    def dataset(self):
+    def dataset(self, calibration=None):
+        """(root, city, split) of the study's dataset; ``calibration``: the seed of the [rerank]
+        calibration city instead (generated like the [synth] city, under ``calib-s<seed>-data``)."""
         ds = dict(self.r.get("dataset", {}))
         if "synth" in self.r:
             from slicecli.synth import main as synth_main, make_config
 
             sy = dict(self.r["synth"])
+            seed = int(sy.get("seed", 0)) if calibration is None else int(calibration)
             conf = make_config(sy.get("preset", "small"), sy.get("difficulty", "medium"),
-                               {**sy.get("set", {}), "seed": int(sy.get("seed", 0))}, source=self.r["_path"])
-            root = self.out / "data"
+                               {**sy.get("set", {}), "seed": seed}, source=self.r["_path"])
+            root = self.out / ("data" if calibration is None else f"calib-s{seed}-data")
             city = ds.get("city", conf.cities[-1])  # the last city is a cross-area "test" city
             marker = root / city / "meta.json"
 
@@ -209,7 +218,8 @@ class Runner:
             def run_synth():
                 synth_main(conf, root, overwrite=True, layout=layout)
 
-            self._stage("synth", {**conf.to_dict(), **({"layout": layout} if layout != "vigor" else {})}, marker, run_synth)
+            self._stage("synth" if calibration is None else "synth (rerank calibration)",
+                        {**conf.to_dict(), **({"layout": layout} if layout != "vigor" else {})}, marker, run_synth)
             return root, city, ds.get("split", "same_area_test")
         for k in ("root", "city"):
             if k not in ds:
@@ -229,7 +239,7 @@ class Runner:
                             ("execution", self._check_execution),
                             ("retrieve", self._check_retrieve), ("localize", self._check_localize),
                             ("random", self._check_random), ("report", self._check_report),
-                            ("sweep", self._check_sweep)):
+                            ("sweep", self._check_sweep), ("rerank", self._check_rerank)):
             if section not in self.r and section not in ("dataset", "localize"):
                 continue
             try:
@@ -308,8 +318,9 @@ class Runner:
                 est[key] = str(self.base / est[key])
         if est:
             lconf["estimator_conf"] = est
-        if isinstance(lconf.get("null"), str) and not Path(lconf["null"]).is_absolute():
-            lconf["null"] = str(self.base / lconf["null"])
+        for key in ("null", "rerank_model"):
+            if isinstance(lconf.get(key), str) and not Path(lconf[key]).is_absolute():
+                lconf[key] = str(self.base / lconf[key])
         return ImageLocalizeConf.from_dict({**lconf, **self._execution("localize"), "resume": True}), topk
 
     def _check_localize(self):
@@ -320,6 +331,10 @@ class Runner:
             from slicecli.nullmodel import BackgroundModel
 
             BackgroundModel.load(conf.osa.null)
+        if conf.rerank_model:
+            from slicecli.rerank import RerankModel
+
+            RerankModel.load(conf.rerank_model)
         get_estimator(conf.estimator, dict(conf.estimator_conf))  # settings, and checkpoints load
 
     def _check_random(self):
@@ -334,6 +349,25 @@ class Runner:
         from slicecli.report import ReportConf
 
         check_types(ReportConf(**self.r["report"]), "report")
+
+    def _check_rerank(self):
+        rr = self.r["rerank"]
+        if "synth" not in self.r:
+            raise SlicecliError("calibrates on a generated city: it needs [synth] (with your own data, calibrate "
+                                "with `slicecli calibrate --rerank` and set [localize] rerank_model)")
+        if "retrieve" not in self.r:
+            raise SlicecliError("re-ranks retrieved candidates: it needs [retrieve]")
+        seed = rr.get("seed")
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise SlicecliError(f"seed: expected an int (the calibration city's), got {seed!r}")
+        if seed == int(self.r["synth"].get("seed", 0)):
+            raise SlicecliError(f"seed {seed} is the tested city's ([synth] seed): calibrate on another city")
+        if self.r.get("localize", {}).get("rerank_model"):
+            raise SlicecliError("both [rerank] and [localize] rerank_model: keep one")
+        for k, lo in (("radius_m", 0.0), ("target_precision", 0.0)):
+            v = rr.get(k)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > lo):
+                raise SlicecliError(f"{k}: expected a number > {lo:g}, got {v!r}")
 
     def _check_sweep(self):
         n = self.r["sweep"].get("slices")
@@ -393,21 +427,27 @@ class Runner:
         base_conf, topk = self._localize_conf()
         tag = f"{base_conf.estimator}-n{base_conf.slicing.n}-rot{base_conf.rotation_noise:g}"
 
-        def localize(kind, pairs=None, k=None, conf=base_conf):
+        def localize(kind, pairs=None, k=None, conf=base_conf, data=(root, city, split)):
+            root_, city_, split_ = data
             settings = {"conf": {kk: v for kk, v in conf.to_dict().items() if kk not in NOT_IN_NAMES},
-                        "root": str(root), "city": city, "split": str(split), "pairs": str(pairs) if pairs else None,
+                        "root": str(root_), "city": city_, "split": str(split_), "pairs": str(pairs) if pairs else None,
                         "topk": k}
             est = conf.estimator_conf or {}
-            files = file_digests([est.get("weights"), est.get("single_weights"), est.get("path"), conf.osa.null])
+            files = file_digests([est.get("weights"), est.get("single_weights"), est.get("path"), conf.osa.null,
+                                  conf.rerank_model])
             if files:
                 settings["files"] = files
             out = self.out / f"loc-{conf.estimator}-n{conf.slicing.n}-rot{conf.rotation_noise:g}-{kind}-{self._digest(settings)}.csv"
             return self._stage(f"localize ({kind})", settings, out,
-                               lambda: loc_run(conf, root, city, split, out, pairs=pairs, topk=k, console=self.con))
+                               lambda: loc_run(conf, root_, city_, split_, out, pairs=pairs, topk=k, console=self.con))
 
         outputs["loc_positives"] = localize("positives")
         if ret is not None:
-            outputs["loc_retrieved"] = localize(f"retrieved-top{topk}", pairs=ret, k=topk)
+            conf = base_conf
+            if "rerank" in self.r:
+                outputs["rerank_model"] = self.calibrate_rerank(localize, base_conf, topk)
+                conf = base_conf.replace(rerank_model=str(outputs["rerank_model"]))
+            outputs["loc_retrieved"] = localize(f"retrieved-top{topk}", pairs=ret, k=topk, conf=conf)
         rnd = self.r.get("random", {})
         if rnd.get("enabled", False):
             from slicecli.localize.pairs import main as pairs_main
@@ -422,6 +462,27 @@ class Runner:
             outputs["sweep"] = {int(n): localize("positives", conf=base_conf.replace(slices=int(n))) for n in sweep}
         self.report(outputs, tag)
         return outputs
+
+    def calibrate_rerank(self, localize, conf, topk) -> Path:
+        """[rerank]: generate the calibration city, retrieve and localize its top-K candidates as
+        the study does, fit the re-ranker on them (each step a cached stage); returns the model."""
+        from slicecli.calibrate import rerank_main
+        from slicecli.retrieval import main as retrieve_main
+
+        rr = self.r["rerank"]
+        data = self.dataset(calibration=int(rr["seed"]))
+        rc = self._retrieve_conf()
+        rs = {k: v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
+        rs = {**rs, "files": file_digests([rc.weights, rc.gps_csv])}
+        ret = self.out / f"calib-retrieve-{rc.encoder}-k{rc.topk}-{self._digest([rs, *map(str, data)])}.csv"
+        self._stage("retrieve (rerank calibration)", {"conf": rs, "data": [str(v) for v in data]}, ret,
+                    lambda: retrieve_main(rc, *data, ret))
+        loc = localize(f"calib-s{int(rr['seed'])}-top{topk}", pairs=ret, k=topk, conf=conf, data=data)
+        opts = {k: rr[k] for k in ("radius_m", "target_precision") if k in rr}
+        settings = {"loc": str(loc), "files": file_digests([str(loc)]), **opts}
+        out = self.out / f"rerank-{self._digest(settings)}.json"
+        self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(loc, out, **opts))
+        return out
 
     def report(self, outputs, tag):
         from slicecli.atomic import atomic_open

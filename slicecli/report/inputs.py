@@ -23,7 +23,9 @@ class ReportData:
     as float). ``ret``: RET.csv (one row per query and rank); ``retq``: RET.queries.csv; ``gt``:
     the truth; ``loc``: LOC.csv's :data:`LOC_USED` columns plus ``right`` (bool: the pair's
     reference is the query's positive); ``meta``: LOC.meta.json ({} without it); ``notes``:
-    lines for report.md."""
+    lines for report.md; ``rerank``: LOC.rerank.csv's ``query_id``, ``ref_id``, ``posterior``,
+    ``rerank_accepted`` where that file holds a posterior rule's selection (``localize
+    --rerank-model``), else None."""
 
     ret: object
     retq: object
@@ -31,6 +33,7 @@ class ReportData:
     loc: object
     meta: dict
     notes: list
+    rerank: object = None
 
 
 def load_inputs(inputs: ReportInputs) -> ReportData:
@@ -94,7 +97,12 @@ def load_inputs(inputs: ReportInputs) -> ReportData:
             raise SlicecliError(f"cannot read ({exc.__class__.__name__})", path=meta_p) from None
     else:
         notes.append(f"{meta_p.name} not found: no step-1 row (needs meters_per_pixel).")
-    return ReportData(ret, retq, gt, loc, meta, notes)
+    rer = None
+    if (meta.get("summary") or {}).get("rerank_mode") == "posterior" and sidecar(loc_p, ".rerank").exists():
+        rer = read_table(sidecar(loc_p, ".rerank"), "re-ranked localization CSV",
+                         required=("query_id", "ref_id", "posterior", "rerank_accepted"), numeric=("posterior",),
+                         usecols=("query_id", "ref_id", "posterior", "rerank_accepted"))
+    return ReportData(ret, retq, gt, loc, meta, notes, rer)
 
 
 def _ids_equal(a, a_path, b, b_path):

@@ -109,6 +109,8 @@ def validation(conf: ReportConf, d: ReportData):
                                                                           top["ref_id"].to_numpy(object))})
                 accepted = has & (np.where(has, s2["lg_nfa"].to_numpy(float), np.inf) < conf.tau)
                 rows.append(row(f"GPS+Slice-Loc rerank@{K}", pick, accepted))
+    if K > 1 and d.rerank is not None:  # localize --rerank-model: the calibrated posterior's selection
+        rows.append(row(f"Slice-Loc posterior@{K}", d.rerank, flags(d.rerank["rerank_accepted"]), score="posterior"))
     rows += oracle_rows(loc, allq, K)
     n_out = len(set(allq) - set(qids))
     if n_out:

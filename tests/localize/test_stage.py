@@ -201,6 +201,47 @@ def test_rerank_writes_the_lowest_meaningful_candidate_per_query(tmp_path, capsy
             assert p["rank"] == 1
 
 
+def test_rerank_model_writes_the_posterior_selection_with_its_evidence(tmp_path, capsys, city_copy):
+    """localize --rerank-model: LOC.rerank.csv holds, per query, the row that
+    slicecli.rerank.rerank selects over LOC.csv with that model, with the evidence columns; the
+    summary line names the rule. (The model is calibrated on the same run: plumbing, not skill;
+    ``--resume`` re-ranks the finished run from its journal without recomputing a pair.) A
+    model fitted on other features is refused before any pair runs."""
+    import json
+
+    from slicecli.rerank import RERANK_COLUMNS, RerankModel, rerank
+
+    ret = tmp_path / "ret.csv"
+    assert run_cli(capsys, "retrieve", "--root", city_copy, "--city", CITY, "--split", "same_area_train",
+                   "--encoder", "polar", "--topk", 3, "--out", ret)[0] == 0
+    first = tmp_path / "calib.csv"
+    args = ["localize", "--root", city_copy, "--city", CITY, "--split", "same_area_train", "--estimator", "oracle",
+            "--retrieval", ret, "--topk", 3, "--no-progress"]
+    assert run_cli(capsys, *args, "--out", first)[0] == 0
+    model = tmp_path / "rerank.json"
+    code, out_, err = run_cli(capsys, "calibrate", "--rerank", "--loc", first, "--out", model)
+    assert code == 0, err
+    assert "support" in out_ and "out of fold" in out_
+    out = first
+    code, _, err = run_cli(capsys, *args, "--rerank-model", model, "--min-posterior", 0.2, "--out", out, "--resume")
+    assert code == 0, err
+    assert "--rerank (posterior)" in err
+    full, picks = _loc(out), _loc(output_paths(out)["rerank"])
+    assert list(picks.columns)[-len(RERANK_COLUMNS):] == list(RERANK_COLUMNS)
+    want = rerank(full.assign(tile_size=json.loads(output_paths(out)["meta"].read_text())["tile_size"]),
+                  mode="posterior", model=RerankModel.load(model), min_posterior=0.2).query("selected")
+    assert picks["ref_id"].tolist() == want["ref_id"].tolist()
+    assert (picks["rerank_accepted"].astype(str).str.lower() == "true").tolist() == want["rerank_accepted"].tolist()
+    assert want["rerank_accepted"].any() and not want["rerank_accepted"].all(), "a threshold that decides nothing"
+    np.testing.assert_array_equal(picks["posterior"].astype(float), want["posterior"].to_numpy())
+    d = json.loads(model.read_text())
+    d["features"][0] = "heading_spread"
+    model.write_text(json.dumps(d))
+    code, _, err = run_cli(capsys, *args, "--rerank-model", model, "--out", tmp_path / "x.csv")
+    assert code != 0 and "fitted on other features" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.journal.jsonl").exists(), "the model must be checked before the pairs run"
+
+
 def test_learned_estimator_batches_pairs_and_a_bad_pair_skips_alone(tmp_path, capsys, city_copy):
     """--batch N: the ccvpe estimator sees N pairs per forward pass; the records equal the
     pair-by-pair ones, and a bad pair inside a batch is skipped alone (--skip-bad).

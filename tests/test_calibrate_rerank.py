@@ -1,0 +1,43 @@
+"""calibrate --rerank: the CLI fits the posterior on a labelled top-K run and prints its
+coefficients; bad inputs are one-line errors naming the file."""
+
+import json
+
+from _helpers import run_cli
+from _rerank_tables import make_table, write_run
+
+from slicecli.rerank import MODEL_FEATURES, RerankModel
+
+
+def test_cli_fits_and_prints_the_model(tmp_path, capsys):
+    loc = write_run(make_table(120, seed=5, nfa_informative=True), tmp_path / "loc.csv")
+    code, out, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--out", tmp_path / "m.json",
+                             "--radius-m", 3, "--target-precision", 0.8)
+    assert code == 0, err
+    m = RerankModel.load(tmp_path / "m.json")
+    assert m.features == list(MODEL_FEATURES) and m.radius_m == 3.0 and m.summary["queries"] == 120
+    assert m.coef[m.features.index("lg_nfa")] < 0, "a lower lg NFA must raise the posterior on this table"
+    for f in MODEL_FEATURES:
+        assert f in out
+    assert "out of fold" in out and "120 queries, 600 candidates" in out
+
+
+def test_cli_errors(tmp_path, capsys):
+    df = make_table(20, seed=1)
+    cases = [
+        (write_run(df.drop(columns=["lat"]), tmp_path / "nolat.csv"), "missing column(s) lat"),
+        (write_run(df[df["rank"] == 1], tmp_path / "top1.csv"), "needs several ranks"),
+        (write_run(df.assign(lg_nfa=["x"] + [0.0] * (len(df) - 1)), tmp_path / "text.csv"),
+         "column lg_nfa is not numeric"),
+    ]
+    for path, msg in cases:
+        code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")
+        assert code != 0 and msg in err and str(path) in err and len(err.strip().splitlines()) == 1, err
+    path = write_run(df, tmp_path / "ok.csv")
+    path.with_name(path.stem + ".meta.json").unlink()
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")
+    assert code != 0 and "LOC.meta.json not found" in err
+    path.with_name(path.stem + ".meta.json").write_text(json.dumps({"tile_size": 640}))
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")
+    assert code != 0 and "settings.slices" in err
+    assert not (tmp_path / "m.json").exists(), "nothing is written on an error"

@@ -183,3 +183,24 @@ def test_random_validation(tmp_path):
     assert r["split"] == "same_area_train"
     assert (r["PoTN"], r["RoTN"], r["Acc"]) == pytest.approx((200 / 3, 200 / 3, 60.0), abs=1e-3)
     assert r["F1"] == pytest.approx(200 / 3, abs=1e-3)
+
+
+def test_posterior_rerank_row_from_the_rerank_sidecar(tmp_path):
+    """A run localized with --rerank-model (LOC.meta.json's summary says rerank_mode posterior)
+    gets a 'Slice-Loc posterior@2' row from LOC.rerank.csv: q1 -> A (0.9, accepted), q2 -> B
+    (0.8, accepted), q3 -> F (0.1, rejected, wrong), q4 -> D (0.4, rejected, right). SR@1 = 3/4;
+    LS@10m = LS@5m = 2/4 (q1 1 m, q2 2 m); TP 2, FP 0, TN 1, FN 1. Without the summary entry (an
+    nfa-rule sidecar) there is no such row."""
+    d = tmp_path / "in"
+    inputs = make_inputs(d)
+    rows = [("q1", T["A"], 0.9, "true"), ("q2", T["B"], 0.8, "true"), ("q3", T["F"], 0.1, "false"),
+            ("q4", T["D"], 0.4, "false")]
+    _write(d / "LOC.rerank.csv", "query_id,ref_id,posterior,rerank_accepted", rows)
+    main(ReportConf(), inputs, tmp_path / "plain")
+    assert not any("posterior" in k for k in _rows(tmp_path / "plain" / "validation.csv"))
+    meta = json.loads((d / "LOC.meta.json").read_text())
+    (d / "LOC.meta.json").write_text(json.dumps({**meta, "summary": {"rerank_mode": "posterior"}}))
+    main(ReportConf(), inputs, tmp_path / "out")
+    v = _rows(tmp_path / "out" / "validation.csv")["Slice-Loc posterior@2"]
+    assert (v["TP"], v["FP"], v["TN"], v["FN"]) == (2, 0, 1, 1)
+    assert (v["SR@1"], v["LS@10m"], v["LS@5m"]) == (75.0, 50.0, 50.0)

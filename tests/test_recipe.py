@@ -292,3 +292,30 @@ def test_every_file_a_stage_reads_is_in_its_name(tmp_path, monkeypatch, section,
     else:  # both localizations renamed, retrieval skipped
         assert new == ["loc-bev-n12-rot45-positives", "loc-bev-n12-rot45-retrieved-top2"]
         assert sorted(ran) == ["localize", "localize", "report"]
+
+
+@pytest.mark.slow
+def test_rerank_section_calibrates_on_another_city_and_localizes_with_the_model(tmp_path, capsys):
+    """[rerank] seed = 7: the calibration city is generated beside the study's, retrieved and
+    localized like it, the re-ranker is fitted on it, the study's retrieved candidates are
+    re-ranked with that model (LOC.rerank.csv, the report's posterior row); a rerun skips every
+    stage; calibrating on the tested city itself is refused."""
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('[synth]\npreset = "sample"\nseed = 0\nset = { cities = ["SynthA"], panos_per_city = 40 }\n'
+                      '[dataset]\nsplit = "same_area_test"\n[retrieve]\nencoder = "polar"\ntopk = 3\n'
+                      '[localize]\nestimator = "oracle"\ntopk = 3\n[rerank]\nseed = 7\n')
+    out = tmp_path / "study"
+    code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--no-print-report")
+    assert code == 0, err
+    for stage in ("synth (rerank calibration)", "retrieve (rerank calibration)", "localize (calib-s7-top3)",
+                  "calibrate (rerank)", "localize (retrieved-top3)"):
+        assert f"run {stage}" in err, stage
+    assert (out / "calib-s7-data" / "SynthA" / "meta.json").exists()
+    model = next(out.glob("rerank-*.json"))
+    meta = json.loads(next(out.glob("loc-oracle-n12-rot45-retrieved-top3-*.meta.json")).read_text())
+    assert meta["settings"]["rerank_model"] == str(model) and meta["summary"]["rerank_mode"] == "posterior"
+    assert "Slice-Loc posterior@3" in next(out.glob("report-*/validation.csv")).read_text()
+    code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--no-print-report")
+    assert code == 0 and "run " not in err.replace("skip", ""), err
+    code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--set", "rerank.seed=0")
+    assert code != 0 and "[rerank] seed 0 is the tested city's" in err

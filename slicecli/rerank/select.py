@@ -76,6 +76,8 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
         tau, radius_m = model.tau, model.radius_m if radius_m is None else radius_m
     radius_m = RADIUS_M if radius_m is None else radius_m
     d = df.reset_index(drop=True)
+    if not len(d):
+        return d.assign(**{c: [] for c in RERANK_COLUMNS}, selected=[])
     ts = d["tile_size"].to_numpy(float) if tile_size is None else tile_size
     ev = candidate_features(d, tile_size=ts, n_slices=n_slices, tau=tau, radius_m=radius_m)
     post = model.posterior(ev[model.features].to_numpy(float)) if model is not None else np.full(len(d), np.nan)

@@ -222,9 +222,10 @@ def main(loc_csv, out, *, use_all: bool = False, bin_deg: float = 2.0) -> Fit:
 RERANK_NEEDS = ("query_id", "rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon", "positive")
 
 
-def read_candidates(loc_csv):
+def read_candidates(loc_csv, retrieval=None):
     """A labelled localization run with several ranks per query: ``(table, tile_size (px),
-    slices, tau)``; the tile size, slice count and tau come from its LOC.meta.json."""
+    slices, tau)``; the tile size, slice count and tau come from its LOC.meta.json. With
+    ``retrieval`` (its RET.csv), the table gets RET.csv's ``gps_dist_m`` per (query, rank)."""
     import json
 
     import pandas as pd
@@ -264,20 +265,40 @@ def read_candidates(loc_csv):
         raise SlicecliError("LOC.meta.json not found (the tile size and slice count come from it)", path=meta_p) from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise SlicecliError(f"no tile_size / settings.slices / settings.tau ({exc})", path=meta_p) from None
+    if retrieval is not None:
+        df = df.merge(gps_distances(retrieval), on=["query_id", "rank"], how="left")
     return df, tile, slices, tau
 
 
+def gps_distances(retrieval):
+    """RET.csv's ``query_id``, ``rank``, ``gps_dist_m`` (m); no GPS column: a one-line error."""
+    import pandas as pd
+
+    try:
+        r = pd.read_csv(retrieval, dtype={"query_id": str}, usecols=lambda c: c in ("query_id", "rank", "gps_dist_m"))
+    except FileNotFoundError:
+        raise SlicecliError("retrieval CSV not found", path=retrieval) from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as exc:
+        raise SlicecliError(f"not a retrieval CSV ({str(exc).splitlines()[0]})", path=retrieval) from None
+    if "gps_dist_m" not in r.columns or "rank" not in r.columns:
+        raise SlicecliError("no gps_dist_m column (retrieve with --gps or --gps-noise-m)", path=retrieval)
+    r["rank"] = pd.to_numeric(r["rank"], errors="coerce")
+    return r
+
+
 def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, target_precision: float = 0.9,
-                z: float = 2.0):
+                z: float = 2.0, retrieval=None):
     """Fit the re-ranking posterior (:func:`slicecli.rerank.fit`) on a labelled localization run
     of retrieved candidates (``positive`` = the tile is the query's positive) and write its JSON
-    to ``out``. Returns the :class:`~slicecli.rerank.RerankModel`."""
+    to ``out``; with ``retrieval`` (the run's RET.csv with GPS) the GPS distance is a feature.
+    Returns the :class:`~slicecli.rerank.RerankModel`."""
     from slicecli.rerank import MODEL_FEATURES, RADIUS_M, candidate_features, fit as fit_rerank
+    from slicecli.rerank.features import OPTIONAL_FEATURES
 
-    df, tile, slices, tau = read_candidates(loc_csv)
+    df, tile, slices, tau = read_candidates(loc_csv, retrieval)
     radius_m = RADIUS_M if radius_m is None else float(radius_m)
     ev = candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, radius_m=radius_m)
-    feats = list(MODEL_FEATURES)
+    feats = [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES or ev[f].notna().all()]
     if df["query_id"].nunique() < 2 * folds:
         raise SlicecliError(f"{df['query_id'].nunique()} queries: too few to calibrate with {folds} folds", path=loc_csv)
     model = fit_rerank(ev[feats].to_numpy(float), df["positive"].to_numpy(bool), df["query_id"].to_numpy(),

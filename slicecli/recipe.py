@@ -479,9 +479,9 @@ class Runner:
                     lambda: retrieve_main(rc, *data, ret))
         loc = localize(f"calib-s{int(rr['seed'])}-top{topk}", pairs=ret, k=topk, conf=conf, data=data)
         opts = {k: rr[k] for k in ("radius_m", "target_precision") if k in rr}
-        settings = {"loc": str(loc), "files": file_digests([str(loc)]), **opts}
+        settings = {"loc": str(loc), "retrieval": str(ret), "files": file_digests([str(loc), str(ret)]), **opts}
         out = self.out / f"rerank-{self._digest(settings)}.json"
-        self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(loc, out, **opts))
+        self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(loc, out, retrieval=ret, **opts))
         return out
 
     def report(self, outputs, tag):

@@ -3,6 +3,8 @@ coefficients; bad inputs are one-line errors naming the file."""
 
 import json
 
+import numpy as np
+
 from _helpers import run_cli
 from _rerank_tables import make_table, write_run
 
@@ -15,11 +17,31 @@ def test_cli_fits_and_prints_the_model(tmp_path, capsys):
                              "--radius-m", 3, "--target-precision", 0.8)
     assert code == 0, err
     m = RerankModel.load(tmp_path / "m.json")
-    assert m.features == list(MODEL_FEATURES) and m.radius_m == 3.0 and m.summary["queries"] == 120
+    assert m.features == [f for f in MODEL_FEATURES if f != "gps_km"] and m.radius_m == 3.0 and m.summary["queries"] == 120
     assert m.coef[m.features.index("lg_nfa")] < 0, "a lower lg NFA must raise the posterior on this table"
-    for f in MODEL_FEATURES:
+    for f in m.features:
         assert f in out
     assert "out of fold" in out and "120 queries, 600 candidates" in out
+    assert "gps_km" not in m.features, "a run without a GPS fix has no GPS feature"
+
+
+def test_cli_with_the_retrieval_fits_the_gps_distance(tmp_path, capsys):
+    """--retrieval RET.csv joins gps_dist_m per (query, rank): on a table where the positive is
+    the tile nearest the fix, gps_km enters the model with a negative coefficient."""
+    df = make_table(120, seed=6)
+    df["gps_dist_m"] = np.where(df["positive"], 40.0, 400.0) + np.random.default_rng(0).uniform(0, 300, len(df))
+    loc = write_run(df.drop(columns=["gps_dist_m"]), tmp_path / "loc.csv")
+    df[["query_id", "rank", "ref_id", "retrieval_score", "gps_dist_m"]].rename(
+        columns={"retrieval_score": "score"}).to_csv(tmp_path / "ret.csv", index=False)
+    code, out, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--retrieval", tmp_path / "ret.csv",
+                             "--out", tmp_path / "m.json")
+    assert code == 0, err
+    m = RerankModel.load(tmp_path / "m.json")
+    assert m.features[-1] == "gps_km" and m.coef[-1] < 0
+    df[["query_id", "rank", "ref_id"]].to_csv(tmp_path / "nogps.csv", index=False)
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--retrieval", tmp_path / "nogps.csv",
+                           "--out", tmp_path / "m2.json")
+    assert code != 0 and "no gps_dist_m column" in err
 
 
 def test_cli_errors(tmp_path, capsys):

@@ -17,12 +17,14 @@ import click
               help="Fit the re-ranker's posterior P(candidate is the positive | evidence) instead of the null model.")
 @click.option("--radius-m", type=float, default=None,
               help="--rerank: agreement radius of a hypothesis, m [default: 5].")
+@click.option("--retrieval", type=click.Path(dir_okay=False), default=None,
+              help="--rerank: the calibration run's RET.csv; with its gps_dist_m the GPS distance is a feature.")
 @click.option("--target-precision", type=float, default=0.9, show_default=True,
               help="--rerank: the calibrated --min-posterior is the lowest that reaches this accepted precision.")
 @click.option("--all", "use_all", is_flag=True,
               help="Use every pair's slice errors, not only those of the wrong references.")
 @click.option("--bin-deg", type=float, default=2.0, show_default=True, help="Histogram bin width (deg) of the fit.")
-def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9):
+def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9, retrieval=None):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
     Least squares on the theta histogram (the two camera-defining slices of each pair left out);
@@ -34,7 +36,7 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     from slicecli.nullmodel import BackgroundModel
 
     if rerank:
-        return _rerank(loc, out, radius_m, target_precision)
+        return _rerank(loc, out, radius_m, target_precision, retrieval)
     if not bin_deg > 0:
         raise SlicecliError("--bin-deg must be positive")
     f = main(loc, out, use_all=use_all, bin_deg=bin_deg)
@@ -49,7 +51,7 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     click.echo(f"wrote {out}")
 
 
-def _rerank(loc, out, radius_m, target_precision):
+def _rerank(loc, out, radius_m, target_precision, retrieval):
     from slicecli.calibrate import rerank_main
     from slicecli.errors import SlicecliError
 
@@ -57,7 +59,7 @@ def _rerank(loc, out, radius_m, target_precision):
         raise SlicecliError("--radius-m must be positive")
     if not 0 < target_precision <= 1:
         raise SlicecliError("--target-precision must be in (0, 1]")
-    m = rerank_main(loc, out, radius_m=radius_m, target_precision=target_precision)
+    m = rerank_main(loc, out, radius_m=radius_m, target_precision=target_precision, retrieval=retrieval)
     s = m.summary
     click.echo(f"{s['queries']} queries, {s['candidates']} candidates ({s['positives']} positives), "
                f"radius {m.radius_m:g} m, tau {m.tau:g}")

@@ -161,7 +161,7 @@ def write_outputs(run: RunOutputs) -> dict:
                    "loc_err_m_median": float(np.median(loc_err_all)), "seconds": run.seconds,
                    "seconds_per_pair_median": float(np.median(secs))}
         if conf.rerank:
-            ranked = _rerank(conf, info, keys, ranks, lg_nfa, cand)
+            ranked = _rerank(conf, info, keys, ranks, lg_nfa, cand, run.inputs.get("pairs"))
             picked = ranked["selected"].to_numpy(bool)
             keep_r = picked & (ranked["rerank_accepted"].to_numpy(bool) if conf.osa.filter else True)
             cols = _rerank_text(ranked)
@@ -181,14 +181,19 @@ def write_outputs(run: RunOutputs) -> dict:
     return summary
 
 
-def _rerank(conf, info, keys, ranks, lg_nfa, cand):
-    """:func:`slicecli.rerank.rerank` over every pair of the run (arrays in ``keys`` order)."""
+def _rerank(conf, info, keys, ranks, lg_nfa, cand, pairs=None):
+    """:func:`slicecli.rerank.rerank` over every pair of the run (arrays in ``keys`` order); a
+    model using the GPS distance reads it from the pairs file (RET.csv's ``gps_dist_m``)."""
     import pandas as pd
 
     from slicecli.rerank import RerankModel, rerank
 
     model = RerankModel.load(conf.rerank_model) if conf.rerank_model else None
     table = pd.DataFrame({"query_id": [k[0] for k in keys], "rank": ranks, "lg_nfa": lg_nfa, **cand})
+    if model is not None and "gps_km" in model.features and pairs:
+        from slicecli.calibrate import gps_distances
+
+        table = table.merge(gps_distances(pairs), on=["query_id", "rank"], how="left")
     return rerank(table, mode=conf.rerank_rule, model=model, tau=conf.osa.tau, min_posterior=conf.min_posterior,
                   tile_size=info.tile_size, n_slices=conf.slicing.n)
 

@@ -4,7 +4,8 @@ puts the camera, which candidates agree, and how far from its tile's centre it p
 Input: a localization table (LOC.csv's columns) with several references per query --
 ``query_id``, ``rank`` (1 = best retrieval score), ``lg_nfa``, ``n_inliers``, ``x``, ``y`` (px in
 the pair's tile frame), ``lat``, ``lon`` (deg, the estimate) and, where known,
-``retrieval_score``. Output: one row per candidate, in the input's order:
+``retrieval_score`` and ``gps_dist_m`` (m, the tile's distance from the query's rough GPS fix,
+RET.csv's column). Output: one row per candidate, in the input's order:
 
     east_m, north_m  the estimate in local metres around the query's rank-1 estimate
     hypothesis       1, 2, ... : the accepted candidates (lg NFA < tau) whose estimates agree
@@ -44,7 +45,12 @@ MODEL_FEATURES = {
     "inlier_share": "OSA-CVL inliers / slices",
     "support": "accepted candidates agreeing with this one (see module docstring)",
     "centrality": "distance of the estimate from the tile centre, tile units",
+    "gps_km": "distance of the candidate tile from the query's GPS fix, km (RET.csv gps_dist_m)",
 }
+
+#: Features a run may lack (no GPS fix): a model is fitted without them where the calibration run
+#: has none, and a model that uses one refuses a run without it.
+OPTIONAL_FEATURES = ("gps_km",)
 
 #: Bumped whenever a feature's definition changes: a model fitted on other definitions is refused.
 FEATURES_VERSION = 1
@@ -132,9 +138,11 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     gap = top[q] - score
     gap = np.where(np.isfinite(gap), gap, 0.0)
     cen = centrality(df["x"].to_numpy(float), df["y"].to_numpy(float), tile_size)
+    gps = (pd.to_numeric(df["gps_dist_m"], errors="coerce").to_numpy(float) / 1000.0 if "gps_dist_m" in df.columns
+           else np.full(n, np.nan))
     return pd.DataFrame({
         "east_m": east, "north_m": north, "hypothesis": hyp[q, pos], "support": sup[q, pos], "centrality": cen,
         "lg_nfa": np.clip(np.nan_to_num(lg, nan=LG_NFA_RANGE[1]), *LG_NFA_RANGE), "accepted": accepted.astype(float),
         "rank1": (rank == 1).astype(float), "log_rank": np.log(np.maximum(rank, 1.0)), "score_gap": gap,
-        "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices),
+        "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices), "gps_km": gps,
     }, index=df.index)

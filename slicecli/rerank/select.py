@@ -80,7 +80,15 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
         return d.assign(**{c: [] for c in RERANK_COLUMNS}, selected=[])
     ts = d["tile_size"].to_numpy(float) if tile_size is None else tile_size
     ev = candidate_features(d, tile_size=ts, n_slices=n_slices, tau=tau, radius_m=radius_m)
-    post = model.posterior(ev[model.features].to_numpy(float)) if model is not None else np.full(len(d), np.nan)
+    if model is not None:
+        X = ev[model.features].to_numpy(float)
+        if np.isnan(X).any():
+            bad = [f for f, c in zip(model.features, np.isnan(X).any(axis=0)) if c]
+            from slicecli.errors import SlicecliError
+
+            raise SlicecliError(f"the re-ranking model uses {', '.join(bad)}, which this run lacks for some "
+                                f"candidates (gps_km: localize --retrieval a RET.csv retrieved with GPS)")
+    post = model.posterior(X) if model is not None else np.full(len(d), np.nan)
     out = d.assign(**{c: ev[c].to_numpy() for c in RERANK_COLUMNS[:5]}, posterior=post)
     selected = np.zeros(len(d), bool)
     if mode == "nfa":

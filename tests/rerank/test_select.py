@@ -40,13 +40,14 @@ import numpy as np  # noqa: E402
 
 from slicecli.geo import local_to_latlon  # noqa: E402
 from slicecli.rerank import MODEL_FEATURES, RerankModel, fit, rerank  # noqa: E402
+from slicecli.errors import SlicecliError  # noqa: E402
 from slicecli.rerank.features import candidate_features  # noqa: E402
 
 
 def _consensus_model():
     """A posterior that trusts agreement and centrality more than a single low NFA."""
     coef = {"lg_nfa": -0.3, "accepted": 0.5, "rank1": 0.5, "log_rank": -0.2, "score_gap": 0.0,
-            "inlier_share": 0.0, "support": 3.0, "centrality": -6.0}
+            "inlier_share": 0.0, "support": 3.0, "centrality": -6.0, "gps_km": 0.0}
     n = len(MODEL_FEATURES)
     return RerankModel(features=list(MODEL_FEATURES), coef=[coef[f] for f in MODEL_FEATURES], intercept=-2.0,
                        mean=[0.0] * n, scale=[1.0] * n, margin=0.0, min_posterior=0.5)
@@ -64,6 +65,9 @@ def test_overlapping_tiles_that_agree_beat_a_lower_nfa_wrong_tile():
                        "y": [300.0, 330.0, 480.0], "lat": lat, "lon": lon, "tile_size": 640})
     got = rerank(df, mode="nfa")
     assert got.loc[got["selected"], "ref_id"].tolist() == ["wrong"]
+    with pytest.raises(SlicecliError, match="uses gps_km, which this run lacks"):
+        rerank(df, mode="posterior", model=_consensus_model())  # no gps_dist_m column
+    df["gps_dist_m"] = 0.0
     got = rerank(df, mode="posterior", model=_consensus_model())
     assert got["hypothesis"].tolist() == [1, 2, 2] and got["support"].tolist() == [0, 1, 1]
     assert got.loc[got["selected"], "ref_id"].tolist() == ["pos"], got[["ref_id", "posterior"]]
@@ -75,9 +79,10 @@ def test_overlapping_tiles_that_agree_beat_a_lower_nfa_wrong_tile():
 
 
 def _fit_on(df):
+    feats = [f for f in MODEL_FEATURES if f != "gps_km"]  # these runs have no GPS fix
     ev = candidate_features(df, tile_size=640, n_slices=12)
-    return fit(ev[list(MODEL_FEATURES)].to_numpy(float), df["positive"].to_numpy(bool), df["query_id"].to_numpy(),
-               df["rank"].to_numpy(float))
+    return fit(ev[feats].to_numpy(float), df["positive"].to_numpy(bool), df["query_id"].to_numpy(),
+               df["rank"].to_numpy(float), features=feats)
 
 
 def test_where_nfa_carries_no_information_the_posterior_keeps_rank1(loc_table):

@@ -481,7 +481,8 @@ class Runner:
         opts = {k: rr[k] for k in ("radius_m", "target_precision") if k in rr}
         settings = {"loc": str(loc), "retrieval": str(ret), "files": file_digests([str(loc), str(ret)]), **opts}
         out = self.out / f"rerank-{self._digest(settings)}.json"
-        self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(loc, out, retrieval=ret, **opts))
+        gps = ret if (rc.gps_csv or rc.gps_noise_m) else None  # the GPS distance is a feature where there is a fix
+        self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(loc, out, retrieval=gps, **opts))
         return out
 
     def report(self, outputs, tag):

@@ -311,7 +311,7 @@ def test_rerank_section_calibrates_on_another_city_and_localizes_with_the_model(
                   "calibrate (rerank)", "localize (retrieved-top3)"):
         assert f"run {stage}" in err, stage
     assert (out / "calib-s7-data" / "SynthA" / "meta.json").exists()
-    model = next(out.glob("rerank-*.json"))
+    model = next(p for p in out.glob("rerank-*.json") if not p.name.endswith(".stage.json"))
     meta = json.loads(next(out.glob("loc-oracle-n12-rot45-retrieved-top3-*.meta.json")).read_text())
     assert meta["settings"]["rerank_model"] == str(model) and meta["summary"]["rerank_mode"] == "posterior"
     assert "Slice-Loc posterior@3" in next(out.glob("report-*/validation.csv")).read_text()

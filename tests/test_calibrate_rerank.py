@@ -1,0 +1,65 @@
+"""calibrate --rerank: the CLI fits the posterior on a labelled top-K run and prints its
+coefficients; bad inputs are one-line errors naming the file."""
+
+import json
+
+import numpy as np
+
+from _helpers import run_cli
+from _rerank_tables import make_table, write_run
+
+from slicecli.rerank import MODEL_FEATURES, RerankModel
+
+
+def test_cli_fits_and_prints_the_model(tmp_path, capsys):
+    loc = write_run(make_table(120, seed=5, nfa_informative=True), tmp_path / "loc.csv")
+    code, out, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--out", tmp_path / "m.json",
+                             "--radius-m", 3, "--target-precision", 0.8)
+    assert code == 0, err
+    m = RerankModel.load(tmp_path / "m.json")
+    assert m.features == [f for f in MODEL_FEATURES if f != "gps_km"] and m.radius_m == 3.0 and m.summary["queries"] == 120
+    assert m.coef[m.features.index("lg_nfa")] < 0, "a lower lg NFA must raise the posterior on this table"
+    for f in m.features:
+        assert f in out
+    assert "out of fold" in out and "120 queries, 600 candidates" in out
+    assert "gps_km" not in m.features, "a run without a GPS fix has no GPS feature"
+
+
+def test_cli_with_the_retrieval_fits_the_gps_distance(tmp_path, capsys):
+    """--retrieval RET.csv joins gps_dist_m per (query, rank): on a table where the positive is
+    the tile nearest the fix, gps_km enters the model with a negative coefficient."""
+    df = make_table(120, seed=6)
+    df["gps_dist_m"] = np.where(df["positive"], 40.0, 400.0) + np.random.default_rng(0).uniform(0, 300, len(df))
+    loc = write_run(df.drop(columns=["gps_dist_m"]), tmp_path / "loc.csv")
+    df[["query_id", "rank", "ref_id", "retrieval_score", "gps_dist_m"]].rename(
+        columns={"retrieval_score": "score"}).to_csv(tmp_path / "ret.csv", index=False)
+    code, out, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--retrieval", tmp_path / "ret.csv",
+                             "--out", tmp_path / "m.json")
+    assert code == 0, err
+    m = RerankModel.load(tmp_path / "m.json")
+    assert m.features[-1] == "gps_km" and m.coef[-1] < 0
+    df[["query_id", "rank", "ref_id"]].to_csv(tmp_path / "nogps.csv", index=False)
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--retrieval", tmp_path / "nogps.csv",
+                           "--out", tmp_path / "m2.json")
+    assert code != 0 and "no gps_dist_m column" in err
+
+
+def test_cli_errors(tmp_path, capsys):
+    df = make_table(20, seed=1)
+    cases = [
+        (write_run(df.drop(columns=["lat"]), tmp_path / "nolat.csv"), "missing column(s) lat"),
+        (write_run(df[df["rank"] == 1], tmp_path / "top1.csv"), "needs several ranks"),
+        (write_run(df.assign(lg_nfa=["x"] + [0.0] * (len(df) - 1)), tmp_path / "text.csv"),
+         "column lg_nfa is not numeric"),
+    ]
+    for path, msg in cases:
+        code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")
+        assert code != 0 and msg in err and str(path) in err and len(err.strip().splitlines()) == 1, err
+    path = write_run(df, tmp_path / "ok.csv")
+    path.with_name(path.stem + ".meta.json").unlink()
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")
+    assert code != 0 and "LOC.meta.json not found" in err
+    path.with_name(path.stem + ".meta.json").write_text(json.dumps({"tile_size": 640}))
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")
+    assert code != 0 and "settings.slices" in err
+    assert not (tmp_path / "m.json").exists(), "nothing is written on an error"

@@ -210,7 +210,10 @@ def _chain(tmp_path, capsys, *, full):
         for a, b in zip(tile_centres(ids, "vigor"), tile_centres(ids, "table", root=tables, city="SynthB")):
             np.testing.assert_array_equal(a, b)
         v = pd.read_csv(tmp_path / "out-table" / "rep" / "validation.csv")
-        assert v["method"].iloc[0] == "Retrieval" and (v[["TP", "FP", "TN", "FN"]].sum(axis=1) == 2).all()
+        # every row that validates references covers both queries (the oracle rows have no confusion counts)
+        conf_rows = v[~v["method"].str.startswith("oracle")]
+        assert v["method"].iloc[0] == "Retrieval" and (conf_rows[["TP", "FP", "TN", "FN"]].sum(axis=1) == 2).all()
+        assert len(conf_rows) == len(v) - 2, "the two oracle rows (oracle@K, oracle-loc@K)"
         outs["table"] = {k: b for k, b in outs["table"].items() if not k.startswith("rep/")}
     assert set(outs["vigor"]) == set(outs["table"]) and {"RET.csv", "LOC.csv", "LOC.poses.csv"} <= set(outs["vigor"])
     for k in outs["vigor"]:

@@ -20,10 +20,10 @@ def train():
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
               help="Held-out split for the per-epoch validation metric ('none' to skip).")
-@click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "paper", "slice-loc"]), default="tiny",
+@click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "tiny-match", "paper", "slice-loc"]), default="tiny",
               show_default=True,
               help="Named network config (tiny: pure torch, CPU; tiny-pano: the same on the whole panorama, the "
-                   "single-shot baseline; paper: EfficientNet-B0 (efficientnet-pytorch), 512 px; slice-loc: the published Slice-Loc model).")
+                   "single-shot baseline; tiny-match: tiny with the no-match output, trained on hard negatives; paper: EfficientNet-B0 (efficientnet-pytorch), 512 px; slice-loc: the published Slice-Loc model).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a network or training setting, e.g. --set lr=0.001 --set orientation_bins=16.")
 @click.option("--supervision", type=click.Choice(["scene", "camera"]), default=None,
@@ -33,7 +33,9 @@ def train():
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Checkpoint W.pt, rewritten every epoch.")
 @click.option("--resume", is_flag=True, help="Continue from --out (its config wins over --config/--set).")
 @click.option("--init", "init", type=click.Path(dir_okay=False), default=None,
-              help="slice-loc: start from this Slice-Loc checkpoint (a released model.pt or ours), loaded strictly.")
+              help="slice-loc: start from this Slice-Loc checkpoint (a released model.pt or ours), loaded strictly; "
+                   "ccvpe configs: from a ccvpe checkpoint of the same shape (the no-match head of tiny-match "
+                   "may be new).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads for torch (default: torch's).")
 @click.option("--device", default="cpu", show_default=True,

@@ -2,7 +2,7 @@
 name imports that family only).
 
 * ``ccvpe``: the project's CCVPE-style slice network (:mod:`slicecli.learned.ccvpe`), configs
-  ``tiny``, ``tiny-pano`` and ``paper`` (EfficientNet-B0 at 512 px); ``--estimator ccvpe``;
+  ``tiny``, ``tiny-pano``, ``tiny-match`` (with the no-match bin) and ``paper`` (EfficientNet-B0 at 512 px); ``--estimator ccvpe``;
 * ``slice-loc``: the published Slice-Loc network (:mod:`slicecli.learned.sliceloc`), config
   ``slice-loc``; ``--estimator slice-loc``.
 
@@ -18,7 +18,7 @@ from pathlib import Path
 from slicecli.errors import SlicecliError
 
 TRAINERS = {"ccvpe": "slicecli.learned.ccvpe.train", "slice-loc": "slicecli.learned.sliceloc.train"}
-CONFIGS = {"tiny": "ccvpe", "tiny-pano": "ccvpe", "paper": "ccvpe", "slice-loc": "slice-loc"}
+CONFIGS = {"tiny": "ccvpe", "tiny-pano": "ccvpe", "tiny-match": "ccvpe", "paper": "ccvpe", "slice-loc": "slice-loc"}
 
 
 def checkpoint_family(path) -> str | None:

@@ -17,7 +17,18 @@ Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint path, required
 (``tiny``/``paper``: only for plain state_dicts without a config), ``single_weights`` (the
 whole-panorama checkpoint, optional), ``device`` (auto|cpu|cuda...), ``threads`` (CPU threads,
 default: torch's), ``precision`` (``float32``, the default, or ``float64``: slower, but the
-numbers no longer depend on which convolution kernels the CPU's library picks for a batch size).
+numbers no longer depend on which convolution kernels the CPU's library picks for a batch size),
+``no_match`` and ``match_threshold`` (a net with the no-match bin, config ``tiny-match``).
+
+**No match.** A ``tiny-match`` net also says, per slice, how likely its location is not in
+this tile (``p``, the extra softmax bin). With ``no_match = null`` (the default) a slice with
+``p >= match_threshold`` (0.5) carries no evidence, and gets what the a-contrario test assumes
+of such a slice: its scene point is drawn uniformly in the tile (RNG seeded by the query and
+reference ids, so a run is reproducible; the heading stays the net's). Its geometric error is
+then a draw from the background, so the NFA counts it against the pair instead of the net's
+argmax on a tile that does not hold the place. ``no_match = keep``: the argmax regardless.
+The score of a ``tiny-match`` slice is ``1 - p`` (else the softmax peak); ``extra`` holds ``p``
+as ``p_no_match`` and which slices were drawn (``no_match``).
 """
 
 from __future__ import annotations
@@ -41,23 +52,36 @@ class CCVPESettings:
     device: str | None = None
     threads: int | None = None
     precision: str | None = None
+    no_match: str = "null"  # null | keep (module doc)
+    match_threshold: float = 0.5
 
 
-def predict_slices(model, slices, tiles, device="cpu"):
+def null_points(query_id: str, ref_id: str, n: int, S: int):
+    """(n, 2) scene points uniform in the ``S``-px tile, from an RNG seeded by the pair's ids
+    (the same pair always gets the same points)."""
+    import zlib
+
+    rng = np.random.default_rng(zlib.crc32(f"{query_id}\x00{ref_id}".encode("utf-8")))
+    return rng.uniform(0.0, float(S), size=(n, 2))
+
+
+def predict_slices(model, slices, tiles, device="cpu", no_match: bool = False):
     """Run the net. slices (B, s, s, 3), tiles (B, T, T, 3) uint8 BGR -> ``xy (B, 2)`` output px,
-    ``azimuth (B,)`` deg (rotated frame), ``score (B,)``; numpy float64. Inputs take the dtype of
-    the model's parameters (float64 models run in float64)."""
+    ``azimuth (B,)`` deg (rotated frame), ``score (B,)`` and with ``no_match`` also ``p_no_match
+    (B,)`` (:func:`~slicecli.learned.ccvpe.model.no_match_probability`); numpy float64. Inputs
+    take the dtype of the model's parameters (float64 models run in float64)."""
     import torch
 
     from slicecli.learned.ccvpe.data import image_tensor
-    from slicecli.learned.ccvpe.model import decode
+    from slicecli.learned.ccvpe.model import decode, no_match_probability
 
     p0 = next(model.parameters(), None)  # stand-in models in tests have none
     dtype = torch.float32 if p0 is None else p0.dtype
     with torch.no_grad():
         out = model(image_tensor(slices).to(device, dtype), image_tensor(tiles).to(device, dtype))
         xy, az, score = decode(out)
-    return xy.cpu().double().numpy(), az.cpu().double().numpy(), score.cpu().double().numpy()
+        res = [xy, az, score] + ([no_match_probability(out)] if no_match else [])
+    return tuple(t.cpu().double().numpy() for t in res)
 
 
 def restore(xy_out, azimuth, angles, n: int, S: int, net):
@@ -90,6 +114,10 @@ class CCVPEEstimator(Estimator):
         if not d.get("weights"):
             raise SlicecliError("the ccvpe estimator needs --estimator-set weights=W.pt")
         self.device, dtype = runtime_settings(d, "ccvpe")
+        self.no_match = d.get("no_match", "null")
+        self.match_threshold = float(d.get("match_threshold", 0.5))
+        if self.no_match not in ("null", "keep"):
+            raise SlicecliError(f"ccvpe estimator: no_match must be null or keep, got {self.no_match!r}")
         self.model, ckpt = load_ccvpe(d["weights"], d.get("config"), map_location="cpu")
         if self.model.conf.ground != "slice":
             raise SlicecliError("weights= is a whole-panorama network; give it as single_weights= and a slice "
@@ -112,6 +140,7 @@ class CCVPEEstimator(Estimator):
         self = cls.__new__(cls)
         self.model, self.net, self.device = model, model.conf, device
         self.weights, self.metrics, self.single = None, {}, single
+        self.no_match, self.match_threshold = "null", 0.5
         return self
 
     def _inputs(self, item):
@@ -130,13 +159,22 @@ class CCVPEEstimator(Estimator):
         prepared = [self._inputs(it) for it in items]
         if not prepared:
             return []
-        xy, az, score = predict_slices(self.model, np.concatenate([p[0] for p in prepared]),
-                                       np.concatenate([p[1] for p in prepared]), self.device)
+        xy, az, score, p_nm = predict_slices(self.model, np.concatenate([p[0] for p in prepared]),
+                                             np.concatenate([p[1] for p in prepared]), self.device, no_match=True)
+        nm_net = bool(getattr(self.net, "no_match", False))
         out, k = [], 0
         for it, (sl, _, angles) in zip(items, prepared):
-            n = len(sl)
-            pts, hd = restore(xy[k:k + n], az[k:k + n], angles, n, it.tile.shape[0], self.net)
-            out.append(SlicePoses(pts, hd, score[k:k + n], {"rotated_xy": xy[k:k + n], "angles": angles}))
+            n, S = len(sl), it.tile.shape[0]
+            pts, hd = restore(xy[k:k + n], az[k:k + n], angles, n, S, self.net)
+            extra = {"rotated_xy": xy[k:k + n], "angles": angles}
+            sc = score[k:k + n]
+            if nm_net:
+                p = p_nm[k:k + n]
+                drawn = p >= self.match_threshold if self.no_match == "null" else np.zeros(n, dtype=bool)
+                pts = np.where(drawn[:, None], null_points(it.query_id, it.ref_id, n, S), pts)
+                sc = 1.0 - p
+                extra.update(p_no_match=p, no_match=drawn)
+            out.append(SlicePoses(pts, hd, sc, extra))
             k += n
         return out
 

@@ -19,10 +19,15 @@ Architecture (widths, resolutions, levels and bins are configuration):
 3. a U-Net-like decoder from the coarsest level up, concatenating tile features and matching
    volumes at every level, then upsampling to ``out_size x out_size``;
 4. heads: ``heatmap (B, H, W)`` location logits and ``orientation (B, 2, H, W)`` = (cos, sin)
-   of the slice's viewing azimuth in the rotated tile frame (unnormalised; normalise to read).
+   of the slice's viewing azimuth in the rotated tile frame (unnormalised; normalise to read);
+   with ``no_match`` (config ``tiny-match``) also ``no_match (B,)``: the logit of one extra
+   bin of the heatmap's softmax, "the slice's location is not in this tile" (an MLP on the
+   coarse decoder features' mean and max and each matching volume's max), trained on hard
+   negatives (:mod:`slicecli.learned.ccvpe.train`).
 
 Readout (:func:`decode`): location = heatmap argmax (output px), orientation = the field there,
-score = the softmax peak.
+score = the softmax peak; :func:`no_match_probability`: the extra bin's share of the softmax
+over ``H W + 1`` bins.
 """
 
 from __future__ import annotations
@@ -65,6 +70,8 @@ class CCVPEConf:
     # > 1 pools each of that many column bands and concatenates them, so a 360-deg panorama's
     # descriptor still says which way each part of the view looks (CCVPE keeps the layout)
     ground_cols: int = 1
+    # an explicit "no location in this tile" output (one extra softmax bin, see the module doc)
+    no_match: bool = False
 
     def __post_init__(self):
         for k in ("widths", "depths", "levels"):
@@ -112,8 +119,10 @@ EFFICIENTNET_512 = CCVPEConf(name="paper", backbone="efficientnet_b0", pretraine
 # the single-shot learned baseline (CCVPE proper): the tiny net on the whole panorama
 # (64 x 128 px), the ground descriptor keeping 8 azimuth sectors
 TINY_PANO = CCVPEConf(name="tiny-pano", ground="panorama", ground_cols=8)
+# the tiny net with the no-match bin (sample_data/models/slice_match.md)
+TINY_MATCH = CCVPEConf(name="tiny-match", no_match=True)
 WHAT = "slice net"  # the family's name in error messages (state-dict checks)
-CONFIGS = {"tiny": TINY, "paper": EFFICIENTNET_512, "tiny-pano": TINY_PANO}
+CONFIGS = {"tiny": TINY, "paper": EFFICIENTNET_512, "tiny-pano": TINY_PANO, "tiny-match": TINY_MATCH}
 
 
 def make_conf(name: str, overrides: dict | None = None) -> CCVPEConf:
@@ -226,6 +235,10 @@ class CCVPENet(nn.Module):
         self.up = nn.ModuleList(up)
         self.head_heatmap = nn.Conv2d(cin, 1, 3, 1, 1)
         self.head_orientation = nn.Conv2d(cin, 2, 3, 1, 1)
+        if conf.no_match:
+            self.head_match = nn.Sequential(nn.Linear(2 * W + len(conf.levels), W), nn.SiLU(), nn.Linear(W, 1))
+            # start near "even odds" against a flat heatmap (logsumexp of H W zero logits)
+            nn.init.constant_(self.head_match[-1].bias, 2.0 * math.log(conf.out_size))
 
     def ground_descriptor(self, f, j):
         """(B, C, h, w) ground features of level ``j`` -> (B, D) unit descriptor."""
@@ -257,11 +270,31 @@ class CCVPENet(nn.Module):
                 x = F.interpolate(x, size=m.shape[-2:], mode="bilinear", align_corners=False)
                 parts.insert(0, x)
             x = self.decoder[j](torch.cat(parts, dim=1))
+        extra = {}
+        if conf.no_match:
+            pooled = [x.mean(dim=(2, 3)), x.amax(dim=(2, 3))] + [m.flatten(1).amax(dim=1, keepdim=True) for m in matching]
+            extra["no_match"] = self.head_match(torch.cat(pooled, dim=1))[:, 0]
         for blk in self.up:
             x = blk(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
         if x.shape[-1] != conf.out_size:
             x = F.interpolate(x, size=(conf.out_size, conf.out_size), mode="bilinear", align_corners=False)
-        return {"heatmap": self.head_heatmap(x)[:, 0], "orientation": self.head_orientation(x), "matching": matching}
+        return {"heatmap": self.head_heatmap(x)[:, 0], "orientation": self.head_orientation(x), "matching": matching,
+                **extra}
+
+
+def joint_log_softmax(out: dict):
+    """(B, H W + 1) log-probabilities over the heatmap cells (row-major) and, last, the no-match
+    bin of a ``no_match`` network's outputs."""
+    hm = out["heatmap"]
+    return F.log_softmax(torch.cat([hm.reshape(hm.shape[0], -1), out["no_match"][:, None]], dim=1), dim=1)
+
+
+def no_match_probability(out: dict):
+    """(B,) probability of "no location in this tile" (the extra bin's softmax share); zeros for
+    a network without the bin."""
+    if "no_match" not in out:
+        return torch.zeros(out["heatmap"].shape[0], dtype=out["heatmap"].dtype, device=out["heatmap"].device)
+    return joint_log_softmax(out)[:, -1].exp()
 
 
 def decode(out: dict):
@@ -318,5 +351,6 @@ def load_ccvpe(path, config=None, map_location="cpu"):
     return model, obj
 
 
-__all__ = ["CCVPEConf", "CONFIGS", "TINY", "EFFICIENTNET_512", "TINY_PANO", "make_conf", "CCVPENet", "decode",
+__all__ = ["CCVPEConf", "CONFIGS", "TINY", "EFFICIENTNET_512", "TINY_PANO", "TINY_MATCH", "make_conf", "CCVPENet",
+           "decode", "joint_log_softmax", "no_match_probability",
            "MBConv", "TinyEncoder", "make_backbone", "ccvpe_conf_of", "load_ccvpe", "WHAT"]

@@ -18,7 +18,13 @@ Losses (weights are config), per sample, averaged over the batch:
 * orientation: ``1 - cos(pred - target)`` of the normalised (cos, sin) field around the
   target pixel (weights: a normalised Gaussian of ``ori_sigma_px``).
 
-A sample whose target falls outside the tile contributes nothing.
+A sample whose target falls outside the tile contributes nothing; with the no-match bin
+(config ``tiny-match``) it is trained towards that bin instead, and so are the hard negatives
+(``neg_share`` of the slices see a tile of their city that does not contain the camera:
+:mod:`slicecli.learned.ccvpe.negatives`): the heatmap term becomes the cross-entropy over the
+``H W + 1`` bins (Gaussian target for a match, the extra bin for no match), InfoNCE and
+orientation stay on the matches. ``init``: start from a ccvpe checkpoint (e.g. the shipped
+``slice_tiny.pt``), the no-match head freshly initialised.
 
 Validation (per epoch, on a held-out split): the estimator's own inference path on each
 panorama with the orientation noise ``localize --seed val_seed`` would use; metrics are the
@@ -71,6 +77,19 @@ class CCVPETrainConf:
     val_seed: int = 0  # validation orientation noise: as `slicecli localize --seed`
     limit: int | None = None  # first N training panoramas per city (quick runs)
     val_limit: int | None = None
+    # hard negatives (tiny-match): share of slices shown a tile without the camera, the ring of
+    # neighbours (tile sides, Chebyshev), how far outside the camera must be (share of a side),
+    # the retrieval's near misses (a RET.csv path with {city}; None: ring only), its top-k and
+    # the share of negatives drawn from it
+    neg_share: float = 0.0
+    neg_ring: float = 1.5
+    neg_margin: float = 0.3
+    neg_retrieval: str | None = None
+    neg_topk: int = 5
+    neg_retrieval_share: float = 0.5
+    # panoramas per epoch (None: all): epoch e takes the first ones of its seeded permutation,
+    # a fresh random subset each epoch (checkpoints and the cosine schedule at this granularity)
+    panos_per_epoch: int | None = None
 
     def __post_init__(self):
         if self.supervision not in ("scene", "camera"):
@@ -79,6 +98,8 @@ class CCVPETrainConf:
             raise SlicecliError("train: epochs and batch_panos must be >= 1")
         if not 0 <= self.shift_frac < 0.5:
             raise SlicecliError(f"train: shift_frac must be in [0, 0.5), got {self.shift_frac}")
+        if not (0 <= self.neg_share < 1 and 0 <= self.neg_retrieval_share <= 1):
+            raise SlicecliError("train: neg_share must be in [0, 1) and neg_retrieval_share in [0, 1]")
 
     def slicing(self):
         from slicecli.slicing import SliceConf
@@ -110,23 +131,36 @@ def gaussian_targets(target, H: int, W: int, sigma: float):
     return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
 
 
-def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net):
+def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net, match=None):
     """Loss terms of one batch.
 
     out: CCVPENet outputs; target (B, 2) output px (float tensor); azimuth (B,) deg (rotated
-    frame). Returns ``(total, {name: float})``; samples with a target outside the grid are
-    left out (all out: a zero loss that still has a graph).
+    frame); match (B,) bool (the no-match target, :mod:`~slicecli.learned.ccvpe.negatives`;
+    None: the target is on the grid). Returns ``(total, {name: float})``. Without the no-match
+    bin, samples that do not match are left out (all out: a zero loss that still has a graph);
+    with it, every sample counts in the heatmap term (a match: the Gaussian over the cells, no
+    match: the extra bin) and the matches in the other terms.
     """
     import torch
     import torch.nn.functional as F
 
+    from slicecli.learned.ccvpe.model import joint_log_softmax
+
     hm = out["heatmap"]
     B, H, W = hm.shape
     valid = (target[:, 0] >= 0) & (target[:, 0] <= W - 1) & (target[:, 1] >= 0) & (target[:, 1] <= H - 1)
+    if match is not None:
+        valid = valid & match
     w = valid.float() / valid.float().sum().clamp_min(1.0)
-    logp = F.log_softmax(hm.reshape(B, -1), dim=1)
     g = gaussian_targets(target.clamp(0, W - 1), H, W, conf.sigma_px).reshape(B, -1)
-    l_hm = -(g * logp).sum(dim=1)
+    w_hm = w
+    if "no_match" in out:
+        logp = joint_log_softmax(out)
+        l_hm = torch.where(valid, -(g * logp[:, :-1]).sum(dim=1), -logp[:, -1])
+        w_hm = torch.full((B,), 1.0 / B, device=hm.device)
+    else:
+        logp = F.log_softmax(hm.reshape(B, -1), dim=1)
+        l_hm = -(g * logp).sum(dim=1)
     K = net.orientation_bins
     k_t = torch.round(azimuth / (360.0 / K)).long() % K
     l_nce = torch.zeros(B, device=hm.device)
@@ -145,13 +179,17 @@ def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net):
     cos_d = o[:, 0] * torch.cos(a)[:, None, None] + o[:, 1] * torch.sin(a)[:, None, None]
     g_o = gaussian_targets(target.clamp(0, W - 1), H, W, conf.ori_sigma_px)
     l_ori = (g_o * (1.0 - cos_d)).sum(dim=(1, 2))
-    total = (w * (conf.w_heatmap * l_hm + conf.w_nce * l_nce + conf.w_ori * l_ori)).sum()
-    terms = {k: float((w * v).sum().detach()) for k, v in (("heatmap", l_hm), ("nce", l_nce), ("ori", l_ori))}
+    total = (conf.w_heatmap * w_hm * l_hm + w * (conf.w_nce * l_nce + conf.w_ori * l_ori)).sum()
+    terms = {k: float((ww * v).sum().detach()) for k, ww, v in (("heatmap", w_hm, l_hm), ("nce", w, l_nce), ("ori", w, l_ori))}
+    if "no_match" in out:
+        p_nm = logp[:, -1].detach().exp()
+        terms["match_acc"] = float(((p_nm < 0.5) == valid).float().mean())
     return total, terms
 
 
 def batch_tensors(samples):
-    """Concatenate :func:`~slicecli.learned.ccvpe.data.slice_samples` dicts -> (slices, tiles, target, azimuth) tensors."""
+    """Concatenate :func:`~slicecli.learned.ccvpe.data.slice_samples` dicts -> (slices, tiles,
+    target, azimuth) tensors, and ``match`` when the samples carry it."""
     import torch
 
     from slicecli.learned.ccvpe.data import image_tensor
@@ -160,17 +198,19 @@ def batch_tensors(samples):
     tiles = image_tensor(np.concatenate([s["tiles"] for s in samples]))
     target = torch.from_numpy(np.concatenate([s["target"] for s in samples])).float()
     az = torch.from_numpy(np.concatenate([s["azimuth"] for s in samples])).float()
+    if all("match" in s for s in samples):
+        return slices, tiles, target, az, torch.from_numpy(np.concatenate([s["match"] for s in samples]))
     return slices, tiles, target, az
 
 
 def train_step(model, optimizer, batch, conf: CCVPETrainConf):
-    """One optimisation step on ``batch`` = (slices, tiles, target, azimuth); returns the terms."""
+    """One optimisation step on ``batch`` = (slices, tiles, target, azimuth[, match]); returns the terms."""
     dev = next(model.parameters()).device
-    slices, tiles, target, az = (t.to(dev) for t in batch)
+    slices, tiles, target, az, *match = (t.to(dev) for t in batch)
     model.train()
     optimizer.zero_grad(set_to_none=True)
     out = model(slices, tiles)
-    loss, terms = compute_losses(out, target, az, conf, model.conf)
+    loss, terms = compute_losses(out, target, az, conf, model.conf, match[0] if match else None)
     loss.backward()
     optimizer.step()
     terms["loss"] = float(loss.detach())
@@ -191,8 +231,11 @@ def lr_at(conf: CCVPETrainConf, epoch: int) -> float:
 
 # --------------------------------------------------------------------------------------------
 # validation
-def validation_set(records, conf: CCVPETrainConf, net):
-    """Fixed inputs of the held-out panoramas: per panorama the estimator's inputs and truth."""
+def validation_set(records, conf: CCVPETrainConf, net, pools=None):
+    """Fixed inputs of the held-out panoramas: per panorama the estimator's inputs and truth;
+    with ``pools`` (:func:`~slicecli.learned.ccvpe.negatives.negative_pools`, a no-match net)
+    also one negative pair per panorama: its slices against a ring neighbour without the camera
+    (drawn by RNG ``(val_seed, i)``), all slices seeing that one tile as in localization."""
     from slicecli.datasets import load_depth
     from slicecli.images import read_image
     from slicecli.learned.ccvpe.data import rotated_tiles
@@ -221,8 +264,14 @@ def validation_set(records, conf: CCVPETrainConf, net):
         truth, _ = scene_positions(depth, sc, (rec.cam_x, rec.cam_y), rec.meters_per_pixel, heading, rec.tile_size)
         angles = np.array([reference_rotation_deg(i, sc.n, rec.heading) for i in range(sc.n)])
         tiles = rotated_tiles(read_image(rec.tile_path, "tile"), angles, net.tile_size)
-        out.append({"slices": make_slices(pano, replace(sc, size=net.slice_size)), "tiles": tiles, "angles": angles,
+        slices = make_slices(pano, replace(sc, size=net.slice_size))
+        out.append({"slices": slices, "tiles": tiles, "angles": angles, "negative": False,
                     "truth": truth, "heading": heading, "S": rec.tile_size, "mpp": rec.meters_per_pixel})
+        ring = [t for t in (pools or {}).get((rec.city, rec.query_id), []) if t.kind == "ring"]
+        if ring:
+            t = ring[int(np.random.default_rng([int(conf.val_seed), len(out)]).integers(len(ring)))]
+            out.append({"slices": slices, "tiles": rotated_tiles(read_image(t.path, "tile"), angles, net.tile_size),
+                        "angles": angles, "negative": True})
     return out
 
 
@@ -234,15 +283,24 @@ def evaluate(model, vset, net, device="cpu") -> dict:
     if not vset:
         return {}
     model.eval()
-    errs, oris = [], []
+    errs, oris, p_pos, p_neg = [], [], [], []
     for v in vset:
-        xy, az, _ = predict_slices(model, v["slices"], v["tiles"], device)
+        xy, az, _, p_nm = predict_slices(model, v["slices"], v["tiles"], device, no_match=True)
+        if v.get("negative"):
+            p_neg.append(p_nm)
+            continue
+        p_pos.append(p_nm)
         n = len(v["angles"])
         pts, hd = restore(xy, az, v["angles"], n, v["S"], net)
         errs.append(np.hypot(*(pts - v["truth"]).T) * v["mpp"])
         d = np.abs(hd - v["heading"]) % 360.0
         oris.append(np.minimum(d, 360.0 - d))
-    return slice_metrics(errs, oris)
+    m = slice_metrics(errs, oris)
+    if net.no_match:  # shares of slices the no-match bin gets right (p < 0.5: "in this tile")
+        m["pos_matched"] = float(np.mean(np.concatenate(p_pos) < 0.5))
+        if p_neg:
+            m["neg_rejected"] = float(np.mean(np.concatenate(p_neg) >= 0.5))
+    return m
 
 
 # --------------------------------------------------------------------------------------------
@@ -252,11 +310,11 @@ class CCVPEFamily(PanoramaFamily):
 
     what = "slice net"
 
-    def __init__(self, net, conf: CCVPETrainConf):
+    def __init__(self, net, conf: CCVPETrainConf, init=None):
         if net.ground == "panorama" and conf.supervision != "camera":
             raise SlicecliError("a whole-panorama network (ground = panorama) predicts the camera: "
                                 "train it with --supervision camera")
-        self.net, self.conf, self.slicing = net, conf, conf.slicing()
+        self.net, self.conf, self.slicing, self.init = net, conf, conf.slicing(), init
 
     def model_config(self):
         return self.net.to_dict()
@@ -264,7 +322,10 @@ class CCVPEFamily(PanoramaFamily):
     def build_model(self, device):
         from slicecli.learned.ccvpe.model import CCVPENet
 
-        return CCVPENet(self.net).to(device)
+        model = CCVPENet(self.net)
+        if self.init:
+            load_init(model, self.init)
+        return model.to(device)
 
     def make_optimizer(self, model):
         return make_optimizer(model, self.conf)
@@ -272,8 +333,23 @@ class CCVPEFamily(PanoramaFamily):
     def lr_at(self, epoch):
         return lr_at(self.conf, epoch)
 
+    def load_records(self, root, cities, split, val_split):
+        """The panoramas (the trainer's default) and, for a no-match net with ``neg_share``, the
+        hard-negative pools of the training and validation panoramas."""
+        records, vrecords = super().load_records(root, cities, split, val_split)
+        self.pools, self.val_pools = {}, {}
+        c = self.conf
+        if self.net.no_match and c.neg_share > 0:
+            from slicecli.learned.ccvpe.negatives import negative_pools
+
+            kw = dict(ring=c.neg_ring, margin=c.neg_margin, topk=c.neg_topk)
+            self.pools = negative_pools(root, cities, split, retrieval=c.neg_retrieval, **kw)
+            if vrecords:
+                self.val_pools = negative_pools(root, cities, val_split, **kw)
+        return records, vrecords
+
     def validation_set(self, records):
-        return validation_set(records, self.conf, self.net)
+        return validation_set(records, self.conf, self.net, getattr(self, "val_pools", None))
 
     def step(self, model, optimizer, records, step, device):
         from slicecli.learned.ccvpe.data import panorama_sample, slice_samples
@@ -285,7 +361,23 @@ class CCVPEFamily(PanoramaFamily):
         else:
             samples = [slice_samples(records[i], self.slicing, net, rotation=rot, supervision=c.supervision,
                                      shift_frac=c.shift_frac, rng=r, scene_size=c.scene_size) for i, rot, r in step]
+            if net.no_match:
+                from slicecli.learned.ccvpe.negatives import add_match_targets
+
+                pools = getattr(self, "pools", {})
+                for (i, _, r), smp in zip(step, samples):
+                    rec = records[i]
+                    add_match_targets(smp, (rec.cam_x, rec.cam_y), rec.tile_size, net,
+                                      pool=pools.get((rec.city, rec.query_id)), share=c.neg_share,
+                                      retrieval_share=c.neg_retrieval_share, shift_frac=c.shift_frac, rng=r)
         return train_step(model, optimizer, batch_tensors(samples), c)
+
+    def steps_per_epoch(self, records):
+        n = min(len(records), self.conf.panos_per_epoch or len(records))
+        return math.ceil(n / self.conf.batch_panos)
+
+    def epoch_steps(self, records, epoch):
+        return super().epoch_steps(records, epoch)[:self.steps_per_epoch(records)]
 
     def evaluate(self, model, vset, device, epoch):
         return evaluate(model, vset, self.net, device)
@@ -294,7 +386,43 @@ class CCVPEFamily(PanoramaFamily):
         metrics = {"epoch": epoch, "train": train_m, "val": val_m, "seconds": seconds,
                    "parameters": n_parameters(model), "ground": self.net.ground}
         what = "camera" if self.net.ground == "panorama" else "slice"
-        return metrics, slice_line(epoch, self.conf.epochs, train_m, val_m, what)
+        line = slice_line(epoch, self.conf.epochs, train_m, val_m, what)
+        if "pos_matched" in val_m:
+            line += f"; val positives matched {100 * val_m['pos_matched']:.1f} %"
+            if "neg_rejected" in val_m:
+                line += f", negatives rejected {100 * val_m['neg_rejected']:.1f} %"
+        return metrics, line
+
+
+def load_init(model, path):
+    """Load the weights of the ccvpe checkpoint ``path`` into ``model``: the same network up to
+    its name and the no-match head, which may be new (it keeps its fresh initialisation);
+    anything else missing, unexpected or of another shape is an error."""
+    from slicecli.learned.ccvpe.model import ccvpe_conf_of
+    from slicecli.learned.checkpoint import extract_state_dict, read_checkpoint
+
+    obj = read_checkpoint(path)
+    c = obj.get("config") if isinstance(obj, dict) else None
+    if isinstance(c, dict) and isinstance(c.get("model"), dict) and c["model"].get("name") == "slice-loc":
+        raise SlicecliError("a Slice-Loc checkpoint: --init is for --config slice-loc with those "
+                            "(ccvpe configs start from a ccvpe checkpoint)", path=path)
+    try:
+        conf = ccvpe_conf_of(obj)
+    except SlicecliError as exc:
+        raise SlicecliError(f"--init: bad config in checkpoint: {exc}", path=path) from None
+    same = {"name", "no_match"}
+    if conf is not None:
+        diff = [k for k, v in conf.to_dict().items() if k not in same and model.conf.to_dict().get(k) != v]
+        if diff:
+            raise SlicecliError(f"--init: the checkpoint's network differs in {', '.join(diff)}", path=path)
+    try:
+        res = model.load_state_dict(extract_state_dict(obj, path), strict=False)
+    except RuntimeError as exc:
+        raise SlicecliError(f"--init: {str(exc).splitlines()[0]}", path=path) from None
+    bad = list(res.unexpected_keys) + [k for k in res.missing_keys if not k.startswith("head_match.")]
+    if bad:
+        raise SlicecliError(f"--init: weights missing or unexpected: {', '.join(bad[:4])}", path=path)
+    return res.missing_keys
 
 
 def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dict | None = None, init=None,
@@ -303,12 +431,10 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     """Train; returns the last epoch's metrics. ``sets``: ``--set`` overrides of the model
     config and the CCVPETrainConf (``supervision``, ``epochs``, ``seed`` are CCVPETrainConf fields);
     ``device``: cpu (deterministic), cuda..., or auto (CUDA when available). ``init`` is the
-    Slice-Loc family's (an error here)."""
+    Slice-Loc family's, here a ccvpe checkpoint to start from (:func:`load_init`; not on resume)."""
     from slicecli.learned.ccvpe.model import CCVPEConf, make_conf
     from slicecli.learned.checkpoint import read_checkpoint
 
-    if init:
-        raise SlicecliError("--init is for --config slice-loc (a checkpoint of the published model)")
     out = Path(out)
     m_over, t_over = split_overrides(dict(sets or {}))
     start_epoch, ckpt = 0, None
@@ -323,6 +449,6 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     else:
         net = make_conf(config, m_over)
         tconf = CCVPETrainConf(**t_over)
-    family = CCVPEFamily(net, tconf)
+    family = CCVPEFamily(net, tconf, None if ckpt is not None else init)
     return train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
                  device=resolve_device(device), progress=progress, console=console)

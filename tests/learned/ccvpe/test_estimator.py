@@ -108,3 +108,39 @@ def test_run_many_equals_one_pair_at_a_time_in_float64():
         np.testing.assert_allclose(a.heading, b.heading, rtol=0, atol=1e-9 * 360, err_msg=str(k))
         np.testing.assert_allclose(a.score, b.score, rtol=1e-9, atol=0, err_msg=str(k))
     assert not np.allclose(one[0][0].score, one[2][0].score)  # different pairs: a swap would show
+
+
+class NoMatchNet(PeakNet):
+    """PeakNet with a no-match logit per slice: ``nm[i % len(nm)]``."""
+
+    def __init__(self, conf, peak, az, nm):
+        super().__init__(conf, peak, az)
+        self.nm = nm
+
+    def forward(self, slices, tiles):
+        out = super().forward(slices, tiles)
+        B = slices.shape[0]
+        out["no_match"] = torch.tensor([self.nm[i % len(self.nm)] for i in range(B)], dtype=torch.float32)
+        return out
+
+
+def test_no_match_slices_get_null_points_and_the_rest_the_net():
+    """A slice whose no-match bin wins (p >= 0.5) gets a scene point drawn uniformly in the tile
+    by the pair's seeded RNG (a draw from the background); the others keep the restored argmax;
+    the score is 1 - p in closed form; ``no_match=keep`` keeps every argmax."""
+    from slicecli.learned.ccvpe.estimator import null_points
+
+    conf = small_conf(out_size=64, no_match=True)
+    nm = [20.0, -20.0, 20.0, -20.0]
+    est = CCVPEEstimator.from_model(NoMatchNet(conf, (48, 32), 100.0, nm))
+    poses, _ = est.run(_item())
+    restored = np.array([[64.5, 31.5], [96.5, 64.5], [63.5, 96.5], [31.5, 63.5]])
+    drawn = null_points("q", "t", 4, 128)
+    assert (drawn >= 0).all() and (drawn < 128).all() and not np.allclose(drawn, null_points("q", "t2", 4, 128))
+    assert np.allclose(poses.xy[[1, 3]], restored[[1, 3]]), "matching slices must keep the net's point"
+    assert np.array_equal(poses.xy[[0, 2]], drawn[[0, 2]]), "no-match slices must get the pair's null draw"
+    lse = np.log(64 * 64 - 1 + math.exp(10.0) + np.exp(np.array(nm)))
+    assert np.allclose(poses.score, 1.0 - np.exp(np.array(nm) - lse), atol=1e-6)
+    assert poses.extra["no_match"].tolist() == [True, False, True, False]
+    est.no_match = "keep"
+    assert np.allclose(est.run(_item())[0].xy, restored)

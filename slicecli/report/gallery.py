@@ -57,13 +57,15 @@ def _ordered(df, key, ascending):
                           na_position="last")
 
 
-def choose(loc, tau: float, cap: int):
+def choose(loc, tau: float, cap: int, picks=None):
     """(cards, totals): the gallery's cards, a DataFrame with columns ``category``, ``query_id``,
     ``ref_id``, ``rank``, ``lg_nfa``, ``loc_err_m`` (m), ``right`` (bool) and, for the re-ranking categories, ``from_ref``, ``from_rank``,
     ``from_lg_nfa`` (the rank-1 pair the pick replaced; NaN / "" elsewhere), in page order; and
     {category: how many pairs it holds before the cap}. ``loc``: the report's localization
     table (``query_id``, ``ref_id``, ``rank``, ``lg_nfa``, ``loc_err_m``, ``right``); ``cap``:
-    cards per category (>= 0)."""
+    cards per category (>= 0). ``picks``: the re-ranked choice per query (``query_id``,
+    ``ref_id``: LOC.rerank.csv of a posterior rule, :attr:`ReportData.rerank`) for the re-ranking
+    categories; None: the ``nfa`` rule's (:func:`slicecli.rerank.select`), as the rerank@K row."""
     import pandas as pd
 
     from slicecli.rerank import select
@@ -75,7 +77,11 @@ def choose(loc, tau: float, cap: int):
     parts = {"false_positive": _ordered(loc[top & acc & ~right], "lg_nfa", True),
              "false_negative": _ordered(loc[top & ~acc & right], "loc_err_m", True),
              "largest_error": _ordered(loc[acc & right].drop_duplicates(["query_id", "ref_id"]), "loc_err_m", False)}
-    sel = select(loc, topk=None, rerank=True, tau=tau) if len(loc) else loc
+    if picks is not None:  # the posterior rule's choice: the re-ranking a report with a model shows
+        key = ["query_id", "ref_id"]
+        sel = picks[key].merge(loc.drop_duplicates(key), on=key, how="inner")
+    else:
+        sel = select(loc, topk=None, rerank=True, tau=tau) if len(loc) else loc
     first = loc[top].drop_duplicates("query_id").set_index("query_id")  # one rank-1 row per query
     sel = sel[sel["query_id"].isin(first.index)]
     f = first.loc[sel["query_id"]]

@@ -152,7 +152,7 @@ def write_html(conf, inputs, d, files: dict, notes, hdir) -> dict:
         elif name.endswith(".png"):
             (hdir / "plots" / name).write_bytes(data)
             plots.append(name)
-    cards, totals = choose(d.loc, conf.tau, conf.gallery_max)
+    cards, totals = choose(d.loc, conf.tau, conf.gallery_max, picks=d.rerank)
     pairs = show_pairs(inputs.loc, cards) if len(cards) else {}
     jobs = {}
     for (q, r), (_, sp) in pairs.items():

@@ -69,6 +69,23 @@ def test_cap_per_category():
     assert len(cards) == 0 and totals["false_positive"] == 120
 
 
+def test_the_posterior_rule_s_picks_drive_the_re_ranking_cards():
+    """With a posterior selection (localize --rerank-model) the re-ranking cards show that rule's
+    changes, not the nfa rule's: here it keeps q2's rank-1 tile E (the nfa rule moves it to B)
+    and moves q4 D -> C, so the cards would be wrong if the nfa rule still chose them."""
+    loc = pd.DataFrame([("q2", "E", 1, -2.0, 300.0, False), ("q2", "B", 2, -4.0, 2.0, True),
+                        ("q4", "D", 1, 0.5, 1.0, True), ("q4", "C", 2, 3.0, 250.0, False)],
+                       columns=["query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "right"])
+    nfa_cards, _ = choose(loc, 0.0, 50)
+    assert _cards(nfa_cards, "rerank_wrong_to_right") == [("q2", "B")], "the nfa rule: lowest meaningful lg NFA"
+    picks = pd.DataFrame({"query_id": ["q2", "q4"], "ref_id": ["E", "C"], "posterior": [0.4, 0.7]})
+    cards, totals = choose(loc, 0.0, 50, picks=picks)
+    assert _cards(cards, "rerank_wrong_to_right") == [] and _cards(cards, "rerank_right_to_wrong") == [("q4", "C")]
+    assert totals["rerank_right_to_wrong"] == 1 and totals["rerank_wrong_to_wrong"] == 0
+    r = cards[cards["category"] == "rerank_right_to_wrong"].iloc[0]
+    assert (r["from_ref"], r["rank"], r["loc_err_m"]) == ("D", 2, 250.0), "the card carries the picked pair's row"
+
+
 def test_figure_names_are_safe():
     names = {figure_name(q, r) for q in (EVIL, "a/b", "../x", "q 1") for r in ("t.png", "../../etc")}
     assert len(names) == 8, "one file per pair"

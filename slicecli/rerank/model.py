@@ -147,10 +147,13 @@ def standardise(X):
 
 def fold_of(query_ids, folds: int) -> np.ndarray:
     """A fold per row from a hash of its query id: stable, and every candidate of a query in one
-    fold."""
+    fold (each distinct id hashed once)."""
     import zlib
 
-    return np.array([zlib.crc32(str(q).encode()) % folds for q in query_ids])
+    import pandas as pd
+
+    codes, ids = pd.factorize(np.asarray(query_ids, dtype=object), sort=False)
+    return np.array([zlib.crc32(str(u).encode()) % folds for u in ids], dtype=int)[codes]
 
 
 def pick(posterior, q, is_rank1, margin: float):
@@ -169,23 +172,33 @@ def pick(posterior, q, is_rank1, margin: float):
     return np.where(keep, r1, best)
 
 
+def _tie_group_ends(score_desc):
+    """Indices of the last element of each run of equal values in a descending-sorted array:
+    thresholds ``score >= t`` accept whole tie groups, so the cumulative sums are read there."""
+    return np.flatnonzero(np.r_[score_desc[1:] != score_desc[:-1], True]) if len(score_desc) else np.zeros(0, int)
+
+
 def choose_margin(posterior, q, is_rank1, y, *, z: float = 2.0):
     """The margin of the module docstring from (out-of-fold) posteriors; returns (margin, net
-    gain, queries changed)."""
+    gain, queries changed). Every observed gain m of a query whose best candidate is not rank 1
+    is a candidate threshold (switch iff gain >= m); the largest net gain passing the sign test
+    wins, ties to the smallest m. One sort and two cumulative sums (O(Q log Q))."""
     posterior = np.asarray(posterior, float)
     base = pick(posterior, q, is_rank1, math.inf)
     best = pick(posterior, q, is_rank1, -math.inf)
-    gain = posterior[best] - posterior[base]
-    delta = y[best].astype(int) - y[base].astype(int)  # +1 turned right, -1 turned wrong
     moved = best != base
-    cands = np.unique(gain[moved])
-    top = (math.inf, 0, 0)
-    for m in cands:  # switch iff gain > m - tiny: m just below each observed gain
-        sw = moved & (gain >= m)
-        net, changed = int(delta[sw].sum()), int(np.count_nonzero(delta[sw]))
-        if net > top[1] and net >= z * math.sqrt(max(changed, 1)):
-            top = (float(np.nextafter(m, -math.inf)), net, changed)
-    return top
+    gain = (posterior[best] - posterior[base])[moved]
+    delta = (y[best].astype(int) - y[base].astype(int))[moved]  # +1 turned right, -1 turned wrong
+    order = np.argsort(-gain, kind="stable")
+    gain, delta = gain[order], delta[order]
+    last = _tie_group_ends(gain)
+    net, changed = np.cumsum(delta)[last], np.cumsum(delta != 0)[last]
+    ok = np.flatnonzero((net > 0) & (net >= z * np.sqrt(np.maximum(changed, 1))))
+    if not len(ok):
+        return (math.inf, 0, 0)
+    i = ok[net[ok] == net[ok].max()][-1]  # the last in descending gain: the smallest margin
+    # m just below the observed gain, so the query with that gain switches (gain > margin)
+    return (float(np.nextafter(gain[last[i]], -math.inf)), int(net[i]), int(changed[i]))
 
 
 def choose_min_posterior(post_sel, y_sel, target_precision: float) -> float:
@@ -193,12 +206,12 @@ def choose_min_posterior(post_sel, y_sel, target_precision: float) -> float:
     none."""
     ps = np.asarray(post_sel, float)
     ys = np.asarray(y_sel, bool)
-    t = np.unique(ps)[::-1]  # candidate thresholds, high to low
-    n_acc = np.searchsorted(np.sort(ps), t, side="left")  # rows below each t
-    n_acc = len(ps) - n_acc
-    tp = np.array([ys[ps >= v].sum() for v in t])
+    order = np.argsort(-ps, kind="stable")
+    ps, ys = ps[order], ys[order]
+    last = _tie_group_ends(ps)
+    n_acc, tp = last + 1, np.cumsum(ys)[last]
     ok = np.flatnonzero(tp >= target_precision * n_acc)
-    return float(t[ok[-1]]) if len(ok) else 1.0
+    return float(ps[last[ok[-1]]]) if len(ok) else 1.0
 
 
 def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 1e-3, z: float = 2.0,

@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from slicecli.datasets.depth import load_depth  # noqa: F401  (re-exported: the datasets door)
 from slicecli.errors import SlicecliError
 
 LAYOUTS = ("vigor", "dress-d", "table")
@@ -57,18 +58,6 @@ def get_layout(name: str):
 def read_split(root, city, split="same_area_test", *, layout: str | None = None, **kw):
     """The split of ``city`` under ``root`` in its layout (see the module doc)."""
     return get_layout(detect_layout(root, layout)).read_split(root, city, split, **kw)
-
-
-def load_depth(path, unit_m: float = 0.01, shape=None):
-    """(H, W) float32 range along each ray (m), 0 = none: a DReSS-D ``.depthmap.jpg`` (upsampled
-    to ``shape``) or a VIGOR-layout 16-bit PNG / ``.npy``."""
-    if str(path).endswith(".depthmap.jpg"):
-        from slicecli.datasets.dress import load_depth as ld
-
-        return ld(path, shape)
-    from slicecli.datasets.vigor import load_depth as lv
-
-    return lv(path, unit_m)
 
 
 def tile_ids(root, city, layout: str | None = None):

@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slicecli.datasets.depth import load_depth
 from slicecli.errors import SlicecliError
 
 QUERIES, TILES, SETTINGS = "queries.csv", "tiles.csv", "dataset.json"
@@ -445,17 +446,6 @@ def list_tiles(root, city):
     t = read_tiles(Path(root) / city)
     return ([r.id for r in t.rows], [r.path for r in t.rows], np.array([r.lat for r in t.rows]),
             np.array([r.lon for r in t.rows]))
-
-
-def load_depth(path, unit_m: float, shape) -> np.ndarray:
-    """(H, W) float32 range (m), 0 = none, of any depth format the table accepts."""
-    if str(path).endswith(".depthmap.jpg"):
-        from slicecli.datasets.dress import load_depth as ld
-
-        return ld(path, shape)
-    from slicecli.datasets.vigor import load_depth as lv
-
-    return lv(path, unit_m)
 
 
 class TableLayout:

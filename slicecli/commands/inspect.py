@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import click
 
+from slicecli.commands.options import LAYOUT_CHOICES
+
 
 @click.command("inspect")
 @click.option("--root", type=click.Path(file_okay=False), required=True,
               help="Dataset root (VIGOR, DReSS-D or table layout, detected; --layout forces it).")
-@click.option("--layout", type=click.Choice(["vigor", "dress-d", "table"]), default=None, help="Dataset layout [default: detected].")
+@click.option("--layout", type=click.Choice(LAYOUT_CHOICES), default=None, help="Dataset layout [default: detected].")
 @click.option("--city", required=True, help="City directory name, e.g. Chicago or SynthA.")
 @click.option("--split", "split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import click
 
-from slicecli.commands.options import execution_options
+from slicecli.commands.options import LAYOUT_CHOICES, execution_options
 
 
 @click.command()
@@ -11,7 +11,7 @@ from slicecli.commands.options import execution_options
                    "Runs OSA-CVL only.")
 @click.option("--root", type=click.Path(file_okay=False), default=None,
               help="Dataset root (VIGOR, DReSS-D or table layout, detected; --layout forces it).")
-@click.option("--layout", type=click.Choice(["vigor", "dress-d", "table"]), default=None, help="Dataset layout [default: detected].")
+@click.option("--layout", type=click.Choice(LAYOUT_CHOICES), default=None, help="Dataset layout [default: detected].")
 @click.option("--city", default=None, help="City folder under --root.")
 @click.option("--split", "split", default="same_area_test", show_default=True,
               help="same_area_test | same_area_train | cross_area | a split file.")

@@ -1,5 +1,9 @@
 """Click options that several commands share."""
 
+# slicecli.datasets.LAYOUTS, written out so that the CLI starts without importing numpy (the
+# datasets package does); tests/commands/test_options.py checks that the two agree
+LAYOUT_CHOICES = ("vigor", "dress-d", "table")
+
 
 def layout_option(f):
     """``--layout vigor|dress-d`` for a command that reads ``--root``: every reader inside the
@@ -8,7 +12,7 @@ def layout_option(f):
 
     import click
 
-    @click.option("--layout", type=click.Choice(["vigor", "dress-d", "table"]), default=None,
+    @click.option("--layout", type=click.Choice(LAYOUT_CHOICES), default=None,
                   help="Dataset layout of --root [default: detected].")
     @functools.wraps(f)
     def wrapper(*args, layout=None, **kw):

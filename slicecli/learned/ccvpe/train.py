@@ -133,6 +133,9 @@ def gaussian_targets(target, H: int, W: int, sigma: float):
     return g / g.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
 
 
+NORMALISERS = 2  # compute_losses' stacked step normalisers (valid samples, all samples)
+
+
 def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net, match=None):
     """Loss terms of one batch.
 
@@ -155,15 +158,16 @@ def compute_losses(out: dict, target, azimuth, conf: CCVPETrainConf, net, match=
     valid = (target[:, 0] >= 0) & (target[:, 0] <= W - 1) & (target[:, 1] >= 0) & (target[:, 1] <= H - 1)
     if match is not None:
         valid = valid & match
-    w = valid.float() / global_sum(valid.float().sum()).clamp_min(1.0)
+    # the step's normalisers over all ranks in one collective: valid samples, all samples (an
+    # empty rank joins it with zeros: train_step, NORMALISERS)
+    den = global_sum(torch.stack([valid.float().sum(), torch.tensor(float(B), device=hm.device)]))
+    w = valid.float() / den[0].clamp_min(1.0)
     g = gaussian_targets(target.clamp(0, W - 1), H, W, conf.sigma_px).reshape(B, -1)
     w_hm = w
     if "no_match" in out:
         logp = joint_log_softmax(out)
         l_hm = torch.where(valid, -(g * logp[:, :-1]).sum(dim=1), -logp[:, -1])
-        # every sample of the step counts: the mean over all ranks' samples (a second normaliser,
-        # which an empty rank's step joins too: train_step)
-        w_hm = torch.ones(B, device=hm.device) / global_sum(torch.tensor(float(B), device=hm.device))
+        w_hm = torch.ones(B, device=hm.device) / den[1]  # every sample counts: the mean over all ranks' samples
     else:
         logp = F.log_softmax(hm.reshape(B, -1), dim=1)
         l_hm = -(g * logp).sum(dim=1)
@@ -221,9 +225,7 @@ def train_step(model, optimizer, batch, conf: CCVPETrainConf, stepper: Stepper |
         model.train()
         optimizer.zero_grad(set_to_none=True)
         dev = next(model.parameters()).device
-        # compute_losses' normalisers: the valid count, and with the no-match bin the sample count
-        for _ in range(2 if getattr(model.conf, "no_match", False) else 1):
-            global_sum(torch.zeros((), device=dev))
+        global_sum(torch.zeros(NORMALISERS, device=dev))  # compute_losses' one collective, with nothing
         stepper.update(model, optimizer, None)
         return None
     dev = next(model.parameters()).device

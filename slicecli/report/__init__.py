@@ -64,8 +64,8 @@ leaves an earlier report untouched):
 
 Plots: ``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``recall.png``,
 ``precision_share.png`` (precision = R@1 after filtering against accepted share = accepted / all
-queries, over every threshold of the Slice-Loc row's lg NFA and of a re-ranked row's
-``posterior`` when its selection has one; the row's own threshold marked, oracle@K as the point
+queries, over every threshold of the Slice-Loc row's lg NFA and, when the localization was re-ranked
+by a calibrated model, of the posterior@K row's ``posterior``; the row's own threshold marked, oracle@K as the point
 (oracle@K, 100 %)); and
 ``report.md`` with the tables, the plots and the paper's numbers in separate, labelled tables.
 With ``conf.html`` also ``html/`` (:mod:`~slicecli.report.html`, docs/report.md): a self-contained

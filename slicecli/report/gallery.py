@@ -111,10 +111,12 @@ def figure_name(query_id: str, ref_id: str) -> str:
     return f"pair-{h}.{FIGURE_FORMAT}"
 
 
-def rows_of_pairs(path, keys, usecols, chunk_rows: int = 500_000):
+def rows_of_pairs(path, keys, queries, usecols, chunk_rows: int = 500_000):
     """The rows of CSV ``path`` (strings) whose (query_id, ref_id) pair key
     (:func:`slicecli.report.tables.pair_keys`) is in ``keys``, read in chunks (a VIGOR-scale
-    sidecar never sits whole in memory); None when the file is missing."""
+    sidecar never sits whole in memory); None when the file is missing. ``queries``: the query
+    ids of ``keys``: rows of other queries are dropped first (a vectorised look-up), so pair keys
+    are built only for the few rows of the cards' queries, not for millions of slice rows."""
     import pandas as pd
 
     from slicecli.report.tables import pair_keys
@@ -127,6 +129,7 @@ def rows_of_pairs(path, keys, usecols, chunk_rows: int = 500_000):
     try:
         for df in pd.read_csv(path, dtype=str, keep_default_na=False, chunksize=chunk_rows,
                               usecols=lambda c: c in usecols):
+            df = df[df["query_id"].isin(queries)]
             pk = pd.Series(pair_keys(df["query_id"].to_numpy(), df["ref_id"].to_numpy()), index=df.index)
             parts.append(df[pk.isin(keys)])  # a hash look-up per row
     except (ValueError, pd.errors.ParserError, UnicodeDecodeError) as exc:
@@ -143,10 +146,11 @@ def show_pairs(loc_path, cards):
 
     paths = output_paths(loc_path)
     keys = set(pair_keys(cards["query_id"].to_numpy(), cards["ref_id"].to_numpy()))
-    rows = rows_of_pairs(loc_path, keys, CARD_COLUMNS)
-    poses = rows_of_pairs(paths["poses"], keys, ("query_id", "ref_id", "slice", "x", "y"))
-    side = rows_of_pairs(paths["slices"], keys, ("query_id", "ref_id", "slice", "theta"))
-    single = rows_of_pairs(paths["single"], keys, ("query_id", "ref_id", "x", "y", "score", "loc_err_m"))
+    qs = set(cards["query_id"])
+    rows = rows_of_pairs(loc_path, keys, qs, CARD_COLUMNS)
+    poses = rows_of_pairs(paths["poses"], keys, qs, ("query_id", "ref_id", "slice", "x", "y"))
+    side = rows_of_pairs(paths["slices"], keys, qs, ("query_id", "ref_id", "slice", "theta"))
+    single = rows_of_pairs(paths["single"], keys, qs, ("query_id", "ref_id", "x", "y", "score", "loc_err_m"))
     groups = {}
     for name, df in (("poses", poses), ("side", side), ("single", single)):
         groups[name] = {} if df is None else {k: g for k, g in df.groupby(["query_id", "ref_id"], sort=False)}

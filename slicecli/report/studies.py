@@ -53,7 +53,8 @@ def _gps(conf: ReportConf, d: ReportData):
 def validation(conf: ReportConf, d: ReportData):
     """Rows of validation.csv (list of dicts) and notes. Every row's SR@1 / LS columns are over
     all queries of RET.queries.csv (= the truth's), those without a retrieved tile included; the
-    Slice-Loc row, and a selection with a ``posterior`` column, carry the plot's ``"_curve"``."""
+    Slice-Loc row (lg NFA) and the posterior@K row (``localize --rerank-model``'s posterior)
+    carry the plot's ``"_curve"``."""
     from slicecli.geo import haversine_m
     from slicecli.rerank import select
 
@@ -90,8 +91,7 @@ def validation(conf: ReportConf, d: ReportData):
     K = int(loc["rank"].max())
     if K > 1:
         sel = select(loc, topk=None, rerank=True, tau=conf.tau)
-        rows.append(row(f"Slice-Loc rerank@{K}", sel, sel["lg_nfa"].to_numpy() < conf.tau,
-                        score="posterior" if "posterior" in sel.columns else None))
+        rows.append(row(f"Slice-Loc rerank@{K}", sel, sel["lg_nfa"].to_numpy() < conf.tau))
         if gps is not None:
             if per is None:
                 notes.append("No per-candidate GPS flag (gps_ok / gps_dist_m in the retrieval CSV): "

@@ -77,10 +77,12 @@ def read_ret_tiles(path, k: int) -> dict:
 
 
 def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.3, retrieval: str | None = None,
-                   topk: int = 5) -> dict:
+                   topk: int = 5, block: int = 256) -> dict:
     """``{(city, query_id): [NegativeTile, ...]}`` for the queries of ``split`` of each city
     (VIGOR layout: tiles named by their centre lat/lon). ``retrieval``: a ``RET.csv`` path with
-    ``{city}`` in it (the near misses), or None."""
+    ``{city}`` in it (the near misses), or None. The camera pixels of ``block`` queries in every
+    tile at a time (memory O(block N), not O(Q N): the whole (Q, N, 2) float64 array is ~10 GB for
+    a VIGOR city); each element is the same elementwise computation as for the whole array."""
     from slicecli.datasets import detect_layout, get_layout, read_split
 
     if detect_layout(root) != "vigor":
@@ -93,19 +95,23 @@ def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.
         S, mpp = sp.info.tile_size, sp.info.meters_per_pixel
         index = {n: i for i, n in enumerate(ids)}
         qs = sp.queries
-        cam = camera_pixels([q.lat for q in qs], [q.lon for q in qs], tlat, tlon, mpp, S)
-        out = outside(cam, S, margin)
-        centre = S / 2.0  # the SPEC tile frame's centre
-        near = (np.abs(cam - centre).max(axis=-1) <= ring * S)
         near_miss = read_ret_tiles(str(retrieval).format(city=city), topk) if retrieval else {}
-        for qi, q in enumerate(qs):
-            own = np.array([q.gt_x - q.tile_shift[0], q.gt_y - q.tile_shift[1]])
-            lst = [NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "ring") for j in np.flatnonzero(near[qi] & out[qi])]
-            for ref in near_miss.get(q.query_id, []):
-                j = index.get(ref)
-                if j is not None and out[qi, j]:
-                    lst.append(NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "retrieval"))
-            pools[(city, q.query_id)] = lst
+        centre = S / 2.0  # the SPEC tile frame's centre
+        step = max(int(block), 1)
+        for a in range(0, len(qs), step):
+            bq = qs[a:a + step]
+            cam = camera_pixels([q.lat for q in bq], [q.lon for q in bq], tlat, tlon, mpp, S)
+            out = outside(cam, S, margin)
+            near = (np.abs(cam - centre).max(axis=-1) <= ring * S)
+            for qi, q in enumerate(bq):
+                own = np.array([q.gt_x - q.tile_shift[0], q.gt_y - q.tile_shift[1]])
+                lst = [NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "ring")
+                       for j in np.flatnonzero(near[qi] & out[qi])]
+                for ref in near_miss.get(q.query_id, []):
+                    j = index.get(ref)
+                    if j is not None and out[qi, j]:
+                        lst.append(NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "retrieval"))
+                pools[(city, q.query_id)] = lst
     return pools
 
 

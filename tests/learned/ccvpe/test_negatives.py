@@ -135,3 +135,74 @@ def test_pools_hold_only_tiles_without_the_camera():
         cam = np.array([q.gt_x, q.gt_y]) + t.offset
         assert ((cam < -0.3 * S) | (cam > S - 1 + 0.3 * S)).any(), "a negative that holds the camera"
         assert (np.abs(cam - S / 2) <= 1.5 * S).all(), "a negative beyond the ring"
+
+
+def _random_vigor_city(root: Path, rng, n_tiles=40, n_queries=23, S=64, mpp=0.5):
+    """A VIGOR-layout city with tiles at random centres (a 150 m square) and cameras at random
+    pixels of random positive tiles; every image file is one 1 x 1 PNG (only its existence and
+    structure are read). Returns the RET.csv path of random near misses."""
+    import io
+    import json
+
+    from PIL import Image
+
+    from slicecli.geo import local_to_latlon
+
+    buf = io.BytesIO()
+    Image.new("RGB", (1, 1)).save(buf, format="PNG")
+    png = buf.getvalue()
+    city, sat, pan, spl = root / "C", root / "C" / "satellite", root / "C" / "panorama", root / "splits" / "C"
+    for d in (sat, pan, spl):
+        d.mkdir(parents=True)
+    (city / "meta.json").write_text(json.dumps({"tile_size": S, "meters_per_pixel": mpp}))
+    lat, lon = local_to_latlon(rng.uniform(0, 150, n_tiles), rng.uniform(0, 150, n_tiles), 40.0, -75.0)
+    names = [f"satellite_{a!r}_{b!r}.png" for a, b in zip(lat.tolist(), lon.tolist())]
+    for n in names:
+        (sat / n).write_bytes(png)
+    (spl / "satellite_list.txt").write_text("\n".join(names) + "\n")
+    lines, ret = [], ["query_id,rank,ref_id"]
+    for i in range(n_queries):
+        t = names[int(rng.integers(n_tiles))]
+        x, y = rng.uniform(1, S - 1, 2).tolist()
+        qlat, qlon = local_to_latlon((x - S / 2) * mpp, (S / 2 - y) * mpp, *map(float, t[10:-4].split("_")))
+        pano = f"q{i},{float(qlat)!r},{float(qlon)!r},.jpg"
+        (pan / pano).write_bytes(png)
+        lines.append(" ".join([pano] + [f"{t} {y - S / 2!r} {S / 2 - x!r}"] * 4))
+        ret += [f"q{i},{r},{names[int(j)]}" for r, j in enumerate(rng.integers(n_tiles, size=7), start=1)]
+    (spl / "same_area_balanced_train.txt").write_text("\n".join(lines) + "\n")
+    (root / "ret.csv").write_text("\n".join(ret) + "\n")
+    return root / "ret.csv"
+
+
+def test_pools_in_query_blocks_equal_the_dense_form(tmp_path):
+    """negative_pools computes the camera pixels of a block of queries at a time; on a random city
+    its pools (tiles, order, offsets bit for bit) must equal the dense (Q, N, 2) form of the
+    definition computed here, for blocks that split the queries unevenly and for one block."""
+    from slicecli.datasets import read_split
+    from slicecli.datasets.vigor import list_tiles
+
+    rng = np.random.default_rng(7)
+    ret = _random_vigor_city(tmp_path, rng)
+    ring, margin, topk = 1.5, 0.3, 5
+    sp = read_split(tmp_path, "C", "same_area_train")
+    ids, paths, tlat, tlon = list_tiles(tmp_path, "C")
+    S, qs = sp.info.tile_size, sp.queries
+    cam = camera_pixels([q.lat for q in qs], [q.lon for q in qs], tlat, tlon, sp.info.meters_per_pixel, S)
+    out, near = outside(cam, S, margin), np.abs(cam - S / 2).max(axis=-1) <= ring * S
+    miss = {}
+    for row in ret.read_text().splitlines()[1:]:
+        qid, rank, ref = row.split(",")
+        if int(rank) <= topk:
+            miss.setdefault(qid, []).append(ids.index(ref))
+    dense = {}
+    for qi, q in enumerate(qs):
+        own = np.array([q.gt_x, q.gt_y])
+        lst = [NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "ring") for j in np.flatnonzero(near[qi] & out[qi])]
+        lst += [NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "retrieval") for j in miss[q.query_id] if out[qi, j]]
+        dense[("C", q.query_id)] = lst
+    assert sum(t.kind == "ring" for v in dense.values() for t in v) > 0, "the random case has no ring negatives"
+    assert sum(t.kind == "retrieval" for v in dense.values() for t in v) > 0, "the random case has no near misses"
+    for block in (1, 5, 256):
+        pools = negative_pools(tmp_path, ["C"], "same_area_train", ring=ring, margin=margin, retrieval=str(ret),
+                               topk=topk, block=block)
+        assert pools == dense, f"blocks of {block} queries give other pools than the dense form"

@@ -2,7 +2,8 @@
 report's localization table) and their ``slicecli show`` figures, drawn on the executors
 (:func:`draw_figures`, through :func:`slicecli.execution.map_chunks`).
 
-Categories (:data:`CATEGORIES`; acceptance = lg NFA < the report's tau, as in validation.csv):
+Categories (:data:`CATEGORIES`; acceptance = lg NFA < the report's tau, as in validation.csv, except on
+the re-ranking cards of a posterior selection: its ``rerank_accepted``, as in the posterior@K row):
 
 ``false_positive``         rank-1 pairs on a wrong tile that were accepted (validation.csv's FP
                            of the Slice-Loc row); lowest lg NFA (most confident) first.
@@ -59,19 +60,21 @@ def _ordered(df, key, ascending):
 
 def choose(loc, tau: float, cap: int, picks=None):
     """(cards, totals): the gallery's cards, a DataFrame with columns ``category``, ``query_id``,
-    ``ref_id``, ``rank``, ``lg_nfa``, ``loc_err_m`` (m), ``right`` (bool) and, for the re-ranking categories, ``from_ref``, ``from_rank``,
+    ``ref_id``, ``rank``, ``lg_nfa``, ``loc_err_m`` (m), ``right``, ``accepted`` (bool: lg NFA < tau,
+    or on a posterior pick its ``rerank_accepted``) and, for the re-ranking categories, ``from_ref``, ``from_rank``,
     ``from_lg_nfa`` (the rank-1 pair the pick replaced; NaN / "" elsewhere), in page order; and
     {category: how many pairs it holds before the cap}. ``loc``: the report's localization
     table (``query_id``, ``ref_id``, ``rank``, ``lg_nfa``, ``loc_err_m``, ``right``); ``cap``:
     cards per category (>= 0). ``picks``: the re-ranked choice per query (``query_id``,
-    ``ref_id``: LOC.rerank.csv of a posterior rule, :attr:`ReportData.rerank`) for the re-ranking
+    ``ref_id``, ``rerank_accepted``: LOC.rerank.csv of a posterior rule, :attr:`ReportData.rerank`) for the re-ranking
     categories; None: the ``nfa`` rule's (:func:`slicecli.rerank.select`), as the rerank@K row."""
     import pandas as pd
 
     from slicecli.rerank import select
+    from slicecli.report.tables import flags
 
-    loc = loc.reset_index(drop=True)
     acc = loc["lg_nfa"].to_numpy(float) < tau
+    loc = loc.reset_index(drop=True).assign(accepted=acc)
     right = loc["right"].to_numpy(bool)
     top = (loc["rank"] == 1).to_numpy()
     parts = {"false_positive": _ordered(loc[top & acc & ~right], "lg_nfa", True),
@@ -79,7 +82,9 @@ def choose(loc, tau: float, cap: int, picks=None):
              "largest_error": _ordered(loc[acc & right].drop_duplicates(["query_id", "ref_id"]), "loc_err_m", False)}
     if picks is not None:  # the posterior rule's choice: the re-ranking a report with a model shows
         key = ["query_id", "ref_id"]
-        sel = picks[key].merge(loc.drop_duplicates(key), on=key, how="inner")
+        sel = picks[key + ["rerank_accepted"]].merge(loc.drop_duplicates(key).drop(columns="accepted"), on=key,
+                                                     how="inner")
+        sel["accepted"] = flags(sel.pop("rerank_accepted"))  # the posterior rule's verdict, not lg NFA < tau
     else:
         sel = select(loc, topk=None, rerank=True, tau=tau) if len(loc) else loc
     first = loc[top].drop_duplicates("query_id").set_index("query_id")  # one rank-1 row per query
@@ -95,8 +100,8 @@ def choose(loc, tau: float, cap: int, picks=None):
                       ("rerank_wrong_to_wrong", ~was & ~now)):
         parts[key] = _ordered(changed[mask], "lg_nfa", True)
     totals = {k: int(len(parts[k])) for k in CATEGORIES}
-    cols = ["category", "query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "right", "from_ref", "from_rank",
-            "from_lg_nfa"]
+    cols = ["category", "query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "right", "accepted", "from_ref",
+            "from_rank", "from_lg_nfa"]
     frames = [p.head(cap).assign(category=k) for k, p in parts.items()]
     cards = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=cols)
     for c, fill in (("from_ref", ""), ("from_rank", np.nan), ("from_lg_nfa", np.nan)):

@@ -98,13 +98,14 @@ def _fmt(v, digits=2, unit="") -> str:
     return f"{f:.{digits}f}{unit}" if math.isfinite(f) else ("inf" if f > 0 else "-inf")
 
 
-def card_html(i: int, card, row, n_slices, figure, why, tau: float) -> str:
+def card_html(i: int, card, row, n_slices, figure, why) -> str:
     """One gallery card (an ``<article class="card">``): ``card`` a row of
-    :func:`slicecli.report.gallery.choose`, ``row`` its pair's LOC.csv row (strings), ``figure``
-    its figure's file name under ``figures/`` (None: ``why`` says why there is none)."""
+    :func:`slicecli.report.gallery.choose` (its verdict: ``accepted``), ``row`` its pair's LOC.csv
+    row (strings), ``figure`` its figure's file name under ``figures/`` (None: ``why`` says why
+    there is none)."""
     label = CATEGORIES[card["category"]][0]
     lg = float(card["lg_nfa"])
-    accepted = bool(lg < tau)
+    accepted = bool(card["accepted"])
     right = bool(card["right"])
 
     def get(c):
@@ -168,7 +169,7 @@ def write_html(conf, inputs, d, files: dict, notes, hdir) -> dict:
         row, sp = pairs.get(k, (None, f"pair not in {Path(inputs.loc).name}"))
         name = figure_name(*k)
         why = sp if isinstance(sp, str) else drawn.get(name, "not drawn")
-        html_cards.append(card_html(i, card, row, n_slices, name if why is None else None, why, conf.tau))
+        html_cards.append(card_html(i, card, row, n_slices, name if why is None else None, why))
     data = {"tau": conf.tau, "cap": conf.gallery_max, "cards": len(cards),
             "categories": [{"key": k, "label": lab, "description": desc, "shown": int((cards["category"] == k).sum()),
                             "total": totals[k]} for k, (lab, desc) in CATEGORIES.items()]}

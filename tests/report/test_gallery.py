@@ -78,12 +78,14 @@ def test_the_posterior_rule_s_picks_drive_the_re_ranking_cards():
                        columns=["query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "right"])
     nfa_cards, _ = choose(loc, 0.0, 50)
     assert _cards(nfa_cards, "rerank_wrong_to_right") == [("q2", "B")], "the nfa rule: lowest meaningful lg NFA"
-    picks = pd.DataFrame({"query_id": ["q2", "q4"], "ref_id": ["E", "C"], "posterior": [0.4, 0.7]})
+    picks = pd.DataFrame({"query_id": ["q2", "q4"], "ref_id": ["E", "C"], "posterior": [0.4, 0.7],
+                          "rerank_accepted": ["false", "true"]})
     cards, totals = choose(loc, 0.0, 50, picks=picks)
     assert _cards(cards, "rerank_wrong_to_right") == [] and _cards(cards, "rerank_right_to_wrong") == [("q4", "C")]
     assert totals["rerank_right_to_wrong"] == 1 and totals["rerank_wrong_to_wrong"] == 0
     r = cards[cards["category"] == "rerank_right_to_wrong"].iloc[0]
     assert (r["from_ref"], r["rank"], r["loc_err_m"]) == ("D", 2, 250.0), "the card carries the picked pair's row"
+    assert r["accepted"], "a posterior pick's verdict is its rerank_accepted (true), not lg NFA 3.0 < tau 0"
 
 
 def test_figure_names_are_safe():

@@ -151,3 +151,30 @@ def test_recipe_report_keys(tmp_path, bad):
     with pytest.raises(SlicecliError) as e:
         Runner(load(r), tmp_path / "o")._check_report()
     assert ("galery_max" in str(e.value) and "gallery_max" in str(e.value)) or bad.split()[0] in str(e.value)
+
+
+def test_posterior_cards_show_the_posterior_rule_s_verdict():
+    """A re-ranking card of a posterior selection (localize --rerank-model) says accepted / rejected
+    as that rule decided (LOC.rerank.csv's rerank_accepted, the posterior@K row's acceptance), not by
+    lg NFA < tau: q4's pick C (lg NFA 3.0 > tau) was accepted by its posterior, q5's pick G
+    (lg NFA -3.0 < tau) rejected; the other cards keep lg NFA < tau."""
+    import pandas as pd
+
+    from slicecli.report.gallery import choose
+    from slicecli.report.html import card_html
+
+    loc = pd.DataFrame([("q4", "D", 1, 0.5, 1.0, True), ("q4", "C", 2, 3.0, 250.0, False),
+                        ("q5", "F", 1, -1.0, 1.0, True), ("q5", "G", 2, -3.0, 90.0, False)],
+                       columns=["query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "right"])
+    picks = pd.DataFrame({"query_id": ["q4", "q5"], "ref_id": ["C", "G"], "posterior": [0.9, 0.2],
+                          "rerank_accepted": ["true", "false"]})
+    cards, _ = choose(loc, 0.0, 50, picks=picks)
+    verdict = {}
+    for i, card in cards.iterrows():
+        text = card_html(i, card, None, 12, None, "no figure")
+        verdict[(card["category"], card["query_id"], card["ref_id"])] = (
+            'data-accepted="true"' in text, "accepted, " in text)
+    assert verdict[("rerank_right_to_wrong", "q4", "C")] == (True, True), "posterior-accepted pick shown rejected"
+    assert verdict[("rerank_right_to_wrong", "q5", "G")] == (False, False), "posterior-rejected pick shown accepted"
+    assert verdict[("largest_error", "q5", "F")] == (True, True), "a rank-1 card's verdict is lg NFA < tau"
+    assert verdict[("false_negative", "q4", "D")] == (False, False), "a rank-1 card's verdict is lg NFA < tau"

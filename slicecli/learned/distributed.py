@@ -191,7 +191,8 @@ def sum_gradients(model):
     o = 0
     for p, h in zip(params, has.tolist(), strict=True):
         n = p.numel()
-        p.grad = flat[o:o + n].view_as(p).to(p.dtype).clone() if h > 0 else None
+        # a view of the one summed buffer (copied only to another dtype): the concatenation is the one copy
+        p.grad = flat[o:o + n].view_as(p).to(p.dtype) if h > 0 else None
         o += n
 
 
@@ -230,16 +231,60 @@ def gather_rows(x, counts: list):
     return blocks[torch.tensor(inv, device=x.device)]
 
 
+#: float64 slots of one rank's loss terms in :func:`sum_terms`: has-terms flag, key count, the
+#: values, then the keys' UTF-8 bytes ("\x1f"-joined, one byte a slot).
+TERMS_SLOTS = 256
+
+
+def _pack_terms(terms: dict | None, device):
+    """One rank's ``terms`` (str -> float) as a (TERMS_SLOTS,) float64 tensor (zeros for None;
+    flag -1 when they do not fit)."""
+    import torch
+
+    row = torch.zeros(TERMS_SLOTS, dtype=torch.float64)
+    if terms is None:
+        return row.to(device)
+    names = "\x1f".join(terms).encode("utf-8")
+    if 2 + len(terms) + len(names) > TERMS_SLOTS:
+        row[0] = -1
+        return row.to(device)
+    row[0], row[1] = 1, len(terms)
+    row[2:2 + len(terms)] = torch.tensor([float(v) for v in terms.values()], dtype=torch.float64)
+    row[2 + len(terms):2 + len(terms) + len(names)] = torch.tensor(list(names), dtype=torch.float64)
+    return row.to(device)
+
+
+def _unpack_terms(row: list) -> dict | None:
+    if row[0] == 0:
+        return None
+    n = int(row[1])
+    if n == 0:
+        return {}
+    names = bytes(int(b) for b in row[2 + n:]).rstrip(b"\x00").decode("utf-8")
+    return dict(zip(names.split("\x1f"), row[2:2 + n], strict=True))
+
+
 def sum_terms(terms: dict | None) -> dict | None:
     """The global step's loss terms: every rank's share (``None``: a rank without samples) summed
-    per key in rank order; None when no rank had samples. ``terms`` itself without a group."""
+    per key in rank order; None when no rank had samples. ``terms`` itself without a group.
+    ``terms``: str -> float (float64 on the way: Python floats pass exactly). One all-gather of a
+    float64 row per rank (:data:`TERMS_SLOTS`, the keys packed in it, since a rank without samples
+    does not know them), not a pickled object per step; the sum in rank order on every rank (an
+    all-reduce may add in another order and round differently with more than two ranks)."""
     d = _dist()
     if d is None or d.get_world_size() == 1:
         return terms
-    parts = [None] * d.get_world_size()
+    import torch
+
+    device = torch.device("cuda", torch.cuda.current_device()) if d.get_backend() == "nccl" else "cpu"
+    mine = _pack_terms(terms, device)
+    rows = torch.empty(d.get_world_size() * TERMS_SLOTS, dtype=torch.float64, device=device)
     with _collective("collecting the loss terms"):
-        d.all_gather_object(parts, terms)
-    parts = [p for p in parts if p is not None]
+        d.all_gather_into_tensor(rows, mine)
+    rows = rows.view(-1, TERMS_SLOTS).cpu().tolist()
+    if any(r[0] < 0 for r in rows):
+        raise SlicecliError(f"the loss terms of a step do not fit in {TERMS_SLOTS} slots (keys and values)")
+    parts = [p for p in map(_unpack_terms, rows) if p is not None]
     if not parts:
         return None
     return {k: sum(p[k] for p in parts) for k in parts[0]}

@@ -9,7 +9,8 @@ their gradients' rounding differences, which the test bounds; Adam's first updat
 lr * sign(g), so a gradient that is zero but for rounding (a bias before a normalisation) flips
 by 2 lr and no float tolerance separates a correct run from a broken one.
 
-Writes OUT (rank 0) and OUT.rank<r>.json: the panoramas / pairs this rank prepared per step and,
+Writes OUT (rank 0) and OUT.rank<r>.json: the panoramas / pairs this rank prepared per step, its
+loss terms per step (its shares, before they are summed over the ranks; null: no samples) and,
 for one process, every step's largest weight change per tensor (the test's gradient magnitudes).
 """
 import json
@@ -29,12 +30,13 @@ class Probe:
     """SGD, and what each step prepared and changed."""
 
     def make_optimizer(self, model):
-        self.sizes, self.changes, self.snapshots = [], [], []
+        self.sizes, self.changes, self.snapshots, self.terms = [], [], [], []
         return torch.optim.SGD(model.parameters(), lr=self.conf.lr)
 
     def step(self, model, optimizer, records, step, device):
         before = {k: v.detach().clone() for k, v in model.state_dict().items()}
         terms = super().step(model, optimizer, records, step, device)
+        self.terms.append(terms)
         self.changes.append({k: float((v - before[k]).abs().max()) for k, v in model.state_dict().items()})
         self.snapshots.append({k: v.detach().clone() for k, v in model.state_dict().items()})
         return terms
@@ -77,7 +79,8 @@ def main(kind, out, epochs, resume=False):
     ckpt = read_checkpoint(out) if resume else None
     train(fam, ROOT, ["SynthA"], "same_area_train", "none", out, ckpt=ckpt,
           start_epoch=int(ckpt["epoch"]) + 1 if ckpt else 0, threads=1, progress=False)
-    Path(f"{out}.rank{env_rank()}.json").write_text(json.dumps({"sizes": fam.sizes, "changes": fam.changes}))
+    Path(f"{out}.rank{env_rank()}.json").write_text(json.dumps({"sizes": fam.sizes, "changes": fam.changes,
+                                                                      "terms": fam.terms}))
     return fam
 
 

@@ -89,8 +89,15 @@ def test_two_ranks_two_steps_give_the_one_process_weights(tmp_path, kind, shares
     got = torch.load(tmp_path / "two.pt", weights_only=True)
     want = torch.load(tmp_path / "one.pt", weights_only=True)
     assert got["epoch"] == want["epoch"] == 0 and got["config"] == want["config"]
-    ranks = [json.loads((tmp_path / f"two.pt.rank{r}.json").read_text())["sizes"] for r in (0, 1)]
+    info = [json.loads((tmp_path / f"two.pt.rank{r}.json").read_text()) for r in (0, 1)]
+    ranks = [i["sizes"] for i in info]
     assert [list(s) for s in zip(*ranks, strict=True)] == shares, "each rank prepares its share of every step"
+    # the epoch's terms: per step the ranks' shares summed in rank order (sum_terms), then the mean
+    # over the steps (TrainingFamily.train_metrics), bit for bit
+    steps = [[t for t in ts if t is not None] for ts in zip(*(i["terms"] for i in info), strict=True)]
+    steps = [{k: sum(t[k] for t in ts) for k in ts[0]} for ts in steps if ts]
+    mean = {k: sum(s[k] for s in steps) / len(steps) for k in steps[0]}
+    assert {k: got["metrics"]["train"][k] for k in mean} == mean, "the ranks' loss terms are not summed per step"
     tol = tolerance(ref.changes, samples, pixels)
     ratio = check_close(got["state_dict"], ref.snapshots[-1], tol, kind)
     print(f"{kind}: largest weight difference {ratio:.3g} x the tolerance {tol:.3g}")

@@ -78,16 +78,18 @@ def check_bf16(device: str, what: str, flags: set[str] | None = None) -> None:
                             f"{' and '.join(CPU_BF16_FLAGS)}); bf16 would be emulated, slower than float32")
 
 
-def autocast(device: str, precision: str | None):
-    """The context a forward runs in: bfloat16 autocast for ``precision=bf16`` on the device's
-    type (cpu / cuda), else nothing."""
+def autocast(device: str, precision):
+    """The context a forward runs in, on the device's type (cpu / cuda): bfloat16 autocast for
+    ``precision=bf16``, autocast to ``precision`` when it is a torch dtype (training's ``--amp``:
+    :func:`check_amp`), else (float32, float64, None) nothing."""
     import contextlib
 
     import torch
 
-    if precision != BF16:
+    dtype = torch.bfloat16 if precision == BF16 else precision if isinstance(precision, torch.dtype) else None
+    if dtype is None:
         return contextlib.nullcontext()
-    return torch.autocast(device_type=str(device).split(":")[0], dtype=torch.bfloat16)
+    return torch.autocast(device_type=str(device).split(":")[0], dtype=dtype)
 
 
 def imagenet_tensor(rgb, dtype=None):

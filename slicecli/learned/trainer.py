@@ -40,6 +40,7 @@ from slicecli.errors import SlicecliError
 from slicecli.learned.distributed import (RankLost, broadcast_parameters, check_batch, is_main, session, shard,
                                           sum_gradients, sum_terms, world_size)
 from slicecli.learned.records import training_records
+from slicecli.learned.runtime import autocast
 
 
 def set_deterministic(seed: int, threads: int | None = None, device: str = "cpu"):
@@ -129,13 +130,7 @@ class Stepper:
                 self.scaler = torch.amp.GradScaler("cuda")
 
     def autocast(self):
-        import contextlib
-
-        if self.amp is None:
-            return contextlib.nullcontext()
-        import torch
-
-        return torch.autocast("cuda" if self.device.startswith("cuda") else "cpu", dtype=self.amp)
+        return autocast(self.device, self.amp)
 
     def update(self, model, optimizer, loss):
         """Backward of ``loss`` (this rank's share of the global batch's loss, see

@@ -76,3 +76,17 @@ def test_autocast_is_bf16_only_for_bf16():
     with runtime.autocast("cpu", "bf16"):
         y = torch.ones(2, 2) @ torch.ones(2, 2)
     assert y.dtype == torch.bfloat16
+
+
+def test_training_autocast_is_the_runtime_one():
+    """Stepper.autocast (train --amp: a torch dtype, or None for fp32) is runtime.autocast: the
+    dtype's autocast on the device's type, nothing without one."""
+    from slicecli.learned.trainer import Stepper
+
+    assert isinstance(Stepper("cpu", None).autocast(), contextlib.nullcontext)
+    with Stepper("cpu", torch.bfloat16).autocast():
+        y = torch.ones(2, 2) @ torch.ones(2, 2)
+    assert y.dtype == torch.bfloat16, "--amp bf16: the forward must run in bfloat16"
+    with runtime.autocast("cpu", torch.float16):  # the dtype --amp fp16 gives (a Stepper with it wants CUDA)
+        y = torch.ones(2, 2) @ torch.ones(2, 2)
+    assert y.dtype == torch.float16, "--amp fp16: the forward must run in float16"

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
-from slicecli.nullmodel import BackgroundModel
+from slicecli.nullmodel import BackgroundModel, drop_two_smallest
 
 
 @dataclass
@@ -187,25 +187,6 @@ def drop_defining_pair(slices, keys=("query_id", "ref_id")) -> np.ndarray:
     return drop_two_smallest(group, slices["theta"].to_numpy(float))
 
 
-def drop_two_smallest(group, theta) -> np.ndarray:
-    """``theta`` (S,) without the two smallest values of each ``group`` (S,) int label, in row
-    order: a group's rows ranked by value, ties by row order (pandas' rank "first"); NaN values
-    and negative labels (a missing key) are never kept. One sort, no per-group Python work."""
-    group = np.asarray(group)
-    theta = np.asarray(theta, dtype=float)
-    n = len(theta)
-    if not n:
-        return theta.copy()
-    bad = np.isnan(theta)
-    order = np.lexsort((np.arange(n), np.where(bad, np.inf, theta), group))
-    g = group[order]
-    start = np.concatenate([[0], np.flatnonzero(g[1:] != g[:-1]) + 1])
-    rank = np.arange(n) - np.repeat(start, np.diff(np.concatenate([start, [n]])))  # 0-based within the group
-    keep = np.empty(n, bool)
-    keep[order] = rank >= 2
-    return theta[keep & ~bad & (group >= 0)]
-
-
 def main(loc_csv, out, *, use_all: bool = False, bin_deg: float = 2.0) -> Fit:
     theta, n_pairs = null_thetas(loc_csv, use_all=use_all)
     what = "all pairs" if use_all else "wrong-reference pairs"
@@ -228,29 +209,21 @@ def read_candidates(loc_csv, retrieval=None):
     ``retrieval`` (its RET.csv), the table gets RET.csv's ``gps_dist_m`` per (query, rank)."""
     import json
 
-    import pandas as pd
+    from slicecli.report.tables import read_table
 
     loc_csv = Path(loc_csv)
     meta_p = loc_csv.with_name(loc_csv.stem + ".meta.json")
-    try:
-        df = pd.read_csv(loc_csv, dtype={"query_id": str, "ref_id": str, "positive": str}, keep_default_na=False,
-                         na_values={"retrieval_score": [""]})
-    except FileNotFoundError:
-        raise SlicecliError("localization CSV not found", path=loc_csv) from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise SlicecliError(f"not a localization CSV ({str(exc).splitlines()[0]})", path=loc_csv) from None
+    numeric = ("rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon")
+    df = read_table(loc_csv, "localization CSV", numeric=numeric)
     miss = [c for c in RERANK_NEEDS if c not in df.columns]
     if miss:
         raise SlicecliError(f"missing column(s) {', '.join(miss)}: calibrate --rerank needs a localization of "
                             f"retrieved candidates (localize --retrieval --topk K) with its truth", path=loc_csv)
-    if not len(df):
-        raise SlicecliError("no data rows", path=loc_csv)
-    for c in ("rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon"):
-        v = pd.to_numeric(df[c], errors="coerce")
-        if v.isna().any():
-            i = int(np.flatnonzero(v.isna().to_numpy())[0])
-            raise SlicecliError(f"column {c} is not numeric ({df[c].iloc[i]!r})", path=loc_csv, line=i + 2)
-        df[c] = v
+    for c in numeric:  # read_table reads empty cells and "nan" as NaN: no candidate's estimate is missing
+        bad = df[c].isna().to_numpy()
+        if bad.any():
+            raise SlicecliError(f"column {c} is not numeric (empty or nan)", path=loc_csv,
+                                line=int(np.flatnonzero(bad)[0]) + 2)
     pos = df["positive"].str.lower()
     if not pos.isin(("true", "false")).all():
         raise SlicecliError("column positive must be true or false", path=loc_csv)

@@ -153,3 +153,23 @@ def _default() -> BackgroundModel:
 
 
 _DEFAULT: BackgroundModel | None = None
+
+
+def drop_two_smallest(group, theta) -> np.ndarray:
+    """The null model's sample of a wrong-reference pair: its slice errors without the two that
+    define the pose (SPEC 4). ``theta`` (S,) without the two smallest values of each ``group`` (S,) int label, in row
+    order: a group's rows ranked by value, ties by row order (pandas' rank "first"); NaN values
+    and negative labels (a missing key) are never kept. One sort, no per-group Python work."""
+    group = np.asarray(group)
+    theta = np.asarray(theta, dtype=float)
+    n = len(theta)
+    if not n:
+        return theta.copy()
+    bad = np.isnan(theta)
+    order = np.lexsort((np.arange(n), np.where(bad, np.inf, theta), group))
+    g = group[order]
+    start = np.concatenate([[0], np.flatnonzero(g[1:] != g[:-1]) + 1])
+    rank = np.arange(n) - np.repeat(start, np.diff(np.concatenate([start, [n]])))  # 0-based within the group
+    keep = np.empty(n, bool)
+    keep[order] = rank >= 2
+    return theta[keep & ~bad & (group >= 0)]

@@ -50,7 +50,8 @@ def test_cli_errors(tmp_path, capsys):
         (write_run(df.drop(columns=["lat"]), tmp_path / "nolat.csv"), "missing column(s) lat"),
         (write_run(df[df["rank"] == 1], tmp_path / "top1.csv"), "needs several ranks"),
         (write_run(df.assign(lg_nfa=["x"] + [0.0] * (len(df) - 1)), tmp_path / "text.csv"),
-         "column lg_nfa is not numeric"),
+         "column lg_nfa is not a number ('x')"),
+        (write_run(df.assign(x=[""] + [0.0] * (len(df) - 1)), tmp_path / "empty.csv"), "column x is not numeric (empty"),
     ]
     for path, msg in cases:
         code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")

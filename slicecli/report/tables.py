@@ -233,7 +233,7 @@ def slice_thetas(path, loc):
     the bad line. Both give the same arrays."""
     import pandas as pd
 
-    from slicecli.calibrate import drop_two_smallest
+    from slicecli.nullmodel import drop_two_smallest
 
     path = Path(path)
     if not path.exists():

@@ -411,16 +411,7 @@ class Runner:
 
         ret = None
         if "retrieve" in self.r:
-            from slicecli.retrieval import main as retrieve_main
-
-            rc = self._retrieve_conf()
-            rs = {k: v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
-            files = file_digests([rc.weights, rc.gps_csv])
-            if files:  # a model replaced under the same name is another stage
-                rs = {**rs, "files": files}
-            ret = self.out / f"retrieve-{rc.encoder}-k{rc.topk}-{self._digest([rs, str(root), city, str(split)])}.csv"
-            self._stage("retrieve", {"conf": rs, "root": str(root), "city": city, "split": str(split)}, ret,
-                        lambda: retrieve_main(rc, root, city, split, ret))
+            ret, _ = self.retrieve((root, city, split))
             outputs["retrieval"] = ret
 
         from slicecli.localize.stage import run as loc_run
@@ -464,20 +455,34 @@ class Runner:
         self.report(outputs, tag)
         return outputs
 
+    def retrieve(self, data, *, calibration: bool = False):
+        """[retrieve] on ``data`` = (root, city, split), a cached stage: ``(RET.csv path, its
+        RetrieveConf)``. ``calibration``: the re-ranker's calibration city (``calib-`` names; its
+        names and stage records always carried the file digests, empty or not, and the data as
+        one list: kept, so that cached calibration outputs keep their names)."""
+        from slicecli.retrieval import main as retrieve_main
+
+        root, city, split = map(str, data)
+        rc = self._retrieve_conf()
+        rs = {k: v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
+        files = file_digests([rc.weights, rc.gps_csv])
+        if files or calibration:  # a model replaced under the same name is another stage
+            rs = {**rs, "files": files}
+        prefix, name = ("calib-retrieve", "retrieve (rerank calibration)") if calibration else ("retrieve", "retrieve")
+        ret = self.out / f"{prefix}-{rc.encoder}-k{rc.topk}-{self._digest([rs, root, city, split])}.csv"
+        settings = ({"conf": rs, "data": [root, city, split]} if calibration else
+                    {"conf": rs, "root": root, "city": city, "split": split})
+        self._stage(name, settings, ret, lambda: retrieve_main(rc, *data, ret))
+        return ret, rc
+
     def calibrate_rerank(self, localize, conf, topk) -> Path:
         """[rerank]: generate the calibration city, retrieve and localize its top-K candidates as
         the study does, fit the re-ranker on them (each step a cached stage); returns the model."""
         from slicecli.calibrate import rerank_main
-        from slicecli.retrieval import main as retrieve_main
 
         rr = self.r["rerank"]
         data = self.dataset(calibration=int(rr["seed"]))
-        rc = self._retrieve_conf()
-        rs = {k: v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
-        rs = {**rs, "files": file_digests([rc.weights, rc.gps_csv])}
-        ret = self.out / f"calib-retrieve-{rc.encoder}-k{rc.topk}-{self._digest([rs, *map(str, data)])}.csv"
-        self._stage("retrieve (rerank calibration)", {"conf": rs, "data": [str(v) for v in data]}, ret,
-                    lambda: retrieve_main(rc, *data, ret))
+        ret, rc = self.retrieve(data, calibration=True)
         loc = localize(f"calib-s{int(rr['seed'])}-top{topk}", pairs=ret, k=topk, conf=conf, data=data)
         opts = {k: rr[k] for k in ("radius_m", "target_precision") if k in rr}
         settings = {"loc": str(loc), "retrieval": str(ret), "files": file_digests([str(loc), str(ret)]), **opts}

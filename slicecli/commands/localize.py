@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import click
 
-from slicecli.commands.options import LAYOUT_CHOICES, execution_options
+from slicecli.commands.options import LAYOUT_CHOICES, estimator_options, execution_options
 
 
 @click.command()
@@ -21,11 +21,7 @@ from slicecli.commands.options import LAYOUT_CHOICES, execution_options
 @click.option("--retrieval", type=click.Path(dir_okay=False), default=None,
               help="Alias of --pairs for a retrieval CSV (query_id,rank,ref_id,score).")
 @click.option("--topk", type=int, default=None, help="With --pairs/--retrieval: the first K ranks only.")
-@click.option("--estimator", default="bev", show_default=True, help="bev | ccvpe | csv | oracle | slice-loc (the published model: --estimator-set weights=model.pt).")
-@click.option("--estimator-set", "estimator_set", multiple=True, metavar="KEY=VALUE",
-              help="Estimator setting, repeatable (e.g. range_m=25, path=POSES.csv).")
-@click.option("--slices", type=int, default=12, show_default=True, help="Number of slices n.")
-@click.option("--pitch", type=float, default=30.0, show_default=True, help="Slice pitch below the horizon (deg).")
+@estimator_options
 @click.option("--rotation-noise", type=float, default=45.0, show_default=True,
               help="Orientation prior error +-deg (seeded roll per query, as CCVPE).")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -38,8 +34,6 @@ from slicecli.commands.options import LAYOUT_CHOICES, execution_options
 @click.option("--limit", type=int, default=None, help="Only the first N pairs.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Localization CSV to write; per-slice diagnostics go to OUT.slices.csv.")
-@click.option("--tau", type=float, default=0.0, show_default=True,
-              help="Accept a result iff lg NFA < tau (0: 1-meaningful).")
 @click.option("--filter", "filter_", is_flag=True, help="Write only accepted results.")
 @click.option("--rerank", is_flag=True,
               help="With several references per query: also write OUT.rerank.csv, per query the re-ranked "
@@ -51,8 +45,6 @@ from slicecli.commands.options import LAYOUT_CHOICES, execution_options
                    "rank 1 unless another beats it by the calibrated margin [default: posterior with a model].")
 @click.option("--min-posterior", "min_posterior", type=float, default=None,
               help="Posterior mode: accept the selection iff its posterior >= this [default: the model's].")
-@click.option("--null", "null", type=click.Path(dir_okay=False), default=None,
-              help="Background-model JSON (from `slicecli calibrate`); default: reference constants.")
 @click.option("--heading-from", type=click.Choice(["all", "inliers"]), default="all", show_default=True,
               help="Slices averaged for the camera heading.")
 @click.option("--skip-bad", is_flag=True, help="Skip and count malformed queries instead of stopping.")

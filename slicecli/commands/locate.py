@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import click
 
-from slicecli.commands.options import execution_options
+from slicecli.commands.options import estimator_options, execution_options
 
 
 def _numbers(text, n, flag):
@@ -42,14 +42,7 @@ def _numbers(text, n, flag):
 @click.option("--depth", type=click.Path(dir_okay=False), default=None,
               help="Depth map of the panorama (with --camera: per-slice scene-point truth).")
 @click.option("--depth-unit", type=float, default=0.01, show_default=True, help="Metres per unit of a 16-bit depth PNG.")
-@click.option("--estimator", default="bev", show_default=True, help="bev | ccvpe | csv | oracle | slice-loc.")
-@click.option("--estimator-set", "estimator_set", multiple=True, metavar="KEY=VALUE",
-              help="Estimator setting, repeatable (e.g. weights=model.pt).")
-@click.option("--slices", type=int, default=12, show_default=True, help="Number of slices n.")
-@click.option("--pitch", type=float, default=30.0, show_default=True, help="Slice pitch below the horizon (deg).")
-@click.option("--tau", type=float, default=0.0, show_default=True, help="Meaningful iff lg NFA < tau.")
-@click.option("--null", "null", type=click.Path(dir_okay=False), default=None,
-              help="Background-model JSON (from `slicecli calibrate`).")
+@estimator_options
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Folder for localize's files (locate-<estimator>.csv + sidecars) and the show figure.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (LOC.csv's columns) instead of the table.")

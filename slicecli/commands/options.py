@@ -49,3 +49,25 @@ def execution_options(f=None, *, workers=1, workers_help="Worker processes (loca
                                    "gpus_per_worker": gpus_per_worker}, **kw)
 
     return wrapper
+
+
+def estimator_options(f):
+    """The per-pair localization settings of ``localize`` and ``locate``: ``--estimator``,
+    ``--estimator-set``, ``--slices``, ``--pitch``, ``--tau``, ``--null`` (one definition, one
+    help text; the command receives them under these names)."""
+    import click
+
+    for opt in reversed([
+        click.option("--estimator", default="bev", show_default=True,
+                     help="bev | ccvpe | csv | oracle | slice-loc (the published model: --estimator-set weights=model.pt)."),
+        click.option("--estimator-set", "estimator_set", multiple=True, metavar="KEY=VALUE",
+                     help="Estimator setting, repeatable (e.g. range_m=25, path=POSES.csv, weights=model.pt)."),
+        click.option("--slices", type=int, default=12, show_default=True, help="Number of slices n."),
+        click.option("--pitch", type=float, default=30.0, show_default=True, help="Slice pitch below the horizon (deg)."),
+        click.option("--tau", type=float, default=0.0, show_default=True,
+                     help="Accept a result iff lg NFA < tau (0: 1-meaningful)."),
+        click.option("--null", "null", type=click.Path(dir_okay=False), default=None,
+                     help="Background-model JSON (from `slicecli calibrate`); default: reference constants."),
+    ]):
+        f = opt(f)
+    return f

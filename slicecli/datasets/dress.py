@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slicecli.datasets.types import TileFolderLayout
 from slicecli.errors import SlicecliError
 
 SPLIT_DIR = "split_slice_loc"
@@ -369,7 +370,7 @@ def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: flo
     return out
 
 
-class DressLayout:
+class DressLayout(TileFolderLayout):
     """The DReSS-D layout's geometry: every tile has its own ``tl_pos.txt`` corners (and so its
     own m/px), a reference id ``<flag>/satellite.jpg`` names its folder, and a query's truth lies
     in its own tile translated by the query's ``tile_shift`` (raw px)."""
@@ -386,15 +387,6 @@ class DressLayout:
     def geo(info, ref_id: str) -> TileGeo:
         """The geography of tile ``ref_id`` of the city of ``info`` (its ``tl_pos.txt``)."""
         return tile_geo(info.tile_dir / Path(ref_id).parent / "tl_pos.txt", info.tile_size)
-
-    def tile_path(self, info, ref_id: str) -> Path:
-        """The image of tile ``ref_id`` (``<flag>/satellite.jpg`` under ``sat_img``)."""
-        return info.tile_dir / ref_id
-
-    def pair_meters_per_pixel(self, info, query, ref_id: str):
-        """Metres per pixel of the pair ``(query, ref_id)``: the query's own tile's (the public
-        code's one value per city, here per query)."""
-        return query.meters_per_pixel
 
     def camera_pixel(self, info, query, ref_id: str, tile_path) -> tuple:
         """Camera pixel ``(x, y)`` (px) of ``query`` in tile ``ref_id`` (its own: the split's

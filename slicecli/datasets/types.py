@@ -156,3 +156,19 @@ def evaluated_tile(tile, tile_shift):
     """The tile as the estimator sees it for a query: shifted by the query's ``tile_shift`` (px;
     DReSS-D's evaluation protocol, :func:`shift_tile`), unchanged where it is zero (VIGOR)."""
     return shift_tile(tile, *tile_shift) if any(tile_shift or ()) else tile
+
+
+class TileFolderLayout:
+    """What the VIGOR and DReSS-D layouts share (a base of their layout objects): a tile's image
+    is ``ref_id`` under the city's tile folder (:attr:`CityInfo.tile_dir`; VIGOR
+    ``satellite/<name>.png``, DReSS-D ``sat_img/<flag>/satellite.jpg``), and a pair's metres per
+    pixel are its query's (VIGOR: the city's, one for all tiles; DReSS-D: the query's own tile's,
+    the public code's one value per city)."""
+
+    def tile_path(self, info: CityInfo, ref_id: str) -> Path:
+        """The image of tile ``ref_id``: ``ref_id`` under the city's tile folder."""
+        return info.tile_dir / ref_id
+
+    def pair_meters_per_pixel(self, info: CityInfo, query: Query, ref_id: str):
+        """Metres per pixel of the pair ``(query, ref_id)``: the query's (m/px)."""
+        return query.meters_per_pixel

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.datasets.types import CityInfo, Query, Split, TileRef, read_lines
+from slicecli.datasets.types import CityInfo, Query, Split, TileFolderLayout, TileRef, read_lines
 from slicecli.errors import SlicecliError
 from slicecli.geo import latlon_to_tile_pixel
 
@@ -326,7 +326,7 @@ def depth_scene_points(depth, pano_shape, rotation: float, slicing, camera_xy, m
     return scene
 
 
-class VigorLayout:
+class VigorLayout(TileFolderLayout):
     """The VIGOR layout's geometry: tiles named by their centre lat/lon, north-up, one m/px per
     city (:class:`CityInfo`), a tile's local frame around its centre (SPEC tile frame: x east,
     y south, centre ``S/2``)."""
@@ -338,14 +338,6 @@ class VigorLayout:
 
     def list_tiles(self, root, city):
         return list_tiles(root, city)
-
-    def tile_path(self, info: CityInfo, ref_id: str) -> Path:
-        """The image of tile ``ref_id``: ``satellite/<ref_id>`` of the city."""
-        return info.tile_dir / ref_id
-
-    def pair_meters_per_pixel(self, info: CityInfo, query: Query, ref_id: str):
-        """Metres per pixel of the pair ``(query, ref_id)``: None (the city's, one for all tiles)."""
-        return query.meters_per_pixel
 
     def camera_pixel(self, info: CityInfo, query: Query, ref_id: str, tile_path) -> tuple:
         """Camera pixel ``(x, y)`` (px) of ``query`` in tile ``ref_id``: the split file's offsets

@@ -22,3 +22,19 @@ def test_tile_centres_both_layouts(tmp_path):
     assert lon.tolist() == pytest.approx([-3.0 + 50.5 * 0.0002, 10.0 + 50.5 * 0.0001, -3.0 + 50.5 * 0.0002], abs=1e-12)
     assert lat.tolist() == pytest.approx([-20.0 - 50.5 * 0.0002, 50.0 - 50.5 * 0.0001, -20.0 - 50.5 * 0.0002],
                                          abs=1e-12)
+
+
+def test_vigor_and_dress_d_tiles_and_pair_scale_are_the_shared_rule(tmp_path):
+    """Both folder layouts find a tile as ``ref_id`` under the city's tile folder (VIGOR
+    ``satellite/``, DReSS-D ``sat_img/``) and give a pair its query's metres per pixel."""
+    from types import SimpleNamespace
+
+    from slicecli.datasets import get_layout
+    from slicecli.datasets.types import CityInfo
+
+    for name, folder, ref in (("vigor", "satellite", "satellite_1.0_2.0.png"),
+                              ("dress-d", "sat_img", "f7/satellite.jpg")):
+        info = CityInfo(tmp_path, "C", 64, 0.5, "test", True, None, 1.0, layout=name)
+        lay = get_layout(name)
+        assert lay.tile_path(info, ref) == tmp_path / "C" / folder / ref, name
+        assert lay.pair_meters_per_pixel(info, SimpleNamespace(meters_per_pixel=0.37), ref) == 0.37, name

@@ -58,7 +58,7 @@ def _ordered(df, key, ascending):
                           na_position="last")
 
 
-def choose(loc, tau: float, cap: int, picks=None):
+def choose(loc, tau: float, cap: int, picks=None, nfa=None):
     """(cards, totals): the gallery's cards, a DataFrame with columns ``category``, ``query_id``,
     ``ref_id``, ``rank``, ``lg_nfa``, ``loc_err_m`` (m), ``right``, ``accepted`` (bool: lg NFA < tau,
     or on a posterior pick its ``rerank_accepted``) and, for the re-ranking categories, ``from_ref``, ``from_rank``,
@@ -67,7 +67,8 @@ def choose(loc, tau: float, cap: int, picks=None):
     table (``query_id``, ``ref_id``, ``rank``, ``lg_nfa``, ``loc_err_m``, ``right``); ``cap``:
     cards per category (>= 0). ``picks``: the re-ranked choice per query (``query_id``,
     ``ref_id``, ``rerank_accepted``: LOC.rerank.csv of a posterior rule, :attr:`ReportData.rerank`) for the re-ranking
-    categories; None: the ``nfa`` rule's (:func:`slicecli.rerank.select`), as the rerank@K row."""
+    categories; None: the ``nfa`` rule's (:func:`slicecli.rerank.select`), as the rerank@K row
+    (``nfa``: that selection when already computed, :meth:`ReportData.nfa_selection`)."""
     import pandas as pd
 
     from slicecli.rerank import select
@@ -85,6 +86,8 @@ def choose(loc, tau: float, cap: int, picks=None):
         sel = picks[key + ["rerank_accepted"]].merge(loc.drop_duplicates(key).drop(columns="accepted"), on=key,
                                                      how="inner")
         sel["accepted"] = flags(sel.pop("rerank_accepted"))  # the posterior rule's verdict, not lg NFA < tau
+    elif nfa is not None:
+        sel = nfa.assign(accepted=nfa["lg_nfa"].to_numpy(float) < tau)
     else:
         sel = select(loc, topk=None, rerank=True, tau=tau) if len(loc) else loc
     first = loc[top].drop_duplicates("query_id").set_index("query_id")  # one rank-1 row per query

@@ -153,7 +153,8 @@ def write_html(conf, inputs, d, files: dict, notes, hdir) -> dict:
         elif name.endswith(".png"):
             (hdir / "plots" / name).write_bytes(data)
             plots.append(name)
-    cards, totals = choose(d.loc, conf.tau, conf.gallery_max, picks=d.rerank)
+    cards, totals = choose(d.loc, conf.tau, conf.gallery_max, picks=d.rerank,
+                           nfa=d.nfa_selection(conf.tau) if d.rerank is None else None)
     pairs = show_pairs(inputs.loc, cards) if len(cards) else {}
     jobs = {}
     for (q, r), (_, sp) in pairs.items():

@@ -5,7 +5,7 @@ into one :class:`ReportData`."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from slicecli.errors import SlicecliError
@@ -34,6 +34,16 @@ class ReportData:
     meta: dict
     notes: list
     rerank: object = None
+    picked: dict = field(default_factory=dict, repr=False)  # tau -> nfa_selection(tau)
+
+    def nfa_selection(self, tau: float):
+        """The ``nfa`` rule's pick per query (:func:`slicecli.rerank.select` over ``loc``: the
+        ``Slice-Loc rerank@K`` row's and the gallery's re-ranking), computed once per ``tau``."""
+        if tau not in self.picked:
+            from slicecli.rerank import select
+
+            self.picked[tau] = select(self.loc, topk=None, rerank=True, tau=tau) if len(self.loc) else self.loc
+        return self.picked[tau]
 
 
 def load_inputs(inputs: ReportInputs) -> ReportData:

@@ -176,7 +176,15 @@ def precision_curve(score, correct, n_queries: int, higher_is_better: bool):
     return 100.0 * cnt / n_queries, 100.0 * hits / cnt
 
 
-def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, higher_is_better=None) -> dict:
+def candidate_pairs(loc):
+    """The candidate table's pairs, once each: ``query_id``, ``ref_id``, ``right``, ``loc_err_m``
+    (the look-up :func:`selection_metrics` makes; computed once for a report's rows)."""
+    key = ["query_id", "ref_id"]
+    return loc[key + ["right", "loc_err_m"]].drop_duplicates(key)
+
+
+def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, higher_is_better=None,
+                      pairs=None) -> dict:
     """The metrics of one validation.csv row of a per-query selection (the interface for
     re-rankers' rows): :func:`confusion` over the selected queries plus :func:`query_rates` over
     all ``query_ids``, and with ``score`` a ``"_curve"`` entry for the precision/share plot.
@@ -189,7 +197,8 @@ def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, hig
     denominator). ``accepted`` (N,) bool, aligned with ``sel``'s rows. ``err_m`` (N,) m:
     overrides ``loc_err_m`` for avg_m and LS (e.g. a tile-centre distance). ``score``: a column of
     ``sel`` whose thresholds the plot sweeps (``lg_nfa``: lower is more confident; ``posterior``:
-    higher is; any other name needs ``higher_is_better``).
+    higher is; any other name needs ``higher_is_better``). ``pairs``: :func:`candidate_pairs` of
+    ``loc`` when already computed (several rows of one report).
 
     Returns {TP, FP, TN, FN, PoTN, RoTN, F1, Acc, R@1, avg_m, SR@1, LS@10m, LS@5m} and, with
     ``score``, ``"_curve"``: {"score": name, "share", "precision": :func:`precision_curve`'s
@@ -197,7 +206,7 @@ def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, hig
     import pandas as pd
 
     key = ["query_id", "ref_id"]
-    cand = loc[key + ["right", "loc_err_m"]].drop_duplicates(key)
+    cand = candidate_pairs(loc) if pairs is None else pairs
     m = pd.DataFrame({"query_id": sel["query_id"].to_numpy(), "ref_id": sel["ref_id"].to_numpy()}).merge(
         cand, on=key, how="left")
     if m["right"].isna().any():

@@ -14,7 +14,8 @@ from slicecli.errors import SlicecliError
 from slicecli.report.conf import ReportConf, ReportInputs
 from slicecli.datasets import tile_centres
 from slicecli.report.inputs import LOC_USED, ReportData
-from slicecli.report.metrics import accuracy_row, confusion, most_confident, oracle_rows, selection_metrics
+from slicecli.report.metrics import (accuracy_row, candidate_pairs, confusion, most_confident, oracle_rows,
+                                     selection_metrics)
 from slicecli.report.tables import flags, pair_keys, read_table, sidecar
 
 
@@ -62,6 +63,7 @@ def validation(conf: ReportConf, d: ReportData):
 
     notes = []
     loc = d.loc
+    pairs = candidate_pairs(loc)  # once for every row's look-up of its pairs
     allq = d.retq["query_id"].to_numpy()
     gt = d.gt.set_index("query_id")
     top = loc[loc["rank"] == 1].copy()
@@ -73,7 +75,7 @@ def validation(conf: ReportConf, d: ReportData):
     sl_acc = top["lg_nfa"].to_numpy() < conf.tau
 
     def row(method, sel, accepted, **kw):
-        return {"method": method, **selection_metrics(sel, loc, allq, accepted, **kw)}
+        return {"method": method, **selection_metrics(sel, loc, allq, accepted, pairs=pairs, **kw)}
 
     rows = [row("Retrieval", top, np.ones(len(top), bool), err_m=tile_err)]
     gps = _gps(conf, d)
@@ -90,7 +92,7 @@ def validation(conf: ReportConf, d: ReportData):
         rows.append(row("GPS+Slice-Loc", top, sl_acc & g_ok))
     K = int(loc["rank"].max())
     if K > 1:
-        sel = select(loc, topk=None, rerank=True, tau=conf.tau)
+        sel = d.nfa_selection(conf.tau)
         rows.append(row(f"Slice-Loc rerank@{K}", sel, sel["lg_nfa"].to_numpy() < conf.tau))
         if gps is not None:
             if per is None:

@@ -178,3 +178,25 @@ def test_posterior_cards_show_the_posterior_rule_s_verdict():
     assert verdict[("rerank_right_to_wrong", "q5", "G")] == (False, False), "posterior-rejected pick shown accepted"
     assert verdict[("largest_error", "q5", "F")] == (True, True), "a rank-1 card's verdict is lg NFA < tau"
     assert verdict[("false_negative", "q4", "D")] == (False, False), "a rank-1 card's verdict is lg NFA < tau"
+
+
+def test_the_nfa_selection_is_made_once_per_report(tmp_path, monkeypatch):
+    """The Slice-Loc rerank@K row and the gallery's re-ranking cards are one selection (the nfa
+    rule over every candidate): the report computes it once and both use it (at VIGOR scale each
+    select() sorts every candidate). Fails if validation or the gallery selects on its own."""
+    import slicecli.rerank as rr
+
+    calls = []
+    real = rr.select
+
+    def counting(df, **kw):
+        calls.append(len(df))
+        return real(df, **kw)
+
+    monkeypatch.setattr(rr, "select", counting)
+    inp = make_inputs(tmp_path / "in")
+    main(ReportConf(html=True, execution=ExecConf()), inp, tmp_path / "rep")
+    n = sum(1 for _ in open(inp.loc)) - 1
+    assert calls.count(n) == 1, f"select over all {n} candidates ran {calls.count(n)} times"
+    page = (tmp_path / "rep" / "html" / "index.html").read_text()
+    assert 'data-category="rerank_wrong_to_right"' in page, "the gallery lost its re-ranking cards"

@@ -95,6 +95,11 @@ def test_selection_metrics_row_interface():
     acc = sel["posterior"].to_numpy() >= 0.5
     m = selection_metrics(sel, loc, QUERIES, acc, score="posterior")
     assert (m["TP"], m["FP"], m["TN"], m["FN"]) == (2, 1, 1, 0)
+    from slicecli.report.metrics import candidate_pairs
+
+    mp = selection_metrics(sel, loc, QUERIES, acc, score="posterior", pairs=candidate_pairs(loc))
+    assert {k: v for k, v in mp.items() if k != "_curve"} == {k: v for k, v in m.items() if k != "_curve"}, \
+        "the pairs computed once must give the row's own look-up"
     assert m["avg_m"] == pytest.approx(4.5 / 3, rel=1e-15)
     assert (m["SR@1"], m["LS@10m"], m["LS@5m"]) == (40.0, 60.0, 60.0), "right/err must come from loc's pairs"
     c = m["_curve"]

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from slicecli.datasets.table import (QUERIES, QUERY_COLUMNS, TILE_COLUMNS, TILES, Locator, Row, Tiles, parse_query,
                                      parse_tile, read_settings, read_table, tile_size_of)
+from slicecli.datasets.types import SplitFileMissing
 from slicecli.errors import SlicecliError
 
 #: The split files convert reads, in order (a query's first appearance gives its row), and the
@@ -234,10 +235,8 @@ def _city_tables(src: Path, city: str, layout: str, dest: Path):
     for split, name in CONVERT_SPLITS:
         try:
             sp = lay.read_split(src, city, split, check_images=False)
-        except SlicecliError as exc:
-            if "not found" in exc.message:  # a tree without that split file
-                continue
-            raise
+        except SplitFileMissing:  # a tree without that split (a missing panorama or tile is an error)
+            continue
         info = info or sp.info
         for q in sp.queries:
             if q.query_id in rows:

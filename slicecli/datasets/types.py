@@ -125,13 +125,19 @@ class Split:
         return self.info.meters_per_pixel
 
 
+class SplitFileMissing(SlicecliError):
+    """A split file that does not exist (a tree may lack a split: ``dataset convert`` skips it,
+    by this type, not by the message's words)."""
+
+
 def read_lines(path: Path) -> list:
     """The lines of a split or list file (UTF-8, optional BOM; CRLF, LF and a missing final
-    newline alike); a missing file, a folder or non-UTF-8 bytes raise one-line errors."""
+    newline alike); a missing file (:class:`SplitFileMissing`), a folder or non-UTF-8 bytes raise
+    one-line errors."""
     try:
         data = path.read_bytes()
     except FileNotFoundError:
-        raise SlicecliError("split file not found", path=path) from None
+        raise SplitFileMissing("split file not found", path=path) from None
     except IsADirectoryError:
         raise SlicecliError("split file is a directory", path=path) from None
     try:

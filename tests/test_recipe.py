@@ -120,11 +120,39 @@ def test_the_whole_recipe_is_checked_before_the_first_stage(tmp_path, capsys, se
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys):
+def stub_stages(monkeypatch) -> list:
+    """Replace the stages' work (retrieve, localize, random pairs, report) by stubs that write
+    their output file: for tests of stage names and records. Returns the list of stages run."""
+    import slicecli.localize.pairs as lp
+    import slicecli.localize.stage as li
+    import slicecli.report as rep
+    import slicecli.retrieval as retrieval
+
+    calls = []
+
+    def fake(kind, arg):
+        def run(*args, **kw):
+            out = Path(args[arg])
+            out = out / "report.md" if kind == "report" else out
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(kind + "\n")
+            calls.append(kind)
+        return run
+
+    monkeypatch.setattr(retrieval, "main", fake("retrieve", 4))
+    monkeypatch.setattr(li, "run", fake("localize", 4))
+    monkeypatch.setattr(lp, "main", fake("pairs", 3))
+    monkeypatch.setattr(rep, "main", fake("report", 2))
+    return calls
+
+
+def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys, monkeypatch):
     """The same recipe into two folders names every stage alike (the random-references stage's
-    pairs file lives inside the folder), and a moved study folder still skips finished stages."""
+    pairs file lives inside the folder), and a moved study folder still skips finished stages.
+    The stages' work is stubbed (stub_stages): names and records are under test."""
     import shutil
 
+    calls = stub_stages(monkeypatch)
     fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
             "--no-print-report"]
     names = []
@@ -133,9 +161,11 @@ def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys):
         assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)[0] == 0
         names.append(sorted(p.name for p in out.iterdir()))
     assert names[0] == names[1] and any("-random-s0-" in n for n in names[0])
+    assert sorted(set(calls)) == ["localize", "pairs", "report", "retrieve"], "every stage ran in each folder"
     shutil.move(str(tmp_path / "a"), str(tmp_path / "moved"))
+    n = len(calls)
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "moved", *fast)
-    assert code == 0 and "run " not in err.replace("skip", "")
+    assert code == 0 and "run " not in err.replace("skip", "") and len(calls) == n
 
 
 def _lock_holder(lock, what):
@@ -152,7 +182,9 @@ def _lock_holder(lock, what):
     return holder
 
 
-def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp_path, capsys):
+def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp_path, capsys, monkeypatch):
+    """The run lock (the stages' work stubbed, stub_stages: the lock is under test, not the chain)."""
+    calls = stub_stages(monkeypatch)
     out = tmp_path / "study"
     out.mkdir()
     lock = out / ".slicecli-run.lock"
@@ -162,7 +194,7 @@ def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp
         code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
         lines = err.strip().splitlines()
         assert code != 0 and len(lines) == 1 and f"pid {holder.pid}" in lines[0] and ".slicecli-run.lock" in lines[0]
-        assert sorted(p.name for p in out.iterdir()) == [".slicecli-run.lock"]  # nothing ran
+        assert sorted(p.name for p in out.iterdir()) == [".slicecli-run.lock"] and calls == []  # nothing ran
     finally:
         holder.kill()
         holder.wait()
@@ -170,6 +202,7 @@ def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp
     assert lock.exists()
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
     assert code == 0, err
+    assert "report" in calls, "the run after the stale lock went through every stage"
     assert not lock.exists()  # released at the end
 
 
@@ -187,9 +220,12 @@ def test_localize_resume_refuses_while_another_localize_writes(tmp_path, capsys)
         holder.wait()
 
 
+@pytest.mark.slow
 def test_a_model_replaced_under_the_same_name_is_a_new_stage(tmp_path, capsys):
     """Stage names and records hold the digest of the files a stage reads (here the null model):
-    replacing the file in place reruns the stage instead of skipping it with stale results."""
+    replacing the file in place reruns the stage instead of skipping it with stale results.
+    Slow: test_every_file_a_stage_reads_is_in_its_name[localize.null] checks the same with the
+    stages' work stubbed (in a fraction of the time); this one runs the real chain."""
     null = tmp_path / "null.json"
     null.write_text((Path(__file__).resolve().parents[1] / "slicecli" / "data" / "null_default.json").read_text())
     fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
@@ -236,25 +272,9 @@ def test_every_file_a_stage_reads_is_in_its_name(tmp_path, monkeypatch, section,
     """A file replaced in place under the same name (same size, other bytes) renames the stage
     that reads it (and the stages fed by it), never the others; unchanged, every stage is
     skipped. The stages' work is stubbed (each writes its output): the names are under test."""
-    import slicecli.localize.stage as li
-    import slicecli.report as rep
-    import slicecli.retrieval as retrieval
     from slicecli.recipe import Runner
 
-    calls = []
-
-    def fake(kind):
-        def run(*args, **kw):
-            out = Path(args[2] if kind == "report" else args[4])
-            out = out / "report.md" if kind == "report" else out
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(kind + "\n")
-            calls.append(kind)
-        return run
-
-    monkeypatch.setattr(retrieval, "main", fake("retrieve"))
-    monkeypatch.setattr(li, "run", fake("localize"))
-    monkeypatch.setattr(rep, "main", fake("report"))
+    calls = stub_stages(monkeypatch)
     monkeypatch.setattr(Runner, "check", lambda self: None)
     target = tmp_path / "inputs" / (key + ("" if folder else ".bin"))
     if folder:

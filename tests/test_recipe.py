@@ -68,7 +68,8 @@ def test_a_run_without_single_shot_still_reports(tmp_path, capsys):
     # estimators without a single-shot pose (csv, ccvpe) write a header-only .single.csv
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s",
                            "--set", 'localize.estimator="oracle"', "--set", "localize.single_shot=false",
-                           "--set", "localize.topk=1", "--set", "retrieve.topk=1", "--no-print-report")
+                           "--set", "localize.topk=1", "--set", "retrieve.topk=1", "--set", "random.enabled=false",
+                           "--no-print-report")
     assert code == 0, err
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
     assert "Slice-Loc," in acc and "single-shot," not in acc

@@ -172,7 +172,9 @@ def test_a_killed_driver_resumes_on_ray(local_run, tmp_path):
 def test_a_recipe_s_execution_table_runs_its_stages_on_ray(ray_session, tmp_path, capsys):
     from _helpers import run_cli
 
-    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+    # top-1: the recipe's [execution] plumbing is under test (test_ray_rows_equal_local_rows and
+    # test_retrieve_on_ray_ranks_as_local compare the stages' rows on more pairs)
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=1", "--set", "retrieve.topk=1",
             "--set", "random.enabled=false", "--no-print-report"]
     recipe = REPO / "recipes" / "sample.toml"
     assert run_cli(capsys, "run", recipe, "--out", tmp_path / "local", *fast)[0] == 0

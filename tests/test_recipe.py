@@ -84,9 +84,11 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
     models = [RECIPES / r["retrieve"]["weights"], RECIPES / est["weights"], RECIPES / est["single_weights"]]
     assert all(p.exists() for p in models), models
     quoted = [f'"{p.resolve()}"' for p in models]
+    # top-1 and no random references: the models' path through the chain is under test, not more pairs
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", "--no-print-report",
                            "--set", 'retrieve.encoder="learned"', "--set", f"retrieve.weights={quoted[0]}",
-                           "--set", "retrieve.topk=2", "--set", "localize.topk=2", "--set", 'localize.estimator="ccvpe"',
+                           "--set", "retrieve.topk=1", "--set", "localize.topk=1", "--set", "random.enabled=false",
+                           "--set", 'localize.estimator="ccvpe"',
                            "--set", f"localize.estimator_conf={{weights={quoted[1]}, single_weights={quoted[2]}, threads=1}}")
     assert code == 0, err
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()

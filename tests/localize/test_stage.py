@@ -294,6 +294,8 @@ def test_outputs_written_in_chunks_from_the_journal_equal_one_chunk(tmp_path, ca
     ret = tmp_path / "ret.csv"
     assert run_cli(capsys, "retrieve", "--root", city_copy, "--city", CITY, "--encoder", "polar", "--topk", 3,
                    "--out", ret)[0] == 0
+    import shutil
+
     outs = {}
     real = L.read_records
     for chunk in (10 ** 6, 7):
@@ -301,8 +303,14 @@ def test_outputs_written_in_chunks_from_the_journal_equal_one_chunk(tmp_path, ca
         seen = []
         monkeypatch.setattr(L, "read_records", lambda fh, index, keys: seen.append(len(keys)) or real(fh, index, keys))  # noqa: B023
         out = tmp_path / f"c{chunk}" / "loc.csv"
+        resume = []
+        if outs:  # the first run's journal, resumed: every pair is done, only the outputs are written
+            out.parent.mkdir()
+            shutil.copy(output_paths(outs[10 ** 6])["journal"], output_paths(out)["journal"])
+            resume = ["--resume"]
         code, _, err = run_cli(capsys, "localize", "--root", city_copy, "--city", CITY, "--estimator", "oracle",
-                               "--retrieval", ret, "--topk", 3, "--rerank", "--filter", "--out", out, "--no-progress")
+                               "--retrieval", ret, "--topk", 3, "--rerank", "--filter", "--out", out, "--no-progress",
+                               *resume)
         assert code == 0, err
         assert max(seen) == min(chunk, 36) and sum(seen) == 2 * 36  # outputs, then the re-ranked picks
         outs[chunk] = out

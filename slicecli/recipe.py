@@ -158,8 +158,8 @@ class Runner:
         stage names and records then depend on settings and inputs, not on where the study
         lives, so two folders of one recipe name their stages alike and can be compared, merged
         or moved."""
-        if isinstance(obj, dict):
-            return {k: self._portable(v) for k, v in obj.items()}
+        if isinstance(obj, dict):  # keys too: file_digests' are the files' paths
+            return {self._portable(k): self._portable(v) for k, v in obj.items()}
         if isinstance(obj, (list, tuple)):
             return [self._portable(v) for v in obj]
         if isinstance(obj, Path) or (isinstance(obj, str) and obj.startswith(("/", "."))):

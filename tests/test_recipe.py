@@ -124,8 +124,10 @@ def test_the_whole_recipe_is_checked_before_the_first_stage(tmp_path, capsys, se
 
 
 def stub_stages(monkeypatch) -> list:
-    """Replace the stages' work (retrieve, localize, random pairs, report) by stubs that write
-    their output file: for tests of stage names and records. Returns the list of stages run."""
+    """Replace the stages' work (retrieve, localize, random pairs, the re-ranker's calibration,
+    report) by stubs that write their output file: for tests of stage names and records. Returns
+    the list of stages run."""
+    import slicecli.calibrate as cal
     import slicecli.localize.pairs as lp
     import slicecli.localize.stage as li
     import slicecli.report as rep
@@ -146,6 +148,7 @@ def stub_stages(monkeypatch) -> list:
     monkeypatch.setattr(li, "run", fake("localize", 4))
     monkeypatch.setattr(lp, "main", fake("pairs", 3))
     monkeypatch.setattr(rep, "main", fake("report", 2))
+    monkeypatch.setattr(cal, "rerank_main", fake("calibrate", 1))
     return calls
 
 
@@ -169,6 +172,27 @@ def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys, monkey
     n = len(calls)
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "moved", *fast)
     assert code == 0 and "run " not in err.replace("skip", "") and len(calls) == n
+
+
+def test_rerank_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys, monkeypatch):
+    """With [rerank] the calibration's fit reads files of the study folder (its localization and
+    retrieval) and the study's localization reads the fitted model: their file digests are keyed
+    by path, and those paths must be written relative to the folder like every other setting, or
+    the re-ranker and every stage after it are named by where the study lives (and a moved study
+    recomputes them). Stubbed stages (stub_stages), the whole-recipe check skipped (a real
+    [rerank] needs a [synth] city for its calibration)."""
+    from slicecli.recipe import Runner
+
+    calls = stub_stages(monkeypatch)
+    monkeypatch.setattr(Runner, "check", lambda self: None)
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+            "--set", "random.enabled=false", "--set", "rerank.seed=7", "--no-print-report"]
+    names = []
+    for d in ("a", "nested/b"):
+        assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / d, *fast)[0] == 0
+        names.append(sorted(p.name for p in (tmp_path / d).iterdir()))
+    assert "calibrate" in calls and any(n.startswith("rerank-") for n in names[0])
+    assert names[0] == names[1], "a [rerank] study's stage names depend on its folder"
 
 
 def _lock_holder(lock, what):

@@ -68,7 +68,8 @@ def test_a_run_without_single_shot_still_reports(tmp_path, capsys):
     # estimators without a single-shot pose (csv, ccvpe) write a header-only .single.csv
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s",
                            "--set", 'localize.estimator="oracle"', "--set", "localize.single_shot=false",
-                           "--set", "localize.topk=1", "--set", "retrieve.topk=1", "--no-print-report")
+                           "--set", "localize.topk=1", "--set", "retrieve.topk=1", "--set", "random.enabled=false",
+                           "--no-print-report")
     assert code == 0, err
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
     assert "Slice-Loc," in acc and "single-shot," not in acc
@@ -83,9 +84,11 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
     models = [RECIPES / r["retrieve"]["weights"], RECIPES / est["weights"], RECIPES / est["single_weights"]]
     assert all(p.exists() for p in models), models
     quoted = [f'"{p.resolve()}"' for p in models]
+    # top-1 and no random references: the models' path through the chain is under test, not more pairs
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", "--no-print-report",
                            "--set", 'retrieve.encoder="learned"', "--set", f"retrieve.weights={quoted[0]}",
-                           "--set", "retrieve.topk=2", "--set", "localize.topk=2", "--set", 'localize.estimator="ccvpe"',
+                           "--set", "retrieve.topk=1", "--set", "localize.topk=1", "--set", "random.enabled=false",
+                           "--set", 'localize.estimator="ccvpe"',
                            "--set", f"localize.estimator_conf={{weights={quoted[1]}, single_weights={quoted[2]}, threads=1}}")
     assert code == 0, err
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
@@ -120,11 +123,42 @@ def test_the_whole_recipe_is_checked_before_the_first_stage(tmp_path, capsys, se
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys):
+def stub_stages(monkeypatch) -> list:
+    """Replace the stages' work (retrieve, localize, random pairs, the re-ranker's calibration,
+    report) by stubs that write their output file: for tests of stage names and records. Returns
+    the list of stages run."""
+    import slicecli.calibrate as cal
+    import slicecli.localize.pairs as lp
+    import slicecli.localize.stage as li
+    import slicecli.report as rep
+    import slicecli.retrieval as retrieval
+
+    calls = []
+
+    def fake(kind, arg):
+        def run(*args, **kw):
+            out = Path(args[arg])
+            out = out / "report.md" if kind == "report" else out
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(kind + "\n")
+            calls.append(kind)
+        return run
+
+    monkeypatch.setattr(retrieval, "main", fake("retrieve", 4))
+    monkeypatch.setattr(li, "run", fake("localize", 4))
+    monkeypatch.setattr(lp, "main", fake("pairs", 3))
+    monkeypatch.setattr(rep, "main", fake("report", 2))
+    monkeypatch.setattr(cal, "rerank_main", fake("calibrate", 1))
+    return calls
+
+
+def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys, monkeypatch):
     """The same recipe into two folders names every stage alike (the random-references stage's
-    pairs file lives inside the folder), and a moved study folder still skips finished stages."""
+    pairs file lives inside the folder), and a moved study folder still skips finished stages.
+    The stages' work is stubbed (stub_stages): names and records are under test."""
     import shutil
 
+    calls = stub_stages(monkeypatch)
     fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
             "--no-print-report"]
     names = []
@@ -133,9 +167,32 @@ def test_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys):
         assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)[0] == 0
         names.append(sorted(p.name for p in out.iterdir()))
     assert names[0] == names[1] and any("-random-s0-" in n for n in names[0])
+    assert sorted(set(calls)) == ["localize", "pairs", "report", "retrieve"], "every stage ran in each folder"
     shutil.move(str(tmp_path / "a"), str(tmp_path / "moved"))
+    n = len(calls)
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "moved", *fast)
-    assert code == 0 and "run " not in err.replace("skip", "")
+    assert code == 0 and "run " not in err.replace("skip", "") and len(calls) == n
+
+
+def test_rerank_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys, monkeypatch):
+    """With [rerank] the calibration's fit reads files of the study folder (its localization and
+    retrieval) and the study's localization reads the fitted model: their file digests are keyed
+    by path, and those paths must be written relative to the folder like every other setting, or
+    the re-ranker and every stage after it are named by where the study lives (and a moved study
+    recomputes them). Stubbed stages (stub_stages), the whole-recipe check skipped (a real
+    [rerank] needs a [synth] city for its calibration)."""
+    from slicecli.recipe import Runner
+
+    calls = stub_stages(monkeypatch)
+    monkeypatch.setattr(Runner, "check", lambda self: None)
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+            "--set", "random.enabled=false", "--set", "rerank.seed=7", "--no-print-report"]
+    names = []
+    for d in ("a", "nested/b"):
+        assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / d, *fast)[0] == 0
+        names.append(sorted(p.name for p in (tmp_path / d).iterdir()))
+    assert "calibrate" in calls and any(n.startswith("rerank-") for n in names[0])
+    assert names[0] == names[1], "a [rerank] study's stage names depend on its folder"
 
 
 def _lock_holder(lock, what):
@@ -152,7 +209,9 @@ def _lock_holder(lock, what):
     return holder
 
 
-def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp_path, capsys):
+def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp_path, capsys, monkeypatch):
+    """The run lock (the stages' work stubbed, stub_stages: the lock is under test, not the chain)."""
+    calls = stub_stages(monkeypatch)
     out = tmp_path / "study"
     out.mkdir()
     lock = out / ".slicecli-run.lock"
@@ -162,7 +221,7 @@ def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp
         code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
         lines = err.strip().splitlines()
         assert code != 0 and len(lines) == 1 and f"pid {holder.pid}" in lines[0] and ".slicecli-run.lock" in lines[0]
-        assert sorted(p.name for p in out.iterdir()) == [".slicecli-run.lock"]  # nothing ran
+        assert sorted(p.name for p in out.iterdir()) == [".slicecli-run.lock"] and calls == []  # nothing ran
     finally:
         holder.kill()
         holder.wait()
@@ -170,6 +229,7 @@ def test_two_runs_on_one_output_the_second_refuses_and_a_stale_lock_is_taken(tmp
     assert lock.exists()
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", out, *fast)
     assert code == 0, err
+    assert "report" in calls, "the run after the stale lock went through every stage"
     assert not lock.exists()  # released at the end
 
 
@@ -187,9 +247,12 @@ def test_localize_resume_refuses_while_another_localize_writes(tmp_path, capsys)
         holder.wait()
 
 
+@pytest.mark.slow
 def test_a_model_replaced_under_the_same_name_is_a_new_stage(tmp_path, capsys):
     """Stage names and records hold the digest of the files a stage reads (here the null model):
-    replacing the file in place reruns the stage instead of skipping it with stale results."""
+    replacing the file in place reruns the stage instead of skipping it with stale results.
+    Slow: test_every_file_a_stage_reads_is_in_its_name[localize.null] checks the same with the
+    stages' work stubbed (in a fraction of the time); this one runs the real chain."""
     null = tmp_path / "null.json"
     null.write_text((Path(__file__).resolve().parents[1] / "slicecli" / "data" / "null_default.json").read_text())
     fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
@@ -236,25 +299,9 @@ def test_every_file_a_stage_reads_is_in_its_name(tmp_path, monkeypatch, section,
     """A file replaced in place under the same name (same size, other bytes) renames the stage
     that reads it (and the stages fed by it), never the others; unchanged, every stage is
     skipped. The stages' work is stubbed (each writes its output): the names are under test."""
-    import slicecli.localize.stage as li
-    import slicecli.report as rep
-    import slicecli.retrieval as retrieval
     from slicecli.recipe import Runner
 
-    calls = []
-
-    def fake(kind):
-        def run(*args, **kw):
-            out = Path(args[2] if kind == "report" else args[4])
-            out = out / "report.md" if kind == "report" else out
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(kind + "\n")
-            calls.append(kind)
-        return run
-
-    monkeypatch.setattr(retrieval, "main", fake("retrieve"))
-    monkeypatch.setattr(li, "run", fake("localize"))
-    monkeypatch.setattr(rep, "main", fake("report"))
+    calls = stub_stages(monkeypatch)
     monkeypatch.setattr(Runner, "check", lambda self: None)
     target = tmp_path / "inputs" / (key + ("" if folder else ".bin"))
     if folder:

@@ -71,15 +71,17 @@ def training_progress(progress, console):
                     TimeElapsedColumn(), TimeRemainingColumn(), console=con, transient=False), con
 
 
-def end_epoch(out, model, optimizer, config_d, metrics, history, line, printer):
+def end_epoch(out, model, optimizer, config_d, metrics, history, line, printer, extra=None):
     """What every trainer does after an epoch: append ``metrics`` to ``history``, write the
-    checkpoint atomically, print ``line`` (+ time and path) on ``printer`` (the bar's console,
-    so it appears above the bar). Returns the metrics with the history, as stored."""
+    checkpoint atomically (with ``extra``'s entries, e.g. the grad scaler's state), print
+    ``line`` (+ time and path) on ``printer`` (the bar's console, so it appears above the bar).
+    Returns the metrics with the history, as stored."""
     from slicecli.learned.checkpoint import save_checkpoint
 
     history.append(metrics)
     metrics = {**metrics, "history": history}
-    save_checkpoint(out, model, config=config_d, epoch=metrics["epoch"], optimizer=optimizer, metrics=metrics)
+    save_checkpoint(out, model, config=config_d, epoch=metrics["epoch"], optimizer=optimizer, metrics=metrics,
+                    extra=extra)
     printer.print(f"{line} ({metrics['seconds']:.0f} s) -> {out}")
     return metrics
 
@@ -131,6 +133,18 @@ class Stepper:
 
     def autocast(self):
         return autocast(self.device, self.amp)
+
+    def state_dict(self) -> dict:
+        """What a checkpoint keeps of the stepper: the fp16 grad scaler's scale and growth
+        tracker (``{}`` without a scaler), so a resumed run does not restart the scale at 2**16
+        and skip steps finding it again."""
+        return {"scaler": self.scaler.state_dict()} if self.scaler is not None else {}
+
+    def load_state_dict(self, state: dict | None):
+        """Restore :meth:`state_dict`'s output; a checkpoint without scaler state (fp32/bf16 runs,
+        older files) leaves a fresh scaler."""
+        if self.scaler is not None and (state or {}).get("scaler"):
+            self.scaler.load_state_dict(state["scaler"])
 
     def update(self, model, optimizer, loss):
         """Backward of ``loss`` (this rank's share of the global batch's loss, see
@@ -380,6 +394,7 @@ def _train(family, root, cities, split, val_split, out, *, ckpt, start_epoch, th
         load_state_dict_strict(model, extract_state_dict(ckpt, out), out, family.what)
         if ckpt.get("optimizer"):
             optimizer.load_state_dict(ckpt["optimizer"])
+            family.stepper.load_state_dict(ckpt.get("stepper"))
         else:  # a stripped checkpoint (strip_checkpoint): weights only
             (console or training_progress(False, None)[1]).print(f"{out}: no optimizer state, resuming with a fresh optimizer")
         history = list((ckpt.get("metrics") or {}).get("history", []))
@@ -426,7 +441,9 @@ def _train(family, root, cities, split, val_split, out, *, ckpt, start_epoch, th
             val_m = family.evaluate(model, vset, device, epoch) if main else {}
             m, line = family.epoch_metrics(model, epoch, train_m, val_m, time.perf_counter() - t0, len(done))
             if main:
-                metrics = end_epoch(out, model, optimizer, config_d, m, history, line, bar.console if bar else con)
+                stepper_state = family.stepper.state_dict()  # {} unless fp16: checkpoints stay as they were
+                metrics = end_epoch(out, model, optimizer, config_d, m, history, line, bar.console if bar else con,
+                                    extra={"stepper": stepper_state} if stepper_state else None)
                 saved = epoch
             else:
                 metrics = m

@@ -46,3 +46,36 @@ def test_worker_processes_prepare_the_same_steps(tmp_path):
     assert sa == [2, 1] and sb == []  # the panoramas per step: prepared here, then in the workers
     assert all(torch.equal(a["state_dict"][k], v) for k, v in b["state_dict"].items())
     assert a["metrics"]["train"] == b["metrics"]["train"]
+
+
+def test_resume_restores_the_grad_scaler(tmp_path, monkeypatch):
+    """--amp fp16 keeps the grad scaler's state in the checkpoint: a resumed run goes on from the
+    scale it reached, not from a fresh 2**16 (which costs skipped steps finding it again). A CPU
+    scaler (the fp16 path itself needs CUDA) doubling every step stands in: after epoch 1 the
+    scale is init * 2**steps, after the resumed epoch 2 init * 2**(2 steps); a resume that
+    dropped the state would give init * 2**steps again. fp32 checkpoints carry no stepper entry."""
+    import torch
+
+    from learned import _ddp_worker
+    from slicecli.learned import trainer
+
+    class ScaledStepper(trainer.Stepper):
+        def __init__(self, device="cpu", amp=None):
+            super().__init__(device, amp)
+            self.scaler = torch.amp.GradScaler("cpu", init_scale=4.0, growth_interval=1)
+
+    out = tmp_path / "w.pt"
+    assert trainer.Stepper("cpu", None).state_dict() == {}, "fp32 checkpoints would gain a stepper entry"
+    monkeypatch.setattr(trainer, "Stepper", ScaledStepper)
+    fam = _ddp_worker.family("ccvpe")
+    fam.conf.epochs = 1
+    trainer.train(fam, _ddp_worker.ROOT, ["SynthA"], "same_area_train", "none", out, threads=1, progress=False)
+    steps = fam.stepper.updates
+    ck = torch.load(out, weights_only=True)
+    assert steps > 0 and ck["stepper"]["scaler"]["scale"] == 4.0 * 2 ** steps
+    fam = _ddp_worker.family("ccvpe")
+    fam.conf.epochs = 2
+    trainer.train(fam, _ddp_worker.ROOT, ["SynthA"], "same_area_train", "none", out, ckpt=ck, start_epoch=1,
+                  threads=1, progress=False)
+    ck = torch.load(out, weights_only=True)
+    assert ck["epoch"] == 1 and ck["stepper"]["scaler"]["scale"] == 4.0 * 2 ** (2 * steps), ck["stepper"]

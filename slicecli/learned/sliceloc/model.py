@@ -22,7 +22,7 @@ Architecture (facts of the public model):
   (cos, sin) field, scores_1 .. scores_6 (B, 16, h_l, w_l))``, in the public forward's order.
 
 The public forward rolls the whole aerial map 16 times per level and slices 64 cells one at a
-time; here each level is two batched matrix products and the cells one ``unfold``: the same
+time; here each level is two batched matrix products and the cells one reshape: the same
 numbers up to float rounding (summation order), several times less memory traffic.
 
 :meth:`SliceLocNet.locate` is what the read-out needs of the forward (the heatmap, its argmax and
@@ -120,12 +120,14 @@ class SliceLocNet(nn.Module):
         return [getattr(self, f"grd_feature_to_descriptor{k}")(f) for k in range(1, 7)]
 
     def aerial_descriptors(self, vol):
-        """(B, 1280, 16, 16) -> (B, 2048, 8, 8): the linear layer on each 2 x 2 cell."""
+        """(B, 1280, H, W) -> (B, 2048, H / 2, W / 2): the linear layer on each 2 x 2 cell (its
+        5120 inputs fix the cell; the public 16 x 16 map gives the 8 x 8 aerial map)."""
         B, C, H, W = vol.shape
-        kh, kw = H // 8, W // 8
-        cells = F.unfold(vol, (kh, kw), stride=(kh, kw))  # (B, C kh kw, 64), per cell (C, kh, kw) flattened
-        d = self.sat_feature_to_descriptors[1](cells.transpose(1, 2))  # (B, 64, 2048)
-        return d.transpose(1, 2).reshape(B, -1, 8, 8)
+        # each cell's (C, 2, 2) block flattened, as unfold orders it; written as reshape + permute
+        # (the same numbers): ONNX has no im2col, and OpenVINO's converter fails on it
+        cells = vol.reshape(B, C, H // 2, 2, W // 2, 2).permute(0, 2, 4, 1, 3, 5).reshape(B, -1, C * 4)
+        d = self.sat_feature_to_descriptors[1](cells)  # (B, H W / 4, 2048)
+        return d.transpose(1, 2).reshape(B, -1, H // 2, W // 2)
 
     def encode(self, grd, sat):
         """Both encoders: ``(g, a, skips)``: the six ground descriptors, the aerial map

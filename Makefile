@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade "pip>=23"
 	$(if $(TORCH),$(PY) -m pip install -q "$(TORCH)" "$(EFFNET)",@echo "TORCH empty: not installing torch")
-	$(PY) -m pip install -q -e ".[test,ray,lint,browser]"
+	$(PY) -m pip install -q -e ".[test,ray,lint,browser,onnx]"
 	rm -f $(VENV)/.installed-*
 	touch $@
 

@@ -22,6 +22,11 @@ autocast, refused on hardware without bf16 units), ``crop`` (px of the tile the 
   (:meth:`SliceLocNet.locate`; the read-out reads nothing else of the field), on an
   :func:`~slicecli.learned.sliceloc.model.inference_copy` of the net (batch norms folded into
   the convs, the squeeze-excitations' 1 x 1 convs as matrix products);
+* ``onnx``: ``fast``'s computation (the same inference copy and :meth:`SliceLocNet.locate`)
+  exported once to ONNX and run by ONNX Runtime (:mod:`slicecli.learned.onnxrt`; CPU, float32;
+  needs ``pip install 'slicecli[onnx]'``, refused in one line without it). The export is cached
+  as ``<weights stem>.<weights digest>.<graph tag>.onnx`` next to the weights, or in
+  ``export_dir``; a changed checkpoint exports anew. Equal to ``eager`` up to float rounding;
 * ``eager``: the public forward as written (the whole orientation field), then the read-out.
 """
 
@@ -33,7 +38,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.estimators.base import Estimator, SlicePoses
-from slicecli.learned.runtime import autocast, imagenet_tensor, runtime_settings
+from slicecli.learned.runtime import BF16, autocast, imagenet_tensor, runtime_settings
 from slicecli.learned.sliceloc.data import PUBLIC_CROP, pair_inputs
 
 
@@ -47,15 +52,18 @@ class SliceLocSettings:
     precision: str | None = None
     crop: str = "auto"
     mode: str = "fast"
+    export_dir: str | None = None
 
 
-MODES = ("fast", "eager")
+MODES = ("fast", "eager", "onnx")
+ONNX_GRAPH = "sliceloc-locate"  # the exported graph's name in its cache file (onnxrt.export_path)
 
 
 def predict(net, slices, tiles, device="cpu", mode="eager", precision=None):
     """Forward + public read-out. slices, tiles (B, 512, 512, 3) uint8 RGB -> (B, 4) float64
-    ``x, y, cos, sin`` (512-frame px) and the softmax peak (B,). mode ``fast``: ``net`` has
-    :meth:`SliceLocNet.locate` (an :func:`inference_copy`), else its forward runs (module doc)."""
+    ``x, y, cos, sin`` (512-frame px) and the softmax peak (B,). mode ``fast`` / ``onnx``:
+    ``net`` has :meth:`SliceLocNet.locate` (an :func:`inference_copy`, or :class:`OnnxLocator`),
+    else its forward runs (module doc)."""
     import torch
 
     from slicecli.learned.sliceloc.model import read_out, read_out_at
@@ -64,13 +72,27 @@ def predict(net, slices, tiles, device="cpu", mode="eager", precision=None):
     dtype = torch.float32 if p0 is None else p0.dtype
     grd, sat = imagenet_tensor(slices, dtype).to(device), imagenet_tensor(tiles, dtype).to(device)
     with torch.inference_mode(), autocast(device, precision):
-        if mode == "fast":
+        if mode in ("fast", "onnx"):
             heatmap, rows, cols, ori = net.locate(grd, sat)
             arr = read_out_at(rows, cols, ori)
         else:
             _, heatmap, ori = net(grd, sat)[:3]
             arr = read_out(heatmap, ori)
         return arr, heatmap.flatten(1).amax(dim=1).double().cpu().numpy()
+
+
+class OnnxLocator:
+    """:meth:`SliceLocNet.locate` run by ONNX Runtime on the exported :class:`LocateGraph`:
+    ``locate(grd, sat)`` -> ``(heatmap, rows, cols, ori)`` CPU tensors, as the torch method."""
+
+    def __init__(self, graph):
+        self.graph = graph
+
+    def locate(self, grd, sat):
+        return self.graph(grd, sat)
+
+    def parameters(self):
+        return iter(())  # no torch weights: predict feeds float32
 
 
 class SliceLocEstimator(Estimator):
@@ -81,6 +103,8 @@ class SliceLocEstimator(Estimator):
     batched = True
 
     def __init__(self, conf=None):
+        import torch
+
         from slicecli.config import check_keys
         from slicecli.learned.sliceloc.model import load_sliceloc
 
@@ -88,13 +112,24 @@ class SliceLocEstimator(Estimator):
         if not d.get("weights"):
             raise SlicecliError("the slice-loc estimator needs --estimator-set weights=model.pt "
                                 "(a released Slice-Loc checkpoint or one from slicecli train slice --config slice-loc)")
-        self.device, dtype = runtime_settings(d, "slice-loc", bf16=True)
-        self.precision = d.get("precision")
-        self.crop = self._crop_setting(d.get("crop", "auto"))
         self.mode = str(d.get("mode", "fast"))
         if self.mode not in MODES:
             raise SlicecliError(f"slice-loc mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.mode == "onnx":
+            from slicecli.learned.onnxrt import require
+
+            require("slice-loc mode=onnx")  # before the checkpoint loads
+            d = {**d, "device": "cpu" if str(d.get("device") or "auto") == "auto" else d["device"]}
+        self.device, dtype = runtime_settings(d, "slice-loc", bf16=True)
+        self.precision = d.get("precision")
+        self.crop = self._crop_setting(d.get("crop", "auto"))
+        if self.mode == "onnx" and (self.device != "cpu" or dtype != torch.float32 or self.precision == BF16):
+            raise SlicecliError(f"slice-loc mode=onnx runs on the CPU in float32, not device={self.device} "
+                                f"precision={self.precision}")
         self.weights = str(d["weights"])
+        if self.mode == "onnx":
+            self.net, self.runner = None, self._onnx_runner(d.get("export_dir"), d.get("threads"))
+            return
         self.net = load_sliceloc(self.weights, device=self.device).to(dtype)
         self.runner = self._runner()
 
@@ -102,9 +137,19 @@ class SliceLocEstimator(Estimator):
         """The module predict runs: the net itself (eager) or its inference copy (fast)."""
         from slicecli.learned.sliceloc.model import inference_copy
 
-        if self.mode != "fast":
-            return self.net
-        return inference_copy(self.net)
+        return self.net if self.mode == "eager" else inference_copy(self.net)
+
+    def _onnx_runner(self, export_dir, threads):
+        """mode=onnx: the cached export of the weights' inference copy (exported now when there
+        is none: the checkpoint loads only then) on an ONNX Runtime session."""
+        from slicecli.learned import onnxrt
+        from slicecli.learned.sliceloc.model import LocateGraph, inference_copy, load_sliceloc
+
+        path = onnxrt.export_path(self.weights, ONNX_GRAPH, export_dir)
+        if not path.exists():
+            graph = LocateGraph(inference_copy(load_sliceloc(self.weights, device="cpu").float()))
+            onnxrt.cached_export(path, graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes)
+        return OnnxLocator(onnxrt.OrtGraph(path, threads))
 
     @staticmethod
     def _crop_setting(v):
@@ -131,6 +176,8 @@ class SliceLocEstimator(Estimator):
         (stand-ins); ``fast`` needs a :class:`SliceLocNet`."""
         self = cls.__new__(cls)
         self.net, self.device, self.weights, self.crop = net, device, None, cls._crop_setting(crop)
+        if mode == "onnx":
+            raise SlicecliError("slice-loc mode=onnx needs a checkpoint file (the export is keyed by its digest)")
         self.mode = mode
         self.precision = None
         self.runner = self._runner()

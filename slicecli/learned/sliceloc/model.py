@@ -206,6 +206,31 @@ class SliceLocNet(nn.Module):
         return heatmap.reshape(x.shape), rows, cols, self.orientation_at(scores[0], a, skips, rows, cols)
 
 
+class LocateGraph(nn.Module):
+    """:meth:`SliceLocNet.locate` of ``net`` as a module's forward (what the ONNX export traces:
+    ``(grd, sat) -> (heatmap, rows, cols, ori)``, every shape but the ground's 512 rows symbolic)."""
+
+    inputs = ("grd", "sat")
+    outputs = ("heatmap", "rows", "cols", "ori")
+    dynamic_axes = {"grd": {0: "batch", 3: "grd_width"}, "sat": {0: "batch", 2: "sat_height", 3: "sat_width"},
+                    "heatmap": {0: "batch", 2: "height", 3: "width"}, "rows": {0: "batch"}, "cols": {0: "batch"},
+                    "ori": {0: "batch"}}
+
+    def __init__(self, net: SliceLocNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, grd, sat):
+        return self.net.locate(grd, sat)
+
+    @staticmethod
+    def example():
+        """Small seeded inputs to trace on (2 ground feature columns, a 2 x 2 aerial map): the
+        graph is the same at 512 x 512, the shapes are symbolic."""
+        g = torch.Generator().manual_seed(0)
+        return torch.randn(1, 3, SIZE, 64, generator=g), torch.randn(1, 3, 128, 128, generator=g)
+
+
 WINDOW_8 = 5  # aerial cells (of 8 x 8) whose orientation decoder output reaches one output pixel, per axis
 
 

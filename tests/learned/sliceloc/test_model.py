@@ -438,7 +438,7 @@ def test_mode_setting(net, ddp_checkpoint):
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in est.runner.modules())
     assert len(est.net.state_dict()) == sliceloc.N_TENSORS
     assert SliceLocEstimator.from_net(net, mode="eager").runner is net
-    with pytest.raises(SlicecliError, match="mode must be one of fast, eager, got 'turbo'"):
+    with pytest.raises(SlicecliError, match="mode must be one of fast, eager, onnx, got 'turbo'"):
         SliceLocEstimator({"weights": str(ddp_checkpoint), "mode": "turbo"})
 
 

@@ -1,0 +1,111 @@
+"""ONNX Runtime for the learned models' CPU inference: a torch module exported once to ONNX,
+cached next to its weights under their digest, and run by an ONNX Runtime session.
+
+The optional extra ``pip install 'slicecli[onnx]'`` (onnxruntime, and onnx, which torch's
+exporter needs); without it a mode that needs it is refused in one line (:func:`require`).
+
+The export cache: ``<dir>/<weights stem>.<sha256 of the weights, 16 hex>.<graph tag>.onnx``
+(:func:`export_path`), ``dir`` the weights' folder unless given. The tag hashes the graph's name,
+:data:`EXPORT_VERSION`, the opset and the torch version, so a changed checkpoint, exporter or
+graph code exports anew; a file is written atomically, so an interrupted export leaves nothing.
+ONNX Runtime fuses and re-lays the graph for this CPU (NCHWc blocked convolutions) when the
+session opens; that is not cached (it is machine specific and takes ~1 s).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from pathlib import Path
+
+from slicecli.errors import SlicecliError
+
+EXTRA = "pip install 'slicecli[onnx]'"
+OPSET = 17
+EXPORT_VERSION = 1  # bump when an exported graph's code changes: old cache files are then ignored
+
+
+def require(what: str):
+    """The ``onnxruntime`` module; a one-line :class:`SlicecliError` naming ``what`` and the
+    extra when onnxruntime or onnx is missing."""
+    try:
+        import onnx  # noqa: F401  (torch.onnx.export needs it)
+        import onnxruntime
+    except ImportError as exc:
+        raise SlicecliError(f"{what} needs onnxruntime and onnx ({EXTRA}): {exc}") from None
+    return onnxruntime
+
+
+def graph_tag(name: str) -> str:
+    """``name`` + 8 hex of (name, EXPORT_VERSION, OPSET, torch version): what else the file depends on."""
+    import torch
+
+    key = f"{name}|v{EXPORT_VERSION}|opset{OPSET}|torch{torch.__version__}"
+    return f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:8]}"
+
+
+def export_path(weights, name: str, directory=None) -> Path:
+    """The cache file of graph ``name`` exported from checkpoint ``weights`` (module doc)."""
+    from slicecli.formats import file_digest
+
+    weights = Path(weights)
+    try:
+        digest = file_digest(weights)
+    except OSError as exc:
+        raise SlicecliError(f"{weights}: cannot read the weights to key the ONNX export: {exc.strerror}") from None
+    return Path(directory or weights.parent) / f"{weights.stem}.{digest}.{graph_tag(name)}.onnx"
+
+
+def cached_export(path, module, example, input_names, output_names, dynamic_axes) -> bool:
+    """Export ``module`` (eval mode, float32) traced on the ``example`` tensors to ``path``
+    unless it exists. Returns True when it exported. The axes in ``dynamic_axes`` stay symbolic,
+    so the example can be small. An unwritable folder is a one-line error naming it."""
+    import torch
+
+    from slicecli.atomic import atomic_path
+
+    path = Path(path)
+    if path.exists():
+        return False
+    require(f"exporting {path.name}")
+    try:
+        # the TorchScript exporter's tracer warnings (shapes read as Python ints, advanced indexing
+        # with non-negative indices only) say nothing to a user of the estimator
+        with atomic_path(path, suffix=".onnx.tmp") as tmp, torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(module, tuple(example), str(tmp), dynamo=False, opset_version=OPSET,
+                              input_names=list(input_names), output_names=list(output_names),
+                              dynamic_axes=dynamic_axes)
+    except OSError as exc:
+        raise SlicecliError(f"{path.parent}: cannot write the ONNX export there ({exc.strerror}); "
+                            "give another folder with --estimator-set export_dir=DIR") from None
+    return True
+
+
+class OrtGraph:
+    """An ONNX Runtime session on one exported graph, called like the torch module it came
+    from: ``graph(*tensors)`` (CPU float32 torch tensors) -> tuple of CPU torch tensors.
+
+    threads: intra-op threads (None: torch's current count); one graph runs at a time
+    (sequential execution, one inter-op thread); all graph optimisations (fusions, NCHWc)."""
+
+    def __init__(self, path, threads: int | None = None):
+        import torch
+
+        ort = require(f"running {Path(path).name}")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads or torch.get_num_threads())
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3  # its warnings about unused initialisers etc. are not the user's
+        self.path = Path(path)
+        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        self.inputs = [i.name for i in self.session.get_inputs()]
+
+    def __call__(self, *tensors):
+        import numpy as np
+        import torch
+
+        feed = {k: np.ascontiguousarray(t.detach().cpu().float().numpy()) for k, t in zip(self.inputs, tensors)}
+        return tuple(torch.from_numpy(o) for o in self.session.run(None, feed))

@@ -11,13 +11,15 @@ Run from the repository root (torch and efficientnet-pytorch needed):
    ``eager`` (the public forward as :class:`SliceLocNet` writes it, then the read-out: the
    baseline), ``crop`` (:meth:`SliceLocNet.locate` on the same net: the orientation decoder on
    the peak's receptive field only), ``fast`` (``locate`` on :func:`inference_copy`: batch norms
-   folded, SE convs as matrix products; what ``--estimator-set mode=fast`` runs). Interleaved
-   (eager, crop, fast, eager, ...), one warm-up each, medians over ``--repeats``; each mode's
+   folded, SE convs as matrix products; what ``--estimator-set mode=fast`` runs), ``onnx``
+   (``fast``'s locate exported to ONNX and run by ONNX Runtime, ``mode=onnx``; the export and
+   session times are printed; skipped with its reason without onnxruntime). Interleaved
+   (eager, crop, fast, onnx, eager, ...), one warm-up each, medians over ``--repeats``; each mode's
    read-out is compared with eager's (argmax px, orientation deg). ``bf16`` is timed where the
    CPU has bf16 units, else its refusal line is printed.
-2. **localize --estimator slice-loc** twice per dataset (``mode=eager``, ``mode=fast``; the
+2. **localize --estimator slice-loc** once per mode (``mode=eager``, ``fast``, ``onnx``; the
    sample's SynthA and, with ``--dress``, a DReSS-D city) on ``--agree-pairs`` pairs: seconds
-   per pair (LOC.meta.json medians) and the agreement of the two runs: per slice the position
+   per pair (LOC.meta.json medians) and each mode's agreement with eager: per slice the position
    (tile px) and heading (deg), per pair the accept decision and lg NFA.
 3. ``--loop``: the batched forward against ``benchmarks/sliceloc_loop.py``, the computation as
    the public model writes it (aerial cells one at a time, the aerial map rolled 16 times per
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import importlib.util
 import json
 import statistics
 import subprocess
@@ -78,7 +81,28 @@ def read_out_gap(a, b):
     return float(d), float(ang)
 
 
-def forward_modes(net, a):
+def onnx_locator(weights, tmp, threads):
+    """mode=onnx's runner for ``weights`` (exported into ``tmp``), the export and session
+    seconds; None and the reason without onnxruntime."""
+    from slicecli.learned import onnxrt
+    from slicecli.learned.sliceloc.estimator import ONNX_GRAPH, OnnxLocator
+    from slicecli.learned.sliceloc.model import LocateGraph
+
+    try:
+        onnxrt.require("bench onnx")
+    except SlicecliError as e:
+        return None, str(e)
+    path = onnxrt.export_path(weights, ONNX_GRAPH, tmp)
+    graph = LocateGraph(inference_copy(load_sliceloc(weights, device="cpu")))
+    t = time.perf_counter()
+    onnxrt.cached_export(path, graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes)
+    t_export = time.perf_counter() - t
+    t = time.perf_counter()
+    loc = OnnxLocator(onnxrt.OrtGraph(path, threads))
+    return loc, f"export {t_export:.1f} s, session {time.perf_counter() - t:.1f} s ({path.stat().st_size / 1e6:.0f} MB)"
+
+
+def forward_modes(net, a, weights, tmp):
     B = a.pairs * a.slices
     g = torch.Generator().manual_seed(1)
     grd, sat = torch.randn(B, 3, 512, 512, generator=g), torch.randn(B, 3, 512, 512, generator=g)
@@ -97,6 +121,13 @@ def forward_modes(net, a):
         return read_out_at(r, c, o)
 
     fns = {"eager": eager, "crop": crop, "fast": fast_}
+    onnx, why = onnx_locator(weights, tmp, a.threads)
+    print(f"onnx: {why}")
+    if onnx is not None:
+        def onnx_():
+            _, r, c, o = onnx.locate(grd, sat)
+            return read_out_at(r, c, o)
+        fns["onnx"] = onnx_
     try:
         check_bf16("cpu", "bench")
 
@@ -118,16 +149,20 @@ def forward_modes(net, a):
 
 
 def localize_runs(weights, root, city, a, tmp):
-    """localize twice (mode=eager, mode=fast) -> agreement and seconds per pair."""
+    """localize once per mode (eager, fast, onnx) -> each mode's agreement with eager and
+    seconds per pair."""
     import pandas as pd
 
     out = {}
-    for mode in ("eager", "fast"):
+    modes = ["eager", "fast"] + (["onnx"] if importlib.util.find_spec("onnxruntime") else [])
+    for mode in modes:
         d = Path(tmp) / f"{city}-{mode}"
         d.mkdir()
         cmd = [sys.executable, "-m", "slicecli.cli", "localize", "--root", str(root), "--city", city,
                "--estimator", "slice-loc", "--estimator-set", f"weights={weights}", "--estimator-set", "device=cpu",
                "--estimator-set", f"mode={mode}", "--limit", str(a.agree_pairs), "--no-progress", "--out", str(d / "LOC.csv")]
+        if mode == "onnx":
+            cmd += ["--estimator-set", f"export_dir={tmp}"]
         if a.threads:
             cmd += ["--estimator-set", f"threads={a.threads}"]
         t = time.perf_counter()
@@ -135,21 +170,24 @@ def localize_runs(weights, root, city, a, tmp):
         wall = time.perf_counter() - t
         meta = json.loads((d / "LOC.meta.json").read_text())["summary"]
         out[mode] = (pd.read_csv(d / "LOC.csv"), pd.read_csv(d / "LOC.poses.csv"), meta, wall)
-    (le, pe, me, we), (lf, pf, mf, wf) = out["eager"], out["fast"]
+    le, pe, me, we = out["eager"]
     key = ["query_id", "slice"]
-    p = pe.merge(pf, on=key, suffixes=("_e", "_f"))
-    dxy = np.hypot(p.x_e - p.x_f, p.y_e - p.y_f)
-    dh = np.abs((p.heading_e - p.heading_f + 180.0) % 360.0 - 180.0)
-    m = le.merge(lf, on=["query_id", "ref_id"], suffixes=("_e", "_f"))
-    same = (m.accepted_e == m.accepted_f).mean()
-    fin = np.isfinite(m.lg_nfa_e) & np.isfinite(m.lg_nfa_f)
-    dn = np.abs(m.lg_nfa_e - m.lg_nfa_f)[fin]
-    print(f"localize {city} ({len(m)} pairs, {len(p)} slices): slices within 1 tile px {np.mean(dxy <= 1):.1%} "
-          f"(max {dxy.max():.3g} px), heading within 1 deg {np.mean(dh <= 1):.1%} (max {dh.max():.3g} deg), "
-          f"same accept {same:.1%}, |lg NFA diff| max {dn.max() if len(dn) else float('nan'):.3g} ({int(fin.sum())} finite)")
-    print(f"localize {city}: median s per pair eager {me['seconds_per_pair_median']:.2f}, fast "
-          f"{mf['seconds_per_pair_median']:.2f} ({me['seconds_per_pair_median'] / mf['seconds_per_pair_median']:.2f}x); "
-          f"wall incl. start-up {we:.0f} s vs {wf:.0f} s")
+    for mode in modes[1:]:
+        lf, pf, mf, wf = out[mode]
+        p = pe.merge(pf, on=key, suffixes=("_e", "_f"))
+        dxy = np.hypot(p.x_e - p.x_f, p.y_e - p.y_f)
+        dh = np.abs((p.heading_e - p.heading_f + 180.0) % 360.0 - 180.0)
+        m = le.merge(lf, on=["query_id", "ref_id"], suffixes=("_e", "_f"))
+        same = (m.accepted_e == m.accepted_f).mean()
+        fin = np.isfinite(m.lg_nfa_e) & np.isfinite(m.lg_nfa_f)
+        dn = np.abs(m.lg_nfa_e - m.lg_nfa_f)[fin]
+        print(f"localize {city} {mode} vs eager ({len(m)} pairs, {len(p)} slices): slices within 1 tile px "
+              f"{np.mean(dxy <= 1):.1%} (max {dxy.max():.3g} px), heading within 1 deg {np.mean(dh <= 1):.1%} "
+              f"(max {dh.max():.3g} deg), same accept {same:.1%}, |lg NFA diff| max "
+              f"{dn.max() if len(dn) else float('nan'):.3g} ({int(fin.sum())} finite)")
+        print(f"localize {city}: median s per pair eager {me['seconds_per_pair_median']:.2f}, {mode} "
+              f"{mf['seconds_per_pair_median']:.2f} ({me['seconds_per_pair_median'] / mf['seconds_per_pair_median']:.2f}x); "
+              f"wall incl. start-up {we:.0f} s vs {wf:.0f} s")
 
 
 def loop_comparison(net, a):
@@ -199,16 +237,16 @@ def main():
     torch.manual_seed(0)
     net = load_sliceloc(a.weights, device="cpu") if a.weights else SliceLocNet().eval()
     print(f"weights: {a.weights or 'seeded random init'}; torch {torch.__version__}, {torch.get_num_threads()} thread(s)")
-    if not a.skip_forward:
-        forward_modes(net, a)
-    if a.loop:
-        loop_comparison(net, a)
-    if a.agree_pairs:
-        with tempfile.TemporaryDirectory() as tmp:
-            w = a.weights
-            if not w:
-                w = Path(tmp) / "model.pt"
-                torch.save({"module." + k: v for k, v in net.state_dict().items()}, w)
+    with tempfile.TemporaryDirectory() as tmp:
+        w = a.weights
+        if not w:
+            w = Path(tmp) / "model.pt"
+            torch.save({"module." + k: v for k, v in net.state_dict().items()}, w)
+        if not a.skip_forward:
+            forward_modes(net, a, w, tmp)
+        if a.loop:
+            loop_comparison(net, a)
+        if a.agree_pairs:
             sets = [(ROOT / "sample_data" / "vigor_synth", "SynthA")] + ([tuple(a.dress)] if a.dress else [])
             for root, city in sets:
                 localize_runs(w, root, city, a, tmp)

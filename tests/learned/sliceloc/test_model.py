@@ -9,6 +9,7 @@ holds on any x86-64 CPU whatever kernels its BLAS/oneDNN picks.
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -509,3 +510,55 @@ def test_cuda_forward_and_estimator_match_the_cpu(net, ddp_checkpoint):
     items = [PairInput(f"q{k}", "t", pano, tile, 0.275, 2.5, 0.0, 50.0, SliceConf(n=4)) for k in range(3)]
     out = est.run_many(items)
     assert len(out) == 3 and all(p.xy.shape == (4, 2) for p, _ in out)
+
+
+def test_mode_onnx_without_onnxruntime_is_one_line(tmp_path, capsys, monkeypatch):
+    """localize with mode=onnx where onnxruntime is missing stops in one line naming the extra,
+    before the checkpoint is read (it is not even there) and before any pair is localized."""
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)
+    out = tmp_path / "LOC.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", SAMPLE, "--city", "SynthA", "--estimator", "slice-loc",
+                           "--estimator-set", f"weights={tmp_path / 'absent.pt'}", "--estimator-set", "mode=onnx",
+                           "--limit", 1, "--no-progress", "--out", out)
+    lines = err.strip().splitlines()
+    assert code != 0 and len(lines) == 1 and "pip install 'slicecli[onnx]'" in lines[0], err
+    assert "Traceback" not in err and not out.exists()
+
+
+@pytest.mark.slow
+def test_mode_onnx_equals_the_stored_outputs_to_float32_rounding(public_run, tmp_path):
+    """mode=onnx (the fast mode's locate exported to ONNX, run by ONNX Runtime) on the stored
+    public pair with the seeded weights in float32: the peak is the public logits' argmax and
+    the heatmap and the orientation there are as close to the float64 reference as torch's own
+    float32 forward is (both are float32 evaluations of the same sums in other orders: within
+    4x torch's gap plus 8 float32 ulp of the values' scale). A wrong export (a missed fold,
+    window, or a shape frozen at the traced size) shows as an O(1) error or a moved peak. The
+    second estimator finds the cached export (same weights digest) instead of exporting."""
+    onnx = pytest.importorskip("onnxruntime", reason="onnxruntime not installed (pip install 'slicecli[onnx]')")
+    del onnx
+    from slicecli.learned.sliceloc.estimator import SliceLocEstimator
+
+    pub, n64, grd, sat, ours = public_run
+    stored = np.load(PUBLIC / "public_sliceloc_outputs.npz")
+    w = tmp_path / "seeded.pt"
+    torch.save(n64.float().state_dict(), w)
+    n64.double()
+    est = SliceLocEstimator({"weights": str(w), "mode": "onnx", "export_dir": str(tmp_path / "x")})
+    exports = sorted((tmp_path / "x").glob("*.onnx"))
+    assert est.net is None and len(exports) == 1
+    stamp = exports[0].stat().st_mtime_ns
+    heat, rows, cols, ori = est.runner.locate(grd.float(), sat.float())
+    n32 = sliceloc.SliceLocNet().eval()
+    n32.load_state_dict(torch.load(w))
+    with torch.no_grad():
+        o32 = n32(grd.float(), sat.float())
+    assert int(rows[0]) * 512 + int(cols[0]) == int(stored["logits_argmax"])
+    ulp = 8 * np.finfo(np.float32).eps
+    r, c = int(rows[0]), int(cols[0])
+    for got, ref, f32 in ((heat, ours[1], o32[1]), (ori, ours[2][:, :, r, c], o32[2][:, :, r, c])):
+        scale = ref.abs().max().item()
+        gap32 = (f32.double() - ref).abs().max().item()
+        assert (got.double() - ref).abs().max().item() <= 4 * gap32 + ulp * scale, (gap32, scale)
+    again = SliceLocEstimator({"weights": str(w), "mode": "onnx", "export_dir": str(tmp_path / "x")})
+    assert sorted((tmp_path / "x").glob("*.onnx")) == exports and exports[0].stat().st_mtime_ns == stamp
+    assert again.runner is not None

@@ -36,6 +36,17 @@ def require(what: str):
     return onnxruntime
 
 
+def onnx_settings(d: dict, what: str) -> dict:
+    """An estimator's settings ``d`` for ``mode=onnx``: onnxruntime must be there (checked first,
+    before any checkpoint loads); ``device`` auto becomes cpu; another device or a precision
+    other than float32 is refused in one line (the exported graph is float32, run on the CPU)."""
+    require(f"{what} mode=onnx")
+    device, precision = str(d.get("device") or "auto"), str(d.get("precision") or "float32")
+    if device not in ("auto", "cpu") or precision != "float32":
+        raise SlicecliError(f"{what} mode=onnx runs on the CPU in float32, not device={device} precision={precision}")
+    return {**d, "device": "cpu"}
+
+
 def graph_tag(name: str) -> str:
     """``name`` + 8 hex of (name, EXPORT_VERSION, OPSET, torch version): what else the file depends on."""
     import torch
@@ -80,6 +91,17 @@ def cached_export(path, module, example, input_names, output_names, dynamic_axes
         raise SlicecliError(f"{path.parent}: cannot write the ONNX export there ({exc.strerror}); "
                             "give another folder with --estimator-set export_dir=DIR") from None
     return True
+
+
+def graph_for(weights, name: str, build, export_dir=None, threads: int | None = None) -> "OrtGraph":
+    """The session on graph ``name`` of checkpoint ``weights``: from its cache file
+    (:func:`export_path`), exported first when there is none. ``build()`` -> ``(module,
+    example, input_names, output_names, dynamic_axes)`` is called only then (it loads the
+    checkpoint: a cached export starts without it)."""
+    path = export_path(weights, name, export_dir)
+    if not path.exists():
+        cached_export(path, *build())
+    return OrtGraph(path, threads)
 
 
 class OrtGraph:

@@ -18,7 +18,11 @@ Settings (``--estimator-set KEY=VALUE``): ``weights`` (checkpoint path, required
 whole-panorama checkpoint, optional), ``device`` (auto|cpu|cuda...), ``threads`` (CPU threads,
 default: torch's), ``precision`` (``float32``, the default, or ``float64``: slower, but the
 numbers no longer depend on which convolution kernels the CPU's library picks for a batch size),
-``no_match`` and ``match_threshold`` (a net with the no-match bin, config ``tiny-match``).
+``no_match`` and ``match_threshold`` (a net with the no-match bin, config ``tiny-match``),
+``mode`` (``eager``, the default: the torch forward; ``onnx``: the same forward exported once to
+ONNX and run by ONNX Runtime on the CPU in float32, both networks, cached next to each
+checkpoint under its digest or in ``export_dir``, as the slice-loc estimator's ``mode=onnx``:
+:mod:`slicecli.learned.onnxrt`; equal to ``eager`` up to float rounding).
 
 **No match.** A ``tiny-match`` net also says, per slice, how likely its location is not in
 this tile (``p``, the extra softmax bin). With ``no_match = null`` (the default) a slice with
@@ -54,6 +58,39 @@ class CCVPESettings:
     precision: str | None = None
     no_match: str = "null"  # null | keep (module doc)
     match_threshold: float = 0.5
+    mode: str = "eager"  # eager | onnx (module doc)
+    export_dir: str | None = None
+
+
+ONNX_GRAPH = "ccvpe-forward"  # the exported graph's name in its cache file (onnxrt.export_path)
+
+
+class OnnxCCVPE:
+    """A :class:`CCVPENet`'s forward run by ONNX Runtime on its exported
+    :class:`~slicecli.learned.ccvpe.model.CCVPEGraph`: ``(slices, tiles)`` -> the outputs dict
+    :func:`decode` reads; ``conf`` the net's config."""
+
+    def __init__(self, graph, conf, outputs):
+        self.graph, self.conf, self.outputs = graph, conf, outputs
+
+    def __call__(self, slices, tiles):
+        return dict(zip(self.outputs, self.graph(slices, tiles)))
+
+    def parameters(self):
+        return iter(())  # no torch weights: predict_slices feeds float32
+
+
+def onnx_ccvpe(weights, model, export_dir=None, threads=None) -> OnnxCCVPE:
+    """``model`` (loaded from ``weights``) as :class:`OnnxCCVPE`, exported unless cached."""
+    from slicecli.learned.ccvpe.model import CCVPEGraph
+    from slicecli.learned.onnxrt import graph_for
+
+    graph = CCVPEGraph(model.float().eval())
+
+    def build():
+        return graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes
+
+    return OnnxCCVPE(graph_for(weights, ONNX_GRAPH, build, export_dir, threads), model.conf, graph.outputs)
 
 
 def null_points(query_id: str, ref_id: str, n: int, S: int):
@@ -113,6 +150,13 @@ class CCVPEEstimator(Estimator):
         d = check_keys(CCVPESettings, conf, "ccvpe estimator")
         if not d.get("weights"):
             raise SlicecliError("the ccvpe estimator needs --estimator-set weights=W.pt")
+        self.mode = str(d.get("mode", "eager"))
+        if self.mode not in ("eager", "onnx"):
+            raise SlicecliError(f"ccvpe mode must be eager or onnx, got {self.mode!r}")
+        if self.mode == "onnx":
+            from slicecli.learned.onnxrt import onnx_settings
+
+            d = onnx_settings(d, "ccvpe")
         self.device, dtype = runtime_settings(d, "ccvpe")
         self.no_match = d.get("no_match", "null")
         self.match_threshold = float(d.get("match_threshold", 0.5))
@@ -133,12 +177,16 @@ class CCVPEEstimator(Estimator):
                 raise SlicecliError("single_weights= must be a whole-panorama network (ground = panorama), "
                                     "this one is a slice network", path=d["single_weights"])
             self.single.to(self.device, dtype)
+        if self.mode == "onnx":
+            self.model = onnx_ccvpe(d["weights"], self.model, d.get("export_dir"), d.get("threads"))
+            if self.single is not None:
+                self.single = onnx_ccvpe(d["single_weights"], self.single, d.get("export_dir"), d.get("threads"))
 
     @classmethod
     def from_model(cls, model, device: str = "cpu", single=None):
         """An estimator around in-memory models (tests, notebooks): no checkpoint file."""
         self = cls.__new__(cls)
-        self.model, self.net, self.device = model, model.conf, device
+        self.model, self.net, self.device, self.mode = model, model.conf, device, "eager"
         self.weights, self.metrics, self.single = None, {}, single
         self.no_match, self.match_threshold = "null", 0.5
         return self

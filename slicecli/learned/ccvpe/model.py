@@ -282,6 +282,31 @@ class CCVPENet(nn.Module):
                 **extra}
 
 
+class CCVPEGraph(nn.Module):
+    """The forward of ``net`` with the outputs :func:`decode` and :func:`no_match_probability`
+    read, as a tuple (what the ONNX export traces; ``mode=onnx`` of the estimator): ``(slices,
+    tiles) -> (heatmap, orientation[, no_match])``, the batch symbolic."""
+
+    inputs = ("slices", "tiles")
+
+    def __init__(self, net: CCVPENet):
+        super().__init__()
+        self.net = net
+        self.outputs = ("heatmap", "orientation") + (("no_match",) if net.conf.no_match else ())
+        self.dynamic_axes = {k: {0: "batch"} for k in self.inputs + self.outputs}
+
+    def forward(self, slices, tiles):
+        out = self.net(slices, tiles)
+        return tuple(out[k] for k in self.outputs)
+
+    def example(self):
+        """Seeded inputs of the config's sizes, one pair (the graph's sizes but the batch are fixed)."""
+        c = self.net.conf
+        g = torch.Generator().manual_seed(0)
+        w = 2 * c.slice_size if c.ground == "panorama" else c.slice_size
+        return torch.randn(1, 3, c.slice_size, w, generator=g), torch.randn(1, 3, c.tile_size, c.tile_size, generator=g)
+
+
 def joint_log_softmax(out: dict):
     """(B, H W + 1) log-probabilities over the heatmap cells (row-major) and, last, the no-match
     bin of a ``no_match`` network's outputs."""

@@ -38,7 +38,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.estimators.base import Estimator, SlicePoses
-from slicecli.learned.runtime import BF16, autocast, imagenet_tensor, runtime_settings
+from slicecli.learned.runtime import autocast, imagenet_tensor, runtime_settings
 from slicecli.learned.sliceloc.data import PUBLIC_CROP, pair_inputs
 
 
@@ -103,8 +103,6 @@ class SliceLocEstimator(Estimator):
     batched = True
 
     def __init__(self, conf=None):
-        import torch
-
         from slicecli.config import check_keys
         from slicecli.learned.sliceloc.model import load_sliceloc
 
@@ -116,16 +114,12 @@ class SliceLocEstimator(Estimator):
         if self.mode not in MODES:
             raise SlicecliError(f"slice-loc mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.mode == "onnx":
-            from slicecli.learned.onnxrt import require
+            from slicecli.learned.onnxrt import onnx_settings
 
-            require("slice-loc mode=onnx")  # before the checkpoint loads
-            d = {**d, "device": "cpu" if str(d.get("device") or "auto") == "auto" else d["device"]}
+            d = onnx_settings(d, "slice-loc")
         self.device, dtype = runtime_settings(d, "slice-loc", bf16=True)
         self.precision = d.get("precision")
         self.crop = self._crop_setting(d.get("crop", "auto"))
-        if self.mode == "onnx" and (self.device != "cpu" or dtype != torch.float32 or self.precision == BF16):
-            raise SlicecliError(f"slice-loc mode=onnx runs on the CPU in float32, not device={self.device} "
-                                f"precision={self.precision}")
         self.weights = str(d["weights"])
         if self.mode == "onnx":
             self.net, self.runner = None, self._onnx_runner(d.get("export_dir"), d.get("threads"))
@@ -142,14 +136,14 @@ class SliceLocEstimator(Estimator):
     def _onnx_runner(self, export_dir, threads):
         """mode=onnx: the cached export of the weights' inference copy (exported now when there
         is none: the checkpoint loads only then) on an ONNX Runtime session."""
-        from slicecli.learned import onnxrt
+        from slicecli.learned.onnxrt import graph_for
         from slicecli.learned.sliceloc.model import LocateGraph, inference_copy, load_sliceloc
 
-        path = onnxrt.export_path(self.weights, ONNX_GRAPH, export_dir)
-        if not path.exists():
+        def build():
             graph = LocateGraph(inference_copy(load_sliceloc(self.weights, device="cpu").float()))
-            onnxrt.cached_export(path, graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes)
-        return OnnxLocator(onnxrt.OrtGraph(path, threads))
+            return graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes
+
+        return OnnxLocator(graph_for(self.weights, ONNX_GRAPH, build, export_dir, threads))
 
     @staticmethod
     def _crop_setting(v):

@@ -144,3 +144,41 @@ def test_no_match_slices_get_null_points_and_the_rest_the_net():
     assert poses.extra["no_match"].tolist() == [True, False, True, False]
     est.no_match = "keep"
     assert np.allclose(est.run(_item())[0].xy, restored)
+
+
+@pytest.mark.slow  # the exports and onnx's imports: ~5-25 s here
+def test_mode_onnx_equals_eager_on_the_shipped_nets(tmp_path):
+    """mode=onnx (the forward exported to ONNX once per checkpoint, run by ONNX Runtime) on the
+    shipped tiny-match slice net and the tiny whole-panorama net: the same argmax cells (points
+    exact), and headings, scores and no-match probabilities within float32 rounding of this
+    net (sums of <= ~600 terms over ~20 layers: <= ~1e-4 relative; 1e-4 rad of heading). A
+    dropped output, a frozen batch size or another net's graph would be O(1) off or fail. The
+    exports are cached by weights digest: a second estimator exports nothing."""
+    pytest.importorskip("onnxruntime", reason="onnxruntime not installed (pip install 'slicecli[onnx]')")
+    from pathlib import Path
+
+    models = Path(__file__).resolve().parents[3] / "sample_data" / "models"
+    conf = {"weights": str(models / "slice_match.pt"), "single_weights": str(models / "pano_tiny.pt"),
+            "device": "cpu", "no_match": "keep", "export_dir": str(tmp_path)}
+    eager = get_estimator("ccvpe", conf)
+    onnx = get_estimator("ccvpe", {**conf, "mode": "onnx"})
+    exports = sorted(tmp_path.glob("*.onnx"))
+    assert len(exports) == 2
+    rng = np.random.default_rng(5)
+    items = [PairInput(f"q{k}", f"t{k}", rng.integers(0, 255, (64, 128, 3), dtype=np.uint8),
+                       rng.integers(0, 255, (S, S, 3), dtype=np.uint8), 0.5, 2.5, prior, 50.0, SliceConf(n=n))
+             for k, (n, prior, S) in enumerate(((4, 0.0, 128), (6, 30.0, 96), (3, 10.0, 128)))]
+    for (a, sa), (b, sb) in zip(eager.run_many(items), onnx.run_many(items)):
+        np.testing.assert_array_equal(b.extra["rotated_xy"], a.extra["rotated_xy"])
+        np.testing.assert_allclose(b.xy, a.xy, rtol=0, atol=1e-9)
+        dh = (b.heading - a.heading + 180.0) % 360.0 - 180.0
+        np.testing.assert_allclose(dh, 0.0, atol=np.degrees(1e-4))
+        np.testing.assert_allclose(b.score, a.score, rtol=1e-4)
+        np.testing.assert_allclose(b.extra["p_no_match"], a.extra["p_no_match"], rtol=1e-4, atol=1e-7)
+        assert (sb.x, sb.y) == pytest.approx((sa.x, sa.y), abs=1e-9)
+        assert abs((sb.heading - sa.heading + 180.0) % 360.0 - 180.0) < np.degrees(1e-4)
+    stamps = [p.stat().st_mtime_ns for p in exports]
+    get_estimator("ccvpe", {**conf, "mode": "onnx"})
+    assert [p.stat().st_mtime_ns for p in sorted(tmp_path.glob("*.onnx"))] == stamps
+    with pytest.raises(SlicecliError, match="mode=onnx runs on the CPU in float32"):
+        get_estimator("ccvpe", {**conf, "mode": "onnx", "precision": "float64"})

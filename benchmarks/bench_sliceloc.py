@@ -121,7 +121,7 @@ def forward_modes(net, a, weights, tmp):
         return read_out_at(r, c, o)
 
     fns = {"eager": eager, "crop": crop, "fast": fast_}
-    onnx, why = onnx_locator(weights, tmp, a.threads)
+    onnx, why = onnx_locator(weights, tmp, a.threads) if "onnx" in a.modes else (None, "not asked for")
     print(f"onnx: {why}")
     if onnx is not None:
         def onnx_():
@@ -137,6 +137,7 @@ def forward_modes(net, a, weights, tmp):
         fns["bf16"] = bf16
     except SlicecliError as e:
         print(f"bf16: not timed: {e}")
+    fns = {k: f for k, f in fns.items() if k == "eager" or k in a.modes}
     with torch.inference_mode():
         ref = eager()
         for k, f in fns.items():
@@ -230,6 +231,8 @@ def main():
     ap.add_argument("--agree-pairs", type=int, default=4, help="pairs per localize run (0: none)")
     ap.add_argument("--dress", nargs=2, metavar=("ROOT", "CITY"), help="a DReSS-D layout city for the agreement")
     ap.add_argument("--skip-forward", action="store_true")
+    ap.add_argument("--modes", type=lambda v: v.split(","), default=["crop", "fast", "onnx", "bf16"],
+                    help="forward modes timed beside eager (comma-separated; default crop,fast,onnx,bf16)")
     ap.add_argument("--loop", action="store_true", help="also the batched forward vs its loop form")
     a = ap.parse_args()
     if a.threads:

@@ -79,6 +79,9 @@ def cached_export(path, module, example, input_names, output_names, dynamic_axes
     if path.exists():
         return False
     require(f"exporting {path.name}")
+    # the exporter traces in eval mode and afterwards restores the wrapper's own mode, recursively:
+    # a fresh wrapper (training mode) would leave the wrapped net with batch-statistics norms
+    module.eval()
     try:
         # the TorchScript exporter's tracer warnings (shapes read as Python ints, advanced indexing
         # with non-negative indices only) say nothing to a user of the estimator

@@ -101,7 +101,9 @@ def test_cached_export_exports_once_per_checkpoint_and_equals_torch(tmp_path):
     m, p = _weights(tmp_path, 0)
     ex = (torch.randn(1, 3, 6, 5),)
     path = onnxrt.export_path(p, "peak")
+    m.train()  # a wrapper fresh from its constructor: the export must not leave it (or its net) training
     assert onnxrt.cached_export(path, m, ex, *IO) is True
+    assert not any(k.training for k in m.modules())
     assert onnxrt.cached_export(path, m, ex, *IO) is False
     x = torch.randn(3, 3, 9, 11, generator=torch.Generator().manual_seed(2))
     got = onnxrt.OrtGraph(path, threads=1)(x)

@@ -271,6 +271,27 @@ class RetrievalNet(nn.Module):
         return torch.nn.functional.normalize(self.head(f), dim=-1)
 
 
+class RetrievalView(nn.Module):
+    """One view's embedding, ``forward(x) = net(x, view)``: what the ONNX export of the learned
+    encoder's ``mode=onnx`` traces (the batch symbolic)."""
+
+    inputs, outputs = ("images",), ("embeddings",)
+    dynamic_axes = {"images": {0: "batch"}, "embeddings": {0: "batch"}}
+
+    def __init__(self, net: RetrievalNet, view: str):
+        super().__init__()
+        self.net, self.view = net, view
+
+    def forward(self, x):
+        return self.net(x, self.view)
+
+    def example(self):
+        """One seeded image of the view's size (the graph's sizes but the batch are fixed)."""
+        c = self.net.conf
+        size = c.pano_size if self.view == "pano" else (c.tile_size, c.tile_size)
+        return (torch.randn(1, 3, *size, generator=torch.Generator().manual_seed(0)),)
+
+
 def make_model(conf: RetrievalNetConf):
     """A :class:`RetrievalNet` for ``conf`` (seed torch first for a reproducible init)."""
     if conf.backbone != "tiny":

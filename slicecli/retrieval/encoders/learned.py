@@ -18,11 +18,16 @@ from slicecli.retrieval.imageio import progress_bar, read_rgb, resize_rgb
 @dataclass
 class LearnedSettings:
     """The ``--encoder-opt`` settings of :class:`LearnedEncoder`: ``device`` cpu | cuda[:N] |
-    auto; ``batch_size`` images per forward pass; ``threads`` torch CPU threads (None: torch's)."""
+    auto; ``batch_size`` images per forward pass; ``threads`` torch CPU threads (None: torch's);
+    ``mode`` eager (torch) | onnx (each view's network exported once to ONNX, cached next to
+    the checkpoint under its digest or in ``export_dir``, and run by ONNX Runtime on the CPU in
+    float32: :mod:`slicecli.learned.onnxrt`; the same embeddings up to float rounding)."""
 
     device: str = "cpu"
     batch_size: int = 64
     threads: int | None = None
+    mode: str = "eager"
+    export_dir: str | None = None
 
 
 class LearnedEncoder(Encoder):
@@ -40,7 +45,8 @@ class LearnedEncoder(Encoder):
     name = "learned"
 
     def __init__(self, weights, *, device: str = LearnedSettings.device, batch_size: int = LearnedSettings.batch_size,
-                 threads: int | None = LearnedSettings.threads):
+                 threads: int | None = LearnedSettings.threads, mode: str = LearnedSettings.mode,
+                 export_dir: str | None = LearnedSettings.export_dir):
         if weights is None:
             raise SlicecliError("encoder 'learned' needs --weights W.pt (a checkpoint of slicecli train retrieval)")
         self.path = Path(weights)
@@ -49,6 +55,13 @@ class LearnedEncoder(Encoder):
         from slicecli.retrieval.net import load_retrieval_model  # first: without torch, a one-line error
 
         import torch
+
+        if mode not in ("eager", "onnx"):
+            raise SlicecliError(f"learned encoder: mode must be eager or onnx, got {mode!r}")
+        if mode == "onnx":
+            from slicecli.learned.onnxrt import onnx_settings
+
+            device = onnx_settings({"device": device}, "learned encoder")["device"]
 
         if threads:
             torch.set_num_threads(int(threads))
@@ -59,6 +72,18 @@ class LearnedEncoder(Encoder):
         self.dim = int(self.conf.dim)
         self.batch_size = max(1, int(batch_size))
         self._digest = file_digest(self.path)
+        self.graphs = {}  # view -> OrtGraph (mode=onnx)
+        if mode == "onnx":
+            from slicecli.learned.onnxrt import graph_for
+            from slicecli.retrieval.net import RetrievalView
+
+            for view in ("pano", "tile"):
+                graph = RetrievalView(self.model.float(), view)
+
+                def build(graph=graph):
+                    return graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes
+
+                self.graphs[view] = graph_for(self.path, f"retrieval-{view}", build, export_dir, threads)
 
     def fingerprint(self) -> str:
         c = self.conf
@@ -75,7 +100,8 @@ class LearnedEncoder(Encoder):
             for a in range(0, len(paths), self.batch_size):
                 chunk = paths[a:a + self.batch_size]
                 x = imagenet_tensor(np.stack([resize_rgb(read_rgb(p), size) for p in chunk])).to(self.device)
-                out[a:a + len(chunk)] = self.model(x, view).float().cpu().numpy()
+                emb = self.graphs[view](x)[0] if self.graphs else self.model(x, view)
+                out[a:a + len(chunk)] = emb.float().cpu().numpy()
                 adv(len(chunk))
         return l2_normalise(out, what="learned embeddings", path=self.path)
 

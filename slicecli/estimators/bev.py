@@ -92,6 +92,27 @@ def local_normalise(x, mask, sigma_px):
     return out
 
 
+class LabFeatures:
+    """bev's hand-made matching features: Lab (or gray) channels, locally normalised in a
+    Gaussian window of ``norm_sigma_m``. :class:`BevMatcher` asks a features object for
+
+    * ``tile(img_u8 (S', S', 3), res_m, mode) -> (C, S', S')`` (the tile resized to a level), and
+    * ``template(bev_u8 (T, T, 3), mask (T, T), res_m, mode) -> (C, T, T)`` (a BEV, 0 outside
+      ``mask``);
+
+    a learned model brings its own (``--estimator bev-net``: :mod:`slicecli.learned.bevnet`)."""
+
+    def __init__(self, norm_sigma_m: float):
+        self.norm_sigma_m = float(norm_sigma_m)
+
+    def tile(self, img_u8, res_m, mode):
+        S = img_u8.shape[0]
+        return local_normalise(match_channels(img_u8, mode), np.ones((S, S), np.float32), self.norm_sigma_m / res_m)
+
+    def template(self, bev_u8, mask, res_m, mode):
+        return local_normalise(match_channels(bev_u8, mode), mask, self.norm_sigma_m / res_m)
+
+
 # --------------------------------------------------------------------------------------------
 # geometry of the BEV grid (camera at the centre cell, local frame looking north = -y)
 @lru_cache(maxsize=16)
@@ -149,6 +170,31 @@ def pano_bev_maps(range_px: int, res_m: float, cam_h: float, W: int, H: int, min
             ok.astype(np.float32))
 
 
+def antialiased(slices_u8):
+    """Slices (n, S, S, 3) blurred before their BEV projection: near the camera many slice
+    pixels fall into one BEV cell (sigma 0.5 px per 256 px of slice side)."""
+    import cv2
+
+    sigma = max(0.5, 0.5 * slices_u8.shape[1] / 256.0)
+    return [cv2.GaussianBlur(s, (0, 0), sigma) for s in slices_u8]
+
+
+def project_bev(images, maps, pad: bool):
+    """Images -> their BEVs by the remap tables ``maps = (map_x, map_y, mask)`` of
+    :func:`slice_bev_maps` / :func:`pano_bev_maps` (``pad``: panoramas, one wrapped column each
+    side). Returns ``(list of (T, T, 3) uint8, mask (T, T))``."""
+    import cv2
+
+    from slicecli.slicing import pad_wrapped
+
+    mx, my, mask = maps
+    out = []
+    for img in images:
+        src = np.ascontiguousarray(pad_wrapped(img)) if pad else img
+        out.append(cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+    return out, mask
+
+
 # --------------------------------------------------------------------------------------------
 @dataclass
 class Level:
@@ -188,8 +234,9 @@ class BevMatcher:
     coarse candidates by direct evaluation.
     """
 
-    def __init__(self, conf: BevConf, meters_per_pixel: float, cam_height_m: float):
+    def __init__(self, conf: BevConf, meters_per_pixel: float, cam_height_m: float, features=None):
         self.conf = conf
+        self.features = features if features is not None else LabFeatures(conf.norm_sigma_m)
         self.mpp = float(meters_per_pixel)
         self.cam_h = float(cam_height_m)
         self.res_f = conf.res_m
@@ -206,8 +253,7 @@ class BevMatcher:
         scale = res_m / self.mpp
         Sc = max(8, int(round(S / scale)))
         small = cv2.resize(tile_u8, (Sc, Sc), interpolation=cv2.INTER_AREA)
-        feat = local_normalise(match_channels(small, mode), np.ones((Sc, Sc), np.float32),
-                                self.conf.norm_sigma_m / res_m)
+        feat = self.features.tile(small, res_m, mode)
         padded = np.pad(feat, ((0, 0), (R, R), (R, R)))
         lev = Level(feat, padded, R, res_m, S / Sc)
         if with_fft:
@@ -225,32 +271,18 @@ class BevMatcher:
 
     # --- templates --------------------------------------------------------------------------
     def _bevs(self, images, maps_for, pad):
-        import cv2
-
-        from slicecli.slicing import pad_wrapped
-
         out = {}
         for lvl, res, R, mode in (("coarse", self.res_c, self.R_c, self.conf.coarse_channels),
                                   ("fine", self.res_f, self.R_f, self.conf.channels)):
-            mx, my, mask = maps_for(R, res)
-            t = []
-            for img in images:
-                src = np.ascontiguousarray(pad_wrapped(img)) if pad else img
-                bev = cv2.remap(src, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-                t.append(local_normalise(match_channels(bev, mode), mask, self.conf.norm_sigma_m / res))
-            out[lvl] = (np.stack(t), mask)
+            bevs, mask = project_bev(images, maps_for(R, res), pad)
+            out[lvl] = (np.stack([self.features.template(b, mask, res, mode) for b in bevs]), mask)
         return Templates(out["coarse"][0], out["coarse"][1], out["fine"][0], out["fine"][1])
 
     def slice_templates(self, slices_u8, hfov, vfov, pitch) -> Templates:
         """BEV templates of slices (n, S, S, 3) uint8 (each looking north in its own frame)."""
-        import cv2
-
         S = slices_u8.shape[1]
-        # near the camera many slice pixels fall into one BEV cell: blur against aliasing
-        sigma = max(0.5, 0.5 * S / 256.0)
-        blurred = [cv2.GaussianBlur(s, (0, 0), sigma) for s in slices_u8]
-        return self._bevs(blurred, lambda R, res: slice_bev_maps(R, res, self.cam_h, S, hfov, vfov, pitch,
-                                                                  self.conf.min_range_m), pad=False)
+        return self._bevs(antialiased(slices_u8), lambda R, res: slice_bev_maps(R, res, self.cam_h, S, hfov, vfov,
+                                                                                 pitch, self.conf.min_range_m), pad=False)
 
     def pano_template(self, pano_u8) -> Templates:
         """The 360-degree ground BEV of a panorama (its centre column = local north)."""
@@ -259,7 +291,7 @@ class BevMatcher:
                           pad=True)
 
     @staticmethod
-    def _rotated(tmpl, mask, az_deg):
+    def rotated(tmpl, mask, az_deg):
         """Template (C, T, T) looking north, turned to look along ``az_deg`` (clockwise); made
         zero-mean and unit-norm under its rotated mask. Returns (T'' (C, T, T), n_mask)."""
         import cv2
@@ -306,13 +338,15 @@ class BevMatcher:
                 out[y - cy + rad, x - cx + rad] = float((P[:, y:y + T, x:x + T] * tmpl).sum()) / norm
         return out
 
-    def match(self, tf: TileFeatures, tm: Templates, az_offsets, prior_deg, window_deg):
+    def match(self, tf: TileFeatures, tm: Templates, az_offsets, prior_deg, window_deg, logit_scale=None):
         """Best camera pose for each template of ``tm``.
 
         Template ``k`` looks along ``heading + az_offsets[k]`` when the camera has ``heading``;
         headings searched: ``prior +- window`` (coarse grid, then halved steps).
         Returns dict of arrays (K,): ``x, y`` (tile px, camera), ``heading`` (deg), ``score``
-        (fine-level NCC), and ``centroid (K, 2)``: footprint centroid offset in tile px.
+        (fine-level NCC), and ``centroid (K, 2)``: footprint centroid offset in tile px; with
+        ``logit_scale`` also ``lse (K,)``, the log-sum-exp of ``logit_scale`` x the coarse scores
+        over every heading of the grid and every camera cell (a learned model's match evidence).
         """
         step = self.conf.heading_step_deg
         nh = max(1, int(math.floor(window_deg / step)))
@@ -320,10 +354,13 @@ class BevMatcher:
         K = tm.coarse.shape[0]
         c, f = tf.coarse, tf.fine
         ratio = c.scale / f.scale  # fine cells per coarse cell
-        out = {k: [] for k in ("x", "y", "heading", "score", "centroid")}
+        out = {k: [] for k in ("x", "y", "heading", "score", "centroid") + (("lse",) if logit_scale else ())}
         for k in range(K):
-            rots = [self._rotated(tm.coarse[k], tm.coarse_mask, h + az_offsets[k]) for h in heads]
+            rots = [self.rotated(tm.coarse[k], tm.coarse_mask, h + az_offsets[k]) for h in heads]
             sc = self._fft_scores(c, np.stack([r[0] for r in rots]), np.array([r[1] for r in rots]))
+            if logit_scale:
+                z = float(logit_scale) * sc
+                out["lse"].append(float(z.max() + np.log(np.exp(z - z.max()).sum())))
             flat = sc.reshape(len(heads), -1)
             per_h = flat.argmax(axis=1)
             order = np.argsort(-flat[np.arange(len(heads)), per_h])[: self.conf.candidates]
@@ -336,7 +373,7 @@ class BevMatcher:
                 if cand[0] > best[0]:
                     best = cand
             s_best, h, fy, fx = best
-            r, nm = self._rotated(tm.fine[k], tm.fine_mask, h + az_offsets[k])
+            r, nm = self.rotated(tm.fine[k], tm.fine_mask, h + az_offsets[k])
             sy, sx = _parabola(self._direct(f, r, nm, fy, fx, 1))
             out["x"].append((fx + sx + 0.5) * f.scale - 0.5)
             out["y"].append((fy + sy + 0.5) * f.scale - 0.5)
@@ -346,7 +383,7 @@ class BevMatcher:
         return {k: np.array(v) for k, v in out.items()}
 
     def _refine(self, f, tm, k, off, h, fy, fx, step, rad):
-        r, nm = self._rotated(tm.fine[k], tm.fine_mask, h + off)
+        r, nm = self.rotated(tm.fine[k], tm.fine_mask, h + off)
         loc = self._direct(f, r, nm, fy, fx, rad)
         iy, ix = np.unravel_index(np.argmax(loc), loc.shape)
         s_best, fy, fx = float(loc[iy, ix]), fy + iy - rad, fx + ix - rad
@@ -355,7 +392,7 @@ class BevMatcher:
             dstep /= 2.0
             h0 = h
             for h2 in (h0 - dstep, h0 + dstep):
-                r, nm = self._rotated(tm.fine[k], tm.fine_mask, h2 + off)
+                r, nm = self.rotated(tm.fine[k], tm.fine_mask, h2 + off)
                 loc = self._direct(f, r, nm, fy, fx, 1)
                 iy, ix = np.unravel_index(np.argmax(loc), loc.shape)
                 if loc[iy, ix] > s_best:

@@ -39,6 +39,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.estimators.base import Estimator, SingleShot, SlicePoses
+from slicecli.learned.negatives import null_points
 from slicecli.learned.runtime import runtime_settings
 
 
@@ -54,15 +55,6 @@ class CCVPESettings:
     precision: str | None = None
     no_match: str = "null"  # null | keep (module doc)
     match_threshold: float = 0.5
-
-
-def null_points(query_id: str, ref_id: str, n: int, S: int):
-    """(n, 2) scene points uniform in the ``S``-px tile, from an RNG seeded by the pair's ids
-    (the same pair always gets the same points)."""
-    import zlib
-
-    rng = np.random.default_rng(zlib.crc32(f"{query_id}\x00{ref_id}".encode("utf-8")))
-    return rng.uniform(0.0, float(S), size=(n, 2))
 
 
 def predict_slices(model, slices, tiles, device="cpu", no_match: bool = False):

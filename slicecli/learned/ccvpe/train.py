@@ -256,7 +256,7 @@ def lr_at(conf: CCVPETrainConf, epoch: int) -> float:
 # validation
 def validation_set(records, conf: CCVPETrainConf, net, pools=None):
     """Fixed inputs of the held-out panoramas: per panorama the estimator's inputs and truth;
-    with ``pools`` (:func:`~slicecli.learned.ccvpe.negatives.negative_pools`, a no-match net)
+    with ``pools`` (:func:`~slicecli.learned.negatives.negative_pools`, a no-match net)
     also one negative pair per panorama: its slices against a ring neighbour without the camera
     (drawn by RNG ``(val_seed, i)``), all slices seeing that one tile as in localization."""
     from slicecli.datasets import load_depth
@@ -363,7 +363,7 @@ class CCVPEFamily(PanoramaFamily):
         self.pools, self.val_pools = {}, {}
         c = self.conf
         if self.net.no_match and c.neg_share > 0:
-            from slicecli.learned.ccvpe.negatives import negative_pools
+            from slicecli.learned.negatives import negative_pools
 
             kw = dict(ring=c.neg_ring, margin=c.neg_margin, topk=c.neg_topk)
             self.pools = negative_pools(root, cities, split, retrieval=c.neg_retrieval, **kw)

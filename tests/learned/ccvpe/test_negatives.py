@@ -1,6 +1,5 @@
-"""The no-match target and the hard negatives of ``tiny-match`` against closed form: camera
-pixels from lat/lon, a marker of a negative tile landing where the target says, the label
-"no location in this tile" exactly when the camera (or the target) is outside the net's tile,
+"""The no-match target and the hard negatives of ``tiny-match`` against closed form: a marker
+of a negative tile landing where the target says, the label "no location in this tile" exactly when the camera (or the target) is outside the net's tile,
 the orientation bin of a known roll, and the extra bin's loss."""
 import math
 from pathlib import Path
@@ -11,22 +10,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from learned._small import fixed_batch, small_conf  # noqa: E402
-from slicecli.learned.ccvpe.negatives import (NegativeTile, add_match_targets, camera_pixels,  # noqa: E402
-                                              negative_pools, outside)
+from slicecli.learned.ccvpe.negatives import add_match_targets  # noqa: E402
+from slicecli.learned.negatives import NegativeTile  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[3] / "sample_data" / "vigor_synth"
-
-
-def test_camera_pixels_and_outside_in_closed_form():
-    from slicecli.geo import local_to_latlon
-
-    # a tile centred 30 m east and 20 m north of the camera: the camera is 30 m west, 20 m south
-    lat, lon = local_to_latlon(30.0, 20.0, 40.0, -75.0)
-    cam = camera_pixels([40.0], [-75.0], [lat], [lon], 0.5, 100)
-    # the projection's cos(lat) is the tile centre's, 20 m north of the camera's: 60 px east
-    # change by 60 * tan(40 deg) * 20 m / 6371 km = 1.6e-4 px at most
-    assert np.allclose(cam[0, 0], [50 - 60, 50 + 40], atol=2e-4), "camera pixel off the local projection"
-    assert outside(cam, 100, 0.05)[0, 0] and not outside(cam, 100, 0.15)[0, 0], "margin is a share of the side"
 
 
 def _sample(net, S=64, n=4, cam=(32.0, 32.0)):
@@ -120,18 +107,3 @@ def test_no_match_loss_is_the_extra_bins_cross_entropy():
     assert torch.allclose(p, torch.exp(out["no_match"] - lse))
     # the fresh head starts near even odds against a flat heatmap (its bias: log H W)
     assert math.isclose(float(net.head_match[-1].bias.detach()), 2 * math.log(conf.out_size), rel_tol=1e-6)  # float32
-
-
-def test_pools_hold_only_tiles_without_the_camera():
-    from slicecli.datasets import read_split
-
-    pools = negative_pools(ROOT, ["SynthA"], "same_area_train", ring=1.5, margin=0.3)
-    sp = read_split(ROOT, "SynthA", "same_area_train")
-    q = sp.queries[0]
-    pool = pools[("SynthA", q.query_id)]
-    assert pool and all(t.kind == "ring" for t in pool)
-    S = sp.info.tile_size
-    for t in pool:
-        cam = np.array([q.gt_x, q.gt_y]) + t.offset
-        assert ((cam < -0.3 * S) | (cam > S - 1 + 0.3 * S)).any(), "a negative that holds the camera"
-        assert (np.abs(cam - S / 2) <= 1.5 * S).all(), "a negative beyond the ring"

@@ -1,0 +1,109 @@
+"""Hard negatives of the learned slice families: per training panorama, the tiles of its own
+city whose area does not contain its camera (the tiles that fool the NFA), and the uniform
+"no evidence" scene points an estimator gives a slice it judges not to be in the tile.
+
+Two pools per panorama (:func:`negative_pools`, VIGOR layout: tiles named by their centre
+lat/lon):
+
+* ``ring``: overlapping and adjacent neighbours, tile centre within ``ring`` tile sides of the
+  camera (Chebyshev) but the camera outside the tile by more than ``margin`` of a side;
+* ``retrieval``: the retrieval's near misses, the tiles of a ``RET.csv`` per city (top-k of the
+  shipped polar-tiny encoder on the training panoramas) with the same camera condition.
+
+Users: the ccvpe family's ``tiny-match`` (:mod:`slicecli.learned.ccvpe.negatives`: its no-match
+target in the network's rotated frame) and ``bev-net`` (:mod:`slicecli.learned.bevnet.data`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from slicecli.errors import SlicecliError
+
+
+@dataclass(frozen=True)
+class NegativeTile:
+    """A tile of the panorama's city that does not contain its camera: ``path``, ``offset (2,)``
+    = camera px in this tile - camera px in the positive tile (px of the stored tile), ``kind``
+    ring | retrieval."""
+
+    path: str
+    offset: tuple
+    kind: str
+
+
+def camera_pixels(lat, lon, tile_lat, tile_lon, mpp: float, S: int):
+    """Camera px ``(Q, N, 2)`` of ``Q`` cameras (deg) in ``N`` VIGOR-layout tiles (centre deg)."""
+    from slicecli.geo import latlon_to_tile_pixel
+
+    lat, lon = np.asarray(lat, float)[:, None], np.asarray(lon, float)[:, None]
+    x, y = latlon_to_tile_pixel(lat, lon, np.asarray(tile_lat, float)[None], np.asarray(tile_lon, float)[None], mpp, S)
+    return np.stack(np.broadcast_arrays(x, y), axis=-1)
+
+
+def outside(cam, S: int, margin: float):
+    """Whether camera px ``(..., 2)`` lies outside the ``S``-px tile by more than ``margin * S``."""
+    m = margin * S
+    return ((cam < -m) | (cam > S - 1 + m)).any(axis=-1)
+
+
+def read_ret_tiles(path, k: int) -> dict:
+    """``{query_id: [ref_id, ...]}``: the first ``k`` ranks of a ``RET.csv``."""
+    import csv
+
+    out = {}
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            for row in csv.DictReader(fh):
+                if int(row["rank"]) <= k:
+                    out.setdefault(row["query_id"], []).append(row["ref_id"])
+    except FileNotFoundError:
+        raise SlicecliError("retrieval file for the hard negatives not found", path=path) from None
+    except (KeyError, ValueError) as exc:
+        raise SlicecliError(f"not a RET.csv (query_id,rank,ref_id,...): {exc}", path=path) from None
+    return out
+
+
+def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.3, retrieval: str | None = None,
+                   topk: int = 5) -> dict:
+    """``{(city, query_id): [NegativeTile, ...]}`` for the queries of ``split`` of each city
+    (VIGOR layout: tiles named by their centre lat/lon). ``retrieval``: a ``RET.csv`` path with
+    ``{city}`` in it (the near misses), or None."""
+    from slicecli.datasets import detect_layout, get_layout, read_split
+
+    if detect_layout(root) != "vigor":
+        raise SlicecliError("hard negatives need the VIGOR layout (tiles named by lat/lon)", path=root)
+    layout = get_layout("vigor")
+    pools = {}
+    for city in cities:
+        sp = read_split(root, city, split)
+        ids, paths, tlat, tlon = layout.list_tiles(root, city)
+        S, mpp = sp.info.tile_size, sp.info.meters_per_pixel
+        index = {n: i for i, n in enumerate(ids)}
+        qs = sp.queries
+        cam = camera_pixels([q.lat for q in qs], [q.lon for q in qs], tlat, tlon, mpp, S)
+        out = outside(cam, S, margin)
+        centre = S / 2.0  # the SPEC tile frame's centre
+        near = (np.abs(cam - centre).max(axis=-1) <= ring * S)
+        near_miss = read_ret_tiles(str(retrieval).format(city=city), topk) if retrieval else {}
+        for qi, q in enumerate(qs):
+            own = np.array([q.gt_x - q.tile_shift[0], q.gt_y - q.tile_shift[1]])
+            lst = [NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "ring") for j in np.flatnonzero(near[qi] & out[qi])]
+            for ref in near_miss.get(q.query_id, []):
+                j = index.get(ref)
+                if j is not None and out[qi, j]:
+                    lst.append(NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "retrieval"))
+            pools[(city, q.query_id)] = lst
+    return pools
+
+
+def null_points(query_id: str, ref_id: str, n: int, S: int):
+    """(n, 2) scene points uniform in the ``S``-px tile, from an RNG seeded by the pair's ids
+    (the same pair always gets the same points): what the a-contrario test assumes of a slice
+    that carries no evidence about the tile."""
+    import zlib
+
+    rng = np.random.default_rng(zlib.crc32(f"{query_id}\x00{ref_id}".encode("utf-8")))
+    return rng.uniform(0.0, float(S), size=(n, 2))

@@ -46,10 +46,10 @@ def train():
 @click.option("--split", default="same_area_train", show_default=True, help="Training split (name or file).")
 @click.option("--val-split", default="same_area_test", show_default=True,
               help="Held-out split for the per-epoch validation metric ('none' to skip).")
-@click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "tiny-match", "paper", "slice-loc"]), default="tiny",
+@click.option("--config", "config", type=click.Choice(["tiny", "tiny-pano", "tiny-match", "paper", "slice-loc", "bev-net"]), default="tiny",
               show_default=True,
               help="Named network config (tiny: pure torch, CPU; tiny-pano: the same on the whole panorama, the "
-                   "single-shot baseline; tiny-match: tiny with the no-match output, trained on hard negatives; paper: EfficientNet-B0 (efficientnet-pytorch), 512 px; slice-loc: the published Slice-Loc model).")
+                   "single-shot baseline; tiny-match: tiny with the no-match output, trained on hard negatives; paper: EfficientNet-B0 (efficientnet-pytorch), 512 px; slice-loc: the published Slice-Loc model; bev-net: learned features for bev's BEV search, CPU).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a network or training setting, e.g. --set lr=0.001 --set orientation_bins=16.")
 @click.option("--supervision", type=click.Choice(["scene", "camera"]), default=None,

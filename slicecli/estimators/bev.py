@@ -379,7 +379,7 @@ class BevMatcher:
             out["y"].append((fy + sy + 0.5) * f.scale - 0.5)
             out["heading"].append(h % 360.0)
             out["score"].append(s_best)
-            out["centroid"].append(self._centroid(tm.fine_mask, h + az_offsets[k]) * f.scale)
+            out["centroid"].append(self.centroid(tm.fine_mask, h + az_offsets[k]) * f.scale)
         return {k: np.array(v) for k, v in out.items()}
 
     def _refine(self, f, tm, k, off, h, fy, fx, step, rad):
@@ -400,7 +400,7 @@ class BevMatcher:
         return s_best, h, fy, fx
 
     @staticmethod
-    def _centroid(mask, az_deg):
+    def centroid(mask, az_deg):
         """Footprint centroid offset from the camera (cells), turned to ``az_deg``."""
         T = mask.shape[-1]
         c = (T - 1) / 2.0

@@ -13,6 +13,7 @@ REGISTRY = {
     "oracle": "slicecli.estimators.oracle:OracleEstimator",
     "ccvpe": "slicecli.learned.ccvpe.estimator:CCVPEEstimator",
     "slice-loc": "slicecli.learned.sliceloc.estimator:SliceLocEstimator",
+    "bev-net": "slicecli.learned.bevnet.estimator:BevNetEstimator",
 }
 
 

@@ -4,7 +4,9 @@ name imports that family only).
 * ``ccvpe``: the project's CCVPE-style slice network (:mod:`slicecli.learned.ccvpe`), configs
   ``tiny``, ``tiny-pano``, ``tiny-match`` (with the no-match bin) and ``paper`` (EfficientNet-B0 at 512 px); ``--estimator ccvpe``;
 * ``slice-loc``: the published Slice-Loc network (:mod:`slicecli.learned.sliceloc`), config
-  ``slice-loc``; ``--estimator slice-loc``.
+  ``slice-loc``; ``--estimator slice-loc``;
+* ``bev-net``: learned matching features for bev's search (:mod:`slicecli.learned.bevnet`),
+  config ``bev-net``; ``--estimator bev-net``.
 
 Each family's ``train`` module has the same ``main(root, cities, split, val_split, out, *,
 config, sets, init, resume, threads, device, progress, console, amp=None, workers=0) -> metrics``
@@ -18,8 +20,10 @@ from pathlib import Path
 
 from slicecli.errors import SlicecliError
 
-TRAINERS = {"ccvpe": "slicecli.learned.ccvpe.train", "slice-loc": "slicecli.learned.sliceloc.train"}
-CONFIGS = {"tiny": "ccvpe", "tiny-pano": "ccvpe", "tiny-match": "ccvpe", "paper": "ccvpe", "slice-loc": "slice-loc"}
+TRAINERS = {"ccvpe": "slicecli.learned.ccvpe.train", "slice-loc": "slicecli.learned.sliceloc.train",
+            "bev-net": "slicecli.learned.bevnet.train"}
+CONFIGS = {"tiny": "ccvpe", "tiny-pano": "ccvpe", "tiny-match": "ccvpe", "paper": "ccvpe", "slice-loc": "slice-loc",
+           "bev-net": "bev-net"}
 
 
 def checkpoint_family(path) -> str | None:
@@ -29,7 +33,8 @@ def checkpoint_family(path) -> str | None:
     from slicecli.learned.checkpoint import read_checkpoint
 
     c = read_checkpoint(path).get("config") or {}
-    return "slice-loc" if isinstance(c, dict) and (c.get("model") or {}).get("name") == "slice-loc" else "ccvpe"
+    name = (c.get("model") or {}).get("name") if isinstance(c, dict) else None
+    return name if name in ("slice-loc", "bev-net") else "ccvpe"
 
 
 def trainer_for(config: str, resume_from=None):

@@ -28,11 +28,14 @@ def test_learned_estimators_are_batched():
     for name in ("ccvpe", "slice-loc"):
         cls = estimator_class(name)
         assert issubclass(cls, Estimator) and cls.name == name and cls.batched is True
-    assert set(REGISTRY) == {"bev", "csv", "oracle", "ccvpe", "slice-loc"}
+    # bev-net runs bev's per-pair search on learned features: per pair, like bev
+    cls = estimator_class("bev-net")
+    assert issubclass(cls, Estimator) and cls.name == "bev-net" and cls.batched is False
+    assert set(REGISTRY) == {"bev", "csv", "oracle", "ccvpe", "slice-loc", "bev-net"}
 
 
 def test_unknown_names_and_settings_are_errors():
-    with pytest.raises(SlicecliError, match="unknown estimator 'bevv'; known: bev, ccvpe, csv, oracle, slice-loc"):
+    with pytest.raises(SlicecliError, match="unknown estimator 'bevv'; known: bev, bev-net, ccvpe, csv, oracle, slice-loc"):
         get_estimator("bevv")
     with pytest.raises(SlicecliError, match="unknown csv estimator setting\\(s\\) paht; known: path"):
         get_estimator("csv", {"paht": "x.csv"})

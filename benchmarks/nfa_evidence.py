@@ -10,7 +10,10 @@
   the lift = validated - retrieval R@1 (points);
 * after filtering (accepted rank-1 candidates): median world error (m) and share > 10 m.
 
-    python benchmarks/nfa_evidence.py LOC.csv --tile-size 640 [--name bev] [--json out.json]
+    python benchmarks/nfa_evidence.py LOC.csv --tile-size 640 [--name bev] [--json out.json] [--queries N]
+
+``--queries N``: only the first N queries of the file (in their order of appearance), to compare
+a longer run with a shorter one of the same settings on the same queries.
 """
 
 from __future__ import annotations
@@ -56,9 +59,14 @@ def main(argv=None):
     ap.add_argument("--tau", type=float, default=0.0)
     ap.add_argument("--name", default="")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--queries", type=int, default=None, help="only the first N queries of the file")
     a = ap.parse_args(argv)
     with open(a.loc, newline="", encoding="utf-8") as fh:
         rows = list(csv.DictReader(fh))
+    if a.queries is not None:
+        first = list(dict.fromkeys(r["query_id"] for r in rows))[:a.queries]
+        keep = set(first)
+        rows = [r for r in rows if r["query_id"] in keep]
     m = evidence(rows, a.tile_size, a.tau)
     print(f"{a.name or a.loc}: " + ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in m.items()))
     if a.json:

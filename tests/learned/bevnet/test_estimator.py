@@ -44,3 +44,22 @@ def test_bev_net_through_localize_and_its_no_match_draws(capsys, tmp_path):
     assert all(float(r["score"]) == 0.0 for r in drawn), "a no-match logit of 1000: p = 1 for every slice"
     p = xy(drawn)
     assert (p >= 0).all() and (p < S).all() and not np.allclose(p, xy(keep)), "drawn points: uniform in the tile"
+
+
+@pytest.mark.slow
+def test_bev_net_runs_on_dress_d(capsys, tmp_path):
+    """The estimator does not depend on the layout: a synthetic DReSS-D city (shifted tiles, per-tile
+    m/px, o_rand noise) localizes through it like a VIGOR one."""
+    from slicecli import synth
+    from slicecli.synth.config import make_config
+
+    conf = make_config("sample", "medium", {"world_size_m": 200.0, "panos_per_city": 4, "pano_width": 256,
+                                            "pano_height": 128, "seed": 5})
+    synth.main(conf, tmp_path / "dress", progress=False, layout="dress-d")
+    out = tmp_path / "LOC.csv"
+    code, _, err = run_cli(capsys, "localize", "--root", tmp_path / "dress", "--city", conf.cities[0], "--split",
+                           "cross_area", "--estimator", "bev-net", "--estimator-set",
+                           f"weights={_weights(tmp_path, -1000.0)}", "--no-progress", "--out", out)
+    assert code == 0, err
+    rows = list(csv.DictReader(open(tmp_path / "LOC.poses.csv")))
+    assert len(rows) == 4 * 12 and all(float(r["score"]) == 1.0 for r in rows), "12 slice poses per DReSS-D query"

@@ -1,0 +1,59 @@
+"""Benchmark (not a test): seconds per pair of ``bev`` and ``bev-net`` on the same pairs, interleaved.
+
+    .venv/bin/python benchmarks/bench_bevnet.py --root R --city C [--weights W.pt] [--pairs 8]
+        [--repeats 3] [--threads 2]
+
+Pairs: the first ``--pairs`` queries of ``same_area_test`` with their positive tile (a VIGOR-layout
+city, e.g. V1: 640 px tiles at 0.11 m/px, 1024 x 512 panoramas), 12 slices, prior off by 30 deg,
+window +-50 deg, no single shot. Per repeat each pair runs through bev then bev-net; prints the
+median seconds per pair of each and their ratio (a ratio, since the machine may be shared).
+"""
+
+import argparse
+import os
+import statistics
+import time
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--root", required=True)
+    ap.add_argument("--city", required=True)
+    ap.add_argument("--weights", default="sample_data/models/bev_net.pt")
+    ap.add_argument("--pairs", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[v] = str(a.threads)
+    import cv2
+    import torch
+
+    cv2.setNumThreads(a.threads)
+    torch.set_num_threads(a.threads)
+    from slicecli.datasets import read_split
+    from slicecli.estimators import PairInput, get_estimator
+    from slicecli.images import read_image
+    from slicecli.slicing import SliceConf
+
+    sp = read_split(a.root, a.city, "same_area_test")
+    cam_h = float((sp.info.meta or {}).get("camera_height_m", 2.5))
+    items = [PairInput(q.query_id, q.positive.path.name, read_image(q.pano_path, "panorama"),
+                       read_image(q.positive.path, "tile"), sp.info.meters_per_pixel, cam_h,
+                       (q.heading_deg + 30.0) % 360.0, 50.0, SliceConf()) for q in sp.queries[:a.pairs]]
+    ests = {"bev": get_estimator("bev", {}), "bev-net": get_estimator("bev-net", {"weights": a.weights})}
+    times = {k: [] for k in ests}
+    for _ in range(a.repeats):
+        for it in items:
+            for name, est in ests.items():
+                t0 = time.perf_counter()
+                est.run(it, single_shot=False)
+                times[name].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for k, v in med.items():
+        print(f"{k}: median {v:.3f} s per pair ({len(times[k])} runs, {a.threads} threads)")
+    print(f"bev-net / bev: {med['bev-net'] / med['bev']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

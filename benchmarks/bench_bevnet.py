@@ -6,7 +6,9 @@
 Pairs: the first ``--pairs`` queries of ``same_area_test`` with their positive tile (a VIGOR-layout
 city, e.g. V1: 640 px tiles at 0.11 m/px, 1024 x 512 panoramas), 12 slices, prior off by 30 deg,
 window +-50 deg, no single shot. Per repeat each pair runs through bev then bev-net; prints the
-median seconds per pair of each and their ratio (a ratio, since the machine may be shared).
+median wall and CPU (``time.process_time``: all threads of this process) seconds per pair of
+each and their ratios. On a shared machine the wall time mostly measures the wait for a core;
+the CPU time is what an idle machine's wall time would be with one thread.
 """
 
 import argparse
@@ -42,17 +44,20 @@ def main():
                        read_image(q.positive.path, "tile"), sp.info.meters_per_pixel, cam_h,
                        (q.heading_deg + 30.0) % 360.0, 50.0, SliceConf()) for q in sp.queries[:a.pairs]]
     ests = {"bev": get_estimator("bev", {}), "bev-net": get_estimator("bev-net", {"weights": a.weights})}
-    times = {k: [] for k in ests}
+    wall = {k: [] for k in ests}
+    cpu = {k: [] for k in ests}
     for _ in range(a.repeats):
         for it in items:
             for name, est in ests.items():
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 est.run(it, single_shot=False)
-                times[name].append(time.perf_counter() - t0)
-    med = {k: statistics.median(v) for k, v in times.items()}
-    for k, v in med.items():
-        print(f"{k}: median {v:.3f} s per pair ({len(times[k])} runs, {a.threads} threads)")
-    print(f"bev-net / bev: {med['bev-net'] / med['bev']:.2f}x")
+                wall[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
+    mw = {k: statistics.median(v) for k, v in wall.items()}
+    mc = {k: statistics.median(v) for k, v in cpu.items()}
+    for k in ests:
+        print(f"{k}: median {mw[k]:.3f} s wall, {mc[k]:.3f} s CPU per pair ({len(wall[k])} runs, {a.threads} threads)")
+    print(f"bev-net / bev: {mw['bev-net'] / mw['bev']:.2f}x wall, {mc['bev-net'] / mc['bev']:.2f}x CPU")
 
 
 if __name__ == "__main__":

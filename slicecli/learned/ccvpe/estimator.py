@@ -43,6 +43,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.estimators.base import Estimator, SingleShot, SlicePoses
+from slicecli.learned.negatives import null_points
 from slicecli.learned.runtime import runtime_settings
 
 
@@ -91,15 +92,6 @@ def onnx_ccvpe(weights, model, export_dir=None, threads=None) -> OnnxCCVPE:
         return graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes
 
     return OnnxCCVPE(graph_for(weights, ONNX_GRAPH, build, export_dir, threads), model.conf, graph.outputs)
-
-
-def null_points(query_id: str, ref_id: str, n: int, S: int):
-    """(n, 2) scene points uniform in the ``S``-px tile, from an RNG seeded by the pair's ids
-    (the same pair always gets the same points)."""
-    import zlib
-
-    rng = np.random.default_rng(zlib.crc32(f"{query_id}\x00{ref_id}".encode("utf-8")))
-    return rng.uniform(0.0, float(S), size=(n, 2))
 
 
 def predict_slices(model, slices, tiles, device="cpu", no_match: bool = False):

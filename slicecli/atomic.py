@@ -102,13 +102,14 @@ def atomic_dir(path):
 
 
 @contextlib.contextmanager
-def output_lock(path, what: str):
+def output_lock(path, what: str, wait: bool = False):
     """Hold an exclusive claim on an output while a run writes it.
 
     ``path`` is a lock file beside the output holding the owner's pid. The claim is a kernel
     ``flock`` on it, released when the process ends however it ends: a lock file left by a
     killed run is stale and taken over without asking; one held by a live process makes the
-    second run refuse in one line naming that pid. (POSIX; elsewhere no lock is taken.)
+    second run refuse in one line naming that pid (``wait``: block until it is released
+    instead). (POSIX; elsewhere no lock is taken.)
     """
     from slicecli.errors import SlicecliError
 
@@ -122,7 +123,7 @@ def output_lock(path, what: str):
     fh = open(path, "a+", encoding="utf-8")
     try:
         try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
         except (BlockingIOError, PermissionError):
             fh.seek(0)
             owner = fh.read().strip().split(" ")[0] or "?"

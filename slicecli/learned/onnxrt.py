@@ -6,8 +6,10 @@ exporter needs); without it a mode that needs it is refused in one line (:func:`
 
 The export cache: ``<dir>/<weights stem>.<sha256 of the weights, 16 hex>.<graph tag>.onnx``
 (:func:`export_path`), ``dir`` the weights' folder unless given. The tag hashes the graph's name,
-:data:`EXPORT_VERSION`, the opset and the torch version, so a changed checkpoint, exporter or
-graph code exports anew; a file is written atomically, so an interrupted export leaves nothing.
+:data:`EXPORT_VERSION`, the opset, the torch and slicecli versions and the source of every module
+of the packages that define the exported networks (:func:`code_digest`), so a changed checkpoint,
+exporter or model code exports anew (no hand-kept version to forget); a file is written
+atomically, so an interrupted export leaves nothing, and concurrent workers wait for one export.
 ONNX Runtime fuses and re-lays the graph for this CPU (NCHWc blocked convolutions) when the
 session opens; that is not cached (it is machine specific and takes ~1 s).
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import warnings
+from functools import lru_cache
 from pathlib import Path
 
 from slicecli.errors import SlicecliError
@@ -47,11 +50,33 @@ def onnx_settings(d: dict, what: str) -> dict:
     return {**d, "device": "cpu"}
 
 
+#: the packages whose code the exported graphs run (the networks, their backbones, the estimators'
+#: inference wrappers); relative to the slicecli package folder
+TRACED_CODE = ("learned", "retrieval")
+
+
+@lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 (16 hex) of every ``.py`` file under :data:`TRACED_CODE` (paths and bytes): any edit
+    of the code an export traced invalidates the cache (over-eager: a training-only change also
+    re-exports once, ~20 s, which is the safe side)."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in TRACED_CODE:
+        for f in sorted((root / pkg).rglob("*.py")):
+            h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
 def graph_tag(name: str) -> str:
-    """``name`` + 8 hex of (name, EXPORT_VERSION, OPSET, torch version): what else the file depends on."""
+    """``name`` + 8 hex of (name, EXPORT_VERSION, OPSET, torch and slicecli versions,
+    :func:`code_digest`): what else the file depends on."""
     import torch
 
-    key = f"{name}|v{EXPORT_VERSION}|opset{OPSET}|torch{torch.__version__}"
+    import slicecli
+
+    key = (f"{name}|v{EXPORT_VERSION}|opset{OPSET}|torch{torch.__version__}|slicecli{slicecli.__version__}"
+           f"|code{code_digest()}")
     return f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:8]}"
 
 
@@ -92,7 +117,7 @@ def cached_export(path, module, example, input_names, output_names, dynamic_axes
                               dynamic_axes=dynamic_axes)
     except OSError as exc:
         raise SlicecliError(f"{path.parent}: cannot write the ONNX export there ({exc.strerror}); "
-                            "give another folder with --estimator-set export_dir=DIR") from None
+                            "give another folder with export_dir=DIR") from None
     return True
 
 
@@ -100,10 +125,19 @@ def graph_for(weights, name: str, build, export_dir=None, threads: int | None = 
     """The session on graph ``name`` of checkpoint ``weights``: from its cache file
     (:func:`export_path`), exported first when there is none. ``build()`` -> ``(module,
     example, input_names, output_names, dynamic_axes)`` is called only then (it loads the
-    checkpoint: a cached export starts without it)."""
+    checkpoint: a cached export starts without it). Workers starting together (``localize
+    --workers N``) export once: the others wait on a lock file beside the export, then find it."""
+    from slicecli.atomic import output_lock
+
     path = export_path(weights, name, export_dir)
     if not path.exists():
-        cached_export(path, *build())
+        try:
+            with output_lock(path.with_name(path.name + ".lock"), "ONNX export", wait=True):
+                if not path.exists():
+                    cached_export(path, *build())
+        except OSError as exc:
+            raise SlicecliError(f"{path.parent}: cannot write the ONNX export there ({exc.strerror}); "
+                                "give another folder with export_dir=DIR") from None
     return OrtGraph(path, threads)
 
 
@@ -125,7 +159,12 @@ class OrtGraph:
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3  # its warnings about unused initialisers etc. are not the user's
         self.path = Path(path)
-        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        try:
+            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime's own types (InvalidProtobuf, Fail, ...): a damaged cache file
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise SlicecliError(f"not a readable ONNX export ({first}); delete it to export anew",
+                                path=path) from None
         self.inputs = [i.name for i in self.session.get_inputs()]
 
     def __call__(self, *tensors):

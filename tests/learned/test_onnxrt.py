@@ -85,6 +85,10 @@ def test_export_path_is_keyed_by_the_weights_digest_and_the_graph_tag(tmp_path, 
     monkeypatch.setattr(onnxrt, "EXPORT_VERSION", onnxrt.EXPORT_VERSION + 1)
     assert onnxrt.export_path(p, "g") != a
     monkeypatch.undo()
+    # an edit of the traced model code (no version bumped by hand) must not reuse the old graph
+    monkeypatch.setattr(onnxrt, "code_digest", lambda: "edited")
+    assert onnxrt.export_path(p, "g") != a
+    monkeypatch.undo()
     _weights(tmp_path, 1)  # same file name, other bytes
     assert onnxrt.export_path(p, "g") != a
     with pytest.raises(SlicecliError, match="cannot read the weights"):
@@ -135,3 +139,29 @@ def test_unwritable_export_folder_is_one_line(tmp_path):
     with pytest.raises(SlicecliError) as e:
         onnxrt.cached_export(blocker / "sub" / "g.onnx", m, (torch.randn(1, 3, 6, 5),), *IO)
     assert "\n" not in str(e.value) and "export_dir" in str(e.value)
+
+
+def test_code_digest_covers_the_traced_model_code():
+    """The cache key hashes the source of the networks' packages: the model files the exports
+    trace are among the hashed ones (else an edit of SliceLocNet.locate would reuse a stale graph)."""
+    from pathlib import Path
+
+    import slicecli
+
+    root = Path(slicecli.__file__).parent
+    hashed = {f.relative_to(root).as_posix() for pkg in onnxrt.TRACED_CODE for f in (root / pkg).rglob("*.py")}
+    for f in ("learned/sliceloc/model.py", "learned/sliceloc/estimator.py", "learned/ccvpe/model.py",
+              "learned/backbones.py", "retrieval/net.py"):
+        assert f in hashed, f"{f} is not in the export cache key"
+    assert len(onnxrt.code_digest()) == 16
+
+
+@needs_ort
+def test_damaged_export_is_one_line_naming_it(tmp_path):
+    """A truncated or foreign cache file is a one-line error naming the file and saying to delete
+    it (onnxruntime's own exception would read as an internal error, on every run)."""
+    bad = tmp_path / "w.0123.g.onnx"
+    bad.write_bytes(b"not a protobuf")
+    with pytest.raises(SlicecliError) as e:
+        onnxrt.OrtGraph(bad, threads=1)
+    assert "\n" not in str(e.value) and str(bad) in str(e.value) and "delete it" in str(e.value), str(e.value)

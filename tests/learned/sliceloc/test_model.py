@@ -541,8 +541,7 @@ def test_mode_onnx_equals_the_stored_outputs_to_float32_rounding(public_run, tmp
     pub, n64, grd, sat, ours = public_run
     stored = np.load(PUBLIC / "public_sliceloc_outputs.npz")
     w = tmp_path / "seeded.pt"
-    torch.save(n64.float().state_dict(), w)
-    n64.double()
+    torch.save({k: v.float() for k, v in n64.state_dict().items()}, w)  # the shared fixture's net stays float64
     est = SliceLocEstimator({"weights": str(w), "mode": "onnx", "export_dir": str(tmp_path / "x")})
     exports = sorted((tmp_path / "x").glob("*.onnx"))
     assert est.net is None and len(exports) == 1

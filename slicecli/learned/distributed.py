@@ -244,6 +244,9 @@ def _pack_terms(terms: dict | None, device):
     row = torch.zeros(TERMS_SLOTS, dtype=torch.float64)
     if terms is None:
         return row.to(device)
+    bad = [k for k in terms if "\x1f" in k or k.endswith("\x00")]
+    if bad:  # the separator, or a trailing NUL the unpacking strips: a family's term name, not user input
+        raise SlicecliError(f"loss term name {bad[0]!r} cannot be summed over the ranks (no \\x1f, no trailing NUL)")
     names = "\x1f".join(terms).encode("utf-8")
     if 2 + len(terms) + len(names) > TERMS_SLOTS:
         row[0] = -1

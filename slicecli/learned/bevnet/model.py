@@ -59,8 +59,10 @@ class BevNetConf:
         from slicecli.config import check_keys
 
         conf = cls(**check_keys(cls, d, "bev-net model"))
-        if conf.channels < 1 or conf.hidden < 1 or conf.res_m <= 0 or conf.range_m <= conf.min_range_m:
-            raise SlicecliError("bev-net: channels, hidden >= 1, res_m > 0 and range_m > min_range_m")
+        if (conf.channels < 1 or conf.hidden < 1 or conf.res_m <= 0 or conf.range_m <= conf.min_range_m
+                or not conf.heading_step_deg > 0):
+            raise SlicecliError("bev-net: channels, hidden >= 1, res_m > 0, heading_step_deg > 0 and "
+                                "range_m > min_range_m")
         return conf
 
     def bev_conf(self):

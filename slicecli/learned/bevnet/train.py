@@ -171,6 +171,7 @@ class BevNetFamily(PanoramaFamily):
 
     def load_records(self, root, cities, split, val_split):
         """The panoramas, their hard-negative pools, and the training panoramas precomputed."""
+        from slicecli.datasets import detect_layout
         from slicecli.learned.negatives import negative_pools
 
         records, vrecords = super().load_records(root, cities, split, val_split)
@@ -178,7 +179,11 @@ class BevNetFamily(PanoramaFamily):
         kw = dict(ring=c.neg_ring, margin=c.neg_margin, topk=c.neg_topk)
         pools = negative_pools(root, cities, split, retrieval=c.neg_retrieval, **kw) if c.neg_share > 0 else {}
         self.cache = self._precompute(root, cities, split, records, pools, "training")
-        self.val_args = (root, cities, val_split, negative_pools(root, cities, val_split, **kw) if vrecords else {})
+        # validation negatives need the VIGOR layout's tile names; elsewhere (DReSS-D, table, or with
+        # neg_share = 0) validation scores the positives only, which evaluate handles
+        vpools = (negative_pools(root, cities, val_split, **kw)
+                  if vrecords and c.neg_share > 0 and detect_layout(root) == "vigor" else {})
+        self.val_args = (root, cities, val_split, vpools)
         return records, vrecords
 
     def validation_set(self, records):
@@ -294,5 +299,9 @@ def main(root, cities, split, val_split, out, *, config: str = "bev-net", sets: 
         net = BevNetConf.from_dict(m_over)
         tconf = BevNetTrainConf(**t_over)
     family = BevNetFamily(net, tconf, console)
+    dev = resolve_device(device)
+    if str(dev) != "cpu":  # its precomputed inputs and search are numpy/CPU tensors: a GPU would fail mid-step
+        raise SlicecliError(f"bev-net trains on the CPU only (a ~10k-parameter net), not device {dev}: "
+                            "use --device cpu")
     return train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
-                 device=resolve_device(device), progress=progress, console=console, amp=amp, workers=workers)
+                 device=dev, progress=progress, console=console, amp=amp, workers=workers)

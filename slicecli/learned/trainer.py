@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +84,34 @@ def end_epoch(out, model, optimizer, config_d, metrics, history, line, printer, 
                     extra=extra)
     printer.print(f"{line} ({metrics['seconds']:.0f} s) -> {out}")
     return metrics
+
+
+def split_sets(sets: dict | None, model_cls, train_cls):
+    """A slice family's ``--set`` pairs -> (model conf overrides, train conf overrides): the keys
+    of ``model_cls`` (but ``name``) and of ``train_cls``; any other key is an error."""
+    from slicecli.config import check_keys
+
+    mk = {f.name for f in fields(model_cls)} - {"name"}
+    tk = {f.name for f in fields(train_cls)}
+    sets = check_keys(train_cls, dict(sets or {}), "train", extra=mk)
+    return {k: v for k, v in sets.items() if k in mk}, {k: v for k, v in sets.items() if k in tk}
+
+
+def resume_state(out, resume: bool, model_from_dict, train_cls, t_over: dict):
+    """``(checkpoint, model conf, train conf, first epoch)`` for ``--resume`` of an existing
+    ``out`` (both confs as stored; of the overrides only ``epochs`` applies, to train on);
+    ``(None, None, None, 0)`` for a fresh run."""
+    from slicecli.learned.checkpoint import read_checkpoint
+
+    out = Path(out)
+    if not (resume and out.exists()):
+        return None, None, None, 0
+    ckpt = read_checkpoint(out)
+    c = ckpt.get("config") or {}
+    if not (isinstance(c.get("model"), dict) and isinstance(c.get("train"), dict)):
+        raise SlicecliError("--resume needs a checkpoint written by `slicecli train slice`", path=out)
+    tconf = train_cls(**{**c["train"], **{k: v for k, v in t_over.items() if k == "epochs"}})
+    return ckpt, model_from_dict(c["model"]), tconf, int(ckpt.get("epoch", -1)) + 1
 
 
 def panorama_epoch(seed: int, epoch: int, n: int, batch: int, rotation_noise: float):

@@ -27,7 +27,7 @@ matched and negative slices rejected (``p(no match)`` < / >= 0.5).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +35,8 @@ import numpy as np
 from slicecli.errors import SlicecliError
 from slicecli.learned.distributed import global_sum
 from slicecli.learned.runtime import resolve_device
-from slicecli.learned.trainer import PanoramaFamily, n_parameters, slice_line, slice_metrics, train
+from slicecli.learned.trainer import (PanoramaFamily, n_parameters, resume_state, slice_line, slice_metrics, split_sets,
+                                      train)
 
 
 @dataclass
@@ -82,13 +83,9 @@ class BevNetTrainConf:
 
 def split_overrides(sets: dict):
     """``--set`` pairs -> (model overrides, train overrides); unknown keys are errors."""
-    from slicecli.config import check_keys
     from slicecli.learned.bevnet.model import BevNetConf
 
-    mk = {f.name for f in fields(BevNetConf)} - {"name"}
-    tk = {f.name for f in fields(BevNetTrainConf)}
-    sets = check_keys(BevNetTrainConf, sets, "train", extra=mk)
-    return {k: v for k, v in sets.items() if k in mk}, {k: v for k, v in sets.items() if k in tk}
+    return split_sets(sets, BevNetConf, BevNetTrainConf)
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,24 +277,14 @@ def main(root, cities, split, val_split, out, *, config: str = "bev-net", sets: 
     """Train; returns the last epoch's metrics. ``sets``: ``--set`` overrides of
     :class:`~slicecli.learned.bevnet.model.BevNetConf` and :class:`BevNetTrainConf`."""
     from slicecli.learned.bevnet.model import BevNetConf
-    from slicecli.learned.checkpoint import read_checkpoint
 
     if init:
         raise SlicecliError("--init: bev-net trains from scratch (its skip path starts at bev's colour matching)")
     out = Path(out)
     m_over, t_over = split_overrides(dict(sets or {}))
-    start_epoch, ckpt = 0, None
-    if resume and out.exists():
-        ckpt = read_checkpoint(out)
-        c = ckpt.get("config") or {}
-        if not (isinstance(c.get("model"), dict) and isinstance(c.get("train"), dict)):
-            raise SlicecliError("--resume needs a checkpoint written by `slicecli train slice`", path=out)
-        net = BevNetConf.from_dict(c["model"])
-        tconf = BevNetTrainConf(**{**c["train"], **{k: v for k, v in t_over.items() if k == "epochs"}})
-        start_epoch = int(ckpt.get("epoch", -1)) + 1
-    else:
-        net = BevNetConf.from_dict(m_over)
-        tconf = BevNetTrainConf(**t_over)
+    ckpt, net, tconf, start_epoch = resume_state(out, resume, BevNetConf.from_dict, BevNetTrainConf, t_over)
+    if ckpt is None:
+        net, tconf = BevNetConf.from_dict(m_over), BevNetTrainConf(**t_over)
     family = BevNetFamily(net, tconf, console)
     dev = resolve_device(device)
     if str(dev) != "cpu":  # its precomputed inputs and search are numpy/CPU tensors: a GPU would fail mid-step

@@ -40,7 +40,7 @@ checkpoint). A checkpoint is written atomically after every epoch;
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -49,7 +49,8 @@ import numpy as np
 from slicecli.errors import SlicecliError
 from slicecli.learned.distributed import global_sum
 from slicecli.learned.runtime import resolve_device
-from slicecli.learned.trainer import PanoramaFamily, Stepper, n_parameters, slice_line, slice_metrics, train
+from slicecli.learned.trainer import (PanoramaFamily, Stepper, n_parameters, resume_state, slice_line, slice_metrics,
+                                      split_sets, train)
 
 
 @dataclass
@@ -111,13 +112,9 @@ class CCVPETrainConf:
 
 def split_overrides(sets: dict):
     """``--set`` pairs -> (model overrides, train overrides); unknown keys are errors."""
-    from slicecli.config import check_keys
     from slicecli.learned.ccvpe.model import CCVPEConf
 
-    mk = {f.name for f in fields(CCVPEConf)} - {"name"}
-    tk = {f.name for f in fields(CCVPETrainConf)}
-    sets = check_keys(CCVPETrainConf, sets, "train", extra=mk)
-    return {k: v for k, v in sets.items() if k in mk}, {k: v for k, v in sets.items() if k in tk}
+    return split_sets(sets, CCVPEConf, CCVPETrainConf)
 
 
 # --------------------------------------------------------------------------------------------
@@ -459,22 +456,12 @@ def main(root, cities, split, val_split, out, *, config: str = "tiny", sets: dic
     ``device``: cpu (deterministic), cuda..., or auto (CUDA when available). ``init`` is the
     Slice-Loc family's, here a ccvpe checkpoint to start from (:func:`load_init`; not on resume)."""
     from slicecli.learned.ccvpe.model import CCVPEConf, make_conf
-    from slicecli.learned.checkpoint import read_checkpoint
 
     out = Path(out)
     m_over, t_over = split_overrides(dict(sets or {}))
-    start_epoch, ckpt = 0, None
-    if resume and out.exists():
-        ckpt = read_checkpoint(out)
-        c = ckpt.get("config") or {}
-        if not (isinstance(c.get("model"), dict) and isinstance(c.get("train"), dict)):
-            raise SlicecliError("--resume needs a checkpoint written by `slicecli train slice`", path=out)
-        net = CCVPEConf.from_dict(c["model"])
-        tconf = CCVPETrainConf(**{**c["train"], **{k: v for k, v in t_over.items() if k == "epochs"}})
-        start_epoch = int(ckpt.get("epoch", -1)) + 1
-    else:
-        net = make_conf(config, m_over)
-        tconf = CCVPETrainConf(**t_over)
+    ckpt, net, tconf, start_epoch = resume_state(out, resume, CCVPEConf.from_dict, CCVPETrainConf, t_over)
+    if ckpt is None:
+        net, tconf = make_conf(config, m_over), CCVPETrainConf(**t_over)
     family = CCVPEFamily(net, tconf, None if ckpt is not None else init)
     return train(family, root, cities, split, val_split, out, ckpt=ckpt, start_epoch=start_epoch, threads=threads,
                  device=resolve_device(device), progress=progress, console=console, amp=amp, workers=workers)

@@ -66,3 +66,16 @@ def parse_kv(items, flag: str) -> dict:
         except json.JSONDecodeError:
             out[k.strip()] = v
     return out
+
+
+#: settings that place a cache (where an ONNX export is kept), not what is computed: left out of
+#: stage names and of a journal's resume check, so moving the cache folder recomputes nothing
+PLACEMENT_KEYS = ("export_dir",)
+
+
+def computed_settings(d):
+    """An estimator's or encoder's settings dict without :data:`PLACEMENT_KEYS` (anything but a
+    dict is returned as it is)."""
+    if not isinstance(d, dict):
+        return d
+    return {k: v for k, v in d.items() if k not in PLACEMENT_KEYS}

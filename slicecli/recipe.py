@@ -33,7 +33,7 @@ import json
 import time
 from pathlib import Path
 
-from slicecli.config import check_keys
+from slicecli.config import check_keys, computed_settings
 from slicecli.errors import SlicecliError
 from slicecli.execution import STAGE_SETTINGS
 
@@ -294,6 +294,9 @@ class Runner:
             v = getattr(rc, key)
             if isinstance(v, str) and v and not Path(v).is_absolute():
                 setattr(rc, key, str(self.base / v))
+        v = rc.encoder_opts.get("export_dir") if isinstance(rc.encoder_opts, dict) else None
+        if isinstance(v, str) and v and not Path(v).is_absolute():
+            rc.encoder_opts = {**rc.encoder_opts, "export_dir": str(self.base / v)}
         return rc
 
     def _check_retrieve(self):
@@ -314,7 +317,7 @@ class Runner:
         if isinstance(topk, bool) or not isinstance(topk, int) or topk < 1:
             raise SlicecliError(f"localize setting topk: expected an int >= 1, got {topk!r}")
         est = dict(lconf.get("estimator_conf", {}))
-        for key in ("weights", "single_weights", "path"):  # files named in a recipe are relative to the recipe
+        for key in ("weights", "single_weights", "path", "export_dir"):  # paths in a recipe are relative to it
             if isinstance(est.get(key), str) and not Path(est[key]).is_absolute():
                 est[key] = str(self.base / est[key])
         if est:
@@ -421,7 +424,8 @@ class Runner:
 
         def localize(kind, pairs=None, k=None, conf=base_conf, data=(root, city, split)):
             root_, city_, split_ = data
-            settings = {"conf": {kk: v for kk, v in conf.to_dict().items() if kk not in NOT_IN_NAMES},
+            settings = {"conf": {kk: computed_settings(v) if kk == "estimator_conf" else v
+                                 for kk, v in conf.to_dict().items() if kk not in NOT_IN_NAMES},
                         "root": str(root_), "city": city_, "split": str(split_), "pairs": str(pairs) if pairs else None,
                         "topk": k}
             est = conf.estimator_conf or {}
@@ -464,7 +468,7 @@ class Runner:
 
         root, city, split = map(str, data)
         rc = self._retrieve_conf()
-        rs = {k: v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
+        rs = {k: computed_settings(v) if k == "encoder_opts" else v for k, v in vars(rc).items() if k not in NOT_IN_NAMES}
         files = file_digests([rc.weights, rc.gps_csv])
         if files or calibration:  # a model replaced under the same name is another stage
             rs = {**rs, "files": files}

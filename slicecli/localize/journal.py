@@ -81,7 +81,10 @@ def read_journal(path: Path) -> dict:
 def settings_line(conf, root, city, split) -> dict:
     """The journal's settings line of a run: dataset and :data:`RECORD_SETTINGS`, as JSON holds
     them (what a resumed run must match)."""
+    from slicecli.config import computed_settings
+
     flat = conf.to_dict()
+    flat["estimator_conf"] = computed_settings(flat["estimator_conf"])  # where an export is cached is no setting
     header = {"root": str(Path(root).resolve()), "city": city, "split": str(split),
               **{k: flat[k] for k in RECORD_SETTINGS}}
     return json.loads(json.dumps(header, default=str))

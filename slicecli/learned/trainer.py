@@ -86,6 +86,15 @@ def end_epoch(out, model, optimizer, config_d, metrics, history, line, printer, 
     return metrics
 
 
+def check_panorama_schedule(conf):
+    """The checks every slice family's train conf starts with: ``supervision`` scene | camera,
+    ``epochs`` and ``batch_panos`` >= 1 (one-line errors)."""
+    if conf.supervision not in ("scene", "camera"):
+        raise SlicecliError(f"train: supervision must be scene or camera, got {conf.supervision!r}")
+    if conf.epochs < 1 or conf.batch_panos < 1:
+        raise SlicecliError("train: epochs and batch_panos must be >= 1")
+
+
 def split_sets(sets: dict | None, model_cls, train_cls):
     """A slice family's ``--set`` pairs -> (model conf overrides, train conf overrides): the keys
     of ``model_cls`` (but ``name``) and of ``train_cls``; any other key is an error."""

@@ -79,3 +79,23 @@ def test_resume_restores_the_grad_scaler(tmp_path, monkeypatch):
                   threads=1, progress=False)
     ck = torch.load(out, weights_only=True)
     assert ck["epoch"] == 1 and ck["stepper"]["scaler"]["scale"] == 4.0 * 2 ** (2 * steps), ck["stepper"]
+
+
+def test_every_slice_family_checks_its_schedule():
+    """The three slice families' train confs share check_panorama_schedule: an unknown supervision
+    or an empty schedule is a one-line error in each (a family that dropped the call would train
+    with it)."""
+    import pytest
+
+    from slicecli.errors import SlicecliError
+    from slicecli.learned.bevnet.train import BevNetTrainConf
+    from slicecli.learned.ccvpe.train import CCVPETrainConf
+    from slicecli.learned.sliceloc.train import SliceLocTrainConf
+
+    for cls in (BevNetTrainConf, CCVPETrainConf, SliceLocTrainConf):
+        with pytest.raises(SlicecliError, match="supervision must be scene or camera"):
+            cls(supervision="gps")
+        with pytest.raises(SlicecliError, match="epochs and batch_panos must be >= 1"):
+            cls(epochs=0)
+        with pytest.raises(SlicecliError, match="epochs and batch_panos must be >= 1"):
+            cls(batch_panos=0)

@@ -35,8 +35,8 @@ import numpy as np
 from slicecli.errors import SlicecliError
 from slicecli.learned.distributed import global_sum
 from slicecli.learned.runtime import resolve_device
-from slicecli.learned.trainer import (PanoramaFamily, n_parameters, resume_state, slice_line, slice_metrics, split_sets,
-                                      train)
+from slicecli.learned.trainer import (PanoramaFamily, check_panorama_schedule, n_parameters, resume_state, slice_line,
+                                      slice_metrics, split_sets, train)
 
 
 @dataclass
@@ -68,10 +68,7 @@ class BevNetTrainConf:
     panos_per_epoch: int | None = None
 
     def __post_init__(self):
-        if self.supervision not in ("scene", "camera"):
-            raise SlicecliError(f"train: supervision must be scene or camera, got {self.supervision!r}")
-        if self.epochs < 1 or self.batch_panos < 1:
-            raise SlicecliError("train: epochs and batch_panos must be >= 1")
+        check_panorama_schedule(self)
         if not 0 <= self.neg_share < 1:
             raise SlicecliError("train: neg_share must be in [0, 1)")
 

@@ -49,8 +49,8 @@ import numpy as np
 from slicecli.errors import SlicecliError
 from slicecli.learned.distributed import global_sum
 from slicecli.learned.runtime import resolve_device
-from slicecli.learned.trainer import (PanoramaFamily, Stepper, n_parameters, resume_state, slice_line, slice_metrics,
-                                      split_sets, train)
+from slicecli.learned.trainer import (PanoramaFamily, Stepper, check_panorama_schedule, n_parameters, resume_state,
+                                      slice_line, slice_metrics, split_sets, train)
 
 
 @dataclass
@@ -95,10 +95,7 @@ class CCVPETrainConf:
     panos_per_epoch: int | None = None
 
     def __post_init__(self):
-        if self.supervision not in ("scene", "camera"):
-            raise SlicecliError(f"train: supervision must be scene or camera, got {self.supervision!r}")
-        if self.epochs < 1 or self.batch_panos < 1:
-            raise SlicecliError("train: epochs and batch_panos must be >= 1")
+        check_panorama_schedule(self)
         if not 0 <= self.shift_frac < 0.5:
             raise SlicecliError(f"train: shift_frac must be in [0, 0.5), got {self.shift_frac}")
         if not (0 <= self.neg_share < 1 and 0 <= self.neg_retrieval_share <= 1):

@@ -39,7 +39,8 @@ from slicecli.learned.distributed import global_sum, world_size
 from slicecli.learned.runtime import resolve_device
 from slicecli.learned.sliceloc.data import sliceloc_samples
 from slicecli.learned.sliceloc.model import WHAT
-from slicecli.learned.trainer import PanoramaFamily, n_parameters, slice_line, slice_metrics, train
+from slicecli.learned.trainer import (PanoramaFamily, check_panorama_schedule, n_parameters, slice_line, slice_metrics,
+                                      train)
 
 
 @dataclass
@@ -66,10 +67,7 @@ class SliceLocTrainConf:
     val_limit: int | None = None
 
     def __post_init__(self):
-        if self.supervision not in ("scene", "camera"):
-            raise SlicecliError(f"train: supervision must be scene or camera, got {self.supervision!r}")
-        if self.epochs < 1 or self.batch_panos < 1:
-            raise SlicecliError("train: epochs and batch_panos must be >= 1")
+        check_panorama_schedule(self)
         if self.slices < 4 or self.slices % 2:
             raise SlicecliError(f"train: slice-loc needs an even number of slices >= 4, got {self.slices}")
 

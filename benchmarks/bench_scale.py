@@ -67,11 +67,24 @@ def make_poses(path, q, seed=0):
             fh.write("".join(lines))
 
 
+# The child's own peak RSS: Linux's VmHWM belongs to the process image, while ru_maxrss survives
+# exec and starts at the forking parent's RSS (a child of a 2.5 GB pytest process read 2.5 GB).
+PRINT_PEAK = ("import resource, sys\n"
+              "def _peak_kb():\n"
+              " try:\n"
+              "  for l in open('/proc/self/status'):\n"
+              "   if l.startswith('VmHWM:'):\n"
+              "    return int(l.split()[1])\n"
+              " except OSError:\n"
+              "  pass\n"
+              " return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+              "print('MAXRSS', _peak_kb(), file=sys.stderr)")
+
+
 def run(poses, out, env_extra):
     cmd = [sys.executable, "-c",
-           "import resource, sys; from slicecli.cli import main\n"
-           "try:\n main(sys.argv[1:])\nexcept SystemExit as e:\n pass\n"
-           "print('MAXRSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)",
+           "import sys; from slicecli.cli import main\n"
+           "try:\n main(sys.argv[1:])\nexcept SystemExit as e:\n pass\n" + PRINT_PEAK,
            "localize", "--slice-poses", str(poses), "--out", str(out)]
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT), **env_extra})
@@ -84,8 +97,7 @@ def run(poses, out, env_extra):
 def _child(code: str, *args, tree: Path = ROOT):
     """Run ``code`` in a fresh interpreter on the package of ``tree``; (wall s, peak RSS MiB of
     that process, stdout)."""
-    cmd = [sys.executable, "-c", code + "\nimport resource, sys\n"
-           "print('MAXRSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)", *map(str, args)]
+    cmd = [sys.executable, "-c", code + "\n" + PRINT_PEAK, *map(str, args)]
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(tree)}, cwd=tree)
     wall = time.perf_counter() - t

@@ -226,6 +226,12 @@ class Templates:
     fine_mask: np.ndarray
 
 
+def grid_cells(S: int, mpp: float, res_m: float) -> int:
+    """Cells per side of an ``S``-px tile (``mpp`` m/px) at ``res_m`` m per cell: a level's size
+    (bev-net's training grid is the same)."""
+    return max(8, int(round(S / (res_m / mpp))))
+
+
 class BevMatcher:
     """Matches BEV templates against a tile. One instance per (conf, tile m/px, camera height).
 
@@ -250,8 +256,7 @@ class BevMatcher:
         from scipy import fft as sfft
 
         S = tile_u8.shape[0]
-        scale = res_m / self.mpp
-        Sc = max(8, int(round(S / scale)))
+        Sc = grid_cells(S, self.mpp, res_m)
         small = cv2.resize(tile_u8, (Sc, Sc), interpolation=cv2.INTER_AREA)
         feat = self.features.tile(small, res_m, mode)
         padded = np.pad(feat, ((0, 0), (R, R), (R, R)))

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slicecli.estimators.bev import grid_cells
+
 
 @dataclass
 class PanoBev:
@@ -48,11 +50,6 @@ class PanoBev:
     cams: np.ndarray
 
 
-def grid_size(S: int, mpp: float, res_m: float) -> int:
-    """Cells per side of an ``S``-px tile at ``res_m`` (bev's level size)."""
-    return max(8, int(round(S / (res_m / mpp))))
-
-
 def to_cell(px, S: int, Sc: int):
     """Stored-tile px (..., 2) -> cell coordinates of the ``Sc``-cell grid (centre aligned)."""
     return (np.asarray(px, dtype=np.float64) + 0.5) * (Sc / S) - 0.5
@@ -64,7 +61,7 @@ def tile_input(tile_u8, mpp: float, net):
 
     from slicecli.estimators.bev import LabFeatures
 
-    Sc = grid_size(tile_u8.shape[0], mpp, net.res_m)
+    Sc = grid_cells(tile_u8.shape[0], mpp, net.res_m)
     small = cv2.resize(tile_u8, (Sc, Sc), interpolation=cv2.INTER_AREA)
     return LabFeatures(net.norm_sigma_m).tile(small, net.res_m, "lab")
 
@@ -98,7 +95,7 @@ def precompute(records, slicing, net, cam_heights: dict, pools=None, negatives: 
     for i, rec in enumerate(records):
         tmpl, mask = slice_inputs(read_image(rec.pano_path, "panorama"), slicing, cam_heights[rec.city], net)
         S, mpp = rec.tile_size, rec.meters_per_pixel
-        Sc = grid_size(S, mpp, net.res_m)
+        Sc = grid_cells(S, mpp, net.res_m)
         tiles = [tile_input(read_image(rec.tile_path, "tile"), mpp, net)]
         cams = [to_cell([rec.cam_x, rec.cam_y], S, Sc)]
         pool = list((pools or {}).get((rec.city, rec.query_id), []))

@@ -116,9 +116,14 @@ def cached_export(path, module, example, input_names, output_names, dynamic_axes
                               input_names=list(input_names), output_names=list(output_names),
                               dynamic_axes=dynamic_axes)
     except OSError as exc:
-        raise SlicecliError(f"{path.parent}: cannot write the ONNX export there ({exc.strerror}); "
-                            "give another folder with export_dir=DIR") from None
+        raise unwritable(path, exc) from None
     return True
+
+
+def unwritable(path, exc: OSError) -> SlicecliError:
+    """The one-line error of an export folder that cannot be written (the export or its lock)."""
+    return SlicecliError(f"{Path(path).parent}: cannot write the ONNX export there ({exc.strerror}); "
+                         "give another folder with export_dir=DIR")
 
 
 def graph_for(weights, name: str, build, export_dir=None, threads: int | None = None) -> "OrtGraph":
@@ -136,8 +141,7 @@ def graph_for(weights, name: str, build, export_dir=None, threads: int | None = 
                 if not path.exists():
                     cached_export(path, *build())
         except OSError as exc:
-            raise SlicecliError(f"{path.parent}: cannot write the ONNX export there ({exc.strerror}); "
-                                "give another folder with export_dir=DIR") from None
+            raise unwritable(path, exc) from None
     return OrtGraph(path, threads)
 
 

@@ -8,9 +8,10 @@ projected street view and an aerial image look nothing alike), on the same grid:
 
 * input: bev's own features, the locally normalised Lab channels (3, H, W) at ``res_m`` m per
   cell (the tile resized, the slice's BEV inside its footprint mask);
-* a branch: ``conv3x3(3, hidden) -> ReLU -> conv3x3 dilated 2 -> ReLU -> conv3x3 -> ReLU ->
-  conv1x1(hidden, channels)`` plus a linear 1x1 skip from the input (so a fresh net starts near
-  bev's colour matching); receptive field 11 cells;
+* a branch: 3x3 convolutions of ``hidden`` channels with the dilations ``dilations`` (default
+  ``1, 2, 1``), each followed by a ReLU, then ``conv1x1(hidden, channels)``, plus a linear 1x1
+  skip from the input (so a fresh net starts near bev's colour matching); receptive field
+  ``1 + 2 sum(dilations)`` cells (11 by default);
 * tile features are L2-normalised per cell (``eps`` 0.1: flat regions stay small), template
   features are masked to the footprint; bev's search then makes the rotated template zero-mean
   and unit-norm under its mask, so a score is a cosine-like NCC in [-1, 1].
@@ -44,6 +45,7 @@ class BevNetConf:
     name: str = "bev-net"
     channels: int = 8  # output feature channels
     hidden: int = 16  # branch width
+    dilations: tuple = (1, 2, 1)  # of the branch's 3x3 convolutions (their count is the depth)
     res_m: float = 1.0  # m per cell of the matching grid (training and search)
     range_m: float = 20.0  # BEV radius
     min_range_m: float = 1.0
@@ -58,11 +60,22 @@ class BevNetConf:
     def from_dict(cls, d: dict) -> "BevNetConf":
         from slicecli.config import check_keys
 
-        conf = cls(**check_keys(cls, d, "bev-net model"))
+        d = dict(check_keys(cls, d, "bev-net model"))
+        if "dilations" in d:  # a list after a checkpoint's round trip, a string from `--set dilations=1,2,4`
+            dil = d["dilations"]
+            dil = [dil] if isinstance(dil, int) else dil
+            try:
+                vals = dil.split(",") if isinstance(dil, str) else list(dil)
+                if any(isinstance(v, bool) or not isinstance(v, (int, str)) for v in vals):
+                    raise ValueError(dil)  # 1.5 would truncate silently
+                d["dilations"] = tuple(int(v) for v in vals)
+            except (TypeError, ValueError):
+                raise SlicecliError(f"bev-net: dilations must be integers like 1,2,1, got {dil!r}") from None
+        conf = cls(**d)
         if (conf.channels < 1 or conf.hidden < 1 or conf.res_m <= 0 or conf.range_m <= conf.min_range_m
-                or not conf.heading_step_deg > 0):
-            raise SlicecliError("bev-net: channels, hidden >= 1, res_m > 0, heading_step_deg > 0 and "
-                                "range_m > min_range_m")
+                or not conf.heading_step_deg > 0 or not conf.dilations or min(conf.dilations) < 1):
+            raise SlicecliError("bev-net: channels, hidden >= 1, res_m > 0, heading_step_deg > 0, "
+                                "range_m > min_range_m and dilations one or more integers >= 1")
         return conf
 
     def bev_conf(self):
@@ -78,12 +91,13 @@ class BevNetConf:
 class Branch(nn.Module):
     """One view's feature CNN: (B, 3, H, W) -> (B, channels, H, W), same size."""
 
-    def __init__(self, hidden: int, channels: int):
+    def __init__(self, hidden: int, channels: int, dilations=(1, 2, 1)):
         super().__init__()
-        self.body = nn.Sequential(nn.Conv2d(3, hidden, 3, padding=1), nn.ReLU(),
-                                  nn.Conv2d(hidden, hidden, 3, padding=2, dilation=2), nn.ReLU(),
-                                  nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(),
-                                  nn.Conv2d(hidden, channels, 1))
+        layers, c_in = [], 3
+        for d in dilations:  # padding = dilation keeps the size
+            layers += [nn.Conv2d(c_in, hidden, 3, padding=d, dilation=d), nn.ReLU()]
+            c_in = hidden
+        self.body = nn.Sequential(*layers, nn.Conv2d(hidden, channels, 1))
         self.skip = nn.Conv2d(3, channels, 1, bias=False)
 
     def forward(self, x):
@@ -96,8 +110,8 @@ class BevNet(nn.Module):
     def __init__(self, conf: BevNetConf):
         super().__init__()
         self.conf = conf
-        self.tile_branch = Branch(conf.hidden, conf.channels)
-        self.bev_branch = Branch(conf.hidden, conf.channels)
+        self.tile_branch = Branch(conf.hidden, conf.channels, conf.dilations)
+        self.bev_branch = Branch(conf.hidden, conf.channels, conf.dilations)
         self.log_scale = nn.Parameter(torch.tensor(math.log(20.0)))
         self.no_match = nn.Parameter(torch.tensor(1.2))
 

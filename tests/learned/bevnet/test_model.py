@@ -58,3 +58,38 @@ def test_no_match_probability_is_the_extra_softmax_bin():
     full = torch.softmax(torch.cat([z, torch.full((5, 1), b, dtype=torch.float64)], 1), 1)[:, -1]
     p = no_match_probability(torch.logsumexp(z, 1), b)
     assert torch.allclose(p, full, atol=1e-12), "p(no match) must be the softmax's extra bin"
+
+
+@pytest.mark.parametrize("dilations", [(1, 2, 1), (1, 2, 4, 2, 1), (3,)])
+def test_branch_receptive_field_is_one_plus_twice_the_dilations(dilations):
+    """A point of the input reaches exactly ``1 + 2 sum(dilations)`` cells of the output's body
+    (all weights positive, so nothing cancels): a wrong padding or dilation changes the support."""
+    from slicecli.learned.bevnet.model import Branch
+
+    b = Branch(4, 2, dilations)
+    with torch.no_grad():
+        for m in b.body:
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.fill_(0.1)
+                m.bias.zero_()
+        x = torch.zeros(1, 3, 41, 41)
+        x[0, :, 20, 20] = 1.0
+        y = b.body(x)[0, 0]
+    assert y.shape == (41, 41)
+    cols = torch.nonzero(y[20] > 0).ravel()
+    assert int(cols.max() - cols.min()) + 1 == 1 + 2 * sum(dilations)
+
+
+def test_conf_dilations_from_text_list_and_checkpoint_dict():
+    """``--set dilations=1,2,4`` (text), a JSON list and a stored conf without the key (the
+    shipped 3-layer model) give the same tuple type; a bad value is one error, not a TypeError."""
+    from slicecli.errors import SlicecliError
+
+    assert BevNetConf.from_dict({"dilations": "1,2,4"}).dilations == (1, 2, 4)
+    assert BevNetConf.from_dict({"dilations": [1, 2, 4]}).dilations == (1, 2, 4)
+    assert BevNetConf.from_dict({"dilations": 2}).dilations == (2,)
+    c = BevNetConf.from_dict({"hidden": 8})
+    assert c.dilations == (1, 2, 1) and BevNetConf.from_dict(c.to_dict()) == c
+    for bad in ("1,x", "0,1", "", [1.5], 1.0):
+        with pytest.raises(SlicecliError, match="dilations"):
+            BevNetConf.from_dict({"dilations": bad})

@@ -81,7 +81,13 @@ class BevNetEstimator(Estimator):
         if d.get("threads"):
             torch.set_num_threads(int(d["threads"]))
         self.no_match = d.get("no_match", "null")
-        self.match_threshold = float(d.get("match_threshold", 0.5))
+        try:
+            self.match_threshold = float(d.get("match_threshold", 0.5))
+        except (TypeError, ValueError):
+            self.match_threshold = float("nan")
+        if not 0.0 < self.match_threshold <= 1.0:  # nan too: a typo must not silently keep every slice
+            raise SlicecliError(f"bev-net estimator: match_threshold must be a number in (0, 1], "
+                                f"got {d.get('match_threshold')!r}")
         if self.no_match not in ("null", "keep"):
             raise SlicecliError(f"bev-net estimator: no_match must be null or keep, got {self.no_match!r}")
         model, _ = load_bevnet(d["weights"])

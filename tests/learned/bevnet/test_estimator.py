@@ -63,3 +63,16 @@ def test_bev_net_runs_on_dress_d(capsys, tmp_path):
     assert code == 0, err
     rows = list(csv.DictReader(open(tmp_path / "LOC.poses.csv")))
     assert len(rows) == 4 * 12 and all(float(r["score"]) == 1.0 for r in rows), "12 slice poses per DReSS-D query"
+
+
+@pytest.mark.parametrize("bad", ["x", "0", "1.5", "nan"])
+def test_bad_match_threshold_is_one_line_naming_the_key(capsys, tmp_path, bad):
+    """A match_threshold outside (0, 1] or not a number is refused before any pair: a typo like
+    ``match_threshold=x`` was a ValueError traceback, and ``0`` would draw every slice's point."""
+    w = _weights(tmp_path, 0.0)
+    code, _, err = run_cli(capsys, "localize", "--root", ROOT, "--city", "SynthB", "--split", "same_area_test",
+                           "--estimator", "bev-net", "--estimator-set", f"weights={w}",
+                           "--estimator-set", f"match_threshold={bad}", "--limit", "1", "--no-progress",
+                           "--out", tmp_path / "x.csv")
+    assert code != 0 and "match_threshold" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err

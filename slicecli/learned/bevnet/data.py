@@ -6,8 +6,8 @@ by bev's own projection (:func:`slicecli.estimators.bev.slice_bev_maps`,
 its own frame, as bev's locally normalised Lab (``(n, 3, T, T)``, ``T = 2 R + 1``, ``R =
 ceil(range_m / res_m)``) with the footprint mask ``(T, T)``; and tiles at ``res_m`` m per cell
 (``(3, Sc, Sc)``, ``Sc = round(S * mpp / res_m)`` as bev's level): the positive and up to
-``negatives`` hard negatives (:mod:`slicecli.learned.negatives`: a retrieval near miss first
-when the pool has one, then ring neighbours; drawn by RNG ``(seed, i)``), each with the camera
+``negatives`` hard negatives (:mod:`slicecli.learned.negatives`: up to ``near`` retrieval near
+misses first, then ring neighbours; drawn by RNG ``(seed, i)``), each with the camera
 cell in its grid. Everything the network does afterwards (CNNs, template rotation,
 correlation) is in the training step.
 
@@ -83,10 +83,24 @@ def slice_inputs(pano_u8, slicing, cam_h: float, net):
     return np.stack([lab.template(b, mask, net.res_m, "lab") for b in bevs]), mask
 
 
+def pick_negatives(pool, negatives: int, near: int, rng) -> list:
+    """``negatives`` tiles of a panorama's pool (:class:`~slicecli.learned.negatives.NegativeTile`):
+    up to ``near`` retrieval near misses, then ring neighbours, each kind drawn without
+    replacement by ``rng``; fewer when the pool is short."""
+    retr = [t for t in pool if t.kind == "retrieval"]
+    ring = [t for t in pool if t.kind == "ring"]
+    k = min(near, len(retr), negatives)
+    # one near miss: the single draw the first shipped model was trained with (its card's command)
+    pick = ([] if k <= 0 else [retr[int(rng.integers(len(retr)))]] if k == 1
+            else [retr[j] for j in rng.permutation(len(retr))[:k]])
+    return pick + [ring[j] for j in rng.permutation(len(ring))[:negatives - len(pick)]]
+
+
 def precompute(records, slicing, net, cam_heights: dict, pools=None, negatives: int = 2, seed: int = 0,
-               progress=None) -> list:
+               progress=None, near: int = 1) -> list:
     """One :class:`PanoBev` per record (module doc). ``cam_heights``: {city: m}; ``pools``:
-    {(city, query_id): [NegativeTile]} or None; ``progress``: a callable(i) per record, or None."""
+    {(city, query_id): [NegativeTile]} or None; ``near``: how many of the ``negatives`` are
+    retrieval near misses (when the pool has them); ``progress``: a callable(i) per record, or None."""
     from slicecli.estimators.bev import BevMatcher
     from slicecli.images import read_image
     from slicecli.slicing import slice_azimuths
@@ -100,12 +114,7 @@ def precompute(records, slicing, net, cam_heights: dict, pools=None, negatives: 
         cams = [to_cell([rec.cam_x, rec.cam_y], S, Sc)]
         pool = list((pools or {}).get((rec.city, rec.query_id), []))
         if pool and negatives > 0:
-            rng = np.random.default_rng([int(seed), i])
-            retr = [t for t in pool if t.kind == "retrieval"]
-            ring = [t for t in pool if t.kind == "ring"]
-            pick = ([retr[int(rng.integers(len(retr)))]] if retr else [])
-            pick += [ring[j] for j in rng.permutation(len(ring))[:negatives - len(pick)]]
-            for t in pick:
+            for t in pick_negatives(pool, negatives, near, np.random.default_rng([int(seed), i])):
                 tiles.append(tile_input(read_image(t.path, "tile"), mpp, net))
                 cams.append(to_cell(np.array([rec.cam_x, rec.cam_y]) + np.asarray(t.offset), S, Sc))
         az = slice_azimuths(len(tmpl), rec.heading) % 360.0

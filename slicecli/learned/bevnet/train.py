@@ -61,6 +61,7 @@ class BevNetTrainConf:
     slices_per_pano: int = 4  # slices of a panorama a step trains on (a seeded subset; the FFTs are the cost)
     neg_share: float = 0.5  # share of a step's panoramas shown a negative tile
     negatives: int = 2  # hard negatives precomputed per panorama
+    neg_near: int = 1  # of them retrieval near misses (when neg_retrieval has them), the rest ring neighbours
     neg_ring: float = 1.5
     neg_margin: float = 0.3
     neg_retrieval: str | None = None  # RET.csv with {city}: the near misses
@@ -71,6 +72,8 @@ class BevNetTrainConf:
         check_panorama_schedule(self)
         if not 0 <= self.neg_share < 1:
             raise SlicecliError("train: neg_share must be in [0, 1)")
+        if not 0 <= self.neg_near <= self.negatives:
+            raise SlicecliError("train: neg_near must be in [0, negatives]")
 
     def slicing(self):
         from slicecli.slicing import SliceConf
@@ -158,7 +161,8 @@ class BevNetFamily(PanoramaFamily):
 
         heights = {c: float((read_split(root, c, split).info.meta or {}).get("camera_height_m", 2.5)) for c in cities}
         t0 = time.perf_counter()
-        out = precompute(records, self.conf.slicing(), self.net, heights, pools, self.conf.negatives, self.conf.seed)
+        out = precompute(records, self.conf.slicing(), self.net, heights, pools, self.conf.negatives, self.conf.seed,
+                         near=self.conf.neg_near)
         if self.console is not None:
             self.console.print(f"bev-net: {len(out)} {what} panoramas precomputed in {time.perf_counter() - t0:.0f} s")
         return out

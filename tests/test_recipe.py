@@ -76,23 +76,23 @@ def test_a_run_without_single_shot_still_reports(tmp_path, capsys):
 
 
 def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
-    """recipes/synth-city-learned.toml's models (retrieval, slice net, single-shot net), run
-    through the whole chain on the bundled sample (its own city takes 10 min to generate)."""
+    """recipes/synth-city-learned.toml's models (retrieval, slice-pose estimator), run through the
+    whole chain on the bundled sample (its own city takes 10 min to generate)."""
     pytest.importorskip("torch")
     r = load(RECIPES / "synth-city-learned.toml")
     est = r["localize"]["estimator_conf"]
-    models = [RECIPES / r["retrieve"]["weights"], RECIPES / est["weights"], RECIPES / est["single_weights"]]
+    models = [RECIPES / r["retrieve"]["weights"], RECIPES / est["weights"]]
     assert all(p.exists() for p in models), models
     quoted = [f'"{p.resolve()}"' for p in models]
     # top-1 and no random references: the models' path through the chain is under test, not more pairs
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", "--no-print-report",
                            "--set", 'retrieve.encoder="learned"', "--set", f"retrieve.weights={quoted[0]}",
                            "--set", "retrieve.topk=1", "--set", "localize.topk=1", "--set", "random.enabled=false",
-                           "--set", 'localize.estimator="ccvpe"',
-                           "--set", f"localize.estimator_conf={{weights={quoted[1]}, single_weights={quoted[2]}, threads=1}}")
+                           "--set", f'localize.estimator="{r["localize"]["estimator"]}"',
+                           "--set", f"localize.estimator_conf={{weights={quoted[1]}, threads=1}}")
     assert code == 0, err
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
-    assert "Slice-Loc," in acc and "single-shot," in acc  # the single-shot rows come from pano_tiny
+    assert "Slice-Loc," in acc and "single-shot," in acc  # bev-net's single shot: the whole panorama as one template
     assert next((tmp_path / "s").glob("retrieve-learned-*.csv")).exists()
 
 

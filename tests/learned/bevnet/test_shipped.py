@@ -27,8 +27,8 @@ def test_shipped_bev_net_reproduces_its_model_card(capsys, tmp_path):
     continuous in the scores (sub-cell parabola: < 1e-3 m per 1e-6) except where two cells or
     headings tie to 1e-6, so: the median slice error within 0.05 m, the share < 3 m within one
     slice of 24, the median heading within 0.5 deg (a heading step halving is 3.75 deg), and the
-    no-match count exact (p moves by at most 0.25 x scale x the score error, ~8e-6; the card's
-    nearest p is 0.004 from the threshold)."""
+    no-match count exact (p moves by at most 0.25 x scale x the score error, ~7e-6; the card's
+    nearest p is 0.0006 from the threshold, 80 times more)."""
     assert WEIGHTS.exists() and CARD.exists() and NULL.exists()
     assert WEIGHTS.stat().st_size < 500e3, "the shipped weights are meant to be small"
     text = CARD.read_text()

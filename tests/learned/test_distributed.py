@@ -48,7 +48,9 @@ def launch(args, world: int, timeout: float = 240):
                 q.send_signal(signal.SIGABRT)
             raise AssertionError("ranks hung:\n" + "\n".join(q.communicate()[1][-3000:] for q in procs)) from None
         outs.append((p.returncode, out, err))
-    assert all(rc == 0 for rc, _, _ in outs), outs
+    # the failing ranks' exit codes and stderr tails in full (pytest shortens a repr of ``outs``)
+    assert all(rc == 0 for rc, _, _ in outs), "\n".join(f"rank {r}: exit {rc}\n{err[-4000:]}"
+                                                     for r, (rc, _, err) in enumerate(outs) if rc)
     return outs
 
 

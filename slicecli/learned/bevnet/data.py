@@ -89,10 +89,7 @@ def pick_negatives(pool, negatives: int, near: int, rng) -> list:
     replacement by ``rng``; fewer when the pool is short."""
     retr = [t for t in pool if t.kind == "retrieval"]
     ring = [t for t in pool if t.kind == "ring"]
-    k = min(near, len(retr), negatives)
-    # one near miss: the single draw the first shipped model was trained with (its card's command)
-    pick = ([] if k <= 0 else [retr[int(rng.integers(len(retr)))]] if k == 1
-            else [retr[j] for j in rng.permutation(len(retr))[:k]])
+    pick = [retr[j] for j in rng.permutation(len(retr))[:max(0, min(near, negatives))]]
     return pick + [ring[j] for j in rng.permutation(len(ring))[:negatives - len(pick)]]
 
 

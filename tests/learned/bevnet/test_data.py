@@ -72,25 +72,24 @@ def test_camera_outside_the_tile_is_no_match():
 
 
 def test_pick_negatives_near_misses_first_then_ring():
-    """``neg_near`` near misses (distinct) then ring tiles up to ``negatives``; one near miss is
-    the single ``integers`` draw the shipped model's precomputation made (its card's command
-    must keep reproducing it); a short pool gives what it has."""
+    """``neg_near`` near misses (distinct) then ring tiles up to ``negatives``, each kind a
+    permutation of ``rng`` (the same draws for the same seed); a short pool gives what it has."""
+    from slicecli.errors import SlicecliError
     from slicecli.learned.bevnet.data import pick_negatives
+    from slicecli.learned.bevnet.train import BevNetTrainConf
     from slicecli.learned.negatives import NegativeTile
 
     pool = ([NegativeTile(f"r{j}", (0, 0), "retrieval") for j in range(4)]
             + [NegativeTile(f"g{j}", (0, 0), "ring") for j in range(6)])
     rng = lambda: np.random.default_rng([0, 7])  # noqa: E731
     r = rng()
-    old = [pool[int(r.integers(4))]] + [pool[4 + j] for j in r.permutation(6)[:1]]
-    assert pick_negatives(pool, 2, 1, rng()) == old
+    expected = [pool[j] for j in r.permutation(4)[:1]] + [pool[4 + j] for j in r.permutation(6)[:1]]
+    assert pick_negatives(pool, 2, 1, rng()) == expected
+    assert pick_negatives(pool, 2, 1, rng()) == pick_negatives(pool, 2, 1, rng()), "seeded: reproducible"
     three = pick_negatives(pool, 5, 3, rng())
     assert [t.kind for t in three] == ["retrieval"] * 3 + ["ring"] * 2
     assert len({t.path for t in three}) == 5
     assert [t.kind for t in pick_negatives(pool, 3, 0, rng())] == ["ring"] * 3
     assert [t.kind for t in pick_negatives(pool[:2] + pool[4:5], 4, 3, rng())] == ["retrieval"] * 2 + ["ring"]
-    from slicecli.errors import SlicecliError
-    from slicecli.learned.bevnet.train import BevNetTrainConf
-
     with pytest.raises(SlicecliError, match="neg_near"):
         BevNetTrainConf(negatives=2, neg_near=3)

@@ -72,25 +72,21 @@ class BevNetEstimator(Estimator):
     def __init__(self, conf=None):
         import torch
 
-        from slicecli.config import check_keys
+        from slicecli.config import check_keys, check_types
         from slicecli.learned.bevnet.model import load_bevnet
 
-        d = check_keys(BevNetSettings, conf, "bev-net estimator")
-        if not d.get("weights"):
+        st = BevNetSettings(**check_keys(BevNetSettings, conf, "bev-net estimator"))
+        check_types(st, "bev-net estimator")
+        if not st.weights:
             raise SlicecliError("the bev-net estimator needs --estimator-set weights=W.pt")
-        if d.get("threads"):
-            torch.set_num_threads(int(d["threads"]))
-        self.no_match = d.get("no_match", "null")
-        try:
-            self.match_threshold = float(d.get("match_threshold", 0.5))
-        except (TypeError, ValueError):
-            self.match_threshold = float("nan")
-        if not 0.0 < self.match_threshold <= 1.0:  # nan too: a typo must not silently keep every slice
-            raise SlicecliError(f"bev-net estimator: match_threshold must be a number in (0, 1], "
-                                f"got {d.get('match_threshold')!r}")
+        if st.threads:
+            torch.set_num_threads(st.threads)
+        self.no_match, self.match_threshold = st.no_match, float(st.match_threshold)
+        if not 0.0 < self.match_threshold <= 1.0:  # nan too: 0 would draw every slice's point
+            raise SlicecliError(f"bev-net estimator: match_threshold must be in (0, 1], got {st.match_threshold!r}")
         if self.no_match not in ("null", "keep"):
             raise SlicecliError(f"bev-net estimator: no_match must be null or keep, got {self.no_match!r}")
-        model, _ = load_bevnet(d["weights"])
+        model, _ = load_bevnet(st.weights)
         self._setup(model)
 
     @classmethod

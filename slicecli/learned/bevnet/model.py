@@ -61,16 +61,11 @@ class BevNetConf:
         from slicecli.config import check_keys
 
         d = dict(check_keys(cls, d, "bev-net model"))
-        if "dilations" in d:  # a list after a checkpoint's round trip, a string from `--set dilations=1,2,4`
+        if "dilations" in d:  # a JSON list (`--set dilations=[1,2,4]`, a stored checkpoint conf) -> a tuple
             dil = d["dilations"]
-            dil = [dil] if isinstance(dil, int) else dil
-            try:
-                vals = dil.split(",") if isinstance(dil, str) else list(dil)
-                if any(isinstance(v, bool) or not isinstance(v, (int, str)) for v in vals):
-                    raise ValueError(dil)  # 1.5 would truncate silently
-                d["dilations"] = tuple(int(v) for v in vals)
-            except (TypeError, ValueError):
-                raise SlicecliError(f"bev-net: dilations must be integers like 1,2,1, got {dil!r}") from None
+            if not isinstance(dil, (list, tuple)) or any(isinstance(v, bool) or not isinstance(v, int) for v in dil):
+                raise SlicecliError(f"bev-net: dilations must be a list of integers like [1, 2, 1], got {dil!r}")
+            d["dilations"] = tuple(dil)
         conf = cls(**d)
         if (conf.channels < 1 or conf.hidden < 1 or conf.res_m <= 0 or conf.range_m <= conf.min_range_m
                 or not conf.heading_step_deg > 0 or not conf.dilations or min(conf.dilations) < 1):

@@ -80,16 +80,17 @@ def test_branch_receptive_field_is_one_plus_twice_the_dilations(dilations):
     assert int(cols.max() - cols.min()) + 1 == 1 + 2 * sum(dilations)
 
 
-def test_conf_dilations_from_text_list_and_checkpoint_dict():
-    """``--set dilations=1,2,4`` (text), a JSON list and a stored conf without the key (the
-    shipped 3-layer model) give the same tuple type; a bad value is one error, not a TypeError."""
+def test_conf_dilations_from_a_list_and_a_checkpoint_dict():
+    """``--set dilations=[1,2,4]`` (a JSON list), a stored conf (its tuple or list) and one
+    without the key (the 3-layer default) give the same tuple; a bad value is one error naming
+    the key, not a TypeError from the layer loop."""
+    from slicecli.config import parse_kv
     from slicecli.errors import SlicecliError
 
-    assert BevNetConf.from_dict({"dilations": "1,2,4"}).dilations == (1, 2, 4)
-    assert BevNetConf.from_dict({"dilations": [1, 2, 4]}).dilations == (1, 2, 4)
-    assert BevNetConf.from_dict({"dilations": 2}).dilations == (2,)
+    assert BevNetConf.from_dict(parse_kv(["dilations=[1,2,4]"], "--set")).dilations == (1, 2, 4)
     c = BevNetConf.from_dict({"hidden": 8})
     assert c.dilations == (1, 2, 1) and BevNetConf.from_dict(c.to_dict()) == c
-    for bad in ("1,x", "0,1", "", [1.5], 1.0):
+    assert BevNetConf.from_dict({**c.to_dict(), "dilations": [1, 2, 1]}) == c
+    for bad in ("1,2", 2, [0, 1], [], [1.5], [True]):
         with pytest.raises(SlicecliError, match="dilations"):
             BevNetConf.from_dict({"dilations": bad})

@@ -137,10 +137,13 @@ def panorama_epoch(seed: int, epoch: int, n: int, batch: int, rotation_noise: fl
 
 def slice_metrics(errs, oris) -> dict:
     """Validation metrics of the slice families from per-pair errors: ``errs`` (m) and ``oris``
-    (deg) lists of arrays -> slices, median / mean error (m), share < 3 m, median heading error."""
+    (deg) lists of arrays -> slices, median / mean error (m), shares < 3 m and < 5 m, median / mean
+    heading error (deg) and share < 5 deg (the paper's supervision-table columns)."""
     e, o = np.concatenate(errs), np.concatenate(oris)
     return {"slices": int(e.size), "median_err_m": float(np.median(e)), "share_lt3m": float(np.mean(e < 3.0)),
-            "mean_err_m": float(np.mean(e)), "median_ori_deg": float(np.median(o))}
+            "mean_err_m": float(np.mean(e)), "median_ori_deg": float(np.median(o)),
+            "share_lt5m": float(np.mean(e < 5.0)), "mean_ori_deg": float(np.mean(o)),
+            "share_ori_lt5deg": float(np.mean(o < 5.0))}
 
 
 def slice_line(epoch: int, epochs: int, train_m: dict, val_m: dict, what: str = "slice") -> str:

@@ -20,10 +20,12 @@ def test_panorama_epoch_is_the_seeded_permutation_with_its_noise_and_per_panoram
 
 
 def test_slice_metrics_and_line():
-    m = slice_metrics([np.array([1.0, 4.0]), np.array([2.0])], [np.array([10.0, 30.0]), np.array([20.0])])
-    assert m == {"slices": 3, "median_err_m": 2.0, "share_lt3m": 2 / 3, "mean_err_m": 7 / 3, "median_ori_deg": 20.0}
-    assert slice_line(0, 2, {"loss": 1.5}, m, "camera") == ("epoch 1/2: loss 1.5000; val median camera error 2.00 m, "
-                                                            "< 3 m 66.7 %, median heading error 20.0 deg")
+    m = slice_metrics([np.array([1.0, 4.0]), np.array([6.0])], [np.array([2.0, 30.0]), np.array([20.0])])
+    # errors 1, 4, 6 m: two under 5 m, one under 3 m; headings 2, 30, 20 deg: one under 5 deg
+    assert m == {"slices": 3, "median_err_m": 4.0, "share_lt3m": 1 / 3, "mean_err_m": 11 / 3, "median_ori_deg": 20.0,
+                 "share_lt5m": 2 / 3, "mean_ori_deg": 52 / 3, "share_ori_lt5deg": 1 / 3}
+    assert slice_line(0, 2, {"loss": 1.5}, m, "camera") == ("epoch 1/2: loss 1.5000; val median camera error 4.00 m, "
+                                                            "< 3 m 33.3 %, median heading error 20.0 deg")
     assert slice_line(1, 2, {}, {}) == "epoch 2/2: loss nan"
 
 

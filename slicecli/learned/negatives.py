@@ -8,7 +8,10 @@ lat/lon):
 * ``ring``: overlapping and adjacent neighbours, tile centre within ``ring`` tile sides of the
   camera (Chebyshev) but the camera outside the tile by more than ``margin`` of a side;
 * ``retrieval``: the retrieval's near misses, the tiles of a ``RET.csv`` per city (top-k of the
-  shipped polar-tiny encoder on the training panoramas) with the same camera condition.
+  shipped polar-tiny encoder on the training panoramas) with the same camera condition;
+* ``sliceloc``: Slice-Loc's own false positives (the paper's suggestion), the tiles a
+  ``LOC.csv`` per city (``localize --retrieval RET.csv --topk K`` on the training panoramas)
+  accepted with the same camera condition; such a tile is not listed again as ``retrieval``.
 
 Users: the ccvpe family's ``tiny-match`` (:mod:`slicecli.learned.ccvpe.negatives`: its no-match
 target in the network's rotated frame) and ``bev-net`` (:mod:`slicecli.learned.bevnet.data`).
@@ -27,7 +30,7 @@ from slicecli.errors import SlicecliError
 class NegativeTile:
     """A tile of the panorama's city that does not contain its camera: ``path``, ``offset (2,)``
     = camera px in this tile - camera px in the positive tile (px of the stored tile), ``kind``
-    ring | retrieval."""
+    ring | retrieval | sliceloc."""
 
     path: str
     offset: tuple
@@ -66,11 +69,29 @@ def read_ret_tiles(path, k: int) -> dict:
     return out
 
 
+def read_accepted_tiles(path) -> dict:
+    """``{query_id: [ref_id, ...]}``: the pairs a ``LOC.csv`` accepted (its ``accepted`` column)."""
+    import csv
+
+    out = {}
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            for row in csv.DictReader(fh):
+                if row["accepted"].strip().lower() in ("true", "1"):
+                    out.setdefault(row["query_id"], []).append(row["ref_id"])
+    except FileNotFoundError:
+        raise SlicecliError("localization file for the mined negatives not found", path=path) from None
+    except (KeyError, AttributeError) as exc:
+        raise SlicecliError(f"not a LOC.csv (query_id,ref_id,...,accepted): missing column {exc}", path=path) from None
+    return out
+
+
 def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.3, retrieval: str | None = None,
-                   topk: int = 5, block: int = 256) -> dict:
+                   topk: int = 5, mined: str | None = None, block: int = 256) -> dict:
     """``{(city, query_id): [NegativeTile, ...]}`` for the queries of ``split`` of each city
     (VIGOR layout: tiles named by their centre lat/lon). ``retrieval``: a ``RET.csv`` path with
-    ``{city}`` in it (the near misses), or None. The camera pixels of ``block`` queries in every
+    ``{city}`` in it (the near misses), or None; ``mined``: a ``LOC.csv`` path with ``{city}``
+    (Slice-Loc's false positives), or None. The camera pixels of ``block`` queries in every
     tile at a time (memory O(block N), not O(Q N): the whole (Q, N, 2) float64 array is ~10 GB for
     a VIGOR city); each element is the same elementwise computation as for the whole array."""
     from slicecli.datasets import detect_layout, get_layout, read_split
@@ -86,6 +107,7 @@ def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.
         index = {n: i for i, n in enumerate(ids)}
         qs = sp.queries
         near_miss = read_ret_tiles(str(retrieval).format(city=city), topk) if retrieval else {}
+        fooled = read_accepted_tiles(str(mined).format(city=city)) if mined else {}
         centre = S / 2.0  # the SPEC tile frame's centre
         step = max(int(block), 1)
         for a in range(0, len(qs), step):
@@ -97,10 +119,12 @@ def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.
                 own = np.array([q.gt_x - q.tile_shift[0], q.gt_y - q.tile_shift[1]])
                 lst = [NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "ring")
                        for j in np.flatnonzero(near[qi] & out[qi])]
+                fp = [j for j in (index.get(ref) for ref in fooled.get(q.query_id, [])) if j is not None and out[qi, j]]
                 for ref in near_miss.get(q.query_id, []):
                     j = index.get(ref)
-                    if j is not None and out[qi, j]:
+                    if j is not None and out[qi, j] and j not in fp:
                         lst.append(NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "retrieval"))
+                lst += [NegativeTile(str(paths[j]), tuple(cam[qi, j] - own), "sliceloc") for j in fp]
                 pools[(city, q.query_id)] = lst
     return pools
 

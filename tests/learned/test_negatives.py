@@ -3,6 +3,9 @@ outside-by-a-margin rule, pools that never hold the camera, and the seeded null 
 from pathlib import Path
 
 import numpy as np
+import pytest
+
+from slicecli.errors import SlicecliError
 
 from slicecli.learned.negatives import NegativeTile, camera_pixels, negative_pools, null_points, outside
 
@@ -114,3 +117,45 @@ def test_pools_in_query_blocks_equal_the_dense_form(tmp_path):
         pools = negative_pools(tmp_path, ["C"], "same_area_train", ring=ring, margin=margin, retrieval=str(ret),
                                topk=topk, block=block)
         assert pools == dense, f"blocks of {block} queries give other pools than the dense form"
+
+
+def test_mined_false_positives_pool_as_sliceloc_not_again_as_near_misses(tmp_path):
+    """neg_mined: a LOC.csv's accepted pairs whose tile misses the camera join the pool as
+    ``sliceloc`` (in the LOC file's order) and leave the ``retrieval`` list; accepted pairs whose
+    tile holds the camera (a semi-positive localised right) and rejected pairs do not; without
+    the file the pools are unchanged."""
+    from slicecli.datasets import read_split
+    from slicecli.datasets.vigor import list_tiles
+
+    rng = np.random.default_rng(7)
+    ret = _random_vigor_city(tmp_path, rng)
+    sp = read_split(tmp_path, "C", "same_area_train")
+    ids, paths, tlat, tlon = list_tiles(tmp_path, "C")
+    S, qs = sp.info.tile_size, sp.queries
+    cam = camera_pixels([q.lat for q in qs], [q.lon for q in qs], tlat, tlon, sp.info.meters_per_pixel, S)
+    out = outside(cam, S, 0.3)
+    base = negative_pools(tmp_path, ["C"], "same_area_train", retrieval=str(ret))
+    # per query: its first 3 near misses accepted, plus one tile holding the camera accepted and
+    # one missing tile rejected
+    rows, want = ["query_id,ref_id,lg_nfa,accepted"], {}
+    for qi, q in enumerate(qs):
+        near = [t for t in base[("C", q.query_id)] if t.kind == "retrieval"][:3]
+        inside = int(np.flatnonzero(~out[qi])[0])
+        rejected = int(np.flatnonzero(out[qi])[-1])
+        for t in near:
+            rows.append(f"{q.query_id},{Path(t.path).name},-2.5,true")
+        rows += [f"{q.query_id},{ids[inside]},-1.0,true", f"{q.query_id},{ids[rejected]},0.5,false"]
+        want[q.query_id] = near
+    (tmp_path / "loc_C.csv").write_text("\n".join(rows) + "\n")
+    pools = negative_pools(tmp_path, ["C"], "same_area_train", retrieval=str(ret), mined=str(tmp_path / "loc_{city}.csv"))
+    assert sum(len(v) for v in want.values()) > 0, "the random case mined nothing"
+    for key, pool in pools.items():
+        fooled = [t for t in pool if t.kind == "sliceloc"]
+        mined_paths = {t.path for t in want[key[1]]}
+        assert [t.path for t in fooled] == [t.path for t in want[key[1]]], "not the accepted tiles without the camera"
+        assert [t.offset for t in fooled] == [t.offset for t in want[key[1]]], "a mined tile's camera offset is off"
+        rest = [t for t in base[key] if t.path not in mined_paths or t.kind == "ring"]
+        assert [t for t in pool if t.kind != "sliceloc"] == rest, "mined tiles must leave the near-miss list only"
+    with pytest.raises(SlicecliError, match="accepted"):
+        (tmp_path / "bad_C.csv").write_text("query_id,ref_id\nq0,x\n")
+        negative_pools(tmp_path, ["C"], "same_area_train", mined=str(tmp_path / "bad_{city}.csv"))

@@ -85,11 +85,15 @@ def slice_inputs(pano_u8, slicing, cam_h: float, net):
 
 def pick_negatives(pool, negatives: int, near: int, rng) -> list:
     """``negatives`` tiles of a panorama's pool (:class:`~slicecli.learned.negatives.NegativeTile`):
-    up to ``near`` retrieval near misses, then ring neighbours, each kind drawn without
-    replacement by ``rng``; fewer when the pool is short."""
+    up to ``near`` near misses (Slice-Loc's own false positives first, then the retrieval's), then
+    ring neighbours, each kind drawn without replacement by ``rng``; fewer when the pool is short.
+    (A pool without false positives draws as before they existed: ``permutation(0)`` draws nothing.)"""
+    fooled = [t for t in pool if t.kind == "sliceloc"]
     retr = [t for t in pool if t.kind == "retrieval"]
     ring = [t for t in pool if t.kind == "ring"]
-    pick = [retr[j] for j in rng.permutation(len(retr))[:max(0, min(near, negatives))]]
+    k = max(0, min(near, negatives))
+    pick = [fooled[j] for j in rng.permutation(len(fooled))[:k]]
+    pick += [retr[j] for j in rng.permutation(len(retr))[:k - len(pick)]]
     return pick + [ring[j] for j in rng.permutation(len(ring))[:negatives - len(pick)]]
 
 

@@ -65,6 +65,7 @@ class BevNetTrainConf:
     neg_ring: float = 1.5
     neg_margin: float = 0.3
     neg_retrieval: str | None = None  # RET.csv with {city}: the near misses
+    neg_mined: str | None = None  # LOC.csv with {city}: Slice-Loc's false positives, the first near misses
     neg_topk: int = 5
     panos_per_epoch: int | None = None
 
@@ -175,7 +176,8 @@ class BevNetFamily(PanoramaFamily):
         records, vrecords = super().load_records(root, cities, split, val_split)
         c = self.conf
         kw = dict(ring=c.neg_ring, margin=c.neg_margin, topk=c.neg_topk)
-        pools = negative_pools(root, cities, split, retrieval=c.neg_retrieval, **kw) if c.neg_share > 0 else {}
+        pools = (negative_pools(root, cities, split, retrieval=c.neg_retrieval, mined=c.neg_mined, **kw)
+                 if c.neg_share > 0 else {})
         self.cache = self._precompute(root, cities, split, records, pools, "training")
         # validation negatives need the VIGOR layout's tile names; elsewhere (DReSS-D, table, or with
         # neg_share = 0) validation scores the positives only, which evaluate handles

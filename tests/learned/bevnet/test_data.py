@@ -91,5 +91,14 @@ def test_pick_negatives_near_misses_first_then_ring():
     assert len({t.path for t in three}) == 5
     assert [t.kind for t in pick_negatives(pool, 3, 0, rng())] == ["ring"] * 3
     assert [t.kind for t in pick_negatives(pool[:2] + pool[4:5], 4, 3, rng())] == ["retrieval"] * 2 + ["ring"]
+    # Slice-Loc's false positives come first within the near-miss budget, then the near misses;
+    # the draws of a pool without them are the ones above (permutation(0) draws nothing)
+    fooled = [NegativeTile(f"f{j}", (0, 0), "sliceloc") for j in range(2)]
+    mixed = pick_negatives(pool + fooled, 5, 3, rng())
+    assert [t.kind for t in mixed] == ["sliceloc"] * 2 + ["retrieval"] + ["ring"] * 2
+    r = rng()
+    assert mixed == ([fooled[j] for j in r.permutation(2)[:3]] + [pool[j] for j in r.permutation(4)[:1]]
+                     + [pool[4 + j] for j in r.permutation(6)[:2]])
+    assert [t.kind for t in pick_negatives(fooled + pool, 3, 1, rng())] == ["sliceloc"] + ["ring"] * 2
     with pytest.raises(SlicecliError, match="neg_near"):
         BevNetTrainConf(negatives=2, neg_near=3)

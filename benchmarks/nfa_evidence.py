@@ -15,9 +15,12 @@
   report's accuracy population (the pairs whose tile is the positive, as ``slicecli report``'s
   accuracy.csv), and ``loc_RoTN_all`` over every candidate localization of the run.
 
-With ``--poses`` (the run's LOC.poses.csv) it adds the paper's supervision table ("Impact of
-Supervision Type") over the slices of the positive pairs: slice scene-point error (m: mean,
-median, < 5 m) and slice heading error (deg: mean, median, < 5 deg) against the truth.
+With ``--poses`` (the run's LOC.poses.csv) it adds per-slice errors over the slices of the
+positive pairs, in the columns of the paper's supervision table: the slice scene point's error
+against the depth scene point (m: mean, median, < 5 m) and the slice heading's error (deg: mean,
+median, < 5 deg). The bev family's scene point is its footprint centroid, not the depth point
+(~8 m apart by construction), so for bev and bev-net only the heading columns measure accuracy;
+``benchmarks/slice_supervision.py`` gives bev-net's per-slice localization.
 
     python benchmarks/nfa_evidence.py LOC.csv --tile-size 640 [--name bev] [--json out.json] [--queries N]
         [--poses LOC.poses.csv]

@@ -52,38 +52,34 @@ def outside(cam, S: int, margin: float):
     return ((cam < -m) | (cam > S - 1 + m)).any(axis=-1)
 
 
-def read_ret_tiles(path, k: int) -> dict:
-    """``{query_id: [ref_id, ...]}``: the first ``k`` ranks of a ``RET.csv``."""
+def tiles_by_query(path, keep, what: str, form: str) -> dict:
+    """``{query_id: [ref_id, ...]}`` of the rows of a CSV for which ``keep(row)`` holds, in file
+    order; ``what`` names the file in the not-found error, ``form`` its columns in the bad-file one."""
     import csv
 
     out = {}
     try:
         with open(path, newline="", encoding="utf-8") as fh:
             for row in csv.DictReader(fh):
-                if int(row["rank"]) <= k:
+                if keep(row):
                     out.setdefault(row["query_id"], []).append(row["ref_id"])
     except FileNotFoundError:
-        raise SlicecliError("retrieval file for the hard negatives not found", path=path) from None
-    except (KeyError, ValueError) as exc:
-        raise SlicecliError(f"not a RET.csv (query_id,rank,ref_id,...): {exc}", path=path) from None
+        raise SlicecliError(f"{what} not found", path=path) from None
+    except (KeyError, ValueError, AttributeError) as exc:
+        raise SlicecliError(f"not {form}: bad or missing column {exc}", path=path) from None
     return out
+
+
+def read_ret_tiles(path, k: int) -> dict:
+    """``{query_id: [ref_id, ...]}``: the first ``k`` ranks of a ``RET.csv``."""
+    return tiles_by_query(path, lambda row: int(row["rank"]) <= k, "retrieval file for the hard negatives",
+                          "a RET.csv (query_id,rank,ref_id,...)")
 
 
 def read_accepted_tiles(path) -> dict:
     """``{query_id: [ref_id, ...]}``: the pairs a ``LOC.csv`` accepted (its ``accepted`` column)."""
-    import csv
-
-    out = {}
-    try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            for row in csv.DictReader(fh):
-                if row["accepted"].strip().lower() in ("true", "1"):
-                    out.setdefault(row["query_id"], []).append(row["ref_id"])
-    except FileNotFoundError:
-        raise SlicecliError("localization file for the mined negatives not found", path=path) from None
-    except (KeyError, AttributeError) as exc:
-        raise SlicecliError(f"not a LOC.csv (query_id,ref_id,...,accepted): missing column {exc}", path=path) from None
-    return out
+    return tiles_by_query(path, lambda row: row["accepted"].strip().lower() in ("true", "1"),
+                          "localization file for the mined negatives", "a LOC.csv (query_id,ref_id,...,accepted)")
 
 
 def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.3, retrieval: str | None = None,

@@ -114,6 +114,9 @@ def session(device: str = "cpu"):
     old = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
     try:
         yield device
+        # every rank reaches the teardown before any closes its connections: a gloo pair whose
+        # peer has already gone can abort the process as it is destroyed (std::terminate, exit -6)
+        barrier()
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, old)

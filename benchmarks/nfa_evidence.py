@@ -37,7 +37,7 @@ import json
 
 import numpy as np
 
-from slicecli.report.metrics import accuracy_row, confusion
+from slicecli.report.metrics import NEGATIVE_M, accuracy_row, confusion
 
 
 def evidence(rows, S: int, tau: float = 0.0) -> dict:
@@ -65,10 +65,10 @@ def evidence(rows, S: int, tau: float = 0.0) -> dict:
             **{k: c[k] for k in ("TP", "FP", "TN", "FN")}, "top1_RoTN": c["RoTN"], "retrieval_R1": r1,
             "validated_R1": c["R@1"], "lift": c["R@1"] - r1, "accepted_top1": int(e.size),
             "median_err_m": float(np.median(e)) if e.size else float("nan"),
-            "share_gt10m": pct(int((e > 10).sum()), int(e.size)),
-            "loc_RoTN": loc["RoTN"], "loc_negatives": int((err[pos] > 10).sum()),
+            "share_gt10m": pct(int((e > NEGATIVE_M).sum()), int(e.size)),
+            "loc_RoTN": loc["RoTN"], "loc_negatives": int((err[pos] > NEGATIVE_M).sum()),
             "loc_median_m": loc["loc_median_m"], "loc_share_gt10m": loc["share_gt10m"],
-            "loc_RoTN_all": loc_all["RoTN"], "loc_negatives_all": int((err > 10).sum())}
+            "loc_RoTN_all": loc_all["RoTN"], "loc_negatives_all": int((err > NEGATIVE_M).sum())}
 
 
 def slice_table(rows, poses) -> dict:

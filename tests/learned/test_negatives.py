@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from slicecli.errors import SlicecliError
-
 from slicecli.learned.negatives import NegativeTile, camera_pixels, negative_pools, null_points, outside
 
 ROOT = Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth"

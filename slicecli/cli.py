@@ -22,6 +22,7 @@ COMMANDS = {
     "localize": "slicecli.commands.localize:localize",
     "locate": "slicecli.commands.locate:locate",
     "make-pairs": "slicecli.commands.make_pairs:make_pairs",
+    "models": "slicecli.commands.models:models",
     "report": "slicecli.commands.report:report",
     "retrieve": "slicecli.commands.retrieve:retrieve",
     "run": "slicecli.commands.run:run",

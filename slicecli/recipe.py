@@ -36,6 +36,7 @@ from pathlib import Path
 from slicecli.config import check_keys, computed_settings
 from slicecli.errors import SlicecliError
 from slicecli.execution import STAGE_SETTINGS
+from slicecli.models.catalog import WEIGHTS_KEYS, estimator_weights, recipe_path as recipe_path_of, resolve_weights
 
 SECTIONS = {"name", "description", "synth", "dataset", "execution", "retrieve", "localize", "random", "report",
             "sweep", "rerank"}
@@ -290,10 +291,13 @@ class Runner:
         from slicecli.retrieval import RetrieveConf
 
         rc = RetrieveConf.from_dict({**self.r["retrieve"], **self._execution("retrieve"), "progress": True})
-        for key in ("weights", "gps_csv"):  # files named in a recipe are relative to the recipe
-            v = getattr(rc, key)
-            if isinstance(v, str) and v and not Path(v).is_absolute():
-                setattr(rc, key, str(self.base / v))
+        # files named in a recipe are relative to the recipe; weights may name a shipped model
+        if rc.encoder in ("learned", "sample4geo"):
+            rc.weights = resolve_weights(rc.weights, self.base)
+        elif isinstance(rc.weights, str) and rc.weights and not Path(rc.weights).is_absolute():
+            rc.weights = str(self.base / rc.weights)
+        if isinstance(rc.gps_csv, str) and rc.gps_csv and not Path(rc.gps_csv).is_absolute():
+            rc.gps_csv = str(self.base / rc.gps_csv)
         v = rc.encoder_opts.get("export_dir") if isinstance(rc.encoder_opts, dict) else None
         if isinstance(v, str) and v and not Path(v).is_absolute():
             rc.encoder_opts = {**rc.encoder_opts, "export_dir": str(self.base / v)}
@@ -316,8 +320,12 @@ class Runner:
         topk = lconf.pop("topk", 1)
         if isinstance(topk, bool) or not isinstance(topk, int) or topk < 1:
             raise SlicecliError(f"localize setting topk: expected an int >= 1, got {topk!r}")
+        # paths in a recipe are relative to it; weights may name a shipped model, and an estimator
+        # with a shipped default gets that model's file (so its digest names the stage)
         est = dict(lconf.get("estimator_conf", {}))
-        for key in ("weights", "single_weights", "path", "export_dir"):  # paths in a recipe are relative to it
+        est = estimator_weights(str(lconf.get("estimator", "bev")),
+                                {k: resolve_weights(v, self.base) if k in WEIGHTS_KEYS else v for k, v in est.items()})
+        for key in ("path", "export_dir"):
             if isinstance(est.get(key), str) and not Path(est[key]).is_absolute():
                 est[key] = str(self.base / est[key])
         if est:
@@ -539,6 +547,7 @@ class Runner:
 
 
 def main(recipe_path, out_dir, sets=(), console=None) -> Path:
-    """Run a recipe; returns the report directory."""
-    r = load(recipe_path, sets)
+    """Run a recipe (a file, or a shipped recipe's name: :func:`slicecli.models.recipe_path`);
+    returns the report directory."""
+    r = load(recipe_path_of(recipe_path), sets)
     return Runner(r, out_dir, console).run()["report"]

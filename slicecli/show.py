@@ -159,20 +159,38 @@ def figure(scene: Scene, pair: ShowPair):
         ax.plot([cx, cx + L * math.sin(a)], [cy, cy - L * math.cos(a)], color=col, lw=1, alpha=0.7)
         ax.plot(px, py, "o" if inl[k] else "x", color=col, ms=6, mew=2)
         ax.annotate(str(k), (px, py), color="white", fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.plot(cx, cy, "*", color="tab:blue", ms=16, mec="white", label=f"Slice-Loc ({float(row.loc_err_m):.1f} m)")
-    if "gt_x" in row:
+    # without a known camera (locate without --camera) there is no truth to mark and no error to
+    # quote: the LOC.csv's truth cells are empty or NaN, and its heading "truth" is the prior
+    truth = known_truth(row)
+    ax.plot(cx, cy, "*", color="tab:blue", ms=16, mec="white",
+            label=f"Slice-Loc ({float(row.loc_err_m):.1f} m)" if truth else "Slice-Loc")
+    if truth:
         ax.plot(float(row.gt_x), float(row.gt_y), "*", color="gold", ms=16, mec="black", label="truth")
     if single is not None:
+        err = f"{float(single.loc_err_m):.1f} m, " if truth else ""
         ax.plot(float(single.x), float(single.y), "^", color="magenta", ms=10, mec="white",
-                label=f"single-shot ({float(single.loc_err_m):.1f} m, score {float(single.score):.2f})")
+                label=f"single-shot ({err}score {float(single.score):.2f})")
     ax.set_xlim(-0.5, S - 0.5)
     ax.set_ylim(S - 0.5, -0.5)
     acc = str(row.accepted).lower() == "true"
     ax.set_title(f"{query} vs {row.ref_id}\nlg NFA {float(row.lg_nfa):.2f} -> {'accepted' if acc else 'rejected'}, "
-                 f"{int(float(row.n_inliers))}/{n} inliers, heading error {float(row.ori_err_deg):.1f}°", fontsize=10)
+                 f"{int(float(row.n_inliers))}/{n} inliers"
+                 + (f", heading error {float(row.ori_err_deg):.1f}°" if truth else ""), fontsize=10)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def known_truth(row) -> bool:
+    """Whether a LOC.csv row carries the camera's truth: finite ``gt_x``, ``gt_y`` and
+    ``loc_err_m`` (absent, empty or NaN when the camera is unknown)."""
+    def finite(key):
+        try:
+            return math.isfinite(float(row[key]))
+        except (KeyError, TypeError, ValueError):
+            return False
+
+    return all(finite(k) for k in ("gt_x", "gt_y", "loc_err_m"))
 
 
 STRIP_FRAME = 6  # px of each slice's inlier / outlier frame in the strip

@@ -43,7 +43,8 @@ def test_locate_gives_localize_numbers_bitwise(tmp_path, capsys, pair):
     lat, lon = pair["centre"]
     code, so, err = run_cli(capsys, "locate", "--pano", pair["pano"], "--tile", pair["tile"], "--mpp", 0.275,
                             "--tile-center", f"{lat!r},{lon!r}", "--heading-prior", 0, "--heading-window", 5,
-                            "--camera", "{!r},{!r}".format(*pair["camera"]), "--out", out, "--json")
+                            "--camera", "{!r},{!r}".format(*pair["camera"]), "--estimator", "bev", "--out", out,
+                            "--json")
     assert code == 0, err
     got = json.loads(so)
     for c in ESTIMATE:
@@ -113,3 +114,57 @@ def test_bad_settings_are_one_line_errors(capsys, pair, args, words):
 def test_missing_file_is_named(tmp_path, capsys, pair):
     code, _, err = run_cli(capsys, "locate", "--pano", tmp_path / "nope.jpg", "--tile", pair["tile"], "--mpp", 0.3)
     assert code == 2 and "nope.jpg" in err and "panorama not found" in err, err
+
+
+def _figure_texts(loc):
+    """The legend entries and the title of the tile panel of ``show``'s figure of a locate run."""
+    from slicecli.show import figure, open_scene, pair_rows
+
+    meta = json.loads(loc.with_suffix(".meta.json").read_text())
+    pr = pair_rows(loc, _loc(loc).iloc[0].query_id)
+    ax = figure(open_scene(meta), pr).axes[-1]
+    return [t.get_text() for t in ax.get_legend().get_texts()], ax.get_title()
+
+
+def test_the_figure_quotes_errors_only_against_a_known_camera(tmp_path, capsys, pair):
+    """Without --camera there is no truth: no 'truth' marker, no 'nan m' error in the legend, no
+    heading error in the title (it would be measured against the prior); with it, all three."""
+    base = ["locate", "--pano", pair["pano"], "--tile", pair["tile"], "--mpp", 0.275, "--estimator", "bev",
+            "--heading-window", 5]
+    code, _, err = run_cli(capsys, *base, "--out", tmp_path / "a")
+    assert code == 0, err
+    legend, title = _figure_texts(tmp_path / "a" / "locate-bev.csv")
+    assert "truth" not in legend and not any("nan" in t for t in legend), legend
+    assert "Slice-Loc" in legend and "heading error" not in title, title
+    lat, lon = pair["centre"]
+    code, _, err = run_cli(capsys, *base, "--tile-center", f"{lat!r},{lon!r}",
+                           "--camera", "{!r},{!r}".format(*pair["camera"]), "--out", tmp_path / "b")
+    assert code == 0, err
+    legend, title = _figure_texts(tmp_path / "b" / "locate-bev.csv")
+    assert "truth" in legend and any(t.startswith("Slice-Loc (") and t.endswith(" m)") for t in legend), legend
+    assert "heading error" in title
+
+
+def test_the_default_estimator_is_the_best_installed_one(tmp_path, capsys, pair, monkeypatch):
+    """No --estimator: bev-net (the shipped best) where torch is installed, said in one line;
+    without torch, bev, with the reason."""
+    pytest.importorskip("torch")
+    base = ["locate", "--pano", pair["pano"], "--tile", pair["tile"], "--mpp", 0.275, "--heading-window", 5]
+    code, _, err = run_cli(capsys, *base, "--out", tmp_path / "a")
+    assert code == 0, err
+    assert "estimator bev-net: the best shipped estimator" in err and (tmp_path / "a" / "locate-bev-net.csv").is_file()
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else real(name, *a))
+    code, _, err = run_cli(capsys, *base, "--out", tmp_path / "b")
+    assert code == 0, err
+    assert "estimator bev: bev-net needs torch" in err and (tmp_path / "b" / "locate-bev.csv").is_file()
+
+
+def test_the_verdict_names_the_condition_that_held():
+    from slicecli.commands.locate import verdict
+
+    assert verdict(True, 0.0).endswith("(lg NFA < 0)") and "not" not in verdict(True, 0.0)
+    assert verdict(False, 0.0).endswith("(lg NFA >= 0)") and "not meaningful" in verdict(False, 0.0)
+    assert verdict(False, -1.5).endswith("(lg NFA >= -1.5)")

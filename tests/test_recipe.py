@@ -81,8 +81,11 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
     pytest.importorskip("torch")
     r = load(RECIPES / "synth-city-learned.toml")
     est = r["localize"]["estimator_conf"]
-    models = [RECIPES / r["retrieve"]["weights"], RECIPES / est["weights"]]
-    assert all(p.exists() for p in models), models
+    # a recipe's weights: a path relative to it, or a shipped model's name
+    from slicecli.models import resolve_weights
+
+    models = [Path(resolve_weights(r["retrieve"]["weights"], RECIPES)), Path(resolve_weights(est["weights"], RECIPES))]
+    assert all(p.is_file() for p in models), models
     quoted = [f'"{p.resolve()}"' for p in models]
     # top-1 and no random references: the models' path through the chain is under test, not more pairs
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", "--no-print-report",

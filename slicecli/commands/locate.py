@@ -42,7 +42,7 @@ def _numbers(text, n, flag):
 @click.option("--depth", type=click.Path(dir_okay=False), default=None,
               help="Depth map of the panorama (with --camera: per-slice scene-point truth).")
 @click.option("--depth-unit", type=float, default=0.01, show_default=True, help="Metres per unit of a 16-bit depth PNG.")
-@estimator_options
+@estimator_options(default=None, default_help="bev-net where torch is installed, else bev")
 @click.option("--out", type=click.Path(file_okay=False), default=None,
               help="Folder for localize's files (locate-<estimator>.csv + sidecars) and the show figure.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object (LOC.csv's columns) instead of the table.")
@@ -56,11 +56,19 @@ def locate(pano, tile, mpp, tile_center, tile_corners, heading_prior, heading_wi
     from slicecli.locate import LocateConf, LocateInputs, run
     from slicecli.localize import ImageLocalizeConf
 
+    why = None
+    if estimator is None:
+        from slicecli.models import default_estimator
+
+        estimator, why = default_estimator()
     lconf = ImageLocalizeConf.from_dict(dict(
         estimator=estimator, estimator_conf=parse_kv(estimator_set, "--estimator-set"), slices=slices, pitch=pitch,
         tau=tau, null=null, **execution))
     conf = LocateConf(lconf, mpp, _numbers(tile_center, 2, "--tile-center"), _numbers(tile_corners, 4, "--tile-corners"),
                       heading_prior, heading_window, _numbers(camera, 2, "--camera"), camera_height, depth_unit)
+    conf.check()  # bad settings: one line, before anything else is said
+    if why:
+        click.echo(f"estimator {why}", err=True)
     res = run(conf, LocateInputs(pano, tile, depth), out)
     if as_json:
         click.echo(json.dumps(res["json"], allow_nan=False))
@@ -68,6 +76,11 @@ def locate(pano, tile, mpp, tile_center, tile_corners, heading_prior, heading_wi
         _print_table(res)
     if out:
         click.echo(f"wrote {res['loc']} (+ sidecars) and {res['figure']}", err=True)
+
+
+def verdict(accepted: bool, tau: float) -> str:
+    """The verdict line: the condition that held (1-meaningful: lg NFA < tau; else >=)."""
+    return f"[green]meaningful[/] (lg NFA < {tau:g})" if accepted else f"[red]not meaningful[/] (lg NFA >= {tau:g})"
 
 
 def _print_table(res):
@@ -87,7 +100,7 @@ def _print_table(res):
     t.add_row("lg NFA", f"{float(r['lg_nfa']):.2f}")
     t.add_row("inliers", f"{r['n_inliers']}/{res['slices']} slices" + (f" ({r['inliers']})" if r["inliers"] else ""))
     ok = j["accepted"]
-    t.add_row("verdict", ("[green]meaningful[/]" if ok else "[red]not meaningful[/]") + f" (lg NFA < {res['tau']:g})")
+    t.add_row("verdict", verdict(ok, res["tau"]))
     if j.get("loc_err_m") is not None:
         t.add_row("error", f"{j['loc_err_m']:.2f} m, {j['ori_err_deg']:.1f}°")
     Console(highlight=False).print(t)

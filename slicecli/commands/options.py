@@ -51,17 +51,26 @@ def execution_options(f=None, *, workers=1, workers_help="Worker processes (loca
     return wrapper
 
 
-def estimator_options(f):
+def estimator_options(f=None, *, default="bev", default_help=None):
     """The per-pair localization settings of ``localize`` and ``locate``: ``--estimator``,
     ``--estimator-set``, ``--slices``, ``--pitch``, ``--tau``, ``--null`` (one definition, one
-    help text; the command receives them under these names)."""
+    help text; the command receives them under these names). ``--estimator``'s names come from
+    the estimator registry; ``@estimator_options(default=None, default_help=...)``: a command
+    that picks its estimator itself when none is given."""
+    import functools
+
     import click
 
+    if f is None:
+        return functools.partial(estimator_options, default=default, default_help=default_help)
+    est_help = ("{names} (the published Slice-Loc model: slice-loc --estimator-set weights=model.pt)"
+                + (f" [default: {default_help}]" if default_help else ""))
     for opt in reversed([
-        click.option("--estimator", default="bev", show_default=True,
-                     help="bev | ccvpe | csv | oracle | slice-loc (the published model: --estimator-set weights=model.pt)."),
+        click.option("--estimator", cls=registry_help_option(), default=default, show_default=default is not None,
+                     help=est_help),
         click.option("--estimator-set", "estimator_set", multiple=True, metavar="KEY=VALUE",
-                     help="Estimator setting, repeatable (e.g. range_m=25, path=POSES.csv, weights=model.pt)."),
+                     help="Estimator setting, repeatable (e.g. range_m=25, path=POSES.csv, weights=model.pt or a "
+                          "shipped model's name: weights=bev_net; slicecli models lists them)."),
         click.option("--slices", type=int, default=12, show_default=True, help="Number of slices n."),
         click.option("--pitch", type=float, default=30.0, show_default=True, help="Slice pitch below the horizon (deg)."),
         click.option("--tau", type=float, default=0.0, show_default=True,
@@ -71,3 +80,20 @@ def estimator_options(f):
     ]):
         f = opt(f)
     return f
+
+
+def registry_help_option():
+    """A click option class whose help text's ``{names}`` becomes the estimator registry's names
+    when the help is shown: the names have one source, and ``slicecli --help`` (which builds every
+    command) imports no estimator package (it pulls numpy in)."""
+    import click
+
+    class RegistryHelpOption(click.Option):
+        def get_help_record(self, ctx):
+            from slicecli.estimators.registry import estimator_names
+
+            if self.help and "{names}" in self.help:
+                self.help = self.help.replace("{names}", estimator_names())
+            return super().get_help_record(ctx)
+
+    return RegistryHelpOption

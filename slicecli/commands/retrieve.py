@@ -36,11 +36,12 @@ def _parse_opts(items):
 @click.option("--city", required=True, help="City directory name, e.g. Chicago or SynthA.")
 @click.option("--split", default="same_area_test", show_default=True,
               help="same_area_train | same_area_test | cross_area, a file name under splits/<City>/, or a path.")
-@click.option("--encoder", type=click.Choice(["polar", "precomputed", "sample4geo", "learned"]), default="polar",
-              show_default=True, help="Image encoder.")
+@click.option("--encoder", type=click.Choice(["polar", "precomputed", "sample4geo", "learned"]), default=None,
+              help="Image encoder [default: learned with a shipped model's --weights, else polar].")
 @click.option("--weights", default=None,
               help="precomputed: DIR with queries.npy, query_ids.txt, tiles.npy, tile_ids.txt; "
-                   "sample4geo: the checkpoint (.pth); learned: a checkpoint of slicecli train retrieval (.pt).")
+                   "sample4geo: the checkpoint (.pth); learned: a checkpoint of slicecli train retrieval (.pt) "
+                   "or a shipped model's name (retrieval_polar_tiny; slicecli models lists them).")
 @click.option("--encoder-opt", "encoder_opt", multiple=True, metavar="KEY=VALUE",
               help="Encoder setting (repeatable), e.g. polar n_azimuths=32; sample4geo batch_size=64; learned threads=1.")
 @click.option("--index", "index", type=click.Path(dir_okay=False), default=None,
@@ -71,6 +72,10 @@ def retrieve(root, city, split, encoder, weights, encoder_opt, index, index_type
 
     from slicecli.retrieval import RetrieveConf, retrieve as run, write_outputs
 
+    if encoder is None:
+        from slicecli.models import retrieval_encoder_for
+
+        encoder = retrieval_encoder_for(weights)
     conf = RetrieveConf.from_dict(dict(
         encoder=encoder, weights=weights, encoder_opts=_parse_opts(encoder_opt), index=index,
         index_type=index_type, nprobe=nprobe, topk=topk, chunk=chunk, gps_csv=gps_csv, gps_noise_m=gps_noise_m,

@@ -4,14 +4,16 @@ import click
 
 
 @click.command("run")
-@click.argument("recipe", type=click.Path(dir_okay=False))
+@click.argument("recipe")
 @click.option("--out", type=click.Path(file_okay=False), required=True, help="Study directory.")
 @click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE",
               help="Override a recipe setting, repeatable (e.g. --set synth.seed=3).")
 @click.option("--print-report/--no-print-report", default=True, show_default=True,
               help="Print report.md's tables when done.")
 def run(recipe, out, sets, print_report):
-    """Run a study recipe (TOML): synth -> retrieve -> localize -> report, skipping finished stages."""
+    """Run a study recipe (TOML): synth -> retrieve -> localize -> report, skipping finished stages.
+
+    RECIPE: a TOML file, or a shipped recipe's name (sample, synth-city, ...: slicecli models lists them)."""
     from pathlib import Path
 
     from rich.console import Console

@@ -8,6 +8,8 @@ can, a single-shot camera pose for the whole panorama (the baseline).
 * ``csv``    precomputed slice poses (SPEC 5.2), any external model plugs in (:mod:`slicecli.estimators.csv`)
 * ``oracle`` the truth plus a configurable noise and outlier model (:mod:`slicecli.estimators.oracle`)
 * ``ccvpe``  this project's CCVPE-style slice network (:mod:`slicecli.learned.ccvpe.estimator`)
+* ``bev-net`` bev's search on learned features (:mod:`slicecli.learned.bevnet.estimator`; the
+  shipped ``bev_net`` model is its default weights)
 * ``slice-loc`` the published Slice-Loc model and its public inference pipeline
   (:mod:`slicecli.learned.sliceloc.estimator`; released checkpoints load strictly)
 
@@ -18,6 +20,7 @@ ones need torch); resolving a name imports that estimator's module only.
 from __future__ import annotations
 
 from slicecli.estimators.base import Estimator, PairInput, SingleShot, SlicePoses
-from slicecli.estimators.registry import REGISTRY, estimator_class, get_estimator
+from slicecli.estimators.registry import REGISTRY, estimator_class, estimator_names, get_estimator
 
-__all__ = ["Estimator", "PairInput", "SingleShot", "SlicePoses", "REGISTRY", "estimator_class", "get_estimator"]
+__all__ = ["Estimator", "PairInput", "SingleShot", "SlicePoses", "REGISTRY", "estimator_class", "estimator_names",
+           "get_estimator"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 from importlib import import_module
 
 from slicecli.errors import SlicecliError
+from slicecli.models.catalog import estimator_weights
 
 REGISTRY = {
     "bev": "slicecli.estimators.bev:BevEstimator",
@@ -26,5 +27,12 @@ def estimator_class(name: str) -> type:
 
 
 def get_estimator(name: str, conf: dict | None = None):
-    """The estimator ``name`` built from its ``--estimator-set`` settings ``conf``."""
-    return estimator_class(name)(conf)
+    """The estimator ``name`` built from its ``--estimator-set`` settings ``conf``; a shipped
+    model's name works as a weights path, and an estimator with a shipped default model needs no
+    ``weights`` (:func:`slicecli.models.estimator_weights`)."""
+    return estimator_class(name)(estimator_weights(name, conf))
+
+
+def estimator_names() -> str:
+    """The registered names as help texts list them (``bev | bev-net | ...``)."""
+    return " | ".join(sorted(REGISTRY))

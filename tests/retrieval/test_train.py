@@ -2,7 +2,6 @@
 `retrieve --encoder learned` on the committed sample, and the shipped model's card."""
 import json
 import math
-import re
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +19,6 @@ from slicecli.retrieval.imageio import read_rgb, resize_rgb  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 ROOT = REPO / "sample_data" / "vigor_synth"
-WEIGHTS = REPO / "sample_data" / "models" / "retrieval_tiny.pt"
-CARD = REPO / "sample_data" / "models" / "retrieval_tiny.md"
 # a very small network: the tests check plumbing, not accuracy
 SMALL = {"pano_size": [32, 64], "tile_size": 32, "widths": [8, 16], "depths": [1, 1], "groups": 4, "dim": 16}
 SETS = [a for k, v in SMALL.items() for a in ("--set", f"{k}={json.dumps(v)}")]
@@ -226,42 +223,4 @@ def test_same_seed_same_weights_and_bad_settings(capsys, tmp_path):
     code, _, err = _train(capsys, tmp_path / "c.pt", "--config", "paper")
     assert code == 2 and "not runnable" in err and len(err.strip().splitlines()) == 1
 
-
-# the card's machine-checked line (see the model card, "Reference: the committed sample")
-LINE = re.compile(r"REFERENCE: city (\w+), split (\w+): R@1 ([0-9.]+) R@5 ([0-9.]+) R@10 ([0-9.]+) "
-                  r"R@1% ([0-9.]+) \((\d+) queries x (\d+) tiles\)")
-
-
-SHIPPED = [(WEIGHTS, CARD), (REPO / "sample_data" / "models" / "retrieval_polar_tiny.pt",
-                             REPO / "sample_data" / "models" / "retrieval_polar_tiny.md")]
-
-
-@pytest.mark.parametrize("weights,card", SHIPPED, ids=[w.stem for w, _ in SHIPPED])
-def test_shipped_weights_reproduce_the_model_card(capsys, tmp_path, weights, card):
-    if not weights.exists():
-        pytest.skip(f"no shipped retrieval model {weights.name}")
-    assert card.exists() and weights.stat().st_size <= 5e6
-    m = LINE.search(card.read_text())
-    assert m, "model card lacks its REFERENCE line"
-    out = tmp_path / "ret.csv"
-    code, _, err = run_cli(capsys, "retrieve", "--root", ROOT, "--city", m.group(1), "--split", m.group(2),
-                           "--encoder", "learned", "--weights", weights, "--encoder-opt", "threads=1",
-                           "--topk", 12, "--out", out, "--no-progress")
-    assert code == 0, err
-    got = json.loads((tmp_path / "ret.metrics.json").read_text())
-    assert (got["queries"], got["tiles"]) == (int(m.group(7)), int(m.group(8)))
-    # exact, except where another CPU's float rounding can swap a near-tie: a query whose
-    # positive sits at rank k or k + 1 with the two scores closer than float32 cosine rounding
-    # (1e-5 for unit 64-d embeddings) may move across R@k; each such query is one query of slack
-    import pandas as pd
-
-    ret = pd.read_csv(out, dtype={"query_id": str})
-    qs = pd.read_csv(tmp_path / "ret.queries.csv", dtype={"query_id": str})
-    scores = {q: g.sort_values("rank").score.to_numpy() for q, g in ret.groupby("query_id")}
-    k1 = max(1, got["tiles"] // 100)
-    for k, g in (("R@1", 3), ("R@5", 4), ("R@10", 5), ("R@1%", 6)):
-        kk = {"R@1": 1, "R@5": 5, "R@10": 10, "R@1%": k1}[k]
-        near = sum(1 for q, r in zip(qs.query_id, qs.pos_rank) if r in (kk, kk + 1)
-                   and abs(scores[q][kk - 1] - scores[q][kk]) < 1e-5)
-        # (+ 0.005: the card prints two decimals)
-        assert abs(got[k] - float(m.group(g))) <= near * 100.0 / got["queries"] + 0.005 + 1e-9, (k, got[k], m.group(g), near)
+# the shipped models' REFERENCE lines: tests/models/test_reference.py (slicecli.models.reference)

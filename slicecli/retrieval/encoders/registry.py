@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from slicecli.config import check_keys
 from slicecli.errors import SlicecliError
+from slicecli.models.catalog import resolve_weights
 from slicecli.retrieval.encoders.base import Encoder, EncoderContext
 from slicecli.retrieval.encoders.learned import LearnedEncoder, LearnedSettings
 from slicecli.retrieval.encoders.polar import PolarEncoder, PolarSettings
@@ -17,8 +18,11 @@ def make_encoder(name: str, *, weights=None, context: EncoderContext | None = No
                  progress: bool = True) -> Encoder:
     """Encoder ``name`` (one of :data:`ENCODERS`). ``options``: encoder settings (polar:
     :class:`PolarSettings`, sample4geo: :class:`Sample4GeoSettings`, learned:
-    :class:`LearnedSettings` fields)."""
+    :class:`LearnedSettings` fields). ``weights`` of sample4geo / learned: a checkpoint path or a
+    shipped model's name (``retrieval_polar_tiny``; ``slicecli models``)."""
     options = dict(options or {})
+    if name in ("sample4geo", "learned"):  # a shipped model's name works as its checkpoint's path
+        weights = resolve_weights(weights)
     if name == "polar":
         if weights is not None:
             raise SlicecliError("encoder 'polar' is training-free and takes no --weights")

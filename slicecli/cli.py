@@ -16,6 +16,7 @@ import click
 COMMANDS = {
     "calibrate": "slicecli.commands.calibrate:calibrate",
     "dataset": "slicecli.commands.dataset:dataset",
+    "doctor": "slicecli.commands.doctor:doctor",
     "export-poses": "slicecli.commands.export_poses:export_poses",
     "import-poses": "slicecli.commands.import_poses:import_poses",
     "inspect": "slicecli.commands.inspect:inspect",

@@ -239,24 +239,10 @@ def read_candidates(loc_csv, retrieval=None):
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise SlicecliError(f"no tile_size / settings.slices / settings.tau ({exc})", path=meta_p) from None
     if retrieval is not None:
-        df = df.merge(gps_distances(retrieval), on=["query_id", "rank"], how="left")
+        from slicecli.retrieval.outputs import read_gps_distances
+
+        df = df.merge(read_gps_distances(retrieval), on=["query_id", "rank"], how="left")
     return df, tile, slices, tau
-
-
-def gps_distances(retrieval):
-    """RET.csv's ``query_id``, ``rank``, ``gps_dist_m`` (m); no GPS column: a one-line error."""
-    import pandas as pd
-
-    try:
-        r = pd.read_csv(retrieval, dtype={"query_id": str}, usecols=lambda c: c in ("query_id", "rank", "gps_dist_m"))
-    except FileNotFoundError:
-        raise SlicecliError("retrieval CSV not found", path=retrieval) from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as exc:
-        raise SlicecliError(f"not a retrieval CSV ({str(exc).splitlines()[0]})", path=retrieval) from None
-    if "gps_dist_m" not in r.columns or "rank" not in r.columns:
-        raise SlicecliError("no gps_dist_m column (retrieve with --gps or --gps-noise-m)", path=retrieval)
-    r["rank"] = pd.to_numeric(r["rank"], errors="coerce")
-    return r
 
 
 def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, target_precision: float = 0.9,

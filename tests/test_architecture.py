@@ -163,6 +163,31 @@ def test_package_inits_only_re_export(package):
     assert init_code(package[0]) == []
 
 
+# (lower room, room above it): a pipeline stage does not import the commands that sit on top of
+# it (calibrate reads localization outputs; localize importing calibrate made the two one room)
+UPWARD = [("slicecli.localize", "slicecli.calibrate")]
+
+
+def climbing(edges: dict, rules) -> list:
+    """``(module, target)`` imports of a room above from a room below (``rules``: pairs of
+    dotted prefixes)."""
+    def inside(m, room):
+        return m == room or m.startswith(room + ".")
+
+    return sorted((m, t) for m, ts in edges.items() for t in ts for low, high in rules
+                  if inside(m, low) and inside(t, high))
+
+
+def test_no_stage_imports_a_room_above_it(package):
+    _, edges, _ = package
+    assert climbing(edges, UPWARD) == []
+
+
+def test_the_climbing_checker_catches_an_upward_import():
+    edges = {"slicecli.localize.outputs": {"slicecli.calibrate"}, "slicecli.calibrate": {"slicecli.localize"}}
+    assert climbing(edges, UPWARD) == [("slicecli.localize.outputs", "slicecli.calibrate")]
+
+
 def _fabricate(tmp_path, files: dict) -> dict:
     for rel, text in files.items():
         p = tmp_path / "pkg" / rel

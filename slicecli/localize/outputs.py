@@ -191,9 +191,9 @@ def _rerank(conf, info, keys, ranks, lg_nfa, cand, pairs=None):
     model = RerankModel.load(conf.rerank_model) if conf.rerank_model else None
     table = pd.DataFrame({"query_id": [k[0] for k in keys], "rank": ranks, "lg_nfa": lg_nfa, **cand})
     if model is not None and "gps_km" in model.features and pairs:
-        from slicecli.calibrate import gps_distances
+        from slicecli.retrieval.outputs import read_gps_distances
 
-        table = table.merge(gps_distances(pairs), on=["query_id", "rank"], how="left")
+        table = table.merge(read_gps_distances(pairs), on=["query_id", "rank"], how="left")
     return rerank(table, mode=conf.rerank_rule, model=model, tau=conf.osa.tau, min_posterior=conf.min_posterior,
                   tile_size=info.tile_size, n_slices=conf.slicing.n)
 

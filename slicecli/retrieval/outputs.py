@@ -106,3 +106,20 @@ def read_retrieval(path):
         out.setdefault(rec[c["query_id"]], []).append((rk, rec[c["ref_id"]],
                                                      parse_number(rec[c["score"]], "score", where)))
     return {q: [(r, s) for _, r, s in sorted(v)] for q, v in out.items()}
+
+
+def read_gps_distances(path):
+    """RET.csv's ``query_id``, ``rank``, ``gps_dist_m`` (m) as a DataFrame (the re-ranker's GPS
+    feature, for calibration and selection alike); no GPS column: a one-line error."""
+    import pandas as pd
+
+    try:
+        r = pd.read_csv(path, dtype={"query_id": str}, usecols=lambda c: c in ("query_id", "rank", "gps_dist_m"))
+    except FileNotFoundError:
+        raise SlicecliError("retrieval CSV not found", path=path) from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as exc:
+        raise SlicecliError(f"not a retrieval CSV ({str(exc).splitlines()[0]})", path=path) from None
+    if "gps_dist_m" not in r.columns or "rank" not in r.columns:
+        raise SlicecliError("no gps_dist_m column (retrieve with --gps or --gps-noise-m)", path=path)
+    r["rank"] = pd.to_numeric(r["rank"], errors="coerce")
+    return r

@@ -3,8 +3,11 @@
 
 An estimator turns one (panorama, tile) pair into per-slice poses and, where it can, a
 single-shot camera pose for the whole panorama (the baseline). Batched estimators (the learned
-ones: one forward pass for the slices of several pairs) set ``batched = True`` and override
-:meth:`Estimator.run_many`; the image stage then hands them several pairs per call.
+ones: one forward pass for the slices of several pairs) set ``batched = True``, override
+:meth:`Estimator.run_many` and say how many pairs a call should get
+(:meth:`Estimator.pairs_per_call`); the image stage hands them that many per call. Estimators
+that share a query's work between its candidate tiles (``bev``, ``bev-net``) set
+``groups_by_query = True``: the stage's chunks then hold whole queries.
 """
 
 from __future__ import annotations
@@ -69,6 +72,16 @@ class Estimator:
     name = ""
     needs_images = True
     batched = False
+    #: whether :meth:`run_many` shares a query's work between its pairs: the localize stage then
+    #: hands a worker whole queries, packed with those that share their tiles
+    groups_by_query = False
+
+    @classmethod
+    def pairs_per_call(cls, conf: dict | None) -> int:
+        """Pairs the stage hands one :meth:`run_many` call when ``--batch`` is not given, for the
+        ``--estimator-set`` settings ``conf``: 1 here (pair by pair); a learned estimator says
+        how many its forward pass takes on its device."""
+        return 1
 
     def run(self, item: PairInput, single_shot: bool = True):
         """(SlicePoses, SingleShot or None) of one pair."""

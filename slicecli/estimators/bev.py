@@ -112,6 +112,19 @@ class LabFeatures:
     def template(self, bev_u8, mask, res_m, mode):
         return local_normalise(match_channels(bev_u8, mode), mask, self.norm_sigma_m / res_m)
 
+    @staticmethod
+    def spectra(conj_fft):
+        """The templates' conjugate spectra (M, C, N, N//2 + 1) complex64, in the layout
+        :meth:`contract` takes (numpy: as they are); computed once per query."""
+        return conj_fft
+
+    @staticmethod
+    def contract(tile_fft, spectra):
+        """The channel sum of the cross-power spectra: tile (C, N, N//2 + 1), the templates'
+        :meth:`spectra` -> (M, N, N//2 + 1). Elementwise, channel by channel in order: each
+        template's numbers do not depend on how many are contracted at once."""
+        return (tile_fft[None] * spectra).sum(axis=1)
+
 
 # --------------------------------------------------------------------------------------------
 # geometry of the BEV grid (camera at the centre cell, local frame looking north = -y)
@@ -249,6 +262,7 @@ class BevMatcher:
         self.res_c = conf.res_m * conf.coarse_factor
         self.R_f = int(math.ceil(conf.range_m / self.res_f))
         self.R_c = int(math.ceil(conf.range_m / self.res_c))
+        self._one_level = (self.res_c, self.R_c, conf.coarse_channels) == (self.res_f, self.R_f, conf.channels)
 
     # --- tile ------------------------------------------------------------------------------
     def _level(self, tile_u8, res_m, R, mode, with_fft):
@@ -271,14 +285,20 @@ class BevMatcher:
         S = tile_u8.shape[0]
         if tile_u8.ndim != 3 or tile_u8.shape[1] != S or tile_u8.shape[2] != 3:
             raise ValueError(f"tile must be a square (S, S, 3) image, got {tile_u8.shape}")
-        return TileFeatures(self._level(tile_u8, self.res_c, self.R_c, self.conf.coarse_channels, True),
-                            self._level(tile_u8, self.res_f, self.R_f, self.conf.channels, False), S)
+        coarse = self._level(tile_u8, self.res_c, self.R_c, self.conf.coarse_channels, True)
+        # one level searched and refined (bev-net: coarse_factor 1, one feature mode): the same
+        # numbers, computed once
+        fine = coarse if self._one_level else self._level(tile_u8, self.res_f, self.R_f, self.conf.channels, False)
+        return TileFeatures(coarse, fine, S)
 
     # --- templates --------------------------------------------------------------------------
     def _bevs(self, images, maps_for, pad):
         out = {}
         for lvl, res, R, mode in (("coarse", self.res_c, self.R_c, self.conf.coarse_channels),
                                   ("fine", self.res_f, self.R_f, self.conf.channels)):
+            if lvl == "fine" and self._one_level:
+                out["fine"] = out["coarse"]
+                continue
             bevs, mask = project_bev(images, maps_for(R, res), pad)
             out[lvl] = (np.stack([self.features.template(b, mask, res, mode) for b in bevs]), mask)
         return Templates(out["coarse"][0], out["coarse"][1], out["fine"][0], out["fine"][1])
@@ -317,19 +337,6 @@ class BevMatcher:
 
     # --- matching ---------------------------------------------------------------------------
     @staticmethod
-    def _fft_scores(lev: Level, stack, nmask):
-        """Batched FFT correlation; stack (K, C, T, T) -> normalised scores (K, Sc, Sc).
-
-        Output cell (y, x) = template top-left at padded (y, x) = camera at tile cell (y, x)."""
-        from scipy import fft as sfft
-
-        N = lev.N
-        Ft = sfft.rfft2(stack, s=(N, N), workers=1)
-        corr = sfft.irfft2((lev.fft[None] * np.conj(Ft)).sum(axis=1), s=(N, N), workers=1)
-        Sc = lev.feat.shape[-1]
-        return corr[:, :Sc, :Sc] / np.sqrt(np.maximum(nmask, 1))[:, None, None]
-
-    @staticmethod
     def _direct(lev: Level, tmpl, nm, cy, cx, rad):
         """Scores of one template for camera cells within ``rad`` of (cy, cx): (2rad+1, 2rad+1),
         -inf outside the tile."""
@@ -343,6 +350,10 @@ class BevMatcher:
                 out[y - cy + rad, x - cx + rad] = float((P[:, y:y + T, x:x + T] * tmpl).sum()) / norm
         return out
 
+    def search(self, tm: Templates, az_offsets, prior_deg, window_deg) -> "QuerySearch":
+        """The query's side of :meth:`match` for templates ``tm`` (done once for all its tiles)."""
+        return QuerySearch(self, tm, az_offsets, prior_deg, window_deg)
+
     def match(self, tf: TileFeatures, tm: Templates, az_offsets, prior_deg, window_deg, logit_scale=None):
         """Best camera pose for each template of ``tm``.
 
@@ -352,43 +363,53 @@ class BevMatcher:
         (fine-level NCC), and ``centroid (K, 2)``: footprint centroid offset in tile px; with
         ``logit_scale`` also ``lse (K,)``, the log-sum-exp of ``logit_scale`` x the coarse scores
         over every heading of the grid and every camera cell (a learned model's match evidence).
+        One pair; :meth:`match_search` with a kept :meth:`search` is the same for many tiles.
         """
-        step = self.conf.heading_step_deg
-        nh = max(1, int(math.floor(window_deg / step)))
-        heads = prior_deg + step * np.arange(-nh, nh + 1)
-        K = tm.coarse.shape[0]
+        return self.match_search(tf, self.search(tm, az_offsets, prior_deg, window_deg), logit_scale)
+
+    def match_search(self, tf: TileFeatures, qs: "QuerySearch", logit_scale=None):
+        """:meth:`match` of one tile against a query's prepared :class:`QuerySearch`: the tile's
+        work only (the channel contraction of the spectra of every template and heading at
+        once, one batched inverse FFT, then each template's refinement)."""
+        from scipy import fft as sfft
+
         c, f = tf.coarse, tf.fine
+        N, Sc = c.N, c.feat.shape[-1]
+        K, H = qs.nmask.shape
+        corr = sfft.irfft2(self.features.contract(c.fft, qs.spectra(N)), s=(N, N), workers=1)
+        # output cell (y, x) = template top-left at padded (y, x) = camera at tile cell (y, x)
+        scores = (corr[:, :Sc, :Sc] / np.sqrt(np.maximum(qs.nmask, 1)).reshape(-1)[:, None, None]).reshape(K, H, Sc, Sc)
+        step = self.conf.heading_step_deg
         ratio = c.scale / f.scale  # fine cells per coarse cell
         out = {k: [] for k in ("x", "y", "heading", "score", "centroid") + (("lse",) if logit_scale else ())}
         for k in range(K):
-            rots = [self.rotated(tm.coarse[k], tm.coarse_mask, h + az_offsets[k]) for h in heads]
-            sc = self._fft_scores(c, np.stack([r[0] for r in rots]), np.array([r[1] for r in rots]))
+            sc = scores[k]
             if logit_scale:
                 z = float(logit_scale) * sc
                 out["lse"].append(float(z.max() + np.log(np.exp(z - z.max()).sum())))
-            flat = sc.reshape(len(heads), -1)
+            flat = sc.reshape(H, -1)
             per_h = flat.argmax(axis=1)
-            order = np.argsort(-flat[np.arange(len(heads)), per_h])[: self.conf.candidates]
+            order = np.argsort(-flat[np.arange(H), per_h])[: self.conf.candidates]
             best = (-np.inf, 0.0, 0, 0)
             for j in order:
                 cy, cx = np.unravel_index(per_h[j], sc.shape[1:])
                 fy = int(round((cy + 0.5) * ratio - 0.5))
                 fx = int(round((cx + 0.5) * ratio - 0.5))
-                cand = self._refine(f, tm, k, az_offsets[k], heads[j], fy, fx, step, int(math.ceil(ratio)))
+                cand = self._refine(f, qs, k, qs.heads[j], fy, fx, step, int(math.ceil(ratio)))
                 if cand[0] > best[0]:
                     best = cand
             s_best, h, fy, fx = best
-            r, nm = self.rotated(tm.fine[k], tm.fine_mask, h + az_offsets[k])
+            r, nm = qs.fine(k, h)
             sy, sx = _parabola(self._direct(f, r, nm, fy, fx, 1))
             out["x"].append((fx + sx + 0.5) * f.scale - 0.5)
             out["y"].append((fy + sy + 0.5) * f.scale - 0.5)
             out["heading"].append(h % 360.0)
             out["score"].append(s_best)
-            out["centroid"].append(self.centroid(tm.fine_mask, h + az_offsets[k]) * f.scale)
+            out["centroid"].append(self.centroid(qs.tm.fine_mask, h + qs.offs[k]) * f.scale)
         return {k: np.array(v) for k, v in out.items()}
 
-    def _refine(self, f, tm, k, off, h, fy, fx, step, rad):
-        r, nm = self.rotated(tm.fine[k], tm.fine_mask, h + off)
+    def _refine(self, f, qs, k, h, fy, fx, step, rad):
+        r, nm = qs.fine(k, h)
         loc = self._direct(f, r, nm, fy, fx, rad)
         iy, ix = np.unravel_index(np.argmax(loc), loc.shape)
         s_best, fy, fx = float(loc[iy, ix]), fy + iy - rad, fx + ix - rad
@@ -397,7 +418,7 @@ class BevMatcher:
             dstep /= 2.0
             h0 = h
             for h2 in (h0 - dstep, h0 + dstep):
-                r, nm = self.rotated(tm.fine[k], tm.fine_mask, h2 + off)
+                r, nm = qs.fine(k, h2)
                 loc = self._direct(f, r, nm, fy, fx, 1)
                 iy, ix = np.unravel_index(np.argmax(loc), loc.shape)
                 if loc[iy, ix] > s_best:
@@ -418,6 +439,45 @@ class BevMatcher:
         return np.array([ca * dx - sa * dy, sa * dx + ca * dy])
 
 
+class QuerySearch:
+    """A query's side of :meth:`BevMatcher.match`, shared by all its candidate tiles: every
+    template turned to every heading of the coarse grid (zero-mean, unit-norm: ``stack (K, H, C,
+    T, T)``, ``nmask (K, H)``), their conjugate spectra per FFT size ``N`` (one per tile size)
+    in the features' contraction layout, and the fine templates turned to each heading the
+    refinements ask for (memoised: the halvings around the grid give the same few angles for
+    every tile). The numbers are those :meth:`BevMatcher.match` computes pair by pair.
+    """
+
+    def __init__(self, matcher: BevMatcher, tm: Templates, az_offsets, prior_deg, window_deg):
+        step = matcher.conf.heading_step_deg
+        nh = max(1, int(math.floor(window_deg / step)))
+        self.heads = prior_deg + step * np.arange(-nh, nh + 1)
+        self.tm, self.offs, self.features = tm, np.asarray(az_offsets, dtype=np.float64), matcher.features
+        K = tm.coarse.shape[0]
+        rots = [[matcher.rotated(tm.coarse[k], tm.coarse_mask, h + self.offs[k]) for h in self.heads] for k in range(K)]
+        self.stack = np.stack([np.stack([r[0] for r in rk]) for rk in rots])
+        self.nmask = np.array([[r[1] for r in rk] for rk in rots])
+        self._spectra, self._fine = {}, {}
+
+    def spectra(self, N: int):
+        """The conjugate rfft2 at (N, N) of every turned coarse template, (K * H, ...) in the
+        features' layout (:meth:`LabFeatures.spectra`)."""
+        if N not in self._spectra:
+            from scipy import fft as sfft
+
+            K, H = self.nmask.shape
+            flat = self.stack.reshape((K * H,) + self.stack.shape[2:])
+            self._spectra[N] = self.features.spectra(np.conj(sfft.rfft2(flat, s=(N, N), workers=1)))
+        return self._spectra[N]
+
+    def fine(self, k: int, az_deg: float):
+        """Fine template ``k`` for the camera heading ``az_deg``: (T'' (C, T, T), n_mask)."""
+        key = (k, az_deg)
+        if key not in self._fine:
+            self._fine[key] = BevMatcher.rotated(self.tm.fine[k], self.tm.fine_mask, az_deg + self.offs[k])
+        return self._fine[key]
+
+
 def _parabola(loc):
     """Sub-cell offset (dy, dx) of the peak at the centre of a 3x3 score patch."""
     def off(a, b, c):
@@ -429,38 +489,103 @@ def _parabola(loc):
     return off(loc[0, 1], loc[1, 1], loc[2, 1]), off(loc[1, 0], loc[1, 1], loc[1, 2])
 
 
-class BevEstimator(Estimator):
-    """The ``bev`` estimator: one :class:`BevMatcher` per (metres per pixel, camera height)."""
+class QueryViews:
+    """A query's two searches, kept between its pairs: the slices' (:class:`QuerySearch` of its
+    ``n`` BEV templates) and, built on first use, the whole panorama's (the single shot)."""
 
-    name = "bev"
-    needs_images = True
-
-    def __init__(self, conf=None):
-        self.conf = conf if isinstance(conf, BevConf) else BevConf.from_dict(conf)
-        self._matchers = {}
-
-    def _matcher(self, item):
-        key = (item.meters_per_pixel, item.cam_height_m)
-        if key not in self._matchers:
-            self._matchers[key] = BevMatcher(self.conf, *key)
-        return self._matchers[key]
-
-    def run(self, item: PairInput, single_shot: bool = True):
+    def __init__(self, matcher: BevMatcher, item: PairInput, slice_size: int):
         from dataclasses import replace
 
         from slicecli.slicing import make_slices
 
+        sc = replace(item.slicing, size=slice_size)
+        self.n, self.item = sc.n, item
+        tm = matcher.slice_templates(make_slices(item.pano, sc), sc.hfov, sc.vfov, sc.pitch)
+        self.slices = matcher.search(tm, 360.0 * np.arange(sc.n) / sc.n, item.prior_heading, item.window_deg)
+        self._pano = None
+
+    def pano(self, matcher: BevMatcher) -> QuerySearch:
+        if self._pano is None:
+            it = self.item
+            self._pano = matcher.search(matcher.pano_template(it.pano), np.zeros(1), it.prior_heading, it.window_deg)
+        return self._pano
+
+
+class BevEstimator(Estimator):
+    """The ``bev`` estimator: one :class:`BevMatcher` per (metres per pixel, camera height).
+
+    Pairs are grouped by query (:meth:`run_many`): a query's slices, templates and their spectra
+    at every searched heading (:class:`QueryViews`) are made once for all its candidate tiles, a
+    tile's features and spectrum once for every query that has it; both are kept in bounded
+    caches (:class:`~slicecli.estimators.cache.LRU`, keyed by the images' bytes) between the
+    chunks a worker gets. The numbers are those of the pair-by-pair search: a cached entry is
+    what the pair would have computed.
+    """
+
+    name = "bev"
+    needs_images = True
+    groups_by_query = True
+    #: tiles whose features a worker keeps (~1-2 MB each on a 70-m tile) and queries whose
+    #: searches it keeps (~15-40 MB each: 13 views x 7 headings of spectra); the stage hands a
+    #: worker whole queries, so one would do
+    TILE_CACHE = 64
+    QUERY_CACHE = 2
+
+    def __init__(self, conf=None):
+        self.init_search(conf if isinstance(conf, BevConf) else BevConf.from_dict(conf))
+
+    def init_search(self, conf: BevConf, features=None, logit_scale=None):
+        """The matchers, caches and search settings (``features``: :class:`LabFeatures` by
+        default; ``logit_scale``: a learned model's, for the ``lse`` of :meth:`BevMatcher.match`)."""
+        from slicecli.estimators.cache import LRU
+
+        self.conf, self.features, self.logit_scale = conf, features, logit_scale
+        self._matchers = {}
+        self.tiles, self.queries = LRU(self.TILE_CACHE), LRU(self.QUERY_CACHE)
+
+    def _matcher(self, item):
+        key = (item.meters_per_pixel, item.cam_height_m)
+        if key not in self._matchers:
+            self._matchers[key] = BevMatcher(self.conf, *key, features=self.features)
+        return self._matchers[key]
+
+    def run(self, item: PairInput, single_shot: bool = True):
+        return self.run_many([item], single_shot)[0]
+
+    def run_many(self, items, single_shot: bool = True):
+        """list of PairInput -> list of (SlicePoses, SingleShot or None), in order; the pairs
+        of one query (same panorama bytes, slicing, camera height and heading prior) share its
+        :class:`QueryViews`."""
+        from slicecli.estimators.cache import digest
+
+        groups = {}
+        for i, it in enumerate(items):
+            if it.pano is None or it.tile is None:
+                raise SlicecliError(f"the {self.name} estimator needs the panorama and the tile", query=it.query_id)
+            key = (digest(it.pano), it.slicing, it.cam_height_m, it.prior_heading, it.window_deg)
+            groups.setdefault(key, []).append(i)
+        out = [None] * len(items)
+        for key, idx in groups.items():
+            first = items[idx[0]]
+            q = self.queries.get(key, lambda it=first: QueryViews(self._matcher(it), it, self.conf.slice_size))
+            for i in idx:
+                out[i] = self._pair(items[i], q, single_shot)
+        return out
+
+    def _pair(self, item, q: QueryViews, single_shot):
+        from slicecli.estimators.cache import digest
+
         m = self._matcher(item)
-        tf = m.tile_features(item.tile)
-        sc = replace(item.slicing, size=self.conf.slice_size)
-        slices = make_slices(item.pano, sc)
-        tm = m.slice_templates(slices, sc.hfov, sc.vfov, sc.pitch)
-        offs = 360.0 * np.arange(sc.n) / sc.n
-        r = m.match(tf, tm, offs, item.prior_heading, item.window_deg)
-        cam = np.stack([r["x"], r["y"]], axis=1)
-        poses = SlicePoses(cam + r["centroid"], r["heading"], r["score"], {"camera": cam})
+        tf = self.tiles.get((item.meters_per_pixel, digest(item.tile)), lambda: m.tile_features(item.tile))
+        poses = self.poses(item, m.match_search(tf, q.slices, self.logit_scale))
         ss = None
         if single_shot:
-            s = m.match(tf, m.pano_template(item.pano), np.zeros(1), item.prior_heading, item.window_deg)
+            s = m.match_search(tf, q.pano(m))
             ss = SingleShot(float(s["x"][0]), float(s["y"][0]), float(s["heading"][0]), float(s["score"][0]))
         return poses, ss
+
+    def poses(self, item: PairInput, r: dict) -> SlicePoses:
+        """The slices' poses from :meth:`BevMatcher.match`'s arrays: scene point = camera +
+        footprint centroid."""
+        cam = np.stack([r["x"], r["y"]], axis=1)
+        return SlicePoses(cam + r["centroid"], r["heading"], r["score"], {"camera": cam})

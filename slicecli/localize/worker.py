@@ -59,8 +59,9 @@ def _read_image(path: Path, kind: str):
 
 def process_batch(state, tasks):
     """Worker: a chunk of pairs -> one record (or ``{"error": ...}``) per task, in order.
-    Batched estimators (``est.batched``: the learned ones) see the whole chunk at once, so a network
-    runs one forward pass for all its slices; the others run pair by pair."""
+    The estimator sees the whole chunk at once (:meth:`~slicecli.estimators.base.Estimator.run_many`):
+    a batched one (the learned networks) runs one forward pass for all its slices, a grouping
+    one (bev, bev-net) shares each query's work between its pairs, the others run pair by pair."""
     conf, est, info = state["conf"], state["est"], state["info"]
     out, ready = [None] * len(tasks), []
     for k, task in enumerate(tasks):
@@ -73,10 +74,7 @@ def process_batch(state, tasks):
     items = [p[1][0] for p in ready]
     t_est = time.perf_counter()
     try:
-        if est.batched:
-            results = est.run_many(items, single_shot=conf.single_shot)
-        else:
-            results = [est.run(it, single_shot=conf.single_shot) for it in items]
+        results = est.run_many(items, single_shot=conf.single_shot)
     except SlicecliError as exc:
         # a chunk of one: that pair's error record (--skip-bad skips it, else it stops the run);
         # a bigger chunk must not sink for one bad pair: run it one by one to find it

@@ -20,12 +20,13 @@ Settings (``--estimator-set``): ``weights`` (required), ``threads``, ``no_match`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from slicecli.errors import SlicecliError
-from slicecli.estimators.base import Estimator, SingleShot, SlicePoses
+from slicecli.estimators.base import SlicePoses
+from slicecli.estimators.bev import BevEstimator
 
 
 @dataclass
@@ -62,9 +63,33 @@ class LearnedFeatures:
         with torch.no_grad():
             return self.model.template_features(x, torch.from_numpy(mask)[None])[0].numpy().astype(np.float32)
 
+    @staticmethod
+    def spectra(conj_fft):
+        """The templates' conjugate spectra (M, C, N, N2) complex64 -> a torch tensor (N N2, C, M):
+        per frequency the matrix that :meth:`contract` multiplies (once per query)."""
+        import torch
 
-class BevNetEstimator(Estimator):
-    """The bev-net family as a slice-pose estimator (module doc)."""
+        M, C = conj_fft.shape[:2]
+        return torch.from_numpy(np.ascontiguousarray(conj_fft.reshape(M, C, -1).transpose(2, 1, 0)))
+
+    @staticmethod
+    def contract(tile_fft, spectra):
+        """bev's channel sum of the cross-power spectra (:meth:`LabFeatures.contract`) as one
+        batched matrix product over the frequencies: per frequency the tile's (1, C) row times
+        the (C, M) templates. The tile's numbers do not depend on the other tiles (one product
+        per tile); they differ from bev's elementwise sum by the float32 rounding of an 8-term
+        sum taken in another order (~1e-7 relative)."""
+        import torch
+
+        C, N, N2 = tile_fft.shape
+        a = torch.from_numpy(np.ascontiguousarray(tile_fft.reshape(C, -1).T))[:, None, :]
+        out = torch.matmul(a, spectra)[:, 0, :]  # (N N2, M)
+        return np.ascontiguousarray(out.numpy().T).reshape(-1, N, N2)
+
+
+class BevNetEstimator(BevEstimator):
+    """The bev-net family as a slice-pose estimator (module doc); bev's grouping by query and
+    its caches (:class:`~slicecli.estimators.bev.BevEstimator`)."""
 
     name = "bev-net"
     needs_images = True
@@ -99,42 +124,21 @@ class BevNetEstimator(Estimator):
 
     def _setup(self, model):
         self.model = model
-        self.features = LearnedFeatures(model)
         self.bev_conf = model.conf.bev_conf()
         self.scale = float(model.logit_scale().detach())
         self.no_match_logit = float(model.no_match_logit().detach())
-        self._matchers = {}
+        self.init_search(self.bev_conf, LearnedFeatures(model), self.scale)
 
-    def _matcher(self, item):
-        from slicecli.estimators.bev import BevMatcher
-
-        key = (item.meters_per_pixel, item.cam_height_m)
-        if key not in self._matchers:
-            self._matchers[key] = BevMatcher(self.bev_conf, *key, features=self.features)
-        return self._matchers[key]
-
-    def run(self, item, single_shot: bool = True):
+    def poses(self, item, r):
+        """bev's poses with the no-match probability (module doc)."""
         from slicecli.learned.bevnet.model import no_match_probability
         from slicecli.learned.negatives import null_points
-        from slicecli.slicing import make_slices
 
-        if item.pano is None or item.tile is None:
-            raise SlicecliError("the bev-net estimator needs the panorama and the tile", query=item.query_id)
-        m = self._matcher(item)
-        tf = m.tile_features(item.tile)
-        sc = replace(item.slicing, size=self.bev_conf.slice_size)
-        tm = m.slice_templates(make_slices(item.pano, sc), sc.hfov, sc.vfov, sc.pitch)
-        offs = 360.0 * np.arange(sc.n) / sc.n
-        r = m.match(tf, tm, offs, item.prior_heading, item.window_deg, logit_scale=self.scale)
+        n = len(r["x"])
         p = no_match_probability(r["lse"], self.no_match_logit).numpy()
         cam = np.stack([r["x"], r["y"]], axis=1)
         pts = cam + r["centroid"]
-        drawn = p >= self.match_threshold if self.no_match == "null" else np.zeros(sc.n, dtype=bool)
-        pts = np.where(drawn[:, None], null_points(item.query_id, item.ref_id, sc.n, item.tile.shape[0]), pts)
-        poses = SlicePoses(pts, r["heading"], 1.0 - p, {"camera": cam, "ncc": r["score"], "p_no_match": p,
-                                                         "no_match": drawn})
-        ss = None
-        if single_shot:
-            s = m.match(tf, m.pano_template(item.pano), np.zeros(1), item.prior_heading, item.window_deg)
-            ss = SingleShot(float(s["x"][0]), float(s["y"][0]), float(s["heading"][0]), float(s["score"][0]))
-        return poses, ss
+        drawn = p >= self.match_threshold if self.no_match == "null" else np.zeros(n, dtype=bool)
+        pts = np.where(drawn[:, None], null_points(item.query_id, item.ref_id, n, item.tile.shape[0]), pts)
+        return SlicePoses(pts, r["heading"], 1.0 - p, {"camera": cam, "ncc": r["score"], "p_no_match": p,
+                                                       "no_match": drawn})

@@ -1,0 +1,50 @@
+"""What the grouped estimators keep between the pairs a worker gets: a bounded least-recently-used
+cache (:class:`LRU`) keyed by the content of the images (:func:`digest`), so a query's side of the
+work (its slices, templates and their spectra) is done once for all its candidate tiles and a
+tile's side (its features and spectrum) once for every query that retrieved it.
+
+Keys are content digests, not ids: DReSS-D shifts a query's tile by its own offset and the
+orientation noise rolls each panorama by its own angle, so the same ``ref_id`` can be two
+different images; the digest of the bytes the estimator actually sees cannot mix them up.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+
+import numpy as np
+
+
+def digest(arr: np.ndarray) -> tuple:
+    """A key for an image's content: ``(shape, dtype, 128-bit BLAKE2b of its bytes)``; ~1 ms per MB."""
+    a = np.ascontiguousarray(arr)
+    return a.shape, a.dtype.str, hashlib.blake2b(a.data, digest_size=16).digest()
+
+
+class LRU:
+    """A dict of at most ``size`` entries (``size >= 1``); :meth:`get` builds a missing entry
+    with ``make()`` and drops the least recently used one beyond ``size``. ``hits`` and
+    ``misses`` count the lookups (tests, benchmarks)."""
+
+    def __init__(self, size: int):
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ValueError(f"cache size must be an integer >= 1, got {size!r}")
+        self.size = size
+        self._d = OrderedDict()
+        self.hits = self.misses = 0
+
+    def __len__(self):
+        return len(self._d)
+
+    def get(self, key, make):
+        if key in self._d:
+            self.hits += 1
+            self._d.move_to_end(key)
+            return self._d[key]
+        self.misses += 1
+        value = make()
+        self._d[key] = value
+        while len(self._d) > self.size:
+            self._d.popitem(last=False)
+        return value

@@ -26,6 +26,28 @@ import numpy as np
 from slicecli.errors import SlicecliError
 
 
+@dataclass
+class NegativePoolConf:
+    """The hard-negative pool settings every slice family's train conf takes (a base of
+    :class:`slicecli.learned.ccvpe.train.CCVPETrainConf` and
+    :class:`slicecli.learned.bevnet.train.BevNetTrainConf`, so the keys stay flat: ``--set
+    neg_ring=2``; each family adds how it draws from the pools, e.g. ``neg_share``): the ring of
+    neighbours (tile sides, Chebyshev), how far outside the tile the camera must be (share of a
+    side), the retrieval's near misses (a RET.csv path with ``{city}``; None: ring only) and
+    their top-k."""
+
+    neg_ring: float = 1.5
+    neg_margin: float = 0.3
+    neg_retrieval: str | None = None
+    neg_topk: int = 5
+
+    def negative_pools(self, root, cities, split, *, near_misses: bool = True, mined: str | None = None) -> dict:
+        """:func:`negative_pools` with these settings; ``near_misses=False``: ring neighbours
+        only (validation panoramas have no retrieval run of their own)."""
+        return negative_pools(root, cities, split, ring=self.neg_ring, margin=self.neg_margin, topk=self.neg_topk,
+                              retrieval=self.neg_retrieval if near_misses else None, mined=mined)
+
+
 @dataclass(frozen=True)
 class NegativeTile:
     """A tile of the panorama's city that does not contain its camera: ``path``, ``offset (2,)``

@@ -158,3 +158,30 @@ def test_mined_false_positives_pool_as_sliceloc_not_again_as_near_misses(tmp_pat
     with pytest.raises(SlicecliError, match="accepted"):
         (tmp_path / "bad_C.csv").write_text("query_id,ref_id\nq0,x\n")
         negative_pools(tmp_path, ["C"], "same_area_train", mined=str(tmp_path / "bad_{city}.csv"))
+
+
+def test_the_slice_families_share_one_pool_conf(monkeypatch):
+    """ccvpe's and bev-net's train confs take the pool settings from NegativePoolConf (declared
+    once: they had been copied into both, free to drift), with flat --set keys, and build their
+    pools through it with the same arguments."""
+    from dataclasses import fields
+
+    pytest.importorskip("torch")
+    from slicecli.learned.bevnet.train import BevNetTrainConf, split_overrides
+    from slicecli.learned.ccvpe.train import CCVPETrainConf
+    from slicecli.learned import negatives
+
+    pool_keys = {f.name for f in fields(negatives.NegativePoolConf)}
+    for cls in (CCVPETrainConf, BevNetTrainConf):
+        assert issubclass(cls, negatives.NegativePoolConf)
+        assert not pool_keys & set(cls.__dict__.get("__annotations__", {})), f"{cls.__name__} redeclares pool keys"
+    _, train = split_overrides({"neg_ring": 2.0, "neg_topk": 3})
+    assert train == {"neg_ring": 2.0, "neg_topk": 3}
+    calls = []
+    monkeypatch.setattr(negatives, "negative_pools", lambda *a, **kw: calls.append((a, kw)) or {})
+    conf = BevNetTrainConf(neg_ring=2.0, neg_retrieval="R_{city}.csv")
+    conf.negative_pools("root", ["A"], "train", mined="L_{city}.csv")
+    conf.negative_pools("root", ["A"], "val", near_misses=False)
+    assert calls == [(("root", ["A"], "train"), dict(ring=2.0, margin=0.3, topk=5, retrieval="R_{city}.csv",
+                                                   mined="L_{city}.csv")),
+                     (("root", ["A"], "val"), dict(ring=2.0, margin=0.3, topk=5, retrieval=None, mined=None))]

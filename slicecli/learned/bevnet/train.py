@@ -34,14 +34,16 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.learned.distributed import global_sum
+from slicecli.learned.negatives import NegativePoolConf
 from slicecli.learned.runtime import resolve_device
 from slicecli.learned.trainer import (PanoramaFamily, check_panorama_schedule, n_parameters, resume_state, slice_line,
                                       slice_metrics, split_sets, train)
 
 
 @dataclass
-class BevNetTrainConf:
-    """Training settings (units: deg, m)."""
+class BevNetTrainConf(NegativePoolConf):
+    """Training settings (units: deg, m); the pools' neg_ring, neg_margin, neg_retrieval,
+    neg_topk: :class:`~slicecli.learned.negatives.NegativePoolConf`."""
 
     supervision: str = "scene"  # scene | camera
     epochs: int = 4
@@ -62,11 +64,7 @@ class BevNetTrainConf:
     neg_share: float = 0.5  # share of a step's panoramas shown a negative tile
     negatives: int = 2  # hard negatives precomputed per panorama
     neg_near: int = 1  # of them retrieval near misses (when neg_retrieval has them), the rest ring neighbours
-    neg_ring: float = 1.5
-    neg_margin: float = 0.3
-    neg_retrieval: str | None = None  # RET.csv with {city}: the near misses
     neg_mined: str | None = None  # LOC.csv with {city}: Slice-Loc's false positives, the first near misses
-    neg_topk: int = 5
     panos_per_epoch: int | None = None
 
     def __post_init__(self):
@@ -171,17 +169,14 @@ class BevNetFamily(PanoramaFamily):
     def load_records(self, root, cities, split, val_split):
         """The panoramas, their hard-negative pools, and the training panoramas precomputed."""
         from slicecli.datasets import detect_layout
-        from slicecli.learned.negatives import negative_pools
 
         records, vrecords = super().load_records(root, cities, split, val_split)
         c = self.conf
-        kw = dict(ring=c.neg_ring, margin=c.neg_margin, topk=c.neg_topk)
-        pools = (negative_pools(root, cities, split, retrieval=c.neg_retrieval, mined=c.neg_mined, **kw)
-                 if c.neg_share > 0 else {})
+        pools = c.negative_pools(root, cities, split, mined=c.neg_mined) if c.neg_share > 0 else {}
         self.cache = self._precompute(root, cities, split, records, pools, "training")
         # validation negatives need the VIGOR layout's tile names; elsewhere (DReSS-D, table, or with
         # neg_share = 0) validation scores the positives only, which evaluate handles
-        vpools = (negative_pools(root, cities, val_split, **kw)
+        vpools = (c.negative_pools(root, cities, val_split, near_misses=False)
                   if vrecords and c.neg_share > 0 and detect_layout(root) == "vigor" else {})
         self.val_args = (root, cities, val_split, vpools)
         return records, vrecords

@@ -48,13 +48,14 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.learned.distributed import global_sum
+from slicecli.learned.negatives import NegativePoolConf
 from slicecli.learned.runtime import resolve_device
 from slicecli.learned.trainer import (PanoramaFamily, Stepper, check_panorama_schedule, n_parameters, resume_state,
                                       slice_line, slice_metrics, split_sets, train)
 
 
 @dataclass
-class CCVPETrainConf:
+class CCVPETrainConf(NegativePoolConf):
     """Training settings (units: deg, px, m)."""
 
     supervision: str = "scene"  # scene | camera
@@ -80,15 +81,9 @@ class CCVPETrainConf:
     val_seed: int = 0  # validation orientation noise: as `slicecli localize --seed`
     limit: int | None = None  # first N training panoramas per city (quick runs)
     val_limit: int | None = None
-    # hard negatives (tiny-match): share of slices shown a tile without the camera, the ring of
-    # neighbours (tile sides, Chebyshev), how far outside the camera must be (share of a side),
-    # the retrieval's near misses (a RET.csv path with {city}; None: ring only), its top-k and
-    # the share of negatives drawn from it
+    # hard negatives (tiny-match): share of slices shown a tile without the camera and the share
+    # of negatives drawn from the retrieval's near misses (the pools: NegativePoolConf's neg_*)
     neg_share: float = 0.0
-    neg_ring: float = 1.5
-    neg_margin: float = 0.3
-    neg_retrieval: str | None = None
-    neg_topk: int = 5
     neg_retrieval_share: float = 0.5
     # panoramas per epoch (None: all): epoch e takes the first ones of its seeded permutation,
     # a fresh random subset each epoch (checkpoints and the cosine schedule at this granularity)
@@ -357,12 +352,9 @@ class CCVPEFamily(PanoramaFamily):
         self.pools, self.val_pools = {}, {}
         c = self.conf
         if self.net.no_match and c.neg_share > 0:
-            from slicecli.learned.negatives import negative_pools
-
-            kw = dict(ring=c.neg_ring, margin=c.neg_margin, topk=c.neg_topk)
-            self.pools = negative_pools(root, cities, split, retrieval=c.neg_retrieval, **kw)
+            self.pools = c.negative_pools(root, cities, split)
             if vrecords:
-                self.val_pools = negative_pools(root, cities, val_split, **kw)
+                self.val_pools = c.negative_pools(root, cities, val_split, near_misses=False)
         return records, vrecords
 
     def validation_set(self, records):

@@ -17,11 +17,11 @@ TIMM_VENV ?= .venv-timm
 TIMM_PY := $(TIMM_VENV)/bin/python
 TIMM_SPEC ?= torch==2.13.0 torchvision==0.28.0 timm
 
-.PHONY: install demo test test-all test-timm test-browser lint bench clean
+.PHONY: install demo test test-all test-timm test-browser test-wheel lint bench clean
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml Makefile
+$(STAMP): pyproject.toml setup.py Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade "pip>=23"
 	$(if $(TORCH),$(PY) -m pip install -q "$(TORCH)" "$(EFFNET)",@echo "TORCH empty: not installing torch")
@@ -46,6 +46,12 @@ ARTIFACTS ?= $(CURDIR)/test-artifacts
 test-browser: $(STAMP)
 	SLICECLI_TEST_ARTIFACTS=$(ARTIFACTS) $(PY) -m pytest -q -m browser -rs tests/report/test_html_browser.py $(PYTEST_ARGS)
 	@echo "browser test artifacts: $(ARTIFACTS)"
+
+# the wheel as users install it: built from the checkout's files, installed with its learned extra
+# into a fresh venv outside the checkout; slicecli models, run sample, localize --estimator bev-net
+# (no weights path) and doctor from an empty folder (.ci/test-wheel; CI runs it)
+test-wheel:
+	PYTHON="$(PYTHON)" TORCH="$(TORCH)" EFFNET="$(EFFNET)" bash .ci/test-wheel
 
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m "not timm" $(PYTEST_ARGS)

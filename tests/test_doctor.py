@@ -69,3 +69,14 @@ def test_doctor_command(capsys):
     code, out, err = run_cli(capsys, "doctor")
     assert code == 0, err
     assert "estimators on this machine" in out and "CPU flags" in out and "locate's estimator" in out
+
+
+def test_install_hints_survive_the_terminal(capsys, monkeypatch):
+    """rich reads '[onnx]' as markup: the printed hint must keep it (it printed "pip install
+    'slicecli'")."""
+    real = doctor.package
+    monkeypatch.setattr(doctor, "package", lambda d, m: {"version": None, "ok": False, "error": "not installed"}
+                        if d in ("onnxruntime", "ray") else real(d, m))
+    code, out, err = run_cli(capsys, "doctor")
+    assert code == 0, err
+    assert "slicecli[onnx]" in out and "slicecli[ray]" in out

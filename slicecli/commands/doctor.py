@@ -24,6 +24,7 @@ def doctor(as_json):
 
 def _print(rep):
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     con = Console(highlight=False, soft_wrap=True)
@@ -34,7 +35,7 @@ def _print(rep):
     con.print(f"CPU flags: {flags}")
     g = rep["gpu"]
     con.print("GPU: " + (", ".join(g["devices"]) if g["cuda"] else f"none ({g['why']})"))
-    libs = [f"{d} {v['version']}" if v["ok"] else f"[yellow]{d}: {v['error']}[/]"
+    libs = [f"{d} {v['version']}" if v["ok"] else f"[yellow]{d}: {escape(v['error'])}[/]"
             + (f" ({v['version']})" if v["version"] else "") for d, v in {**rep["packages"], **rep["binaries"]}.items()]
     con.print("libraries: " + "; ".join(libs))
     t = Table(title="estimators on this machine (defaults; --estimator-set changes them)")
@@ -42,7 +43,7 @@ def _print(rep):
         t.add_column(col, overflow="fold")
     for e in rep["estimators"]:
         t.add_row(e["name"], "[green]yes[/]" if e["runs"] else "[red]no[/]", e["device"], e["mode"], e["precision"],
-                  e["why"])
+                  escape(e["why"]))
     con.print(t)
     for c in rep["choices"]:
-        con.print(f"[bold]{c['what']}[/]: {c['uses']} [dim]({c['why']})[/]")
+        con.print(f"[bold]{escape(c['what'])}[/]: {escape(c['uses'])} [dim]({escape(c['why'])})[/]")

@@ -46,6 +46,7 @@ def _print(rows, shipped):
     """A narrow table (name, family, size, the check) and, below it, each model's summary and use:
     the long texts stay readable in an 80-column terminal."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     t = Table(title="shipped models (a name works wherever a weights path does)")
@@ -54,11 +55,11 @@ def _print(rows, shipped):
     for r in rows:
         ref = r["reference"]
         verdict = ("not run (--check)" if ref is None else
-                   f"[green]pass[/] ({ref['seconds']:.0f} s)" if ref["ok"] else f"[red]FAIL[/]: {ref['detail']}")
+                   f"[green]pass[/] ({ref['seconds']:.0f} s)" if ref["ok"] else f"[red]FAIL[/]: {escape(ref['detail'])}")
         size = "missing" if r["bytes"] is None else f"{r['bytes'] / 1e6:.2f} MB"
         t.add_row(r["name"], r["family"], size, verdict)
     con = Console(highlight=False, soft_wrap=True)
     con.print(t)
     for r in rows:
-        con.print(f"[bold]{r['name']}[/]: {r['summary']}\n    use: {r['use']}")
+        con.print(f"[bold]{r['name']}[/]: {escape(r['summary'])}\n    use: {escape(r['use'])}")
     con.print("recipes (slicecli run NAME --out DIR): " + ", ".join(shipped))

@@ -94,7 +94,7 @@ def import_timm():
             raise SlicecliError(f"timm is installed but cannot be imported ({exc}); timm >= 0.9 imports "
                                 "torchvision: install the torchvision build matching your torch") from None
         raise SlicecliError(f"encoder 'sample4geo' needs timm ({exc}): pip install timm "
-                            "(or the optional extra: pip install 'slicecli[learned]')") from None
+                            "(or the optional extra: pip install 'slicecli[sample4geo]')") from None
     return timm
 
 

@@ -467,6 +467,11 @@ class TableLayout:
             raise SlicecliError(f"unknown tile {ref_id!r}", path=info.city_dir / TILES)
         return t
 
+    def tile_meters_per_pixel(self, info, ref_ids) -> list:
+        """Metres per pixel of each tile ``ref_ids`` (m/px): its own, from tiles.csv."""
+        by_id = read_tiles(info.city_dir).by_id
+        return [by_id[i].mpp for i in ref_ids]
+
     def tile_path(self, info, ref_id: str) -> Path:
         """The image of tile ``ref_id`` (a path that does not exist for an unknown id)."""
         t = read_tiles(info.city_dir).by_id.get(ref_id)

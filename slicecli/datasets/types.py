@@ -178,3 +178,8 @@ class TileFolderLayout:
     def pair_meters_per_pixel(self, info: CityInfo, query: Query, ref_id: str):
         """Metres per pixel of the pair ``(query, ref_id)``: the query's (m/px)."""
         return query.meters_per_pixel
+
+    def tile_meters_per_pixel(self, info: CityInfo, ref_ids) -> list:
+        """Metres per pixel of each tile ``ref_ids`` (m/px): the city's, one for all (DReSS-D's
+        tiles differ from it by UTM's scale factor only, < 1e-3 relative)."""
+        return [float(info.meters_per_pixel)] * len(ref_ids)

@@ -2,8 +2,10 @@
 city whose area does not contain its camera (the tiles that fool the NFA), and the uniform
 "no evidence" scene points an estimator gives a slice it judges not to be in the tile.
 
-Two pools per panorama (:func:`negative_pools`, VIGOR layout: tiles named by their centre
-lat/lon):
+Pools per panorama (:func:`negative_pools`, any layout whose tiles have centres: VIGOR's
+names, DReSS-D's ``tl_pos.txt``, a table dataset's tiles.csv; the camera's pixel in a tile is
+the local projection around its centre at its m/px, exact for VIGOR and table tiles and within
+UTM's grid convergence of DReSS-D's corner registration):
 
 * ``ring``: overlapping and adjacent neighbours, tile centre within ``ring`` tile sides of the
   camera (Chebyshev) but the camera outside the tile by more than ``margin`` of a side;
@@ -107,21 +109,28 @@ def read_accepted_tiles(path) -> dict:
 def negative_pools(root, cities, split, *, ring: float = 1.5, margin: float = 0.3, retrieval: str | None = None,
                    topk: int = 5, mined: str | None = None, block: int = 256) -> dict:
     """``{(city, query_id): [NegativeTile, ...]}`` for the queries of ``split`` of each city
-    (VIGOR layout: tiles named by their centre lat/lon). ``retrieval``: a ``RET.csv`` path with
+    (any layout whose tiles have centres; tiles without one are left out). ``retrieval``: a ``RET.csv`` path with
     ``{city}`` in it (the near misses), or None; ``mined``: a ``LOC.csv`` path with ``{city}``
     (Slice-Loc's false positives), or None. The camera pixels of ``block`` queries in every
     tile at a time (memory O(block N), not O(Q N): the whole (Q, N, 2) float64 array is ~10 GB for
     a VIGOR city); each element is the same elementwise computation as for the whole array."""
     from slicecli.datasets import detect_layout, get_layout, read_split
 
-    if detect_layout(root) != "vigor":
-        raise SlicecliError("hard negatives need the VIGOR layout (tiles named by lat/lon)", path=root)
-    layout = get_layout("vigor")
+    layout = get_layout(detect_layout(root))
     pools = {}
     for city in cities:
         sp = read_split(root, city, split)
         ids, paths, tlat, tlon = layout.list_tiles(root, city)
-        S, mpp = sp.info.tile_size, sp.info.meters_per_pixel
+        # a tile without a centre (a table dataset's tile without geography) cannot be told to
+        # miss the camera: it is no candidate
+        keep = np.flatnonzero(np.isfinite(np.asarray(tlat, float)) & np.isfinite(np.asarray(tlon, float)))
+        if not keep.size:
+            raise SlicecliError(f"hard negatives need the tiles' centres (lat/lon); no tile of {city} has one",
+                                path=root)
+        ids, paths = [ids[j] for j in keep], [paths[j] for j in keep]
+        tlat, tlon = np.asarray(tlat, float)[keep], np.asarray(tlon, float)[keep]
+        S = sp.info.tile_size
+        mpp = np.asarray(layout.tile_meters_per_pixel(sp.info, ids), float)[None]  # (1, N): per tile
         index = {n: i for i, n in enumerate(ids)}
         qs = sp.queries
         near_miss = read_ret_tiles(str(retrieval).format(city=city), topk) if retrieval else {}

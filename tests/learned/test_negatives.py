@@ -185,3 +185,55 @@ def test_the_slice_families_share_one_pool_conf(monkeypatch):
     assert calls == [(("root", ["A"], "train"), dict(ring=2.0, margin=0.3, topk=5, retrieval="R_{city}.csv",
                                                    mined="L_{city}.csv")),
                      (("root", ["A"], "val"), dict(ring=2.0, margin=0.3, topk=5, retrieval=None, mined=None))]
+
+
+def _by_name(pools):
+    return {k[1]: sorted((Path(t.path).name, t.kind, t.offset) for t in v) for k, v in pools.items()}
+
+
+def test_pools_for_any_layout_with_tile_centres(tmp_path):
+    """The sample city converted to the table layout (the same tiles, centres and m/px in
+    tiles.csv) gives the VIGOR pools exactly: the layout's own tile list and per-tile m/px, not
+    VIGOR's tile names (the pools refused every layout but VIGOR)."""
+    from slicecli.datasets.table_tools import convert
+
+    convert(ROOT, tmp_path / "table", layout="vigor", cities=["SynthA"])
+    vig = negative_pools(ROOT, ["SynthA"], "same_area_train", ring=1.5, margin=0.3)
+    tab = negative_pools(tmp_path / "table", ["SynthA"], "same_area_train", ring=1.5, margin=0.3)
+    assert vig and _by_name(tab) == _by_name(vig)
+    # a table dataset whose tiles have no centre: one line saying what is missing
+    tiles = tmp_path / "table" / "SynthA" / "tiles.csv"
+    head, *rows = tiles.read_text().splitlines()
+    cols = head.split(",")
+    blank = [",".join("" if c in ("lat", "lon") else v for c, v in zip(cols, r.split(","))) for r in rows]
+    (tmp_path / "table" / "SynthA" / "tiles.csv").write_text("\n".join([head, *blank]) + "\n")
+    with pytest.raises(SlicecliError, match="need the tiles' centres"):
+        negative_pools(tmp_path / "table", ["SynthA"], "same_area_train")
+
+
+def test_pools_on_dress_d_miss_the_camera(tmp_path):
+    """DReSS-D (tiles registered by tl_pos.txt corners in UTM, the evaluation's tile shift): every
+    negative misses the camera by its own layout's geometry (DressLayout.camera_pixel, which the
+    pools approximate by the local projection around the centre: within 1 px here)."""
+    from slicecli import synth
+    from slicecli.datasets import get_layout, read_split
+    from slicecli.synth.config import make_config
+
+    # DReSS-D has one tile per panorama: a 400-m world of 6, and a ring of 3 tile sides, to have neighbours
+    conf = make_config("sample", "medium", {"world_size_m": 400.0, "panos_per_city": 6, "pano_width": 256,
+                                            "pano_height": 128, "seed": 5})
+    synth.main(conf, tmp_path / "dress", progress=False, layout="dress-d")
+    city = conf.cities[0]
+    pools = negative_pools(tmp_path / "dress", [city], "cross_area", ring=3.0, margin=0.3)
+    sp = read_split(tmp_path / "dress", city, "cross_area")
+    lay, S = get_layout("dress-d"), sp.info.tile_size
+    n = 0
+    for q in sp.queries:
+        for t in pools[(city, q.query_id)]:
+            exact = np.array(lay.camera_pixel(sp.info, q, Path(t.path).parent.name + "/" + Path(t.path).name, t.path))
+            raw = exact - np.asarray(q.tile_shift)  # the stored tile's frame
+            assert ((raw < -0.3 * S + 1) | (raw > S - 1 + 0.3 * S - 1)).any(), "a negative that holds the camera"
+            own = np.array([q.gt_x, q.gt_y])
+            assert np.allclose(own + np.asarray(t.offset), exact, atol=1.0), (exact, own + np.asarray(t.offset))
+            n += 1
+    assert n > 0

@@ -168,16 +168,13 @@ class BevNetFamily(PanoramaFamily):
 
     def load_records(self, root, cities, split, val_split):
         """The panoramas, their hard-negative pools, and the training panoramas precomputed."""
-        from slicecli.datasets import detect_layout
-
         records, vrecords = super().load_records(root, cities, split, val_split)
         c = self.conf
         pools = c.negative_pools(root, cities, split, mined=c.neg_mined) if c.neg_share > 0 else {}
         self.cache = self._precompute(root, cities, split, records, pools, "training")
-        # validation negatives need the VIGOR layout's tile names; elsewhere (DReSS-D, table, or with
-        # neg_share = 0) validation scores the positives only, which evaluate handles
-        vpools = (c.negative_pools(root, cities, val_split, near_misses=False)
-                  if vrecords and c.neg_share > 0 and detect_layout(root) == "vigor" else {})
+        # validation negatives: the ring neighbours of any layout whose tiles have centres (with
+        # neg_share = 0, validation scores the positives only, which evaluate handles)
+        vpools = c.negative_pools(root, cities, val_split, near_misses=False) if vrecords and c.neg_share > 0 else {}
         self.val_args = (root, cities, val_split, vpools)
         return records, vrecords
 

@@ -157,3 +157,44 @@ def read_pairs(path, split, *, topk: int | None = None, skip_bad: bool = False):
     if not pairs:
         raise SlicecliError("no pairs to localize", path=path)
     return pairs, skipped
+
+
+def query_chunks(keys, max_pairs: int) -> list:
+    """Chunks of whole queries for an estimator that shares a query's work between its pairs
+    (:attr:`slicecli.estimators.base.Estimator.groups_by_query`), packed so that queries with
+    tiles in common land in the same chunk (a worker's tile cache then hits).
+
+    keys: ``(query_id, ref_id)`` per pair. Returns lists of pair indices: each query's pairs in
+    one chunk, in their order; a chunk grows from the first query not yet placed (the pairs'
+    order) by the unplaced query that shares the most tiles with the chunk's tiles (ties: the
+    earlier), while the chunk stays within ``max_pairs`` pairs (a query with more is a chunk of
+    its own). Every index appears once; the same keys give the same chunks.
+    """
+    from collections import Counter
+
+    pairs_of, order = {}, {}
+    for i, (qid, _) in enumerate(keys):
+        if qid not in pairs_of:
+            pairs_of[qid], order[qid] = [], len(order)
+        pairs_of[qid].append(i)
+    queries_of = {}
+    for qid, idx in pairs_of.items():
+        for rid in dict.fromkeys(keys[i][1] for i in idx):
+            queries_of.setdefault(rid, []).append(qid)
+    placed, chunks = set(), []
+    for qid in pairs_of:
+        if qid in placed:
+            continue
+        placed.add(qid)
+        chunk, tiles = list(pairs_of[qid]), {keys[i][1] for i in pairs_of[qid]}
+        while len(chunk) < max_pairs:
+            shared = Counter(q for t in tiles for q in queries_of[t] if q not in placed)
+            fits = [q for q in shared if len(chunk) + len(pairs_of[q]) <= max_pairs]
+            if not fits:
+                break
+            best = max(fits, key=lambda q: (shared[q], -order[q]))
+            placed.add(best)
+            chunk += pairs_of[best]
+            tiles.update(keys[i][1] for i in pairs_of[best])
+        chunks.append(chunk)
+    return chunks

@@ -70,14 +70,10 @@ def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, 
     ex = conf.execution
     todo = [p for p, k in zip(plist, keys) if k not in journal.index]
     errors = []
-    from slicecli.estimators import estimator_class
-
-    # pairs per worker call: a batching estimator runs them in one forward pass; the others run
-    # them one by one (a chunk then only saves round trips to a Ray actor)
-    chunk = max(1, conf.batch or (_auto_batch(conf) if estimator_class(conf.estimator).batched else 1))
     stats = {}
     with journal:
-        for rec in _map(_Chunks(todo, chunk, info, cam_h), conf.to_dict(), info, ex, progress, console, stats):
+        for rec in _map(_Chunks(todo, plan_chunks(conf, todo), info, cam_h), conf.to_dict(), info, ex, progress,
+                        console, stats):
             if "error" in rec:
                 if not conf.skip_bad:
                     raise SlicecliError(rec["error"])
@@ -94,32 +90,50 @@ def _run(conf, root, city, split, out, *, pairs=None, topk=None, progress=True, 
     return {**paths, "summary": summary, "skipped": skipped + errors}
 
 
-class _Chunks:
-    """The chunks of pairs still to run, as task dicts built when a worker asks for one (the
-    whole list of task dicts would grow with the number of pairs)."""
+#: pairs per chunk of whole queries (estimators that group by query, no ``--batch``): room for
+#: a few top-5 queries that share tiles, or one top-20 query, per worker call
+QUERY_CHUNK_PAIRS = 32
 
-    def __init__(self, pairs, size, info, cam_h):
-        self.pairs, self.size, self.info, self.cam_h = pairs, size, info, cam_h
+
+def plan_chunks(conf, todo) -> list:
+    """The pairs ``todo`` as chunks of indices, one chunk per worker call. ``--batch`` pairs
+    each, else the estimator's :meth:`~slicecli.estimators.base.Estimator.pairs_per_call` (a
+    batching estimator runs them in one forward pass; the others one by one, and a chunk then
+    only saves round trips to a Ray actor). An estimator that groups by query gets its pairs
+    ordered by query and packed by shared tiles (:func:`~slicecli.localize.pairs.query_chunks`):
+    without ``--batch`` whole queries, up to :data:`QUERY_CHUNK_PAIRS` pairs a chunk. Chunks
+    change where and when a pair runs, never its record."""
+    from slicecli.estimators import estimator_class
+    from slicecli.localize.pairs import query_chunks
+
+    cls = estimator_class(conf.estimator)
+    size = max(1, conf.batch or cls.pairs_per_call(dict(conf.estimator_conf or {})))
+    if not cls.groups_by_query:
+        return [list(range(i, min(i + size, len(todo)))) for i in range(0, len(todo), size)]
+    keys = [(p.query.query_id, p.ref_id) for p in todo]
+    if not conf.batch:
+        return query_chunks(keys, max(size, QUERY_CHUNK_PAIRS))
+    flat = [i for c in query_chunks(keys, QUERY_CHUNK_PAIRS) for i in c]
+    return [flat[i:i + size] for i in range(0, len(flat), size)]
+
+
+class _Chunks:
+    """The chunks of pairs still to run (lists of indices into ``pairs``), as task dicts built
+    when a worker asks for one (the whole list of task dicts would grow with the number of pairs)."""
+
+    def __init__(self, pairs, chunks, info, cam_h):
+        self.pairs, self.chunks, self.info, self.cam_h = pairs, chunks, info, cam_h
 
     def __len__(self):
-        return (len(self.pairs) + self.size - 1) // self.size
+        return len(self.chunks)
 
     def __getitem__(self, i):
         if not 0 <= i < len(self):
             raise IndexError(i)
-        return [make_task(p, self.info, self.cam_h) for p in self.pairs[i * self.size:(i + 1) * self.size]]
+        return [make_task(self.pairs[j], self.info, self.cam_h) for j in self.chunks[i]]
 
     def pairs_in(self, i) -> int:
-        return min(self.size, len(self.pairs) - i * self.size)
-
-
-def _auto_batch(conf) -> int:
-    """Pairs per forward pass when --batch is not given: 8 on a GPU; 1 on the CPU, where the
-    tiny net's convolutions are compute-bound and batching measured no gain
-    (benchmarks/bench_learned.py)."""
-    from slicecli.learned.runtime import resolve_device
-
-    return 8 if resolve_device((conf.estimator_conf or {}).get("device")).startswith("cuda") else 1
+        return len(self.chunks[i])
 
 
 def _map(chunks, conf_d, info, ex, progress, console, stats):

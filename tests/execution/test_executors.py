@@ -104,7 +104,8 @@ def test_the_execution_table_reaches_both_heavy_stages_and_not_the_stage_names(t
 
 def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys, monkeypatch):
     """localize --workers 2 and retrieve --workers 2 (forked pools) against one process; the 8
-    pairs (one chunk each) were localized by both workers."""
+    pairs (one chunk each: --batch 1, since bev's chunks otherwise hold whole queries) were
+    localized by both workers."""
     import os
     from pathlib import Path
 
@@ -121,8 +122,8 @@ def test_local_worker_processes_write_the_one_process_bytes(tmp_path, capsys, mo
         if w == 2:
             seen = record_workers(monkeypatch, tmp_path / "barrier")
         code, _, err = run_cli(capsys, "localize", "--root", root, "--city", "SynthB", "--retrieval", ret, "--topk", 2,
-                               "--estimator", "bev", "--limit", 8, "--workers", w, "--out", d / "LOC.csv",
-                               "--no-progress")
+                               "--estimator", "bev", "--limit", 8, "--workers", w, "--batch", 1,
+                               "--out", d / "LOC.csv", "--no-progress")
         assert code == 0, err
         out[w] = d
     assert sorted(i for i, _ in seen) == list(range(8))

@@ -187,3 +187,23 @@ def test_a_recipe_s_execution_table_runs_its_stages_on_ray(ray_session, tmp_path
         assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "ray" / name).read_bytes(), name
     meta = json.loads(next((tmp_path / "ray").glob("loc-*positives*.meta.json")).read_text())
     assert meta["execution"]["executor"] == "ray" and meta["execution"]["workers"] == 2
+
+
+def test_ray_grouped_chunks_write_the_local_pair_by_pair_rows(ray_session, tmp_path):
+    """bev groups by query: whole-query chunks on two Ray actors (several candidates per query,
+    one tile shared by every query) write the rows of one pair per chunk in this process."""
+    from slicecli.datasets import read_split
+
+    qs = read_split(SAMPLE, CITY, "same_area_test").queries[:4]
+    rows = ["query_id,ref_id,rank"]
+    for j, q in enumerate(qs):
+        refs = dict.fromkeys([q.positive.name, qs[0].positive.name, qs[(j + 1) % len(qs)].positive.name])
+        rows += [f"{q.query_id},{r},{k + 1}" for k, r in enumerate(refs)]
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("\n".join(rows) + "\n")
+    local = run(ImageLocalizeConf.from_dict(dict(estimator="bev", batch=1)), SAMPLE, CITY, "same_area_test",
+                tmp_path / "local" / "loc.csv", pairs=pairs, progress=False)
+    res = run(ImageLocalizeConf.from_dict(dict(estimator="bev", executor="ray", workers=2)), SAMPLE, CITY,
+              "same_area_test", tmp_path / "ray" / "loc.csv", pairs=pairs, progress=False)
+    _same_tables(local["loc"], res["loc"])
+    assert json.loads(res["meta"].read_text())["execution"]["executor"] == "ray"

@@ -74,3 +74,18 @@ def test_no_allowed_tile_is_an_error():
     sp = _fake_split(2, ["A", "B", "C", "D"])
     with pytest.raises(SlicecliError, match="no tile other than"):
         make_pairs(sp, ["A", "B", "C", "D"], mode="random", seed=0)
+
+
+def test_query_chunks_keep_queries_whole_and_pack_those_sharing_tiles():
+    """Closed form: q0 and q2 share t2, q1 and q3 share t4, q4 shares nothing, q5 alone is more
+    than a chunk; ties go to the earlier query (q7 and q8 both share t7 with q6: q7 joins it
+    when only one fits)."""
+    from slicecli.localize.pairs import query_chunks
+
+    keys = [("q0", "t1"), ("q0", "t2"), ("q1", "t3"), ("q1", "t4"), ("q2", "t2"), ("q2", "t5"), ("q3", "t4"),
+            ("q4", "t9")] + [("q5", f"u{i}") for i in range(5)] + [("q6", "t7"), ("q7", "t7"), ("q8", "t7")]
+    assert query_chunks(keys, 4) == [[0, 1, 4, 5], [2, 3, 6], [7], [8, 9, 10, 11, 12], [13, 14, 15]]
+    assert query_chunks(keys, 2) == [[0, 1], [2, 3], [4, 5], [6], [7], [8, 9, 10, 11, 12], [13, 14], [15]]
+    # each pair once, whatever the size
+    for size in (1, 3, 7, 100):
+        assert sorted(i for c in query_chunks(keys, size) for i in c) == list(range(len(keys)))

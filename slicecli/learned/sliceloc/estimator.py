@@ -102,6 +102,14 @@ class SliceLocEstimator(Estimator):
     needs_images = True
     batched = True
 
+    @classmethod
+    def pairs_per_call(cls, conf):
+        """8 pairs per forward pass on a GPU; 1 on the CPU, where the convolutions are
+        compute-bound and batching measured no gain (benchmarks/bench_learned.py)."""
+        from slicecli.learned.runtime import resolve_device
+
+        return 8 if resolve_device((conf or {}).get("device")).startswith("cuda") else 1
+
     def __init__(self, conf=None):
         from slicecli.config import check_keys
         from slicecli.learned.sliceloc.model import load_sliceloc

@@ -86,7 +86,8 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
 
     models = [Path(resolve_weights(r["retrieve"]["weights"], RECIPES)), Path(resolve_weights(est["weights"], RECIPES))]
     assert all(p.is_file() for p in models), models
-    quoted = [f'"{p.resolve()}"' for p in models]
+    # the recipe's own values (shipped models' names): resolved against the recipe, then by name
+    quoted = [f'"{r["retrieve"]["weights"]}"', f'"{est["weights"]}"']
     # top-1 and no random references: the models' path through the chain is under test, not more pairs
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", "--no-print-report",
                            "--set", 'retrieve.encoder="learned"', "--set", f"retrieve.weights={quoted[0]}",
@@ -97,6 +98,9 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
     assert "Slice-Loc," in acc and "single-shot," in acc  # bev-net's single shot: the whole panorama as one template
     assert next((tmp_path / "s").glob("retrieve-learned-*.csv")).exists()
+    # a name resolves to the model's file, whose digest names the stage (a replaced model reruns it)
+    rec = json.loads(next((tmp_path / "s").glob("loc-bev-net-*-retrieved-*.csv.stage.json")).read_text())
+    assert str(models[1]) in rec["settings"]["settings"]["files"], rec["settings"]["settings"].get("files")
 
 
 @pytest.mark.parametrize("sets, fragment", [

@@ -35,6 +35,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from slicecli.cache import LRU, digest
 from slicecli.errors import SlicecliError
 
 
@@ -230,14 +231,28 @@ def _slice_samples(W: int, H: int, conf: SliceConf, i: int, psi: float, rotation
     return slice_maps(W, H, conf, i), cv2.BORDER_REPLICATE, slice_azimuths(conf.n, psi)[i] + rel_az, elev
 
 
+#: the last queries' :func:`scene_offsets`, by the depth's bytes and the settings: a query's
+#: truth is the same for all its candidate tiles (only the camera pixel differs), and its
+#: remaps cost ~80 ms at 1024 x 512 (a bev-net pair's search is ~30 ms)
+scene_offsets_cache = LRU(8)
+
+
 def scene_offsets(depth, conf: SliceConf, psi: float = 0.0, rotation: float = 0.0):
     """Per-slice mean ground offset of the scene (paper eqs. 1-4), metres from the camera.
 
     depth: (H, W) range along each viewing ray (m), 0 / non-finite = invalid (sky); psi: the
     panorama's heading (deg). Every slice pixel with valid depth is back-projected and laid on
     the ground plane; points farther than ``conf.window_m`` (horizontal) are dropped.
-    Returns ``(east_north (n, 2) m, NaN where no pixel is valid; valid_count (n,) int)``.
+    Returns ``(east_north (n, 2) m, NaN where no pixel is valid; valid_count (n,) int)``,
+    fresh arrays, computed once per depth and settings while they are in
+    :data:`scene_offsets_cache`.
     """
+    key = (digest(np.asarray(depth)), conf, float(psi), float(rotation))
+    en, count = scene_offsets_cache.get(key, lambda: _scene_offsets(depth, conf, psi, rotation))
+    return en.copy(), count.copy()
+
+
+def _scene_offsets(depth, conf, psi, rotation):
     import cv2
 
     H, W = depth.shape

@@ -517,7 +517,7 @@ class BevEstimator(Estimator):
     Pairs are grouped by query (:meth:`run_many`): a query's slices, templates and their spectra
     at every searched heading (:class:`QueryViews`) are made once for all its candidate tiles, a
     tile's features and spectrum once for every query that has it; both are kept in bounded
-    caches (:class:`~slicecli.estimators.cache.LRU`, keyed by the images' bytes) between the
+    caches (:class:`~slicecli.cache.LRU`, keyed by the images' bytes) between the
     chunks a worker gets. The numbers are those of the pair-by-pair search: a cached entry is
     what the pair would have computed.
     """
@@ -537,7 +537,7 @@ class BevEstimator(Estimator):
     def init_search(self, conf: BevConf, features=None, logit_scale=None):
         """The matchers, caches and search settings (``features``: :class:`LabFeatures` by
         default; ``logit_scale``: a learned model's, for the ``lse`` of :meth:`BevMatcher.match`)."""
-        from slicecli.estimators.cache import LRU
+        from slicecli.cache import LRU
 
         self.conf, self.features, self.logit_scale = conf, features, logit_scale
         self._matchers = {}
@@ -556,7 +556,7 @@ class BevEstimator(Estimator):
         """list of PairInput -> list of (SlicePoses, SingleShot or None), in order; the pairs
         of one query (same panorama bytes, slicing, camera height and heading prior) share its
         :class:`QueryViews`."""
-        from slicecli.estimators.cache import digest
+        from slicecli.cache import digest
 
         groups = {}
         for i, it in enumerate(items):
@@ -573,7 +573,7 @@ class BevEstimator(Estimator):
         return out
 
     def _pair(self, item, q: QueryViews, single_shot):
-        from slicecli.estimators.cache import digest
+        from slicecli.cache import digest
 
         m = self._matcher(item)
         tf = self.tiles.get((item.meters_per_pixel, digest(item.tile)), lambda: m.tile_features(item.tile))

@@ -1,7 +1,8 @@
-"""What the grouped estimators keep between the pairs a worker gets: a bounded least-recently-used
-cache (:class:`LRU`) keyed by the content of the images (:func:`digest`), so a query's side of the
-work (its slices, templates and their spectra) is done once for all its candidate tiles and a
-tile's side (its features and spectrum) once for every query that retrieved it.
+"""What a worker keeps between the pairs it gets: a bounded least-recently-used cache
+(:class:`LRU`) keyed by the content of the images (:func:`digest`), so a query's side of the work
+(bev's slices, templates and their spectra; the depth truth's per-slice ground offsets) is done
+once for all its candidate tiles and a tile's side (its features and spectrum) once for every
+query that retrieved it.
 
 Keys are content digests, not ids: DReSS-D shifts a query's tile by its own offset and the
 orientation noise rolls each panorama by its own angle, so the same ``ref_id`` can be two

@@ -47,8 +47,16 @@ def init_worker(conf_dict, info) -> dict:
     learned estimator loads its network here)."""
     from slicecli.estimators import get_estimator
 
+    from slicecli.cache import LRU
+
     conf = ImageLocalizeConf.from_dict(conf_dict)
-    return {"conf": conf, "est": get_estimator(conf.estimator, dict(conf.estimator_conf)), "info": info}
+    return {"conf": conf, "est": get_estimator(conf.estimator, dict(conf.estimator_conf)), "info": info,
+            "panoramas": LRU(PANORAMA_CACHE)}
+
+
+#: decoded panoramas a worker keeps: its chunks hold whole queries (bev, bev-net), and a
+#: 1024 x 512 panorama took ~4 ms to decode for each of its candidate tiles
+PANORAMA_CACHE = 2
 
 
 def _read_image(path: Path, kind: str):
@@ -66,7 +74,7 @@ def process_batch(state, tasks):
     out, ready = [None] * len(tasks), []
     for k, task in enumerate(tasks):
         try:
-            ready.append((k, _prepare(task, conf, est, info)))
+            ready.append((k, _prepare(task, conf, est, info, state.get("panoramas"))))
         except SlicecliError as exc:
             out[k] = {"query_id": task["query_id"], "ref_id": task["ref_id"], "error": str(exc)}
     if not ready:
@@ -95,8 +103,10 @@ def _run_one(est, item, conf):
         return exc
 
 
-def _prepare(task, conf, est, info):
-    """Read and check one pair's images -> ``(PairInput, partial record, seconds it took)``."""
+def _prepare(task, conf, est, info, panoramas=None):
+    """Read and check one pair's images -> ``(PairInput, partial record, seconds it took)``;
+    ``panoramas``: an LRU of decoded panoramas by path (the files do not change during a run;
+    each pair rolls its own copy)."""
     from slicecli.datasets import get_layout
     from slicecli.estimators import PairInput
     from slicecli.slicing import roll_panorama
@@ -109,7 +119,9 @@ def _prepare(task, conf, est, info):
     rot = rotation_for(task["query_id"], conf, task.get("o_rand"))
     pano = tile = None
     if est.needs_images or task.get("depth_path"):
-        pano = _read_image(Path(task["pano_path"]), "panorama")
+        path = Path(task["pano_path"])
+        pano = (panoramas.get(str(path), lambda: _read_image(path, "panorama")) if panoramas is not None
+                else _read_image(path, "panorama"))
         if pano.shape[1] != 2 * pano.shape[0]:
             raise SlicecliError(f"panorama is {pano.shape[1]} x {pano.shape[0]}, not 2:1 equirectangular",
                                 path=task["pano_path"])

@@ -320,6 +320,11 @@ def list_tiles(root, city):
     return ids, paths, np.array(lat), np.array(lon)
 
 
+#: ground distance (m) beyond which find_coor's 20-m UTM box cannot hold a point (its corners
+#: are 28.3 m away; 6 % margin over the ~1e-5 difference of the two distances)
+PRUNE_M = 30.0
+
+
 def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: float, rand: float, n: int = 12,
                     fov: float = 90.0, pitch: float = 30.0, size: int = 512) -> np.ndarray:
     """Per-slice scene points (raw-tile px, the public slice order) as the public preprocessing's
@@ -340,6 +345,7 @@ def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: flo
                             f"(expected 1/{DEPTH_SCALE} in each axis)", path=depth_path)
     t = _transformer(geo.epsg)
     x0, y0 = t.transform(lon0, lat0)
+    box = UtmBox(t, lon0, lat0, x0, y0, 20.0)
     c = geo.size / 2.0
     out = np.empty((n, 2))
     for i in range(n):
@@ -351,14 +357,16 @@ def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: flo
         iu = np.minimum(ui.astype(int), d.shape[1] - 1)
         iv = np.minimum(vi.astype(int), d.shape[0] - 1)
         z = d[iv, iu]
-        ok = z < DEPTH_INVALID
+        # a point's UTM offset from the camera is its ground offset z sin(phi) (m) to ~1e-5
+        # (UtmBox): farther than PRUNE_M it is outside the box (corners at 20 sqrt(2) = 28.3 m),
+        # so it is dropped before the trigonometry; the kept points are the same
+        ok = (z < DEPTH_INVALID) & (z * DEPTH_UNIT_M * np.sin(v) <= PRUNE_M)
         pt = None
         if ok.any():
             th, ph, z = u[ok], v[ok], z[ok] * DEPTH_UNIT_M
             lon = lon0 + z * np.sin(ph) * np.sin(th) / geo.lon_ratio
             lat = lat0 + z * np.sin(ph) * np.cos(th) / geo.lat_ratio
-            xs, ys = t.transform(lon, lat)
-            keep = (np.abs(xs - x0) < 20) & (np.abs(ys - y0) < 20)
+            keep = box.inside(lon, lat)
             if keep.any():
                 px, py = geo.to_pixel(lon[keep], lat[keep])
                 pt = (float(np.mean(px)), float(np.mean(py)))
@@ -368,6 +376,51 @@ def find_coor_scene(depth_path, pano_shape, geo: TileGeo, lon0: float, lat0: flo
             pt = (math.cos(a) * dx + math.sin(a) * dy + c, -math.sin(a) * dx + math.cos(a) * dy + c)
         out[i] = pt
     return out
+
+
+class UtmBox:
+    """``find_coor``'s test ``|x - x0| < half and |y - y0| < half`` of points in UTM metres around
+    the camera (``x0, y0`` = its UTM position), decided without projecting most points: the UTM
+    offset of a point within ~30 m of the camera is its lon/lat offset times the projection's
+    Jacobian at the camera to within ~0.2 mm (the second-order terms: r^2 / R_earth, plus the
+    finite difference's error over ``STEP_DEG``), so a point whose linearised offset is farther
+    than ``MARGIN_M`` (5 cm) from the box's edges is inside or outside as its projection says;
+    only the points within the margin are projected. The same points are kept as by projecting
+    all of them (the public code), and the check on each call's farthest points falls back to
+    projecting everything if the linearisation were ever off by a tenth of the margin."""
+
+    STEP_DEG = 1e-4  # ~10 m: the finite-difference step of the Jacobian
+    MARGIN_M = 0.05
+
+    def __init__(self, t, lon0, lat0, x0, y0, half):
+        self.t, self.lon0, self.lat0, self.x0, self.y0, self.half = t, lon0, lat0, x0, y0, half
+        h = self.STEP_DEG
+        xe, ye = t.transform(lon0 + h, lat0)
+        xn, yn = t.transform(lon0, lat0 + h)
+        self.J = np.array([[xe - x0, xn - x0], [ye - y0, yn - y0]]) / h
+
+    def exact(self, lon, lat):
+        """``(inside (N,) bool, x, y)``: every point projected (the public code's test)."""
+        xs, ys = self.t.transform(lon, lat)
+        return (np.abs(xs - self.x0) < self.half) & (np.abs(ys - self.y0) < self.half), xs, ys
+
+    def inside(self, lon, lat):
+        """(N,) bool: the points (lon, lat deg) inside the box."""
+        dlon, dlat = lon - self.lon0, lat - self.lat0
+        lx = self.J[0, 0] * dlon + self.J[0, 1] * dlat
+        ly = self.J[1, 0] * dlon + self.J[1, 1] * dlat
+        m = np.maximum(np.abs(lx), np.abs(ly))
+        edge = np.abs(m - self.half) <= self.MARGIN_M
+        keep = m < self.half
+        # the linearisation checked where it is worst among these points: the farthest ones
+        r2 = lx * lx + ly * ly
+        far = np.argpartition(-r2, 7)[:8] if r2.size > 8 else np.arange(r2.size)
+        _, xs, ys = self.exact(lon[far], lat[far])
+        if np.max(np.hypot(xs - self.x0 - lx[far], ys - self.y0 - ly[far]), initial=0.0) > self.MARGIN_M / 10:
+            return self.exact(lon, lat)[0]
+        if edge.any():
+            keep[edge] = self.exact(lon[edge], lat[edge])[0]
+        return keep
 
 
 class DressLayout(TileFolderLayout):

@@ -286,3 +286,42 @@ def test_layout_geometry_agrees_between_layouts(worlds):
         assert clat.shape == (len(ids),) and clon.shape == (len(ids),)
         np.testing.assert_array_equal(clat, lat)
         np.testing.assert_array_equal(clon, lon)
+
+
+def test_the_utm_box_keeps_the_points_projecting_every_point_keeps(worlds, monkeypatch):
+    """find_coor's 20-m UTM box decided mostly without projecting (dress.UtmBox): points drawn
+    around the camera, a third of them within 0.1 um to 10 cm of the box's edges (where the
+    linearisation's ~0.1 mm error would misplace some), must be kept
+    exactly as projecting each one keeps them, also with a Jacobian off by 1 % (the check falls
+    back to projecting all); and find_coor_scene (points beyond 30 m dropped first) gives the
+    numbers of projecting every valid point, bit for bit."""
+    conf, _, d = worlds
+    sp = read_split(d, conf.cities[0], "cross_area")
+    S = sp.tile_size
+    rng = np.random.default_rng(0)
+    for q in sp.queries:
+        geo = dress.TileGeo.from_file(q.positive.path.parent / "tl_pos.txt", S)
+        t = dress._transformer(geo.epsg)
+        x0, y0 = t.transform(q.lon, q.lat)
+        box = dress.UtmBox(t, q.lon, q.lat, x0, y0, 20.0)
+        n = 30000
+        e, nn = rng.uniform(-35, 35, n), rng.uniform(-35, 35, n)
+        edge = rng.random(n) < 0.33  # pushed to within 0.1 um - 10 cm of an edge (log-uniform)
+        side = rng.choice([-1.0, 1.0], n)
+        gap = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-7, -1, n)
+        e = np.where(edge, side * (20.0 + gap), e)
+        lon, lat = q.lon + e / geo.lon_ratio, q.lat + nn / geo.lat_ratio
+        want = box.exact(lon, lat)[0]
+        assert 0 < want.sum() < n
+        assert np.array_equal(box.inside(lon, lat), want)
+        box.J *= 1.01  # a linearisation that is off: the check must catch it
+        assert np.array_equal(box.inside(lon, lat), want)
+    shape = (conf.pano_height, conf.pano_width)
+    q = sp.queries[0]
+    geo = dress.TileGeo.from_file(q.positive.path.parent / "tl_pos.txt", S)
+    got = [dress.find_coor_scene(q.depth_path, shape, geo, q.lon, q.lat, r, 12, 90.0, 30.0, 128) for r in (0.0, 17.5)]
+    monkeypatch.setattr(dress.UtmBox, "inside", lambda self, lon, lat: self.exact(lon, lat)[0])
+    monkeypatch.setattr(dress, "PRUNE_M", np.inf)  # every valid point projected: the public code
+    want = [dress.find_coor_scene(q.depth_path, shape, geo, q.lon, q.lat, r, 12, 90.0, 30.0, 128) for r in (0.0, 17.5)]
+    for g, w in zip(got, want):
+        assert np.array_equal(g, w)

@@ -242,27 +242,81 @@ def read_candidates(loc_csv, retrieval=None):
         from slicecli.retrieval.outputs import read_gps_distances
 
         df = df.merge(read_gps_distances(retrieval), on=["query_id", "rank"], how="left")
+    df = df.merge(sidecar_evidence(loc_csv), on=["query_id", "ref_id"], how="left")
     return df, tile, slices, tau
 
 
+def sidecar_evidence(loc_csv):
+    """The estimator's own evidence per (query_id, ref_id) from a run's sidecars
+    (:data:`slicecli.rerank.features.EVIDENCE_COLUMNS`): the single shot's lat/lon and score
+    (LOC.single.csv) and the mean per-slice score (LOC.poses.csv); NaN columns where a sidecar
+    is missing or empty (an estimator without that output)."""
+    import pandas as pd
+
+    from slicecli.report.tables import read_table
+    from slicecli.rerank.features import EVIDENCE_COLUMNS, slice_score_mean
+
+    loc_csv = Path(loc_csv)
+    key = ["query_id", "ref_id"]
+    out = pd.DataFrame(columns=key + list(EVIDENCE_COLUMNS))
+    single = read_table(loc_csv.with_name(loc_csv.stem + ".single.csv"), "single-shot CSV", optional=True,
+                        required=("query_id", "ref_id", "score", "lat", "lon"), numeric=("score", "lat", "lon"),
+                        usecols=("query_id", "ref_id", "score", "lat", "lon"))
+    if single is not None:
+        out = single.rename(columns={"lat": "single_lat", "lon": "single_lon", "score": "single_score"})
+    poses = read_table(loc_csv.with_name(loc_csv.stem + ".poses.csv"), "slice-pose CSV", optional=True,
+                       required=("query_id", "ref_id", "slice", "score"), numeric=("slice", "score"),
+                       usecols=("query_id", "ref_id", "slice", "score"))
+    if poses is not None:
+        wide = poses.pivot_table(index=key, columns="slice", values="score", aggfunc="first", dropna=False)
+        means = pd.DataFrame({"slice_score_mean": slice_score_mean(wide.to_numpy(float))}, index=wide.index)
+        out = (out.drop(columns=["slice_score_mean"], errors="ignore")
+               .merge(means.reset_index(), on=key, how="outer"))
+    for c in EVIDENCE_COLUMNS:
+        if c not in out.columns:
+            out[c] = np.nan
+    return out[key + list(EVIDENCE_COLUMNS)]
+
+
 def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, target_precision: float = 0.9,
-                z: float = 2.0, retrieval=None):
-    """Fit the re-ranking posterior (:func:`slicecli.rerank.fit`) on a labelled localization run
-    of retrieved candidates (``positive`` = the tile is the query's positive) and write its JSON
-    to ``out``; with ``retrieval`` (the run's RET.csv with GPS) the GPS distance is a feature.
-    Returns the :class:`~slicecli.rerank.RerankModel`."""
+                z: float = 2.0, retrieval=None, delta: float = 0.1):
+    """Fit the re-ranking posterior (:func:`slicecli.rerank.fit`) on labelled localization runs of
+    retrieved candidates (``positive`` = the tile is the query's positive) and write its JSON to
+    ``out``. ``loc_csv``: one LOC.csv or a list of them, one per calibration city (with two or
+    more the folds are the cities: the out-of-fold numbers say what a new city gets);
+    ``retrieval``: the run's RET.csv with GPS (or a list, one per LOC.csv, None entries allowed):
+    the GPS distance is then a feature. ``delta``: Learn-then-Test's error level of the
+    acceptance threshold. Returns the :class:`~slicecli.rerank.RerankModel`."""
+    import pandas as pd
+
     from slicecli.rerank import MODEL_FEATURES, RADIUS_M, candidate_features, fit as fit_rerank
     from slicecli.rerank.features import OPTIONAL_FEATURES
 
-    df, tile, slices, tau = read_candidates(loc_csv, retrieval)
+    locs = [loc_csv] if isinstance(loc_csv, (str, Path)) else list(loc_csv)
+    rets = retrieval if isinstance(retrieval, (list, tuple)) else [retrieval] * len(locs)
+    if len(rets) != len(locs):
+        raise SlicecliError(f"{len(rets)} retrieval files for {len(locs)} localization runs: give one per --loc")
+    if not 0 < delta < 1:
+        raise SlicecliError(f"delta must be in (0, 1), got {delta}")
     radius_m = RADIUS_M if radius_m is None else float(radius_m)
-    ev = candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, radius_m=radius_m)
+    tables, evs, tau0 = [], [], None
+    for i, (loc, ret) in enumerate(zip(locs, rets)):
+        df, tile, slices, tau = read_candidates(loc, ret)
+        if tau0 is not None and tau != tau0:
+            raise SlicecliError(f"tau {tau:g} differs from the first run's {tau0:g}: calibrate runs made alike",
+                                path=loc)
+        tau0 = tau
+        evs.append(candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, radius_m=radius_m))
+        tables.append(df.assign(_city=f"{i}:{Path(loc).stem}"))
+    df, ev = pd.concat(tables, ignore_index=True), pd.concat(evs, ignore_index=True)
     feats = [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES or ev[f].notna().all()]
-    if df["query_id"].nunique() < 2 * folds:
-        raise SlicecliError(f"{df['query_id'].nunique()} queries: too few to calibrate with {folds} folds", path=loc_csv)
-    model = fit_rerank(ev[feats].to_numpy(float), df["positive"].to_numpy(bool), df["query_id"].to_numpy(),
+    qkey = (df["_city"] + "\x00" + df["query_id"]).to_numpy()  # one query id may recur in two cities
+    if len(locs) < 2 and df["query_id"].nunique() < 2 * folds:
+        raise SlicecliError(f"{df['query_id'].nunique()} queries: too few to calibrate with {folds} folds", path=locs[0])
+    model = fit_rerank(ev[feats].to_numpy(float), df["positive"].to_numpy(bool), qkey,
                        df["rank"].to_numpy(float), features=feats, folds=folds, target_precision=target_precision,
-                       z=z, radius_m=radius_m, tau=tau)
-    model.summary["source"] = str(Path(loc_csv).resolve())
+                       z=z, radius_m=radius_m, tau=tau0, groups=df["_city"].to_numpy() if len(locs) > 1 else None,
+                       delta=delta)
+    model.summary["source"] = [str(Path(p).resolve()) for p in locs] if len(locs) > 1 else str(Path(locs[0]).resolve())
     model.save(out)
     return model

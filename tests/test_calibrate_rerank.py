@@ -9,6 +9,7 @@ from _helpers import run_cli
 from _rerank_tables import make_table, write_run
 
 from slicecli.rerank import MODEL_FEATURES, RerankModel
+from slicecli.rerank.features import OPTIONAL_FEATURES
 
 
 def test_cli_fits_and_prints_the_model(tmp_path, capsys):
@@ -17,7 +18,7 @@ def test_cli_fits_and_prints_the_model(tmp_path, capsys):
                              "--radius-m", 3, "--target-precision", 0.8)
     assert code == 0, err
     m = RerankModel.load(tmp_path / "m.json")
-    assert m.features == [f for f in MODEL_FEATURES if f != "gps_km"] and m.radius_m == 3.0 and m.summary["queries"] == 120
+    assert m.features == [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES] and m.radius_m == 3.0 and m.summary["queries"] == 120
     assert m.coef[m.features.index("lg_nfa")] < 0, "a lower lg NFA must raise the posterior on this table"
     for f in m.features:
         assert f in out

@@ -6,10 +6,11 @@ import click
 
 
 @click.command()
-@click.option("--loc", type=click.Path(dir_okay=False), required=True,
+@click.option("--loc", type=click.Path(dir_okay=False), required=True, multiple=True,
               help="Localization CSV of a run with wrong references (e.g. make-pairs --mode random); "
                    "its LOC.slices.csv holds the slice errors. With --rerank: a localization of retrieved "
-                   "top-K candidates of a calibration city (localize --retrieval --topk K).")
+                   "top-K candidates of a calibration city (localize --retrieval --topk K); repeat it, one per "
+                   "city, to calibrate on several (the folds are then the cities).")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
               help="Background-model JSON to write (load with `localize --null`); with --rerank the re-ranking "
                    "model (load with `localize --rerank-model`).")
@@ -17,14 +18,18 @@ import click
               help="Fit the re-ranker's posterior P(candidate is the positive | evidence) instead of the null model.")
 @click.option("--radius-m", type=float, default=None,
               help="--rerank: agreement radius of a hypothesis, m [default: 5].")
-@click.option("--retrieval", type=click.Path(dir_okay=False), default=None,
-              help="--rerank: the calibration run's RET.csv; with its gps_dist_m the GPS distance is a feature.")
+@click.option("--retrieval", type=click.Path(dir_okay=False), default=None, multiple=True,
+              help="--rerank: the calibration run's RET.csv (one per --loc, in order); with its gps_dist_m the "
+                   "GPS distance is a feature.")
 @click.option("--target-precision", type=float, default=0.9, show_default=True,
-              help="--rerank: the calibrated --min-posterior is the lowest that reaches this accepted precision.")
+              help="--rerank: the accepted precision the --min-posterior promises (Learn-then-Test).")
+@click.option("--delta", type=float, default=0.1, show_default=True,
+              help="--rerank: the promise holds with probability >= 1 - delta (for queries drawn like these).")
 @click.option("--all", "use_all", is_flag=True,
               help="Use every pair's slice errors, not only those of the wrong references.")
 @click.option("--bin-deg", type=float, default=2.0, show_default=True, help="Histogram bin width (deg) of the fit.")
-def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9, retrieval=None):
+def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9, retrieval=(),
+              delta=0.1):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
     Least squares on the theta histogram (the two camera-defining slices of each pair left out);
@@ -36,7 +41,10 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     from slicecli.nullmodel import BackgroundModel
 
     if rerank:
-        return _rerank(loc, out, radius_m, target_precision, retrieval)
+        return _rerank(loc, out, radius_m, target_precision, retrieval, delta)
+    if len(loc) != 1:
+        raise SlicecliError("the background model is fitted on one run: give one --loc (several: --rerank)")
+    loc = loc[0]
     if not bin_deg > 0:
         raise SlicecliError("--bin-deg must be positive")
     f = main(loc, out, use_all=use_all, bin_deg=bin_deg)
@@ -51,7 +59,7 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     click.echo(f"wrote {out}")
 
 
-def _rerank(loc, out, radius_m, target_precision, retrieval):
+def _rerank(loc, out, radius_m, target_precision, retrieval, delta):
     from slicecli.calibrate import rerank_main
     from slicecli.errors import SlicecliError
 
@@ -59,16 +67,34 @@ def _rerank(loc, out, radius_m, target_precision, retrieval):
         raise SlicecliError("--radius-m must be positive")
     if not 0 < target_precision <= 1:
         raise SlicecliError("--target-precision must be in (0, 1]")
-    m = rerank_main(loc, out, radius_m=radius_m, target_precision=target_precision, retrieval=retrieval)
+    if not 0 < delta < 1:
+        raise SlicecliError("--delta must be in (0, 1)")
+    if retrieval and len(retrieval) != len(loc):
+        raise SlicecliError(f"{len(retrieval)} --retrieval for {len(loc)} --loc: give one per --loc, in order")
+    m = rerank_main(list(loc), out, radius_m=radius_m, target_precision=target_precision,
+                    retrieval=list(retrieval) if retrieval else None, delta=delta)
     s = m.summary
     click.echo(f"{s['queries']} queries, {s['candidates']} candidates ({s['positives']} positives), "
                f"radius {m.radius_m:g} m, tau {m.tau:g}")
-    click.echo(f"{'feature':<14}{'coef':>10}{'mean':>12}{'scale':>12}")
+    click.echo(f"{'feature':<18}{'coef':>10}{'mean':>12}{'scale':>12}")
     for f, c, mu, sd in zip(m.features, m.coef, m.mean, m.scale):
-        click.echo(f"{f:<14}{c:>10.3f}{mu:>12.4g}{sd:>12.4g}")
-    click.echo(f"{'intercept':<14}{m.intercept:>10.3f}")
-    click.echo(f"out of fold ({s['folds']} folds): R@1 {s['oof_R@1']:.1f} %, re-ranked SR@1 {s['oof_SR@1']:.1f} % "
+        click.echo(f"{f:<18}{c:>10.3f}{mu:>12.4g}{sd:>12.4g}")
+    click.echo(f"{'intercept':<18}{m.intercept:>10.3f}")
+    folds = f"{s['folds']} folds by {s['folds_by']}"
+    click.echo(f"out of fold ({folds}): R@1 {s['oof_R@1']:.1f} %, re-ranked SR@1 {s['oof_SR@1']:.1f} % "
                f"({s['oof_changed']} changed, net {s['oof_net_gain']:+d}); margin "
-               f"{'inf (keep rank 1)' if m.margin == float('inf') else f'{m.margin:.4f}'}, min posterior "
-               f"{m.min_posterior:.4f} (precision >= {100 * target_precision:g} %: {s['oof_accepted']} accepted)")
+               f"{'inf (keep rank 1)' if m.margin == float('inf') else f'{m.margin:.4f}'}")
+    a, b = m.calibration
+    click.echo(f"calibration (Platt, selected candidates): a {a:.3f}, b {b:.3f}; ECE {s['oof_ece_raw']:.3f} -> "
+               f"{s['oof_ece']:.3f}, Brier {s['oof_brier_raw']:.3f} -> {s['oof_brier']:.3f}")
+    share = 100.0 * s["oof_accepted"] / max(s["queries"], 1)
+    prec = "" if s["oof_accepted_precision"] is None else f", {s['oof_accepted_precision']:.1f} % of them right"
+    click.echo(f"promise: with probability >= {1 - s['delta']:g}, accepted precision >= {100 * target_precision:g} % "
+               f"on new queries drawn like these (Learn-then-Test): min posterior {m.min_posterior:.2f}, "
+               f"accepting {s['oof_accepted']} of {s['queries']} queries ({share:.1f} %) out of fold{prec}; "
+               f"the point estimate alone would take {s['point_min_posterior']:.3f}")
+    for c, r in (s.get("cities") or {}).items():
+        p = "-" if r["precision"] is None else f"{r['precision']:.1f} %"
+        click.echo(f"  held-out city {c}: SR@1 {r['SR@1']:.1f} %, accepted {r['accepted']} of {r['queries']}, "
+                   f"precision {p}")
     click.echo(f"wrote {out}")

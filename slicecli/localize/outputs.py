@@ -22,6 +22,7 @@ import numpy as np
 
 from slicecli.localize.journal import read_records
 from slicecli.localize.poses import LocalizationWriter, run_osa, sidecar_path
+from slicecli.rerank.features import EVIDENCE_COLUMNS, slice_score_mean
 
 
 def _ori_err(a, b):
@@ -116,7 +117,8 @@ def write_outputs(run: RunOutputs) -> dict:
     loc_err_all, secs = np.empty(n), np.empty(n)
     ranks = np.empty(n, np.int64)
     # what re-ranking reads of every pair (a few numbers each: the records are not kept)
-    cand = {c: np.empty(n) for c in ("x", "y", "lat", "lon", "n_inliers", "retrieval_score")}
+    cand = {c: np.full(n, np.nan) for c in ("x", "y", "lat", "lon", "n_inliers", "retrieval_score",
+                                           *EVIDENCE_COLUMNS)}
     group = [paths["poses"], paths["single"], paths["loc"], sidecar_path(paths["loc"])]
     if conf.rerank:
         group += [paths["rerank"], sidecar_path(paths["rerank"])]
@@ -151,6 +153,15 @@ def write_outputs(run: RunOutputs) -> dict:
                     cand["n_inliers"][a:b] = [int(np.count_nonzero(r_["inliers"])) for r_ in res]
                     cand["retrieval_score"][a:b] = [np.nan if r["retrieval_score"] is None else r["retrieval_score"]
                                                     for r in records]
+                    # the estimator's own evidence (rerank.features): the single shot, the slices' scores
+                    for i, (r, m) in enumerate(zip(records, mpp)):
+                        if r.get("single") is not None:
+                            sg = r["single"]
+                            cand["single_lat"][a + i], cand["single_lon"][a + i] = latlon(r, sg["x"], sg["y"], m)
+                            cand["single_score"][a + i] = np.nan if sg["score"] is None else float(sg["score"])
+                    cand["slice_score_mean"][a:b] = [
+                        slice_score_mean(np.array([[np.nan if v is None else float(v) for v in r["score"]]]))[0]
+                        for r in records]
                 loc.write(qs, res, keep=accepted[a:b].tolist() if conf.osa.filter else None, extra_columns=extra)
                 for r, m in zip(records, mpp):
                     wp.writerows(_pose_rows(r, m))

@@ -19,6 +19,17 @@ RET.csv's column). Output: one row per candidate, in the input's order:
                      to four tiles; the positive is the one whose centre is nearest, so among
                      candidates that agree the most central one is the positive.
 
+The estimator's own evidence, where the run has it (issue 31; NaN otherwise, and a model is
+then fitted without it):
+
+    single_log_dist  ln(1 + d / 1 m), d = distance (m, capped at SINGLE_DIST_CAP_M) between the
+                     single-shot pose (LOC.single.csv: the same matcher on the whole panorama)
+                     and the fused slice pose: two independent looks agreeing on a right tile
+    single_score     the single-shot score; single_score_gap: the query's best single-shot
+                     score minus this candidate's
+    slice_score_mean the mean per-slice score (LOC.poses.csv; bev-net: 1 - p(no match), bev: the
+                     NCC); slice_score_gap: the query's best mean minus this candidate's
+
 Overlapping tiles that contain the camera localize it at the same place; wrong tiles scatter:
 the agreement of independent estimates is the evidence a single NFA cannot give. Pure numpy
 over padded (queries x candidates) arrays; no I/O.
@@ -46,14 +57,30 @@ MODEL_FEATURES = {
     "support": "accepted candidates agreeing with this one (see module docstring)",
     "centrality": "distance of the estimate from the tile centre, tile units",
     "gps_km": "distance of the candidate tile from the query's GPS fix, km (RET.csv gps_dist_m)",
+    "single_log_dist": "ln(1 + metres between the single-shot pose and the fused pose, capped at 200 m)",
+    "single_score": "the single-shot pose's score (LOC.single.csv)",
+    "single_score_gap": "the query's best single-shot score minus this candidate's",
+    "slice_score_mean": "mean per-slice score (LOC.poses.csv)",
+    "slice_score_gap": "the query's best mean per-slice score minus this candidate's",
 }
 
-#: Features a run may lack (no GPS fix): a model is fitted without them where the calibration run
-#: has none, and a model that uses one refuses a run without it.
-OPTIONAL_FEATURES = ("gps_km",)
+#: Features a run may lack (no GPS fix, no single shot, no per-slice scores): a model is fitted
+#: without them where the calibration run has none, and a model that uses one refuses a run
+#: without it.
+OPTIONAL_FEATURES = ("gps_km", "single_log_dist", "single_score", "single_score_gap", "slice_score_mean",
+                     "slice_score_gap")
+
+#: The candidate-table columns the estimator's evidence comes from (NaN where a pair has none):
+#: the single-shot pose's lat/lon (deg) and score, and the pair's mean per-slice score.
+EVIDENCE_COLUMNS = ("single_lat", "single_lon", "single_score", "slice_score_mean")
+
+#: Beyond this distance (m) single shot and slices simply disagree: a wrong tile's two looks land
+#: anywhere, and a linear model must not be driven by how far apart.
+SINGLE_DIST_CAP_M = 200.0
 
 #: Bumped whenever a feature's definition changes: a model fitted on other definitions is refused.
-FEATURES_VERSION = 1
+#: 2: the single-shot and per-slice score features (issue 31).
+FEATURES_VERSION = 2
 
 
 def padded(query_id, rank):
@@ -140,9 +167,37 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     cen = centrality(df["x"].to_numpy(float), df["y"].to_numpy(float), tile_size)
     gps = (pd.to_numeric(df["gps_dist_m"], errors="coerce").to_numpy(float) / 1000.0 if "gps_dist_m" in df.columns
            else np.full(n, np.nan))
+
+    def column(name):
+        return (pd.to_numeric(df[name], errors="coerce").to_numpy(float) if name in df.columns
+                else np.full(n, np.nan))
+
+    def gap_to_best(v):
+        """The query's best (largest) finite value minus each candidate's (NaN where none)."""
+        best = np.full(Q, -np.inf)
+        np.maximum.at(best, q, np.where(np.isfinite(v), v, -np.inf))
+        return np.where(np.isfinite(v) & np.isfinite(best[q]), best[q] - v, np.nan)
+
+    se, sn = latlon_to_local(column("single_lat"), column("single_lon"), lat, lon)
+    single_d = np.minimum(np.hypot(se, sn), SINGLE_DIST_CAP_M)
+    single_score, slice_mean = column("single_score"), column("slice_score_mean")
     return pd.DataFrame({
         "east_m": east, "north_m": north, "hypothesis": hyp[q, pos], "support": sup[q, pos], "centrality": cen,
         "lg_nfa": np.clip(np.nan_to_num(lg, nan=LG_NFA_RANGE[1]), *LG_NFA_RANGE), "accepted": accepted.astype(float),
         "rank1": (rank == 1).astype(float), "log_rank": np.log(np.maximum(rank, 1.0)), "score_gap": gap,
         "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices), "gps_km": gps,
+        "single_log_dist": np.log1p(single_d), "single_score": single_score,
+        "single_score_gap": gap_to_best(single_score), "slice_score_mean": slice_mean,
+        "slice_score_gap": gap_to_best(slice_mean),
     }, index=df.index)
+
+
+def slice_score_mean(scores) -> np.ndarray:
+    """Mean per-slice score of each pair: ``scores`` (N, n) (NaN: a slice without one); NaN for
+    a pair with none (an estimator without scores)."""
+    s = np.asarray(scores, float)
+    if s.ndim != 2 or not s.size:
+        return np.full(len(s), np.nan)
+    ok = np.isfinite(s)
+    with np.errstate(invalid="ignore"):
+        return np.where(ok.any(axis=1), np.where(ok, s, 0.0).sum(axis=1) / np.maximum(ok.sum(axis=1), 1), np.nan)

@@ -13,9 +13,22 @@ others), so they measure what the model does on queries it has not seen:
   best is kept only if its net gain is at least ``z`` standard deviations of a sign test
   (``net >= z * sqrt(changed)``); otherwise the margin is +inf and the re-ranker keeps rank 1 for
   every query -- "never worse by construction" where the evidence cannot beat the retrieval.
-* ``min_posterior``: the lowest posterior threshold at which the accepted selections reach
-  ``target_precision`` (share of accepted whose tile is the positive), out of fold; 1.0 (accept
-  nothing) where no threshold does.
+* ``calibration``: ``(a, b)`` of a Platt map ``sigmoid(a logit(p) + b)`` fitted on the
+  out-of-fold posteriors of the *selected* candidates against whether they are right, so that
+  the reported posterior of a selection is the chance that it is right (the raw posterior of the
+  most probable candidate is biased: it is a maximum, and folds by city see other cities' shift);
+  ``a >= 0``, so the map keeps the order and the selection (which compares raw posteriors) is
+  unchanged.
+* ``min_posterior``: the acceptance threshold on the calibrated posterior, by Learn-then-Test
+  (Angelopoulos et al. 2021) with fixed-sequence testing: each threshold t's hypothesis
+  "precision(posterior >= t) < target_precision" is tested by its exact binomial p-value on
+  the out-of-fold selections at level ``delta``, in an order fixed before the data is seen: t
+  from the target itself (on a calibrated scale a posterior >= the target promises it by its
+  own value) down the grid :data:`LTT_GRID`, stopping at the first hypothesis not rejected.
+  Every rejected threshold then has precision >= the target, all at once, with probability
+  >= 1 - ``delta`` over the draw of the calibration queries -- for new queries drawn like them
+  (exchangeable with them: docs/rerank.md says what breaks that). The lowest rejected threshold
+  is kept; 1.0 (accept nothing) where the first is not rejected.
 
 The JSON (:meth:`RerankModel.save`) holds the features, coefficients, standardisation, the
 decision settings, the calibration table's summary and a fingerprint of the feature
@@ -68,11 +81,19 @@ class RerankModel:
     radius_m: float = 5.0
     tau: float = 0.0
     summary: dict = field(default_factory=dict)
+    calibration: list | None = None  # Platt (a, b) of the selections' posterior; None: identity
 
     def posterior(self, X) -> np.ndarray:
-        """P(positive) of the rows of ``X`` ((N, F) in :attr:`features` order)."""
+        """The raw P(positive) of the rows of ``X`` ((N, F) in :attr:`features` order): what the
+        selection compares (with :attr:`margin`)."""
         z = (np.asarray(X, float) - np.asarray(self.mean)) / np.asarray(self.scale)
         return _sigmoid(z @ np.asarray(self.coef, float) + self.intercept)
+
+    def calibrated(self, p) -> np.ndarray:
+        """Raw posteriors ``p`` -> the calibrated chance that a selection with that posterior is
+        right (:attr:`calibration`; the identity without one): what acceptance thresholds and
+        what LOC.rerank.csv's ``posterior`` column holds."""
+        return platt(p, self.calibration)
 
     def save(self, path) -> Path:
         from slicecli.atomic import atomic_open
@@ -214,20 +235,116 @@ def choose_min_posterior(post_sel, y_sel, target_precision: float) -> float:
     return float(ps[last[ok[-1]]]) if len(ok) else 1.0
 
 
+#: Learn-then-Test's thresholds on the calibrated posterior, fixed before any data is seen.
+LTT_GRID = tuple(round(1.0 - i / 100.0, 2) for i in range(1, 100))  # 0.99, 0.98, ..., 0.01
+
+
+def _logit(p):
+    p = np.clip(np.asarray(p, float), 1e-12, 1 - 1e-12)
+    return np.log(p) - np.log1p(-p)
+
+
+def platt(p, ab) -> np.ndarray:
+    """``sigmoid(a logit(p) + b)`` for ``ab = (a, b)``; ``p`` itself for None."""
+    if ab is None:
+        return np.asarray(p, float)
+    a, b = ab
+    return _sigmoid(a * _logit(p) + b)
+
+
+def fit_platt(p, y) -> list:
+    """Platt's ``(a, b)`` (maximum likelihood of ``y`` given ``sigmoid(a logit(p) + b)``), with
+    ``a >= 0`` so the map keeps the order of ``p`` (a negative slope would mean the posterior
+    carries no information here: then ``a = 0``, every selection gets the base rate)."""
+    y = np.asarray(y, float)
+    if not len(y) or y.min() == y.max():
+        return [0.0, float(_logit(np.clip(y.mean() if len(y) else 0.5, 1e-3, 1 - 1e-3)))]
+    coef, b = logistic_fit(_logit(p)[:, None], y, ridge=0.0)
+    if coef[0] < 0:
+        return [0.0, float(_logit(y.mean()))]
+    return [float(coef[0]), float(b)]
+
+
+def binomial_pvalue(errors: int, n: int, target_precision: float) -> float:
+    """P(X <= errors) for X ~ Binomial(n, 1 - target): the p-value of "the precision of these
+    ``n`` accepted selections' population is below ``target_precision``" (1 for n = 0)."""
+    from scipy.stats import binom
+
+    return 1.0 if n <= 0 else float(binom.cdf(errors, n, 1.0 - target_precision))
+
+
+def ltt_sequence(target_precision: float, grid=LTT_GRID) -> list:
+    """The order of the hypotheses: the grid's thresholds <= the target, descending (fixed by the
+    target alone, before any data)."""
+    return sorted((t for t in grid if t <= target_precision + 1e-12), reverse=True)
+
+
+def ltt_min_posterior(post_sel, y_sel, target_precision: float, delta: float, grid=LTT_GRID) -> tuple:
+    """The module docstring's Learn-then-Test threshold: ``(threshold, rejected thresholds)``
+    by fixed-sequence testing along :func:`ltt_sequence` at level ``delta`` (FWER <= delta: each
+    hypothesis is tested only if all before it were rejected)."""
+    ps, ys = np.asarray(post_sel, float), np.asarray(y_sel, bool)
+    rejected = []
+    for t in ltt_sequence(target_precision, grid):
+        acc = ps >= t
+        n = int(acc.sum())
+        if binomial_pvalue(n - int(ys[acc].sum()), n, target_precision) > delta:
+            break
+        rejected.append(t)
+    return (min(rejected) if rejected else 1.0), rejected
+
+
+def ece(p, y, bins: int = 10) -> float:
+    """Expected calibration error: the ``bins`` equal-width bins of ``p`` in [0, 1], each bin's
+    |mean p - mean y| weighted by its share of the rows (NaN without rows)."""
+    p, y = np.asarray(p, float), np.asarray(y, float)
+    if not len(p):
+        return float("nan")
+    rows = reliability(p, y, bins)
+    return float(sum(r["n"] * abs(r["mean_p"] - r["right"]) for r in rows) / len(p))
+
+
+def brier(p, y) -> float:
+    """Mean squared difference of ``p`` and the 0/1 outcome ``y`` (NaN without rows)."""
+    p, y = np.asarray(p, float), np.asarray(y, float)
+    return float(np.mean((p - y) ** 2)) if len(p) else float("nan")
+
+
+def reliability(p, y, bins: int = 10) -> list:
+    """The reliability diagram's bins: ``[{"lo", "hi", "n", "mean_p", "right"}]`` for each
+    non-empty equal-width bin of ``p`` in [0, 1] (the last bin closed at 1)."""
+    p, y = np.asarray(p, float), np.asarray(y, float)
+    k = np.minimum((p * bins).astype(int), bins - 1)
+    out = []
+    for b in range(bins):
+        m = k == b
+        if m.any():
+            out.append({"lo": b / bins, "hi": (b + 1) / bins, "n": int(m.sum()), "mean_p": float(p[m].mean()),
+                        "right": float(y[m].mean())})
+    return out
+
+
 def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 1e-3, z: float = 2.0,
-        target_precision: float = 0.9, radius_m: float = 5.0, tau: float = 0.0) -> RerankModel:
+        target_precision: float = 0.9, radius_m: float = 5.0, tau: float = 0.0, groups=None,
+        delta: float = 0.1) -> RerankModel:
     """Fit the posterior on a labelled candidate table and calibrate its decision settings.
 
     X: (N, F) features (``features`` names, default MODEL_FEATURES' order); y: (N,) 1 iff the
     candidate's tile is the positive; query_ids, rank: (N,). Rows of one query must be
-    contiguous or not, either works."""
+    contiguous or not, either works. ``groups`` (N,): the calibration city of each row; with
+    two or more, the folds are the cities (each city's posteriors from a model fitted on the
+    others: what a new city gets), else ``folds`` splits by query. ``delta``: Learn-then-Test's
+    error level for ``min_posterior`` (module docstring)."""
     import pandas as pd
 
     features = list(features or MODEL_FEATURES)
     X, y = np.asarray(X, float), np.asarray(y, bool)
     q, _ = pd.factorize(np.asarray(query_ids), sort=False)
     r1 = np.asarray(rank, float) == 1
-    fold = fold_of(query_ids, folds)
+    city, cities = (pd.factorize(np.asarray(groups, dtype=object), sort=True) if groups is not None
+                    else (np.zeros(len(y), int), [None]))
+    by_city = len(cities) >= 2
+    fold, folds = (city, len(cities)) if by_city else (fold_of(query_ids, folds), folds)
     oof = np.empty(len(y))
     for f in range(folds):
         tr, te = fold != f, fold == f
@@ -238,17 +355,33 @@ def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 
         oof[te] = _sigmoid(((X[te] - mean) / scale) @ coef + b)
     margin, net, changed = choose_margin(oof, q, r1, y, z=z)
     sel = pick(oof, q, r1, margin)
-    min_post = choose_min_posterior(oof[sel], y[sel], target_precision)
+    cal = fit_platt(oof[sel], y[sel])
+    post = platt(oof[sel], cal)  # the selections' calibrated out-of-fold posteriors
+    min_post, rejected = ltt_min_posterior(post, y[sel], target_precision, delta)
+    point = choose_min_posterior(post, y[sel], target_precision)
     mean, scale = standardise(X)
     coef, b = logistic_fit((X - mean) / scale, y, ridge=ridge)
     Q = int(q.max()) + 1 if len(q) else 0
     r1_rows = pick(oof, q, r1, math.inf)
+    acc = post >= min_post
     summary = {"queries": Q, "candidates": int(len(y)), "positives": int(y.sum()), "folds": folds, "ridge": ridge,
-               "z": z, "target_precision": target_precision,
-               "oof_R@1": 100.0 * float(y[r1_rows].mean()) if Q else 0.0,
+               "folds_by": "city" if by_city else "query", "z": z, "target_precision": target_precision,
+               "delta": delta, "oof_R@1": 100.0 * float(y[r1_rows].mean()) if Q else 0.0,
                "oof_SR@1": 100.0 * float(y[sel].mean()) if Q else 0.0,
                "oof_changed": int((sel != r1_rows).sum()), "oof_net_gain": net, "oof_decisive_changes": changed,
-               "oof_accepted": int((oof[sel] >= min_post).sum())}
+               "oof_accepted": int(acc.sum()),
+               "oof_accepted_precision": 100.0 * float(y[sel][acc].mean()) if acc.any() else None,
+               "point_min_posterior": point, "ltt_rejected": len(rejected),
+               "oof_ece_raw": ece(oof[sel], y[sel]), "oof_ece": ece(post, y[sel]),
+               "oof_brier_raw": brier(oof[sel], y[sel]), "oof_brier": brier(post, y[sel])}
+    if by_city:  # what each held-out city got: the spread a new city may see
+        sc = city[sel]
+        summary["cities"] = {str(c): {"queries": int((sc == i).sum()),
+                                      "SR@1": 100.0 * float(y[sel][sc == i].mean()),
+                                      "accepted": int((acc & (sc == i)).sum()),
+                                      "precision": (100.0 * float(y[sel][acc & (sc == i)].mean())
+                                                    if (acc & (sc == i)).any() else None)}
+                             for i, c in enumerate(cities)}
     return RerankModel(features=features, coef=[float(c) for c in coef], intercept=b, mean=[float(v) for v in mean],
                        scale=[float(v) for v in scale], margin=margin, min_posterior=min_post, radius_m=radius_m,
-                       tau=tau, summary=summary)
+                       tau=tau, summary=summary, calibration=cal)

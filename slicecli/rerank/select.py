@@ -61,7 +61,8 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
     (:data:`RERANK_COLUMNS`; ``posterior`` NaN without a model) and ``selected`` (one row per
     query: the ``nfa`` rule's pick or the ``posterior`` rule's) and ``rerank_accepted`` (the
     selected row is accepted: lg NFA < tau for ``nfa``, posterior >= ``min_posterior``
-    (default: the model's) for ``posterior``). ``tile_size``: px (None: ``df["tile_size"]``).
+    (default: the model's) for ``posterior``; ``posterior`` is the model's calibrated chance of
+    being right, :meth:`~slicecli.rerank.RerankModel.calibrated`). ``tile_size``: px (None: ``df["tile_size"]``).
     ``radius_m``: None = the model's, else 5 m. Returns a new DataFrame in ``df``'s row order, index 0..N-1."""
     import math
 
@@ -88,7 +89,10 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
 
             raise SlicecliError(f"the re-ranking model uses {', '.join(bad)}, which this run lacks for some "
                                 f"candidates (gps_km: localize --retrieval a RET.csv retrieved with GPS)")
-    post = model.posterior(X) if model is not None else np.full(len(d), np.nan)
+    # the selection compares the raw posteriors (the margin was calibrated on them); what is
+    # reported and thresholded is the calibrated chance of being right (RerankModel.calibrated)
+    raw = model.posterior(X) if model is not None else np.full(len(d), np.nan)
+    post = model.calibrated(raw) if model is not None else raw
     out = d.assign(**{c: ev[c].to_numpy() for c in RERANK_COLUMNS[:5]}, posterior=post)
     selected = np.zeros(len(d), bool)
     if mode == "nfa":
@@ -96,7 +100,7 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
         ok = d["lg_nfa"].to_numpy(float)[rows] < tau
     else:
         q, pos, _ = padded(d["query_id"].to_numpy(), d["rank"].to_numpy(float))
-        rows = pick(post, q, pos == 0, model.margin if model.margin is not None else math.inf)
+        rows = pick(raw, q, pos == 0, model.margin if model.margin is not None else math.inf)
         thr = model.min_posterior if min_posterior is None else min_posterior
         ok = post[rows] >= thr
     selected[rows] = True

@@ -222,11 +222,20 @@ def test_rerank_model_writes_the_posterior_selection_with_its_evidence(tmp_path,
     code, out_, err = run_cli(capsys, "calibrate", "--rerank", "--loc", first, "--out", model)
     assert code == 0, err
     assert "support" in out_ and "out of fold" in out_
+    # 12 queries, one right pick: Platt's map is flat (every selection gets the base rate); the
+    # identity instead, so that a threshold on the posterior decides something (plumbing)
+    d = json.loads(model.read_text())
+    d["calibration"] = None
+    model.write_text(json.dumps(d))
     out = first
     code, _, err = run_cli(capsys, *args, "--rerank-model", model, "--min-posterior", 0.2, "--out", out, "--resume")
     assert code == 0, err
     assert "--rerank (posterior)" in err
-    full, picks = _loc(out), _loc(output_paths(out)["rerank"])
+    from slicecli.calibrate import sidecar_evidence
+
+    # LOC.csv plus the estimator's own evidence from its sidecars (single shot, slice scores)
+    full = _loc(out).merge(sidecar_evidence(out), on=["query_id", "ref_id"], how="left")
+    picks = _loc(output_paths(out)["rerank"])
     assert list(picks.columns)[-len(RERANK_COLUMNS):] == list(RERANK_COLUMNS)
     want = rerank(full.assign(tile_size=json.loads(output_paths(out)["meta"].read_text())["tile_size"]),
                   mode="posterior", model=RerankModel.load(model), min_posterior=0.2).query("selected")

@@ -41,15 +41,20 @@ import numpy as np  # noqa: E402
 from slicecli.geo import local_to_latlon  # noqa: E402
 from slicecli.rerank import MODEL_FEATURES, RerankModel, fit, rerank  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
-from slicecli.rerank.features import candidate_features  # noqa: E402
+from slicecli.rerank.features import OPTIONAL_FEATURES, candidate_features  # noqa: E402
+
+# the evidence these hand-built tables carry: the re-ranker's own features and the GPS distance
+# (no single shot, no per-slice scores)
+CORE = [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES]
 
 
 def _consensus_model():
     """A posterior that trusts agreement and centrality more than a single low NFA."""
     coef = {"lg_nfa": -0.3, "accepted": 0.5, "rank1": 0.5, "log_rank": -0.2, "score_gap": 0.0,
             "inlier_share": 0.0, "support": 3.0, "centrality": -6.0, "gps_km": 0.0}
-    n = len(MODEL_FEATURES)
-    return RerankModel(features=list(MODEL_FEATURES), coef=[coef[f] for f in MODEL_FEATURES], intercept=-2.0,
+    feats = CORE + ["gps_km"]
+    n = len(feats)
+    return RerankModel(features=feats, coef=[coef[f] for f in feats], intercept=-2.0,
                        mean=[0.0] * n, scale=[1.0] * n, margin=0.0, min_posterior=0.5)
 
 
@@ -79,7 +84,7 @@ def test_overlapping_tiles_that_agree_beat_a_lower_nfa_wrong_tile():
 
 
 def _fit_on(df):
-    feats = [f for f in MODEL_FEATURES if f != "gps_km"]  # these runs have no GPS fix
+    feats = CORE  # these runs have no GPS fix
     ev = candidate_features(df, tile_size=640, n_slices=12)
     return fit(ev[feats].to_numpy(float), df["positive"].to_numpy(bool), df["query_id"].to_numpy(),
                df["rank"].to_numpy(float), features=feats)

@@ -1,0 +1,152 @@
+"""The re-ranker's calibration (issue 31): the estimator's evidence in closed form, Platt's map,
+ECE / Brier / the reliability bins, Learn-then-Test's precision promise (it holds in >= 1 - delta
+of seeded draws, and breaks when the calibration set is shifted), folds by city."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from slicecli.geo import local_to_latlon
+from slicecli.rerank.features import SINGLE_DIST_CAP_M, candidate_features, slice_score_mean
+from slicecli.rerank.model import (LTT_GRID, binomial_pvalue, brier, ece, fit, fit_platt, ltt_min_posterior, platt,
+                                   reliability)
+
+
+def test_single_shot_and_slice_score_features_in_closed_form():
+    """Two candidates of one query: the single shot 3 m east / 500 m north of the fused pose
+    (capped at 200 m), scores 0.8 / 0.5, mean slice scores 0.7 / 0.4 (a NaN slice ignored)."""
+    lat, lon = local_to_latlon(np.array([0.0, 40.0]), np.array([0.0, 0.0]), 41.88, -87.63)
+    slat, slon = local_to_latlon(np.array([3.0, 40.0]), np.array([0.0, 500.0]), 41.88, -87.63)
+    df = pd.DataFrame({"query_id": "q", "rank": [1, 2], "lg_nfa": [-3.0, 1.0], "n_inliers": [8, 2],
+                       "x": [320.0, 320.0], "y": [320.0, 320.0], "lat": lat, "lon": lon, "single_lat": slat,
+                       "single_lon": slon, "single_score": [0.8, 0.5],
+                       "slice_score_mean": slice_score_mean([[0.6, 0.8, np.nan], [0.4, 0.4, 0.4]])})
+    ev = candidate_features(df, tile_size=640, n_slices=12)
+    np.testing.assert_allclose(ev["single_log_dist"], [math.log1p(3.0), math.log1p(SINGLE_DIST_CAP_M)], rtol=1e-6)
+    np.testing.assert_allclose(ev["single_score_gap"], [0.0, 0.3], atol=1e-12)
+    np.testing.assert_allclose(ev["slice_score_mean"], [0.7, 0.4], atol=1e-12)
+    np.testing.assert_allclose(ev["slice_score_gap"], [0.0, 0.3], atol=1e-12)
+    # without the sidecars' columns the features are NaN (a model is then fitted without them)
+    ev = candidate_features(df.drop(columns=["single_lat", "single_lon", "single_score", "slice_score_mean"]),
+                            tile_size=640, n_slices=12)
+    assert ev[["single_log_dist", "single_score", "single_score_gap", "slice_score_mean"]].isna().all().all()
+    assert np.isnan(slice_score_mean([[np.nan, np.nan]]))[0]
+
+
+def test_ece_brier_and_reliability_in_closed_form():
+    p = np.array([0.05, 0.15, 0.15, 0.95, 0.95, 0.95, 0.95])
+    y = np.array([0, 0, 1, 1, 1, 1, 0])
+    rows = reliability(p, y)
+    assert [(r["lo"], r["n"]) for r in rows] == [(0.0, 1), (0.1, 2), (0.9, 4)]
+    assert rows[1]["right"] == 0.5 and rows[2]["mean_p"] == pytest.approx(0.95)
+    want = (1 * 0.05 + 2 * abs(0.15 - 0.5) + 4 * abs(0.95 - 0.75)) / 7
+    assert ece(p, y) == pytest.approx(want, abs=1e-12)
+    assert brier(p, y) == pytest.approx(np.mean((p - y) ** 2), abs=1e-15)
+    assert reliability(np.array([1.0]), np.array([1]))[0]["lo"] == 0.9  # 1.0 falls in the last bin
+
+
+def test_platt_recovers_a_known_miscalibration():
+    """Outcomes drawn with P(right) = sigmoid(2 logit(p) + 0.5): the fit finds (2, 0.5) within
+    ~5 standard errors (~0.06 and ~0.04 on 20,000 draws), and lowers the ECE; a posterior that
+    carries no information gets a = 0 (the base rate), never a negative slope."""
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0.05, 0.95, 20000)
+    y = rng.random(len(p)) < platt(p, [2.0, 0.5])
+    a, b = fit_platt(p, y)
+    assert abs(a - 2.0) < 0.3 and abs(b - 0.5) < 0.2, (a, b)
+    assert ece(platt(p, [a, b]), y) < 0.02 < ece(p, y)
+    a, b = fit_platt(p, rng.random(len(p)) < 0.3 + 0.0 * p)
+    assert a >= 0 and a < 0.2
+    flipped = rng.random(len(p)) < 1 - p  # anti-informative: clamped to the base rate
+    assert fit_platt(p, flipped)[0] == 0.0
+
+
+def test_the_binomial_pvalue():
+    assert binomial_pvalue(0, 0, 0.9) == 1.0
+    assert binomial_pvalue(0, 22, 0.9) == pytest.approx(0.9 ** 22)  # 22 right of 22 at a 10 % error rate
+    assert binomial_pvalue(10, 100, 0.9) > 0.5  # exactly the boundary's mean: no evidence
+
+
+def _draw(rng, n, shift=0.0):
+    """Selections as a re-ranker gives them: calibrated posteriors p ~ Beta(0.5, 0.5) (most near
+    0 or 1), right with probability min(1, p + shift)."""
+    p = rng.beta(0.5, 0.5, n)
+    return p, rng.random(n) < np.minimum(1.0, p + shift)
+
+
+def _true_precision(t):
+    """Precision of {p >= t} for the unshifted draw: E[p | p >= t] under Beta(0.5, 0.5)."""
+    from scipy.stats import beta
+
+    tail = beta.sf(t, 0.5, 0.5)
+    return 1.0 if tail <= 0 else float(beta.sf(t, 1.5, 0.5) * (0.5 / 1.0) / tail)
+
+
+def test_learn_then_test_keeps_its_promise_in_at_least_1_minus_delta_of_draws():
+    """200 seeded calibration draws of 400 selections each: the chosen threshold's true precision
+    is >= 90 % in >= 90 % of them (delta 0.1), and the promise is not bought by accepting nothing
+    (a threshold below 1 in >= 80 % of the draws, accepting ~25 % of the queries); the point
+    estimate (the lowest threshold whose calibration precision reaches 90 %) breaks the promise
+    in far more than 10 % of the draws."""
+    from slicecli.rerank.model import choose_min_posterior
+
+    target, delta = 0.9, 0.1
+    ok_ltt, ok_point, accepting = 0, 0, 0
+    for seed in range(200):
+        p, y = _draw(np.random.default_rng(seed), 400)
+        t, _ = ltt_min_posterior(p, y, target, delta)
+        ok_ltt += _true_precision(t) >= target
+        accepting += t < 1.0
+        ok_point += _true_precision(choose_min_posterior(p, y, target)) >= target
+    assert ok_ltt >= (1 - delta) * 200, ok_ltt
+    assert accepting >= 0.8 * 200, accepting
+    assert ok_point < (1 - delta) * 200, ok_point  # the guarantee is what the binomial test adds
+
+
+def test_learn_then_test_breaks_when_the_calibration_set_is_shifted():
+    """Calibrated on easier selections (right with p + 0.1: 'drawn like' does not hold), the
+    threshold misses 90 % on the true population in far more than delta of the draws: what the
+    docs warn about."""
+    target, delta = 0.9, 0.1
+    missed = 0
+    for seed in range(200):
+        p, y = _draw(np.random.default_rng(1000 + seed), 400, shift=0.1)
+        t, _ = ltt_min_posterior(p, y, target, delta)
+        missed += _true_precision(t) < target
+    assert missed > 3 * delta * 200, missed
+
+
+def test_the_sequence_is_fixed_by_the_target():
+    assert LTT_GRID[0] == 0.99 and LTT_GRID[-1] == 0.01 and len(LTT_GRID) == 99
+    from slicecli.rerank.model import ltt_sequence
+
+    seq = ltt_sequence(0.9)
+    assert seq[0] == 0.9 and seq[-1] == 0.01 and seq == sorted(seq, reverse=True)
+    # nothing accepted at the first threshold -> nothing rejected -> accept nothing
+    assert ltt_min_posterior(np.array([0.2, 0.3]), np.array([False, True]), 0.9, 0.1) == (1.0, [])
+
+
+def test_folds_by_city_say_what_each_held_out_city_gets():
+    """Two calibration cities: the folds are the cities (not query hashes), the summary gives
+    each held-out city's SR@1 and acceptance, and a query id recurring in both stays two queries."""
+    rng = np.random.default_rng(3)
+    rows = []
+    for city in ("A", "B"):
+        for i in range(150):
+            good = rng.random() < 0.6
+            for r in range(1, 4):
+                pos = good and r == 1
+                rows.append({"city": city, "query_id": f"q{i}", "rank": r, "positive": pos,
+                             "x1": rng.normal(2.0 if pos else 0.0), "x2": rng.normal()})
+    df = pd.DataFrame(rows)
+    m = fit(df[["x1", "x2"]].to_numpy(), df["positive"].to_numpy(), (df["city"] + ":" + df["query_id"]).to_numpy(),
+            df["rank"].to_numpy(), features=["lg_nfa", "support"], groups=df["city"].to_numpy())
+    s = m.summary
+    assert s["folds_by"] == "city" and s["folds"] == 2 and s["queries"] == 300
+    assert set(s["cities"]) == {"A", "B"} and all(c["queries"] == 150 for c in s["cities"].values())
+    assert m.calibration is not None and m.calibration[0] > 0
+    one = fit(df[["x1", "x2"]].to_numpy(), df["positive"].to_numpy(), (df["city"] + ":" + df["query_id"]).to_numpy(),
+              df["rank"].to_numpy(), features=["lg_nfa", "support"])
+    assert one.summary["folds_by"] == "query" and "cities" not in one.summary

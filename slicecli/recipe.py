@@ -10,9 +10,11 @@ Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys ar
     [localize]  slicecli.localize.ImageLocalizeConf settings (estimator, slices, rotation_noise, ...)
                 plus topk = K: how many retrieved candidates are validated (and re-ranked)
     [random]    the random-reference study: enabled, seed
-    [rerank]    calibrate the re-ranker (slicecli.rerank) on another generated city: seed (the
-                [synth] city with this seed: neither trained on nor tested), radius_m,
-                target_precision; the retrieved-candidate localization then selects with it
+    [rerank]    calibrate the re-ranker (slicecli.rerank) on other generated cities: seed = S, or
+                seeds = [S1, S2, ...] (the [synth] cities with these seeds: neither trained on
+                nor tested; with several the folds are the cities), radius_m, target_precision,
+                delta (the promise's error level); the retrieved-candidate localization then
+                selects with it
                 (``[localize] rerank_model = FILE`` instead: a model calibrated elsewhere)
     [report]    tau, gps_radius_m, html = true (also html/index.html: tables, plots, failure gallery),
                 gallery_max (cards per gallery category, default 50; figures drawn on [execution])
@@ -45,7 +47,7 @@ DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m", "html", "gallery_max"}
 SWEEP_KEYS = {"slices"}
-RERANK_KEYS = {"seed", "radius_m", "target_precision"}
+RERANK_KEYS = {"seed", "seeds", "radius_m", "target_precision", "delta"}
 # [execution] key (an ExecConf field) -> the stage setting it sets (slicecli.execution: where
 # retrieval's encoding and image localization run); none of them changes a result, so none is
 # part of a stage's name
@@ -369,17 +371,30 @@ class Runner:
                                 "with `slicecli calibrate --rerank` and set [localize] rerank_model)")
         if "retrieve" not in self.r:
             raise SlicecliError("re-ranks retrieved candidates: it needs [retrieve]")
-        seed = rr.get("seed")
-        if isinstance(seed, bool) or not isinstance(seed, int):
-            raise SlicecliError(f"seed: expected an int (the calibration city's), got {seed!r}")
-        if seed == int(self.r["synth"].get("seed", 0)):
-            raise SlicecliError(f"seed {seed} is the tested city's ([synth] seed): calibrate on another city")
+        seeds = self._rerank_seeds()
+        tested = int(self.r["synth"].get("seed", 0))
+        if tested in seeds:
+            raise SlicecliError(f"seed {tested} is the tested city's ([synth] seed): calibrate on another city")
         if self.r.get("localize", {}).get("rerank_model"):
             raise SlicecliError("both [rerank] and [localize] rerank_model: keep one")
-        for k, lo in (("radius_m", 0.0), ("target_precision", 0.0)):
+        for k, lo in (("radius_m", 0.0), ("target_precision", 0.0), ("delta", 0.0)):
             v = rr.get(k)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not v > lo):
                 raise SlicecliError(f"{k}: expected a number > {lo:g}, got {v!r}")
+        if not 0 < float(rr.get("delta", 0.1)) < 1 or not float(rr.get("target_precision", 0.9)) <= 1:
+            raise SlicecliError("delta must be in (0, 1) and target_precision in (0, 1]")
+
+    def _rerank_seeds(self) -> list:
+        """[rerank]'s calibration cities: ``seed = S`` or ``seeds = [S1, ...]`` (distinct ints)."""
+        rr = self.r["rerank"]
+        if ("seed" in rr) == ("seeds" in rr):
+            raise SlicecliError("give seed = S or seeds = [S1, S2, ...] (the calibration cities), one of them")
+        seeds = [rr["seed"]] if "seed" in rr else rr["seeds"]
+        if (not isinstance(seeds, list) or not seeds or len(set(map(str, seeds))) != len(seeds)
+                or any(isinstance(v, bool) or not isinstance(v, int) for v in seeds)):
+            raise SlicecliError(f"{'seed' if 'seed' in rr else 'seeds'}: expected an int or a list of distinct ints "
+                                f"(the calibration cities'), got {rr.get('seed', rr.get('seeds'))!r}")
+        return seeds
 
     def _check_sweep(self):
         n = self.r["sweep"].get("slices")
@@ -493,14 +508,20 @@ class Runner:
         from slicecli.calibrate import rerank_main
 
         rr = self.r["rerank"]
-        data = self.dataset(calibration=int(rr["seed"]))
-        ret, rc = self.retrieve(data, calibration=True)
-        loc = localize(f"calib-s{int(rr['seed'])}-top{topk}", pairs=ret, k=topk, conf=conf, data=data)
-        opts = {k: rr[k] for k in ("radius_m", "target_precision") if k in rr}
-        settings = {"loc": str(loc), "retrieval": str(ret), "files": file_digests([str(loc), str(ret)]), **opts}
+        locs, rets = [], []
+        for seed in self._rerank_seeds():  # each city's generation, retrieval and localization: cached stages
+            data = self.dataset(calibration=int(seed))
+            ret, rc = self.retrieve(data, calibration=True)
+            locs.append(localize(f"calib-s{int(seed)}-top{topk}", pairs=ret, k=topk, conf=conf, data=data))
+            rets.append(ret)
+        opts = {k: rr[k] for k in ("radius_m", "target_precision", "delta") if k in rr}
+        files = file_digests([str(p) for pair in zip(locs, rets) for p in pair])
+        # one city: the settings' form of earlier versions, so their cached model keeps its name
+        settings = ({"loc": str(locs[0]), "retrieval": str(rets[0]), "files": files, **opts} if len(locs) == 1 else
+                    {"loc": [str(p) for p in locs], "retrieval": [str(p) for p in rets], "files": files, **opts})
         out = self.out / f"rerank-{self._digest(settings)}.json"
-        gps = ret if (rc.gps_csv or rc.gps_noise_m) else None  # the GPS distance is a feature where there is a fix
-        self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(loc, out, retrieval=gps, **opts))
+        gps = rets if (rc.gps_csv or rc.gps_noise_m) else None  # the GPS distance is a feature where there is a fix
+        self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(locs, out, retrieval=gps, **opts))
         return out
 
     def report(self, outputs, tag):

@@ -373,3 +373,37 @@ def test_rerank_section_calibrates_on_another_city_and_localizes_with_the_model(
     assert code == 0 and "run " not in err.replace("skip", ""), err
     code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--set", "rerank.seed=0")
     assert code != 0 and "[rerank] seed 0 is the tested city's" in err
+
+
+def test_rerank_seeds_calibrate_on_several_cities(tmp_path, capsys, monkeypatch):
+    """[rerank] seeds = [7, 8]: two calibration cities, each generated, retrieved and localized as
+    its own cached stage, one fit over both (folds by city); seed and seeds together, a repeated
+    seed or the tested city's seed are one-line errors. Stubbed stages: names and calls."""
+    from slicecli.recipe import Runner
+
+    import slicecli.calibrate as cal
+
+    calls = stub_stages(monkeypatch)
+    got = {}
+    monkeypatch.setattr(cal, "rerank_main", lambda locs, out, **kw: got.update(locs=locs, kw=kw)
+                        or Path(out).write_text("{}"))
+    monkeypatch.setattr(Runner, "check", lambda self: None)
+    real = Runner.dataset  # the study's own dataset; each calibration city a folder of its own (stubbed stages)
+    monkeypatch.setattr(Runner, "dataset", lambda self, calibration=None: real(self) if calibration is None else (
+        self.out / f"calib-s{calibration}-data", "SynthB", "same_area_test"))
+    sets = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+            "--set", "random.enabled=false", "--set", "rerank.seeds=[7, 8]", "--set", "rerank.delta=0.05",
+            "--no-print-report"]
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", *sets)
+    assert code == 0, err
+    assert [Path(p).name.split("-top")[0] for p in got["locs"]] == ["loc-oracle-n12-rot45-calib-s7",
+                                                                    "loc-oracle-n12-rot45-calib-s8"]
+    assert got["kw"]["delta"] == 0.05 and len(got["kw"]["retrieval"]) == 2
+    assert calls.count("retrieve") == 3 and calls.count("localize") == 4  # 2 calibration cities + the study's
+    for rerank, words in (({"seeds": [7, 7]}, "distinct ints"), ({"seeds": [0, 7]}, "tested city's"),
+                          ({"seed": 3, "seeds": [7]}, "one of them"), ({"seeds": []}, "distinct ints"),
+                          ({"seeds": [7], "delta": 1.5}, "delta must be in")):
+        r = load(RECIPES / "synth-city.toml")
+        r["rerank"] = rerank
+        with pytest.raises(SlicecliError, match=words):
+            Runner(r, tmp_path / "x")._check_rerank()

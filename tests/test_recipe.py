@@ -369,6 +369,11 @@ def test_rerank_section_calibrates_on_another_city_and_localizes_with_the_model(
     meta = json.loads(next(out.glob("loc-oracle-n12-rot45-retrieved-top3-*.meta.json")).read_text())
     assert meta["settings"]["rerank_model"] == str(model) and meta["summary"]["rerank_mode"] == "posterior"
     assert "Slice-Loc posterior@3" in next(out.glob("report-*/validation.csv")).read_text()
+    import pandas as pd
+
+    val = pd.read_csv(next(out.glob("report-*/validation.csv"))).set_index("method")
+    assert 0 <= val.loc["Slice-Loc posterior@3", "Brier"] <= 1 and pd.isna(val.loc["Slice-Loc", "Brier"])
+    assert next(out.glob("report-*/reliability.png")).stat().st_size > 0  # the posterior row's diagram
     code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--no-print-report")
     assert code == 0 and "run " not in err.replace("skip", ""), err
     code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--set", "rerank.seed=0")

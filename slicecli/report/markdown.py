@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from slicecli.report.metrics import QUERY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS
+from slicecli.report.metrics import CALIBRATION_COLUMNS, QUERY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS
 from slicecli.report.paper import PAPER_ABLATION, PAPER_RANDOM, PAPER_RETRIEVED
 
 
@@ -60,13 +60,15 @@ def report_md(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=No
     md += ["", "## Retrieved-reference validation (ours)", "",
            "Positive = the selected reference is the query's positive tile. Rates in %; `-` = undefined (0/0). "
            "Avg (m): estimated camera's error for Slice-Loc rows, tile-centre distance for Retrieval/GPS. "
-           "SR@1, LS@10m, LS@5m: % of all queries (those without a retrieved tile or candidate count as misses) "
-           "whose selected reference is the positive tile (accepted or not) / that are accepted with an error "
-           "below 10 / 5 m (world position, whatever tile: a localized semi-positive counts; Retrieval/GPS: the "
-           "tile centre). oracle@K: the positive is in the top K; oracle-loc@K: some top-K candidate is "
-           "localized within 10 / 5 m, accepted or not.", "",
+           "SR@1, LS@10m, LS@5m, LS@1m: % of all queries (those without a retrieved tile or candidate count as "
+           "misses) whose selected reference is the positive tile (accepted or not) / that are accepted with an "
+           "error below 10 / 5 / 1 m (world position, whatever tile: a localized semi-positive counts; "
+           "Retrieval/GPS: the tile centre). oracle@K: the positive is in the top K; oracle-loc@K: some top-K "
+           "candidate is localized within 10 / 5 / 1 m, accepted or not. ECE, Brier (posterior rows): how well "
+           "the selections' posteriors give their chance of being right (10-bin expected calibration error; "
+           "mean squared error; 0 is perfect).", "",
            md_table(val, VALIDATION_COLUMNS, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1",
-                                               "Avg (m)", *QUERY_COLUMNS]), "",
+                                               "Avg (m)", *QUERY_COLUMNS, *CALIBRATION_COLUMNS]), "",
            "### Paper (VIGOR Chicago, Sample4Geo top-1) — not our results", "",
            md_table(PAPER_RETRIEVED, None, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "Acc", "R@1",
                                             "Avg (m)"]), ""]
@@ -91,6 +93,8 @@ def report_md(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=No
     md += ["## Plots", "", "![lg NFA vs localization error](nfa_vs_error.png)", "",
            "![theta histogram](theta_hist.png)", "", "![recall@k](recall.png)", "",
            "![precision against accepted share](precision_share.png)", ""]
+    if any(r.get("_reliability") for r in val):
+        md += ["![reliability of the re-ranked posterior](reliability.png)", ""]
     if notes:
         md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
     return "\n".join(md)

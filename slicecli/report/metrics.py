@@ -15,9 +15,12 @@ import math
 
 import numpy as np
 
-LS_THRESHOLDS_M = (10, 5)  # m; SPEC 6: LS@10m, LS@5m
+LS_THRESHOLDS_M = (10, 5, 1)  # m; SPEC 6: LS@10m, LS@5m; LS@1m: UnifyGeo's 1-m localization recall
 QUERY_COLUMNS = ["SR@1"] + [f"LS@{t}m" for t in LS_THRESHOLDS_M]
-VALIDATION_COLUMNS = ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1", "avg_m", *QUERY_COLUMNS]
+#: a probability score's calibration over a row's selections (posterior rows only): ECE (10 bins) and Brier
+CALIBRATION_COLUMNS = ["ECE", "Brier"]
+VALIDATION_COLUMNS = ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1", "avg_m", *QUERY_COLUMNS,
+                      *CALIBRATION_COLUMNS]
 RANDOM_COLUMNS = ["split", "PoTN", "RoTN", "F1", "Acc"]
 LOC_THRESHOLDS_M = (1, 3, 5, 8, 10)
 ORI_THRESHOLDS_DEG = (1, 3, 5, 8, 10)
@@ -28,6 +31,8 @@ NEGATIVE_M = 10.0  # m; SPEC 6: a localization with a larger error is a negative
 ORACLE_LOC_M = 10.0  # m; SPEC 6: oracle-loc@K counts a candidate localized within this
 #: whether a higher score is the more confident one (accept iff lg NFA < tau; posterior >= p)
 HIGHER_IS_BETTER = {"lg_nfa": False, "posterior": True}
+#: scores that are probabilities of being right (their rows get ECE, Brier and a reliability diagram)
+PROBABILITY_SCORES = ("posterior",)
 
 
 def _pct(num, den):
@@ -200,8 +205,9 @@ def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, hig
     higher is; any other name needs ``higher_is_better``). ``pairs``: :func:`candidate_pairs` of
     ``loc`` when already computed (several rows of one report).
 
-    Returns {TP, FP, TN, FN, PoTN, RoTN, F1, Acc, R@1, avg_m, SR@1, LS@10m, LS@5m} and, with
-    ``score``, ``"_curve"``: {"score": name, "share", "precision": :func:`precision_curve`'s
+    Returns {TP, FP, TN, FN, PoTN, RoTN, F1, Acc, R@1, avg_m, SR@1, LS@10m, LS@5m, LS@1m}, with
+    a probability ``score`` (:data:`PROBABILITY_SCORES`) its ECE, Brier and ``"_reliability"``
+    (:func:`slicecli.rerank.model.reliability`'s bins), and with ``score`` ``"_curve"``: {"score": name, "share", "precision": :func:`precision_curve`'s
     arrays, "point": (share, precision) of ``accepted``} (a key csv_text and report.md skip)."""
     import pandas as pd
 
@@ -224,4 +230,10 @@ def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, hig
         share, prec = precision_curve(sel[score].to_numpy(float), right, n, hib)
         out["_curve"] = {"score": score, "share": share, "precision": prec,
                          "point": (_pct(int(acc.sum()), n), out["R@1"])}
+        if score in PROBABILITY_SCORES:  # its value claims the chance of being right: how well it does
+            from slicecli.rerank.model import brier, ece, reliability
+
+            pr = sel[score].to_numpy(float)
+            out["ECE"], out["Brier"] = ece(pr, right), brier(pr, right)
+            out["_reliability"] = reliability(pr, right)
     return out

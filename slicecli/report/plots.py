@@ -203,3 +203,36 @@ def precision_share_figure(rows):
     if a.get_legend_handles_labels()[0]:
         a.legend(fontsize=7, loc="lower left")
     return fig
+
+
+def plot_reliability(rows) -> bytes:
+    """PNG bytes of :func:`reliability_figure`."""
+    return _png(reliability_figure(rows))
+
+
+def reliability_figure(rows):
+    """The reliability diagram of each validation row with a probability score (``"_reliability"``:
+    the re-ranked posterior@K rows): per bin of the claimed posterior, the share of the selections
+    that are right against the bin's mean posterior (marker area ~ its count), the diagonal
+    where the two agree; the legend gives each row's ECE and Brier score."""
+    fig, (a,) = _fig(5.2, 4.6)
+    rel = [r for r in rows if r.get("_reliability")]
+    colors = ["tab:purple", "tab:green", "tab:orange", "tab:blue"]
+    a.plot([0, 1], [0, 1], color="k", lw=0.8, ls=":", label="calibrated")
+    for i, r in enumerate(rel):
+        b, col = r["_reliability"], colors[i % len(colors)]
+        n = sum(x["n"] for x in b)
+        a.plot([x["mean_p"] for x in b], [x["right"] for x in b], "-", color=col, lw=1.0,
+               label=f"{r['method']} (ECE {r['ECE']:.3f}, Brier {r['Brier']:.3f})")
+        a.scatter([x["mean_p"] for x in b], [x["right"] for x in b], s=[max(8.0, 400.0 * x["n"] / n) for x in b],
+                  color=col, alpha=0.7, zorder=3)
+    if not rel:
+        a.text(0.5, 0.5, "no probability scores (localize --rerank-model)", ha="center", transform=a.transAxes)
+    a.set_xlim(0, 1)
+    a.set_ylim(0, 1.02)
+    a.set_xlabel("posterior of the selection (bin mean)")
+    a.set_ylabel("right (share of the bin)")
+    a.set_title("Reliability of the re-ranked posterior")
+    a.grid(alpha=0.3)
+    a.legend(fontsize=7, loc="upper left")
+    return fig

@@ -11,12 +11,12 @@ from slicecli.report.conf import ReportConf, ReportInputs
 from slicecli.report.inputs import load_inputs
 from slicecli.report.markdown import report_md
 from slicecli.report.metrics import ACCURACY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS
-from slicecli.report.plots import plot_nfa_vs_error, plot_precision_share, plot_recall, plot_theta_hist
+from slicecli.report.plots import plot_nfa_vs_error, plot_precision_share, plot_recall, plot_reliability, plot_theta_hist
 from slicecli.report.studies import accuracy, random_validation, validation
 from slicecli.report.tables import csv_text, sidecar, slice_thetas
 
 OUTPUTS = ("validation.csv", "random_validation.csv", "accuracy.csv", "nfa_vs_error.png", "theta_hist.png",
-           "recall.png", "precision_share.png", "report.md")
+           "recall.png", "precision_share.png", "reliability.png", "report.md")
 
 
 def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
@@ -51,6 +51,8 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
              "accuracy.csv": csv_text(accu, ACCURACY_COLUMNS).encode(),
              "nfa_vs_error.png": png_nfa, "theta_hist.png": png_theta, "recall.png": png_rec,
              "precision_share.png": png_prec, "report.md": md.encode("utf-8")}
+    if any(r.get("_reliability") for r in val):  # a re-ranked posterior row: how well its values keep their word
+        files["reliability.png"] = plot_reliability(val)
     if rand:
         files["random_validation.csv"] = csv_text(rand, RANDOM_COLUMNS).encode()
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -36,16 +36,16 @@ def test_query_rates_over_all_queries():
 
     from slicecli.report.metrics import query_rates
 
-    # selected: a's positive (1 m), b's semi-positive (3 m), c's wrong tile, e's semi-positive (8 m);
+    # selected: a's positive (0.5 m), b's semi-positive (3 m), c's wrong tile, e's semi-positive (8 m);
     # d has no selection; all accepted except where said
     r = query_rates(["a", "b", "c", "e"], [True, False, False, False], [True, True, True, True],
-                    [1.0, 3.0, 500.0, 8.0], QUERIES)
+                    [0.5, 3.0, 500.0, 8.0], QUERIES)
     # SR@1: only a of 5 (not 1 of 4: d counts); the semi-positives count for LS, not SR@1
-    assert r == {"SR@1": 20.0, "LS@10m": 60.0, "LS@5m": 40.0}, "denominator must be all 5 queries"
+    assert r == {"SR@1": 20.0, "LS@10m": 60.0, "LS@5m": 40.0, "LS@1m": 20.0}, "denominator must be all 5 queries"
     r = query_rates(["a", "b", "c", "e"], [True, False, False, False], [False, True, True, False],
-                    [1.0, 3.0, 500.0, 8.0], QUERIES)
+                    [0.5, 3.0, 500.0, 8.0], QUERIES)
     # a rejected still counts for SR@1 (accepted or not), not for LS; NaN errors never localize
-    assert r == {"SR@1": 20.0, "LS@10m": 20.0, "LS@5m": 20.0}, "LS must count accepted selections only"
+    assert r == {"SR@1": 20.0, "LS@10m": 20.0, "LS@5m": 20.0, "LS@1m": 0.0}, "LS must count accepted selections only"
     assert query_rates(["a"], [True], [True], [np.nan], QUERIES)["LS@10m"] == 0.0
     assert np.isnan(query_rates([], [], [], [], [])["SR@1"]), "0/0 must be NaN"
     with pytest.raises(ValueError, match="'z' is not among"):
@@ -58,13 +58,14 @@ def test_oracle_rows_k_limits_and_misses():
     from slicecli.report.metrics import oracle_rows
 
     loc = _loc()
-    want = {1: (20.0, 40.0, 20.0), 2: (40.0, 60.0, 60.0), 3: (60.0, 60.0, 60.0)}
-    for k, (sr, ls10, ls5) in want.items():
+    # LS@1m: only e's rank 2 (0.5 m; a's 1.0 m is not below 1 m)
+    want = {1: (20.0, 40.0, 20.0, 0.0), 2: (40.0, 60.0, 60.0, 20.0), 3: (60.0, 60.0, 60.0, 20.0)}
+    for k, (sr, ls10, ls5, ls1) in want.items():
         o, ol = oracle_rows(loc, QUERIES, k)
         # oracle@k: positive among ranks <= k (a; + e's rank 2; + b's rank 3), over 5 queries
         assert o == {"method": f"oracle@{k}", "SR@1": sr}, f"oracle@{k}: rank <= k, denominator 5"
         # oracle-loc@k: some rank <= k within 10 / 5 m, semi-positives included, acceptance ignored
-        assert ol == {"method": f"oracle-loc@{k}", "LS@10m": ls10, "LS@5m": ls5}, f"oracle-loc@{k}"
+        assert ol == {"method": f"oracle-loc@{k}", "LS@10m": ls10, "LS@5m": ls5, "LS@1m": ls1}, f"oracle-loc@{k}"
 
 
 def test_precision_curve_thresholds():
@@ -113,3 +114,27 @@ def test_selection_metrics_row_interface():
     # err_m overrides the candidates' errors (the Retrieval row's tile-centre distance)
     m2 = selection_metrics(sel, loc, QUERIES, acc, err_m=[0.0, 0.0, 50.0, 0.0])  # c (rejected) is 50 m off
     assert (m2["LS@10m"], m2["avg_m"]) == (60.0, 0.0) and "_curve" not in m2
+
+
+def test_a_posterior_row_gets_its_calibration_columns():
+    """selection_metrics with the posterior as score: ECE and Brier over the row's selections
+    against whether each is right (closed form), and the reliability bins for the diagram; an
+    lg NFA row gets none (its value is no probability)."""
+    import numpy as np
+    import pandas as pd
+    import pytest
+
+    from slicecli.report.metrics import selection_metrics
+
+    loc = _loc()
+    sel = pd.DataFrame({"query_id": ["a", "b", "c", "e"], "ref_id": ["A1", "B3", "C1", "E2"],
+                        "posterior": [0.95, 0.75, 0.15, 0.95], "lg_nfa": [-3.0, -1.0, 2.0, -4.0]})
+    m = selection_metrics(sel, loc, QUERIES, np.ones(4, bool), score="posterior")
+    right = np.array([1, 1, 0, 1])
+    p = sel["posterior"].to_numpy()
+    assert m["Brier"] == pytest.approx(np.mean((p - right) ** 2), abs=1e-15)
+    # bins: [0.1, 0.2) one wrong at 0.15; [0.7, 0.8) one right at 0.75; [0.9, 1] two right at 0.95
+    assert m["ECE"] == pytest.approx((0.15 + 0.25 + 2 * 0.05) / 4, abs=1e-12)
+    assert [b["n"] for b in m["_reliability"]] == [1, 1, 2]
+    n = selection_metrics(sel, loc, QUERIES, np.ones(4, bool), score="lg_nfa")
+    assert "ECE" not in n and "_reliability" not in n

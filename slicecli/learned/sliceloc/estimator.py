@@ -39,7 +39,7 @@ import numpy as np
 from slicecli.errors import SlicecliError
 from slicecli.estimators.base import Estimator, SlicePoses
 from slicecli.learned.runtime import autocast, imagenet_tensor, runtime_settings
-from slicecli.learned.sliceloc.data import PUBLIC_CROP, pair_inputs
+from slicecli.learned.sliceloc.data import PUBLIC_CROP
 
 
 @dataclass
@@ -81,6 +81,37 @@ def predict(net, slices, tiles, device="cpu", mode="eager", precision=None):
         return arr, heatmap.flatten(1).amax(dim=1).double().cpu().numpy()
 
 
+def ground_codes(net, slices, device="cpu", precision=None):
+    """mode ``fast``: the ground encoder (:meth:`SliceLocNet.encode_ground`) of one query's
+    slices (n, 512, 512, 3) uint8 RGB -> its six descriptors, made once for all its candidates."""
+    import torch
+
+    p0 = next(net.parameters(), None)
+    dtype = torch.float32 if p0 is None else p0.dtype
+    with torch.inference_mode(), autocast(device, precision):
+        return net.encode_ground(imagenet_tensor(slices, dtype).to(device))
+
+
+def predict_encoded(net, codes, tiles, device="cpu", precision=None):
+    """mode ``fast``'s :func:`predict` from ground codes: ``codes`` (per pair, its query's
+    :func:`ground_codes`), ``tiles`` (per pair, (n, 512, 512, 3) uint8 RGB) -> per pair ``(arr (n,
+    4), peak (n,))``, one forward pass (:meth:`SliceLocNet.locate_encoded`). The numbers of
+    :func:`predict` when the ground encoder saw the same batch."""
+    import torch
+
+    from slicecli.learned.sliceloc.model import read_out_at
+
+    p0 = next(net.parameters(), None)
+    dtype = torch.float32 if p0 is None else p0.dtype
+    sizes = [len(t) for t in tiles]
+    with torch.inference_mode(), autocast(device, precision):
+        g = [torch.cat(parts) for parts in zip(*codes)]
+        heatmap, rows, cols, ori = net.locate_encoded(g, imagenet_tensor(np.concatenate(tiles), dtype).to(device))
+        arr, peak = read_out_at(rows, cols, ori), heatmap.flatten(1).amax(dim=1).double().cpu().numpy()
+    ends = np.cumsum(sizes)
+    return [(arr[e - n:e], peak[e - n:e]) for e, n in zip(ends, sizes)]
+
+
 class OnnxLocator:
     """:meth:`SliceLocNet.locate` run by ONNX Runtime on the exported :class:`LocateGraph`:
     ``locate(grd, sat)`` -> ``(heatmap, rows, cols, ori)`` CPU tensors, as the torch method."""
@@ -101,6 +132,7 @@ class SliceLocEstimator(Estimator):
     name = "slice-loc"
     needs_images = True
     batched = True
+    groups_by_query = True
 
     @classmethod
     def pairs_per_call(cls, conf):
@@ -126,6 +158,7 @@ class SliceLocEstimator(Estimator):
 
             d = onnx_settings(d, "slice-loc")
         self.device, dtype = runtime_settings(d, "slice-loc", bf16=True)
+        self.pass_pairs = self.pairs_per_call({"device": self.device})
         self.precision = d.get("precision")
         self.crop = self._crop_setting(d.get("crop", "auto"))
         self.weights = str(d["weights"])
@@ -178,6 +211,7 @@ class SliceLocEstimator(Estimator):
         (stand-ins); ``fast`` needs a :class:`SliceLocNet`."""
         self = cls.__new__(cls)
         self.net, self.device, self.weights, self.crop = net, device, None, cls._crop_setting(crop)
+        self.pass_pairs = cls.pairs_per_call({"device": device})
         if mode == "onnx":
             raise SlicecliError("slice-loc mode=onnx needs a checkpoint file (the export is keyed by its digest)")
         self.mode = mode
@@ -186,29 +220,51 @@ class SliceLocEstimator(Estimator):
         return self
 
     def run_many(self, items, single_shot: bool = True):
-        """list of PairInput -> list of (SlicePoses, None): all slices of all pairs in one pass.
-        The public model has no whole-panorama (single-shot) pose."""
-        from slicecli.interop import slice_loc_poses
+        """list of PairInput -> list of (SlicePoses, None), in order; the public model has no
+        whole-panorama (single-shot) pose. The pairs of one query (the same panorama bytes,
+        slicing and prior) share its slices and, in mode ``fast``, its ground encoding
+        (:func:`ground_codes`: once per query); the rest runs in forward passes of at most
+        ``pass_pairs`` pairs (the device's :meth:`pairs_per_call`: 8 on a GPU, 1 on the CPU), the
+        chunk's pairs in their order."""
+        from dataclasses import replace
 
-        prepared = []
+        from slicecli.cache import digest
+        from slicecli.learned.sliceloc.data import SLICING, prepare_tile
+        from slicecli.slicing import make_slices
+
+        queries, of = {}, []
         for it in items:
             if it.pano is None or it.tile is None:
                 raise SlicecliError("the slice-loc estimator needs the panorama and the tile", query=it.query_id)
-            prepared.append(pair_inputs(it.pano, it.tile, it.slicing.n, it.prior_heading,
-                                        crop=self.crop_for(it.tile.shape[0])))
-        if not prepared:
-            return []
-        arr, peak = predict(self.runner, np.concatenate([p[0] for p in prepared]),
-                            np.concatenate([p[1] for p in prepared]), self.device, self.mode, self.precision)
-        out, k = [], 0
-        for it in items:
-            n, S = it.slicing.n, it.tile.shape[0]
-            a = arr[k:k + n]
-            xy, heading = slice_loc_poses(a, 512.0, S, self.crop_for(S), it.prior_heading)
-            order = (np.arange(n) + n // 2) % n  # the same relabelling as the poses
-            out.append((SlicePoses(xy, heading, peak[k:k + n][order], {"pose3dof": a}), None))
-            k += n
-        return out
+            key = (digest(it.pano), it.slicing.n, it.prior_heading)
+            if key not in queries:  # fast: only the codes are kept (12 slices at 512 px are 9 MB)
+                slices = make_slices(it.pano, replace(SLICING, n=it.slicing.n))[..., ::-1]  # RGB, as pair_inputs
+                queries[key] = ground_codes(self.runner, slices, self.device, self.precision) if self.mode == "fast" \
+                    else slices
+            of.append(queries[key])
+        res = []
+        for j in range(0, len(items), self.pass_pairs):
+            part = items[j:j + self.pass_pairs]
+            tiles = [np.stack([prepare_tile(it.tile, s, it.slicing.n, it.prior_heading, (0.0, 0.0),
+                                            self.crop_for(it.tile.shape[0])) for s in range(it.slicing.n)])
+                     for it in part]
+            q = of[j:j + self.pass_pairs]
+            if self.mode == "fast":
+                res += predict_encoded(self.runner, q, tiles, self.device, self.precision)
+                continue
+            arr, peak = predict(self.runner, np.concatenate(q), np.concatenate(tiles), self.device, self.mode,
+                                self.precision)
+            ends = np.cumsum([len(t) for t in tiles])
+            res += [(arr[e - len(t):e], peak[e - len(t):e]) for e, t in zip(ends, tiles)]
+        return [self._poses(it, *r) for it, r in zip(items, res)]
+
+    def _poses(self, it, a, peak):
+        from slicecli.interop import slice_loc_poses
+
+        n, S = it.slicing.n, it.tile.shape[0]
+        xy, heading = slice_loc_poses(a, 512.0, S, self.crop_for(S), it.prior_heading)
+        order = (np.arange(n) + n // 2) % n  # the same relabelling as the poses
+        return SlicePoses(xy, heading, peak[order], {"pose3dof": a}), None
 
     def run(self, item, single_shot: bool = True):
         return self.run_many([item], single_shot)[0]

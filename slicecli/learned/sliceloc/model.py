@@ -132,13 +132,19 @@ class SliceLocNet(nn.Module):
     def encode(self, grd, sat):
         """Both encoders: ``(g, a, skips)``: the six ground descriptors, the aerial map
         (B, 2048, 8, 8) and the five aerial skips, coarse first (B, c, 16 .. 256, 16 .. 256)."""
+        return (self.encode_ground(grd), *self.encode_aerial(sat))
+
+    def encode_ground(self, grd):
+        """The ground encoder: (B, 3, 512, 512) -> the six descriptors (:meth:`ground_descriptors`)."""
         # channels-last: oneDNN's fast convolution layout on the CPU, and contiguous per-pixel
         # channel reductions (the normalisations); measured 1.6x on a 12-slice CPU forward
-        cl = torch.channels_last
-        grd, sat = grd.contiguous(memory_format=cl), sat.contiguous(memory_format=cl)
-        g = self.ground_descriptors(grd)
-        vol, blocks = efficientnet_features(self.sat_efficientnet, sat, keep=True)
-        return g, self.aerial_descriptors(vol), [blocks[i] for i in SAT_BLOCKS]
+        return self.ground_descriptors(grd.contiguous(memory_format=torch.channels_last))
+
+    def encode_aerial(self, sat):
+        """The aerial encoder: (B, 3, 512, 512) -> ``(a (B, 2048, 8, 8), skips)``."""
+        vol, blocks = efficientnet_features(self.sat_efficientnet, sat.contiguous(memory_format=torch.channels_last),
+                                            keep=True)
+        return self.aerial_descriptors(vol), [blocks[i] for i in SAT_BLOCKS]
 
     def location_decoder(self, g, a, skips):
         """-> ``(logits (B, 1, 512, 512), scores)``: the location decoder and the six levels'
@@ -196,7 +202,13 @@ class SliceLocNet(nn.Module):
         field: ``(heatmap (B, 1, 512, 512), rows (B,), cols (B,), ori (B, 2))``, the heatmap's
         first maximum (row-major, as :func:`read_out`) and the orientation field there. Equal to
         ``forward`` + :func:`read_out` up to float rounding at ~1/3 of its arithmetic."""
-        g, a, skips = self.encode(grd, sat)
+        return self.locate_encoded(self.encode_ground(grd), sat)
+
+    def locate_encoded(self, g, sat):
+        """:meth:`locate` with the ground descriptors ``g`` already made (:meth:`encode_ground`
+        of the batch's slices; the estimator encodes a query's slices once for all its
+        candidate tiles and repeats them): the same numbers as ``locate(grd, sat)``."""
+        a, skips = self.encode_aerial(sat)
         x, scores = self.location_decoder(g, a, skips)
         B, _, H, W = x.shape
         logits = torch.flatten(x, start_dim=1)

@@ -468,6 +468,7 @@ def test_run_many_equals_one_pair_at_a_time_in_float64():
 
     est = SliceLocEstimator.from_net(MixNet().double().eval())
     items = _pairs()
+    est.pass_pairs = len(items)  # all three in one forward (a CPU's default is one pair per pass)
     many = est.run_many(items)
     one = [est.run(it) for it in items]
     assert len(many) == len(items)

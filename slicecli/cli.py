@@ -90,6 +90,10 @@ def main(argv=None):
         if debug:
             raise
         click.echo(f"error: {exc}", err=True)
+        if exc.hard_exit:  # nothing may be torn down after this error (SlicecliError.hard_exit)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(exc.exit_code)
         sys.exit(exc.exit_code)
     except KeyboardInterrupt:
         click.echo("error: interrupted", err=True)

@@ -12,6 +12,9 @@ class SlicecliError(Exception):
     """An error in the user's input or environment, reported on one line."""
 
     exit_code = 2
+    # True: the process leaves right after the error line, skipping the interpreter's teardown
+    # (slicecli.learned.distributed.RankLost: a broken process group aborts when destroyed)
+    hard_exit = False
 
     def __init__(self, message: str, *, path=None, line: int | None = None, query=None):
         where = []

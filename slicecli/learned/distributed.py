@@ -41,7 +41,13 @@ TIMEOUT_S = 1800  # a collective waits this long (rank 0 validates while the oth
 
 
 class RankLost(SlicecliError):
-    """A collective failed: another rank (or the launcher) ended the run."""
+    """A collective failed: another rank (or the launcher) ended the run. The process leaves
+    right after its error line (``hard_exit``, :func:`slicecli.cli.main`), without tearing down
+    the process group: a gloo group whose peer is gone can abort the process as it is destroyed,
+    in :func:`session` or in the interpreter's own teardown (std::terminate, exit -6 instead of
+    the error's 2)."""
+
+    hard_exit = True
 
 
 def launched() -> bool:
@@ -112,15 +118,20 @@ def session(device: str = "cpu"):
                             f"(rank {os.environ['RANK']} of {os.environ['WORLD_SIZE']}): {_first_line(exc)}") from None
     main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live there only
     old = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    lost = False
     try:
         yield device
         # every rank reaches the teardown before any closes its connections: a gloo pair whose
         # peer has already gone can abort the process as it is destroyed (std::terminate, exit -6)
         barrier()
+    except RankLost:
+        lost = True  # the peer is gone: destroying the group is what aborts; the process exits now
+        raise
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, old)
-        dist.destroy_process_group()
+        if not lost:
+            dist.destroy_process_group()
 
 
 def _first_line(exc) -> str:

@@ -13,6 +13,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import slicecli  # noqa: E402
+from slicecli.errors import SlicecliError  # noqa: E402
 from learned import _ddp_worker  # noqa: E402
 
 WORKER = Path(_ddp_worker.__file__)
@@ -135,6 +136,70 @@ def test_collectives_are_the_identity_without_a_process_group():
     assert sum_terms(terms) is terms and sum_terms(None) is None and world_size() == 1 and is_main()
 
 
+def _fake_group(monkeypatch):
+    """A launched process group with torch's calls recorded instead of made."""
+    import torch.distributed as tdist
+
+    from slicecli.learned import distributed
+
+    calls = []
+    monkeypatch.setattr(distributed, "launched", lambda: True)
+    monkeypatch.setattr(distributed, "_dist", lambda: None)
+    monkeypatch.setattr(distributed, "barrier", lambda: calls.append("barrier"))
+    monkeypatch.setattr(tdist, "init_process_group", lambda *a, **kw: calls.append("init"))
+    monkeypatch.setattr(tdist, "destroy_process_group", lambda *a, **kw: calls.append("destroy"))
+    return distributed, calls
+
+
+def test_a_lost_rank_leaves_the_group_undestroyed(monkeypatch):
+    """The 2-rank flake's error path: destroying a gloo group whose peer is gone can abort the
+    surviving rank (std::terminate, exit -6 after its error line), so a RankLost skips the
+    teardown; the normal way out and any other error still destroy the group."""
+    distributed, calls = _fake_group(monkeypatch)
+    with distributed.session("cpu"):
+        pass
+    assert calls == ["init", "barrier", "destroy"]
+    calls.clear()
+    with pytest.raises(distributed.RankLost), distributed.session("cpu"):
+        raise distributed.RankLost("rank 0 of 2: all-reduce failed, another rank is gone")
+    assert calls == ["init"]
+    calls.clear()
+    with pytest.raises(SlicecliError, match="bad"), distributed.session("cpu"):
+        raise SlicecliError("bad input")
+    assert calls == ["init", "destroy"]
+
+
+def test_a_hard_exit_error_leaves_right_after_its_line(monkeypatch, capsys):
+    """RankLost's line is printed, then the process leaves with os._exit (the interpreter's
+    teardown would destroy the broken group); other errors exit normally."""
+    import slicecli.cli as cli
+    from slicecli.learned.distributed import RankLost
+
+    class Left(Exception):
+        pass
+
+    def fake_exit(code):
+        raise Left(code)
+
+    monkeypatch.setattr(cli.os, "_exit", fake_exit)
+
+    def boom(**kw):
+        raise RankLost("rank 0 of 2: all-reduce failed, another rank is gone")
+
+    monkeypatch.setattr(cli.cli, "main", boom)
+    with pytest.raises(Left) as left:
+        cli.main([])
+    assert left.value.args == (2,) and "error: rank 0 of 2: all-reduce failed" in capsys.readouterr().err
+
+    def bad(**kw):
+        raise SlicecliError("bad input")
+
+    monkeypatch.setattr(cli.cli, "main", bad)
+    with pytest.raises(SystemExit) as ex:
+        cli.main([])
+    assert ex.value.code == 2
+
+
 ROOT = TREE / "sample_data" / "vigor_synth"
 SETS = [a for k, v in _ddp_worker.SMALL.items() for a in ("--set", f"{k}={list(v) if isinstance(v, tuple) else v}")]
 
@@ -158,7 +223,13 @@ def test_a_killed_rank_ends_the_run_with_one_line_and_the_last_checkpoint_intact
     try:
         t0 = time.monotonic()
         while not out.exists():
-            assert time.monotonic() - t0 < 240 and procs[0].poll() is None, "no checkpoint"
+            if time.monotonic() - t0 >= 240 or any(p.poll() is not None for p in procs):
+                # a rank gone before the first checkpoint (or none written): which, and why, in full
+                for p in procs:
+                    p.kill()
+                tails = [p.communicate()[1][-3000:] for p in procs]
+                pytest.fail(f"no checkpoint after {time.monotonic() - t0:.0f} s; exit codes "
+                            f"{[p.returncode for p in procs]}; stderr tails: {tails}")
             time.sleep(0.2)
         time.sleep(1.0)
         procs[1].kill()

@@ -70,8 +70,10 @@ class ImageLocalizeConf:
     rotation_noise: +- deg, uniform, seeded per query (0 = north-aligned); heading_margin (deg)
                     widens the searched heading window beyond it
     camera_height_m: None = meta.json's value, else 2.5 m
-    batch:          pairs per worker call (one forward pass of a batching estimator); None: 8 on
-                    a GPU, else 1
+    batch:          pairs per worker call (chunk); None: whole queries for an estimator that
+                    groups by query (bev, bev-net, slice-loc: up to 32 pairs, packed by shared
+                    tiles), else the estimator's pairs_per_call (8 on a GPU for ccvpe, else 1).
+                    A learned estimator runs forward passes of its device's size inside a chunk
     rerank:         also write LOC.rerank.csv: per query the re-ranked candidate
                     (:mod:`slicecli.rerank`) with its evidence columns
     rerank_model:   a re-ranking model JSON (``slicecli calibrate --rerank``); implies ``rerank``

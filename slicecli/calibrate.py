@@ -242,40 +242,10 @@ def read_candidates(loc_csv, retrieval=None):
         from slicecli.retrieval.outputs import read_gps_distances
 
         df = df.merge(read_gps_distances(retrieval), on=["query_id", "rank"], how="left")
+    from slicecli.report.tables import sidecar_evidence
+
     df = df.merge(sidecar_evidence(loc_csv), on=["query_id", "ref_id"], how="left")
     return df, tile, slices, tau
-
-
-def sidecar_evidence(loc_csv):
-    """The estimator's own evidence per (query_id, ref_id) from a run's sidecars
-    (:data:`slicecli.rerank.features.EVIDENCE_COLUMNS`): the single shot's lat/lon and score
-    (LOC.single.csv) and the mean per-slice score (LOC.poses.csv); NaN columns where a sidecar
-    is missing or empty (an estimator without that output)."""
-    import pandas as pd
-
-    from slicecli.report.tables import read_table
-    from slicecli.rerank.features import EVIDENCE_COLUMNS, slice_score_mean
-
-    loc_csv = Path(loc_csv)
-    key = ["query_id", "ref_id"]
-    out = pd.DataFrame(columns=key + list(EVIDENCE_COLUMNS))
-    single = read_table(loc_csv.with_name(loc_csv.stem + ".single.csv"), "single-shot CSV", optional=True,
-                        required=("query_id", "ref_id", "score", "lat", "lon"), numeric=("score", "lat", "lon"),
-                        usecols=("query_id", "ref_id", "score", "lat", "lon"))
-    if single is not None:
-        out = single.rename(columns={"lat": "single_lat", "lon": "single_lon", "score": "single_score"})
-    poses = read_table(loc_csv.with_name(loc_csv.stem + ".poses.csv"), "slice-pose CSV", optional=True,
-                       required=("query_id", "ref_id", "slice", "score"), numeric=("slice", "score"),
-                       usecols=("query_id", "ref_id", "slice", "score"))
-    if poses is not None:
-        wide = poses.pivot_table(index=key, columns="slice", values="score", aggfunc="first", dropna=False)
-        means = pd.DataFrame({"slice_score_mean": slice_score_mean(wide.to_numpy(float))}, index=wide.index)
-        out = (out.drop(columns=["slice_score_mean"], errors="ignore")
-               .merge(means.reset_index(), on=key, how="outer"))
-    for c in EVIDENCE_COLUMNS:
-        if c not in out.columns:
-            out[c] = np.nan
-    return out[key + list(EVIDENCE_COLUMNS)]
 
 
 def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, target_precision: float = 0.9,

@@ -155,6 +155,7 @@ class Runner:
         self.con = console or Console(stderr=True, highlight=False, soft_wrap=True)
         self.base = Path(recipe["_path"]).parent
         self.log = []
+        self.report_models = []  # re-ranking models whose posterior rows the report adds ([rerank] without GPS)
 
     def _portable(self, obj):
         """``obj`` with every path inside the output folder written relative to it (``<out>/...``):
@@ -522,6 +523,11 @@ class Runner:
         out = self.out / f"rerank-{self._digest(settings)}.json"
         gps = rets if (rc.gps_csv or rc.gps_noise_m) else None  # the GPS distance is a feature where there is a fix
         self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(locs, out, retrieval=gps, **opts))
+        if gps is not None:  # the same fit without the GPS distance: the report's row beside the GPS one
+            s2 = {**settings, "gps": False}
+            out2 = self.out / f"rerank-nogps-{self._digest(s2)}.json"
+            self._stage("calibrate (rerank, without GPS)", s2, out2, lambda: rerank_main(locs, out2, **opts))
+            self.report_models.append(out2)
         return out
 
     def report(self, outputs, tag):
@@ -532,6 +538,8 @@ class Runner:
         sweep = outputs.get("sweep") or {}
         settings = {"conf": rep, "inputs": {k: str(v) for k, v in ins.items()},
                     "sweep": {str(n): str(p) for n, p in sweep.items()}}
+        if self.report_models:
+            settings["rerank_models"] = [str(p) for p in self.report_models]
         rdir = self.out / f"report-{tag}-{self._digest(settings)}"
 
         def build():
@@ -549,7 +557,8 @@ class Runner:
                     conf.execution = ExecConf.from_dict(dict(self.r["execution"]))
                 report_main(conf, ReportInputs(retrieval=ins["retrieval"], loc=ins["loc_retrieved"], gt=ins["gt"],
                                                random_loc=[ins["loc_random"]] if ins["loc_random"] else [],
-                                               accuracy_loc=ins["loc_positives"]), rdir)
+                                               accuracy_loc=ins["loc_positives"],
+                                               rerank_models=list(self.report_models)), rdir)
                 parts.append((rdir / "report.md").read_text())
             if sweep:
                 rows = sw.summarise(sweep, float(rep.get("tau", 0.0)))

@@ -374,6 +374,17 @@ def test_rerank_section_calibrates_on_another_city_and_localizes_with_the_model(
     val = pd.read_csv(next(out.glob("report-*/validation.csv"))).set_index("method")
     assert 0 <= val.loc["Slice-Loc posterior@3", "Brier"] <= 1 and pd.isna(val.loc["Slice-Loc", "Brier"])
     assert next(out.glob("report-*/reliability.png")).stat().st_size > 0  # the posterior row's diagram
+    # report --rerank-model recomputes a model's selection from LOC.csv and its sidecars: with the
+    # model localize used, the row equals LOC.rerank.csv's row column for column
+    loc = next(p for p in out.glob("loc-oracle-n12-rot45-retrieved-top3-*.csv") if p.name.count(".") == 1)
+    ret = next(p for p in out.glob("retrieve-polar-k3-*.csv") if p.name.count(".") == 1)
+    gt = next(out.glob("gt-*.csv"))
+    code, _, err = run_cli(capsys, "report", "--retrieval", ret, "--loc", loc, "--gt", gt, "--rerank-model", model,
+                           "--out", tmp_path / "rep")
+    assert code == 0, err
+    v = pd.read_csv(tmp_path / "rep" / "validation.csv").set_index("method")
+    a, b = v.loc["Slice-Loc posterior@3"], v.loc["Slice-Loc posterior@3 without GPS"]
+    pd.testing.assert_series_equal(a, b, check_names=False)
     code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--no-print-report")
     assert code == 0 and "run " not in err.replace("skip", ""), err
     code, _, err = run_cli(capsys, "run", recipe, "--out", out, "--set", "rerank.seed=0")
@@ -389,8 +400,8 @@ def test_rerank_seeds_calibrate_on_several_cities(tmp_path, capsys, monkeypatch)
     import slicecli.calibrate as cal
 
     calls = stub_stages(monkeypatch)
-    got = {}
-    monkeypatch.setattr(cal, "rerank_main", lambda locs, out, **kw: got.update(locs=locs, kw=kw)
+    fits = []
+    monkeypatch.setattr(cal, "rerank_main", lambda locs, out, **kw: fits.append(dict(locs=locs, kw=kw))
                         or Path(out).write_text("{}"))
     monkeypatch.setattr(Runner, "check", lambda self: None)
     real = Runner.dataset  # the study's own dataset; each calibration city a folder of its own (stubbed stages)
@@ -401,9 +412,14 @@ def test_rerank_seeds_calibrate_on_several_cities(tmp_path, capsys, monkeypatch)
             "--no-print-report"]
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", *sets)
     assert code == 0, err
+    # two fits over both cities: with the GPS distance (the sample retrieves with a simulated fix)
+    # and without it, for the report's row beside it
+    assert len(fits) == 2
+    got = fits[0]
     assert [Path(p).name.split("-top")[0] for p in got["locs"]] == ["loc-oracle-n12-rot45-calib-s7",
                                                                     "loc-oracle-n12-rot45-calib-s8"]
     assert got["kw"]["delta"] == 0.05 and len(got["kw"]["retrieval"]) == 2
+    assert fits[1]["locs"] == got["locs"] and "retrieval" not in fits[1]["kw"] and fits[1]["kw"]["delta"] == 0.05
     assert calls.count("retrieve") == 3 and calls.count("localize") == 4  # 2 calibration cities + the study's
     for rerank, words in (({"seeds": [7, 7]}, "distinct ints"), ({"seeds": [0, 7]}, "tested city's"),
                           ({"seed": 3, "seeds": [7]}, "one of them"), ({"seeds": []}, "distinct ints"),

@@ -19,6 +19,9 @@ from slicecli.commands.options import execution_options
 @click.option("--accuracy-loc", type=click.Path(dir_okay=False), default=None,
               help="LOC.csv of a positives run for accuracy.csv "
                    "(default: --loc's rows whose reference is the positive).")
+@click.option("--rerank-model", "rerank_models", type=click.Path(dir_okay=False), multiple=True,
+              help="A re-ranking model (calibrate --rerank) whose posterior@K row is added over --loc's candidates; "
+                   "repeatable: e.g. one with the GPS distance and one without, side by side.")
 @click.option("--tau", type=float, default=0.0, show_default=True, help="Accept iff lg NFA < tau.")
 @click.option("--gps-radius-m", type=float, default=None,
               help="Reject tiles farther than this from the GPS fix (default: the retrieval run's own gating, "
@@ -31,16 +34,21 @@ from slicecli.commands.options import execution_options
               help="--html: at most this many gallery cards per category.")
 @execution_options(workers=None, workers_help="--html: processes (local) or actors (ray) drawing the gallery's "
                                               "figures [default: min(4, CPUs)].")
-def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m, html, gallery_max, execution):
+def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m, html, gallery_max, execution,
+           rerank_models=()):
     """validation.csv, random_validation.csv, accuracy.csv, plots and report.md (paper figures beside ours)."""
     from slicecli.execution import ExecConf
     from slicecli.report import ReportConf, ReportInputs, main
     from slicecli.report.conf import gallery_execution
+    from slicecli.rerank import RerankModel
 
+    for m in rerank_models:
+        RerankModel.load(m)  # a bad model fails now, in one line, before any table is read
     ex = ExecConf.from_stage_settings({**gallery_execution().stage_settings(),
                                        **{k: v for k, v in execution.items() if v is not None}})
     conf = ReportConf(tau=tau, gps_radius_m=gps_radius_m, html=html, gallery_max=gallery_max, execution=ex)
-    inputs = ReportInputs(retrieval=retrieval, loc=loc, gt=gt, random_loc=list(random_loc), accuracy_loc=accuracy_loc)
+    inputs = ReportInputs(retrieval=retrieval, loc=loc, gt=gt, random_loc=list(random_loc), accuracy_loc=accuracy_loc,
+                          rerank_models=list(rerank_models))
     d = main(conf, inputs, out)
     click.echo(f"wrote {d}/validation.csv, accuracy.csv{', random_validation.csv' if random_loc else ''}, "
                f"nfa_vs_error.png, theta_hist.png, recall.png, precision_share.png, report.md"

@@ -43,3 +43,6 @@ class ReportInputs:
     gt: Path
     random_loc: list = field(default_factory=list)
     accuracy_loc: Path | None = None  # a positives run for accuracy.csv (default: --loc's positive rows)
+    # re-ranking models (calibrate --rerank) whose posterior@K rows the report adds, side by side
+    # (e.g. one with the GPS distance and one without), computed over --loc's candidates
+    rerank_models: list = field(default_factory=list)

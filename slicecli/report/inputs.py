@@ -35,6 +35,8 @@ class ReportData:
     notes: list
     rerank: object = None
     picked: dict = field(default_factory=dict, repr=False)  # tau -> nfa_selection(tau)
+    loc_path: Path | None = None  # LOC.csv itself (its other columns and sidecars: posterior rows)
+    rerank_models: list = field(default_factory=list)  # ReportInputs.rerank_models
 
     def nfa_selection(self, tau: float):
         """The ``nfa`` rule's pick per query (:func:`slicecli.rerank.select` over ``loc``: the
@@ -112,7 +114,8 @@ def load_inputs(inputs: ReportInputs) -> ReportData:
         rer = read_table(sidecar(loc_p, ".rerank"), "re-ranked localization CSV",
                          required=("query_id", "ref_id", "posterior", "rerank_accepted"), numeric=("posterior",),
                          usecols=("query_id", "ref_id", "posterior", "rerank_accepted"))
-    return ReportData(ret, retq, gt, loc, meta, notes, rer)
+    return ReportData(ret, retq, gt, loc, meta, notes, rer, loc_path=loc_p,
+                      rerank_models=list(inputs.rerank_models))
 
 
 def _ids_equal(a, a_path, b, b_path):

@@ -113,6 +113,10 @@ def validation(conf: ReportConf, d: ReportData):
                 rows.append(row(f"GPS+Slice-Loc rerank@{K}", pick, accepted))
     if K > 1 and d.rerank is not None:  # localize --rerank-model: the calibrated posterior's selection
         rows.append(row(f"Slice-Loc posterior@{K}", d.rerank, flags(d.rerank["rerank_accepted"]), score="posterior"))
+    if K > 1:  # report --rerank-model: each model's selection over the candidates, side by side
+        for name, picks in posterior_selections(d, d.rerank_models):
+            rows.append(row(f"Slice-Loc posterior@{K} {name}", picks, flags(picks["rerank_accepted"]),
+                            score="posterior"))
     rows += oracle_rows(loc, allq, K)
     n_out = len(set(allq) - set(qids))
     if n_out:
@@ -256,3 +260,31 @@ def accuracy(conf: ReportConf, d: ReportData, inputs: ReportInputs):
             rows.append(accuracy_row("Slice-Loc step1", False, res[0], res[1], allk))
     rows.append(accuracy_row("Slice-Loc step2", False, le, oe, allk))
     return rows, pop, notes
+
+
+def posterior_selections(d, models) -> list:
+    """``[(label, picks)]`` for each re-ranking model: :func:`slicecli.rerank.rerank` over the
+    run's candidates (LOC.csv, its sidecars' evidence, RET.csv's GPS distance), the selected row
+    per query (``query_id``, ``ref_id``, ``posterior``, ``rerank_accepted``). Labels say whether
+    the model uses the GPS fix ("with GPS" / "without GPS"), and the model file where two share one."""
+    if not models:
+        return []
+    from slicecli.rerank import RerankModel, rerank
+    from slicecli.report.tables import sidecar_evidence
+
+    meta = d.meta or {}
+    loc_p = Path(d.loc_path)
+    cols = ("query_id", "ref_id", "rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon", "retrieval_score")
+    cand = read_table(loc_p, "localization CSV", required=cols[:9], numeric=cols[2:], usecols=cols)
+    cand = cand.merge(sidecar_evidence(loc_p), on=["query_id", "ref_id"], how="left")
+    if "gps_dist_m" in d.ret.columns:
+        cand = cand.merge(d.ret[["query_id", "rank", "gps_dist_m"]], on=["query_id", "rank"], how="left")
+    loaded = [(Path(m), RerankModel.load(m)) for m in models]
+    labels = ["with GPS" if "gps_km" in m.features else "without GPS" for _, m in loaded]
+    out = []
+    for (path, m), lab in zip(loaded, labels):
+        name = lab if labels.count(lab) == 1 else f"{lab} ({path.stem})"
+        got = rerank(cand, mode="posterior", model=m, tile_size=meta.get("tile_size"),
+                     n_slices=int((meta.get("settings") or {}).get("slices", 12)))
+        out.append((name, got[got["selected"]][["query_id", "ref_id", "posterior", "rerank_accepted"]]))
+    return out

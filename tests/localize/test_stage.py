@@ -231,7 +231,7 @@ def test_rerank_model_writes_the_posterior_selection_with_its_evidence(tmp_path,
     code, _, err = run_cli(capsys, *args, "--rerank-model", model, "--min-posterior", 0.2, "--out", out, "--resume")
     assert code == 0, err
     assert "--rerank (posterior)" in err
-    from slicecli.calibrate import sidecar_evidence
+    from slicecli.report.tables import sidecar_evidence
 
     # LOC.csv plus the estimator's own evidence from its sidecars (single shot, slice scores)
     full = _loc(out).merge(sidecar_evidence(out), on=["query_id", "ref_id"], how="left")

@@ -194,15 +194,21 @@ def precision_share_figure(rows):
             a.plot(r["SR@1"], 100.0, "*", color="k", ms=10, label=f"{r['method']}: positive in the top {k}")
     if not curves:
         a.text(0.5, 0.5, "no scores to sweep", ha="center", transform=a.transAxes)
-    a.set_xlim(0, 102)
-    a.set_ylim(0, 104)
-    a.set_xlabel("accepted (% of all queries)")
-    a.set_ylabel("precision: right among accepted (%)")
-    a.set_title("Precision against accepted share")
+    _frame(a, (0, 102), (0, 104), "accepted (% of all queries)", "precision: right among accepted (%)",
+           "Precision against accepted share", "lower left")
+    return fig
+
+
+def _frame(a, xlim, ylim, xlabel, ylabel, title, legend_loc):
+    """The axes' limits, labels, title, grid and (where it has entries) legend."""
+    a.set_xlim(*xlim)
+    a.set_ylim(*ylim)
+    a.set_xlabel(xlabel)
+    a.set_ylabel(ylabel)
+    a.set_title(title)
     a.grid(alpha=0.3)
     if a.get_legend_handles_labels()[0]:
-        a.legend(fontsize=7, loc="lower left")
-    return fig
+        a.legend(fontsize=7, loc=legend_loc)
 
 
 def plot_reliability(rows) -> bytes:
@@ -228,11 +234,6 @@ def reliability_figure(rows):
                   color=col, alpha=0.7, zorder=3)
     if not rel:
         a.text(0.5, 0.5, "no probability scores (localize --rerank-model)", ha="center", transform=a.transAxes)
-    a.set_xlim(0, 1)
-    a.set_ylim(0, 1.02)
-    a.set_xlabel("posterior of the selection (bin mean)")
-    a.set_ylabel("right (share of the bin)")
-    a.set_title("Reliability of the re-ranked posterior")
-    a.grid(alpha=0.3)
-    a.legend(fontsize=7, loc="upper left")
+    _frame(a, (0, 1), (0, 1.02), "posterior of the selection (bin mean)", "right (share of the bin)",
+           "Reliability of the re-ranked posterior", "upper left")
     return fig

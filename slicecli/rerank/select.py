@@ -87,8 +87,12 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
             bad = [f for f, c in zip(model.features, np.isnan(X).any(axis=0)) if c]
             from slicecli.errors import SlicecliError
 
+            hints = {"gps_km": "gps_km: localize --retrieval a RET.csv retrieved with GPS",
+                     "single": "single_*: the single shot (no --no-single-shot, an estimator that has one)",
+                     "slice": "slice_score_*: an estimator with per-slice scores"}
+            why = [h for k, h in hints.items() if any(f.startswith(k) for f in bad)]
             raise SlicecliError(f"the re-ranking model uses {', '.join(bad)}, which this run lacks for some "
-                                f"candidates (gps_km: localize --retrieval a RET.csv retrieved with GPS)")
+                                f"candidates ({'; '.join(why)})")
     # the selection compares the raw posteriors (the margin was calibrated on them); what is
     # reported and thresholded is the calibrated chance of being right (RerankModel.calibrated)
     raw = model.posterior(X) if model is not None else np.full(len(d), np.nan)

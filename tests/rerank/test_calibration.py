@@ -150,3 +150,17 @@ def test_folds_by_city_say_what_each_held_out_city_gets():
     one = fit(df[["x1", "x2"]].to_numpy(), df["positive"].to_numpy(), (df["city"] + ":" + df["query_id"]).to_numpy(),
               df["rank"].to_numpy(), features=["lg_nfa", "support"])
     assert one.summary["folds_by"] == "query" and "cities" not in one.summary
+
+
+def test_a_run_without_the_models_evidence_is_refused_saying_what_it_needs():
+    from slicecli.errors import SlicecliError
+    from slicecli.rerank import RerankModel, rerank
+
+    lat, lon = local_to_latlon(np.array([0.0, 40.0]), np.zeros(2), 41.88, -87.63)
+    df = pd.DataFrame({"query_id": "q", "ref_id": ["a", "b"], "rank": [1, 2], "lg_nfa": [-3.0, 1.0],
+                       "n_inliers": [8, 2], "x": [320.0, 320.0], "y": [320.0, 320.0], "lat": lat, "lon": lon,
+                       "tile_size": 640})
+    m = RerankModel(features=["lg_nfa", "single_score"], coef=[-1.0, 1.0], intercept=0.0, mean=[0.0, 0.0],
+                    scale=[1.0, 1.0])
+    with pytest.raises(SlicecliError, match="uses single_score.*the single shot"):
+        rerank(df, mode="posterior", model=m)

@@ -4,12 +4,13 @@ the pairs of the query grouped (its slices cut and ground-encoded once,
 ``SliceLocEstimator.run_many``), same run, interleaved.
 
     .venv/bin/python benchmarks/bench_sliceloc_group.py [--weights W.pt] [--candidates 5]
-        [--slices 12] [--repeats 2] [--threads 2] [--bf16]
+        [--slices 12] [--repeats 2] [--threads 2] [--onnx] [--bf16]
 
 Pairs: the sample's first SynthA panorama with K of its tiles (256 px: the whole tile), prior
 0, the estimator's CPU default of one pair per forward pass. Without ``--weights`` the net has
 seeded random weights (speed does not depend on them; the agreement printed is then that of a
-random net's near-flat heatmaps). ``--bf16`` adds ``fast`` grouped under bfloat16 autocast
+random net's near-flat heatmaps). ``--onnx`` adds ``mode=onnx`` grouped (its two graphs, the
+ground encoder and the rest, exported first; needs onnxruntime). ``--bf16`` adds ``fast`` grouped under bfloat16 autocast
 (``precision=bf16``; only where the CPU has bf16 units) -- timed, not a checked mode: its
 agreement with fp32 on trained weights is issue 34's open item. Prints the median seconds per
 pair of each, the ratios, and each variant's agreement with eager (argmax px in the 512 frame,
@@ -43,6 +44,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--onnx", action="store_true", help="add mode=onnx grouped (exported once, into a temporary folder)")
     a = ap.parse_args()
     for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[v] = str(a.threads)
@@ -67,6 +69,15 @@ def main():
     items = [PairInput("q0", f"t{k}", pano, t, 0.275, 2.5, 0.0, 50.0, SliceConf(n=a.slices)) for k, t in enumerate(tiles)]
     variants = {"eager, pair by pair": (SliceLocEstimator.from_net(net, mode="eager"), False),
                 "fast, grouped": (SliceLocEstimator.from_net(net, mode="fast"), True)}
+    if a.onnx:
+        import tempfile
+
+        tmp = Path(tempfile.mkdtemp(prefix="bench_sliceloc_group_"))
+        w = a.weights or str(tmp / "seeded.pt")
+        if not a.weights:
+            torch.save(net.state_dict(), w)
+        variants["onnx, grouped"] = (SliceLocEstimator({"weights": w, "mode": "onnx", "device": "cpu",
+                                                        "export_dir": str(tmp), "threads": a.threads}), True)
     if a.bf16:
         est = SliceLocEstimator.from_net(net, mode="fast")
         est.precision = "bf16"

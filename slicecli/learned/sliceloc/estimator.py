@@ -57,6 +57,7 @@ class SliceLocSettings:
 
 MODES = ("fast", "eager", "onnx")
 ONNX_GRAPH = "sliceloc-locate"  # the exported graph's name in its cache file (onnxrt.export_path)
+ONNX_GROUND, ONNX_ENCODED = "sliceloc-ground", "sliceloc-encoded"  # mode=onnx's two (the grouped path)
 
 
 def predict(net, slices, tiles, device="cpu", mode="eager", precision=None):
@@ -126,6 +127,28 @@ class OnnxLocator:
         return iter(())  # no torch weights: predict feeds float32
 
 
+class OnnxSplitLocator:
+    """The grouped path's two halves run by ONNX Runtime (``mode=onnx``): the exported
+    :class:`~slicecli.learned.sliceloc.model.GroundGraph` and
+    :class:`~slicecli.learned.sliceloc.model.EncodedGraph`, called as the torch methods
+    ``encode_ground(grd)`` and ``locate_encoded(g, sat)`` (CPU tensors)."""
+
+    def __init__(self, ground, encoded):
+        self.ground, self.encoded = ground, encoded
+
+    def encode_ground(self, grd):
+        return list(self.ground(grd))
+
+    def locate_encoded(self, g, sat):
+        return self.encoded(*g, sat)
+
+    def locate(self, grd, sat):
+        return self.locate_encoded(self.encode_ground(grd), sat)
+
+    def parameters(self):
+        return iter(())  # no torch weights: predict feeds float32
+
+
 class SliceLocEstimator(Estimator):
     """The published Slice-Loc model as a slice-pose estimator (module doc)."""
 
@@ -175,16 +198,25 @@ class SliceLocEstimator(Estimator):
         return self.net if self.mode == "eager" else inference_copy(self.net)
 
     def _onnx_runner(self, export_dir, threads):
-        """mode=onnx: the cached export of the weights' inference copy (exported now when there
-        is none: the checkpoint loads only then) on an ONNX Runtime session."""
+        """mode=onnx: the cached exports of the weights' inference copy, its ground encoder and
+        the rest (:class:`OnnxSplitLocator`; exported now when there are none: the checkpoint
+        loads only then)."""
         from slicecli.learned.onnxrt import graph_for
-        from slicecli.learned.sliceloc.model import LocateGraph, inference_copy, load_sliceloc
+        from slicecli.learned.sliceloc.model import EncodedGraph, GroundGraph, inference_copy, load_sliceloc
 
-        def build():
-            graph = LocateGraph(inference_copy(load_sliceloc(self.weights, device="cpu").float()))
-            return graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes
+        net = []
 
-        return OnnxLocator(graph_for(self.weights, ONNX_GRAPH, build, export_dir, threads))
+        def build(cls):
+            def make():
+                if not net:
+                    net.append(inference_copy(load_sliceloc(self.weights, device="cpu").float()))
+                graph = cls(net[0])
+                return graph, graph.example(), graph.inputs, graph.outputs, graph.dynamic_axes
+
+            return make
+
+        return OnnxSplitLocator(graph_for(self.weights, ONNX_GROUND, build(GroundGraph), export_dir, threads),
+                                graph_for(self.weights, ONNX_ENCODED, build(EncodedGraph), export_dir, threads))
 
     @staticmethod
     def _crop_setting(v):
@@ -232,15 +264,14 @@ class SliceLocEstimator(Estimator):
         from slicecli.learned.sliceloc.data import SLICING, prepare_tile
         from slicecli.slicing import make_slices
 
-        queries, of = {}, []
+        queries, of, encoded = {}, [], self.mode in ("fast", "onnx")
         for it in items:
             if it.pano is None or it.tile is None:
                 raise SlicecliError("the slice-loc estimator needs the panorama and the tile", query=it.query_id)
             key = (digest(it.pano), it.slicing.n, it.prior_heading)
             if key not in queries:  # fast: only the codes are kept (12 slices at 512 px are 9 MB)
                 slices = make_slices(it.pano, replace(SLICING, n=it.slicing.n))[..., ::-1]  # RGB, as pair_inputs
-                queries[key] = ground_codes(self.runner, slices, self.device, self.precision) if self.mode == "fast" \
-                    else slices
+                queries[key] = ground_codes(self.runner, slices, self.device, self.precision) if encoded else slices
             of.append(queries[key])
         res = []
         for j in range(0, len(items), self.pass_pairs):
@@ -249,7 +280,7 @@ class SliceLocEstimator(Estimator):
                                             self.crop_for(it.tile.shape[0])) for s in range(it.slicing.n)])
                      for it in part]
             q = of[j:j + self.pass_pairs]
-            if self.mode == "fast":
+            if encoded:
                 res += predict_encoded(self.runner, q, tiles, self.device, self.precision)
                 continue
             arr, peak = predict(self.runner, np.concatenate(q), np.concatenate(tiles), self.device, self.mode,

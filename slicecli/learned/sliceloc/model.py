@@ -243,6 +243,48 @@ class LocateGraph(nn.Module):
         return torch.randn(1, 3, SIZE, 64, generator=g), torch.randn(1, 3, 128, 128, generator=g)
 
 
+class GroundGraph(nn.Module):
+    """:meth:`SliceLocNet.encode_ground` as a module's forward, for the ONNX export of the
+    grouped path (``mode=onnx``: a query's slices encoded once): ``grd`` -> the six descriptors."""
+
+    inputs = ("grd",)
+    outputs = tuple(f"g{k}" for k in range(1, 7))
+    dynamic_axes = {"grd": {0: "batch", 3: "grd_width"}, **{f"g{k}": {0: "batch", 1: f"len{k}"} for k in range(1, 7)}}
+
+    def __init__(self, net: SliceLocNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, grd):
+        return tuple(self.net.encode_ground(grd))
+
+    @staticmethod
+    def example():
+        return (LocateGraph.example()[0],)
+
+
+class EncodedGraph(nn.Module):
+    """:meth:`SliceLocNet.locate_encoded` as a module's forward (the six descriptors, then the
+    tile) for the ONNX export of the grouped path."""
+
+    inputs = tuple(f"g{k}" for k in range(1, 7)) + ("sat",)
+    outputs = LocateGraph.outputs
+    dynamic_axes = {**{f"g{k}": {0: "batch", 1: f"len{k}"} for k in range(1, 7)},
+                    **{k: v for k, v in LocateGraph.dynamic_axes.items() if k != "grd"}}
+
+    def __init__(self, net: SliceLocNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, g1, g2, g3, g4, g5, g6, sat):
+        return self.net.locate_encoded([g1, g2, g3, g4, g5, g6], sat)
+
+    def example(self):
+        grd, sat = LocateGraph.example()
+        with torch.no_grad():
+            return (*self.net.encode_ground(grd), sat)
+
+
 WINDOW_8 = 5  # aerial cells (of 8 x 8) whose orientation decoder output reaches one output pixel, per axis
 
 

@@ -101,3 +101,28 @@ def test_grouped_fast_path_equals_the_ungrouped_fast_forward_on_the_network():
         sl, tl = pair_inputs(it.pano, it.tile, 4, it.prior_heading, crop=est.crop_for(it.tile.shape[0]))
         arr, _ = predict(est.runner, sl, tl, "cpu", "fast")
         np.testing.assert_array_equal(poses.extra["pose3dof"], arr)
+
+
+@pytest.mark.slow
+def test_onnx_grouped_path_equals_the_fast_path_to_float32_rounding(tmp_path):
+    """mode=onnx runs the grouped path on two exported graphs (the ground encoder, the rest):
+    on a seeded checkpoint, 2 queries x 2 tiles, the same argmax as mode=fast on every slice and
+    orientations within 1e-3 deg (float32 kernels of another library: the stored-outputs test of
+    the single graph measured ~2.5e-5 deg)."""
+    pytest.importorskip("onnxruntime")
+    from slicecli.learned.sliceloc.estimator import SliceLocEstimator
+    from slicecli.learned.sliceloc.model import SliceLocNet
+
+    torch.manual_seed(0)
+    w = tmp_path / "w.pt"
+    torch.save(SliceLocNet().state_dict(), w)
+    pairs = [it for it in items() if it.ref_id in ("t0", "t2")]
+    fast = SliceLocEstimator({"weights": str(w), "device": "cpu"}).run_many(pairs)
+    onnx = SliceLocEstimator({"weights": str(w), "device": "cpu", "mode": "onnx", "export_dir": str(tmp_path)})
+    got = onnx.run_many(pairs)
+    assert sorted(p.name.split(".")[-2].split("-")[1] for p in tmp_path.glob("*.onnx")) == ["encoded", "ground"]
+    for (a, _), (b, _) in zip(got, fast):
+        pa, pb = a.extra["pose3dof"], b.extra["pose3dof"]
+        np.testing.assert_array_equal(pa[:, :2], pb[:, :2])
+        gap = np.degrees(np.arctan2(pa[:, 3], pa[:, 2]) - np.arctan2(pb[:, 3], pb[:, 2]))
+        assert np.abs((gap + 180.0) % 360.0 - 180.0).max() < 1e-3

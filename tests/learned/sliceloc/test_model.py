@@ -528,7 +528,8 @@ def test_mode_onnx_without_onnxruntime_is_one_line(tmp_path, capsys, monkeypatch
 
 @pytest.mark.slow
 def test_mode_onnx_equals_the_stored_outputs_to_float32_rounding(public_run, tmp_path):
-    """mode=onnx (the fast mode's locate exported to ONNX, run by ONNX Runtime) on the stored
+    """mode=onnx (the fast mode's locate exported to ONNX as two graphs, the ground encoder and
+    the rest, run by ONNX Runtime) on the stored
     public pair with the seeded weights in float32: the peak is the public logits' argmax and
     the heatmap and the orientation there are as close to the float64 reference as torch's own
     float32 forward is (both are float32 evaluations of the same sums in other orders: within
@@ -545,8 +546,8 @@ def test_mode_onnx_equals_the_stored_outputs_to_float32_rounding(public_run, tmp
     torch.save({k: v.float() for k, v in n64.state_dict().items()}, w)  # the shared fixture's net stays float64
     est = SliceLocEstimator({"weights": str(w), "mode": "onnx", "export_dir": str(tmp_path / "x")})
     exports = sorted((tmp_path / "x").glob("*.onnx"))
-    assert est.net is None and len(exports) == 1
-    stamp = exports[0].stat().st_mtime_ns
+    assert est.net is None and len(exports) == 2  # the ground encoder and the rest (grouped by query)
+    stamps = [e.stat().st_mtime_ns for e in exports]
     heat, rows, cols, ori = est.runner.locate(grd.float(), sat.float())
     n32 = sliceloc.SliceLocNet().eval()
     n32.load_state_dict(torch.load(w))
@@ -560,5 +561,5 @@ def test_mode_onnx_equals_the_stored_outputs_to_float32_rounding(public_run, tmp
         gap32 = (f32.double() - ref).abs().max().item()
         assert (got.double() - ref).abs().max().item() <= 4 * gap32 + ulp * scale, (gap32, scale)
     again = SliceLocEstimator({"weights": str(w), "mode": "onnx", "export_dir": str(tmp_path / "x")})
-    assert sorted((tmp_path / "x").glob("*.onnx")) == exports and exports[0].stat().st_mtime_ns == stamp
+    assert sorted((tmp_path / "x").glob("*.onnx")) == exports and [e.stat().st_mtime_ns for e in exports] == stamps
     assert again.runner is not None

@@ -457,18 +457,19 @@ class QuerySearch:
         rots = [[matcher.rotated(tm.coarse[k], tm.coarse_mask, h + self.offs[k]) for h in self.heads] for k in range(K)]
         self.stack = np.stack([np.stack([r[0] for r in rk]) for rk in rots])
         self.nmask = np.array([[r[1] for r in rk] for rk in rots])
-        self._spectra, self._fine = {}, {}
+        from slicecli.cache import LRU
+
+        # per FFT size: one per tile size, a few on DReSS-D (its tiles' own m/px); ~40 MB each
+        self._spectra, self._fine = LRU(3), {}
 
     def spectra(self, N: int):
         """The conjugate rfft2 at (N, N) of every turned coarse template, (K * H, ...) in the
         features' layout (:meth:`LabFeatures.spectra`)."""
-        if N not in self._spectra:
-            from scipy import fft as sfft
+        from scipy import fft as sfft
 
-            K, H = self.nmask.shape
-            flat = self.stack.reshape((K * H,) + self.stack.shape[2:])
-            self._spectra[N] = self.features.spectra(np.conj(sfft.rfft2(flat, s=(N, N), workers=1)))
-        return self._spectra[N]
+        K, H = self.nmask.shape
+        flat = self.stack.reshape((K * H,) + self.stack.shape[2:])
+        return self._spectra.get(N, lambda: self.features.spectra(np.conj(sfft.rfft2(flat, s=(N, N), workers=1))))
 
     def fine(self, k: int, az_deg: float):
         """Fine template ``k`` for the camera heading ``az_deg``: (T'' (C, T, T), n_mask)."""

@@ -100,3 +100,21 @@ def test_bev_net_grouped_and_cached_runs_equal_pair_by_pair():
         check_grouping(make)
     finally:
         torch.set_num_threads(n)
+
+
+def test_a_query_keeps_its_spectra_for_a_few_fft_sizes_and_remakes_them_the_same():
+    """A query's spectra are kept per FFT size (tiles of other sizes or m/px: DReSS-D) for the
+    last three sizes; one pushed out and asked for again is the same array of numbers."""
+    from slicecli.estimators.bev import BevMatcher
+
+    it = sample_items()[0]
+    est = BevEstimator(BevConf())
+    m = BevMatcher(est.conf, it.meters_per_pixel, it.cam_height_m)
+    tm = m.pano_template(it.pano)
+    qs = m.search(tm, np.zeros(1), it.prior_heading, it.window_deg)
+    first = qs.spectra(112)
+    assert qs.spectra(112) is first
+    for n in (120, 125, 128):
+        qs.spectra(n)
+    again = qs.spectra(112)
+    assert again is not first and np.array_equal(again, first)

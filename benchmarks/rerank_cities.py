@@ -64,9 +64,12 @@ def main(argv=None):
             r = v.loc[method]
             acc = r["TP"] + r["FP"] if pd.notna(r["TP"]) else np.nan
             n = int(json.loads((d / f"ret{k}.metrics.json").read_text())["queries"])
-            rows.append({"city": d.name, "method": method, "SR@1": r["SR@1"], "accepted %": 100 * acc / n,
-                         "precision": r["R@1"], "LS@5m": r["LS@5m"], "LS@1m": r["LS@1m"], "ECE": r["ECE"],
-                         "Brier": r["Brier"]})
+            share = 100 * acc / n
+            # precision counts the tile (a semi-positive localized 2 m off is a wrong tile); "loc
+            # precision" counts the position: accepted and within 10 m, of the accepted
+            rows.append({"city": d.name, "method": method, "SR@1": r["SR@1"], "accepted %": share,
+                         "precision": r["R@1"], "loc precision": 100 * r["LS@10m"] / share if share else np.nan,
+                         "LS@5m": r["LS@5m"], "LS@1m": r["LS@1m"], "ECE": r["ECE"], "Brier": r["Brier"]})
     df = pd.DataFrame(rows)
     keep = df["method"].str.startswith(("Retrieval", f"Slice-Loc posterior@{k}", f"oracle@{k}"))
     out = df[keep]

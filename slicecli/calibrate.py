@@ -277,7 +277,7 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
                                 path=loc)
         tau0 = tau
         evs.append(candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, radius_m=radius_m))
-        tables.append(df.assign(_city=f"{i}:{Path(loc).stem}"))
+        tables.append(df.assign(_city=f"{i}:{Path(loc).parent.name}/{Path(loc).stem}"))  # names in the summary
     df, ev = pd.concat(tables, ignore_index=True), pd.concat(evs, ignore_index=True)
     feats = [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES or ev[f].notna().all()]
     qkey = (df["_city"] + "\x00" + df["query_id"]).to_numpy()  # one query id may recur in two cities

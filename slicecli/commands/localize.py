@@ -28,8 +28,9 @@ from slicecli.commands.options import LAYOUT_CHOICES, estimator_options, executi
 @click.option("--single-shot/--no-single-shot", default=True, show_default=True,
               help="Also run the single-shot baseline (OUT.single.csv).")
 @click.option("--batch", type=click.IntRange(min=1), default=None,
-              help="Pairs per worker call: one forward pass of a learned estimator (ccvpe, slice-loc) "
-                   "[default: 8 on a GPU, 1 on the CPU]; others run them pair by pair (fewer Ray round trips).")
+              help="Pairs per worker call [default: whole queries, up to 32 pairs, for bev, bev-net and slice-loc "
+                   "(they share a query's work between its tiles); else 8 on a GPU for ccvpe, 1]. slice-loc runs "
+                   "forward passes of 8 pairs on a GPU, 1 on the CPU, inside a call; ccvpe one pass per call.")
 @click.option("--resume", is_flag=True, help="Skip pairs already in OUT.journal.jsonl.")
 @click.option("--limit", type=int, default=None, help="Only the first N pairs.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -274,6 +275,27 @@ def load_depth(path, unit_m: float = 0.01) -> np.ndarray:
     return read_image(path, "depth map", depth=True).astype(np.float32) * np.float32(unit_m)
 
 
+#: decoded depth maps a process keeps: a worker's chunks hold whole queries (bev, bev-net,
+#: slice-loc), and a query's 1024 x 512 16-bit map was decoded again for each candidate tile
+DEPTH_CACHE = 2
+
+
+def cached_depth(path, unit_m: float = 0.01) -> np.ndarray:
+    """:func:`load_depth` through a small LRU keyed by the file's path, size and modification
+    time (a rewritten file is read again); the array is read-only (callers roll copies)."""
+    import os
+
+    st = os.stat(path)
+    return _decoded_depth(str(path), float(unit_m), st.st_mtime_ns, st.st_size)
+
+
+@lru_cache(maxsize=DEPTH_CACHE)
+def _decoded_depth(path: str, unit_m: float, mtime_ns: int, size: int) -> np.ndarray:
+    d = load_depth(path, unit_m)
+    d.setflags(write=False)
+    return d
+
+
 def cross_area_cities(root) -> dict:
     """``{"train": [...], "test": [...]}`` city names of the cross-area setting under ``root``.
 
@@ -368,7 +390,7 @@ class VigorLayout(TileFolderLayout):
         (``pano``: the north-aligned panorama, (H, W, 3), that was rolled by ``rotation`` deg to
         ``heading`` deg), back-projected from the camera pixel ``camera_xy`` (px) at ``mpp`` (m/px).
         The keywords only another layout needs are accepted and not used."""
-        depth = load_depth(depth_path, info.depth_unit_m)
+        depth = cached_depth(depth_path, info.depth_unit_m)
         return depth_scene_points(depth, pano.shape, rotation, slicing, camera_xy, mpp, heading, info.tile_size,
                                   depth_path)
 

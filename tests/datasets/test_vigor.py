@@ -162,3 +162,33 @@ def test_cross_area_cities(tmp_path):
         (root / name / "meta.json").write_text(json.dumps({"meters_per_pixel": 0.11, "tile_size": 640,
                                                            "cross_area_role": role}))
     assert cross_area_cities(root) == {"train": ["SynthA"], "test": ["Chicago", "SynthB"]}
+
+
+def test_a_querys_depth_map_is_decoded_once_and_reread_when_rewritten(tmp_path, monkeypatch):
+    """cached_depth: the candidates of one query share one decode (it was decoded for each tile),
+    the array equals load_depth's and is read-only (callers roll copies), and a rewritten file
+    is decoded again (the key holds its size and modification time)."""
+    import shutil
+    from pathlib import Path
+
+    import slicecli.datasets.vigor as vigor
+
+    src = next((Path(__file__).resolve().parents[2] / "sample_data" / "vigor_synth" / "SynthB" / "depth").glob("*.png"))
+    p = tmp_path / "d.png"
+    shutil.copy(src, p)
+    vigor._decoded_depth.cache_clear()
+    calls = []
+    real = vigor.load_depth
+    monkeypatch.setattr(vigor, "load_depth", lambda *a: calls.append(a) or real(*a))
+    a, b = vigor.cached_depth(p, 0.01), vigor.cached_depth(p, 0.01)
+    assert len(calls) == 1 and a is b and np.array_equal(a, real(p, 0.01))
+    with pytest.raises(ValueError):
+        a[0, 0] = 1.0  # read-only: a caller writing into it would corrupt the next pair's truth
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    img[0, 0] = img[0, 0] + 1
+    cv2.imwrite(str(p), img)
+    import os
+
+    os.utime(p, ns=(os.stat(p).st_atime_ns, os.stat(p).st_mtime_ns + 10**9))
+    c = vigor.cached_depth(p, 0.01)
+    assert len(calls) == 2 and c[0, 0] != a[0, 0]

@@ -234,10 +234,14 @@ def read_candidates(loc_csv, retrieval=None):
     try:
         meta = json.loads(meta_p.read_text(encoding="utf-8"))
         tile, slices, tau = int(meta["tile_size"]), int(meta["settings"]["slices"]), float(meta["settings"]["tau"])
+        filtered = bool(meta["settings"].get("filter"))
     except FileNotFoundError:
         raise SlicecliError("LOC.meta.json not found (the tile size and slice count come from it)", path=meta_p) from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise SlicecliError(f"no tile_size / settings.slices / settings.tau ({exc})", path=meta_p) from None
+    if filtered:  # the rejected candidates are what the re-ranker must learn to tell apart
+        raise SlicecliError("written with --filter (accepted rows only): calibrate --rerank needs every "
+                            "candidate; localize without --filter", path=loc_csv)
     if retrieval is not None:
         from slicecli.retrieval.outputs import read_gps_distances
 

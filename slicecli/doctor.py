@@ -77,7 +77,8 @@ def package(dist: str, module: str | None) -> dict:
     try:
         importlib.import_module(module)
     except Exception as exc:  # noqa: BLE001  any import failure is what the user needs to see
-        return {"version": version, "ok": False, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0]}"[:200]}
+        first = (str(exc).splitlines() or [""])[0]  # an exception may have no message
+        return {"version": version, "ok": False, "error": f"{type(exc).__name__}: {first}"[:200]}
     return {"version": version, "ok": True, "error": None}
 
 
@@ -98,11 +99,15 @@ def gpu(torch_ok: bool) -> dict:
         return {"cuda": False, "devices": [], "why": "torch is not installed or does not import"}
     import torch
 
-    if not torch.cuda.is_available():
-        return {"cuda": False, "devices": [], "why": f"torch {torch.__version__} sees no CUDA device"
-                + ("" if torch.version.cuda else " (a CPU-only build)")}
-    devs = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
-    return {"cuda": True, "devices": devs, "bf16": bool(torch.cuda.is_bf16_supported()), "why": f"{len(devs)} device(s)"}
+    try:
+        if not torch.cuda.is_available():
+            return {"cuda": False, "devices": [], "why": f"torch {torch.__version__} sees no CUDA device"
+                    + ("" if torch.version.cuda else " (a CPU-only build)")}
+        devs = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
+        return {"cuda": True, "devices": devs, "bf16": bool(torch.cuda.is_bf16_supported()),
+                "why": f"{len(devs)} device(s)"}
+    except Exception as exc:  # noqa: BLE001  a broken driver is reported, not raised
+        return {"cuda": False, "devices": [], "why": f"CUDA query failed: {type(exc).__name__}: {exc}"[:200]}
 
 
 def _choice(what, uses, why) -> dict:

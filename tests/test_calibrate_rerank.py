@@ -65,3 +65,16 @@ def test_cli_errors(tmp_path, capsys):
     code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", path, "--out", tmp_path / "m.json")
     assert code != 0 and "settings.slices" in err
     assert not (tmp_path / "m.json").exists(), "nothing is written on an error"
+
+
+def test_a_filtered_run_is_refused(tmp_path, capsys):
+    """A LOC.csv written with --filter holds the accepted rows only: the re-ranker would learn
+    from the candidates it is meant to tell apart minus the rejected ones. One line, no fit."""
+    loc = write_run(make_table(40, seed=5), tmp_path / "loc.csv")
+    meta = loc.with_name("loc.meta.json")
+    d = json.loads(meta.read_text())
+    d["settings"]["filter"] = True
+    meta.write_text(json.dumps(d))
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--out", tmp_path / "m.json")
+    assert code == 2 and "--filter" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "m.json").exists()

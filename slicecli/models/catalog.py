@@ -152,11 +152,13 @@ def estimator_weights(estimator: str, conf: dict | None) -> dict:
     and, where it names none and a shipped model is its default (:data:`DEFAULT_WEIGHTS`), that
     model's file as ``weights``."""
     d = dict(conf or {})
-    if not d.get("weights") and estimator in DEFAULT_WEIGHTS:
-        d["weights"] = DEFAULT_WEIGHTS[estimator]
-    for key in WEIGHTS_KEYS:
+    for key in WEIGHTS_KEYS:  # what the user gave: a path wins over a name
         if key in d:
             d[key] = resolve_weights(d[key])
+    if not d.get("weights") and estimator in DEFAULT_WEIGHTS:
+        # the shipped file itself, not its name: a file or folder named bev_net in the working
+        # directory must not stand in for a default nobody asked to replace
+        d["weights"] = str(MODELS[DEFAULT_WEIGHTS[estimator]].path)
     return d
 
 

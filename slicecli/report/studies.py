@@ -274,6 +274,9 @@ def posterior_selections(d, models) -> list:
 
     meta = d.meta or {}
     loc_p = Path(d.loc_path)
+    if (meta.get("settings") or {}).get("filter"):
+        raise SlicecliError("written with --filter (accepted rows only): --rerank-model re-ranks all candidates; "
+                            "localize without --filter", path=loc_p)
     cols = ("query_id", "ref_id", "rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon", "retrieval_score")
     cand = read_table(loc_p, "localization CSV", required=cols[:9], numeric=cols[2:], usecols=cols)
     cand = cand.merge(sidecar_evidence(loc_p), on=["query_id", "ref_id"], how="left")

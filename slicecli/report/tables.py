@@ -326,7 +326,13 @@ def sidecar_evidence(loc_csv):
                        required=("query_id", "ref_id", "slice", "score"), numeric=("slice", "score"),
                        usecols=("query_id", "ref_id", "slice", "score"))
     if poses is not None:
-        wide = poses.pivot_table(index=key, columns="slice", values="score", aggfunc="first", dropna=False)
+        # one row per (query, ref) pair that exists: unstack keeps the observed pairs only (a
+        # pivot_table with dropna=False spans every query x every tile, ~1e9 rows at VIGOR scale)
+        try:
+            wide = poses.set_index([*key, "slice"])["score"].unstack("slice")
+        except ValueError:
+            raise SlicecliError("a (query_id, ref_id, slice) appears twice",
+                                path=loc_csv.with_name(loc_csv.stem + ".poses.csv")) from None
         means = pd.DataFrame({"slice_score_mean": slice_score_mean(wide.to_numpy(float))}, index=wide.index)
         out = (out.drop(columns=["slice_score_mean"], errors="ignore")
                .merge(means.reset_index(), on=key, how="outer"))

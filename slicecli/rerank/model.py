@@ -28,7 +28,7 @@ others), so they measure what the model does on queries it has not seen:
   Every rejected threshold then has precision >= the target, all at once, with probability
   >= 1 - ``delta`` over the draw of the calibration queries -- for new queries drawn like them
   (exchangeable with them: docs/rerank.md says what breaks that). The lowest rejected threshold
-  is kept; 1.0 (accept nothing) where the first is not rejected.
+  is kept; +inf (accept nothing, ``null`` in the JSON) where the first is not rejected.
 
 The JSON (:meth:`RerankModel.save`) holds the features, coefficients, standardisation, the
 decision settings, the calibration table's summary and a fingerprint of the feature
@@ -100,6 +100,7 @@ class RerankModel:
 
         d = {"format": FORMAT, "fingerprint": fingerprint(self.features), **asdict(self)}
         d["margin"] = None if math.isinf(self.margin) else self.margin  # JSON has no infinity
+        d["min_posterior"] = None if math.isinf(self.min_posterior) else self.min_posterior  # accept nothing
         with atomic_open(path) as fh:
             fh.write(json.dumps(d, indent=2) + "\n")
         return Path(path)
@@ -124,6 +125,8 @@ class RerankModel:
                                 f"recalibrate with this version's `slicecli calibrate --rerank`", path=path)
         d = {k: v for k, v in d.items() if k not in ("format", "fingerprint")}
         d["margin"] = math.inf if d.get("margin") is None else float(d["margin"])
+        if "min_posterior" in d:
+            d["min_posterior"] = math.inf if d["min_posterior"] is None else float(d["min_posterior"])
         try:
             m = cls(**d)
         except TypeError as exc:
@@ -291,7 +294,7 @@ def ltt_min_posterior(post_sel, y_sel, target_precision: float, delta: float, gr
         if binomial_pvalue(n - int(ys[acc].sum()), n, target_precision) > delta:
             break
         rejected.append(t)
-    return (min(rejected) if rejected else 1.0), rejected
+    return (min(rejected) if rejected else math.inf), rejected
 
 
 def ece(p, y, bins: int = 10) -> float:

@@ -56,6 +56,15 @@ def test_estimator_weights_fill_the_shipped_default():
     assert estimator_weights("bev", {"range_m": 25}) == {"range_m": 25}
 
 
+def test_a_same_named_file_here_does_not_replace_a_default_nobody_gave(tmp_path, monkeypatch):
+    """bev-net with no weights takes the shipped file itself: a file or folder named bev_net in
+    the working directory (a user's own training output) is not silently loaded instead."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "bev_net").mkdir()
+    assert estimator_weights("bev-net", {}) == {"weights": str(models_dir() / "bev_net.pt")}
+    assert estimator_weights("bev-net", {"weights": "bev_net"}) == {"weights": "bev_net"}  # given: the path wins
+
+
 def test_recipe_path_and_the_retrieval_encoder_of_a_name(tmp_path):
     assert recipe_path("sample") == REPO / "recipes" / "sample.toml"
     f = tmp_path / "sample"

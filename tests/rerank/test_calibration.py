@@ -124,8 +124,18 @@ def test_the_sequence_is_fixed_by_the_target():
 
     seq = ltt_sequence(0.9)
     assert seq[0] == 0.9 and seq[-1] == 0.01 and seq == sorted(seq, reverse=True)
-    # nothing accepted at the first threshold -> nothing rejected -> accept nothing
-    assert ltt_min_posterior(np.array([0.2, 0.3]), np.array([False, True]), 0.9, 0.1) == (1.0, [])
+    # nothing accepted at the first threshold -> nothing rejected -> accept nothing, even a
+    # posterior of exactly 1.0 (a saturated Platt map reaches it): the threshold is +inf
+    assert ltt_min_posterior(np.array([0.2, 0.3]), np.array([False, True]), 0.9, 0.1) == (math.inf, [])
+
+
+def test_accept_nothing_survives_the_json(tmp_path):
+    from slicecli.rerank import RerankModel
+
+    m = RerankModel(features=["lg_nfa"], coef=[-1.0], intercept=0.0, mean=[0.0], scale=[1.0], min_posterior=math.inf)
+    m.save(tmp_path / "m.json")
+    assert '"min_posterior": null' in (tmp_path / "m.json").read_text()  # JSON has no infinity
+    assert RerankModel.load(tmp_path / "m.json").min_posterior == math.inf
 
 
 def test_folds_by_city_say_what_each_held_out_city_gets():
@@ -164,3 +174,19 @@ def test_a_run_without_the_models_evidence_is_refused_saying_what_it_needs():
                     scale=[1.0, 1.0])
     with pytest.raises(SlicecliError, match="uses single_score.*the single shot"):
         rerank(df, mode="posterior", model=m)
+
+
+def test_sidecar_evidence_has_one_row_per_pair_with_shared_tiles(tmp_path):
+    """Two queries sharing a tile and each with its own: three (query, ref) pairs, not the four
+    of every query x every tile (a pivot over both spanned ~1e9 rows at VIGOR scale); the mean
+    per-slice score skips a missing slice's NaN."""
+    from slicecli.report.tables import sidecar_evidence
+
+    rows = ["query_id,slice,x,y,heading,ref_id,score,scene_x,scene_y,slice_err_m"]
+    for q, ref, scores in (("q1", "T", [0.2, 0.4]), ("q1", "A", [0.6, ""]), ("q2", "T", [0.8, 1.0])):
+        rows += [f"{q},{k},1,1,0,{ref},{sc},,," for k, sc in enumerate(scores)]
+    (tmp_path / "loc.poses.csv").write_text("\n".join(rows) + "\n")
+    ev = sidecar_evidence(tmp_path / "loc.csv").set_index(["query_id", "ref_id"])
+    assert sorted(ev.index) == [("q1", "A"), ("q1", "T"), ("q2", "T")]
+    assert ev.loc[("q1", "T"), "slice_score_mean"] == pytest.approx(0.3)
+    assert ev.loc[("q1", "A"), "slice_score_mean"] == 0.6 and ev["single_score"].isna().all()

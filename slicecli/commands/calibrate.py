@@ -92,7 +92,8 @@ def _rerank(loc, out, radius_m, target_precision, retrieval, delta):
     click.echo(f"promise: with probability >= {1 - s['delta']:g}, accepted precision >= {100 * target_precision:g} % "
                f"on new queries drawn like these (Learn-then-Test): min posterior {m.min_posterior:.2f}, "
                f"accepting {s['oof_accepted']} of {s['queries']} queries ({share:.1f} %) out of fold{prec}; "
-               f"the point estimate alone would take {s['point_min_posterior']:.3f}")
+               f"the point estimate alone would take {s['point_min_posterior']:.3f} (approximate: the margin and "
+               f"calibration map are fitted on the same selections, docs/rerank.md)")
     for c, r in (s.get("cities") or {}).items():
         p = "-" if r["precision"] is None else f"{r['precision']:.1f} %"
         click.echo(f"  held-out city {c}: SR@1 {r['SR@1']:.1f} %, accepted {r['accepted']} of {r['queries']}, "

@@ -78,3 +78,21 @@ def test_a_filtered_run_is_refused(tmp_path, capsys):
     code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--out", tmp_path / "m.json")
     assert code == 2 and "--filter" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "m.json").exists()
+
+
+def test_two_cities_with_the_same_query_ids_stay_two_sets_of_queries(tmp_path, capsys):
+    """calibrate --rerank --loc A --loc B: query ids that recur in both cities are distinct
+    queries (calibrate keys them by city), the folds are the two cities, and each is listed."""
+    runs = []
+    for name, seed in (("a", 1), ("b", 2)):
+        (tmp_path / name).mkdir()
+        runs.append(write_run(make_table(60, seed=seed, nfa_informative=True), tmp_path / name / "loc.csv"))
+    a, b = runs
+    ids_a = set(np.loadtxt(a, delimiter=",", skiprows=1, usecols=0, dtype=str))
+    assert ids_a == set(np.loadtxt(b, delimiter=",", skiprows=1, usecols=0, dtype=str)), "the tables share their ids"
+    code, out, err = run_cli(capsys, "calibrate", "--rerank", "--loc", a, "--loc", b, "--out", tmp_path / "m.json")
+    assert code == 0, err
+    s = RerankModel.load(tmp_path / "m.json").summary
+    assert s["queries"] == 120 and s["folds_by"] == "city" and s["folds"] == 2
+    assert sorted(s["cities"]) == ["0:a/loc", "1:b/loc"] and all(c["queries"] == 60 for c in s["cities"].values())
+    assert "held-out city 0:a/loc" in out and "held-out city 1:b/loc" in out

@@ -165,12 +165,19 @@ def estimator_weights(estimator: str, conf: dict | None) -> dict:
 def default_estimator() -> tuple:
     """``(name, why)``: :data:`BEST_ESTIMATOR` where torch (the ``learned`` extra) is installed,
     else :data:`FALLBACK_ESTIMATOR`; ``why`` says it in one line."""
+    import importlib
     import importlib.util
 
-    if importlib.util.find_spec("torch") is not None:
-        return BEST_ESTIMATOR, f"{BEST_ESTIMATOR}: the best shipped estimator on unseen cities (its card: bev_net.md)"
-    return FALLBACK_ESTIMATOR, (f"{FALLBACK_ESTIMATOR}: {BEST_ESTIMATOR} needs torch, which is not installed "
-                                "(pip install 'slicecli[learned]')")
+    if importlib.util.find_spec("torch") is None:
+        return FALLBACK_ESTIMATOR, (f"{FALLBACK_ESTIMATOR}: {BEST_ESTIMATOR} needs torch, which is not installed "
+                                    "(pip install 'slicecli[learned]')")
+    try:  # installed is not enough: a torch built for another Python or CPU fails to import
+        importlib.import_module("torch")
+    except Exception as exc:  # noqa: BLE001  any import failure: fall back, saying why
+        first = (str(exc).splitlines() or [""])[0][:120]
+        return FALLBACK_ESTIMATOR, (f"{FALLBACK_ESTIMATOR}: {BEST_ESTIMATOR} needs torch, which is installed but "
+                                    f"does not import ({type(exc).__name__}: {first})")
+    return BEST_ESTIMATOR, f"{BEST_ESTIMATOR}: the best shipped estimator on unseen cities (its card: bev_net.md)"
 
 
 def retrieval_encoder_for(weights) -> str:

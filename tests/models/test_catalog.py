@@ -127,3 +127,24 @@ def test_models_lists_every_shipped_model(capsys):
     assert code == 0 and all(name in out for name in MODELS) and "not run" in out
     code, _, err = run_cli(capsys, "models", "nope")
     assert code == 2 and "no shipped model 'nope'" in err
+
+
+def test_the_default_estimator_falls_back_when_torch_does_not_import(monkeypatch):
+    """A torch that is installed but fails to import (another build's binary) is no torch: the
+    best estimator would fail later; bev is taken, saying why in one line."""
+    import importlib
+
+    from slicecli.models import default_estimator
+
+    pytest.importorskip("torch")
+    assert default_estimator()[0] == "bev-net"
+    real = importlib.import_module
+
+    def broken(name, *a, **kw):
+        if name == "torch":
+            raise OSError("libtorch_cpu.so: cannot open shared object file")
+        return real(name, *a, **kw)
+
+    monkeypatch.setattr(importlib, "import_module", broken)
+    name, why = default_estimator()
+    assert name == "bev" and "installed but does not import (OSError: libtorch_cpu.so" in why

@@ -18,7 +18,7 @@ import shutil
 import subprocess
 import sys
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 from slicecli.learned.runtime import CPU_BF16_FLAGS, cpu_flags
 from slicecli.models.catalog import BEST_ESTIMATOR, DEFAULT_WEIGHTS, bundle_root, default_estimator, recipes
 
@@ -77,8 +77,7 @@ def package(dist: str, module: str | None) -> dict:
     try:
         importlib.import_module(module)
     except Exception as exc:  # noqa: BLE001  any import failure is what the user needs to see
-        first = (str(exc).splitlines() or [""])[0]  # an exception may have no message
-        return {"version": version, "ok": False, "error": f"{type(exc).__name__}: {first}"[:200]}
+        return {"version": version, "ok": False, "error": f"{type(exc).__name__}: {first_line(exc)}"[:200]}
     return {"version": version, "ok": True, "error": None}
 
 

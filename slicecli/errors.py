@@ -30,3 +30,10 @@ class SlicecliError(Exception):
         self.line = line
         self.query = query
         super().__init__(f"{prefix}: {message}" if prefix else message)
+
+
+def first_line(exc) -> str:
+    """An exception's message as one line (its first; the type's name where it has none): what a
+    one-line error quotes of a library's exception."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 
 SLICE_POSE_COLUMNS = ("query_id", "slice", "x", "y", "heading")
 SLICE_POSE_OPTIONAL = ("ref_id", "score")
@@ -251,7 +251,7 @@ def load_npy(path, kind: str = ".npy array") -> np.ndarray:
             warnings.simplefilter("ignore", UserWarning)  # numpy's note on Python-2 headers: not the user's concern
             return np.load(path, allow_pickle=False)
     except Exception as exc:  # noqa: BLE001 (numpy's header parser raises anything)
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        msg = first_line(exc)
         raise SlicecliError(f"not a readable {kind} ({msg[:80]})", path=path) from None
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 
 # PIL modes of 8-bit images OpenCV decodes to 3-channel BGR without scaling
 EIGHT_BIT_MODES = {"1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr", "La", "RGBa"}
@@ -70,7 +70,7 @@ def header(path: Path):
         with Image.open(path) as im:
             return im.size[0], im.size[1], im.mode
     except Exception as exc:  # PIL raises many kinds on garbage
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        msg = first_line(exc)
         raise SlicecliError(f"cannot read the image header ({msg[:120]})", path=path) from None
     finally:
         Image.MAX_IMAGE_PIXELS = old

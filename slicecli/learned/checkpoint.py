@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 
 _SHOW = 4  # keys named per kind of mismatch
 
@@ -45,7 +45,7 @@ def read_checkpoint(path, map_location="cpu") -> dict:
     try:
         obj = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as exc:
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        msg = first_line(exc)
         raise SlicecliError(f"not a readable torch checkpoint ({msg[:200]})", path=p) from None
     if not isinstance(obj, dict):
         raise SlicecliError(f"checkpoint holds a {type(obj).__name__}, expected a dict", path=p)

@@ -34,7 +34,7 @@ import threading
 from contextlib import contextmanager
 from datetime import timedelta
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 
 LAUNCH_ENV = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
 TIMEOUT_S = 1800  # a collective waits this long (rank 0 validates while the others wait)
@@ -135,8 +135,7 @@ def session(device: str = "cpu"):
 
 
 def _first_line(exc) -> str:
-    s = str(exc).strip()
-    return (s.splitlines()[0] if s else type(exc).__name__)[:300]
+    return first_line(exc)[:300]
 
 
 @contextmanager

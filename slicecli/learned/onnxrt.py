@@ -21,7 +21,7 @@ import warnings
 from functools import lru_cache
 from pathlib import Path
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 
 EXTRA = "pip install 'slicecli[onnx]'"
 OPSET = 17
@@ -166,7 +166,7 @@ class OrtGraph:
         try:
             self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime's own types (InvalidProtobuf, Fail, ...): a damaged cache file
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            first = first_line(exc)
             raise SlicecliError(f"not a readable ONNX export ({first}); delete it to export anew",
                                 path=path) from None
         self.inputs = [i.name for i in self.session.get_inputs()]

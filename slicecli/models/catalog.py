@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 
 BUNDLE_DIR = "bundled"  # under the installed package: slicecli/bundled/{recipes,sample_data}
 BUNDLED = ("recipes", "sample_data")  # the checkout folders a wheel carries
@@ -174,9 +174,8 @@ def default_estimator() -> tuple:
     try:  # installed is not enough: a torch built for another Python or CPU fails to import
         importlib.import_module("torch")
     except Exception as exc:  # noqa: BLE001  any import failure: fall back, saying why
-        first = (str(exc).splitlines() or [""])[0][:120]
         return FALLBACK_ESTIMATOR, (f"{FALLBACK_ESTIMATOR}: {BEST_ESTIMATOR} needs torch, which is installed but "
-                                    f"does not import ({type(exc).__name__}: {first})")
+                                    f"does not import ({type(exc).__name__}: {first_line(exc)[:120]})")
     return BEST_ESTIMATOR, f"{BEST_ESTIMATOR}: the best shipped estimator on unseen cities (its card: bev_net.md)"
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 from slicecli.models.catalog import MODELS, ShippedModel, get_model, sample_root
 
 _HEAD = r"REFERENCE: city (\w+), split (\w+), first (\d+) panoramas, rotation noise (\d+), seed (\d+): "
@@ -209,7 +209,7 @@ def check(name: str) -> Check:
         except ImportError as exc:  # torch missing: the learned extra is not installed
             detail, ok = f"needs {exc.name or exc} (pip install 'slicecli[learned]')", False
         except Exception as exc:  # noqa: BLE001  a bug or a broken install: reported, the other checks still run
-            detail, ok = f"internal error {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}", False
+            detail, ok = f"internal error {type(exc).__name__}: {first_line(exc)}", False
     return Check(name, ok, detail, time.perf_counter() - t)
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 from slicecli.learned.runtime import imagenet_tensor, resolve_device
 from slicecli.retrieval.encoders.base import Encoder
 from slicecli.retrieval.imageio import progress_bar, read_rgb
@@ -143,7 +143,7 @@ class Sample4GeoEncoder(Encoder):
         try:
             sd = torch.load(self.path, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises many kinds here
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            msg = first_line(exc)
             raise SlicecliError(f"cannot load checkpoint ({msg[:200]})", path=self.path) from None
         sd = unwrap_state_dict(sd, self.path)
         model = model_factory()

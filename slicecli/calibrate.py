@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slicecli.errors import SlicecliError
+from slicecli.errors import SlicecliError, first_line
 from slicecli.nullmodel import BackgroundModel, drop_two_smallest
 
 
@@ -294,3 +294,142 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
     model.summary["source"] = [str(Path(p).resolve()) for p in locs] if len(locs) > 1 else str(Path(locs[0]).resolve())
     model.save(out)
     return model
+
+
+# --- the slice-match calibration (``calibrate --match``, issue 30) -------------------------------
+
+#: LOC.poses.csv columns the slice-match calibration reads (the estimator's evidence included).
+MATCH_NEEDS = ("query_id", "ref_id", "slice", "heading", "scene_x", "scene_y", "raw_x", "raw_y", "match_logit")
+
+
+def read_match_evidence(loc_csv) -> dict:
+    """One top-K localization run as arrays for :mod:`slicecli.estimators.match`: per pair (P,)
+    ``query_id``, ``ref_id``, ``positive``, ``in_tile`` (the camera inside the tile), ``rank``;
+    per slice (P, n) ``z``, ``heading`` and (P, n, 2) ``raw_xy``, ``scene_xy`` (px; NaN without
+    depth truth); and ``tile`` (px), ``mpp`` (m/px), ``tau``, ``null``, ``heading_from`` from
+    LOC.meta.json. The estimator must write ``raw_x, raw_y, match_logit`` (bev-net does)."""
+    import json
+
+    import pandas as pd
+
+    from slicecli.report.tables import read_table
+
+    loc_csv = Path(loc_csv)
+    meta_p = loc_csv.with_name(loc_csv.stem + ".meta.json")
+    poses_p = loc_csv.with_name(loc_csv.stem + ".poses.csv")
+    df = read_table(loc_csv, "localization CSV", numeric=("rank", "gt_x", "gt_y"))
+    miss = [c for c in ("query_id", "ref_id", "rank", "gt_x", "gt_y", "positive") if c not in df.columns]
+    if miss:
+        raise SlicecliError(f"missing column(s) {', '.join(miss)}: calibrate --match needs a localization of "
+                            "retrieved candidates with its truth (localize --retrieval --topk K)", path=loc_csv)
+    try:
+        meta = json.loads(meta_p.read_text(encoding="utf-8"))
+        st = meta["settings"]
+        tile, mpp, tau = int(meta["tile_size"]), float(meta["meters_per_pixel"]), float(st["tau"])
+        null, heading_from, filtered = st.get("null"), st.get("heading_from", "all"), bool(st.get("filter"))
+    except FileNotFoundError:
+        raise SlicecliError("LOC.meta.json not found (tile size, scale and OSA settings come from it)",
+                            path=meta_p) from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SlicecliError(f"no tile_size / meters_per_pixel / settings.tau ({exc})", path=meta_p) from None
+    if filtered:
+        raise SlicecliError("written with --filter (accepted rows only): calibrate --match needs every candidate",
+                            path=loc_csv)
+    try:
+        ps = pd.read_csv(poses_p, dtype={"query_id": str, "ref_id": str}, keep_default_na=False, na_values=[""])
+    except FileNotFoundError:
+        raise SlicecliError("LOC.poses.csv not found (the slices' evidence is in it)", path=poses_p) from None
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        raise SlicecliError(f"not a readable CSV ({first_line(exc)})", path=poses_p) from None
+    miss = [c for c in MATCH_NEEDS if c not in ps.columns]
+    if miss:
+        raise SlicecliError(f"missing column(s) {', '.join(miss)}: a run of an older slicecli or an estimator "
+                            "without a match logit (bev-net writes them)", path=poses_p)
+    for c in ("raw_x", "raw_y", "match_logit", "heading"):
+        bad = ~np.isfinite(pd.to_numeric(ps[c], errors="coerce").to_numpy(float))
+        if bad.any():
+            raise SlicecliError(f"column {c} is empty or not a number (an estimator without a match logit?)",
+                                path=poses_p, line=int(np.flatnonzero(bad)[0]) + 2)
+    ps = ps.sort_values(["query_id", "ref_id", "slice"], kind="stable")
+    sizes = ps.groupby(["query_id", "ref_id"], sort=True).size()
+    if sizes.nunique() != 1:
+        raise SlicecliError("pairs with different slice counts", path=poses_p)
+    n = int(sizes.iloc[0])
+    pairs = sizes.index.to_frame(index=False)
+    df["positive"] = df["positive"].astype(str).str.lower() == "true"
+    pairs = pairs.merge(df[["query_id", "ref_id", "rank", "gt_x", "gt_y", "positive"]], on=["query_id", "ref_id"],
+                        how="left", validate="one_to_one")
+    if pairs["rank"].isna().any():
+        raise SlicecliError("LOC.poses.csv has pairs that LOC.csv does not", path=poses_p)
+
+    def arr(cols):
+        return ps[list(cols)].to_numpy(float).reshape(len(pairs), n, len(cols))
+
+    if "gt_heading" not in df.columns:
+        raise SlicecliError("missing column gt_heading (the truth of the labels)", path=loc_csv)
+    pairs = pairs.merge(df[["query_id", "ref_id", "gt_heading"]], on=["query_id", "ref_id"], how="left")
+    gx, gy = pairs["gt_x"].to_numpy(float), pairs["gt_y"].to_numpy(float)
+    return {"query_id": pairs["query_id"].to_numpy(str), "ref_id": pairs["ref_id"].to_numpy(str),
+            "positive": pairs["positive"].to_numpy(bool), "rank": pairs["rank"].to_numpy(float),
+            "in_tile": (gx >= 0) & (gx < tile) & (gy >= 0) & (gy < tile), "camera_xy": np.stack([gx, gy], axis=1),
+            "gt_heading": pd.to_numeric(pairs["gt_heading"], errors="coerce").to_numpy(float),
+            "z": arr(["match_logit"])[..., 0], "heading": arr(["heading"])[..., 0], "raw_xy": arr(["raw_x", "raw_y"]),
+            "scene_xy": arr(["scene_x", "scene_y"]), "tile": tile, "mpp": mpp, "tau": tau, "null": null,
+            "heading_from": heading_from}
+
+
+def match_main(loc_csv, out, *, angle_deg: float = 10.0, thresholds=None):
+    """Fit the slice-match calibration (:mod:`slicecli.estimators.match`) on validation cities'
+    top-K runs (``loc_csv``: one LOC.csv per city) and write its JSON to ``out``: Platt ``a, c``
+    on every slice (right: :func:`~slicecli.estimators.match.right_slices` at ``angle_deg``), then ``match_threshold`` by :func:`~slicecli.estimators.match.choose_threshold` over
+    ``thresholds`` (default :data:`~slicecli.estimators.match.THRESHOLDS`) on the cities' NFA
+    decisions, re-decided from the runs' own evidence. Returns the calibration."""
+    import dataclasses
+
+    from slicecli.estimators.match import (IDENTITY, THRESHOLDS, MatchCalibration, candidate_shares, choose_threshold,
+                                           fit_platt, nfa_decisions, right_slices)
+    from slicecli.learned.negatives import null_points
+    from slicecli.nullmodel import BackgroundModel
+
+    locs = [loc_csv] if isinstance(loc_csv, (str, Path)) else list(loc_csv)
+    if not 0 < angle_deg < 180:
+        raise SlicecliError(f"the label's angle must be in (0, 180) deg, got {angle_deg}")
+    runs = [read_match_evidence(p) for p in locs]
+    zs, ys = [], []
+    for p, r in zip(locs, runs):
+        if not np.isfinite(r["gt_heading"]).all():
+            raise SlicecliError("gt_heading is empty or not a number: the labels need the truth", path=p)
+        zs.append(r["z"].ravel())
+        ys.append(right_slices(r["raw_xy"], r["camera_xy"], r["gt_heading"], r["in_tile"], angle_deg).ravel())
+        r["null_xy"] = np.stack([null_points(q, f, r["z"].shape[1], r["tile"])
+                                 for q, f in zip(r["query_id"], r["ref_id"])])
+        r["null_model"] = BackgroundModel.load(r["null"]) if r["null"] else None
+    z, y = np.concatenate(zs), np.concatenate(ys)
+    a, c = fit_platt(z, y)
+    names = [f"{Path(p).parent.name}/{Path(p).name}" for p in locs]
+
+    def measure(cal):
+        per = {}
+        for name, r in zip(names, runs):
+            _, acc = nfa_decisions(r["raw_xy"], r["heading"], r["z"], r["null_xy"], cal, null=r["null_model"],
+                                   tau=r["tau"], heading_from=r["heading_from"])
+            per[name] = candidate_shares(acc, r["positive"], r["in_tile"], r["rank"])
+        mean = {k: float(np.nanmean([v[k] for v in per.values()])) for k in ("positives", "wrong", "tpr", "rotn")}
+        return mean, per
+
+    base = MatchCalibration(a=a, c=c, angle_deg=float(angle_deg), fitted_on=[str(Path(p).resolve()) for p in locs])
+    table = []
+    for t in (THRESHOLDS if thresholds is None else thresholds):
+        mean, per = measure(dataclasses.replace(base, match_threshold=float(t)))
+        table.append({"match_threshold": float(t), **mean, "cities": per})
+    best = choose_threshold(table)
+    u_mean, u_per = measure(IDENTITY)
+    p = base.p_match(z)
+    cal = dataclasses.replace(base, match_threshold=best["match_threshold"], summary={
+        "slices": int(len(z)), "right_share": float(y.mean()),
+        "brier_raw": float(np.mean((IDENTITY.p_match(z) - y) ** 2)), "brier": float(np.mean((p - y) ** 2)),
+        "chosen": {k: v for k, v in best.items() if k != "cities"}, "chosen_cities": best["cities"],
+        "uncalibrated": {**u_mean, "cities": u_per}, "table": [{k: v for k, v in r.items() if k != "cities"}
+                                                              for r in table]})
+    cal.write(out)
+    return cal

@@ -16,8 +16,15 @@ import click
                    "model (load with `localize --rerank-model`).")
 @click.option("--rerank", is_flag=True,
               help="Fit the re-ranker's posterior P(candidate is the positive | evidence) instead of the null model.")
+@click.option("--match", "match", is_flag=True,
+              help="Fit the slice-match calibration of an estimator with a match logit (bev-net) on validation "
+                   "cities: one --loc per city, each a top-K run (localize --retrieval --topk K); load it with "
+                   "--estimator-set calibration=CAL.json (docs/learned.md).")
 @click.option("--radius-m", type=float, default=None,
               help="--rerank: agreement radius of a hypothesis, m [default: 5].")
+@click.option("--angle-deg", type=float, default=10.0, show_default=True,
+              help="--match: a slice whose point is within this angle of its true viewing direction, seen from "
+                   "the true camera, is right (the fit's label).")
 @click.option("--retrieval", type=click.Path(dir_okay=False), default=None, multiple=True,
               help="--rerank: the calibration run's RET.csv (one per --loc, in order); with its gps_dist_m the "
                    "GPS distance is a feature.")
@@ -29,7 +36,7 @@ import click
               help="Use every pair's slice errors, not only those of the wrong references.")
 @click.option("--bin-deg", type=float, default=2.0, show_default=True, help="Histogram bin width (deg) of the fit.")
 def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9, retrieval=(),
-              delta=0.1):
+              delta=0.1, match=False, angle_deg=10.0):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
     Least squares on the theta histogram (the two camera-defining slices of each pair left out);
@@ -40,8 +47,12 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     from slicecli.errors import SlicecliError
     from slicecli.nullmodel import BackgroundModel
 
+    if rerank and match:
+        raise SlicecliError("--rerank and --match fit different models: give one")
     if rerank:
         return _rerank(loc, out, radius_m, target_precision, retrieval, delta)
+    if match:
+        return _match(loc, out, angle_deg)
     if len(loc) != 1:
         raise SlicecliError("the background model is fitted on one run: give one --loc (several: --rerank)")
     loc = loc[0]
@@ -98,4 +109,26 @@ def _rerank(loc, out, radius_m, target_precision, retrieval, delta):
         p = "-" if r["precision"] is None else f"{r['precision']:.1f} %"
         click.echo(f"  held-out city {c}: SR@1 {r['SR@1']:.1f} %, accepted {r['accepted']} of {r['queries']}, "
                    f"precision {p}")
+    click.echo(f"wrote {out}")
+
+
+def _match(loc, out, angle_deg):
+    from slicecli.calibrate import match_main
+    from slicecli.estimators.match import MAX_WRONG, MIN_ROTN
+
+    cal = match_main(list(loc), out, angle_deg=angle_deg)
+    s = cal.summary
+    click.echo(f"{s['slices']} slices of {len(loc)} run(s), {100 * s['right_share']:.1f} % right (within "
+               f"{cal.angle_deg:g} deg of their true direction, seen from the true camera)")
+    click.echo(f"p(match) = sigmoid({cal.a:.4f} z {cal.c:+.4f}) (z: the match logit); Brier {s['brier_raw']:.4f} "
+               f"-> {s['brier']:.4f}")
+    click.echo(f"{'match_threshold':>16}{'positives %':>13}{'wrong %':>9}{'top-1 TPR %':>13}{'top-1 RoTN %':>14}")
+    u = s["uncalibrated"]
+    click.echo(f"{'uncalibrated':>16}{u['positives']:>13.1f}{u['wrong']:>9.1f}{u['tpr']:>13.1f}{u['rotn']:>14.1f}")
+    for r in s["table"]:
+        mark = "  <- chosen" if r["match_threshold"] == cal.match_threshold else ""
+        click.echo(f"{r['match_threshold']:>16g}{r['positives']:>13.1f}{r['wrong']:>9.1f}{r['tpr']:>13.1f}"
+                   f"{r['rotn']:>14.1f}{mark}")
+    click.echo(f"rule: the most positives accepted with wrong-place <= {MAX_WRONG:g} % and top-1 RoTN >= "
+               f"{MIN_ROTN:g} % (means over the runs)")
     click.echo(f"wrote {out}")

@@ -129,8 +129,7 @@ def write_outputs(run: RunOutputs) -> dict:
                 open(t_loc, "w", newline="") as fo, open(t_side, "w", newline="") as fside:
             wp = csv.writer(fp, lineterminator="\n")
             ws = csv.writer(fs, lineterminator="\n")
-            wp.writerow(["query_id", "slice", "x", "y", "heading", "ref_id", "score", "scene_x", "scene_y",
-                         "slice_err_m"])
+            wp.writerow(list(POSES_COLUMNS))
             ws.writerow(["query_id", "ref_id", "x", "y", "heading", "score", "lat", "lon", "loc_err_m", "ori_err_deg",
                          "positive"])
             loc = None
@@ -226,12 +225,20 @@ def _rerank_text(ranked) -> dict:
     return out
 
 
+# LOC.poses.csv: the slice's pose (scene point px, heading deg) and score as the OSA pass used
+# them, its depth scene point (px) and error (m); then the estimator's evidence where it has it
+# (empty otherwise): raw_x, raw_y, the slice's own point before a no-match replacement (px), and
+# match_logit, the estimator's uncalibrated match logit (nats; estimators.match)
+POSES_COLUMNS = ("query_id", "slice", "x", "y", "heading", "ref_id", "score", "scene_x", "scene_y", "slice_err_m",
+                 "raw_x", "raw_y", "match_logit")
+
+
 def _pose_rows(r, m) -> list:
-    """LOC.poses.csv rows of one record: each slice's pose, score, scene-point truth (px) and
-    its error (m, at ``m`` m/px)."""
+    """LOC.poses.csv rows of one record (:data:`POSES_COLUMNS`; errors in m at ``m`` m/px)."""
     from slicecli.formats import float_text
 
     rows, sc = [], r["scene"]
+    raw, z = r.get("raw_xy"), r.get("match_logit")
     for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
         s = r["score"][k]
         if sc is not None:
@@ -239,8 +246,10 @@ def _pose_rows(r, m) -> list:
             tail = [float_text(sc[k][0]), float_text(sc[k][1]), float_text(e)]
         else:
             tail = ["", "", ""]
+        ev = [float_text(raw[k][0]), float_text(raw[k][1])] if raw is not None else ["", ""]
+        ev.append(float_text(z[k]) if z is not None and z[k] is not None else "")
         rows.append([r["query_id"], k, float_text(p[0]), float_text(p[1]), float_text(h), r["ref_id"],
-                     "" if s is None else float_text(s)] + tail)
+                     "" if s is None else float_text(s)] + tail + ev)
     return rows
 
 

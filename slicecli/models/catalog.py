@@ -37,8 +37,10 @@ class ShippedModel:
     """One shipped model: ``name`` (its file's stem), ``family`` (the learned family that built
     it: ``bev-net``, ``ccvpe`` or ``retrieval``), ``use`` (how a command takes it), ``kind`` of its
     card's REFERENCE check (:mod:`slicecli.models.reference`), ``null`` the stem of its refitted
-    background model (``<null>.json`` beside it; None: the reference constants) and, for a
-    single-shot network, ``slice_model``: the slice network its reference run pairs it with."""
+    background model (``<null>.json`` beside it; None: the reference constants), ``match`` the
+    stem of its slice-match calibration (``<match>.json``, :mod:`slicecli.estimators.match`;
+    the estimator's default ``calibration``) and, for a single-shot network, ``slice_model``: the
+    slice network its reference run pairs it with."""
 
     name: str
     family: str
@@ -46,6 +48,7 @@ class ShippedModel:
     kind: str
     null: str | None = None
     slice_model: str | None = None
+    match: str | None = None
 
     @property
     def path(self) -> Path:
@@ -60,6 +63,10 @@ class ShippedModel:
     @property
     def null_path(self) -> Path | None:
         return models_dir() / f"{self.null}.json" if self.null else None
+
+    @property
+    def match_path(self) -> Path | None:
+        return models_dir() / f"{self.match}.json" if self.match else None
 
     def summary(self) -> str:
         """The card's one-line summary: its title after the file name (``# Model card: `x.pt` —
@@ -91,8 +98,10 @@ DEFAULT_WEIGHTS = {"bev-net": "bev_net"}
 # training-free one that needs no torch
 BEST_ESTIMATOR = "bev-net"
 FALLBACK_ESTIMATOR = "bev"
-# the estimator settings that hold a checkpoint path
-WEIGHTS_KEYS = ("weights", "single_weights")
+# the estimator settings that hold a checkpoint path (and the slice-match calibration's file,
+# which resolves like them: a path, relative to a recipe, or a shipped model's name for its own)
+WEIGHTS_KEYS = ("weights", "single_weights", "calibration")
+NO_CALIBRATION = ("", "none")  # calibration = none: the network's own decision
 # retrieval: the encoder that reads a shipped retrieval model
 RETRIEVAL_ENCODER = "learned"
 
@@ -152,6 +161,7 @@ def estimator_weights(estimator: str, conf: dict | None) -> dict:
     and, where it names none and a shipped model is its default (:data:`DEFAULT_WEIGHTS`), that
     model's file as ``weights``."""
     d = dict(conf or {})
+    cal = d.pop("calibration", None)
     for key in WEIGHTS_KEYS:  # what the user gave: a path wins over a name
         if key in d:
             d[key] = resolve_weights(d[key])
@@ -159,6 +169,17 @@ def estimator_weights(estimator: str, conf: dict | None) -> dict:
         # the shipped file itself, not its name: a file or folder named bev_net in the working
         # directory must not stand in for a default nobody asked to replace
         d["weights"] = str(MODELS[DEFAULT_WEIGHTS[estimator]].path)
+    if isinstance(cal, str) and cal.strip().lower() in NO_CALIBRATION:
+        return d
+    if cal is not None:
+        m = MODELS.get(str(cal)) if not Path(str(cal)).exists() else None
+        d["calibration"] = str(m.match_path) if m is not None and m.match else resolve_weights(cal)
+        return d
+    # a shipped model's weights bring its own calibration (the file of that name, not a look-alike)
+    shipped = {str(m.path): m for m in MODELS.values()}
+    m = shipped.get(str(d.get("weights")))
+    if m is not None and m.match:
+        d["calibration"] = str(m.match_path)
     return d
 
 

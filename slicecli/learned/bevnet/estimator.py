@@ -9,13 +9,23 @@ network's features instead of Lab (:class:`LearnedFeatures`). The layout is not 
 
 **No match.** Per slice ``p = p(no match)`` from the log-sum-exp of the scaled coarse scores over
 every searched heading and cell and the learned no-match logit, the softmax it was trained with
-(:func:`~slicecli.learned.bevnet.model.no_match_probability`). With ``no_match = null`` (the
-default) a slice with ``p >= match_threshold`` (0.5) gets a scene point drawn uniformly in the
-tile (:func:`slicecli.learned.negatives.null_points`: what the NFA's background model assumes
-of a slice without evidence; heading kept); ``keep``: the argmax regardless. Score: ``1 - p``;
-``extra`` holds ``camera``, ``ncc`` (bev's fine-level score), ``p_no_match`` and ``no_match``.
+(:func:`~slicecli.learned.bevnet.model.no_match_probability`); its match logit ``z = LSE - b``
+(nats, ``p = sigmoid(-z)``). With ``no_match = null`` (the default) a slice with ``p >=
+match_threshold`` (0.5) gets a scene point drawn uniformly in the tile
+(:func:`slicecli.learned.negatives.null_points`: what the NFA's background model assumes of a
+slice without evidence; heading kept); ``keep``: the argmax regardless. Score: ``1 - p``.
 
-Settings (``--estimator-set``): ``weights`` (required), ``threads``, ``no_match``, ``match_threshold``.
+**Calibration** (``calibration = CAL.json``, :class:`~slicecli.estimators.match.MatchCalibration`,
+written by ``slicecli calibrate --match`` on validation cities): ``p`` is the calibrated ``1 -
+sigmoid(a z + c)`` and ``match_threshold`` the calibration's unless given; the score is the
+calibrated ``p(match)``.
+
+``extra`` holds ``camera``, ``ncc`` (bev's fine-level score), ``p_no_match``, ``no_match`` (the
+replaced slices), and the evidence LOC.poses.csv keeps: ``raw_xy`` (each slice's own scene
+point, before a replacement) and ``match_logit`` (``z``, uncalibrated).
+
+Settings (``--estimator-set``): ``weights`` (required), ``threads``, ``no_match``,
+``match_threshold``, ``calibration``.
 """
 
 from __future__ import annotations
@@ -36,7 +46,8 @@ class BevNetSettings:
     weights: str | None = None
     threads: int | None = None
     no_match: str = "null"  # null | keep
-    match_threshold: float = 0.5
+    match_threshold: float | None = None  # None: the calibration's, else 0.5
+    calibration: str | None = None  # CAL.json (slicecli calibrate --match)
 
 
 class LearnedFeatures:
@@ -106,19 +117,32 @@ class BevNetEstimator(BevEstimator):
             raise SlicecliError("the bev-net estimator needs --estimator-set weights=W.pt")
         if st.threads:
             torch.set_num_threads(st.threads)
-        self.no_match, self.match_threshold = st.no_match, float(st.match_threshold)
+        self.calibration = None
+        if st.calibration:
+            from slicecli.estimators.match import MatchCalibration
+
+            self.calibration = MatchCalibration.read(st.calibration)
+        mt = st.match_threshold if st.match_threshold is not None else (
+            self.calibration.match_threshold if self.calibration is not None else 0.5)
+        self.no_match, self.match_threshold = st.no_match, float(mt)
         if not 0.0 < self.match_threshold <= 1.0:  # nan too: 0 would draw every slice's point
-            raise SlicecliError(f"bev-net estimator: match_threshold must be in (0, 1], got {st.match_threshold!r}")
+            raise SlicecliError(f"bev-net estimator: match_threshold must be in (0, 1], got {mt!r}")
         if self.no_match not in ("null", "keep"):
             raise SlicecliError(f"bev-net estimator: no_match must be null or keep, got {self.no_match!r}")
+        if self.calibration is not None and self.match_threshold != self.calibration.match_threshold:
+            import dataclasses
+
+            self.calibration = dataclasses.replace(self.calibration, match_threshold=self.match_threshold)
         model, _ = load_bevnet(st.weights)
         self._setup(model)
 
     @classmethod
-    def from_model(cls, model, no_match: str = "null"):
-        """An estimator around an in-memory BevNet (tests): no checkpoint file."""
+    def from_model(cls, model, no_match: str = "null", calibration=None):
+        """An estimator around an in-memory BevNet (tests): no checkpoint file; ``calibration`` a
+        :class:`~slicecli.estimators.match.MatchCalibration` or None."""
         self = cls.__new__(cls)
-        self.no_match, self.match_threshold = no_match, 0.5
+        self.no_match, self.calibration = no_match, calibration
+        self.match_threshold = calibration.match_threshold if calibration is not None else 0.5
         self._setup(model.eval())
         return self
 
@@ -135,10 +159,19 @@ class BevNetEstimator(BevEstimator):
         from slicecli.learned.negatives import null_points
 
         n = len(r["x"])
-        p = no_match_probability(r["lse"], self.no_match_logit).numpy()
+        z = np.asarray(r["lse"], dtype=np.float64) - self.no_match_logit
+        if self.calibration is None:
+            p = no_match_probability(r["lse"], self.no_match_logit).numpy()
+            drawn = p >= self.match_threshold
+        else:
+            score = self.calibration.p_match(z)
+            p = 1.0 - score
+            drawn = self.calibration.replaced(z)
+        if self.no_match != "null":
+            drawn = np.zeros(n, dtype=bool)
         cam = np.stack([r["x"], r["y"]], axis=1)
-        pts = cam + r["centroid"]
-        drawn = p >= self.match_threshold if self.no_match == "null" else np.zeros(n, dtype=bool)
-        pts = np.where(drawn[:, None], null_points(item.query_id, item.ref_id, n, item.tile.shape[0]), pts)
-        return SlicePoses(pts, r["heading"], 1.0 - p, {"camera": cam, "ncc": r["score"], "p_no_match": p,
-                                                       "no_match": drawn})
+        raw = cam + r["centroid"]
+        pts = np.where(drawn[:, None], null_points(item.query_id, item.ref_id, n, item.tile.shape[0]), raw)
+        return SlicePoses(pts, r["heading"], 1.0 - p if self.calibration is None else score,
+                          {"camera": cam, "ncc": r["score"], "p_no_match": p, "no_match": drawn,
+                           "raw_xy": raw, "match_logit": z})

@@ -307,7 +307,8 @@ def read_match_evidence(loc_csv) -> dict:
     ``query_id``, ``ref_id``, ``positive``, ``in_tile`` (the camera inside the tile), ``rank``;
     per slice (P, n) ``z``, ``heading`` and (P, n, 2) ``raw_xy``, ``scene_xy`` (px; NaN without
     depth truth); and ``tile`` (px), ``mpp`` (m/px), ``tau``, ``null``, ``heading_from`` from
-    LOC.meta.json. The estimator must write ``raw_x, raw_y, match_logit`` (bev-net does)."""
+    LOC.meta.json. The estimator must write ``raw_x, raw_y, match_logit`` (bev-net does); ``peak``
+    (P, n) is its ``match_peak`` where the run has one, else None."""
     import json
 
     import pandas as pd
@@ -369,19 +370,24 @@ def read_match_evidence(loc_csv) -> dict:
         raise SlicecliError("missing column gt_heading (the truth of the labels)", path=loc_csv)
     pairs = pairs.merge(df[["query_id", "ref_id", "gt_heading"]], on=["query_id", "ref_id"], how="left")
     gx, gy = pairs["gt_x"].to_numpy(float), pairs["gt_y"].to_numpy(float)
+    peak = None
+    if "match_peak" in ps.columns:
+        pk = pd.to_numeric(ps["match_peak"], errors="coerce").to_numpy(float)
+        peak = pk.reshape(len(pairs), n) if np.isfinite(pk).all() else None
     return {"query_id": pairs["query_id"].to_numpy(str), "ref_id": pairs["ref_id"].to_numpy(str),
             "positive": pairs["positive"].to_numpy(bool), "rank": pairs["rank"].to_numpy(float),
             "in_tile": (gx >= 0) & (gx < tile) & (gy >= 0) & (gy < tile), "camera_xy": np.stack([gx, gy], axis=1),
             "gt_heading": pd.to_numeric(pairs["gt_heading"], errors="coerce").to_numpy(float),
-            "z": arr(["match_logit"])[..., 0], "heading": arr(["heading"])[..., 0], "raw_xy": arr(["raw_x", "raw_y"]),
+            "z": arr(["match_logit"])[..., 0], "peak": peak, "heading": arr(["heading"])[..., 0], "raw_xy": arr(["raw_x", "raw_y"]),
             "scene_xy": arr(["scene_x", "scene_y"]), "tile": tile, "mpp": mpp, "tau": tau, "null": null,
             "heading_from": heading_from}
 
 
-def match_main(loc_csv, out, *, angle_deg: float = 10.0, thresholds=None):
+def match_main(loc_csv, out, *, angle_deg: float = 10.0, thresholds=None, peak: bool = False):
     """Fit the slice-match calibration (:mod:`slicecli.estimators.match`) on validation cities'
     top-K runs (``loc_csv``: one LOC.csv per city) and write its JSON to ``out``: Platt ``a, c``
-    on every slice (right: :func:`~slicecli.estimators.match.right_slices` at ``angle_deg``), then ``match_threshold`` by :func:`~slicecli.estimators.match.choose_threshold` over
+    on every slice (right: :func:`~slicecli.estimators.match.right_slices` at ``angle_deg``; with
+    ``peak`` the runs' ``match_peak`` as a second feature), then ``match_threshold`` by :func:`~slicecli.estimators.match.choose_threshold` over
     ``thresholds`` (default :data:`~slicecli.estimators.match.THRESHOLDS`) on the cities' NFA
     decisions, re-decided from the runs' own evidence. Returns the calibration."""
     import dataclasses
@@ -395,8 +401,14 @@ def match_main(loc_csv, out, *, angle_deg: float = 10.0, thresholds=None):
     if not 0 < angle_deg < 180:
         raise SlicecliError(f"the label's angle must be in (0, 180) deg, got {angle_deg}")
     runs = [read_match_evidence(p) for p in locs]
-    zs, ys = [], []
+    zs, ys, pks = [], [], []
     for p, r in zip(locs, runs):
+        if peak and r["peak"] is None:
+            raise SlicecliError("no match_peak in LOC.poses.csv (a run of an older slicecli?): fit without the peak",
+                                path=Path(p).with_name(Path(p).stem + ".poses.csv"))
+        if not peak:
+            r["peak"] = None
+        pks.append(None if r["peak"] is None else r["peak"].ravel())
         if not np.isfinite(r["gt_heading"]).all():
             raise SlicecliError("gt_heading is empty or not a number: the labels need the truth", path=p)
         zs.append(r["z"].ravel())
@@ -405,26 +417,28 @@ def match_main(loc_csv, out, *, angle_deg: float = 10.0, thresholds=None):
                                  for q, f in zip(r["query_id"], r["ref_id"])])
         r["null_model"] = BackgroundModel.load(r["null"]) if r["null"] else None
     z, y = np.concatenate(zs), np.concatenate(ys)
-    a, c = fit_platt(z, y)
+    pk = np.concatenate(pks) if peak else None
+    a, c, a_peak = fit_platt(z, y, pk)
     names = [f"{Path(p).parent.name}/{Path(p).name}" for p in locs]
 
     def measure(cal):
         per = {}
         for name, r in zip(names, runs):
-            _, acc = nfa_decisions(r["raw_xy"], r["heading"], r["z"], r["null_xy"], cal, null=r["null_model"],
+            _, acc = nfa_decisions(r["raw_xy"], r["heading"], r["z"], r["null_xy"], cal, peak=r["peak"],
+                                   null=r["null_model"],
                                    tau=r["tau"], heading_from=r["heading_from"])
             per[name] = candidate_shares(acc, r["positive"], r["in_tile"], r["rank"])
         mean = {k: float(np.nanmean([v[k] for v in per.values()])) for k in ("positives", "wrong", "tpr", "rotn")}
         return mean, per
 
-    base = MatchCalibration(a=a, c=c, angle_deg=float(angle_deg), fitted_on=[str(Path(p).resolve()) for p in locs])
+    base = MatchCalibration(a=a, c=c, a_peak=a_peak, angle_deg=float(angle_deg), fitted_on=[str(Path(p).resolve()) for p in locs])
     table = []
     for t in (THRESHOLDS if thresholds is None else thresholds):
         mean, per = measure(dataclasses.replace(base, match_threshold=float(t)))
         table.append({"match_threshold": float(t), **mean, "cities": per})
     best = choose_threshold(table)
     u_mean, u_per = measure(IDENTITY)
-    p = base.p_match(z)
+    p = base.p_match(z, pk)
     cal = dataclasses.replace(base, match_threshold=best["match_threshold"], summary={
         "slices": int(len(z)), "right_share": float(y.mean()),
         "brier_raw": float(np.mean((IDENTITY.p_match(z) - y) ** 2)), "brier": float(np.mean((p - y) ** 2)),

@@ -22,6 +22,8 @@ import click
                    "--estimator-set calibration=CAL.json (docs/learned.md).")
 @click.option("--radius-m", type=float, default=None,
               help="--rerank: agreement radius of a hypothesis, m [default: 5].")
+@click.option("--peak", is_flag=True,
+              help="--match: weigh the slices' match_peak (how concentrated the evidence is) beside the logit.")
 @click.option("--angle-deg", type=float, default=10.0, show_default=True,
               help="--match: a slice whose point is within this angle of its true viewing direction, seen from "
                    "the true camera, is right (the fit's label).")
@@ -36,7 +38,7 @@ import click
               help="Use every pair's slice errors, not only those of the wrong references.")
 @click.option("--bin-deg", type=float, default=2.0, show_default=True, help="Histogram bin width (deg) of the fit.")
 def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9, retrieval=(),
-              delta=0.1, match=False, angle_deg=10.0):
+              delta=0.1, match=False, angle_deg=10.0, peak=False):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
     Least squares on the theta histogram (the two camera-defining slices of each pair left out);
@@ -52,7 +54,7 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     if rerank:
         return _rerank(loc, out, radius_m, target_precision, retrieval, delta)
     if match:
-        return _match(loc, out, angle_deg)
+        return _match(loc, out, angle_deg, peak)
     if len(loc) != 1:
         raise SlicecliError("the background model is fitted on one run: give one --loc (several: --rerank)")
     loc = loc[0]
@@ -112,16 +114,17 @@ def _rerank(loc, out, radius_m, target_precision, retrieval, delta):
     click.echo(f"wrote {out}")
 
 
-def _match(loc, out, angle_deg):
+def _match(loc, out, angle_deg, peak):
     from slicecli.calibrate import match_main
     from slicecli.estimators.match import MAX_WRONG, MIN_ROTN
 
-    cal = match_main(list(loc), out, angle_deg=angle_deg)
+    cal = match_main(list(loc), out, angle_deg=angle_deg, peak=peak)
     s = cal.summary
     click.echo(f"{s['slices']} slices of {len(loc)} run(s), {100 * s['right_share']:.1f} % right (within "
                f"{cal.angle_deg:g} deg of their true direction, seen from the true camera)")
-    click.echo(f"p(match) = sigmoid({cal.a:.4f} z {cal.c:+.4f}) (z: the match logit); Brier {s['brier_raw']:.4f} "
-               f"-> {s['brier']:.4f}")
+    pk = f" {cal.a_peak:+.4f} peak" if peak else ""
+    click.echo(f"p(match) = sigmoid({cal.a:.4f} z{pk} {cal.c:+.4f}) (z: the match logit); Brier "
+               f"{s['brier_raw']:.4f} -> {s['brier']:.4f}")
     click.echo(f"{'match_threshold':>16}{'positives %':>13}{'wrong %':>9}{'top-1 TPR %':>13}{'top-1 RoTN %':>14}")
     u = s["uncalibrated"]
     click.echo(f"{'uncalibrated':>16}{u['positives']:>13.1f}{u['wrong']:>9.1f}{u['tpr']:>13.1f}{u['rotn']:>14.1f}")

@@ -362,7 +362,9 @@ class BevMatcher:
         Returns dict of arrays (K,): ``x, y`` (tile px, camera), ``heading`` (deg), ``score``
         (fine-level NCC), and ``centroid (K, 2)``: footprint centroid offset in tile px; with
         ``logit_scale`` also ``lse (K,)``, the log-sum-exp of ``logit_scale`` x the coarse scores
-        over every heading of the grid and every camera cell (a learned model's match evidence).
+        over every heading of the grid and every camera cell (a learned model's match evidence),
+        and ``peak (K,)``, the largest of those scaled scores minus ``lse`` (the log of the best
+        cell's share of the softmax, <= 0: how concentrated the evidence is).
         One pair; :meth:`match_search` with a kept :meth:`search` is the same for many tiles.
         """
         return self.match_search(tf, self.search(tm, az_offsets, prior_deg, window_deg), logit_scale)
@@ -381,12 +383,14 @@ class BevMatcher:
         scores = (corr[:, :Sc, :Sc] / np.sqrt(np.maximum(qs.nmask, 1)).reshape(-1)[:, None, None]).reshape(K, H, Sc, Sc)
         step = self.conf.heading_step_deg
         ratio = c.scale / f.scale  # fine cells per coarse cell
-        out = {k: [] for k in ("x", "y", "heading", "score", "centroid") + (("lse",) if logit_scale else ())}
+        out = {k: [] for k in ("x", "y", "heading", "score", "centroid") + (("lse", "peak") if logit_scale else ())}
         for k in range(K):
             sc = scores[k]
             if logit_scale:
                 z = float(logit_scale) * sc
-                out["lse"].append(float(z.max() + np.log(np.exp(z - z.max()).sum())))
+                lse = float(z.max() + np.log(np.exp(z - z.max()).sum()))
+                out["lse"].append(lse)
+                out["peak"].append(float(z.max()) - lse)
             flat = sc.reshape(H, -1)
             per_h = flat.argmax(axis=1)
             order = np.argsort(-flat[np.arange(H), per_h])[: self.conf.candidates]

@@ -9,8 +9,11 @@ That probability was trained on the training cities; on a city the model never s
 right tiles were localized within 5 m). The calibration re-reads it, fitted on validation
 cities only:
 
-    p(match) = sigmoid(a z + c)                     (Platt: a, c fitted by logistic regression)
+    p(match) = sigmoid(a z + a_peak peak + c)       (Platt: fitted by logistic regression)
     a slice is replaced  iff  1 - p(match) >= match_threshold
+
+with ``peak`` the log share of the best cell in the estimator's softmax (<= 0; bev-net's
+``match_peak``: how concentrated the evidence is), used when ``a_peak`` is not 0.
 
 ``a, c`` are fitted on slices labelled "right" against the rest, over every candidate tile of
 the validation runs: a slice is right when its tile holds the camera and its own point, seen from
@@ -45,17 +48,19 @@ def _sigmoid(x):
 
 @dataclass(frozen=True)
 class MatchCalibration:
-    """``p(match) = sigmoid(a z + c)``; replace iff ``1 - p(match) >= match_threshold`` (module doc)."""
+    """``p(match) = sigmoid(a z + a_peak peak + c)``; replace iff ``1 - p(match) >=
+    match_threshold`` (module doc)."""
 
     a: float = 1.0
     c: float = 0.0
+    a_peak: float = 0.0  # 0: the match logit alone
     match_threshold: float = 0.5
     angle_deg: float = 10.0  # the label of the fit: a slice this close in angle at the true pose is "right"
     fitted_on: list = field(default_factory=list)  # the validation runs (informative)
     summary: dict = field(default_factory=dict)  # the fit's numbers (informative)
 
     def __post_init__(self):
-        for k in ("a", "c", "match_threshold", "angle_deg"):
+        for k in ("a", "c", "a_peak", "match_threshold", "angle_deg"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise SlicecliError(f"{WHAT}: {k} must be a finite number, got {v!r}")
@@ -64,15 +69,26 @@ class MatchCalibration:
         if not 0.0 < self.match_threshold <= 1.0:  # 0 would replace every slice
             raise SlicecliError(f"{WHAT}: match_threshold must be in (0, 1], got {self.match_threshold!r}")
 
-    def p_match(self, z) -> np.ndarray:
-        """Calibrated ``p(match)`` of match logits ``z`` (any shape), float64."""
-        return _sigmoid(self.a * np.asarray(z, dtype=np.float64) + self.c)
+    def logit(self, z, peak=None) -> np.ndarray:
+        """``a z + a_peak peak + c`` (any shape; ``peak`` the shape of ``z``, needed when
+        ``a_peak`` is not 0), float64."""
+        out = self.a * np.asarray(z, dtype=np.float64) + self.c
+        if self.a_peak:
+            if peak is None:
+                raise SlicecliError(f"{WHAT}: this calibration weighs match_peak, which the run does not have")
+            out = out + self.a_peak * np.asarray(peak, dtype=np.float64)
+        return out
 
-    def replaced(self, z) -> np.ndarray:
+    def p_match(self, z, peak=None) -> np.ndarray:
+        """Calibrated ``p(match)`` of match logits ``z`` (and peaks), float64."""
+        return _sigmoid(self.logit(z, peak))
+
+    def replaced(self, z, peak=None) -> np.ndarray:
         """Boolean, the shape of ``z``: the slices that get null points. Decided on the logit
-        side (``a z + c <= logit(1 - t)``) so that saturated probabilities still order right."""
+        side (``a z + a_peak peak + c <= logit(1 - t)``) so that saturated probabilities still
+        order right."""
         t = self.match_threshold
-        lhs = self.a * np.asarray(z, dtype=np.float64) + self.c
+        lhs = self.logit(z, peak)
         # t = 1: 1 - p(match) >= 1 never holds for a finite logit
         return lhs <= (math.log((1.0 - t) / t) if t < 1.0 else -math.inf)
 
@@ -116,40 +132,43 @@ class MatchCalibration:
 IDENTITY = MatchCalibration()
 
 
-def fit_platt(z, right, l2: float = 1e-6, iters: int = 100) -> tuple:
-    """``(a, c)`` maximising the Bernoulli likelihood of ``right (N,)`` under ``sigmoid(a z + c)``
-    (Newton's method on the 2-parameter logistic regression, a tiny ridge ``l2`` for separable
-    data). ``z (N,)`` finite match logits."""
+def fit_platt(z, right, peak=None, l2: float = 1e-6, iters: int = 100) -> tuple:
+    """``(a, c, a_peak)`` maximising the Bernoulli likelihood of ``right (N,)`` under
+    ``sigmoid(a z + a_peak peak + c)`` (Newton's method on the logistic regression, a tiny ridge
+    ``l2`` for separable data; ``a_peak = 0`` without ``peak``). ``z, peak (N,)`` finite."""
     z = np.asarray(z, dtype=np.float64)
     y = np.asarray(right, dtype=np.float64)
     if z.shape != y.shape or z.ndim != 1 or not len(z):
         raise SlicecliError(f"{WHAT}: need matching non-empty 1-d logits and labels")
-    if not np.isfinite(z).all():
-        raise SlicecliError(f"{WHAT}: non-finite match logits")
+    cols = [z] + ([np.asarray(peak, dtype=np.float64)] if peak is not None else [])
+    if any(c.shape != z.shape for c in cols) or not all(np.isfinite(c).all() for c in cols):
+        raise SlicecliError(f"{WHAT}: non-finite or mismatched match logits / peaks")
     if y.min() == y.max():
         raise SlicecliError(f"{WHAT}: every slice is labelled {'right' if y[0] else 'wrong'}: nothing to fit")
-    X = np.stack([z, np.ones_like(z)], axis=1)
-    w = np.array([1.0, 0.0])
+    X = np.stack(cols + [np.ones_like(z)], axis=1)
+    w = np.zeros(X.shape[1])
+    w[0] = 1.0
     for _ in range(iters):
         p = _sigmoid(X @ w)
         g = X.T @ (p - y) + l2 * w
-        H = (X * (p * (1 - p))[:, None]).T @ X + l2 * np.eye(2)
+        H = (X * (p * (1 - p))[:, None]).T @ X + l2 * np.eye(X.shape[1])
         step = np.linalg.solve(H, g)
         w = w - step
         if np.max(np.abs(step)) < 1e-12 * (1 + np.max(np.abs(w))):
             break
-    a, c = float(w[0]), float(w[1])
+    a, c = float(w[0]), float(w[-1])
+    a_peak = float(w[1]) if peak is not None else 0.0
     if not a > 0:
         raise SlicecliError(f"{WHAT}: the fitted slope is {a:.3g}: on these runs a larger match logit is not "
                             "more often right (wrong labels or an estimator without evidence)")
-    return a, c
+    return a, c, a_peak
 
 
-def redecide(raw_xy, z, null_xy, cal: MatchCalibration) -> np.ndarray:
+def redecide(raw_xy, z, null_xy, cal: MatchCalibration, peak=None) -> np.ndarray:
     """Scene points ``(..., n, 2)`` after the calibrated decision: ``raw_xy`` (the estimator's own
     points) where kept, ``null_xy`` (the pair's seeded uniform points) where replaced; ``z
-    (..., n)`` the match logits."""
-    rep = cal.replaced(z)
+    (..., n)`` the match logits, ``peak`` their peaks (when the calibration weighs them)."""
+    rep = cal.replaced(z, peak)
     return np.where(rep[..., None], np.asarray(null_xy, dtype=np.float64), np.asarray(raw_xy, dtype=np.float64))
 
 
@@ -159,7 +178,7 @@ def redecide(raw_xy, z, null_xy, cal: MatchCalibration) -> np.ndarray:
 # MAX_WRONG and whose mean top-1 reference-validation RoTN is at least MIN_ROTN; ties -> the
 # larger threshold (fewer slices kept); none feasible -> the one with the fewest wrong-place
 # acceptances.
-THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(1, 20)) + (0.97, 0.99)
+THRESHOLDS = tuple(round(0.01 * k, 2) for k in range(1, 100))
 MAX_WRONG = 4.0  # %
 MIN_ROTN = 90.0  # %
 
@@ -175,7 +194,7 @@ def choose_threshold(table: list) -> dict:
     return min(table, key=lambda r: (r["wrong"], -r["positives"]))
 
 
-def nfa_decisions(raw_xy, heading, z, null_xy, cal: MatchCalibration, *, null=None, tau: float = 0.0,
+def nfa_decisions(raw_xy, heading, z, null_xy, cal: MatchCalibration, *, peak=None, null=None, tau: float = 0.0,
                   heading_from: str = "all") -> tuple:
     """``(lg_nfa (P,), accepted (P,))`` of ``P`` pairs after the calibrated decision
     (:func:`redecide`), by the paper's OSA-CVL (:func:`slicecli.osa.estimate`); ``raw_xy (P, n,
@@ -183,7 +202,7 @@ def nfa_decisions(raw_xy, heading, z, null_xy, cal: MatchCalibration, *, null=No
     background model (None: SPEC 4's)."""
     from slicecli import osa
 
-    r = osa.estimate(redecide(raw_xy, z, null_xy, cal), np.asarray(heading, dtype=np.float64), null=null, tau=tau,
+    r = osa.estimate(redecide(raw_xy, z, null_xy, cal, peak), np.asarray(heading, dtype=np.float64), null=null, tau=tau,
                      heading_from=heading_from)
     return np.asarray(r.lg_nfa, dtype=np.float64), np.asarray(r.accepted, dtype=bool)
 

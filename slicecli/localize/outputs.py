@@ -228,9 +228,10 @@ def _rerank_text(ranked) -> dict:
 # LOC.poses.csv: the slice's pose (scene point px, heading deg) and score as the OSA pass used
 # them, its depth scene point (px) and error (m); then the estimator's evidence where it has it
 # (empty otherwise): raw_x, raw_y, the slice's own point before a no-match replacement (px), and
-# match_logit, the estimator's uncalibrated match logit (nats; estimators.match)
+# match_logit, the estimator's uncalibrated match logit (nats), match_peak, the log share of its
+# best cell (estimators.match)
 POSES_COLUMNS = ("query_id", "slice", "x", "y", "heading", "ref_id", "score", "scene_x", "scene_y", "slice_err_m",
-                 "raw_x", "raw_y", "match_logit")
+                 "raw_x", "raw_y", "match_logit", "match_peak")
 
 
 def _pose_rows(r, m) -> list:
@@ -238,7 +239,7 @@ def _pose_rows(r, m) -> list:
     from slicecli.formats import float_text
 
     rows, sc = [], r["scene"]
-    raw, z = r.get("raw_xy"), r.get("match_logit")
+    raw, z, pk = r.get("raw_xy"), r.get("match_logit"), r.get("match_peak")
     for k, (p, h) in enumerate(zip(r["xy"], r["heading"])):
         s = r["score"][k]
         if sc is not None:
@@ -247,7 +248,7 @@ def _pose_rows(r, m) -> list:
         else:
             tail = ["", "", ""]
         ev = [float_text(raw[k][0]), float_text(raw[k][1])] if raw is not None else ["", ""]
-        ev.append(float_text(z[k]) if z is not None and z[k] is not None else "")
+        ev += [float_text(v[k]) if v is not None and v[k] is not None else "" for v in (z, pk)]
         rows.append([r["query_id"], k, float_text(p[0]), float_text(p[1]), float_text(h), r["ref_id"],
                      "" if s is None else float_text(s)] + tail + ev)
     return rows

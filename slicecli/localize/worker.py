@@ -159,12 +159,12 @@ def _finish(rec, poses, ss, seconds):
            "heading": np.asarray(poses.heading, dtype=np.float64).tolist(),
            "score": [None if not np.isfinite(v) else float(v) for v in np.asarray(poses.score)],
            "seconds": seconds}
-    # the estimator's evidence beyond the poses (LOC.poses.csv's raw_x, raw_y, match_logit)
+    # the estimator's evidence beyond the poses (LOC.poses.csv's raw_x, raw_y, match_logit, match_peak)
     if "raw_xy" in poses.extra:
         rec["raw_xy"] = np.asarray(poses.extra["raw_xy"], dtype=np.float64).tolist()
-    if "match_logit" in poses.extra:
-        rec["match_logit"] = [None if not np.isfinite(v) else float(v)
-                              for v in np.asarray(poses.extra["match_logit"], dtype=np.float64)]
+    for key in ("match_logit", "match_peak"):
+        if key in poses.extra:
+            rec[key] = [None if not np.isfinite(v) else float(v) for v in np.asarray(poses.extra[key], dtype=np.float64)]
     if ss is not None:
         rec["single"] = {"x": ss.x, "y": ss.y, "heading": ss.heading, "score": ss.score}
     return rec

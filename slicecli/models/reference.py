@@ -7,7 +7,8 @@ The lines (one regex per kind of model; a card without its line fails its check)
 
 * ``slice`` (bev-net, ccvpe slice nets): ``REFERENCE: city C, split S, first N panoramas, rotation
   noise R, seed D: median slice scene-position error E m, P % < 3 m, median slice heading error
-  H deg`` and, for a model with a no-match output, ``REFERENCE no-match: K of M slices``;
+  H deg`` and, for a model with a no-match output, ``REFERENCE no-match: K of M slices`` (the
+  slices replaced by the NFA's null: by the model's own calibration where it ships one);
 * ``single`` (a whole-panorama ccvpe net, run beside its slice net): ``... median single-shot
   camera error E m, median single-shot heading error H deg``;
 * ``retrieval``: ``REFERENCE: city C, split S: R@1 a R@5 b R@10 c R@1% d (Q queries x T tiles)``.
@@ -134,7 +135,13 @@ def check_slice(model: ShippedModel, work: Path) -> str:
         raise SlicecliError("the model card lacks its no-match REFERENCE line", path=model.card)
     if k:
         score = np.array([float(r["score"]) for r in poses])  # 1 - p(no match)
-        n = int((score <= 0.5).sum())
+        if model.match:  # the model's own calibrated decision (estimators.match) on the logit it wrote
+            from slicecli.estimators.match import MatchCalibration
+
+            cal = MatchCalibration.read(model.match_path)
+            n = int(cal.replaced(np.array([float(r["match_logit"]) for r in poses])).sum())
+        else:
+            n = int((score <= 0.5).sum())
         detail += f", no-match {n} of {score.size} (card {k.group(1)} of {k.group(2)})"
         if score.size != int(k.group(2)) or abs(n - int(k.group(1))) > tol.no_match_slices:
             bad.append("no-match slices differ from the card")

@@ -44,7 +44,8 @@ def test_platt_on_two_logit_values_is_the_closed_form_interpolation():
     a = logit(p1) - logit(p0) (p0 = 1/4 at z = 0, p1 = 4/5 at z = 1)."""
     z = np.array([0.0] * 4 + [1.0] * 5)
     y = np.array([1, 0, 0, 0] + [1, 1, 1, 1, 0], dtype=bool)
-    a, c = fit_platt(z, y)
+    a, c, a_peak = fit_platt(z, y)
+    assert a_peak == 0.0
     lg = lambda p: math.log(p / (1 - p))  # noqa: E731
     # the ridge 1e-6 moves the optimum by ~1e-6 / curvature (~1): 1e-5 is ten times that
     assert c == pytest.approx(lg(0.25), abs=1e-5) and a == pytest.approx(lg(0.8) - lg(0.25), abs=1e-5)
@@ -114,3 +115,20 @@ def test_bad_calibration_file_is_one_line_naming_it(tmp_path, body, msg):
     with pytest.raises(SlicecliError, match=msg) as e:
         MatchCalibration.read(p)
     assert "bad.json" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_platt_with_the_peak_interpolates_three_points_exactly():
+    """Three (z, peak) points not on a line: the 3-parameter MLE fits each point's rate, i.e.
+    logit(rate_i) = a z_i + a_peak peak_i + c, a 3 x 3 linear system."""
+    pts = [(0.0, 0.0, 1, 4), (1.0, 0.0, 4, 5), (0.0, -1.0, 1, 5)]  # (z, peak, right, of)
+    z = np.concatenate([[p[0]] * p[3] for p in pts])
+    pk = np.concatenate([[p[1]] * p[3] for p in pts])
+    y = np.concatenate([[True] * p[2] + [False] * (p[3] - p[2]) for p in pts])
+    a, c, a_peak = fit_platt(z, y, pk)
+    lg = lambda p: math.log(p / (1 - p))  # noqa: E731
+    want = np.linalg.solve(np.array([[0, 0, 1], [1, 0, 1], [0, -1, 1.0]]), [lg(1 / 4), lg(4 / 5), lg(1 / 5)])
+    assert np.allclose([a, a_peak, c], want, atol=1e-5)
+    cal = MatchCalibration(a=a, c=c, a_peak=a_peak)
+    assert cal.p_match(1.0, 0.0) == pytest.approx(0.8, abs=1e-5)
+    with pytest.raises(SlicecliError, match="match_peak"):
+        cal.replaced(np.zeros(2))

@@ -17,12 +17,13 @@ slice without evidence; heading kept); ``keep``: the argmax regardless. Score: `
 
 **Calibration** (``calibration = CAL.json``, :class:`~slicecli.estimators.match.MatchCalibration`,
 written by ``slicecli calibrate --match`` on validation cities): ``p`` is the calibrated ``1 -
-sigmoid(a z + c)`` and ``match_threshold`` the calibration's unless given; the score is the
+sigmoid(a z + a_peak peak + c)`` and ``match_threshold`` the calibration's unless given; the score is the
 calibrated ``p(match)``.
 
 ``extra`` holds ``camera``, ``ncc`` (bev's fine-level score), ``p_no_match``, ``no_match`` (the
 replaced slices), and the evidence LOC.poses.csv keeps: ``raw_xy`` (each slice's own scene
-point, before a replacement) and ``match_logit`` (``z``, uncalibrated).
+point, before a replacement), ``match_logit`` (``z``, uncalibrated) and ``match_peak`` (the best
+cell's log share of the softmax, <= 0).
 
 Settings (``--estimator-set``): ``weights`` (required), ``threads``, ``no_match``,
 ``match_threshold``, ``calibration``.
@@ -160,13 +161,14 @@ class BevNetEstimator(BevEstimator):
 
         n = len(r["x"])
         z = np.asarray(r["lse"], dtype=np.float64) - self.no_match_logit
+        peak = np.asarray(r["peak"], dtype=np.float64)
         if self.calibration is None:
             p = no_match_probability(r["lse"], self.no_match_logit).numpy()
             drawn = p >= self.match_threshold
         else:
-            score = self.calibration.p_match(z)
+            score = self.calibration.p_match(z, peak)
             p = 1.0 - score
-            drawn = self.calibration.replaced(z)
+            drawn = self.calibration.replaced(z, peak)
         if self.no_match != "null":
             drawn = np.zeros(n, dtype=bool)
         cam = np.stack([r["x"], r["y"]], axis=1)
@@ -174,4 +176,4 @@ class BevNetEstimator(BevEstimator):
         pts = np.where(drawn[:, None], null_points(item.query_id, item.ref_id, n, item.tile.shape[0]), raw)
         return SlicePoses(pts, r["heading"], 1.0 - p if self.calibration is None else score,
                           {"camera": cam, "ncc": r["score"], "p_no_match": p, "no_match": drawn,
-                           "raw_xy": raw, "match_logit": z})
+                           "raw_xy": raw, "match_logit": z, "match_peak": peak})

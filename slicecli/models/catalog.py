@@ -82,7 +82,10 @@ class ShippedModel:
 # the shipped models (sample_data/models/*.pt; tests/models/test_catalog.py checks that the
 # folder and this table agree, both ways)
 MODELS = {m.name: m for m in (
-    ShippedModel("bev_net", "bev-net", "--estimator bev-net (the default weights)", "slice", null="bev_net.null"),
+    ShippedModel("bev_net", "bev-net", "--estimator bev-net --estimator-set weights=bev_net", "slice",
+                 null="bev_net.null"),
+    ShippedModel("bev_net_v2", "bev-net", "--estimator bev-net (the default weights; its calibration comes along)",
+                 "slice", match="bev_net_v2.match"),
     ShippedModel("slice_match", "ccvpe", "--estimator ccvpe --estimator-set weights=slice_match", "slice",
                  null="slice_match.null"),
     ShippedModel("slice_tiny", "ccvpe", "--estimator ccvpe --estimator-set weights=slice_tiny", "slice"),
@@ -92,10 +95,10 @@ MODELS = {m.name: m for m in (
     ShippedModel("retrieval_tiny", "retrieval", "retrieve --weights retrieval_tiny", "retrieval"),
 )}
 # estimator -> the shipped model it takes when its settings name no weights
-DEFAULT_WEIGHTS = {"bev-net": "bev_net"}
-# the shipped estimator that is best on cities it has never seen (bev_net.md: it accepts ~72 % of
-# the right tiles against bev's ~46 %, 4-7 % of the wrong ones against 20-25 %), and the
-# training-free one that needs no torch
+DEFAULT_WEIGHTS = {"bev-net": "bev_net_v2"}
+# the shipped estimator that is best on cities it has never seen (bev_net_v2.md: with its
+# calibration it accepts more right tiles than bev-net v1 at a wrong-place acceptance under 5 %
+# on fresh cities; bev accepts 20-25 % of the wrong ones), and the training-free one that needs no torch
 BEST_ESTIMATOR = "bev-net"
 FALLBACK_ESTIMATOR = "bev"
 # the estimator settings that hold a checkpoint path (and the slice-match calibration's file,
@@ -197,7 +200,7 @@ def default_estimator() -> tuple:
     except Exception as exc:  # noqa: BLE001  any import failure: fall back, saying why
         return FALLBACK_ESTIMATOR, (f"{FALLBACK_ESTIMATOR}: {BEST_ESTIMATOR} needs torch, which is installed but "
                                     f"does not import ({type(exc).__name__}: {first_line(exc)[:120]})")
-    return BEST_ESTIMATOR, f"{BEST_ESTIMATOR}: the best shipped estimator on unseen cities (its card: bev_net.md)"
+    return BEST_ESTIMATOR, f"{BEST_ESTIMATOR}: the best shipped estimator on unseen cities (its card: bev_net_v2.md)"
 
 
 def retrieval_encoder_for(weights) -> str:

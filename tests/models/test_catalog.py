@@ -47,9 +47,9 @@ def test_resolve_weights_a_path_wins_then_a_name(tmp_path, monkeypatch):
 
 
 def test_estimator_weights_fill_the_shipped_default():
-    shipped = str(models_dir() / "bev_net.pt")
-    assert estimator_weights("bev-net", None) == {"weights": shipped}
-    assert estimator_weights("bev-net", {"threads": 1}) == {"weights": shipped, "threads": 1}
+    shipped = {"weights": str(models_dir() / "bev_net_v2.pt"), "calibration": str(models_dir() / "bev_net_v2.match.json")}
+    assert estimator_weights("bev-net", None) == shipped
+    assert estimator_weights("bev-net", {"threads": 1}) == {**shipped, "threads": 1}
     assert estimator_weights("ccvpe", {"weights": "slice_tiny", "single_weights": "pano_tiny"}) == {
         "weights": str(models_dir() / "slice_tiny.pt"), "single_weights": str(models_dir() / "pano_tiny.pt")}
     assert estimator_weights("ccvpe", {}) == {}  # no shipped default: the estimator's own error stays
@@ -61,8 +61,10 @@ def test_a_same_named_file_here_does_not_replace_a_default_nobody_gave(tmp_path,
     the working directory (a user's own training output) is not silently loaded instead."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bev_net").mkdir()
-    assert estimator_weights("bev-net", {}) == {"weights": str(models_dir() / "bev_net.pt")}
-    assert estimator_weights("bev-net", {"weights": "bev_net"}) == {"weights": "bev_net"}  # given: the path wins
+    (tmp_path / "bev_net_v2").mkdir()
+    assert estimator_weights("bev-net", {}) == {"weights": str(models_dir() / "bev_net_v2.pt"),
+                                                "calibration": str(models_dir() / "bev_net_v2.match.json")}
+    assert estimator_weights("bev-net", {"weights": "bev_net_v2"}) == {"weights": "bev_net_v2"}  # given: the path wins
 
 
 def test_recipe_path_and_the_retrieval_encoder_of_a_name(tmp_path):
@@ -78,12 +80,12 @@ def test_recipe_path_and_the_retrieval_encoder_of_a_name(tmp_path):
 
 
 def test_bev_net_needs_no_weights_and_takes_a_name(capsys, tmp_path):
-    """``localize --estimator bev-net`` without weights runs the shipped model, bit for bit as
-    with its name and with its path."""
+    """``localize --estimator bev-net`` without weights runs the shipped model (v2, with its
+    calibration), bit for bit as with its name and with its path."""
     root = bundle_root() / "sample_data" / "vigor_synth"
     rows = []
-    for i, extra in enumerate(([], ["--estimator-set", "weights=bev_net"],
-                               ["--estimator-set", f"weights={models_dir() / 'bev_net.pt'}"])):
+    for i, extra in enumerate(([], ["--estimator-set", "weights=bev_net_v2"],
+                               ["--estimator-set", f"weights={models_dir() / 'bev_net_v2.pt'}"])):
         out = tmp_path / f"loc{i}.csv"
         code, _, err = run_cli(capsys, "localize", "--root", root, "--city", "SynthB", "--estimator", "bev-net", *extra,
                                "--limit", 1, "--no-single-shot", "--no-progress", "--out", out)
@@ -148,3 +150,22 @@ def test_the_default_estimator_falls_back_when_torch_does_not_import(monkeypatch
     monkeypatch.setattr(importlib, "import_module", broken)
     name, why = default_estimator()
     assert name == "bev" and "installed but does not import (OSError: libtorch_cpu.so" in why
+
+
+def test_a_shipped_model_brings_its_calibration_unless_told_otherwise(tmp_path):
+    """bev_net_v2's weights (by name or as the shipped path) bring its slice-match calibration;
+    calibration=none gives the network's own decision; a given calibration wins (a path, or a
+    shipped model's name for that model's own file); v1 has none; a copy of the weights elsewhere
+    is the user's file and gets none."""
+    v2, cal = str(models_dir() / "bev_net_v2.pt"), str(models_dir() / "bev_net_v2.match.json")
+    assert estimator_weights("bev-net", {"weights": "bev_net_v2"})["calibration"] == cal
+    assert estimator_weights("bev-net", {"weights": v2})["calibration"] == cal
+    assert "calibration" not in estimator_weights("bev-net", {"calibration": "none"})
+    assert "calibration" not in estimator_weights("bev-net", {"weights": "bev_net"})
+    mine = tmp_path / "cal.json"
+    mine.write_text("{}")
+    assert estimator_weights("bev-net", {"calibration": str(mine)})["calibration"] == str(mine)
+    assert estimator_weights("bev-net", {"weights": "bev_net", "calibration": "bev_net_v2"})["calibration"] == cal
+    copy = tmp_path / "w.pt"
+    copy.write_bytes(Path(v2).read_bytes())
+    assert "calibration" not in estimator_weights("bev-net", {"weights": str(copy)})

@@ -1,0 +1,80 @@
+"""benchmarks/estimator_cities.py: estimators on several cities in one run. On the committed
+sample's two cities (fast) and on five generated tiny cities (slow): the per-city rows are the
+runs' own numbers, the mean and worst rows are their mean and extreme, and cached runs are reused."""
+import contextlib
+import io
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "benchmarks"))
+SAMPLE = REPO / "sample_data" / "vigor_synth"
+
+import estimator_cities as ec  # noqa: E402
+
+
+def _check(results: dict, text: str, names):
+    for per in results.values():
+        for n in names:
+            m = per[n]
+            if m["TP"] + m["FN"]:
+                assert m["top1_TPR"] == pytest.approx(100 * m["TP"] / (m["TP"] + m["FN"])), "TPR = TP / (TP + FN)"
+    lines = [ln for ln in text.splitlines() if ln.startswith("| **")]
+    assert len(lines) == 2 * len(names), "a mean and a worst row per estimator"
+    for n in names:
+        k = "positives_accepted"
+        col = 3 + [c for _, c, _ in ec.COLUMNS].index(k)  # "", city, estimator, then the columns
+        vals = [results[c][n][k] for c in results]
+        mean = [ln for ln in lines if ln.startswith("| **mean** | " + n + " |")][0].split("|")[col].strip()
+        worst = [ln for ln in lines if ln.startswith("| **worst** | " + n + " |")][0].split("|")[col].strip()
+        if mean == "-":  # no city has a positive candidate
+            assert np.isnan(vals).all()
+            continue
+        assert float(mean) == pytest.approx(float(f"{np.nanmean(vals):.1f}")), "mean over the cities that have one"
+        assert float(worst) == pytest.approx(float(f"{np.nanmin(vals):.1f}")), "worst positives: the lowest city"
+
+
+def test_two_sample_cities_two_estimators(tmp_path):
+    pytest.importorskip("torch")
+    out = tmp_path / "r.json"
+    args = ["--city", f"{SAMPLE}:SynthA", "--city", f"{SAMPLE}:SynthB", "--estimator", "bev=bev",
+            "--estimator", "v1=bev-net:weights=bev_net", "--topk", "2", "--queries", "2", "--workers", "1",
+            "--work", str(tmp_path / "w"), "--json", str(out)]
+    ec.main(args)
+    results = json.loads(out.read_text())
+    assert set(results) == {"vigor_synth/SynthA", "vigor_synth/SynthB"}
+    assert all(results[c][n]["pairs"] == 4 for c in results for n in ("bev", "v1")), "2 queries x top 2"
+    loc = tmp_path / "w" / "vigor_synth_SynthB" / "loc2_v1.csv"
+    stamp = loc.stat().st_mtime_ns
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        ec.main(args)
+    assert loc.stat().st_mtime_ns == stamp, "a finished run is reused, not redone"
+    _check(results, buf.getvalue(), ["bev", "v1"])
+
+
+@pytest.mark.slow
+def test_five_generated_cities(tmp_path):
+    """The benchmark's own shape at N = 5 (the issue's minimum): tiny `sample`-preset cities of
+    both difficulties, bev only."""
+    from slicecli import synth
+    from slicecli.synth.config import make_config
+
+    specs = []
+    for i, diff in enumerate(["medium", "hard", "medium", "hard", "easy"]):
+        conf = make_config("sample", diff, {"world_size_m": 200.0, "panos_per_city": 6, "pano_width": 256,
+                                            "pano_height": 128, "seed": 50 + i, "cities": [f"C{i}"]})
+        synth.main(conf, tmp_path / f"c{i}", progress=False)
+        specs += ["--city", str(tmp_path / f"c{i}")]
+    out = tmp_path / "r.json"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        ec.main(specs + ["--estimator", "bev=bev", "--topk", "2", "--workers", "1", "--work", str(tmp_path / "w"),
+                         "--json", str(out)])
+    results = json.loads(out.read_text())
+    assert len(results) == 5
+    _check(results, buf.getvalue(), ["bev"])

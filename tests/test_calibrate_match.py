@@ -41,7 +41,8 @@ def run(tmp_path_factory):
     code, _, err = run_cli(_NoCapture(), "retrieve", "--root", ROOT, "--city", "SynthB", "--split", "same_area_test",
                            "--weights", "retrieval_polar_tiny", "--topk", "3", "--no-progress", "--out", d / "ret.csv")
     assert code == 0, err
-    return d, _localize(_NoCapture(), d, "loc", "threads=1")
+    # the network's own decision (the shipped default brings its calibration)
+    return d, _localize(_NoCapture(), d, "loc", "threads=1", "calibration=none")
 
 
 def _rows(p):

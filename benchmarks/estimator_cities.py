@@ -17,7 +17,8 @@ report's own ``confusion`` and ``accuracy_row``; lg NFA < 0):
   columns are the accuracy measure);
 
 then per estimator the mean and the worst over the cities (worst: the lowest TPR, RoTN and
-positives, the highest wrong-place, median and share > 10 m).
+positives, the highest wrong-place, median and share > 10 m), over all cities and per generator
+difficulty (the city's meta.json ``difficulty``, where it has one and the cities have several).
 
     python benchmarks/estimator_cities.py --city DIR[:CITY] ... \\
         --estimator bev=bev --estimator v1=bev-net:weights=bev_net \\
@@ -114,8 +115,9 @@ def metrics(loc: Path) -> dict:
     return m
 
 
-def table(results: dict, names) -> str:
-    """Markdown: a row per (city, estimator), then the mean and worst per estimator."""
+def table(results: dict, names, groups=None) -> str:
+    """Markdown: a row per (city, estimator), then the mean and worst per estimator over all
+    cities and over each of ``groups`` ({label: [city, ...]}, e.g. by difficulty)."""
     head = "| city | estimator | " + " | ".join(c for c, _, _ in COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
 
@@ -125,14 +127,24 @@ def table(results: dict, names) -> str:
     for city, per in results.items():
         for n in names:
             lines.append(f"| {city} | {n} | " + " | ".join(fmt(per[n][k]) for _, k, _ in COLUMNS) + " |")
-    for n in names:
-        for label, pick in (("mean", np.nanmean), ("worst", None)):
-            vals = []
-            for _, k, w in COLUMNS:
-                xs = np.array([results[c][n][k] for c in results], dtype=float)
-                vals.append(float(pick(xs)) if pick is not None else float((np.nanmin if w == "min" else np.nanmax)(xs)))
-            lines.append(f"| **{label}** | {n} | " + " | ".join(fmt(v) for v in vals) + " |")
+    for glabel, cities in [("", list(results))] + sorted((groups or {}).items()):
+        for n in names:
+            for label, pick in (("mean", np.nanmean), ("worst", None)):
+                vals = []
+                for _, k, w in COLUMNS:
+                    xs = np.array([results[c][n][k] for c in cities], dtype=float)
+                    vals.append(float(pick(xs)) if pick is not None else float((np.nanmin if w == "min" else np.nanmax)(xs)))
+                what = f"{label} {glabel} ({len(cities)})" if glabel else label
+                lines.append(f"| **{what}** | {n} | " + " | ".join(fmt(v) for v in vals) + " |")
     return "\n".join(lines)
+
+
+def difficulty(root: Path, city: str):
+    """The generator's difficulty of a synthetic city (its meta.json), else None."""
+    try:
+        return json.loads((root / city / "meta.json").read_text()).get("difficulty")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def main(argv=None):
@@ -150,13 +162,17 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     estimators = [parse_estimator(s) for s in a.estimator]
-    results = {}
+    results, groups = {}, {}
     for spec in a.city:
         root, city = parse_city(spec)
         locs = city_runs(root, city, estimators, a)
-        results[f"{root.name}/{city}"] = {n: metrics(p) for n, p in locs.items()}
+        key = f"{root.name}/{city}"
+        results[key] = {n: metrics(p) for n, p in locs.items()}
+        d = difficulty(root, city)
+        if d:
+            groups.setdefault(d, []).append(key)
     names = [n for n, _, _ in estimators]
-    print(table(results, names))
+    print(table(results, names, groups if len(groups) > 1 else None))
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=1))
 

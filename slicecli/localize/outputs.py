@@ -22,7 +22,7 @@ import numpy as np
 
 from slicecli.localize.journal import read_records
 from slicecli.localize.poses import LocalizationWriter, run_osa, sidecar_path
-from slicecli.rerank.features import EVIDENCE_COLUMNS, slice_score_mean
+from slicecli.rerank.features import EVIDENCE_COLUMNS, raw_lg_nfa, slice_score_mean
 
 
 def _ori_err(a, b):
@@ -161,6 +161,11 @@ def write_outputs(run: RunOutputs) -> dict:
                     cand["slice_score_mean"][a:b] = [
                         slice_score_mean(np.array([[np.nan if v is None else float(v) for v in r["score"]]]))[0]
                         for r in records]
+                    with_raw = [i for i, r in enumerate(records) if r.get("raw_xy") is not None]
+                    if with_raw and len({len(records[i]["raw_xy"]) for i in with_raw}) == 1:
+                        lg_raw = raw_lg_nfa(np.array([records[i]["raw_xy"] for i in with_raw], dtype=float),
+                                            np.array([records[i]["heading"] for i in with_raw], dtype=float))
+                        cand["raw_lg_nfa"][[a + i for i in with_raw]] = lg_raw
                 loc.write(qs, res, keep=accepted[a:b].tolist() if conf.osa.filter else None, extra_columns=extra)
                 for r, m in zip(records, mpp):
                     wp.writerows(_pose_rows(r, m))

@@ -308,11 +308,12 @@ def csv_text(rows, cols) -> str:
 def sidecar_evidence(loc_csv):
     """The estimator's own evidence per (query_id, ref_id) from a run's sidecars
     (:data:`slicecli.rerank.features.EVIDENCE_COLUMNS`): the single shot's lat/lon and score
-    (LOC.single.csv) and the mean per-slice score (LOC.poses.csv); NaN columns where a sidecar
-    is missing or empty (an estimator without that output)."""
+    (LOC.single.csv), the mean per-slice score and the lg NFA of the slices' own points
+    (:func:`slicecli.rerank.features.raw_lg_nfa`, LOC.poses.csv); NaN columns where a sidecar or a column is missing or
+    empty (an estimator without that output)."""
     import pandas as pd
 
-    from slicecli.rerank.features import EVIDENCE_COLUMNS, slice_score_mean
+    from slicecli.rerank.features import EVIDENCE_COLUMNS, raw_lg_nfa, slice_score_mean
 
     loc_csv = Path(loc_csv)
     key = ["query_id", "ref_id"]
@@ -322,9 +323,10 @@ def sidecar_evidence(loc_csv):
                         usecols=("query_id", "ref_id", "score", "lat", "lon"))
     if single is not None:
         out = single.rename(columns={"lat": "single_lat", "lon": "single_lon", "score": "single_score"})
+    raw_cols = ("raw_x", "raw_y", "heading")
     poses = read_table(loc_csv.with_name(loc_csv.stem + ".poses.csv"), "slice-pose CSV", optional=True,
-                       required=("query_id", "ref_id", "slice", "score"), numeric=("slice", "score"),
-                       usecols=("query_id", "ref_id", "slice", "score"))
+                       required=("query_id", "ref_id", "slice", "score"), numeric=("slice", "score") + raw_cols,
+                       usecols=("query_id", "ref_id", "slice", "score") + raw_cols)
     if poses is not None:
         # one row per (query, ref) pair that exists: unstack keeps the observed pairs only (a
         # pivot_table with dropna=False spans every query x every tile, ~1e9 rows at VIGOR scale)
@@ -333,8 +335,13 @@ def sidecar_evidence(loc_csv):
         except ValueError:
             raise SlicecliError("a (query_id, ref_id, slice) appears twice",
                                 path=loc_csv.with_name(loc_csv.stem + ".poses.csv")) from None
-        means = pd.DataFrame({"slice_score_mean": slice_score_mean(wide.to_numpy(float))}, index=wide.index)
-        out = (out.drop(columns=["slice_score_mean"], errors="ignore")
+        ev = {"slice_score_mean": slice_score_mean(wide.to_numpy(float))}
+        if all(c in poses.columns for c in raw_cols):
+            ix = poses.set_index([*key, "slice"])
+            rx, ry, hd = (ix[c].unstack("slice").reindex(wide.index).to_numpy(float) for c in raw_cols)
+            ev["raw_lg_nfa"] = raw_lg_nfa(np.stack([rx, ry], axis=-1), hd)
+        means = pd.DataFrame(ev, index=wide.index)
+        out = (out.drop(columns=list(ev), errors="ignore")
                .merge(means.reset_index(), on=key, how="outer"))
     for c in EVIDENCE_COLUMNS:
         if c not in out.columns:

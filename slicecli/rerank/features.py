@@ -29,6 +29,8 @@ then fitted without it):
                      score minus this candidate's
     slice_score_mean the mean per-slice score (LOC.poses.csv; bev-net: 1 - p(no match), bev: the
                      NCC); slice_score_gap: the query's best mean minus this candidate's
+    raw_lg_nfa       lg NFA of the slices' own points with the estimator's no-match
+                     replacement undone (LOC.poses.csv raw_x, raw_y; bev-net), clipped
 
 Overlapping tiles that contain the camera localize it at the same place; wrong tiles scatter:
 the agreement of independent estimates is the evidence a single NFA cannot give. Pure numpy
@@ -62,25 +64,27 @@ MODEL_FEATURES = {
     "single_score_gap": "the query's best single-shot score minus this candidate's",
     "slice_score_mean": "mean per-slice score (LOC.poses.csv)",
     "slice_score_gap": "the query's best mean per-slice score minus this candidate's",
+    "raw_lg_nfa": "lg NFA of the slices' own points, the no-match replacement undone (LOC.poses.csv raw_x, raw_y), "
+                  "clipped to LG_NFA_RANGE",
 }
 
 #: Features a run may lack (no GPS fix, no single shot, no per-slice scores): a model is fitted
 #: without them where the calibration run has none, and a model that uses one refuses a run
 #: without it.
 OPTIONAL_FEATURES = ("gps_km", "single_log_dist", "single_score", "single_score_gap", "slice_score_mean",
-                     "slice_score_gap")
+                     "slice_score_gap", "raw_lg_nfa")
 
 #: The candidate-table columns the estimator's evidence comes from (NaN where a pair has none):
 #: the single-shot pose's lat/lon (deg) and score, and the pair's mean per-slice score.
-EVIDENCE_COLUMNS = ("single_lat", "single_lon", "single_score", "slice_score_mean")
+EVIDENCE_COLUMNS = ("single_lat", "single_lon", "single_score", "slice_score_mean", "raw_lg_nfa")
 
 #: Beyond this distance (m) single shot and slices simply disagree: a wrong tile's two looks land
 #: anywhere, and a linear model must not be driven by how far apart.
 SINGLE_DIST_CAP_M = 200.0
 
 #: Bumped whenever a feature's definition changes: a model fitted on other definitions is refused.
-#: 2: the single-shot and per-slice score features (issue 31).
-FEATURES_VERSION = 2
+#: 2: the single-shot and per-slice score features (issue 31); 3: raw_lg_nfa (issue 30's evidence).
+FEATURES_VERSION = 3
 
 
 def padded(query_id, rank):
@@ -181,6 +185,8 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     se, sn = latlon_to_local(column("single_lat"), column("single_lon"), lat, lon)
     single_d = np.minimum(np.hypot(se, sn), SINGLE_DIST_CAP_M)
     single_score, slice_mean = column("single_score"), column("slice_score_mean")
+    raw = column("raw_lg_nfa")  # NaN stays NaN (no raw points); +inf (no meaningful candidate) is clipped
+    raw = np.where(np.isnan(raw), np.nan, np.clip(raw, *LG_NFA_RANGE))
     return pd.DataFrame({
         "east_m": east, "north_m": north, "hypothesis": hyp[q, pos], "support": sup[q, pos], "centrality": cen,
         "lg_nfa": np.clip(np.nan_to_num(lg, nan=LG_NFA_RANGE[1]), *LG_NFA_RANGE), "accepted": accepted.astype(float),
@@ -188,7 +194,7 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
         "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices), "gps_km": gps,
         "single_log_dist": np.log1p(single_d), "single_score": single_score,
         "single_score_gap": gap_to_best(single_score), "slice_score_mean": slice_mean,
-        "slice_score_gap": gap_to_best(slice_mean),
+        "slice_score_gap": gap_to_best(slice_mean), "raw_lg_nfa": raw,
     }, index=df.index)
 
 
@@ -201,3 +207,19 @@ def slice_score_mean(scores) -> np.ndarray:
     ok = np.isfinite(s)
     with np.errstate(invalid="ignore"):
         return np.where(ok.any(axis=1), np.where(ok, s, 0.0).sum(axis=1) / np.maximum(ok.sum(axis=1), 1), np.nan)
+
+
+def raw_lg_nfa(raw_xy, heading) -> np.ndarray:
+    """lg NFA (SPEC 4's background model) of each pair's slices at their own points, the
+    estimator's no-match replacement undone: ``raw_xy (P, n, 2)`` px, ``heading (P, n)`` deg; NaN
+    for a pair with a missing value (an estimator without raw points)."""
+    from slicecli import osa
+
+    raw_xy, heading = np.asarray(raw_xy, float), np.asarray(heading, float)
+    out = np.full(len(raw_xy), np.nan)
+    ok = np.isfinite(raw_xy).all(axis=(1, 2)) & np.isfinite(heading).all(axis=1) if raw_xy.size else np.zeros(0, bool)
+    if ok.any() and raw_xy.shape[1] >= 3:
+        # one backend for every batch size: the stage (chunk by chunk) and the report (a whole
+        # run) must give bit-identical features, and numba's kernel differs from numpy's by ~1e-12
+        out[ok] = osa.estimate(raw_xy[ok], heading[ok], backend="numpy").lg_nfa
+    return out

@@ -190,3 +190,45 @@ def test_sidecar_evidence_has_one_row_per_pair_with_shared_tiles(tmp_path):
     assert sorted(ev.index) == [("q1", "A"), ("q1", "T"), ("q2", "T")]
     assert ev.loc[("q1", "T"), "slice_score_mean"] == pytest.approx(0.3)
     assert ev.loc[("q1", "A"), "slice_score_mean"] == 0.6 and ev["single_score"].isna().all()
+
+
+def test_raw_lg_nfa_is_osa_on_the_slices_own_points(tmp_path):
+    """raw_lg_nfa: OSA-CVL's lg NFA of raw_x, raw_y with the slices' headings (SPEC 4's background
+    model), per pair; NaN for a pair whose raw points are missing (an estimator without them) and
+    for a run whose poses have no raw columns at all."""
+    from slicecli import osa
+    from slicecli.report.tables import sidecar_evidence
+
+    rng = np.random.default_rng(3)
+    n = 6
+    cam = np.array([50.0, 60.0])
+    az = np.deg2rad(10.0 + 360.0 * np.arange(n) / n)
+    good = cam + 20 * np.stack([np.sin(az), -np.cos(az)], axis=1) + rng.normal(0, 0.3, (n, 2))  # agree on cam
+    bad = rng.uniform(0, 128, (n, 2))
+    head = ["query_id,slice,x,y,heading,ref_id,score,scene_x,scene_y,slice_err_m,raw_x,raw_y,match_logit,match_peak"]
+    rows = list(head)
+    for ref, pts in (("G", good), ("B", bad)):
+        rows += [f"q,{k},0,0,10,{ref},0.5,,,,{float(p[0])!r},{float(p[1])!r},0,0" for k, p in enumerate(pts)]
+    rows += [f"q,{k},0,0,10,M,0.5,,,,,,," for k in range(n)]  # no raw points
+    (tmp_path / "loc.poses.csv").write_text("\n".join(rows) + "\n")
+    ev = sidecar_evidence(tmp_path / "loc.csv").set_index(["query_id", "ref_id"])["raw_lg_nfa"]
+    for ref, pts in (("G", good), ("B", bad)):
+        assert ev[("q", ref)] == osa.estimate(pts, np.full(n, 10.0)).lg_nfa
+    assert ev[("q", "G")] < 0 < ev[("q", "B")], "slices that agree on a camera are meaningful, random ones not"
+    assert np.isnan(ev[("q", "M")])
+    (tmp_path / "loc.poses.csv").write_text("\n".join([head[0].rsplit(",raw_x", 1)[0]] +
+                                                      [",".join(r.split(",")[:10]) for r in rows[1:]]) + "\n")
+    assert sidecar_evidence(tmp_path / "loc.csv")["raw_lg_nfa"].isna().all()
+
+
+def test_raw_lg_nfa_does_not_depend_on_how_the_pairs_are_batched():
+    """The stage computes raw_lg_nfa chunk by chunk, the report over a whole run: the same bits
+    either way (under the 'auto' backend a batch of >= 512 pairs would switch to numba's kernel,
+    ~1e-12 away, and the re-ranker's online and offline picks could differ)."""
+    from slicecli.rerank.features import raw_lg_nfa
+
+    rng = np.random.default_rng(1)
+    xy, h = rng.uniform(0, 640, (600, 12, 2)), rng.uniform(0, 30, (600, 12))
+    whole = raw_lg_nfa(xy, h)
+    parts = np.concatenate([raw_lg_nfa(xy[:7], h[:7]), raw_lg_nfa(xy[7:], h[7:])])
+    assert np.array_equal(whole, parts)

@@ -96,9 +96,9 @@ MODELS = {m.name: m for m in (
 )}
 # estimator -> the shipped model it takes when its settings name no weights
 DEFAULT_WEIGHTS = {"bev-net": "bev_net_v2"}
-# the shipped estimator that is best on cities it has never seen (bev_net_v2.md: with its
-# calibration it accepts more right tiles than bev-net v1 at a wrong-place acceptance under 5 %
-# on fresh cities; bev accepts 20-25 % of the wrong ones), and the training-free one that needs no torch
+# the shipped estimator that is best on cities it has never seen (bev_net_v2.md: on six fresh
+# cities it accepts 62 % of the right tiles against v1's 52 % and 3.6 % of the wrong places
+# against 5.8 %; bev 41 / 18 %), and the training-free one that needs no torch
 BEST_ESTIMATOR = "bev-net"
 FALLBACK_ESTIMATOR = "bev"
 # the estimator settings that hold a checkpoint path (and the slice-match calibration's file,

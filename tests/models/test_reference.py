@@ -32,8 +32,8 @@ def _copy_models(tmp_path, monkeypatch):
      "median slice error off"),
     ("bev_net", "REFERENCE no-match: 5 of 24", "REFERENCE no-match: 6 of 24", "no-match slices differ"),
     ("retrieval_tiny", "R@1 8.33 R@5 25.00", "R@1 16.67 R@5 25.00", "R@1"),
-    # v2's count is its calibration's (the network's own p >= 0.5 would replace another number)
-    ("bev_net_v2", "REFERENCE no-match: 9 of 24", "REFERENCE no-match: 8 of 24", "no-match slices differ"),
+    # v2's count is its calibration's: 7, the network's own p >= 0.5 count, must fail
+    ("bev_net_v2", "REFERENCE no-match: 8 of 24", "REFERENCE no-match: 7 of 24", "no-match slices differ"),
 ])
 def test_a_card_the_model_does_not_reproduce_fails(tmp_path, monkeypatch, name, old, new, what):
     """A check that cannot fail would bless any card: each broken number is caught, naming it."""

@@ -17,17 +17,27 @@ SAMPLE = REPO / "sample_data" / "vigor_synth"
 import estimator_cities as ec  # noqa: E402
 
 
-def _check(results: dict, text: str, names):
+def _check(results: dict, text: str, names, groups=None):
+    """``groups``: {difficulty: [city, ...]} the benchmark should also summarise."""
     for per in results.values():
         for n in names:
             m = per[n]
             if m["TP"] + m["FN"]:
                 assert m["top1_TPR"] == pytest.approx(100 * m["TP"] / (m["TP"] + m["FN"])), "TPR = TP / (TP + FN)"
     lines = [ln for ln in text.splitlines() if ln.startswith("| **")]
-    assert len(lines) == 2 * len(names), "a mean and a worst row per estimator"
-    for n in names:
-        k = "positives_accepted"
-        col = 3 + [c for _, c, _ in ec.COLUMNS].index(k)  # "", city, estimator, then the columns
+    assert len(lines) == 2 * len(names) * (1 + len(groups or {})), "a mean and a worst row per estimator and group"
+    k = "positives_accepted"
+    col = 3 + [c for _, c, _ in ec.COLUMNS].index(k)
+    for g, cities in (groups or {}).items():
+        for n in names:
+            row = [ln for ln in lines if ln.startswith(f"| **mean {g} ({len(cities)})** | {n} |")]
+            assert len(row) == 1, f"the {g} cities' mean row"
+            vals = [results[c][n][k] for c in cities]
+            cell = row[0].split("|")[col].strip()
+            assert (cell == "-" and np.isnan(vals).all()) or float(cell) == pytest.approx(
+                float(f"{np.nanmean(vals):.1f}")), f"the {g} mean is over the {g} cities only"
+    lines = [ln for ln in lines if ln.startswith(("| **mean** |", "| **worst** |"))]
+    for n in names:  # "", city, estimator, then the columns
         vals = [results[c][n][k] for c in results]
         mean = [ln for ln in lines if ln.startswith("| **mean** | " + n + " |")][0].split("|")[col].strip()
         worst = [ln for ln in lines if ln.startswith("| **worst** | " + n + " |")][0].split("|")[col].strip()
@@ -65,7 +75,7 @@ def test_five_generated_cities(tmp_path):
     from slicecli.synth.config import make_config
 
     specs = []
-    for i, diff in enumerate(["medium", "hard", "medium", "hard", "easy"]):
+    for i, diff in enumerate(["medium", "hard", "medium", "hard", "easy"]):  # the groups below
         conf = make_config("sample", diff, {"world_size_m": 200.0, "panos_per_city": 6, "pano_width": 256,
                                             "pano_height": 128, "seed": 50 + i, "cities": [f"C{i}"]})
         synth.main(conf, tmp_path / f"c{i}", progress=False)
@@ -77,4 +87,8 @@ def test_five_generated_cities(tmp_path):
                          "--json", str(out)])
     results = json.loads(out.read_text())
     assert len(results) == 5
-    _check(results, buf.getvalue(), ["bev"])
+    diffs = ["medium", "hard", "medium", "hard", "easy"]
+    groups = {}
+    for i, d in enumerate(diffs):
+        groups.setdefault(d, []).append(f"c{i}/C{i}")
+    _check(results, buf.getvalue(), ["bev"], groups)

@@ -38,7 +38,7 @@ from pathlib import Path
 from slicecli.config import check_keys, computed_settings
 from slicecli.errors import SlicecliError
 from slicecli.execution import STAGE_SETTINGS
-from slicecli.models.catalog import NO_CALIBRATION, WEIGHTS_KEYS, estimator_weights, recipe_path as recipe_path_of, resolve_weights
+from slicecli.models.catalog import WEIGHTS_KEYS, estimator_weights, recipe_path as recipe_path_of, resolve_weights
 
 SECTIONS = {"name", "description", "synth", "dataset", "execution", "retrieve", "localize", "random", "report",
             "sweep", "rerank"}
@@ -327,8 +327,7 @@ class Runner:
         # with a shipped default gets that model's file (so its digest names the stage)
         est = dict(lconf.get("estimator_conf", {}))
         est = estimator_weights(str(lconf.get("estimator", "bev")),
-                                {k: resolve_weights(v, self.base) if k in WEIGHTS_KEYS and str(v).strip().lower() not in NO_CALIBRATION
-                                 else v for k, v in est.items()})
+                                {k: resolve_weights(v, self.base) if k in WEIGHTS_KEYS else v for k, v in est.items()})
         for key in ("path", "export_dir"):
             if isinstance(est.get(key), str) and not Path(est[key]).is_absolute():
                 est[key] = str(self.base / est[key])

@@ -147,8 +147,9 @@ def resolve_weights(value, base=None):
     """A weights setting as a path: ``value`` itself where it names an existing file or folder
     (relative to ``base`` when given and ``value`` is relative), else the file of the shipped
     model of that name, else ``value`` unchanged (relative to ``base``), so that the caller's
-    own "not found" error names what was given. None and "" stay as they are."""
-    if not isinstance(value, (str, Path)) or not str(value):
+    own "not found" error names what was given. None, "" and "none" (:data:`NO_CALIBRATION`:
+    no file) stay as they are."""
+    if not isinstance(value, (str, Path)) or str(value).strip().lower() in NO_CALIBRATION:
         return value
     p = Path(value)
     where = p if base is None or p.is_absolute() else Path(base) / p

@@ -161,6 +161,9 @@ def test_a_shipped_model_brings_its_calibration_unless_told_otherwise(tmp_path):
     assert estimator_weights("bev-net", {"weights": "bev_net_v2"})["calibration"] == cal
     assert estimator_weights("bev-net", {"weights": v2})["calibration"] == cal
     assert "calibration" not in estimator_weights("bev-net", {"calibration": "none"})
+    # a recipe resolves its settings against its folder first: "none" must stay "none", not DIR/none
+    assert resolve_weights("none", tmp_path) == "none"
+    assert "calibration" not in estimator_weights("bev-net", {"calibration": resolve_weights("None", tmp_path)})
     assert "calibration" not in estimator_weights("bev-net", {"weights": "bev_net"})
     mine = tmp_path / "cal.json"
     mine.write_text("{}")

@@ -203,16 +203,39 @@ def main(loc_csv, out, *, use_all: bool = False, bin_deg: float = 2.0) -> Fit:
 RERANK_NEEDS = ("query_id", "rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon", "positive")
 
 
+def run_meta(loc_csv, command: str) -> dict:
+    """What a calibration reads of a top-K run's LOC.meta.json: ``tile_size`` (px), ``slices``,
+    ``tau``, ``null`` (its background model, None: SPEC 4's) and ``heading_from``; one-line errors
+    naming the file, and a run written with ``--filter`` refused (the rejected candidates are
+    what a calibration learns from)."""
+    import json
+
+    loc_csv = Path(loc_csv)
+    meta_p = loc_csv.with_name(loc_csv.stem + ".meta.json")
+    try:
+        meta = json.loads(meta_p.read_text(encoding="utf-8"))
+        st = meta["settings"]
+        out = {"tile_size": int(meta["tile_size"]), "slices": int(st["slices"]), "tau": float(st["tau"]),
+               "null": st.get("null"), "heading_from": st.get("heading_from", "all")}
+        filtered = bool(st.get("filter"))
+    except FileNotFoundError:
+        raise SlicecliError("LOC.meta.json not found (the tile size, slice count and OSA settings come from it)",
+                            path=meta_p) from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SlicecliError(f"no tile_size / settings.slices / settings.tau ({exc})", path=meta_p) from None
+    if filtered:
+        raise SlicecliError(f"written with --filter (accepted rows only): {command} needs every candidate; "
+                            "localize without --filter", path=loc_csv)
+    return out
+
+
 def read_candidates(loc_csv, retrieval=None):
     """A labelled localization run with several ranks per query: ``(table, tile_size (px),
     slices, tau)``; the tile size, slice count and tau come from its LOC.meta.json. With
     ``retrieval`` (its RET.csv), the table gets RET.csv's ``gps_dist_m`` per (query, rank)."""
-    import json
-
     from slicecli.report.tables import read_table
 
     loc_csv = Path(loc_csv)
-    meta_p = loc_csv.with_name(loc_csv.stem + ".meta.json")
     numeric = ("rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon")
     df = read_table(loc_csv, "localization CSV", numeric=numeric)
     miss = [c for c in RERANK_NEEDS if c not in df.columns]
@@ -231,17 +254,8 @@ def read_candidates(loc_csv, retrieval=None):
     if df["rank"].max() < 2:
         raise SlicecliError("every candidate is rank 1: calibrate --rerank needs several ranks per query "
                             "(localize --retrieval --topk K, K >= 2)", path=loc_csv)
-    try:
-        meta = json.loads(meta_p.read_text(encoding="utf-8"))
-        tile, slices, tau = int(meta["tile_size"]), int(meta["settings"]["slices"]), float(meta["settings"]["tau"])
-        filtered = bool(meta["settings"].get("filter"))
-    except FileNotFoundError:
-        raise SlicecliError("LOC.meta.json not found (the tile size and slice count come from it)", path=meta_p) from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise SlicecliError(f"no tile_size / settings.slices / settings.tau ({exc})", path=meta_p) from None
-    if filtered:  # the rejected candidates are what the re-ranker must learn to tell apart
-        raise SlicecliError("written with --filter (accepted rows only): calibrate --rerank needs every "
-                            "candidate; localize without --filter", path=loc_csv)
+    meta = run_meta(loc_csv, "calibrate --rerank")
+    tile, slices, tau = meta["tile_size"], meta["slices"], meta["tau"]
     if retrieval is not None:
         from slicecli.retrieval.outputs import read_gps_distances
 
@@ -299,43 +313,28 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
 # --- the slice-match calibration (``calibrate --match``, issue 30) -------------------------------
 
 #: LOC.poses.csv columns the slice-match calibration reads (the estimator's evidence included).
-MATCH_NEEDS = ("query_id", "ref_id", "slice", "heading", "scene_x", "scene_y", "raw_x", "raw_y", "match_logit")
+MATCH_NEEDS = ("query_id", "ref_id", "slice", "heading", "raw_x", "raw_y", "match_logit")
 
 
 def read_match_evidence(loc_csv) -> dict:
     """One top-K localization run as arrays for :mod:`slicecli.estimators.match`: per pair (P,)
     ``query_id``, ``ref_id``, ``positive``, ``in_tile`` (the camera inside the tile), ``rank``;
-    per slice (P, n) ``z``, ``heading`` and (P, n, 2) ``raw_xy``, ``scene_xy`` (px; NaN without
-    depth truth); and ``tile`` (px), ``mpp`` (m/px), ``tau``, ``null``, ``heading_from`` from
-    LOC.meta.json. The estimator must write ``raw_x, raw_y, match_logit`` (bev-net does); ``peak``
-    (P, n) is its ``match_peak`` where the run has one, else None."""
-    import json
-
+    ``camera_xy`` (P, 2) px, ``gt_heading`` (P,) deg; per slice (P, n) ``z``, ``heading`` and
+    (P, n, 2) ``raw_xy`` px; and ``tile`` (px), ``tau``, ``null``, ``heading_from`` from
+    LOC.meta.json (:func:`run_meta`). The estimator must write ``raw_x, raw_y, match_logit``
+    (bev-net does); ``peak`` (P, n) is its ``match_peak`` where the run has one, else None."""
     import pandas as pd
 
     from slicecli.report.tables import read_table
 
     loc_csv = Path(loc_csv)
-    meta_p = loc_csv.with_name(loc_csv.stem + ".meta.json")
     poses_p = loc_csv.with_name(loc_csv.stem + ".poses.csv")
     df = read_table(loc_csv, "localization CSV", numeric=("rank", "gt_x", "gt_y"))
     miss = [c for c in ("query_id", "ref_id", "rank", "gt_x", "gt_y", "positive") if c not in df.columns]
     if miss:
         raise SlicecliError(f"missing column(s) {', '.join(miss)}: calibrate --match needs a localization of "
                             "retrieved candidates with its truth (localize --retrieval --topk K)", path=loc_csv)
-    try:
-        meta = json.loads(meta_p.read_text(encoding="utf-8"))
-        st = meta["settings"]
-        tile, mpp, tau = int(meta["tile_size"]), float(meta["meters_per_pixel"]), float(st["tau"])
-        null, heading_from, filtered = st.get("null"), st.get("heading_from", "all"), bool(st.get("filter"))
-    except FileNotFoundError:
-        raise SlicecliError("LOC.meta.json not found (tile size, scale and OSA settings come from it)",
-                            path=meta_p) from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise SlicecliError(f"no tile_size / meters_per_pixel / settings.tau ({exc})", path=meta_p) from None
-    if filtered:
-        raise SlicecliError("written with --filter (accepted rows only): calibrate --match needs every candidate",
-                            path=loc_csv)
+    meta = run_meta(loc_csv, "calibrate --match")
     try:
         ps = pd.read_csv(poses_p, dtype={"query_id": str, "ref_id": str}, keep_default_na=False, na_values=[""])
     except FileNotFoundError:
@@ -376,11 +375,10 @@ def read_match_evidence(loc_csv) -> dict:
         peak = pk.reshape(len(pairs), n) if np.isfinite(pk).all() else None
     return {"query_id": pairs["query_id"].to_numpy(str), "ref_id": pairs["ref_id"].to_numpy(str),
             "positive": pairs["positive"].to_numpy(bool), "rank": pairs["rank"].to_numpy(float),
-            "in_tile": (gx >= 0) & (gx < tile) & (gy >= 0) & (gy < tile), "camera_xy": np.stack([gx, gy], axis=1),
+            "in_tile": (gx >= 0) & (gx < meta["tile_size"]) & (gy >= 0) & (gy < meta["tile_size"]), "camera_xy": np.stack([gx, gy], axis=1),
             "gt_heading": pd.to_numeric(pairs["gt_heading"], errors="coerce").to_numpy(float),
             "z": arr(["match_logit"])[..., 0], "peak": peak, "heading": arr(["heading"])[..., 0], "raw_xy": arr(["raw_x", "raw_y"]),
-            "scene_xy": arr(["scene_x", "scene_y"]), "tile": tile, "mpp": mpp, "tau": tau, "null": null,
-            "heading_from": heading_from}
+            "tile": meta["tile_size"], "tau": meta["tau"], "null": meta["null"], "heading_from": meta["heading_from"]}
 
 
 def match_main(loc_csv, out, *, angle_deg: float = 10.0, thresholds=None, peak: bool = False):

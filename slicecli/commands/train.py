@@ -108,10 +108,12 @@ def slice_(root, cities, split, val_split, config, sets, supervision, epochs, ou
               help="Validate on this city (repeatable) instead of the training cities: one never trained on.")
 @click.option("--val-root", type=click.Path(file_okay=False), default=None,
               help="Dataset root of --val-city (default: --root).")
-@click.option("--config", "config", type=click.Choice(["tiny", "polar-tiny", "paper"]), default="tiny", show_default=True,
+@click.option("--config", "config", type=click.Choice(["tiny", "polar-tiny", "polar-tiny-dss", "paper"]), default="tiny",
+              show_default=True,
               help="Named config (tiny: pure torch, CPU; polar-tiny: the tile polar-resampled onto the panorama's "
-                   "azimuth grid, two backbones, layout-keeping head, CPU; paper: Sample4Geo's convnext_base, "
-                   "documented, not runnable here).")
+                   "azimuth grid, two backbones, layout-keeping head, CPU; polar-tiny-dss: the same network with "
+                   "Sample4Geo's hard negatives mined from the model, meant to fine-tune with --set "
+                   "init=retrieval_polar_tiny; paper: Sample4Geo's convnext_base, documented, not runnable here).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Override a setting, e.g. --set lr=0.001 --set gps_sampling=false --set limit=8.")
 @click.option("--epochs", type=int, required=True, help="Number of epochs (with --resume: the new total).")

@@ -74,6 +74,15 @@ class RetrievalNetConf:
     for both views (Sample4Geo) or one per view (SAFA); ``pool`` ``avg`` (global average: the
     embedding forgets where things are) or ``flatten`` (the final feature map, azimuth by
     azimuth, goes into the linear head: the layout is kept, as SAFA's spatial-aware pooling).
+
+    Fine-tuning and hard negatives (:mod:`slicecli.retrieval.batches`): ``init`` a retrieval
+    checkpoint (path or shipped model name) whose weights (logit scale included) start the
+    training, loaded strictly: its network must be this one; ``exclude_semi`` keeps a query's
+    semi-positives out of its batch's negatives; ``dss_start`` the first epoch whose batches
+    are built by dynamic similarity sampling from the model of that epoch's start (None: GPS
+    batches throughout), ``dss_range`` / ``dss_select`` Sample4Geo's ``neighbour_range`` /
+    ``neighbour_select`` (mined tiles considered / taken per seed), ``dss_extra`` mined tiles
+    per batch that join as negatives without a query of their own (0: Sample4Geo's pairs only).
     """
 
     name: str = "tiny"
@@ -109,6 +118,12 @@ class RetrievalNetConf:
     camera_height_m: float = 2.5
     shared: bool = True
     pool: str = "avg"
+    init: str | None = None
+    exclude_semi: bool = False
+    dss_start: int | None = None
+    dss_range: int = 128
+    dss_select: int = 64
+    dss_extra: int = 0
 
     def __post_init__(self):
         self.pano_size = tuple(int(v) for v in self.pano_size)
@@ -134,6 +149,9 @@ class RetrievalNetConf:
             raise SlicecliError("retrieval: tile_span_m and camera_height_m must be > 0")
         if not 0 < self.polar_r_max <= 1.5:
             raise SlicecliError(f"retrieval: polar_r_max must be in (0, 1.5], got {self.polar_r_max}")
+        if self.dss_start is not None and (self.dss_start < 0 or self.dss_range < 1 or self.dss_select < 1
+                                           or self.dss_extra < 0):
+            raise SlicecliError("retrieval: dss_start >= 0, dss_range >= 1, dss_select >= 1, dss_extra >= 0 required")
         if self.pool == "flatten" and not self.tile_polar and self.pano_size != (self.tile_size,) * 2:
             raise SlicecliError("retrieval: pool=flatten needs both views the same size (tile_polar=true, or a "
                                 "square pano_size equal to tile_size)")
@@ -155,6 +173,15 @@ CONFIGS = {
                    "widths": (16, 32, 64), "depths": (1, 1, 1), "dim": 256, "epochs": 12, "batch_size": 64,
                    "lr": 1e-3, "warmup_epochs": 1, "gps_sampling": True, "gps_neighbours": 64, "val_every": 2,
                    "fit_limit": 400},
+    # polar-tiny carried further for unseen, harder cities (model card retrieval_polar_tiny_v2.md):
+    # no semi-positive among a batch's negatives, dynamic similarity sampling from epoch 1 on
+    # (Sample4Geo's neighbour_select = batch / 2 of neighbour_range = batch) and as many extra
+    # mined tiles per batch; meant to fine-tune (init = retrieval_polar_tiny) at half the lr
+    "polar-tiny-dss": {"pano_size": (64, 256), "tile_size": 128, "tile_polar": True, "shared": False,
+                       "pool": "flatten", "widths": (16, 32, 64), "depths": (1, 1, 1), "dim": 256, "epochs": 12,
+                       "batch_size": 64, "lr": 5e-4, "warmup_epochs": 1, "gps_sampling": True, "gps_neighbours": 64,
+                       "val_every": 2, "fit_limit": 400, "exclude_semi": True, "dss_start": 1, "dss_range": 64,
+                       "dss_select": 32, "dss_extra": 32},
     # Sample4Geo on VIGOR (SPEC 5.5, the paper's retrieval stage); documented, not runnable here.
     "paper": {"backbone": "convnext_base", "pano_size": (384, 768), "tile_size": 384, "dim": 1024,
               "epochs": 40, "batch_size": 128, "lr": 1e-4, "weight_decay": 0.01, "warmup_epochs": 1,

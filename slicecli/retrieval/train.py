@@ -42,10 +42,13 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.errors import SlicecliError
+from slicecli.learned.checkpoint import extract_state_dict, load_state_dict_strict, read_checkpoint
 from slicecli.learned.distributed import gather_rows, rank, shard, world_size
 from slicecli.learned.runtime import imagenet_tensor
 from slicecli.learned.trainer import Stepper, TrainingFamily, n_parameters
 from slicecli.learned.trainer import train as train_loop
+from slicecli.models.catalog import resolve_weights
+from slicecli.retrieval.batches import dss_batches, gps_neighbours, hard_tiles, make_batches
 from slicecli.retrieval.imageio import load_images
 from slicecli.retrieval.net import KIND, RetrievalNetConf, embed, make_conf, make_model
 
@@ -71,110 +74,47 @@ def augment_pair(pano: np.ndarray, tile: np.ndarray, conf: RetrievalNetConf, rng
                 raise SlicecliError(f"retrieval: rot90 needs a panorama width divisible by 4, got {W}")
             tile = np.rot90(tile, k=-k)
             pano = np.roll(pano, k * W // 4, axis=1)
-    if conf.jitter > 0:
-        out = []
-        for img in (pano, tile):  # each view on its own: the two cameras differ in exposure
-            b = 1.0 + rng.uniform(-conf.jitter, conf.jitter)
-            c = 1.0 + rng.uniform(-conf.jitter, conf.jitter)
-            f = img.astype(np.float32)
-            m = f.mean()
-            out.append(np.clip((f - m) * c + m * b, 0, 255).astype(np.uint8))
-        pano, tile = out
+    if conf.jitter > 0:  # each view on its own: the two cameras differ in exposure
+        pano, tile = jitter(pano, conf.jitter, rng), jitter(tile, conf.jitter, rng)
     return np.ascontiguousarray(pano), np.ascontiguousarray(tile)
 
 
-def symmetric_infonce(q, t, logit_scale, label_smoothing: float = 0.1):
+def jitter(img: np.ndarray, amount: float, rng) -> np.ndarray:
+    """uint8 ``img`` with brightness and contrast scaled by 1 +- ``amount`` (two uniform draws)."""
+    b = 1.0 + rng.uniform(-amount, amount)
+    c = 1.0 + rng.uniform(-amount, amount)
+    f = img.astype(np.float32)
+    m = f.mean()
+    return np.clip((f - m) * c + m * b, 0, 255).astype(np.uint8)
+
+
+def augment_tile(tile: np.ndarray, conf: RetrievalNetConf, rng) -> np.ndarray:
+    """An extra negative tile (T, T, 3) augmented as a pair's tile is (flip, k * 90 deg, jitter), so
+    that no augmentation tells a negative from a positive."""
+    if conf.flip and rng.random() < 0.5:
+        tile = tile[:, ::-1]
+    if conf.rot90:
+        tile = np.rot90(tile, k=-int(rng.integers(0, 4)))
+    if conf.jitter > 0:
+        tile = jitter(tile, conf.jitter, rng)
+    return np.ascontiguousarray(tile)
+
+
+def symmetric_infonce(q, t, logit_scale, label_smoothing: float = 0.1, extra=None):
     """Sample4Geo / CLIP loss. q, t: (B, D) L2-normalised; logit_scale: scalar tensor (log of the
     inverse temperature, clamped at log 100). Returns the mean of the two cross-entropies of
-    ``exp(logit_scale) q t^T`` (rows: query->tile; columns: tile->query) against the diagonal."""
+    ``exp(logit_scale) q t^T`` (rows: query->tile; columns: tile->query) against the diagonal.
+    ``extra`` (E, D): tiles that are negatives of every query, appended to the query->tile rows
+    (B x (B + E)); the tile->query direction has no query for them and stays B x B."""
     import torch
 
     F = torch.nn.functional
     scale = logit_scale.clamp(max=math.log(100.0)).exp()
     logits = scale * (q @ t.T)
     target = torch.arange(len(q), device=q.device)
-    return 0.5 * (F.cross_entropy(logits, target, label_smoothing=label_smoothing)
+    rows = logits if extra is None or not len(extra) else torch.cat([logits, scale * (q @ extra.T)], dim=1)
+    return 0.5 * (F.cross_entropy(rows, target, label_smoothing=label_smoothing)
                   + F.cross_entropy(logits.T, target, label_smoothing=label_smoothing))
-
-
-NEAR_BLOCK = 512  # query rows per block of the neighbour search: (512, n) float64 distances
-
-
-def gps_neighbours(xy: np.ndarray, k: int, block: int = NEAR_BLOCK) -> np.ndarray:
-    """(n, min(k, n - 1)) int64: row i lists the queries nearest to query i (``xy`` (n, 2), m),
-    nearest first, ties in index order, the first of the sorted row (query i itself) left out:
-    exactly ``np.argsort(D, axis=1, kind="stable")[:, 1:k + 1]`` of the full (n, n) distance
-    matrix D, but in row blocks (memory O(block n), not O(n^2): the dense version peaked at 17.8 GiB
-    for 24,000 queries) and selecting the k + 1 smallest per row instead of sorting whole rows."""
-    xy = np.asarray(xy, np.float64)
-    if not np.isfinite(xy).all():
-        raise SlicecliError("a query position is not finite (GPS sampling needs every query's lat/lon)")
-    n = len(xy)
-    m = max(min(int(k), n - 1), 0) + 1  # the k nearest plus the row's first entry (itself)
-    out = np.empty((n, m - 1), np.int64)
-    for a in range(0, n, block):
-        b = min(n, a + block)
-        d = np.hypot(xy[a:b, None, 0] - xy[None, :, 0], xy[a:b, None, 1] - xy[None, :, 1])
-        # the m-th smallest distance per row; every entry up to it (ties included) is a candidate
-        thr = np.partition(d, m - 1, axis=1)[:, m - 1] if m < n else d.max(axis=1)
-        rows, cols = np.nonzero(d <= thr[:, None])
-        order = np.lexsort((cols, d[rows, cols], rows))  # by row, then distance, then index (= stable)
-        rows, cols = rows[order], cols[order]
-        start = np.searchsorted(rows, np.arange(b - a))
-        out[a:b] = cols[start[:, None] + np.arange(1, m)]
-    return out
-
-
-def make_batches(n: int, batch_size: int, rng, *, positives=None, xy=None, neighbours: int = 0,
-                 near: np.ndarray | None = None) -> list:
-    """Index batches of one epoch, each of >= 2 queries (a single leftover query is dropped:
-    InfoNCE needs a negative).
-
-    positives: (n,) positive-tile ids; two queries with the same positive never share a batch.
-    xy: (n, 2) local metric positions (m); with ``neighbours`` > 0 (GPS sampling) a batch is
-    filled from a random unused seed query's ``neighbours`` nearest unused queries before the
-    next seed is drawn. ``near``: those neighbours already computed (:func:`gps_neighbours`; they
-    do not change between epochs).
-    """
-    order = [int(i) for i in rng.permutation(n)]
-    pos = np.arange(n) if positives is None else np.asarray(positives)
-    if near is None and xy is not None and neighbours > 0:
-        near = gps_neighbours(xy, neighbours)
-    used = np.zeros(n, bool)
-    batches, cur, cur_pos = [], [], set()
-
-    def add(i):
-        if used[i] or pos[i] in cur_pos:
-            return False
-        used[i] = True
-        cur.append(i)
-        cur_pos.add(pos[i])
-        return True
-
-    for s in order:
-        if used[s]:
-            continue
-        if not add(s):
-            continue  # same positive as one already in the batch: a later batch takes it
-        if near is not None:
-            for j in near[s]:
-                if len(cur) >= batch_size:
-                    break
-                add(int(j))
-        if len(cur) >= batch_size:
-            batches.append(cur)
-            cur, cur_pos = [], set()
-    # queries left out by the duplicate-positive rule: their own batches
-    rest = [i for i in order if not used[i]]
-    for i in rest:
-        if len(cur) >= batch_size or pos[i] in cur_pos:
-            if len(cur) >= 2:
-                batches.append(cur)
-            cur, cur_pos = [], set()
-        add(i)
-    if len(cur) >= 2:
-        batches.append(cur)
-    return batches
 
 
 def lr_at(conf: RetrievalNetConf, step: int, steps_per_epoch: int) -> float:
@@ -187,15 +127,22 @@ def lr_at(conf: RetrievalNetConf, step: int, steps_per_epoch: int) -> float:
     return conf.lr * (conf.lr_min_frac + (1.0 - conf.lr_min_frac) * f)
 
 
-def train_step(model, optimizer, panos, tiles, conf: RetrievalNetConf, stepper: Stepper | None = None) -> float:
-    """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3); returns the loss.
-    ``stepper``: autocast and update (default plain fp32 backward and step)."""
+def train_step(model, optimizer, panos, tiles, conf: RetrievalNetConf, stepper: Stepper | None = None,
+               extra=None) -> float:
+    """One AdamW step on uint8 batches panos (B, H, W, 3), tiles (B, T, T, 3) and the extra
+    negative tiles ``extra`` (E, T, T, 3) or None; returns the loss. ``stepper``: autocast and
+    update (default plain fp32 backward and step)."""
     stepper = stepper or Stepper()
     model.train()
     optimizer.zero_grad(set_to_none=True)
     with stepper.autocast():
-        loss = symmetric_infonce(model(imagenet_tensor(panos), "pano"), model(imagenet_tensor(tiles), "tile"),
-                                 model.logit_scale, conf.label_smoothing)
+        q = model(imagenet_tensor(panos), "pano")  # pano first, as before extras: the same gradient sums
+        if extra is not None and len(extra):  # one tile forward: GroupNorm is per image, so this is exact
+            t_all = model(imagenet_tensor(np.concatenate([tiles, extra])), "tile")
+            t, e = t_all[:len(tiles)], t_all[len(tiles):]
+        else:
+            t, e = model(imagenet_tensor(tiles), "tile"), None
+        loss = symmetric_infonce(q, t, model.logit_scale, conf.label_smoothing, extra=e)
     stepper.update(model, optimizer, loss)
     return float(loss.detach())
 
@@ -349,20 +296,20 @@ class RetrievalFamily(TrainingFamily):
         self.conf, self.progress, self.console = conf, progress, console
         self.val_root = Path(val_root) if val_root else None
         self.val_cities = list(val_cities or [])
-        self.train = self.near = self.first = None
+        self.train = self.near = self.first = self.model = None
         self.fit_m = {}
 
     def load_records(self, root, cities, split, val_split):
         """``(training RetrievalData, validation RetrievalData or None)``, decoded and resized once
         (:func:`build_data`; the training and validation sets of one city share its tiles). The
-        cities are checked and the network built once (a non-runnable config is refused before
-        minutes of image decoding)."""
+        cities are checked and the network built once, with its ``init`` weights (a non-runnable
+        config or a checkpoint of another network is refused before minutes of image decoding)."""
         conf, progress = self.conf, self.progress
         root = Path(root)
         val_root = self.val_root or root
         check_cities(root, cities)
         check_cities(val_root, self.val_cities)
-        make_model(conf)
+        self.load_init(make_model(conf))
         t_load = time.perf_counter()
         cache = {}
         self.train = build_data(root, cities, split, conf, limit=conf.limit, tile_cache=cache, progress=progress)
@@ -389,11 +336,22 @@ class RetrievalFamily(TrainingFamily):
                          "tiles": int(records.n_tiles)}}
 
     def build_model(self, device):
-        """The encoder, seeded anew (``torch.manual_seed(seed)``: :meth:`load_records` built one)."""
+        """The encoder, seeded anew (``torch.manual_seed(seed)``: :meth:`load_records` built one),
+        with ``init``'s weights where given (strict: the same network)."""
         import torch
 
         torch.manual_seed(int(self.conf.seed))
-        return make_model(self.conf)
+        self.model = self.load_init(make_model(self.conf))  # DSS mines with the model as it stands at an epoch's start
+        return self.model
+
+    def load_init(self, model):
+        """``model`` with the weights of ``init`` (if set), loaded strictly."""
+        if self.conf.init:
+            path = resolve_weights(self.conf.init)
+            if not Path(path).is_file():
+                raise SlicecliError("init: no such retrieval checkpoint (a path or a shipped model's name)", path=path)
+            load_state_dict_strict(model, extract_state_dict(read_checkpoint(path), path), path, self.what)
+        return model
 
     def make_optimizer(self, model):
         import torch
@@ -404,18 +362,42 @@ class RetrievalFamily(TrainingFamily):
         """The validation :class:`RetrievalData` itself."""
         return records
 
-    def _batches(self, records, epoch: int) -> list:
-        return make_batches(len(records.panos), self.conf.batch_size,
-                            np.random.default_rng([int(self.conf.seed), epoch]), positives=records.positive,
-                            near=self.near)
+    def _semi(self, records):
+        return records.semi if self.conf.exclude_semi else None
+
+    def _batches(self, records, epoch: int) -> tuple:
+        """``(batches, extras)`` of ``epoch``: GPS (or random) batches, or with ``dss_start`` <=
+        ``epoch`` DSS batches mined by the current model (:meth:`mine`)."""
+        c = self.conf
+        rng = np.random.default_rng([int(c.seed), epoch])
+        if c.dss_start is None or epoch < c.dss_start:
+            b = make_batches(len(records.panos), c.batch_size, rng, positives=records.positive, near=self.near,
+                             semi=self._semi(records))
+            return b, [[] for _ in b]
+        return dss_batches(len(records.panos), c.batch_size, rng, positives=records.positive, hard=self.mine(records),
+                           select=c.dss_select, semi=self._semi(records), extra=c.dss_extra)
+
+    def mine(self, records) -> np.ndarray:
+        """(n, dss_range) the training tiles the current model finds most similar to each training
+        panorama, never its positive or semi-positives (:func:`hard_tiles`; no augmentation)."""
+        t0 = time.perf_counter()
+        q = embed(self.model, records.panos, view="pano")
+        t = embed(self.model, records.tiles, view="tile")
+        hard = hard_tiles(q, t, records.positive, records.semi, self.conf.dss_range)
+        self.console.print(f"mined {hard.shape[1]} hard tiles for each of {len(q)} panoramas among {len(t)} tiles "
+                           f"in {time.perf_counter() - t0:.0f} s")
+        return hard
 
     def steps_per_epoch(self, records) -> int:
-        """The number of epoch 0's batches (its RNG is ``(seed, 0)``): the schedule's steps per epoch.
+        """The number of epoch 0's GPS (or random) batches (its RNG is ``(seed, 0)``): the
+        schedule's steps per epoch, also under DSS (so a resumed run keeps the schedule).
         Computes the GPS neighbours once (with ``gps_sampling``)."""
         if self.first is None:
             c = self.conf
             self.near = gps_neighbours(records.xy, c.gps_neighbours) if c.gps_sampling and c.gps_neighbours > 0 else None
-            self.first = self._batches(records, 0)
+            rng = np.random.default_rng([int(c.seed), 0])
+            self.first = make_batches(len(records.panos), c.batch_size, rng, positives=records.positive,
+                                      near=self.near, semi=self._semi(records))
         return len(self.first)
 
     def lr_at(self, epoch, step=None):
@@ -424,9 +406,13 @@ class RetrievalFamily(TrainingFamily):
         return lr_at(self.conf, epoch * n + step, n)
 
     def epoch_steps(self, records, epoch):
-        """``(epoch, s, query indices)`` per step ``s`` of ``epoch``."""
-        batches = self.first if epoch == 0 else self._batches(records, epoch)
-        return [(epoch, s, idx) for s, idx in enumerate(batches)]
+        """``(epoch, s, query indices, extra tile indices)`` per step ``s`` of ``epoch``."""
+        c = self.conf
+        if epoch == 0 and (c.dss_start is None or c.dss_start > 0):
+            batches, extras = self.first, [[] for _ in self.first]
+        else:
+            batches, extras = self._batches(records, epoch)
+        return [(epoch, s, idx, ex) for s, (idx, ex) in enumerate(zip(batches, extras))]
 
     def global_batch(self):
         return self.conf.batch_size
@@ -439,19 +425,22 @@ class RetrievalFamily(TrainingFamily):
     def prepare(self, records, step):
         """Augmentation (``rng(seed, epoch, 1, s)``, drawn for every pair of the step in order):
         ``(panoramas, tiles, pairs in the step)`` of this rank's share (None, None: no pair here)."""
-        epoch, s, idx = step
+        epoch, s, idx, ex = step
         conf = self.conf
         arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
         pairs = shard([augment_pair(records.panos[i], records.tiles[records.positive[i]], conf, arng) for i in idx])
+        if ex and world_size() > 1:
+            raise SlicecliError("retrieval: dss_extra > 0 trains in one process only (the extra tiles are not sharded)")
+        extra = np.stack([augment_tile(records.tiles[t], conf, arng) for t in ex]) if ex else None
         if not pairs:
-            return None, None, len(idx)
-        return np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]), len(idx)
+            return None, None, len(idx), None
+        return np.stack([p for p, _ in pairs]), np.stack([t for _, t in pairs]), len(idx), extra
 
     def step(self, model, optimizer, records, step, device):
         """One AdamW step on the prepared pairs: ``{"loss": loss}`` (this rank's share in a group)."""
-        panos, tiles, n = step
+        panos, tiles, n, extra = step
         if world_size() == 1:
-            return {"loss": train_step(model, optimizer, panos, tiles, self.conf, self.stepper)}
+            return {"loss": train_step(model, optimizer, panos, tiles, self.conf, self.stepper, extra=extra)}
         return {"loss": shared_step(model, optimizer, panos, tiles, n, self.conf, self.stepper)}
 
     def train_metrics(self, model, terms):
@@ -493,8 +482,6 @@ def main(root, cities, split, val_split, out, *, config="tiny", sets=None, resum
 
     With ``resume`` the checkpoint ``out``'s config wins (only ``epochs`` may be raised)."""
     from rich.console import Console
-
-    from slicecli.learned.checkpoint import read_checkpoint
 
     sets = dict(sets or {})
     ckpt = None

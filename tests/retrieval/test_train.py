@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 from _helpers import run_cli  # noqa: E402
 from slicecli.errors import SlicecliError  # noqa: E402
 from slicecli.learned.runtime import imagenet_tensor  # noqa: E402
-from slicecli.retrieval import net, train  # noqa: E402
+from slicecli.retrieval import batches, net, train  # noqa: E402
 from slicecli.retrieval.imageio import read_rgb, resize_rgb  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -67,6 +67,26 @@ def test_loss_matches_the_closed_form_on_a_2x2_case():
     assert abs(got - 0.5 * (q2t + t2q)) < 1e-6
 
 
+def test_extra_negatives_join_the_query_rows_only_closed_form():
+    # the 2x2 case plus one extra tile e = [1, 0]: q e^T = [1, 0]; scale 10 -> query rows
+    # [6, 0, 10] (target 0) and [8, 10, 0] (target 1); the tile->query columns stay [6, 8], [0, 10]
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    t = torch.tensor([[0.6, 0.8], [0.0, 1.0]])
+    e = torch.tensor([[1.0, 0.0]])
+    got = float(train.symmetric_infonce(q, t, torch.tensor(math.log(10.0)), 0.1, extra=e))
+
+    def ce(logits, target, eps=0.1):  # cross-entropy with label smoothing eps over len(logits) classes
+        lse = math.log(sum(math.exp(v) for v in logits))
+        w = [eps / len(logits) + (1 - eps) * (i == target) for i in range(len(logits))]
+        return sum(wi * (lse - v) for wi, v in zip(w, logits))
+    q2t = (ce([6.0, 0.0, 10.0], 0) + ce([8.0, 10.0, 0.0], 1)) / 2
+    t2q = (ce([6.0, 8.0], 0) + ce([0.0, 10.0], 1)) / 2
+    assert abs(got - 0.5 * (q2t + t2q)) < 1e-5
+    # no extra (None or empty): the plain loss
+    plain = float(train.symmetric_infonce(q, t, torch.tensor(math.log(10.0)), 0.1))
+    assert float(train.symmetric_infonce(q, t, torch.tensor(math.log(10.0)), 0.1, extra=e[:0])) == plain
+
+
 def test_one_step_lowers_the_loss_on_a_fixed_batch():
     m = _model(jitter=0.0)
     P, T = _batch(m.conf, n=6)
@@ -106,12 +126,12 @@ def test_gps_batches_are_neighbours_without_duplicate_positives():
     xy = rng.uniform(0, 1000, (50, 2))
     pos = np.arange(50)
     pos[1] = pos[0]  # two queries with one positive
-    b = train.make_batches(50, 8, np.random.default_rng(1), positives=pos, xy=xy, neighbours=7)
+    b = batches.make_batches(50, 8, np.random.default_rng(1), positives=pos, xy=xy, neighbours=7)
     flat = [i for bb in b for i in bb]
     assert sorted(flat) == list(range(50)) and all(len(bb) >= 2 for bb in b)
     assert all(len({pos[i] for i in bb}) == len(bb) for bb in b)
     spread = np.mean([np.ptp(xy[bb], axis=0).max() for bb in b[:4]])
-    rand = train.make_batches(50, 8, np.random.default_rng(1), positives=pos)
+    rand = batches.make_batches(50, 8, np.random.default_rng(1), positives=pos)
     assert spread < np.mean([np.ptp(xy[bb], axis=0).max() for bb in rand[:4]])
 
 
@@ -122,13 +142,13 @@ def test_gps_neighbours_equal_the_dense_stable_argsort(n, k, block, seed):
     xy = np.random.default_rng(seed).integers(0, 4, (n, 2)).astype(np.float64) * 7.5
     d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
     want = np.argsort(d, axis=1, kind="stable")[:, 1:k + 1]
-    got = train.gps_neighbours(xy, k, block=block)
+    got = batches.gps_neighbours(xy, k, block=block)
     assert got.dtype == np.int64 and np.array_equal(got, want)
 
 
 def test_gps_neighbours_refuse_a_missing_position():
     with pytest.raises(SlicecliError, match="not finite"):
-        train.gps_neighbours(np.array([[0.0, 0.0], [np.nan, 1.0], [2.0, 2.0]]), 1)
+        batches.gps_neighbours(np.array([[0.0, 0.0], [np.nan, 1.0], [2.0, 2.0]]), 1)
 
 
 def test_unknown_setting_and_paper_config_are_one_line_errors():
@@ -224,3 +244,30 @@ def test_same_seed_same_weights_and_bad_settings(capsys, tmp_path):
     assert code == 2 and "not runnable" in err and len(err.strip().splitlines()) == 1
 
 # the shipped models' REFERENCE lines: tests/models/test_reference.py (slicecli.models.reference)
+
+
+def test_dss_training_with_extras_resumes_bit_identically_and_init_starts_from_weights(capsys, tmp_path):
+    # hard negatives mined from the model from epoch 1 on, extra negative tiles, semi-positives
+    # kept out: 2 epochs in one go equal 1 epoch then --resume to 2 (mining at epoch 1 sees the
+    # checkpoint's model); a wrong resume (other mining, other batches) would change the weights
+    dss = ["--set", "dss_start=1", "--set", "dss_range=8", "--set", "dss_select=4", "--set", "dss_extra=2",
+           "--set", "exclude_semi=true", "--set", "limit=8", "--val-split", "none"]
+    code, _, err = _train(capsys, tmp_path / "a.pt", "--epochs", 2, *dss)
+    assert code == 0, err
+    assert "mined 8 hard tiles for each of 8 panoramas among 144 tiles" in err
+    code, _, err = _train(capsys, tmp_path / "b.pt", *dss)
+    assert code == 0, err
+    code, _, err = _train(capsys, tmp_path / "b.pt", "--resume", "--epochs", 2, *dss[-2:])
+    assert code == 0, err
+    a, b = (torch.load(tmp_path / f, weights_only=True)["state_dict"] for f in ("a.pt", "b.pt"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # scratch (seed 0) and init=a.pt with lr 0: the latter keeps a.pt's weights exactly
+    code, _, err = _train(capsys, tmp_path / "c.pt", "--set", f"init={json.dumps(str(tmp_path / 'a.pt'))}",
+                          "--set", "lr=0", "--set", "weight_decay=0", *dss)
+    assert code == 0, err
+    c = torch.load(tmp_path / "c.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], c[k]) for k in a)
+    # a checkpoint of another network is refused in one line naming the file
+    code, _, err = _train(capsys, tmp_path / "d.pt", "--set", f"init={json.dumps(str(tmp_path / 'a.pt'))}",
+                          "--set", "dim=8", *dss)
+    assert code == 2 and "a.pt" in err and len(err.strip().splitlines()) == 1

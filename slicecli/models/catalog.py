@@ -92,6 +92,8 @@ MODELS = {m.name: m for m in (
     ShippedModel("pano_tiny", "ccvpe", "--estimator ccvpe --estimator-set single_weights=pano_tiny", "single",
                  slice_model="slice_tiny"),
     ShippedModel("retrieval_polar_tiny", "retrieval", "retrieve --weights retrieval_polar_tiny", "retrieval"),
+    ShippedModel("retrieval_polar_tiny_v2", "retrieval", "retrieve --weights retrieval_polar_tiny_v2 (the recipes')",
+                 "retrieval"),
     ShippedModel("retrieval_tiny", "retrieval", "retrieve --weights retrieval_tiny", "retrieval"),
 )}
 # estimator -> the shipped model it takes when its settings name no weights

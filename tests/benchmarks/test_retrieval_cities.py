@@ -50,3 +50,30 @@ def test_sample_rows_are_the_retrieve_commands_metrics(tmp_path):
     with contextlib.redirect_stdout(io.StringIO()):
         rc.main(argv)
     assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.metrics.json")} == before
+
+
+@pytest.mark.slow
+def test_generated_cities_of_both_difficulties_both_shipped_encoders(tmp_path):
+    """The benchmark's own shape on freshly generated tiny cities (medium and hard), the two
+    shipped retrieval models: a row per city and encoder, the group means over their own cities."""
+    import json
+
+    from slicecli import synth
+    from slicecli.synth.config import make_config
+
+    specs, diffs = [], ["medium", "hard", "hard"]
+    for i, diff in enumerate(diffs):
+        conf = make_config("sample", diff, {"world_size_m": 200.0, "panos_per_city": 8, "pano_width": 256,
+                                            "pano_height": 128, "seed": 70 + i, "cities": [f"R{i}"]})
+        synth.main(conf, tmp_path / f"c{i}", progress=False)
+        specs += ["--city", str(tmp_path / f"c{i}")]
+    with contextlib.redirect_stdout(io.StringIO()):
+        res = rc.main(specs + ["--encoder", "v1=retrieval_polar_tiny", "--encoder", "v2=retrieval_polar_tiny_v2",
+                               "--split", "pano_label_balanced.txt", "--threads", "1", "--work", str(tmp_path / "w")])
+    assert len(res["rows"]) == 6
+    for r in res["rows"]:  # each row is its retrieve run's metrics file
+        m = json.loads((tmp_path / "w" / f"c{r['city'][1]}_{r['city']}_{r['encoder']}.metrics.json").read_text())
+        assert r["R@1"] == m["R@1"] and r["queries"] == m["queries"] == 8
+    hard = next(s for s in res["summary"] if (s["difficulty"], s["encoder"]) == ("hard", "v2"))
+    want = [r["R@1"] for r in res["rows"] if r["encoder"] == "v2" and r["difficulty"] == "hard"]
+    assert hard["cities"] == 2 and hard["mean R@1"] == pytest.approx(sum(want) / 2) and hard["worst R@1"] == min(want)

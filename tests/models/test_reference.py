@@ -32,6 +32,8 @@ def _copy_models(tmp_path, monkeypatch):
      "median slice error off"),
     ("bev_net", "REFERENCE no-match: 5 of 24", "REFERENCE no-match: 6 of 24", "no-match slices differ"),
     ("retrieval_tiny", "R@1 8.33 R@5 25.00", "R@1 16.67 R@5 25.00", "R@1"),
+    # v2's stage-1 weights gave 66.67 here: a card left at them must fail
+    ("retrieval_polar_tiny_v2", "R@1 75.00 R@5 100.00", "R@1 66.67 R@5 100.00", "R@1"),
     # v2's count is its calibration's: 7, the network's own p >= 0.5 count, must fail
     ("bev_net_v2", "REFERENCE no-match: 8 of 24", "REFERENCE no-match: 7 of 24", "no-match slices differ"),
 ])

@@ -33,20 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-SLICECLI = [sys.executable, "-m", "slicecli"]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmark, run from any folder
+from estimator_cities import SLICECLI, parse_city  # noqa: E402
+
 METRICS = ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
-
-
-def parse_city(spec: str):
-    """``DIR[:CITY]`` -> (root, city); CITY defaults to the one city folder under DIR."""
-    root, _, city = spec.partition(":")
-    root = Path(root)
-    if not city:
-        found = [p.name for p in root.iterdir() if p.is_dir() and p.name != "splits" and (root / "splits" / p.name).is_dir()]
-        if len(found) != 1:
-            raise SystemExit(f"{root}: {len(found)} cities; name one as DIR:CITY")
-        city = found[0]
-    return root, city
 
 
 def parse_encoder(spec: str):

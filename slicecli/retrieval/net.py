@@ -173,20 +173,17 @@ CONFIGS = {
                    "widths": (16, 32, 64), "depths": (1, 1, 1), "dim": 256, "epochs": 12, "batch_size": 64,
                    "lr": 1e-3, "warmup_epochs": 1, "gps_sampling": True, "gps_neighbours": 64, "val_every": 2,
                    "fit_limit": 400},
-    # polar-tiny carried further for unseen, harder cities (model card retrieval_polar_tiny_v2.md):
-    # no semi-positive among a batch's negatives, dynamic similarity sampling from epoch 1 on
-    # (Sample4Geo's neighbour_select = batch / 2 of neighbour_range = batch) and as many extra
-    # mined tiles per batch; meant to fine-tune (init = retrieval_polar_tiny) at half the lr
-    "polar-tiny-dss": {"pano_size": (64, 256), "tile_size": 128, "tile_polar": True, "shared": False,
-                       "pool": "flatten", "widths": (16, 32, 64), "depths": (1, 1, 1), "dim": 256, "epochs": 12,
-                       "batch_size": 64, "lr": 5e-4, "warmup_epochs": 1, "gps_sampling": True, "gps_neighbours": 64,
-                       "val_every": 2, "fit_limit": 400, "exclude_semi": True, "dss_start": 1, "dss_range": 64,
-                       "dss_select": 32, "dss_extra": 32},
     # Sample4Geo on VIGOR (SPEC 5.5, the paper's retrieval stage); documented, not runnable here.
     "paper": {"backbone": "convnext_base", "pano_size": (384, 768), "tile_size": 384, "dim": 1024,
               "epochs": 40, "batch_size": 128, "lr": 1e-4, "weight_decay": 0.01, "warmup_epochs": 1,
               "gps_sampling": True, "gps_neighbours": 64, "rot90": True, "jitter": 0.0},
 }
+# polar-tiny carried further for unseen, harder cities (model card retrieval_polar_tiny_v2.md):
+# no semi-positive among a batch's negatives, dynamic similarity sampling from epoch 1 on
+# (Sample4Geo's neighbour_select = batch / 2 of neighbour_range = batch) and as many extra
+# mined tiles per batch; meant to fine-tune (init = retrieval_polar_tiny) at half the lr
+CONFIGS["polar-tiny-dss"] = {**CONFIGS["polar-tiny"], "lr": 5e-4, "exclude_semi": True, "dss_start": 1,
+                             "dss_range": 64, "dss_select": 32, "dss_extra": 32}
 
 
 def make_conf(name: str = "tiny", sets: dict | None = None) -> RetrievalNetConf:

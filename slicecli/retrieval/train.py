@@ -309,6 +309,8 @@ class RetrievalFamily(TrainingFamily):
         val_root = self.val_root or root
         check_cities(root, cities)
         check_cities(val_root, self.val_cities)
+        if conf.dss_extra and world_size() > 1:
+            raise SlicecliError("retrieval: dss_extra > 0 trains in one process only (the extra tiles are not sharded)")
         self.load_init(make_model(conf))
         t_load = time.perf_counter()
         cache = {}
@@ -371,8 +373,7 @@ class RetrievalFamily(TrainingFamily):
         c = self.conf
         rng = np.random.default_rng([int(c.seed), epoch])
         if c.dss_start is None or epoch < c.dss_start:
-            b = make_batches(len(records.panos), c.batch_size, rng, positives=records.positive, near=self.near,
-                             semi=self._semi(records))
+            b = self._gps_batches(records, rng)
             return b, [[] for _ in b]
         return dss_batches(len(records.panos), c.batch_size, rng, positives=records.positive, hard=self.mine(records),
                            select=c.dss_select, semi=self._semi(records), extra=c.dss_extra)
@@ -395,10 +396,14 @@ class RetrievalFamily(TrainingFamily):
         if self.first is None:
             c = self.conf
             self.near = gps_neighbours(records.xy, c.gps_neighbours) if c.gps_sampling and c.gps_neighbours > 0 else None
-            rng = np.random.default_rng([int(c.seed), 0])
-            self.first = make_batches(len(records.panos), c.batch_size, rng, positives=records.positive,
-                                      near=self.near, semi=self._semi(records))
+            self.first = self._gps_batches(records, np.random.default_rng([int(c.seed), 0]))
         return len(self.first)
+
+    def _gps_batches(self, records, rng) -> list:
+        """:func:`make_batches` of the training records (GPS neighbours once :meth:`steps_per_epoch` ran)."""
+        c = self.conf
+        return make_batches(len(records.panos), c.batch_size, rng, positives=records.positive, near=self.near,
+                            semi=self._semi(records))
 
     def lr_at(self, epoch, step=None):
         """:func:`lr_at` of the run's step ``epoch * steps per epoch + step``."""
@@ -429,8 +434,6 @@ class RetrievalFamily(TrainingFamily):
         conf = self.conf
         arng = np.random.default_rng([int(conf.seed), epoch, 1, s])
         pairs = shard([augment_pair(records.panos[i], records.tiles[records.positive[i]], conf, arng) for i in idx])
-        if ex and world_size() > 1:
-            raise SlicecliError("retrieval: dss_extra > 0 trains in one process only (the extra tiles are not sharded)")
         extra = np.stack([augment_tile(records.tiles[t], conf, arng) for t in ex]) if ex else None
         if not pairs:
             return None, None, len(idx), None

@@ -271,3 +271,14 @@ def test_dss_training_with_extras_resumes_bit_identically_and_init_starts_from_w
     code, _, err = _train(capsys, tmp_path / "d.pt", "--set", f"init={json.dumps(str(tmp_path / 'a.pt'))}",
                           "--set", "dim=8", *dss)
     assert code == 2 and "a.pt" in err and len(err.strip().splitlines()) == 1
+
+
+def test_extra_tiles_in_a_process_group_are_refused_before_decoding(capsys, tmp_path, monkeypatch):
+    # the extra mined tiles are not sharded over ranks: in a group each rank would add all of
+    # them to its share, a different loss than one process; refused before any image is read
+    monkeypatch.setattr(train, "world_size", lambda: 2)
+    monkeypatch.setattr(train, "build_data", lambda *a, **k: pytest.fail("decoded before the refusal"))
+    code, _, err = _train(capsys, tmp_path / "a.pt", "--set", "dss_start=0", "--set", "dss_extra=2",
+                          "--val-split", "none")
+    assert code == 2 and "dss_extra > 0 trains in one process only" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "a.pt").exists()

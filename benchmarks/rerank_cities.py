@@ -69,11 +69,12 @@ def main(argv=None):
             # precision" counts the position: accepted and within 10 m, of the accepted
             rows.append({"city": d.name, "method": method, "SR@1": r["SR@1"], "accepted %": share,
                          "precision": r["R@1"], "loc precision": 100 * r["LS@10m"] / share if share else np.nan,
-                         "LS@5m": r["LS@5m"], "LS@1m": r["LS@1m"], "ECE": r["ECE"], "Brier": r["Brier"]})
+                         "LS@5m": r["LS@5m"], "LS@1m": r["LS@1m"], "ECE": r["ECE"], "ECE_chance": r["ECE_chance"], "ECE_p": r["ECE_p"],
+                         "Brier": r["Brier"]})
     df = pd.DataFrame(rows)
     keep = df["method"].str.startswith(("Retrieval", f"Slice-Loc posterior@{k}", f"oracle@{k}"))
     out = df[keep]
-    fmt = {c: (lambda x: f"{x:.3f}") if c in ("ECE", "Brier") else (lambda x: f"{x:.1f}")
+    fmt = {c: (lambda x: f"{x:.3f}") if c in ("ECE", "ECE_chance", "ECE_p", "Brier") else (lambda x: f"{x:.1f}")
            for c in out.columns if c not in ("city", "method")}
     print(out.to_string(index=False, formatters=fmt))
     out.to_csv(a.out / f"rerank_cities_k{k}.csv", index=False)

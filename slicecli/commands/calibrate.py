@@ -99,7 +99,8 @@ def _rerank(loc, out, radius_m, target_precision, retrieval, delta):
                f"{'inf (keep rank 1)' if m.margin == float('inf') else f'{m.margin:.4f}'}")
     a, b = m.calibration
     click.echo(f"calibration (Platt, selected candidates): a {a:.3f}, b {b:.3f}; ECE {s['oof_ece_raw']:.3f} -> "
-               f"{s['oof_ece']:.3f}, Brier {s['oof_brier_raw']:.3f} -> {s['oof_brier']:.3f}")
+               f"{s['oof_ece']:.3f} (a calibrated posterior: {s['oof_ece_chance']:.3f} by chance), "
+               f"Brier {s['oof_brier_raw']:.3f} -> {s['oof_brier']:.3f}")
     share = 100.0 * s["oof_accepted"] / max(s["queries"], 1)
     prec = "" if s["oof_accepted_precision"] is None else f", {s['oof_accepted_precision']:.1f} % of them right"
     click.echo(f"promise: with probability >= {1 - s['delta']:g}, accepted precision >= {100 * target_precision:g} % "

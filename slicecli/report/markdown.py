@@ -66,7 +66,9 @@ def report_md(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=No
            "Retrieval/GPS: the tile centre). oracle@K: the positive is in the top K; oracle-loc@K: some top-K "
            "candidate is localized within 10 / 5 / 1 m, accepted or not. ECE, Brier (posterior rows): how well "
            "the selections' posteriors give their chance of being right (10-bin expected calibration error; "
-           "mean squared error; 0 is perfect).", "",
+           "mean squared error; 0 is perfect). ECE_chance: the median ECE a calibrated posterior shows on the "
+           "same selections by chance (their outcomes drawn from the posteriors), ECE_p: the share of such "
+           "draws at least as far off as the row (small: miscalibrated beyond chance).", "",
            md_table(val, VALIDATION_COLUMNS, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1",
                                                "Avg (m)", *QUERY_COLUMNS, *CALIBRATION_COLUMNS]), "",
            "### Paper (VIGOR Chicago, Sample4Geo top-1) — not our results", "",

@@ -17,8 +17,10 @@ import numpy as np
 
 LS_THRESHOLDS_M = (10, 5, 1)  # m; SPEC 6: LS@10m, LS@5m; LS@1m: UnifyGeo's 1-m localization recall
 QUERY_COLUMNS = ["SR@1"] + [f"LS@{t}m" for t in LS_THRESHOLDS_M]
-#: a probability score's calibration over a row's selections (posterior rows only): ECE (10 bins) and Brier
-CALIBRATION_COLUMNS = ["ECE", "Brier"]
+#: a probability score's calibration over a row's selections (posterior rows only): ECE (10 bins), the
+#: median ECE a calibrated posterior shows on the same rows by chance and the p-value of "calibrated"
+#: (:func:`slicecli.rerank.model.ece_chance`), and Brier
+CALIBRATION_COLUMNS = ["ECE", "ECE_chance", "ECE_p", "Brier"]
 VALIDATION_COLUMNS = ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1", "avg_m", *QUERY_COLUMNS,
                       *CALIBRATION_COLUMNS]
 RANDOM_COLUMNS = ["split", "PoTN", "RoTN", "F1", "Acc"]
@@ -231,9 +233,10 @@ def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, hig
         out["_curve"] = {"score": score, "share": share, "precision": prec,
                          "point": (_pct(int(acc.sum()), n), out["R@1"])}
         if score in PROBABILITY_SCORES:  # its value claims the chance of being right: how well it does
-            from slicecli.rerank.model import brier, ece, reliability
+            from slicecli.rerank.model import brier, ece, ece_chance, reliability
 
             pr = sel[score].to_numpy(float)
             out["ECE"], out["Brier"] = ece(pr, right), brier(pr, right)
+            out["ECE_chance"], out["ECE_p"] = ece_chance(pr, right)
             out["_reliability"] = reliability(pr, right)
     return out

@@ -220,7 +220,8 @@ def reliability_figure(rows):
     """The reliability diagram of each validation row with a probability score (``"_reliability"``:
     the re-ranked posterior@K rows): per bin of the claimed posterior, the share of the selections
     that are right against the bin's mean posterior (marker area ~ its count), the diagonal
-    where the two agree; the legend gives each row's ECE and Brier score."""
+    where the two agree; the legend gives each row's ECE, the ECE a calibrated posterior would show on
+    as many selections by chance, and the Brier score."""
     fig, (a,) = _fig(5.2, 4.6)
     rel = [r for r in rows if r.get("_reliability")]
     colors = ["tab:purple", "tab:green", "tab:orange", "tab:blue"]
@@ -229,7 +230,8 @@ def reliability_figure(rows):
         b, col = r["_reliability"], colors[i % len(colors)]
         n = sum(x["n"] for x in b)
         a.plot([x["mean_p"] for x in b], [x["right"] for x in b], "-", color=col, lw=1.0,
-               label=f"{r['method']} (ECE {r['ECE']:.3f}, Brier {r['Brier']:.3f})")
+               label=f"{r['method']} (ECE {r['ECE']:.3f}, by chance {r['ECE_chance']:.3f}; "
+                     f"Brier {r['Brier']:.3f})")
         a.scatter([x["mean_p"] for x in b], [x["right"] for x in b], s=[max(8.0, 400.0 * x["n"] / n) for x in b],
                   color=col, alpha=0.7, zorder=3)
     if not rel:

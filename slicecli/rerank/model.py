@@ -307,6 +307,33 @@ def ece(p, y, bins: int = 10) -> float:
     return float(sum(r["n"] * abs(r["mean_p"] - r["right"]) for r in rows) / len(p))
 
 
+#: draws of :func:`ece_chance` (seeded: a report is reproducible); its p-value's resolution is 1 / (1 + draws)
+CHANCE_DRAWS = 2000
+
+
+def ece_chance(p, y, bins: int = 10, draws: int = CHANCE_DRAWS, seed: int = 0) -> tuple:
+    """How much of :func:`ece` is chance: ``(median, p_value)`` of the ECE a *calibrated*
+    posterior shows on these rows, each outcome drawn ``y_i ~ Bernoulli(p_i)`` ``draws`` times.
+
+    ECE is biased upwards and noisy on few rows: a bin of n rows at posterior p is off by
+    ~sqrt(2 / pi) sqrt(p (1 - p) / n) by chance alone, so ~100 selections of a perfectly calibrated
+    posterior score 0.03-0.09 (more the more bins they fill), and an ECE says little without
+    this yardstick. ``p_value``: ``(1 + #draws with ECE >= the observed) /
+    (1 + draws)``, the Monte-Carlo test of "these posteriors are calibrated" (small: the observed
+    miscalibration is more than chance). Per draw the ECE is ``sum_b |sum_{i in b} (p_i - y_i)| /
+    n``, the same bins as :func:`ece`. NaN, NaN without rows."""
+    p, y = np.asarray(p, float), np.asarray(y, float)
+    if not len(p):
+        return float("nan"), float("nan")
+    k = np.minimum((p * bins).astype(int), bins - 1)
+    onehot = np.zeros((len(p), bins))
+    onehot[np.arange(len(p)), k] = 1.0
+    sim = np.random.default_rng(seed).random((draws, len(p))) < p  # (draws, n) calibrated outcomes
+    null = np.abs((p - sim) @ onehot).sum(axis=1) / len(p)
+    obs = np.abs((p - y) @ onehot).sum() / len(p)  # the draws' arithmetic: a draw equal to y ties exactly
+    return float(np.median(null)), float((1 + np.count_nonzero(null >= obs)) / (1 + draws))
+
+
 def brier(p, y) -> float:
     """Mean squared difference of ``p`` and the 0/1 outcome ``y`` (NaN without rows)."""
     p, y = np.asarray(p, float), np.asarray(y, float)
@@ -376,6 +403,7 @@ def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 
                "oof_accepted_precision": 100.0 * float(y[sel][acc].mean()) if acc.any() else None,
                "point_min_posterior": point, "ltt_rejected": len(rejected),
                "oof_ece_raw": ece(oof[sel], y[sel]), "oof_ece": ece(post, y[sel]),
+               "oof_ece_chance": ece_chance(post, y[sel])[0],
                "oof_brier_raw": brier(oof[sel], y[sel]), "oof_brier": brier(post, y[sel])}
     if by_city:  # what each held-out city got: the spread a new city may see
         sc = city[sel]

@@ -136,5 +136,8 @@ def test_a_posterior_row_gets_its_calibration_columns():
     # bins: [0.1, 0.2) one wrong at 0.15; [0.7, 0.8) one right at 0.75; [0.9, 1] two right at 0.95
     assert m["ECE"] == pytest.approx((0.15 + 0.25 + 2 * 0.05) / 4, abs=1e-12)
     assert [b["n"] for b in m["_reliability"]] == [1, 1, 2]
+    from slicecli.rerank.model import ece_chance  # the yardstick beside it: the same selections' chance ECE
+
+    assert (m["ECE_chance"], m["ECE_p"]) == ece_chance(p, right)
     n = selection_metrics(sel, loc, QUERIES, np.ones(4, bool), score="lg_nfa")
     assert "ECE" not in n and "_reliability" not in n

@@ -10,8 +10,8 @@ import pytest
 
 from slicecli.geo import local_to_latlon
 from slicecli.rerank.features import SINGLE_DIST_CAP_M, candidate_features, slice_score_mean
-from slicecli.rerank.model import (LTT_GRID, binomial_pvalue, brier, ece, fit, fit_platt, ltt_min_posterior, platt,
-                                   reliability)
+from slicecli.rerank.model import (CHANCE_DRAWS, LTT_GRID, binomial_pvalue, brier, ece, ece_chance, fit, fit_platt,
+                                   ltt_min_posterior, platt, reliability)
 
 
 def test_single_shot_and_slice_score_features_in_closed_form():
@@ -45,6 +45,41 @@ def test_ece_brier_and_reliability_in_closed_form():
     assert ece(p, y) == pytest.approx(want, abs=1e-12)
     assert brier(p, y) == pytest.approx(np.mean((p - y) ** 2), abs=1e-15)
     assert reliability(np.array([1.0]), np.array([1]))[0]["lo"] == 0.9  # 1.0 falls in the last bin
+
+
+def test_the_chance_ece_in_closed_form():
+    """Four selections at posterior 0.5 (one bin): a calibrated posterior's ECE is |k/4 - 1/2|
+    with k ~ Binomial(4, 1/2): 0 (6/16), 1/4 (8/16), 1/2 (2/16), so its median is 1/4 and an
+    observed 4 of 4 right (ECE 1/2) has p-value 2/16, within 5 Monte-Carlo standard errors. A
+    wrong median or p-value means the yardstick beside every report's ECE is wrong."""
+    p = np.full(4, 0.5)
+    med, pv = ece_chance(p, np.ones(4))
+    se = math.sqrt(0.125 * 0.875 / CHANCE_DRAWS)
+    assert med == 0.25 and abs(pv - 0.125) < 5 * se, (med, pv)
+    # certain posteriors: chance gives ECE 0 exactly; the right outcomes tie every draw (p-value 1),
+    # one flipped outcome beats none (the smallest p-value, 1 / (1 + draws))
+    q = np.array([0.0, 1.0, 1.0, 0.0])
+    assert ece_chance(q, q) == (0.0, 1.0)
+    assert ece_chance(q, 1 - q) == (0.0, 1.0 / (1 + CHANCE_DRAWS))
+    assert all(math.isnan(v) for v in ece_chance([], []))
+
+
+def test_the_chance_ece_tests_calibration_at_its_level():
+    """100 selections of a calibrated posterior spread over [0.3, 1): the p-value is uniform, so
+    <= 0.1 in ~10 % of seeded datasets (200: within 4 binomial standard errors), and the chance ECE
+    is ~sqrt(2 / pi) sqrt(p (1 - p) / 14) ~ 0.085 (7 bins of ~14 rows); the same posteriors 0.15 too
+    confident are flagged in most datasets (162 of these 200)."""
+    rng = np.random.default_rng(1)
+    low, flagged = 0, 0
+    for i in range(200):
+        p = rng.uniform(0.3, 1.0, 100)
+        y = rng.random(100) < p
+        med, pv = ece_chance(p, y, draws=500, seed=i)
+        low += pv <= 0.1
+        assert 0.06 < med < 0.11, med
+        flagged += ece_chance(p, rng.random(100) < p - 0.15, draws=500, seed=i)[1] <= 0.1
+    assert abs(low / 200 - 0.1) < 4 * math.sqrt(0.1 * 0.9 / 200), low
+    assert flagged > 140, flagged
 
 
 def test_platt_recovers_a_known_miscalibration():

@@ -9,8 +9,8 @@ retrieve --topk K --gps-noise-m 30``), ``loc{K}.csv`` (``slicecli localize --ret
 ``slicecli calibrate --rerank`` over the calibration DIRs (folds by city), once with their RET.csv
 (the GPS distance a feature) and once without; the test numbers are ``slicecli report
 --rerank-model`` rows over each test DIR, the report's own functions. Prints one table (retrieval
-rank 1, the two posterior rows, oracle@K per test city) and writes it as CSV; nothing here
-chooses anything.
+rank 1, the two posterior rows, oracle@K per test city, then each posterior row over all test
+cities pooled) and writes it as CSV; nothing here chooses anything.
 """
 
 from __future__ import annotations
@@ -37,6 +37,23 @@ def run(*args):
 def table(rep: Path):
     v = pd.read_csv(rep / "validation.csv").set_index("method")
     return v
+
+
+def pooled(out: Path, tests, k: int) -> list:
+    """One row per posterior row over all test cities' selections together (each report's
+    posterior_selections.csv): with ~100 queries a city's ECE is mostly chance, the pooled one
+    much less so (ECE_chance says how much)."""
+    from slicecli.rerank.model import brier, ece, ece_chance
+
+    sel = pd.concat([pd.read_csv(out / f"report-{d.name}-k{k}" / "posterior_selections.csv") for d in tests])
+    rows = []
+    for method, g in sel.groupby("method", sort=False):
+        p, y, acc = g["posterior"].to_numpy(float), g["right"].to_numpy(bool), g["accepted"].to_numpy(bool)
+        chance, pval = ece_chance(p, y)
+        rows.append({"city": f"all {len(tests)}", "method": method, "SR@1": 100 * y.mean(),
+                     "accepted %": 100 * acc.mean(), "precision": 100 * y[acc].mean() if acc.any() else np.nan,
+                     "ECE": ece(p, y), "ECE_chance": chance, "ECE_p": pval, "Brier": brier(p, y)})
+    return rows
 
 
 def main(argv=None):
@@ -71,6 +88,7 @@ def main(argv=None):
                          "precision": r["R@1"], "loc precision": 100 * r["LS@10m"] / share if share else np.nan,
                          "LS@5m": r["LS@5m"], "LS@1m": r["LS@1m"], "ECE": r["ECE"], "ECE_chance": r["ECE_chance"], "ECE_p": r["ECE_p"],
                          "Brier": r["Brier"]})
+    rows += pooled(a.out, a.test, k)
     df = pd.DataFrame(rows)
     keep = df["method"].str.startswith(("Retrieval", f"Slice-Loc posterior@{k}", f"oracle@{k}"))
     out = df[keep]

@@ -374,6 +374,16 @@ def test_rerank_section_calibrates_on_another_city_and_localizes_with_the_model(
     val = pd.read_csv(next(out.glob("report-*/validation.csv"))).set_index("method")
     assert 0 <= val.loc["Slice-Loc posterior@3", "Brier"] <= 1 and pd.isna(val.loc["Slice-Loc", "Brier"])
     assert next(out.glob("report-*/reliability.png")).stat().st_size > 0  # the posterior row's diagram
+    # posterior_selections.csv is what the row's calibration columns come from (so cities can be
+    # pooled): recomputed from the file (floats read back bit-identical) they are the row's own
+    from slicecli.rerank.model import brier, ece
+
+    ps = pd.read_csv(next(out.glob("report-*/posterior_selections.csv")))
+    rowp = ps[ps["method"] == "Slice-Loc posterior@3"]
+    assert rowp["query_id"].is_unique and len(rowp) > 0
+    assert ece(rowp["posterior"], rowp["right"]) == val.loc["Slice-Loc posterior@3", "ECE"]
+    assert brier(rowp["posterior"], rowp["right"]) == val.loc["Slice-Loc posterior@3", "Brier"]
+    assert 100.0 * rowp["right"].mean() == pytest.approx(val.loc["Slice-Loc posterior@3", "SR@1"], rel=1e-12)
     # report --rerank-model recomputes a model's selection from LOC.csv and its sidecars: with the
     # model localize used, the row equals LOC.rerank.csv's row column for column
     loc = next(p for p in out.glob("loc-oracle-n12-rot45-retrieved-top3-*.csv") if p.name.count(".") == 1)

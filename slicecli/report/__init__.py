@@ -66,7 +66,9 @@ Plots: ``nfa_vs_error.png`` (paper Fig. 11), ``theta_hist.png`` (Fig. 8), ``reca
 ``precision_share.png`` (precision = R@1 after filtering against accepted share = accepted / all
 queries, over every threshold of the Slice-Loc row's lg NFA and, when the localization was re-ranked
 by a calibrated model, of the posterior@K row's ``posterior``; the row's own threshold marked, oracle@K as the point
-(oracle@K, 100 %)); and
+(oracle@K, 100 %)); with posterior rows ``reliability.png`` and ``posterior_selections.csv``
+(``method,query_id,ref_id,posterior,right,accepted``: each posterior row's selection per query,
+the numbers its ECE / Brier columns come from, so several cities' can be pooled); and
 ``report.md`` with the tables, the plots and the paper's numbers in separate, labelled tables.
 With ``conf.html`` also ``html/`` (:mod:`~slicecli.report.html`, docs/report.md): a self-contained
 page of the tables, the plots and a failure gallery (:mod:`~slicecli.report.gallery`).

@@ -21,6 +21,8 @@ QUERY_COLUMNS = ["SR@1"] + [f"LS@{t}m" for t in LS_THRESHOLDS_M]
 #: median ECE a calibrated posterior shows on the same rows by chance and the p-value of "calibrated"
 #: (:func:`slicecli.rerank.model.ece_chance`), and Brier
 CALIBRATION_COLUMNS = ["ECE", "ECE_chance", "ECE_p", "Brier"]
+#: posterior_selections.csv: each probability row's selections, one line per query
+SELECTION_COLUMNS = ["method", "query_id", "ref_id", "posterior", "right", "accepted"]
 VALIDATION_COLUMNS = ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1", "avg_m", *QUERY_COLUMNS,
                       *CALIBRATION_COLUMNS]
 RANDOM_COLUMNS = ["split", "PoTN", "RoTN", "F1", "Acc"]
@@ -208,8 +210,10 @@ def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, hig
     ``loc`` when already computed (several rows of one report).
 
     Returns {TP, FP, TN, FN, PoTN, RoTN, F1, Acc, R@1, avg_m, SR@1, LS@10m, LS@5m, LS@1m}, with
-    a probability ``score`` (:data:`PROBABILITY_SCORES`) its ECE, Brier and ``"_reliability"``
-    (:func:`slicecli.rerank.model.reliability`'s bins), and with ``score`` ``"_curve"``: {"score": name, "share", "precision": :func:`precision_curve`'s
+    a probability ``score`` (:data:`PROBABILITY_SCORES`) its ECE, ECE_chance, ECE_p, Brier,
+    ``"_reliability"`` (:func:`slicecli.rerank.model.reliability`'s bins) and ``"_selections"``
+    (the arrays ``query_id, ref_id, posterior, right, accepted``: what the calibration columns are
+    computed from, so several cities' can be pooled), and with ``score`` ``"_curve"``: {"score": name, "share", "precision": :func:`precision_curve`'s
     arrays, "point": (share, precision) of ``accepted``} (a key csv_text and report.md skip)."""
     import pandas as pd
 
@@ -239,4 +243,6 @@ def selection_metrics(sel, loc, query_ids, accepted, err_m=None, score=None, hig
             out["ECE"], out["Brier"] = ece(pr, right), brier(pr, right)
             out["ECE_chance"], out["ECE_p"] = ece_chance(pr, right)
             out["_reliability"] = reliability(pr, right)
+            out["_selections"] = {"query_id": m["query_id"].to_numpy(object), "ref_id": m["ref_id"].to_numpy(object),
+                                  "posterior": pr, "right": right, "accepted": acc}
     return out

@@ -10,13 +10,13 @@ from slicecli.errors import SlicecliError
 from slicecli.report.conf import ReportConf, ReportInputs
 from slicecli.report.inputs import load_inputs
 from slicecli.report.markdown import report_md
-from slicecli.report.metrics import ACCURACY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS
+from slicecli.report.metrics import ACCURACY_COLUMNS, RANDOM_COLUMNS, SELECTION_COLUMNS, VALIDATION_COLUMNS
 from slicecli.report.plots import plot_nfa_vs_error, plot_precision_share, plot_recall, plot_reliability, plot_theta_hist
 from slicecli.report.studies import accuracy, random_validation, validation
 from slicecli.report.tables import csv_text, sidecar, slice_thetas
 
 OUTPUTS = ("validation.csv", "random_validation.csv", "accuracy.csv", "nfa_vs_error.png", "theta_hist.png",
-           "recall.png", "precision_share.png", "reliability.png", "report.md")
+           "recall.png", "precision_share.png", "reliability.png", "posterior_selections.csv", "report.md")
 
 
 def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
@@ -53,6 +53,7 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
              "precision_share.png": png_prec, "report.md": md.encode("utf-8")}
     if any(r.get("_reliability") for r in val):  # a re-ranked posterior row: how well its values keep their word
         files["reliability.png"] = plot_reliability(val)
+        files["posterior_selections.csv"] = csv_text(selection_rows(val), SELECTION_COLUMNS).encode()
     if rand:
         files["random_validation.csv"] = csv_text(rand, RANDOM_COLUMNS).encode()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -67,6 +68,20 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
             for n, t in zip(names, tmps):
                 Path(t).write_bytes(files[n])
     return out_dir
+
+
+def selection_rows(val) -> list:
+    """posterior_selections.csv's rows: for each validation row with ``"_selections"`` (the
+    posterior rows), one dict per query in the row's order (``right``, ``accepted``: 0 / 1)."""
+    out = []
+    for r in val:
+        s = r.get("_selections")
+        if not s:
+            continue
+        for q, ref, p, ok, acc in zip(s["query_id"], s["ref_id"], s["posterior"], s["right"], s["accepted"]):
+            out.append({"method": r["method"], "query_id": q, "ref_id": ref, "posterior": float(p),
+                        "right": int(bool(ok)), "accepted": int(bool(acc))})
+    return out
 
 
 def _html_dir(conf: ReportConf, out_dir: Path):

@@ -99,8 +99,11 @@ def test_selection_metrics_row_interface():
     from slicecli.report.metrics import candidate_pairs
 
     mp = selection_metrics(sel, loc, QUERIES, acc, score="posterior", pairs=candidate_pairs(loc))
-    assert {k: v for k, v in mp.items() if k != "_curve"} == {k: v for k, v in m.items() if k != "_curve"}, \
+    arrays = ("_curve", "_selections")
+    assert {k: v for k, v in mp.items() if k not in arrays} == {k: v for k, v in m.items() if k not in arrays}, \
         "the pairs computed once must give the row's own look-up"
+    assert all((mp["_selections"][k] == m["_selections"][k]).all() for k in m["_selections"])
+    assert m["_selections"]["right"].tolist() == [True, False, False, True]  # the row's selections as looked up
     assert m["avg_m"] == pytest.approx(4.5 / 3, rel=1e-15)
     assert (m["SR@1"], m["LS@10m"], m["LS@5m"]) == (40.0, 60.0, 60.0), "right/err must come from loc's pairs"
     c = m["_curve"]

@@ -17,10 +17,45 @@ from collections import OrderedDict
 import numpy as np
 
 
+#: frozen arrays whose digest is kept (:func:`digest`): a worker's current query's panorama and
+#: depth, the tiles it decoded last
+FROZEN_DIGESTS = 40
+_frozen = OrderedDict()  # id -> (the array itself, its key): held, so the id is not reused
+
+
 def digest(arr: np.ndarray) -> tuple:
-    """A key for an image's content: ``(shape, dtype, 128-bit BLAKE2b of its bytes)``; ~1 ms per MB."""
+    """A key for an image's content: ``(shape, dtype, 128-bit BLAKE2b of its bytes)``; ~1 ms per MB.
+
+    A *frozen* array (:func:`freeze`: read-only and owning its bytes, e.g. a worker's decoded
+    panorama, depth or tile) cannot change, so its key is computed once while it is among the
+    last :data:`FROZEN_DIGESTS` frozen arrays asked for: a pair no longer pays ~2 ms per image for
+    the keys of images its query's other pairs already hashed. Any other array is hashed each time."""
+    if isinstance(arr, np.ndarray) and not arr.flags.writeable and arr.base is None:
+        hit = _frozen.get(id(arr))
+        if hit is not None and hit[0] is arr:
+            _frozen.move_to_end(id(arr))
+            return hit[1]
+        key = _content_key(arr)
+        _frozen[id(arr)] = (arr, key)
+        while len(_frozen) > FROZEN_DIGESTS:
+            _frozen.popitem(last=False)
+        return key
+    return _content_key(arr)
+
+
+def _content_key(arr) -> tuple:
     a = np.ascontiguousarray(arr)
     return a.shape, a.dtype.str, hashlib.blake2b(a.data, digest_size=16).digest()
+
+
+def freeze(arr: np.ndarray) -> np.ndarray:
+    """``arr`` read-only and owning its bytes (a copy if it is a view): an image that no one will
+    change, whose :func:`digest` is then computed once."""
+    a = np.ascontiguousarray(arr)
+    if a.base is not None:
+        a = a.copy()
+    a.setflags(write=False)
+    return a
 
 
 class LRU:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slicecli.cache import LRU, digest, freeze
 from slicecli.datasets.types import CityInfo, Query, Split, TileFolderLayout, TileRef, read_lines
 from slicecli.errors import SlicecliError
 from slicecli.geo import latlon_to_tile_pixel
@@ -343,9 +344,14 @@ def depth_scene_points(depth, pano_shape, rotation: float, slicing, camera_xy, m
     if depth.shape[:2] != pano_shape[:2]:
         raise SlicecliError(f"depth map is {depth.shape[1]} x {depth.shape[0]}, panorama is "
                             f"{pano_shape[1]} x {pano_shape[0]}", path=depth_path)
-    depth, _ = roll_panorama(depth, rotation)
+    depth = rolled_depths.get((digest(depth), float(rotation)), lambda: freeze(roll_panorama(depth, rotation)[0]))
     scene, _ = scene_positions(depth, slicing, camera_xy, mpp, heading, tile_size)
     return scene
+
+
+#: the last rolled depth maps, by content and rotation, frozen: a query's candidate tiles share
+#: one roll (2 MB copied per pair before) and :func:`slicecli.slicing.scene_offsets` hashes it once
+rolled_depths = LRU(DEPTH_CACHE)
 
 
 class VigorLayout(TileFolderLayout):

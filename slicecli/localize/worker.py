@@ -51,12 +51,15 @@ def init_worker(conf_dict, info) -> dict:
 
     conf = ImageLocalizeConf.from_dict(conf_dict)
     return {"conf": conf, "est": get_estimator(conf.estimator, dict(conf.estimator_conf)), "info": info,
-            "panoramas": LRU(PANORAMA_CACHE)}
+            "panoramas": LRU(PANORAMA_CACHE), "tiles": LRU(TILE_CACHE)}
 
 
-#: decoded panoramas a worker keeps: its chunks hold whole queries (bev, bev-net), and a
-#: 1024 x 512 panorama took ~4 ms to decode for each of its candidate tiles
+#: rolled panoramas a worker keeps: its chunks hold whole queries (bev, bev-net), and a 1024 x
+#: 512 panorama took ~4 ms to decode and ~1 ms to roll for each of its candidate tiles
 PANORAMA_CACHE = 2
+#: decoded tiles a worker keeps (~1.2 MB each at 640 px): chunks pack the queries that share
+#: tiles, and a 640-px tile took ~10 ms to decode for each query that retrieved it
+TILE_CACHE = 32
 
 
 def _read_image(path: Path, kind: str):
@@ -74,7 +77,7 @@ def process_batch(state, tasks):
     out, ready = [None] * len(tasks), []
     for k, task in enumerate(tasks):
         try:
-            ready.append((k, _prepare(task, conf, est, info, state.get("panoramas"))))
+            ready.append((k, _prepare(task, conf, est, info, state.get("panoramas"), state.get("tiles"))))
         except SlicecliError as exc:
             out[k] = {"query_id": task["query_id"], "ref_id": task["ref_id"], "error": str(exc)}
     if not ready:
@@ -103,13 +106,32 @@ def _run_one(est, item, conf):
         return exc
 
 
-def _prepare(task, conf, est, info, panoramas=None):
+def _rolled_panorama(path: Path, rot: float):
+    """``(rolled panorama, heading)`` of the panorama at ``path`` rolled by ``rot`` deg, frozen
+    (:func:`slicecli.cache.freeze`: its content key is computed once); checked 2:1."""
+    from slicecli.cache import freeze
+    from slicecli.slicing import roll_panorama
+
+    pano = _read_image(path, "panorama")
+    if pano.shape[1] != 2 * pano.shape[0]:
+        raise SlicecliError(f"panorama is {pano.shape[1]} x {pano.shape[0]}, not 2:1 equirectangular", path=path)
+    rolled, heading = roll_panorama(pano, rot)
+    return freeze(rolled), heading
+
+
+def _tile(path: Path):
+    from slicecli.cache import freeze
+
+    return freeze(_read_image(path, "tile"))
+
+
+def _prepare(task, conf, est, info, panoramas=None, tiles=None):
     """Read and check one pair's images -> ``(PairInput, partial record, seconds it took)``;
-    ``panoramas``: an LRU of decoded panoramas by path (the files do not change during a run;
-    each pair rolls its own copy)."""
+    ``panoramas``: an LRU of rolled panoramas by (path, rotation), ``tiles``: an LRU of decoded
+    tiles by path (the files do not change during a run; the kept images are frozen, so no
+    pair can change another's)."""
     from slicecli.datasets import get_layout
     from slicecli.estimators import PairInput
-    from slicecli.slicing import roll_panorama
 
     t0 = time.perf_counter()
     S = info.tile_size
@@ -120,17 +142,14 @@ def _prepare(task, conf, est, info, panoramas=None):
     pano = tile = None
     if est.needs_images or task.get("depth_path"):
         path = Path(task["pano_path"])
-        pano = (panoramas.get(str(path), lambda: _read_image(path, "panorama")) if panoramas is not None
-                else _read_image(path, "panorama"))
-        if pano.shape[1] != 2 * pano.shape[0]:
-            raise SlicecliError(f"panorama is {pano.shape[1]} x {pano.shape[0]}, not 2:1 equirectangular",
-                                path=task["pano_path"])
-        pano, heading = roll_panorama(pano, rot)
+        pano, heading = (panoramas.get((str(path), rot), lambda: _rolled_panorama(path, rot)) if panoramas is not None
+                         else _rolled_panorama(path, rot))
     else:
         heading = (360.0 * round(rot / 360.0 * 1024) / 1024) % 360.0
     heading = (heading + task["pano_heading"]) % 360.0
     if est.needs_images:
-        tile = _read_image(Path(task["tile_path"]), "tile")
+        tpath = Path(task["tile_path"])
+        tile = tiles.get(str(tpath), lambda: _tile(tpath)) if tiles is not None else _tile(tpath)
         if tile.shape[0] != S or tile.shape[1] != S:
             raise SlicecliError(f"tile is {tile.shape[1]} x {tile.shape[0]} px, expected {S} x {S}", path=task["tile_path"])
         from slicecli.datasets import evaluated_tile

@@ -321,16 +321,23 @@ def ece_chance(p, y, bins: int = 10, draws: int = CHANCE_DRAWS, seed: int = 0) -
     this yardstick. ``p_value``: ``(1 + #draws with ECE >= the observed) /
     (1 + draws)``, the Monte-Carlo test of "these posteriors are calibrated" (small: the observed
     miscalibration is more than chance). Per draw the ECE is ``sum_b |sum_{i in b} (p_i - y_i)| /
-    n``, the same bins as :func:`ece`. NaN, NaN without rows."""
+    n``, the same bins as :func:`ece`, each draw's sums and the observed ones by the same numpy
+    reduction (no BLAS, whose kernels differ between rows and CPUs), so a draw equal to the
+    outcomes ties the observed ECE exactly. NaN, NaN without rows."""
     p, y = np.asarray(p, float), np.asarray(y, float)
     if not len(p):
         return float("nan"), float("nan")
     k = np.minimum((p * bins).astype(int), bins - 1)
-    onehot = np.zeros((len(p), bins))
-    onehot[np.arange(len(p)), k] = 1.0
+    order = np.argsort(k, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(k[order]) != 0])  # each non-empty bin's first row
+
+    def per_row(outcomes):  # (m, n) -> (m,) the ECE of each row: one numpy reduction per bin and row, no BLAS
+        d = (p - outcomes)[:, order]
+        return np.abs(np.add.reduceat(d, starts, axis=1)).sum(axis=1) / len(p)
+
     sim = np.random.default_rng(seed).random((draws, len(p))) < p  # (draws, n) calibrated outcomes
-    null = np.abs((p - sim) @ onehot).sum(axis=1) / len(p)
-    obs = np.abs((p - y) @ onehot).sum() / len(p)  # the draws' arithmetic: a draw equal to y ties exactly
+    null = per_row(sim)
+    obs = per_row(y[None, :].astype(bool))[0]  # the draws' arithmetic: a draw equal to y ties exactly
     return float(np.median(null)), float((1 + np.count_nonzero(null >= obs)) / (1 + draws))
 
 

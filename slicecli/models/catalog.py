@@ -86,6 +86,8 @@ MODELS = {m.name: m for m in (
                  null="bev_net.null"),
     ShippedModel("bev_net_v2", "bev-net", "--estimator bev-net (the default weights; its calibration comes along)",
                  "slice", match="bev_net_v2.match"),
+    ShippedModel("bev_net_v3", "bev-net", "--estimator bev-net --estimator-set weights=bev_net_v3 (its calibration "
+                 "comes along)", "slice", match="bev_net_v3.match"),
     ShippedModel("slice_match", "ccvpe", "--estimator ccvpe --estimator-set weights=slice_match", "slice",
                  null="slice_match.null"),
     ShippedModel("slice_tiny", "ccvpe", "--estimator ccvpe --estimator-set weights=slice_tiny", "slice"),

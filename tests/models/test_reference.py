@@ -36,6 +36,8 @@ def _copy_models(tmp_path, monkeypatch):
     ("retrieval_polar_tiny_v2", "R@1 75.00 R@5 100.00", "R@1 66.67 R@5 100.00", "R@1"),
     # v2's count is its calibration's: 7, the network's own p >= 0.5 count, must fail
     ("bev_net_v2", "REFERENCE no-match: 8 of 24", "REFERENCE no-match: 7 of 24", "no-match slices differ"),
+    # v3's count is its calibration's as well: 7, the network's own count, must fail
+    ("bev_net_v3", "REFERENCE no-match: 9 of 24", "REFERENCE no-match: 7 of 24", "no-match slices differ"),
 ])
 def test_a_card_the_model_does_not_reproduce_fails(tmp_path, monkeypatch, name, old, new, what):
     """A check that cannot fail would bless any card: each broken number is caught, naming it."""

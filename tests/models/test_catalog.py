@@ -47,7 +47,7 @@ def test_resolve_weights_a_path_wins_then_a_name(tmp_path, monkeypatch):
 
 
 def test_estimator_weights_fill_the_shipped_default():
-    shipped = {"weights": str(models_dir() / "bev_net_v2.pt"), "calibration": str(models_dir() / "bev_net_v2.match.json")}
+    shipped = {"weights": str(models_dir() / "bev_net_v3.pt"), "calibration": str(models_dir() / "bev_net_v3.match.json")}
     assert estimator_weights("bev-net", None) == shipped
     assert estimator_weights("bev-net", {"threads": 1}) == {**shipped, "threads": 1}
     assert estimator_weights("ccvpe", {"weights": "slice_tiny", "single_weights": "pano_tiny"}) == {
@@ -61,10 +61,10 @@ def test_a_same_named_file_here_does_not_replace_a_default_nobody_gave(tmp_path,
     the working directory (a user's own training output) is not silently loaded instead."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bev_net").mkdir()
-    (tmp_path / "bev_net_v2").mkdir()
-    assert estimator_weights("bev-net", {}) == {"weights": str(models_dir() / "bev_net_v2.pt"),
-                                                "calibration": str(models_dir() / "bev_net_v2.match.json")}
-    assert estimator_weights("bev-net", {"weights": "bev_net_v2"}) == {"weights": "bev_net_v2"}  # given: the path wins
+    (tmp_path / "bev_net_v3").mkdir()
+    assert estimator_weights("bev-net", {}) == {"weights": str(models_dir() / "bev_net_v3.pt"),
+                                                "calibration": str(models_dir() / "bev_net_v3.match.json")}
+    assert estimator_weights("bev-net", {"weights": "bev_net_v3"}) == {"weights": "bev_net_v3"}  # given: the path wins
 
 
 def test_recipe_path_and_the_retrieval_encoder_of_a_name(tmp_path):
@@ -80,12 +80,12 @@ def test_recipe_path_and_the_retrieval_encoder_of_a_name(tmp_path):
 
 
 def test_bev_net_needs_no_weights_and_takes_a_name(capsys, tmp_path):
-    """``localize --estimator bev-net`` without weights runs the shipped model (v2, with its
+    """``localize --estimator bev-net`` without weights runs the shipped model (v3, with its
     calibration), bit for bit as with its name and with its path."""
     root = bundle_root() / "sample_data" / "vigor_synth"
     rows = []
-    for i, extra in enumerate(([], ["--estimator-set", "weights=bev_net_v2"],
-                               ["--estimator-set", f"weights={models_dir() / 'bev_net_v2.pt'}"])):
+    for i, extra in enumerate(([], ["--estimator-set", "weights=bev_net_v3"],
+                               ["--estimator-set", f"weights={models_dir() / 'bev_net_v3.pt'}"])):
         out = tmp_path / f"loc{i}.csv"
         code, _, err = run_cli(capsys, "localize", "--root", root, "--city", "SynthB", "--estimator", "bev-net", *extra,
                                "--limit", 1, "--no-single-shot", "--no-progress", "--out", out)

@@ -67,6 +67,11 @@ def main(conf: ReportConf, inputs: ReportInputs, out_dir) -> Path:
         with atomic_group([out_dir / n for n in names]) as tmps:
             for n, t in zip(names, tmps):
                 Path(t).write_bytes(files[n])
+    # an optional output this report has not (no posterior row, no random run) must not survive
+    # from an earlier report in this folder: pooling a stale posterior_selections.csv would mix runs
+    for n in OUTPUTS:
+        if n not in files:
+            (out_dir / n).unlink(missing_ok=True)
     return out_dir
 
 

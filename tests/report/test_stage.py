@@ -47,6 +47,22 @@ def test_failed_report_leaves_previous_one(tmp_path, capsys):
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
+def test_a_report_without_posterior_rows_drops_an_earlier_reports_optional_outputs(tmp_path):
+    # an earlier report in the folder had a posterior row (and random runs): its reliability.png,
+    # posterior_selections.csv and random_validation.csv describe other runs, and a user pooling
+    # the folder's selections would mix them in; written now without either, they are gone
+    inp = make_inputs(tmp_path / "in")
+    rep = tmp_path / "rep"
+    rep.mkdir()
+    stale = ("reliability.png", "posterior_selections.csv", "random_validation.csv")
+    for n in stale:
+        (rep / n).write_text("old")
+    (rep / "mine.txt").write_text("a user's file")
+    main(ReportConf(), inp, rep)
+    assert not any((rep / n).exists() for n in stale)
+    assert (rep / "mine.txt").read_text() == "a user's file" and (rep / "validation.csv").exists()
+
+
 def test_end_to_end_sample(tmp_path, capsys):
     common = ["--root", SAMPLE, "--city", "SynthB"]
     ret, loc, gt = tmp_path / "RET.csv", tmp_path / "LOC.csv", tmp_path / "gt.csv"

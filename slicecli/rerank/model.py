@@ -297,6 +297,12 @@ def ltt_min_posterior(post_sel, y_sel, target_precision: float, delta: float, gr
     return (min(rejected) if rejected else math.inf), rejected
 
 
+def bin_of(p, bins: int = 10) -> np.ndarray:
+    """(n,) int: the equal-width bin of each ``p`` in [0, 1] (the last bin closed at 1), the bins of
+    :func:`reliability`, :func:`ece` and :func:`ece_chance`."""
+    return np.minimum((np.asarray(p, float) * bins).astype(int), bins - 1)
+
+
 def ece(p, y, bins: int = 10) -> float:
     """Expected calibration error: the ``bins`` equal-width bins of ``p`` in [0, 1], each bin's
     |mean p - mean y| weighted by its share of the rows (NaN without rows)."""
@@ -327,7 +333,7 @@ def ece_chance(p, y, bins: int = 10, draws: int = CHANCE_DRAWS, seed: int = 0) -
     p, y = np.asarray(p, float), np.asarray(y, float)
     if not len(p):
         return float("nan"), float("nan")
-    k = np.minimum((p * bins).astype(int), bins - 1)
+    k = bin_of(p, bins)
     order = np.argsort(k, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(k[order]) != 0])  # each non-empty bin's first row
 
@@ -351,7 +357,7 @@ def reliability(p, y, bins: int = 10) -> list:
     """The reliability diagram's bins: ``[{"lo", "hi", "n", "mean_p", "right"}]`` for each
     non-empty equal-width bin of ``p`` in [0, 1] (the last bin closed at 1)."""
     p, y = np.asarray(p, float), np.asarray(y, float)
-    k = np.minimum((p * bins).astype(int), bins - 1)
+    k = bin_of(p, bins)
     out = []
     for b in range(bins):
         m = k == b

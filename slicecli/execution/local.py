@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import os
+import signal
 
 _STATE = {}
 
 
 def _pool_init(init, init_args):
+    # a forked worker inherits the parent's Python SIGTERM handler (ray.init() installs one); a
+    # Python handler only runs between bytecodes, so Pool.terminate()'s SIGTERM could be swallowed
+    # while the worker waits in the task queue's lock, and pool.join() then waits forever
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _STATE["state"] = init(*init_args)
 
 
@@ -29,10 +34,17 @@ def _pool_map(ex, init, init_args, call, chunks):
     # fork: the workers start with the parent's imports (numba kernels, torch) already loaded
     ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
     pool = ctx.Pool(ex.workers, initializer=_pool_init, initargs=(init, init_args))
+    done = False
     try:
         # a generator: the pool's feeder pulls chunks as the pipe to the workers drains, so lazily
         # built chunks are not all built up front
         yield from pool.imap_unordered(_pool_call, ((i, call, chunks[i]) for i in range(len(chunks))), chunksize=1)
+        done = True
     finally:
-        pool.terminate()
+        # every result read: the workers leave on the pool's own sentinels, no signal needed;
+        # an error or a consumer that stopped early: stop them now
+        if done:
+            pool.close()
+        else:
+            pool.terminate()
         pool.join()

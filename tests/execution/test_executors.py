@@ -176,3 +176,49 @@ def test_stage_settings_name_the_ray_address_ray_address_and_map_it_to_address()
     assert ExecConf.from_stage_settings(ex.stage_settings()) == ex
     assert ExecConf.from_stage_settings({}) == ExecConf()
     assert set(STAGE_SETTINGS.values()) <= set(ExecConf().to_dict())
+
+
+_SIGTERM_HANDLER_SCRIPT = """
+import signal, sys, time
+from slicecli.execution import ExecConf, map_chunks
+sys.path.insert(0, {here!r})
+from test_executors import _init, _call
+
+
+def _slow(state, chunk):
+    time.sleep(0.05)
+    return chunk
+
+# what ray.init() leaves behind in the test process (its handler is sys.exit); a handler that
+# returns is the worst case: a forked worker inherits it, and a SIGTERM that only runs Python code
+# leaves the worker blocked on the task queue's lock
+signal.signal(signal.SIGTERM, lambda signum, frame: None)
+ex = ExecConf("local", workers=2)
+assert sorted(i for i, _ in map_chunks(ex, _init, (3,), _call, [[v] for v in range(6)], {{}})) == list(range(6))
+it = map_chunks(ex, _init, (3,), _slow, [[v] for v in range(400)], {{}})
+next(it)
+it.close()  # the consumer stops early: the pool is terminated while the workers wait for tasks
+print("done")
+"""
+
+
+def test_the_pool_ends_even_when_the_parent_has_a_python_sigterm_handler(tmp_path):
+    # a hang here is the CI hang of test_grouped_stage: pool.join() waiting forever for a worker
+    # whose inherited SIGTERM handler swallowed Pool.terminate()'s signal
+    import os
+    import signal
+    import subprocess
+    from pathlib import Path
+
+    script = tmp_path / "pool.py"
+    script.write_text(_SIGTERM_HANDLER_SCRIPT.format(here=str(Path(__file__).parent)))
+    # its own session, so that a failure kills the stuck workers too instead of leaving them behind
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("the local pool did not end: a worker ignored Pool.terminate()")
+    assert proc.returncode == 0 and out.strip() == "done", err[-2000:]

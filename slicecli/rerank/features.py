@@ -18,6 +18,11 @@ RET.csv's column). Output: one row per candidate, in the input's order:
                      edge's midpoint). Tiles overlap (VIGOR: stride S/2), so the camera lies in up
                      to four tiles; the positive is the one whose centre is nearest, so among
                      candidates that agree the most central one is the positive.
+    off_centre       1 where the estimate lies outside its tile's central quarter (L-infinity
+                     distance from the centre > S/4), else 0. The positive is the tile whose
+                     central quarter holds the camera (SPEC 2), a square, which the round
+                     ``centrality`` only approximates: a right estimate off the central quarter
+                     marks a semi-positive, however near the centre it is in ``centrality``.
 
 The estimator's own evidence, where the run has it (issue 31; NaN otherwise, and a model is
 then fitted without it):
@@ -58,6 +63,7 @@ MODEL_FEATURES = {
     "inlier_share": "OSA-CVL inliers / slices",
     "support": "accepted candidates agreeing with this one (see module docstring)",
     "centrality": "distance of the estimate from the tile centre, tile units",
+    "off_centre": "1 if the estimate lies outside the tile's central quarter (L-inf distance from the centre > 1/4 tile)",
     "gps_km": "distance of the candidate tile from the query's GPS fix, km (RET.csv gps_dist_m)",
     "single_log_dist": "ln(1 + metres between the single-shot pose and the fused pose, capped at 200 m)",
     "single_score": "the single-shot pose's score (LOC.single.csv)",
@@ -83,8 +89,13 @@ EVIDENCE_COLUMNS = ("single_lat", "single_lon", "single_score", "slice_score_mea
 SINGLE_DIST_CAP_M = 200.0
 
 #: Bumped whenever a feature's definition changes: a model fitted on other definitions is refused.
-#: 2: the single-shot and per-slice score features (issue 31); 3: raw_lg_nfa (issue 30's evidence).
-FEATURES_VERSION = 3
+#: 2: the single-shot and per-slice score features (issue 31); 3: raw_lg_nfa (issue 30's evidence);
+#: 4: off_centre (issue 31: semi-positives kept at rank 1).
+FEATURES_VERSION = 4
+
+#: Half the side of a tile's central square, tile units: the positive is the tile whose central
+#: quarter (S/2 x S/2 around the centre) holds the camera (SPEC 2; VIGOR's grid has stride S/2).
+CENTRAL_HALF = 0.25
 
 
 def padded(query_id, rank):
@@ -130,6 +141,14 @@ def centrality(x, y, tile_size):
     in tile units."""
     s = np.asarray(tile_size, float)
     return np.hypot(np.asarray(x, float) - s / 2.0, np.asarray(y, float) - s / 2.0) / s
+
+
+def off_centre(x, y, tile_size):
+    """1.0 where the estimate ``(x, y)`` (px) lies outside the central quarter of its
+    ``tile_size``-px tile (``max(|x - S/2|, |y - S/2|) > S/4``), else 0.0; NaN stays NaN."""
+    s = np.asarray(tile_size, float)
+    d = np.maximum(np.abs(np.asarray(x, float) - s / 2.0), np.abs(np.asarray(y, float) - s / 2.0))
+    return np.where(np.isnan(d), np.nan, (d > CENTRAL_HALF * s).astype(float))
 
 
 def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius_m: float = RADIUS_M):
@@ -189,6 +208,7 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     raw = np.where(np.isnan(raw), np.nan, np.clip(raw, *LG_NFA_RANGE))
     return pd.DataFrame({
         "east_m": east, "north_m": north, "hypothesis": hyp[q, pos], "support": sup[q, pos], "centrality": cen,
+        "off_centre": off_centre(df["x"].to_numpy(float), df["y"].to_numpy(float), tile_size),
         "lg_nfa": np.clip(np.nan_to_num(lg, nan=LG_NFA_RANGE[1]), *LG_NFA_RANGE), "accepted": accepted.astype(float),
         "rank1": (rank == 1).astype(float), "log_rank": np.log(np.maximum(rank, 1.0)), "score_gap": gap,
         "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices), "gps_km": gps,

@@ -1,11 +1,11 @@
-"""World-coordinate evidence: closed-form centrality, agreement radius, hypotheses and support."""
+"""World-coordinate evidence: closed-form centrality and off-centre flag, agreement radius, hypotheses and support."""
 
 import numpy as np
 import pandas as pd
 from hypothesis import given, settings, strategies as st
 
 from slicecli.geo import local_to_latlon
-from slicecli.rerank.features import agreement, candidate_features, centrality
+from slicecli.rerank.features import agreement, candidate_features, centrality, off_centre
 
 LAT0, LON0 = 41.88, -87.63
 
@@ -23,6 +23,27 @@ def test_centrality_is_scale_free(x, y, s):
     a = centrality(x, y, s)
     b = centrality(2 * x, 2 * y, 2 * s)
     assert abs(a - b) <= 1e-12 * max(1.0, a), "centrality must be in tile units, not px"
+
+
+def test_off_centre_is_the_central_quarter_square_not_the_circle():
+    """The positive's rule is a square (|dx|, |dy| <= S/4): (480, 320) is on its edge (inside),
+    (481, 320) just out; (470, 470) is inside the square though 0.33 tile from the centre
+    (beyond the inscribed circle's 0.25), and (481, 481) is out; NaN stays NaN."""
+    got = off_centre([480, 481, 470, 320, 481, 160, np.nan], [320, 320, 470, 159, 481, 160, 320], 640)
+    np.testing.assert_array_equal(got, [0.0, 1.0, 0.0, 1.0, 1.0, 0.0, np.nan])
+    assert centrality(470, 470, 640) > 0.25, "the example must lie outside the round quarter"
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(-800, 8800), st.integers(-800, 8800), st.integers(1, 2048))
+def test_off_centre_is_scale_free_and_symmetric(x8, y8, s):
+    """Eighths of a pixel, so every mirrored coordinate is exact and a point on the square's edge
+    stays on it. The flag is in tile units (scaling tile and estimate by 2 keeps it) and the square is
+    symmetric under mirroring about the centre and swapping the axes."""
+    x, y = x8 / 8, y8 / 8
+    a = off_centre(x, y, s)
+    assert a == off_centre(2 * x, 2 * y, 2 * s), "off_centre must be in tile units, not px"
+    assert a == off_centre(s - x, s - y, s) == off_centre(y, x, s), "the central quarter is a centred square"
 
 
 def _table(east, lg, ranks=None):

@@ -51,7 +51,7 @@ CORE = [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES]
 def _consensus_model():
     """A posterior that trusts agreement and centrality more than a single low NFA."""
     coef = {"lg_nfa": -0.3, "accepted": 0.5, "rank1": 0.5, "log_rank": -0.2, "score_gap": 0.0,
-            "inlier_share": 0.0, "support": 3.0, "centrality": -6.0, "gps_km": 0.0}
+            "inlier_share": 0.0, "support": 3.0, "centrality": -6.0, "off_centre": 0.0, "gps_km": 0.0}
     feats = CORE + ["gps_km"]
     n = len(feats)
     return RerankModel(features=feats, coef=[coef[f] for f in feats], intercept=-2.0,

@@ -479,7 +479,11 @@ class QuerySearch:
         """Fine template ``k`` for the camera heading ``az_deg``: (T'' (C, T, T), n_mask)."""
         key = (k, az_deg)
         if key not in self._fine:
-            self._fine[key] = BevMatcher.rotated(self.tm.fine[k], self.tm.fine_mask, az_deg + self.offs[k])
+            r, nm = BevMatcher.rotated(self.tm.fine[k], self.tm.fine_mask, az_deg + self.offs[k])
+            # C order: the refinement multiplies it with ~80 feature windows per tile, and a
+            # channel-last layout makes every product a strided gather (~25 % of _direct's time);
+            # the products, formed in the feature windows' C order either way, are the same
+            self._fine[key] = (np.ascontiguousarray(r), nm)
         return self._fine[key]
 
 

@@ -18,8 +18,8 @@ import numpy as np
 
 
 #: frozen arrays whose digest is kept (:func:`digest`): a worker's current query's panorama and
-#: depth, the tiles it decoded last
-FROZEN_DIGESTS = 40
+#: depth, the tiles it decoded last (its whole tile cache, 64)
+FROZEN_DIGESTS = 72
 _frozen = OrderedDict()  # id -> (the array itself, its key): held, so the id is not reused
 
 

@@ -13,6 +13,8 @@ def _pool_init(init, init_args):
     # Python handler only runs between bytecodes, so Pool.terminate()'s SIGTERM could be swallowed
     # while the worker waits in the task queue's lock, and pool.join() then waits forever
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "pthread_sigmask"):  # blocked by _pool_map across the fork: deliver it now
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     _STATE["state"] = init(*init_args)
 
 
@@ -33,7 +35,14 @@ def _pool_map(ex, init, init_args, call, chunks):
 
     # fork: the workers start with the parent's imports (numba kernels, torch) already loaded
     ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
-    pool = ctx.Pool(ex.workers, initializer=_pool_init, initargs=(init, init_args))
+    # SIGTERM blocked while the workers fork: one that arrived before _pool_init restored the
+    # default would otherwise run the inherited handler and be gone
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM}) if hasattr(signal, "pthread_sigmask") else None
+    try:
+        pool = ctx.Pool(ex.workers, initializer=_pool_init, initargs=(init, init_args))
+    finally:
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
     done = False
     try:
         # a generator: the pool's feeder pulls chunks as the pipe to the workers drains, so lazily

@@ -57,9 +57,9 @@ def init_worker(conf_dict, info) -> dict:
 #: rolled panoramas a worker keeps: its chunks hold whole queries (bev, bev-net), and a 1024 x
 #: 512 panorama took ~4 ms to decode and ~1 ms to roll for each of its candidate tiles
 PANORAMA_CACHE = 2
-#: decoded tiles a worker keeps (~1.2 MB each at 640 px): a chunk's of three top-20 queries
-#: (:data:`slicecli.localize.stage.QUERY_CHUNK_QUERIES`), as chunks pack the queries that share
-#: tiles, and a 640-px tile took ~10 ms to decode for each query that retrieved it
+#: decoded tiles a worker keeps (~1.2 MB each at 640 px): all the tiles of a chunk of three
+#: top-20 queries (:data:`slicecli.localize.stage.QUERY_CHUNK_QUERIES`), as chunks pack the
+#: queries that share tiles, and a 640-px tile took ~10 ms to decode for each query that retrieved it
 TILE_CACHE = 64
 
 

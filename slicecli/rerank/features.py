@@ -187,7 +187,8 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     top[q[first]] = score[first]
     gap = top[q] - score
     gap = np.where(np.isfinite(gap), gap, 0.0)
-    cen = centrality(df["x"].to_numpy(float), df["y"].to_numpy(float), tile_size)
+    ex, ey = df["x"].to_numpy(float), df["y"].to_numpy(float)  # the estimates in the tile frame, px
+    cen = centrality(ex, ey, tile_size)
     gps = (pd.to_numeric(df["gps_dist_m"], errors="coerce").to_numpy(float) / 1000.0 if "gps_dist_m" in df.columns
            else np.full(n, np.nan))
 
@@ -208,7 +209,7 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     raw = np.where(np.isnan(raw), np.nan, np.clip(raw, *LG_NFA_RANGE))
     return pd.DataFrame({
         "east_m": east, "north_m": north, "hypothesis": hyp[q, pos], "support": sup[q, pos], "centrality": cen,
-        "off_centre": off_centre(df["x"].to_numpy(float), df["y"].to_numpy(float), tile_size),
+        "off_centre": off_centre(ex, ey, tile_size),
         "lg_nfa": np.clip(np.nan_to_num(lg, nan=LG_NFA_RANGE[1]), *LG_NFA_RANGE), "accepted": accepted.astype(float),
         "rank1": (rank == 1).astype(float), "log_rank": np.log(np.maximum(rank, 1.0)), "score_gap": gap,
         "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices), "gps_km": gps,

@@ -59,6 +59,11 @@ def _parse_opts(items):
 @click.option("--gps-radius-m", type=float, default=1000.0, show_default=True, help="GPS gating radius (m).")
 @click.option("--gps-mode", type=click.Choice(["reject", "restrict"]), default="reject", show_default=True,
               help="reject: flag retrieved tiles beyond the radius (the paper); restrict: search only within it.")
+@click.option("--neighbour-weight", type=float, default=0.0, show_default=True,
+              help="Lift each tile's score by the mean of its best grid neighbours' scores, with this weight "
+                   "(0 = the plain score; the recipes' value is chosen on validation cities: docs/retrieval_training.md).")
+@click.option("--neighbour-top", type=int, default=2, show_default=True,
+              help="How many of a tile's 8 grid neighbours the lift averages (their best scores).")
 @click.option("--skip-bad", is_flag=True, help="Skip (and count) bad split lines instead of stopping.")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
 @click.option("--out", type=click.Path(dir_okay=False), required=True,
@@ -66,7 +71,8 @@ def _parse_opts(items):
 @layout_option
 @execution_options
 def retrieve(root, city, split, encoder, weights, encoder_opt, index, index_type, nprobe, topk, chunk, gps_csv,
-             gps_noise_m, gps_seed, gps_radius_m, gps_mode, skip_bad, no_progress, out, execution):
+             gps_noise_m, gps_seed, gps_radius_m, gps_mode, neighbour_weight, neighbour_top, skip_bad, no_progress, out,
+             execution):
     """Top-k aerial tiles per panorama, with R@1/5/10/1% and hit rate (SPEC section 6)."""
     from rich.console import Console
 
@@ -79,7 +85,8 @@ def retrieve(root, city, split, encoder, weights, encoder_opt, index, index_type
     conf = RetrieveConf.from_dict(dict(
         encoder=encoder, weights=weights, encoder_opts=_parse_opts(encoder_opt), index=index,
         index_type=index_type, nprobe=nprobe, topk=topk, chunk=chunk, gps_csv=gps_csv, gps_noise_m=gps_noise_m,
-        gps_seed=gps_seed, gps_radius_m=gps_radius_m, gps_mode=gps_mode, skip_bad=skip_bad,
+        gps_seed=gps_seed, gps_radius_m=gps_radius_m, gps_mode=gps_mode, neighbour_weight=neighbour_weight,
+        neighbour_top=neighbour_top, skip_bad=skip_bad,
         progress=not no_progress, **execution))
     res = run(conf, root, city, split)
     paths = write_outputs(res, out)

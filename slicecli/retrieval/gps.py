@@ -117,11 +117,13 @@ def within_radius(gps_lat, gps_lon, tile_lat, tile_lon, radius_m: float):
     return candidates
 
 
-def restricted_search(q_emb, t_emb, k: int, candidates, *, chunk: int = 1024, progress=None):
+def restricted_search(q_emb, t_emb, k: int, candidates, *, chunk: int = 1024, progress=None, transform=None):
     """Exact top-``k`` per query among its candidate tiles only.
 
     Scores the chunk against all tiles (one (chunk, M) buffer), masks tiles outside each
     query's candidate set with -inf and keeps the k best (ties: lower tile index first).
+    ``candidates`` None: every tile (the exact search of a score ``transform``, which maps a
+    (chunk, M) float32 score block to another: :func:`slicecli.retrieval.neighbours.lift`).
     Returns (scores (N, k), ids (N, k)), padded with -inf / -1 when fewer candidates exist.
     """
     q_emb = np.ascontiguousarray(q_emb, dtype=np.float32)
@@ -134,8 +136,10 @@ def restricted_search(q_emb, t_emb, k: int, candidates, *, chunk: int = 1024, pr
     for a in range(0, n, max(1, int(chunk))):
         b = min(n, a + chunk)
         s = q_emb[a:b] @ t_emb.T
-        mask = candidates(np.arange(a, b))
-        s[~mask] = -np.inf
+        if transform is not None:
+            s = transform(s)
+        if candidates is not None:
+            s[~candidates(np.arange(a, b))] = -np.inf
         if kk < m:
             part = np.argpartition(-s, kk - 1, axis=1)[:, :kk]
         else:

@@ -25,7 +25,7 @@ def one_percent_k(n_tiles: int) -> int:
 
 
 def positive_ranks(q_emb, t_emb, positive, semi_positives=None, *, chunk: int = 1024,
-                   candidates=None):
+                   candidates=None, transform=None):
     """Rank of the positive and the hit-rate rank, per query, in one chunked pass.
 
     q_emb: (N, D) float32; t_emb: (M, D) float32; positive: (N,) tile index (or -1 when the
@@ -33,6 +33,8 @@ def positive_ranks(q_emb, t_emb, positive, semi_positives=None, *, chunk: int = 
     tile indices, -1 = none (padding). candidates: optional (N, M) -> bool callable
     ``candidates(rows) -> (len(rows), M) bool`` restricting each query's database (GPS
     ``restrict``); tiles outside it never count, and a positive outside it gets rank = M.
+    transform: optional map of each (c, M) float32 score block to the scores ranked (the
+    neighbour lift, :func:`slicecli.retrieval.neighbours.lift`), the search's own.
 
     Returns ``(rank, rank_hit)``, two (N,) int64 arrays: tiles scoring strictly above the
     positive, and the same without the semi-positives. Scores are computed by the same float32
@@ -51,6 +53,8 @@ def positive_ranks(q_emb, t_emb, positive, semi_positives=None, *, chunk: int = 
         b = min(n, a + chunk)
         rows = np.arange(a, b)
         s = q_emb[a:b] @ t_emb.T  # (c, M): the only O(M) buffer
+        if transform is not None:
+            s = transform(s)
         pos = positive[a:b]
         valid = pos >= 0
         gt = np.where(valid, s[np.arange(b - a), np.clip(pos, 0, None)], np.inf)

@@ -7,7 +7,8 @@ The CLI command ``slicecli retrieve`` is a thin layer over these.
 
 Modules: :mod:`.encoders` (registry), :mod:`.index` (FAISS, sidecar, chunked search),
 :mod:`.metrics` (chunked positive ranks), :mod:`.gps` (fixes, reject / restrict),
-:mod:`.parallel` (encoding on an executor), :mod:`.outputs` (the files).
+:mod:`.neighbours` (the grid-neighbour lift of the scores), :mod:`.parallel` (encoding on an
+executor), :mod:`.outputs` (the files).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,7 @@ import numpy as np
 from slicecli.config import check_keys, check_types
 from slicecli.errors import SlicecliError
 from slicecli.execution import STAGE_SETTINGS, ExecConf
+from slicecli.retrieval.neighbours import MAX_NEIGHBOURS, grid_neighbours, lift
 from slicecli.retrieval.outputs import write_outputs
 
 #: Budget of the one (chunk, n_tiles) float32 score buffer when ``chunk = 0`` (auto).
@@ -44,6 +47,9 @@ class RetrieveConf:
     gps_csv:       GPS fixes (query_id,lat,lon); gps_noise_m: simulate fixes from the truth
                    with this Gaussian noise (m per axis, seeded by gps_seed) when no gps_csv
     gps_radius_m:  gating radius (m); gps_mode: reject | restrict (see slicecli.retrieval.gps)
+    neighbour_weight, neighbour_top: each tile's score lifted by the mean of its ``top`` best
+                   grid neighbours' scores, with this weight (0 = the plain score, Sample4Geo's;
+                   :mod:`slicecli.retrieval.neighbours`); exact search over every tile (flat only)
     skip_bad:      skip (and count) bad split lines instead of stopping
     progress:      rich progress bars on stderr while encoding
     execution:     where images are encoded (:class:`slicecli.execution.ExecConf`); in a flat
@@ -65,6 +71,8 @@ class RetrieveConf:
     gps_seed: int = 0
     gps_radius_m: float = 1000.0
     gps_mode: str = "reject"
+    neighbour_weight: float = 0.0
+    neighbour_top: int = 2
     skip_bad: bool = False
     progress: bool = True
     execution: ExecConf = field(default_factory=ExecConf)
@@ -103,6 +111,13 @@ class RetrieveConf:
             raise SlicecliError(f"gps_radius_m must be a positive number, got {self.gps_radius_m}")
         if self.gps_noise_m is not None and not (math.isfinite(self.gps_noise_m) and self.gps_noise_m >= 0):
             raise SlicecliError(f"gps_noise_m must be a number >= 0, got {self.gps_noise_m}")
+        if not (math.isfinite(self.neighbour_weight) and self.neighbour_weight >= 0):
+            raise SlicecliError(f"neighbour_weight must be a number >= 0, got {self.neighbour_weight}")
+        if not 1 <= int(self.neighbour_top) <= MAX_NEIGHBOURS:
+            raise SlicecliError(f"neighbour_top must be in 1..{MAX_NEIGHBOURS}, got {self.neighbour_top}")
+        if self.neighbour_weight > 0 and self.index_type != "flat":
+            raise SlicecliError(f"neighbour_weight needs index_type flat (the lift reads every tile's score), "
+                                f"got {self.index_type!r}")
         if self.gps_csv and self.gps_noise_m is not None:
             raise SlicecliError("give either a GPS CSV or --gps-noise-m (simulated fixes), not both")
 
@@ -240,12 +255,19 @@ def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
     chunk = auto_chunk(len(db), conf.chunk)
     k = int(conf.topk)
     cand = None
+    lifted = None
+    if conf.neighbour_weight > 0:
+        lifted = partial(lift, neighbours=grid_neighbours(db.lat, db.lon), weight=float(conf.neighbour_weight),
+                         top=int(conf.neighbour_top))
+        if not conf.chunk:  # the lift holds (chunk, M, 8) neighbour scores beside the (chunk, M) block
+            chunk = max(1, chunk // (MAX_NEIGHBOURS + 1))
     if gps is not None and conf.gps_mode == "restrict":
         cand = gpsmod.within_radius(gps["lat"], gps["lon"], db.lat, db.lon, conf.gps_radius_m)
-        scores, ids = gpsmod.restricted_search(q_emb, t_emb, k, cand, chunk=chunk)
+    if cand is not None or lifted is not None:
+        scores, ids = gpsmod.restricted_search(q_emb, t_emb, k, cand, chunk=chunk, transform=lifted)
     else:
         scores, ids = search_chunked(index, q_emb, k, chunk=chunk)
-    rank, rank_hit = positive_ranks(q_emb, t_emb, positive, semi, chunk=chunk, candidates=cand)
+    rank, rank_hit = positive_ranks(q_emb, t_emb, positive, semi, chunk=chunk, candidates=cand, transform=lifted)
     metrics = recall_metrics(rank, rank_hit, len(db))
     if gps is not None:
         dist = gpsmod.distances_to_tiles(gps["lat"], gps["lon"], db.lat, db.lon, ids)
@@ -255,7 +277,8 @@ def retrieve(conf: RetrieveConf, root, city, split) -> RetrieveResult:
     t4 = time.perf_counter()
     metrics.update({
         "encoder": conf.encoder, "fingerprint": fp, "dim": int(enc.dim), "index_type": conf.index_type,
-        "index_reused": reused, "topk": k, "city": city, "split": str(sp.path), "skipped_lines": len(sp.skipped),
+        "index_reused": reused, "topk": k, "neighbour_weight": float(conf.neighbour_weight),
+        "neighbour_top": int(conf.neighbour_top), "city": city, "split": str(sp.path), "skipped_lines": len(sp.skipped),
         "exact_ranks": True, "execution": {**ex.to_dict(), **ex_stats},
     })
     seconds = {"read": t1 - t0, "tiles": t2 - t1, "queries": t3 - t2, "search": t4 - t3}

@@ -18,8 +18,11 @@ each encoder's time against the first ``--encoder`` (the baseline) on the same c
 over the cities.
 
     python benchmarks/retrieval_cities.py --city DIR[:CITY] ... \\
-        --encoder polar-tiny=retrieval_polar_tiny --encoder new=PATH.pt [--split same_area_balanced_test.txt] \\
-        [--threads 2] [--work DIR] [--json out.json]
+        --encoder polar-tiny=retrieval_polar_tiny --encoder new=PATH.pt[,neighbour_weight=W] \\
+        [--split same_area_balanced_test.txt] [--threads 2] [--work DIR] [--json out.json]
+
+An encoder spec may add retrieve settings after its weights (``,neighbour_weight=W``,
+``,neighbour_top=K``: the grid-neighbour lift, :mod:`slicecli.retrieval.neighbours`).
 """
 
 from __future__ import annotations
@@ -39,12 +42,25 @@ from estimator_cities import SLICECLI, parse_city  # noqa: E402
 METRICS = ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
 
 
+#: Retrieve settings an ``--encoder`` spec may add after its weights (``,KEY=VALUE``).
+RETRIEVE_FLAGS = {"neighbour_weight": "--neighbour-weight", "neighbour_top": "--neighbour-top"}
+
+
 def parse_encoder(spec: str):
-    """``NAME=WEIGHTS`` (the learned encoder) or ``NAME=polar`` -> (name, weights or None)."""
-    name, _, w = spec.partition("=")
+    """``NAME=WEIGHTS[,KEY=VALUE...]`` (the learned encoder) or ``NAME=polar[,...]`` -> (name,
+    weights or None, extra ``slicecli retrieve`` arguments); KEY one of :data:`RETRIEVE_FLAGS`,
+    e.g. ``v2-lift=retrieval_polar_tiny_v2,neighbour_weight=0.25``."""
+    name, _, rest = spec.partition("=")
+    w, *opts = rest.split(",")
     if not name or not w:
         raise SystemExit(f"--encoder {spec!r}: expected NAME=WEIGHTS (a checkpoint or a shipped model) or NAME=polar")
-    return name, None if w == "polar" else w
+    extra = []
+    for o in opts:
+        k, eq, v = o.partition("=")
+        if k not in RETRIEVE_FLAGS or not eq or not v:
+            raise SystemExit(f"--encoder {spec!r}: {o!r} is not KEY=VALUE with KEY one of {', '.join(RETRIEVE_FLAGS)}")
+        extra += [RETRIEVE_FLAGS[k], v]
+    return name, None if w == "polar" else w, extra
 
 
 def city_facts(root: Path, city: str) -> dict:
@@ -56,7 +72,7 @@ def city_facts(root: Path, city: str) -> dict:
     return {k: m.get(k, "-") for k in ("preset", "difficulty", "seed")}
 
 
-def run_one(root, city, name, weights, a, work: Path) -> dict:
+def run_one(root, city, name, weights, a, work: Path, extra=()) -> dict:
     """The metrics of one ``slicecli retrieve`` (cached) plus its wall time ``seconds``."""
     out = work / f"{root.name}_{city}_{name}.csv"
     mfile = out.with_suffix(".metrics.json")
@@ -66,6 +82,7 @@ def run_one(root, city, name, weights, a, work: Path) -> dict:
                "--no-progress", "--out", out]
         cmd += ["--encoder", "polar"] if weights is None else ["--encoder", "learned", "--weights", weights,
                                                                 "--encoder-opt", f"threads={a.threads}"]
+        cmd += list(extra)
         t0 = time.perf_counter()
         r = subprocess.run([str(c) for c in cmd], capture_output=True, text=True)
         if r.returncode:
@@ -109,7 +126,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     encoders = [parse_encoder(e) for e in a.encoder]
-    names = [n for n, _ in encoders]
+    names = [n for n, _, _ in encoders]
     rows = []
     print("| city | preset | difficulty | queries x tiles | encoder | R@1 | R@5 | R@10 | R@1% | hit rate | s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -118,8 +135,8 @@ def main(argv=None) -> dict:
         facts = city_facts(root, city)
         work = Path(a.work) if a.work else root
         work.mkdir(parents=True, exist_ok=True)
-        for name, weights in encoders:
-            m = run_one(root, city, name, weights, a, work)
+        for name, weights, extra in encoders:
+            m = run_one(root, city, name, weights, a, work, extra)
             rows.append({"root": str(root), "city": city, "encoder": name, **facts, **m})
             print(f"| {city} ({root.name}) | {facts['preset']} | {facts['difficulty']} | {m['queries']} x {m['tiles']} | "
                   f"{name} | " + " | ".join(f"{m[k]:.2f}" for k in METRICS) + f" | {m['seconds']:.1f} |", flush=True)

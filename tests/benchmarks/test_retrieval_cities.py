@@ -52,6 +52,23 @@ def test_sample_rows_are_the_retrieve_commands_metrics(tmp_path):
     assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.metrics.json")} == before
 
 
+def test_an_encoder_spec_carries_the_neighbour_lift(tmp_path):
+    """``NAME=WEIGHTS,neighbour_weight=W`` runs retrieve with the lift: the row is that run's
+    metrics (the setting recorded there), not the plain encoder's; a bad key stops in one line."""
+    import json
+
+    assert rc.parse_encoder("v=retrieval_polar_tiny,neighbour_weight=0.25,neighbour_top=3") == (
+        "v", "retrieval_polar_tiny", ["--neighbour-weight", "0.25", "--neighbour-top", "3"])
+    with pytest.raises(SystemExit, match="not KEY=VALUE"):
+        rc.parse_encoder("v=retrieval_polar_tiny,topk=3")
+    argv = ["--city", f"{SAMPLE}:SynthB", "--encoder", "lift=retrieval_polar_tiny,neighbour_weight=0.25",
+            "--split", "same_area_test", "--threads", "1", "--work", str(tmp_path)]
+    with contextlib.redirect_stdout(io.StringIO()):
+        res = rc.main(argv)
+    m = json.loads((tmp_path / "vigor_synth_SynthB_lift.metrics.json").read_text())
+    assert m["neighbour_weight"] == 0.25 and res["rows"][0]["R@1"] == m["R@1"]
+
+
 @pytest.mark.slow
 def test_generated_cities_of_both_difficulties_both_shipped_encoders(tmp_path):
     """The benchmark's own shape on freshly generated tiny cities (medium and hard), the two

@@ -22,7 +22,8 @@ over the cities.
         [--split same_area_balanced_test.txt] [--threads 2] [--work DIR] [--json out.json]
 
 An encoder spec may add retrieve settings after its weights (``,neighbour_weight=W``,
-``,neighbour_top=K``: the grid-neighbour lift, :mod:`slicecli.retrieval.neighbours`).
+``,neighbour_top=K``: the grid-neighbour lift, :mod:`slicecli.retrieval.neighbours`;
+``,flip_tta=true``: the learned encoder's mirrored second look).
 """
 
 from __future__ import annotations
@@ -42,13 +43,16 @@ from estimator_cities import SLICECLI, parse_city  # noqa: E402
 METRICS = ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
 
 
-#: Retrieve settings an ``--encoder`` spec may add after its weights (``,KEY=VALUE``).
+#: Retrieve settings an ``--encoder`` spec may add after its weights (``,KEY=VALUE``): these
+#: as ``slicecli retrieve`` flags, ENCODER_OPTS as ``--encoder-opt KEY=VALUE``.
 RETRIEVE_FLAGS = {"neighbour_weight": "--neighbour-weight", "neighbour_top": "--neighbour-top"}
+ENCODER_OPTS = ("flip_tta",)
 
 
 def parse_encoder(spec: str):
     """``NAME=WEIGHTS[,KEY=VALUE...]`` (the learned encoder) or ``NAME=polar[,...]`` -> (name,
-    weights or None, extra ``slicecli retrieve`` arguments); KEY one of :data:`RETRIEVE_FLAGS`,
+    weights or None, extra ``slicecli retrieve`` arguments); KEY one of :data:`RETRIEVE_FLAGS` or
+    :data:`ENCODER_OPTS`,
     e.g. ``v2-lift=retrieval_polar_tiny_v2,neighbour_weight=0.25``."""
     name, _, rest = spec.partition("=")
     w, *opts = rest.split(",")
@@ -57,9 +61,10 @@ def parse_encoder(spec: str):
     extra = []
     for o in opts:
         k, eq, v = o.partition("=")
-        if k not in RETRIEVE_FLAGS or not eq or not v:
-            raise SystemExit(f"--encoder {spec!r}: {o!r} is not KEY=VALUE with KEY one of {', '.join(RETRIEVE_FLAGS)}")
-        extra += [RETRIEVE_FLAGS[k], v]
+        if k not in (*RETRIEVE_FLAGS, *ENCODER_OPTS) or not eq or not v:
+            raise SystemExit(f"--encoder {spec!r}: {o!r} is not KEY=VALUE with KEY one of "
+                             f"{', '.join((*RETRIEVE_FLAGS, *ENCODER_OPTS))}")
+        extra += [RETRIEVE_FLAGS[k], v] if k in RETRIEVE_FLAGS else ["--encoder-opt", f"{k}={v}"]
     return name, None if w == "polar" else w, extra
 
 

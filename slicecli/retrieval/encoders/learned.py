@@ -21,13 +21,18 @@ class LearnedSettings:
     auto; ``batch_size`` images per forward pass; ``threads`` torch CPU threads (None: torch's);
     ``mode`` eager (torch) | onnx (each view's network exported once to ONNX, cached next to
     the checkpoint under its digest or in ``export_dir``, and run by ONNX Runtime on the CPU in
-    float32: :mod:`slicecli.learned.onnxrt`; the same embeddings up to float rounding)."""
+    float32: :mod:`slicecli.learned.onnxrt`; the same embeddings up to float rounding);
+    ``flip_tta`` each image also encoded mirrored (the trainer's flip pair: panorama columns
+    u -> W-1-u, tile x -> T-1-x, azimuth a -> -a in both), the embedding the two unit vectors
+    side by side over sqrt(2): the score of a pair is the mean of its plain and mirrored
+    scores, at twice the network passes (docs/retrieval_training.md)."""
 
     device: str = "cpu"
     batch_size: int = 64
     threads: int | None = None
     mode: str = "eager"
     export_dir: str | None = None
+    flip_tta: bool = False
 
 
 class LearnedEncoder(Encoder):
@@ -46,7 +51,7 @@ class LearnedEncoder(Encoder):
 
     def __init__(self, weights, *, device: str = LearnedSettings.device, batch_size: int = LearnedSettings.batch_size,
                  threads: int | None = LearnedSettings.threads, mode: str = LearnedSettings.mode,
-                 export_dir: str | None = LearnedSettings.export_dir):
+                 export_dir: str | None = LearnedSettings.export_dir, flip_tta: bool = LearnedSettings.flip_tta):
         if weights is None:
             raise SlicecliError("encoder 'learned' needs --weights W.pt (a checkpoint of slicecli train retrieval)")
         self.path = Path(weights)
@@ -58,6 +63,8 @@ class LearnedEncoder(Encoder):
 
         if mode not in ("eager", "onnx"):
             raise SlicecliError(f"learned encoder: mode must be eager or onnx, got {mode!r}")
+        if not isinstance(flip_tta, bool):
+            raise SlicecliError(f"learned encoder: flip_tta must be true or false, got {flip_tta!r}")
         if mode == "onnx":
             from slicecli.learned.onnxrt import onnx_settings
 
@@ -69,7 +76,8 @@ class LearnedEncoder(Encoder):
         self.device = resolve_device(device)
         self.model.to(self.device)
         self.conf = self.model.conf
-        self.dim = int(self.conf.dim)
+        self.flip_tta = flip_tta
+        self.dim = int(self.conf.dim) * (2 if flip_tta else 1)
         self.batch_size = max(1, int(batch_size))
         self._digest = file_digest(self.path)
         self.graphs = {}  # view -> OrtGraph (mode=onnx)
@@ -88,22 +96,32 @@ class LearnedEncoder(Encoder):
     def fingerprint(self) -> str:
         c = self.conf
         return (f"learned:{c.name}:{c.backbone}:dim={self.dim}:ckpt-sha256={self._digest}:"
-                f"ground={c.pano_size[0]}x{c.pano_size[1]}:sat={c.tile_size}x{c.tile_size}")
+                f"ground={c.pano_size[0]}x{c.pano_size[1]}:sat={c.tile_size}x{c.tile_size}"
+                + (":flip-tta" if self.flip_tta else ""))
 
     def _encode(self, paths, size, desc, view):
         import torch
 
         paths = list(paths)
-        out = np.empty((len(paths), self.dim), np.float32)
+        views = 2 if self.flip_tta else 1
+        out = np.empty((views, len(paths), int(self.conf.dim)), np.float32)
         self.model.eval()
         with progress_bar(desc, len(paths), self.progress) as adv, torch.no_grad():
             for a in range(0, len(paths), self.batch_size):
                 chunk = paths[a:a + self.batch_size]
-                x = imagenet_tensor(np.stack([resize_rgb(read_rgb(p), size) for p in chunk])).to(self.device)
-                emb = self.graphs[view](x)[0] if self.graphs else self.model(x, view)
-                out[a:a + len(chunk)] = emb.float().cpu().numpy()
+                imgs = [read_rgb(p) for p in chunk]
+                for v in range(views):  # v = 1: the mirrored image, resized as the trainer's flipped pair was
+                    x = imagenet_tensor(np.stack([resize_rgb(np.ascontiguousarray(im[:, ::-1]) if v else im, size)
+                                                  for im in imgs])).to(self.device)
+                    emb = self.graphs[view](x)[0] if self.graphs else self.model(x, view)
+                    out[v, a:a + len(chunk)] = emb.float().cpu().numpy()
                 adv(len(chunk))
-        return l2_normalise(out, what="learned embeddings", path=self.path)
+        e = [l2_normalise(o, what="learned embeddings", path=self.path) for o in out]
+        if not self.flip_tta:
+            return e[0]
+        # two unit vectors side by side over sqrt(2): a unit vector whose dot products are the
+        # mean of the plain and the mirrored ones
+        return np.ascontiguousarray(np.concatenate(e, axis=1) / np.float32(np.sqrt(2.0)), dtype=np.float32)
 
     def encode_queries(self, paths, ids=None):
         return self._encode(paths, self.conf.pano_size, "learned: panoramas", "pano")

@@ -41,3 +41,33 @@ def test_mode_onnx_embeddings_equal_eager(tmp_path):
 def test_mode_is_checked():
     with pytest.raises(SlicecliError, match="mode must be eager or onnx, got 'fast'"):
         LearnedEncoder(WEIGHTS, mode="fast")
+
+
+def test_flip_tta_is_the_plain_and_the_mirrored_embedding_side_by_side(tmp_path, one_torch_thread):
+    """flip_tta: each row is [e(image), e(mirrored image)] / sqrt(2): unit norm, twice the dim,
+    and dot products the mean of the plain and mirrored ones. Each half is checked against the
+    plain encoder on the image and on a mirrored copy written to disk (PNG: lossless), so a
+    swapped half, a mirror of the wrong axis or a missing normalisation fails."""
+    import cv2
+
+    panos = sorted((CITY / "panorama").glob("*.jpg"))[:3]
+    tiles = sorted((CITY / "satellite").glob("*.png"))[:3]
+    plain = LearnedEncoder(WEIGHTS, batch_size=2)
+    tta = LearnedEncoder(WEIGHTS, batch_size=2, flip_tta=True)
+    assert tta.dim == 2 * plain.dim and tta.fingerprint() != plain.fingerprint()
+    for encode, paths in (("encode_queries", panos), ("encode_tiles", tiles)):
+        mirrored = []
+        for p in paths:
+            m = tmp_path / f"{p.stem}-mirrored.png"
+            cv2.imwrite(str(m), cv2.imread(str(p), cv2.IMREAD_COLOR)[:, ::-1])
+            mirrored.append(m)
+        got = getattr(tta, encode)(paths)
+        a, b = getattr(plain, encode)(paths), getattr(plain, encode)(mirrored)
+        assert got.shape == (3, tta.dim) and got.dtype == np.float32
+        # x / sqrt(2) * sqrt(2) is x within a few float32 ulps of a unit vector's entries
+        np.testing.assert_allclose(got[:, :plain.dim] * np.sqrt(2.0), a, rtol=0, atol=4 * np.finfo(np.float32).eps)
+        np.testing.assert_allclose(got[:, plain.dim:] * np.sqrt(2.0), b, rtol=0, atol=4 * np.finfo(np.float32).eps)
+        np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, rtol=0, atol=4 * np.finfo(np.float32).eps)
+        assert np.abs(a - b).max() > 1e-3  # the mirrored image is another image: a no-op flip would show
+    with pytest.raises(SlicecliError, match="flip_tta must be true or false"):
+        LearnedEncoder(WEIGHTS, flip_tta="yes")

@@ -99,6 +99,8 @@ def retrieve(root, city, split, encoder, weights, encoder_opt, index, index_type
     if conf.index:
         con.print(f"index {conf.index}: {'reused' if res.index_reused else 'built and saved'}")
     where = " (restricted to tiles within the GPS radius)" if res.gps and conf.gps_mode == "restrict" else ""
+    if conf.neighbour_weight > 0:
+        where += f", scores lifted by the best {conf.neighbour_top} grid neighbours (weight {conf.neighbour_weight:g})"
     con.print(f"{m['queries']} queries x {m['tiles']} tiles, encoder {encoder} (dim {m['dim']}){where}: "
               f"R@1 {m['R@1']:.2f}  R@5 {m['R@5']:.2f}  R@10 {m['R@10']:.2f}  "
               f"R@1% {m['R@1%']:.2f} (k={m['R@1%_k']})  hit rate {m['hit_rate']:.2f}")

@@ -120,6 +120,19 @@ def test_the_stage_lifts_and_records_it(tiny_vigor, tmp_path):
     assert c.read_bytes() != a.read_bytes()
 
 
+def test_the_command_says_it_lifted(tiny_vigor, tmp_path, capsys):
+    from _helpers import run_cli
+
+    tv = tiny_vigor
+    code, _, err = run_cli(capsys, "retrieve", "--root", tv["root"], "--city", "Tiny", "--topk", "4",
+                           "--neighbour-weight", "0.25", "--out", tmp_path / "RET.csv", "--no-progress")
+    assert code == 0, err
+    assert "scores lifted by the best 2 grid neighbours (weight 0.25)" in err
+    code, _, err = run_cli(capsys, "retrieve", "--root", tv["root"], "--city", "Tiny", "--neighbour-top", "9",
+                           "--out", tmp_path / "R2.csv", "--no-progress")
+    assert code == 2 and err.count("\n") == 1 and "neighbour_top must be in 1..8" in err
+
+
 @pytest.mark.parametrize("conf, msg", [
     ({"neighbour_weight": -0.1}, "neighbour_weight must be a number >= 0"),
     ({"neighbour_weight": float("nan")}, "neighbour_weight must be a number >= 0"),

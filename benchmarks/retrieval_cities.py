@@ -23,7 +23,7 @@ over the cities.
 
 An encoder spec may add retrieve settings after its weights (``,neighbour_weight=W``,
 ``,neighbour_top=K``: the grid-neighbour lift, :mod:`slicecli.retrieval.neighbours`;
-``,flip_tta=true``: the learned encoder's mirrored second look).
+``,tta=flip`` or ``,tta=flip+rot180``: the learned encoder's test-time views).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ METRICS = ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
 #: Retrieve settings an ``--encoder`` spec may add after its weights (``,KEY=VALUE``): these
 #: as ``slicecli retrieve`` flags, ENCODER_OPTS as ``--encoder-opt KEY=VALUE``.
 RETRIEVE_FLAGS = {"neighbour_weight": "--neighbour-weight", "neighbour_top": "--neighbour-top"}
-ENCODER_OPTS = ("flip_tta",)
+ENCODER_OPTS = ("tta",)
 
 
 def parse_encoder(spec: str):

@@ -59,7 +59,7 @@ def test_an_encoder_spec_carries_the_neighbour_lift(tmp_path):
 
     assert rc.parse_encoder("v=retrieval_polar_tiny,neighbour_weight=0.25,neighbour_top=3") == (
         "v", "retrieval_polar_tiny", ["--neighbour-weight", "0.25", "--neighbour-top", "3"])
-    assert rc.parse_encoder("v=retrieval_polar_tiny_v2,flip_tta=true")[2] == ["--encoder-opt", "flip_tta=true"]
+    assert rc.parse_encoder("v=retrieval_polar_tiny_v2,tta=flip+rot180")[2] == ["--encoder-opt", "tta=flip+rot180"]
     with pytest.raises(SystemExit, match="not KEY=VALUE"):
         rc.parse_encoder("v=retrieval_polar_tiny,topk=3")
     argv = ["--city", f"{SAMPLE}:SynthB", "--encoder", "lift=retrieval_polar_tiny,neighbour_weight=0.25",

@@ -22,17 +22,39 @@ class LearnedSettings:
     ``mode`` eager (torch) | onnx (each view's network exported once to ONNX, cached next to
     the checkpoint under its digest or in ``export_dir``, and run by ONNX Runtime on the CPU in
     float32: :mod:`slicecli.learned.onnxrt`; the same embeddings up to float rounding);
-    ``flip_tta`` each image also encoded mirrored (the trainer's flip pair: panorama columns
-    u -> W-1-u, tile x -> T-1-x, azimuth a -> -a in both), the embedding the two unit vectors
-    side by side over sqrt(2): the score of a pair is the mean of its plain and mirrored
-    scores, at twice the network passes (docs/retrieval_training.md)."""
+    ``tta`` more looks at each image, ``+``-joined names of :data:`TTA_VIEWS` ("" = none):
+    ``flip`` mirrored (the trainer's flip pair: panorama columns u -> W-1-u, tile x -> T-1-x,
+    azimuth a -> -a in both), ``rot180`` turned half round (the trainer's rot90 pair with k = 2:
+    tile rotated 180 deg, panorama rolled by W/2 columns). The embedding is the V unit vectors
+    (the plain one first, then the views in :data:`TTA_VIEWS` order) side by side over sqrt(V):
+    a pair's score is the mean of its V cosines, at V network passes (docs/retrieval_training.md)."""
 
     device: str = "cpu"
     batch_size: int = 64
     threads: int | None = None
     mode: str = "eager"
     export_dir: str | None = None
-    flip_tta: bool = False
+    tta: str = ""
+
+
+#: The test-time views ``tta`` may name, in the order their embeddings follow the plain one:
+#: each maps an (H, W, 3) image to the same pair transform the trainer applied to both views.
+TTA_VIEWS = {
+    "flip": lambda im: im[:, ::-1],
+    "rot180": lambda im: np.rot90(im, k=2) if im.shape[0] == im.shape[1] else np.roll(im, im.shape[1] // 2, axis=1),
+}
+
+
+def tta_views(tta) -> tuple:
+    """``tta`` ("flip+rot180", "flip", "") -> the view names in :data:`TTA_VIEWS` order; an
+    unknown or repeated name is a one-line error."""
+    if not isinstance(tta, str):
+        raise SlicecliError(f"learned encoder: tta must be text such as 'flip' or 'flip+rot180', got {tta!r}")
+    names = [n.strip() for n in tta.split("+") if n.strip()]
+    bad = [n for n in names if n not in TTA_VIEWS]
+    if bad or len(set(names)) != len(names):
+        raise SlicecliError(f"learned encoder: tta {tta!r}: views are {', '.join(TTA_VIEWS)}, each at most once")
+    return tuple(n for n in TTA_VIEWS if n in names)
 
 
 class LearnedEncoder(Encoder):
@@ -51,7 +73,7 @@ class LearnedEncoder(Encoder):
 
     def __init__(self, weights, *, device: str = LearnedSettings.device, batch_size: int = LearnedSettings.batch_size,
                  threads: int | None = LearnedSettings.threads, mode: str = LearnedSettings.mode,
-                 export_dir: str | None = LearnedSettings.export_dir, flip_tta: bool = LearnedSettings.flip_tta):
+                 export_dir: str | None = LearnedSettings.export_dir, tta: str = LearnedSettings.tta):
         if weights is None:
             raise SlicecliError("encoder 'learned' needs --weights W.pt (a checkpoint of slicecli train retrieval)")
         self.path = Path(weights)
@@ -63,8 +85,7 @@ class LearnedEncoder(Encoder):
 
         if mode not in ("eager", "onnx"):
             raise SlicecliError(f"learned encoder: mode must be eager or onnx, got {mode!r}")
-        if not isinstance(flip_tta, bool):
-            raise SlicecliError(f"learned encoder: flip_tta must be true or false, got {flip_tta!r}")
+        self.tta = tta_views(tta)
         if mode == "onnx":
             from slicecli.learned.onnxrt import onnx_settings
 
@@ -76,8 +97,7 @@ class LearnedEncoder(Encoder):
         self.device = resolve_device(device)
         self.model.to(self.device)
         self.conf = self.model.conf
-        self.flip_tta = flip_tta
-        self.dim = int(self.conf.dim) * (2 if flip_tta else 1)
+        self.dim = int(self.conf.dim) * (1 + len(self.tta))
         self.batch_size = max(1, int(batch_size))
         self._digest = file_digest(self.path)
         self.graphs = {}  # view -> OrtGraph (mode=onnx)
@@ -97,31 +117,31 @@ class LearnedEncoder(Encoder):
         c = self.conf
         return (f"learned:{c.name}:{c.backbone}:dim={self.dim}:ckpt-sha256={self._digest}:"
                 f"ground={c.pano_size[0]}x{c.pano_size[1]}:sat={c.tile_size}x{c.tile_size}"
-                + (":flip-tta" if self.flip_tta else ""))
+                + "".join(f":tta-{v}" for v in self.tta))
 
     def _encode(self, paths, size, desc, view):
         import torch
 
         paths = list(paths)
-        views = 2 if self.flip_tta else 1
-        out = np.empty((views, len(paths), int(self.conf.dim)), np.float32)
+        views = (None, *self.tta)
+        out = np.empty((len(views), len(paths), int(self.conf.dim)), np.float32)
         self.model.eval()
         with progress_bar(desc, len(paths), self.progress) as adv, torch.no_grad():
             for a in range(0, len(paths), self.batch_size):
                 chunk = paths[a:a + self.batch_size]
                 imgs = [read_rgb(p) for p in chunk]
-                for v in range(views):  # v = 1: the mirrored image, resized as the trainer's flipped pair was
-                    x = imagenet_tensor(np.stack([resize_rgb(np.ascontiguousarray(im[:, ::-1]) if v else im, size)
-                                                  for im in imgs])).to(self.device)
+                for v, name in enumerate(views):  # each view transforms the image, then resizes it as the trainer did
+                    x = imagenet_tensor(np.stack([resize_rgb(np.ascontiguousarray(TTA_VIEWS[name](im)) if name else im,
+                                                             size) for im in imgs])).to(self.device)
                     emb = self.graphs[view](x)[0] if self.graphs else self.model(x, view)
                     out[v, a:a + len(chunk)] = emb.float().cpu().numpy()
                 adv(len(chunk))
         e = [l2_normalise(o, what="learned embeddings", path=self.path) for o in out]
-        if not self.flip_tta:
+        if len(e) == 1:
             return e[0]
-        # two unit vectors side by side over sqrt(2): a unit vector whose dot products are the
-        # mean of the plain and the mirrored ones
-        return np.ascontiguousarray(np.concatenate(e, axis=1) / np.float32(np.sqrt(2.0)), dtype=np.float32)
+        # V unit vectors side by side over sqrt(V): a unit vector whose dot products are the mean
+        # of the views' ones
+        return np.ascontiguousarray(np.concatenate(e, axis=1) / np.float32(np.sqrt(len(e))), dtype=np.float32)
 
     def encode_queries(self, paths, ids=None):
         return self._encode(paths, self.conf.pano_size, "learned: panoramas", "pano")

@@ -43,31 +43,49 @@ def test_mode_is_checked():
         LearnedEncoder(WEIGHTS, mode="fast")
 
 
-def test_flip_tta_is_the_plain_and_the_mirrored_embedding_side_by_side(tmp_path, one_torch_thread):
-    """flip_tta: each row is [e(image), e(mirrored image)] / sqrt(2): unit norm, twice the dim,
-    and dot products the mean of the plain and mirrored ones. Each half is checked against the
-    plain encoder on the image and on a mirrored copy written to disk (PNG: lossless), so a
-    swapped half, a mirror of the wrong axis or a missing normalisation fails."""
+@pytest.mark.parametrize("tta, views", [("flip", ("flip",)), ("rot180+flip", ("flip", "rot180"))])
+def test_tta_rows_are_the_plain_and_each_views_embedding_side_by_side(tmp_path, one_torch_thread, tta, views):
+    """tta: each row is [e(image), e(view 1 of it), ...] / sqrt(V), views in TTA_VIEWS order
+    whatever the order named: unit norm, V times the dim, dot products the mean of the V
+    cosines. Each block is checked against the plain encoder on a transformed copy written to
+    disk (PNG: lossless), so a swapped block, a mirror of the wrong axis, a rotation that is not
+    the trainer's pair (the tile turned, the panorama rolled by half its width) or a missing
+    normalisation fails."""
     import cv2
 
     panos = sorted((CITY / "panorama").glob("*.jpg"))[:3]
     tiles = sorted((CITY / "satellite").glob("*.png"))[:3]
     plain = LearnedEncoder(WEIGHTS, batch_size=2)
-    tta = LearnedEncoder(WEIGHTS, batch_size=2, flip_tta=True)
-    assert tta.dim == 2 * plain.dim and tta.fingerprint() != plain.fingerprint()
+    enc = LearnedEncoder(WEIGHTS, batch_size=2, tta=tta)
+    V = 1 + len(views)
+    assert enc.tta == views and enc.dim == V * plain.dim and enc.fingerprint() != plain.fingerprint()
+
+    def transformed(p, view):
+        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if view == "flip":
+            im = im[:, ::-1]
+        elif im.shape[0] == im.shape[1]:  # rot180 of a tile
+            im = im[::-1, ::-1]
+        else:  # rot180 of a panorama: half a turn of azimuth
+            im = np.roll(im, im.shape[1] // 2, axis=1)
+        out = tmp_path / f"{p.stem}-{view}.png"
+        cv2.imwrite(str(out), np.ascontiguousarray(im))
+        return out
+
+    eps = 4 * np.finfo(np.float32).eps  # x / sqrt(V) * sqrt(V) is x within a few ulps of a unit vector's entries
     for encode, paths in (("encode_queries", panos), ("encode_tiles", tiles)):
-        mirrored = []
-        for p in paths:
-            m = tmp_path / f"{p.stem}-mirrored.png"
-            cv2.imwrite(str(m), cv2.imread(str(p), cv2.IMREAD_COLOR)[:, ::-1])
-            mirrored.append(m)
-        got = getattr(tta, encode)(paths)
-        a, b = getattr(plain, encode)(paths), getattr(plain, encode)(mirrored)
-        assert got.shape == (3, tta.dim) and got.dtype == np.float32
-        # x / sqrt(2) * sqrt(2) is x within a few float32 ulps of a unit vector's entries
-        np.testing.assert_allclose(got[:, :plain.dim] * np.sqrt(2.0), a, rtol=0, atol=4 * np.finfo(np.float32).eps)
-        np.testing.assert_allclose(got[:, plain.dim:] * np.sqrt(2.0), b, rtol=0, atol=4 * np.finfo(np.float32).eps)
-        np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, rtol=0, atol=4 * np.finfo(np.float32).eps)
-        assert np.abs(a - b).max() > 1e-3  # the mirrored image is another image: a no-op flip would show
-    with pytest.raises(SlicecliError, match="flip_tta must be true or false"):
-        LearnedEncoder(WEIGHTS, flip_tta="yes")
+        got = getattr(enc, encode)(paths)
+        assert got.shape == (3, enc.dim) and got.dtype == np.float32
+        np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, rtol=0, atol=eps)
+        want = [getattr(plain, encode)(paths)] + [getattr(plain, encode)([transformed(p, v) for p in paths])
+                                                  for v in views]
+        for b, w in enumerate(want):
+            np.testing.assert_allclose(got[:, b * plain.dim:(b + 1) * plain.dim] * np.sqrt(V), w, rtol=0, atol=eps)
+            if b:
+                assert np.abs(w - want[0]).max() > 1e-3  # another image: a no-op view would show
+
+
+@pytest.mark.parametrize("tta", ["mirror", "flip+flip", True])
+def test_a_bad_tta_is_a_one_line_error(tta):
+    with pytest.raises(SlicecliError, match="tta"):
+        LearnedEncoder(WEIGHTS, tta=tta)

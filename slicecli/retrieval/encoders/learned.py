@@ -38,10 +38,11 @@ class LearnedSettings:
 
 
 #: The test-time views ``tta`` may name, in the order their embeddings follow the plain one:
-#: each maps an (H, W, 3) image to the same pair transform the trainer applied to both views.
+#: for each network view (``pano``, ``tile``) the map of an (H, W, 3) image that the trainer's
+#: pair transform applies to it (retrieval.train.augment_pair).
 TTA_VIEWS = {
-    "flip": lambda im: im[:, ::-1],
-    "rot180": lambda im: np.rot90(im, k=2) if im.shape[0] == im.shape[1] else np.roll(im, im.shape[1] // 2, axis=1),
+    "flip": {"pano": lambda im: im[:, ::-1], "tile": lambda im: im[:, ::-1]},
+    "rot180": {"pano": lambda im: np.roll(im, im.shape[1] // 2, axis=1), "tile": lambda im: np.rot90(im, k=2)},
 }
 
 
@@ -131,8 +132,9 @@ class LearnedEncoder(Encoder):
                 chunk = paths[a:a + self.batch_size]
                 imgs = [read_rgb(p) for p in chunk]
                 for v, name in enumerate(views):  # each view transforms the image, then resizes it as the trainer did
-                    x = imagenet_tensor(np.stack([resize_rgb(np.ascontiguousarray(TTA_VIEWS[name](im)) if name else im,
-                                                             size) for im in imgs])).to(self.device)
+                    look = TTA_VIEWS[name][view] if name else None
+                    x = imagenet_tensor(np.stack([resize_rgb(np.ascontiguousarray(look(im)) if look else im, size)
+                                                  for im in imgs])).to(self.device)
                     emb = self.graphs[view](x)[0] if self.graphs else self.model(x, view)
                     out[v, a:a + len(chunk)] = emb.float().cpu().numpy()
                 adv(len(chunk))

@@ -14,7 +14,8 @@ from pathlib import Path
 
 from slicecli.errors import SlicecliError
 
-GENERATOR_VERSION = "slicecli-synth 1.0"
+# 1.1: the same pixels on AVX2 and AVX-512 CPUs (1.0 drew other pixels on AVX-512: pano.py, the light step)
+GENERATOR_VERSION = "slicecli-synth 1.1"
 
 
 @dataclass

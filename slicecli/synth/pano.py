@@ -281,7 +281,14 @@ def render_panorama(world, cam_xy, *, width: int = 1024, height: int = 512, cam_
     # Distance haze, then the ground capture's light and colour.
     fog = (1.0 - np.exp(-depth / 900.0))[..., None]
     rgb = rgb * (1 - fog) + np.array([200, 210, 222], np.float32) * fog
-    rgb = 255.0 * np.clip(rgb / 255.0, 0, 1) ** look.gamma * np.asarray(look.gain, np.float32)
+    # the power in float64, rounded once to float32: numpy's float32 power differs between CPUs (its
+    # AVX-512 loop is not libm's powf: ~20 % of values off by an ulp), so the same seed drew other
+    # pixels on another machine; the float64 power rounded to float32 is the same on the AVX2 and
+    # AVX-512 paths and equals the AVX2 powf but for ~0.07 % of values by an ulp, which no pixel of
+    # the committed sample feels (tests/synth/test_sample_data.py regenerates it byte for byte)
+    gamma = np.float64(np.float32(look.gamma))  # the exponent float32 power used
+    lit = (np.clip(rgb / 255.0, 0, 1).astype(np.float64) ** gamma).astype(np.float32)
+    rgb = 255.0 * lit * np.asarray(look.gain, np.float32)
     return PanoRender(rgb=np.clip(rgb + 0.5, 0, 255).astype(np.uint8), depth=depth, label=label, obj=obj)
 
 

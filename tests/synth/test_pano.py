@@ -96,3 +96,42 @@ def test_render_is_deterministic():
     a = render_panorama(w1, (100.0, 100.0), width=256, height=128)
     b = render_panorama(w2, (100.0, 100.0), width=256, height=128)
     assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth, b.depth)
+
+
+_RENDER_DIGEST = """
+import hashlib, numpy as np
+from slicecli.synth.pano import Appearance, render_panorama
+from slicecli.synth.world import world_from_parts
+world = world_from_parts(buildings=[([(10, -5), (20, -5), (20, 5), (10, 5)], 10.0),
+                                    ([(-30, 8), (-12, 8), (-12, 30), (-30, 30)], 18.0)],
+                         trees=[(0.0, -14.0, 3.0, 6.0)])
+h = hashlib.sha256()
+for k, gamma in enumerate((0.87, 0.93, 1.06, 1.14)):
+    look = Appearance(gain=(1.04, 0.97, 1.01), gamma=gamma, season="autumn" if k % 2 else "summer")
+    h.update(render_panorama(world, (1.5 * k, -2.0), width=1024, height=512, look=look).rgb.tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_render_is_the_same_on_the_avx2_and_avx512_paths():
+    # A seed names a city only if every machine draws the same pixels: numpy's float32 power took
+    # another loop on AVX-512 (~20 % of values an ulp off libm's powf), and cities rendered on the
+    # AVX-512 machines differed from the AVX2 ones (2 of the sample's 48 panorama JPEGs). Four
+    # panoramas with light changes, rendered once on this CPU's numpy loops and once with its
+    # AVX-512 loops switched off, must be the same bytes.
+    import os
+    import subprocess
+    import sys
+
+    found = np.show_config(mode="dicts")["SIMD Extensions"]["found"]  # what this CPU gives numpy
+    avx512 = [f for f in found if f == "X86_V4" or f.startswith("AVX512")]
+    if not avx512:
+        pytest.skip("this CPU has no AVX-512 loops in numpy: both runs would take the same ones")
+    off = " ".join(avx512)
+
+    def digest(env_extra):
+        env = {**os.environ, **env_extra}
+        out = subprocess.run([sys.executable, "-c", _RENDER_DIGEST], env=env, capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+
+    assert digest({"NPY_DISABLE_CPU_FEATURES": ""}) == digest({"NPY_DISABLE_CPU_FEATURES": off})

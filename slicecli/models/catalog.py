@@ -205,7 +205,9 @@ def default_estimator() -> tuple:
     except Exception as exc:  # noqa: BLE001  any import failure: fall back, saying why
         return FALLBACK_ESTIMATOR, (f"{FALLBACK_ESTIMATOR}: {BEST_ESTIMATOR} needs torch, which is installed but "
                                     f"does not import ({type(exc).__name__}: {first_line(exc)[:120]})")
-    return BEST_ESTIMATOR, f"{BEST_ESTIMATOR}: the best shipped estimator on unseen cities (its card: bev_net_v2.md)"
+    # the card of the weights it runs by default, not a name written here that outlives them
+    return BEST_ESTIMATOR, (f"{BEST_ESTIMATOR}: the best shipped estimator on unseen cities "
+                            f"(its card: {DEFAULT_WEIGHTS[BEST_ESTIMATOR]}.md)")
 
 
 def retrieval_encoder_for(weights) -> str:

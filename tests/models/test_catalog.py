@@ -7,6 +7,7 @@ import pytest
 
 from _helpers import run_cli
 from slicecli.errors import SlicecliError
+from slicecli.models import catalog
 from slicecli.models import (MODELS, bundle_root, estimator_weights, get_model, models_dir, recipe_path, recipes,
                              resolve_weights, retrieval_encoder_for)
 
@@ -172,3 +173,11 @@ def test_a_shipped_model_brings_its_calibration_unless_told_otherwise(tmp_path):
     copy = tmp_path / "w.pt"
     copy.write_bytes(Path(v2).read_bytes())
     assert "calibration" not in estimator_weights("bev-net", {"weights": str(copy)})
+
+
+def test_the_default_estimators_reason_names_the_card_of_its_default_weights():
+    # the line `locate` / `doctor` print said "its card: bev_net_v2.md" after v3 became the default
+    name, why = catalog.default_estimator()
+    assert name == catalog.BEST_ESTIMATOR == "bev-net"
+    card = catalog.MODELS[catalog.DEFAULT_WEIGHTS["bev-net"]].card
+    assert f"(its card: {card.name})" in why and card.is_file()

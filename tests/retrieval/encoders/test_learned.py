@@ -60,11 +60,11 @@ def test_tta_rows_are_the_plain_and_each_views_embedding_side_by_side(tmp_path, 
     V = 1 + len(views)
     assert enc.tta == views and enc.dim == V * plain.dim and enc.fingerprint() != plain.fingerprint()
 
-    def transformed(p, view):
+    def transformed(p, view, kind):
         im = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if view == "flip":
             im = im[:, ::-1]
-        elif im.shape[0] == im.shape[1]:  # rot180 of a tile
+        elif kind == "tile":  # rot180 of a tile
             im = im[::-1, ::-1]
         else:  # rot180 of a panorama: half a turn of azimuth
             im = np.roll(im, im.shape[1] // 2, axis=1)
@@ -73,11 +73,11 @@ def test_tta_rows_are_the_plain_and_each_views_embedding_side_by_side(tmp_path, 
         return out
 
     eps = 4 * np.finfo(np.float32).eps  # x / sqrt(V) * sqrt(V) is x within a few ulps of a unit vector's entries
-    for encode, paths in (("encode_queries", panos), ("encode_tiles", tiles)):
+    for encode, kind, paths in (("encode_queries", "pano", panos), ("encode_tiles", "tile", tiles)):
         got = getattr(enc, encode)(paths)
         assert got.shape == (3, enc.dim) and got.dtype == np.float32
         np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, rtol=0, atol=eps)
-        want = [getattr(plain, encode)(paths)] + [getattr(plain, encode)([transformed(p, v) for p in paths])
+        want = [getattr(plain, encode)(paths)] + [getattr(plain, encode)([transformed(p, v, kind) for p in paths])
                                                   for v in views]
         for b, w in enumerate(want):
             np.testing.assert_allclose(got[:, b * plain.dim:(b + 1) * plain.dim] * np.sqrt(V), w, rtol=0, atol=eps)

@@ -2,6 +2,7 @@
 apply to fresh ones, with and without the GPS distance, and print the issue's table.
 
     .venv/bin/python benchmarks/rerank_cities.py --calib DIR1 DIR2 DIR3 --test DIR4 DIR5 [--k 5] [--out OUT]
+        [--form listwise|logistic]
 
 Each DIR holds one city's run as benchmarks' helpers lay it out: ``ret{K}.csv`` (``slicecli
 retrieve --topk K --gps-noise-m 30``), ``loc{K}.csv`` (``slicecli localize --retrieval ret{K}.csv
@@ -63,14 +64,16 @@ def main(argv=None):
     ap.add_argument("--k", type=int, default=5)
     ap.add_argument("--out", type=Path, default=Path("rerank_cities_out"))
     ap.add_argument("--delta", type=float, default=0.1)
+    ap.add_argument("--form", choices=("listwise", "logistic"), default="listwise",
+                    help="the posterior's form (calibrate --rerank --form)")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     k = a.k
     locs = [x for d in a.calib for x in ("--loc", d / f"loc{k}.csv")]
     rets = [x for d in a.calib for x in ("--retrieval", d / f"ret{k}.csv")]
     gps, nogps = a.out / f"rerank-gps-k{k}.json", a.out / f"rerank-nogps-k{k}.json"
-    print(run("calibrate", "--rerank", *locs, *rets, "--delta", a.delta, "--out", gps))
-    print(run("calibrate", "--rerank", *locs, "--delta", a.delta, "--out", nogps))
+    print(run("calibrate", "--rerank", *locs, *rets, "--delta", a.delta, "--form", a.form, "--out", gps))
+    print(run("calibrate", "--rerank", *locs, "--delta", a.delta, "--form", a.form, "--out", nogps))
     rows = []
     for d in a.test:
         rep = a.out / f"report-{d.name}-k{k}"

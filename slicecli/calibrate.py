@@ -267,14 +267,15 @@ def read_candidates(loc_csv, retrieval=None):
 
 
 def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, target_precision: float = 0.9,
-                z: float = 2.0, retrieval=None, delta: float = 0.1):
+                z: float = 2.0, retrieval=None, delta: float = 0.1, form: str = "listwise"):
     """Fit the re-ranking posterior (:func:`slicecli.rerank.fit`) on labelled localization runs of
     retrieved candidates (``positive`` = the tile is the query's positive) and write its JSON to
     ``out``. ``loc_csv``: one LOC.csv or a list of them, one per calibration city (with two or
     more the folds are the cities: the out-of-fold numbers say what a new city gets);
     ``retrieval``: the run's RET.csv with GPS (or a list, one per LOC.csv, None entries allowed):
     the GPS distance is then a feature. ``delta``: Learn-then-Test's error level of the
-    acceptance threshold. Returns the :class:`~slicecli.rerank.RerankModel`."""
+    acceptance threshold; ``form``: the posterior's (``listwise`` or ``logistic``,
+    :data:`slicecli.rerank.model.FORMS`). Returns the :class:`~slicecli.rerank.RerankModel`."""
     import pandas as pd
 
     from slicecli.rerank import MODEL_FEATURES, RADIUS_M, candidate_features, fit as fit_rerank
@@ -286,6 +287,10 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
         raise SlicecliError(f"{len(rets)} retrieval files for {len(locs)} localization runs: give one per --loc")
     if not 0 < delta < 1:
         raise SlicecliError(f"delta must be in (0, 1), got {delta}")
+    from slicecli.rerank.model import FORMS
+
+    if form not in FORMS:
+        raise SlicecliError(f"form must be one of {', '.join(FORMS)}, got {form!r}")
     radius_m = RADIUS_M if radius_m is None else float(radius_m)
     tables, evs, tau0 = [], [], None
     for i, (loc, ret) in enumerate(zip(locs, rets)):
@@ -304,7 +309,7 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
     model = fit_rerank(ev[feats].to_numpy(float), df["positive"].to_numpy(bool), qkey,
                        df["rank"].to_numpy(float), features=feats, folds=folds, target_precision=target_precision,
                        z=z, radius_m=radius_m, tau=tau0, groups=df["_city"].to_numpy() if len(locs) > 1 else None,
-                       delta=delta)
+                       delta=delta, form=form)
     model.summary["source"] = [str(Path(p).resolve()) for p in locs] if len(locs) > 1 else str(Path(locs[0]).resolve())
     model.save(out)
     return model

@@ -13,8 +13,8 @@ Sections (all optional but ``dataset`` or ``synth``; unknown sections or keys ar
     [rerank]    calibrate the re-ranker (slicecli.rerank) on other generated cities: seed = S, or
                 seeds = [S1, S2, ...] (the [synth] cities with these seeds: neither trained on
                 nor tested; with several the folds are the cities), radius_m, target_precision,
-                delta (the promise's error level); the retrieved-candidate localization then
-                selects with it
+                delta (the promise's error level), form ("listwise" or "logistic", the
+                posterior's); the retrieved-candidate localization then selects with it
                 (``[localize] rerank_model = FILE`` instead: a model calibrated elsewhere)
     [report]    tau, gps_radius_m, html = true (also html/index.html: tables, plots, failure gallery),
                 gallery_max (cards per gallery category, default 50; figures drawn on [execution])
@@ -47,7 +47,7 @@ DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m", "html", "gallery_max"}
 SWEEP_KEYS = {"slices"}
-RERANK_KEYS = {"seed", "seeds", "radius_m", "target_precision", "delta"}
+RERANK_KEYS = {"seed", "seeds", "radius_m", "target_precision", "delta", "form"}
 # [execution] key (an ExecConf field) -> the stage setting it sets (slicecli.execution: where
 # retrieval's encoding and image localization run); none of them changes a result, so none is
 # part of a stage's name
@@ -384,6 +384,10 @@ class Runner:
                 raise SlicecliError(f"{k}: expected a number > {lo:g}, got {v!r}")
         if not 0 < float(rr.get("delta", 0.1)) < 1 or not float(rr.get("target_precision", 0.9)) <= 1:
             raise SlicecliError("delta must be in (0, 1) and target_precision in (0, 1]")
+        from slicecli.rerank.model import FORMS
+
+        if rr.get("form", FORMS[0]) not in FORMS:
+            raise SlicecliError(f"form: expected one of {', '.join(FORMS)}, got {rr['form']!r}")
 
     def _rerank_seeds(self) -> list:
         """[rerank]'s calibration cities: ``seed = S`` or ``seeds = [S1, ...]`` (distinct ints)."""
@@ -515,7 +519,11 @@ class Runner:
             ret, rc = self.retrieve(data, calibration=True)
             locs.append(localize(f"calib-s{int(seed)}-top{topk}", pairs=ret, k=topk, conf=conf, data=data))
             rets.append(ret)
-        opts = {k: rr[k] for k in ("radius_m", "target_precision", "delta") if k in rr}
+        from slicecli.rerank.model import FORMS
+
+        # the form always: a model cached before listwise became the default is another stage
+        opts = {**{k: rr[k] for k in ("radius_m", "target_precision", "delta") if k in rr},
+                "form": rr.get("form", FORMS[0])}
         files = file_digests([str(p) for pair in zip(locs, rets) for p in pair])
         # one city: the settings' form of earlier versions, so their cached model keeps its name
         settings = ({"loc": str(locs[0]), "retrieval": str(rets[0]), "files": files, **opts} if len(locs) == 1 else

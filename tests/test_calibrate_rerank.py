@@ -26,6 +26,21 @@ def test_cli_fits_and_prints_the_model(tmp_path, capsys):
     assert "gps_km" not in m.features, "a run without a GPS fix has no GPS feature"
 
 
+def test_cli_form_chooses_the_posterior_and_says_which(tmp_path, capsys):
+    """--form: the default listwise posterior, --form logistic the per-candidate one; the model
+    JSON records it and the printout names it; another value is refused before anything is written."""
+    loc = write_run(make_table(120, seed=5, nfa_informative=True), tmp_path / "loc.csv")
+    for form in ("listwise", "logistic"):
+        args = ["calibrate", "--rerank", "--loc", loc, "--out", tmp_path / f"{form}.json"]
+        code, out, err = run_cli(capsys, *args, *(["--form", form] if form == "logistic" else []))
+        assert code == 0, err
+        assert f"{form} posterior" in out.splitlines()[0]
+        m = RerankModel.load(tmp_path / f"{form}.json")
+        assert m.form == form and m.summary["form"] == form
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--out", tmp_path / "x.json", "--form", "x")
+    assert code != 0 and "--form" in err and not (tmp_path / "x.json").exists()
+
+
 def test_cli_with_the_retrieval_fits_the_gps_distance(tmp_path, capsys):
     """--retrieval RET.csv joins gps_dist_m per (query, rank): on a table where the positive is
     the tile nearest the fix, gps_km enters the model with a negative coefficient."""

@@ -429,11 +429,13 @@ def test_rerank_seeds_calibrate_on_several_cities(tmp_path, capsys, monkeypatch)
     assert [Path(p).name.split("-top")[0] for p in got["locs"]] == ["loc-oracle-n12-rot45-calib-s7",
                                                                     "loc-oracle-n12-rot45-calib-s8"]
     assert got["kw"]["delta"] == 0.05 and len(got["kw"]["retrieval"]) == 2
+    assert got["kw"]["form"] == "listwise", "the default form, always in the stage's settings (and so its name)"
     assert fits[1]["locs"] == got["locs"] and "retrieval" not in fits[1]["kw"] and fits[1]["kw"]["delta"] == 0.05
     assert calls.count("retrieve") == 3 and calls.count("localize") == 4  # 2 calibration cities + the study's
     for rerank, words in (({"seeds": [7, 7]}, "distinct ints"), ({"seeds": [0, 7]}, "tested city's"),
                           ({"seed": 3, "seeds": [7]}, "one of them"), ({"seeds": []}, "distinct ints"),
-                          ({"seeds": [7], "delta": 1.5}, "delta must be in")):
+                          ({"seeds": [7], "delta": 1.5}, "delta must be in"),
+                          ({"seeds": [7], "form": "softmax"}, "form: expected one of listwise, logistic")):
         r = load(RECIPES / "synth-city.toml")
         r["rerank"] = rerank
         with pytest.raises(SlicecliError, match=words):

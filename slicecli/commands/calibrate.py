@@ -22,6 +22,9 @@ import click
                    "--estimator-set calibration=CAL.json (docs/learned.md).")
 @click.option("--radius-m", type=float, default=None,
               help="--rerank: agreement radius of a hypothesis, m [default: 5].")
+@click.option("--form", type=click.Choice(["listwise", "logistic"]), default="listwise", show_default=True,
+              help="--rerank: the posterior's form: listwise (a query's candidates compete for one positive) or "
+                   "logistic (each candidate on its own, the form before issue 31); docs/rerank.md.")
 @click.option("--peak", is_flag=True,
               help="--match: weigh the slices' match_peak (how concentrated the evidence is) beside the logit.")
 @click.option("--angle-deg", type=float, default=10.0, show_default=True,
@@ -38,7 +41,7 @@ import click
               help="Use every pair's slice errors, not only those of the wrong references.")
 @click.option("--bin-deg", type=float, default=2.0, show_default=True, help="Histogram bin width (deg) of the fit.")
 def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9, retrieval=(),
-              delta=0.1, match=False, angle_deg=10.0, peak=False):
+              delta=0.1, match=False, angle_deg=10.0, peak=False, form="listwise"):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
     Least squares on the theta histogram (the two camera-defining slices of each pair left out);
@@ -52,7 +55,7 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     if rerank and match:
         raise SlicecliError("--rerank and --match fit different models: give one")
     if rerank:
-        return _rerank(loc, out, radius_m, target_precision, retrieval, delta)
+        return _rerank(loc, out, radius_m, target_precision, retrieval, delta, form)
     if match:
         return _match(loc, out, angle_deg, peak)
     if len(loc) != 1:
@@ -72,7 +75,7 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     click.echo(f"wrote {out}")
 
 
-def _rerank(loc, out, radius_m, target_precision, retrieval, delta):
+def _rerank(loc, out, radius_m, target_precision, retrieval, delta, form):
     from slicecli.calibrate import rerank_main
     from slicecli.errors import SlicecliError
 
@@ -85,10 +88,10 @@ def _rerank(loc, out, radius_m, target_precision, retrieval, delta):
     if retrieval and len(retrieval) != len(loc):
         raise SlicecliError(f"{len(retrieval)} --retrieval for {len(loc)} --loc: give one per --loc, in order")
     m = rerank_main(list(loc), out, radius_m=radius_m, target_precision=target_precision,
-                    retrieval=list(retrieval) if retrieval else None, delta=delta)
+                    retrieval=list(retrieval) if retrieval else None, delta=delta, form=form)
     s = m.summary
     click.echo(f"{s['queries']} queries, {s['candidates']} candidates ({s['positives']} positives), "
-               f"radius {m.radius_m:g} m, tau {m.tau:g}")
+               f"radius {m.radius_m:g} m, tau {m.tau:g}, {m.form} posterior")
     click.echo(f"{'feature':<18}{'coef':>10}{'mean':>12}{'scale':>12}")
     for f, c, mu, sd in zip(m.features, m.coef, m.mean, m.scale):
         click.echo(f"{f:<18}{c:>10.3f}{mu:>12.4g}{sd:>12.4g}")

@@ -1,9 +1,19 @@
-"""The re-ranker's posterior: P(candidate is the positive tile | its evidence), a logistic
-regression over :data:`slicecli.rerank.features.MODEL_FEATURES`, small enough to read.
+"""The re-ranker's posterior: P(candidate is the positive tile | its evidence), a linear model
+over :data:`slicecli.rerank.features.MODEL_FEATURES`, small enough to read, in one of two
+forms (:data:`FORMS`, :attr:`RerankModel.form`):
+
+* ``listwise`` (the default since issue 31): a multinomial (conditional) logit over each
+  query's list. A candidate's utility is ``u_i = z_i . coef + intercept``; the list's options are
+  its candidates and "the positive is not in the list" (utility 0), so
+  ``P_i = exp(u_i) / (1 + sum_j exp(u_j))`` over the query's candidates j. The candidates of a
+  query compete for one positive, which is what the selection asks; the posteriors of a list sum
+  to at most 1.
+* ``logistic``: each candidate on its own, ``P_i = sigmoid(u_i)`` (every model before; a JSON
+  without ``form`` is one).
 
 Fit (:func:`fit`): the features are standardised (mean, scale of the calibration table), then
-the L2-penalised log-likelihood is maximised by Newton's method (IRLS; ``ridge`` on the
-standardised coefficients, never on the intercept). Two decision settings are calibrated on
+the L2-penalised log-likelihood is maximised by Newton's method (``ridge`` per candidate on the
+standardised coefficients, never on the intercept; both likelihoods are concave). Two decision settings are calibrated on
 out-of-fold posteriors (``folds`` splits by query, each fold predicted by a model fitted on the
 others), so they measure what the model does on queries it has not seen:
 
@@ -49,6 +59,8 @@ from slicecli.errors import SlicecliError
 from slicecli.rerank.features import FEATURES_VERSION, MODEL_FEATURES
 
 FORMAT = "slicecli-rerank-model"
+#: the posterior's forms (module docstring); :func:`fit`'s default first
+FORMS = ("listwise", "logistic")
 
 
 def fingerprint(features) -> str:
@@ -69,6 +81,7 @@ class RerankModel:
     min_posterior: accept a selection iff its posterior >= this
     radius_m, tau: the agreement radius (m) and the NFA threshold the features were made with
     summary:   what the calibration table gave (counts, out-of-fold SR@1 and R@1, ...)
+    form:      "listwise" or "logistic" (:data:`FORMS`); a JSON without it is "logistic"
     """
 
     features: list
@@ -82,12 +95,20 @@ class RerankModel:
     tau: float = 0.0
     summary: dict = field(default_factory=dict)
     calibration: list | None = None  # Platt (a, b) of the selections' posterior; None: identity
+    form: str = "logistic"  # what the models before FORMS were; fit() writes "listwise"
 
-    def posterior(self, X) -> np.ndarray:
+    def __post_init__(self):
+        if self.form not in FORMS:
+            raise ValueError(f"form must be one of {FORMS}, got {self.form!r}")
+
+    def posterior(self, X, q=None) -> np.ndarray:
         """The raw P(positive) of the rows of ``X`` ((N, F) in :attr:`features` order): what the
-        selection compares (with :attr:`margin`)."""
+        selection compares (with :attr:`margin`). ``q`` (N,): each row's query index 0..Q-1; the
+        ``listwise`` form needs it (a row's posterior depends on its list), ``logistic`` ignores it."""
+        if self.form == "listwise" and q is None:
+            raise ValueError("a listwise posterior needs each row's query (q)")
         z = (np.asarray(X, float) - np.asarray(self.mean)) / np.asarray(self.scale)
-        return _sigmoid(z @ np.asarray(self.coef, float) + self.intercept)
+        return form_posterior(self.form, z, self.coef, self.intercept, q)
 
     def calibrated(self, p) -> np.ndarray:
         """Raw posteriors ``p`` -> the calibrated chance that a selection with that posterior is
@@ -129,7 +150,7 @@ class RerankModel:
             d["min_posterior"] = math.inf if d["min_posterior"] is None else float(d["min_posterior"])
         try:
             m = cls(**d)
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             raise SlicecliError(f"not a re-ranking model ({exc})", path=path) from None
         if not (len(m.coef) == len(m.mean) == len(m.scale) == len(feats)):
             raise SlicecliError("coef, mean and scale must have one entry per feature", path=path)
@@ -158,6 +179,91 @@ def logistic_fit(Z, y, *, ridge: float = 1e-3, iters: int = 50):
         if np.max(np.abs(step)) < 1e-10:
             break
     return w[:-1], float(w[-1])
+
+
+def _list_sums(q, v, Q):
+    """(Q, ...) per-query sums of the rows of ``v`` (N, ...), in row order (np.add.at: the same
+    sums on every CPU, no BLAS)."""
+    out = np.zeros((Q,) + v.shape[1:])
+    np.add.at(out, q, v)
+    return out
+
+
+def listwise_posterior(u, q) -> np.ndarray:
+    """P_i = exp(u_i) / (1 + sum_{j in i's list} exp(u_j)) of utilities ``u`` (N,) with query
+    indices ``q`` (N,) (the listwise form of the module docstring; "not in the list" is the 1).
+    Shifted by each list's max(0, max u) so no exponential overflows."""
+    u = np.asarray(u, float)
+    q = np.asarray(q, int)
+    Q = int(q.max()) + 1 if len(q) else 0
+    top = np.zeros(Q)
+    np.maximum.at(top, q, u)
+    e = np.exp(u - top[q])
+    den = np.exp(-top) + _list_sums(q, e, Q)
+    return e / den[q]
+
+
+def listwise_fit(Z, y, q, *, ridge: float = 1e-3, iters: int = 100):
+    """(coef, intercept) maximising the L2-penalised multinomial log-likelihood of the listwise
+    form on standardised features ``Z`` (N, F), labels ``y`` (N,) 0/1 and query indices ``q`` (N,).
+
+    A list with no positive observed "not in the list"; a list with c >= 1 positives observed each
+    of them (c draws from the same list; one in VIGOR's layout): log-likelihood
+    ``sum_i y_i u_i - sum_q max(c_q, 1) log(1 + sum_{j in q} exp(u_j))``. Newton steps with
+    backtracking on the penalised objective (concave, so it converges); ``ridge * N`` on the
+    coefficients, none on the intercept, as :func:`logistic_fit`."""
+    Z = np.asarray(Z, float)
+    y = np.asarray(y, float)
+    q = np.asarray(q, int)
+    Q = int(q.max()) + 1 if len(q) else 0
+    A = np.c_[Z, np.ones(len(Z))]
+    c = np.maximum(_list_sums(q, y, Q), 1.0)  # draws per list
+    pen = np.full(A.shape[1], ridge * len(Z))
+    pen[-1] = 0.0
+
+    def objective(w):
+        u = A @ w
+        top = np.zeros(Q)
+        np.maximum.at(top, q, u)
+        e = np.exp(u - top[q])
+        den = np.exp(-top) + _list_sums(q, e, Q)
+        nll = float(np.sum(c * (np.log(den) + top)) - y @ u + 0.5 * pen @ (w * w))
+        return nll, e / den[q]
+
+    w = np.zeros(A.shape[1])
+    f, P = objective(w)
+    for _ in range(iters):
+        cP = c[q] * P
+        g = A.T @ (cP - y) + pen * w
+        S = _list_sums(q, A * P[:, None], Q)  # (Q, F+1): each list's A^T P
+        H = (A * cP[:, None]).T @ A - (S * c[:, None]).T @ S + np.diag(pen) + 1e-9 * np.eye(len(w))
+        step = np.linalg.solve(H, g)
+        t = 1.0
+        while True:  # backtracking: a full Newton step can overshoot where a list's P saturates
+            f_new, P_new = objective(w - t * step)
+            if f_new <= f or t < 1e-8:
+                break
+            t *= 0.5
+        w, f, P = w - t * step, f_new, P_new
+        if np.max(np.abs(t * step)) < 1e-10:
+            break
+    return w[:-1], float(w[-1])
+
+
+def form_fit(form: str, Z, y, q, *, ridge: float = 1e-3):
+    """(coef, intercept) of ``form`` (:data:`FORMS`) on standardised ``Z``: :func:`listwise_fit`
+    or :func:`logistic_fit` (which ignores ``q``)."""
+    if form == "listwise":
+        return listwise_fit(Z, y, q, ridge=ridge)
+    if form == "logistic":
+        return logistic_fit(Z, y, ridge=ridge)
+    raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+
+
+def form_posterior(form: str, Z, coef, intercept, q) -> np.ndarray:
+    """The raw posterior of ``form`` on standardised ``Z`` (N, F) with query indices ``q``."""
+    u = np.asarray(Z, float) @ np.asarray(coef, float) + intercept
+    return listwise_posterior(u, q) if form == "listwise" else _sigmoid(u)
 
 
 def standardise(X):
@@ -369,7 +475,7 @@ def reliability(p, y, bins: int = 10) -> list:
 
 def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 1e-3, z: float = 2.0,
         target_precision: float = 0.9, radius_m: float = 5.0, tau: float = 0.0, groups=None,
-        delta: float = 0.1) -> RerankModel:
+        delta: float = 0.1, form: str = FORMS[0]) -> RerankModel:
     """Fit the posterior on a labelled candidate table and calibrate its decision settings.
 
     X: (N, F) features (``features`` names, default MODEL_FEATURES' order); y: (N,) 1 iff the
@@ -377,9 +483,12 @@ def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 
     contiguous or not, either works. ``groups`` (N,): the calibration city of each row; with
     two or more, the folds are the cities (each city's posteriors from a model fitted on the
     others: what a new city gets), else ``folds`` splits by query. ``delta``: Learn-then-Test's
-    error level for ``min_posterior`` (module docstring)."""
+    error level for ``min_posterior`` (module docstring). ``form``: the posterior's form
+    (:data:`FORMS`)."""
     import pandas as pd
 
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
     features = list(features or MODEL_FEATURES)
     X, y = np.asarray(X, float), np.asarray(y, bool)
     q, _ = pd.factorize(np.asarray(query_ids), sort=False)
@@ -394,8 +503,8 @@ def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 
         if not te.any():
             continue
         mean, scale = standardise(X[tr])
-        coef, b = logistic_fit((X[tr] - mean) / scale, y[tr], ridge=ridge)
-        oof[te] = _sigmoid(((X[te] - mean) / scale) @ coef + b)
+        coef, b = form_fit(form, (X[tr] - mean) / scale, y[tr], q[tr], ridge=ridge)
+        oof[te] = form_posterior(form, (X[te] - mean) / scale, coef, b, q[te])
     margin, net, changed = choose_margin(oof, q, r1, y, z=z)
     sel = pick(oof, q, r1, margin)
     cal = fit_platt(oof[sel], y[sel])
@@ -403,11 +512,12 @@ def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 
     min_post, rejected = ltt_min_posterior(post, y[sel], target_precision, delta)
     point = choose_min_posterior(post, y[sel], target_precision)
     mean, scale = standardise(X)
-    coef, b = logistic_fit((X - mean) / scale, y, ridge=ridge)
+    coef, b = form_fit(form, (X - mean) / scale, y, q, ridge=ridge)
     Q = int(q.max()) + 1 if len(q) else 0
     r1_rows = pick(oof, q, r1, math.inf)
     acc = post >= min_post
     summary = {"queries": Q, "candidates": int(len(y)), "positives": int(y.sum()), "folds": folds, "ridge": ridge,
+               "form": form,
                "folds_by": "city" if by_city else "query", "z": z, "target_precision": target_precision,
                "delta": delta, "oof_R@1": 100.0 * float(y[r1_rows].mean()) if Q else 0.0,
                "oof_SR@1": 100.0 * float(y[sel].mean()) if Q else 0.0,
@@ -428,4 +538,4 @@ def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 
                              for i, c in enumerate(cities)}
     return RerankModel(features=features, coef=[float(c) for c in coef], intercept=b, mean=[float(v) for v in mean],
                        scale=[float(v) for v in scale], margin=margin, min_posterior=min_post, radius_m=radius_m,
-                       tau=tau, summary=summary, calibration=cal)
+                       tau=tau, summary=summary, calibration=cal, form=form)

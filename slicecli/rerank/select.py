@@ -95,7 +95,8 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
                                 f"candidates ({'; '.join(why)})")
     # the selection compares the raw posteriors (the margin was calibrated on them); what is
     # reported and thresholded is the calibrated chance of being right (RerankModel.calibrated)
-    raw = model.posterior(X) if model is not None else np.full(len(d), np.nan)
+    q, pos, _ = padded(d["query_id"].to_numpy(), d["rank"].to_numpy(float))
+    raw = model.posterior(X, q) if model is not None else np.full(len(d), np.nan)
     post = model.calibrated(raw) if model is not None else raw
     out = d.assign(**{c: ev[c].to_numpy() for c in RERANK_COLUMNS[:5]}, posterior=post)
     selected = np.zeros(len(d), bool)
@@ -103,7 +104,6 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
         rows = select(d.assign(_row=np.arange(len(d))), tau=tau)["_row"].to_numpy()
         ok = d["lg_nfa"].to_numpy(float)[rows] < tau
     else:
-        q, pos, _ = padded(d["query_id"].to_numpy(), d["rank"].to_numpy(float))
         rows = pick(raw, q, pos == 0, model.margin if model.margin is not None else math.inf)
         thr = model.min_posterior if min_posterior is None else min_posterior
         ok = post[rows] >= thr

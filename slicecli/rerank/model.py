@@ -189,18 +189,22 @@ def _list_sums(q, v, Q):
     return out
 
 
-def listwise_posterior(u, q) -> np.ndarray:
-    """P_i = exp(u_i) / (1 + sum_{j in i's list} exp(u_j)) of utilities ``u`` (N,) with query
-    indices ``q`` (N,) (the listwise form of the module docstring; "not in the list" is the 1).
-    Shifted by each list's max(0, max u) so no exponential overflows."""
-    u = np.asarray(u, float)
-    q = np.asarray(q, int)
-    Q = int(q.max()) + 1 if len(q) else 0
+def _listwise_terms(u, q, Q):
+    """``(P (N,), lse (Q,))``: each row's listwise posterior and each list's
+    ``log(1 + sum_j exp(u_j))``, shifted by the list's max(0, max u) so no exponential overflows."""
     top = np.zeros(Q)
     np.maximum.at(top, q, u)
     e = np.exp(u - top[q])
     den = np.exp(-top) + _list_sums(q, e, Q)
-    return e / den[q]
+    return e / den[q], np.log(den) + top
+
+
+def listwise_posterior(u, q) -> np.ndarray:
+    """P_i = exp(u_i) / (1 + sum_{j in i's list} exp(u_j)) of utilities ``u`` (N,) with query
+    indices ``q`` (N,) (the listwise form of the module docstring; "not in the list" is the 1)."""
+    u = np.asarray(u, float)
+    q = np.asarray(q, int)
+    return _listwise_terms(u, q, int(q.max()) + 1 if len(q) else 0)[0]
 
 
 def listwise_fit(Z, y, q, *, ridge: float = 1e-3, iters: int = 100):
@@ -223,12 +227,8 @@ def listwise_fit(Z, y, q, *, ridge: float = 1e-3, iters: int = 100):
 
     def objective(w):
         u = A @ w
-        top = np.zeros(Q)
-        np.maximum.at(top, q, u)
-        e = np.exp(u - top[q])
-        den = np.exp(-top) + _list_sums(q, e, Q)
-        nll = float(np.sum(c * (np.log(den) + top)) - y @ u + 0.5 * pen @ (w * w))
-        return nll, e / den[q]
+        P, lse = _listwise_terms(u, q, Q)
+        return float(np.sum(c * lse) - y @ u + 0.5 * pen @ (w * w)), P
 
     w = np.zeros(A.shape[1])
     f, P = objective(w)

@@ -287,10 +287,12 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
         raise SlicecliError(f"{len(rets)} retrieval files for {len(locs)} localization runs: give one per --loc")
     if not 0 < delta < 1:
         raise SlicecliError(f"delta must be in (0, 1), got {delta}")
-    from slicecli.rerank.model import FORMS
+    from slicecli.rerank.model import check_form
 
-    if form not in FORMS:
-        raise SlicecliError(f"form must be one of {', '.join(FORMS)}, got {form!r}")
+    try:
+        check_form(form)
+    except ValueError as exc:
+        raise SlicecliError(str(exc)) from None
     radius_m = RADIUS_M if radius_m is None else float(radius_m)
     tables, evs, tau0 = [], [], None
     for i, (loc, ret) in enumerate(zip(locs, rets)):

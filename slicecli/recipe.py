@@ -384,10 +384,12 @@ class Runner:
                 raise SlicecliError(f"{k}: expected a number > {lo:g}, got {v!r}")
         if not 0 < float(rr.get("delta", 0.1)) < 1 or not float(rr.get("target_precision", 0.9)) <= 1:
             raise SlicecliError("delta must be in (0, 1) and target_precision in (0, 1]")
-        from slicecli.rerank.model import FORMS
+        from slicecli.rerank.model import FORMS, check_form
 
-        if rr.get("form", FORMS[0]) not in FORMS:
-            raise SlicecliError(f"form: expected one of {', '.join(FORMS)}, got {rr['form']!r}")
+        try:
+            check_form(rr.get("form", FORMS[0]))
+        except ValueError as exc:
+            raise SlicecliError(str(exc)) from None
 
     def _rerank_seeds(self) -> list:
         """[rerank]'s calibration cities: ``seed = S`` or ``seeds = [S1, ...]`` (distinct ints)."""

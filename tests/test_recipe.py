@@ -435,7 +435,7 @@ def test_rerank_seeds_calibrate_on_several_cities(tmp_path, capsys, monkeypatch)
     for rerank, words in (({"seeds": [7, 7]}, "distinct ints"), ({"seeds": [0, 7]}, "tested city's"),
                           ({"seed": 3, "seeds": [7]}, "one of them"), ({"seeds": []}, "distinct ints"),
                           ({"seeds": [7], "delta": 1.5}, "delta must be in"),
-                          ({"seeds": [7], "form": "softmax"}, "form: expected one of listwise, logistic")):
+                          ({"seeds": [7], "form": "softmax"}, "form must be one of listwise, logistic")):
         r = load(RECIPES / "synth-city.toml")
         r["rerank"] = rerank
         with pytest.raises(SlicecliError, match=words):

@@ -63,6 +63,13 @@ FORMAT = "slicecli-rerank-model"
 FORMS = ("listwise", "logistic")
 
 
+def check_form(form) -> str:
+    """``form`` if it is one of :data:`FORMS`, else ValueError (the one check of every caller)."""
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {', '.join(FORMS)}, got {form!r}")
+    return form
+
+
 def fingerprint(features) -> str:
     """What the feature definitions of this code are, for ``features`` (names, in order)."""
     text = json.dumps({"features": list(features), "version": FEATURES_VERSION,
@@ -98,8 +105,7 @@ class RerankModel:
     form: str = "logistic"  # what the models before FORMS were; fit() writes "listwise"
 
     def __post_init__(self):
-        if self.form not in FORMS:
-            raise ValueError(f"form must be one of {FORMS}, got {self.form!r}")
+        check_form(self.form)
 
     def posterior(self, X, q=None) -> np.ndarray:
         """The raw P(positive) of the rows of ``X`` ((N, F) in :attr:`features` order): what the
@@ -253,11 +259,9 @@ def listwise_fit(Z, y, q, *, ridge: float = 1e-3, iters: int = 100):
 def form_fit(form: str, Z, y, q, *, ridge: float = 1e-3):
     """(coef, intercept) of ``form`` (:data:`FORMS`) on standardised ``Z``: :func:`listwise_fit`
     or :func:`logistic_fit` (which ignores ``q``)."""
-    if form == "listwise":
+    if check_form(form) == "listwise":
         return listwise_fit(Z, y, q, ridge=ridge)
-    if form == "logistic":
-        return logistic_fit(Z, y, ridge=ridge)
-    raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+    return logistic_fit(Z, y, ridge=ridge)
 
 
 def form_posterior(form: str, Z, coef, intercept, q) -> np.ndarray:
@@ -487,8 +491,7 @@ def fit(X, y, query_ids, rank, *, features=None, folds: int = 5, ridge: float = 
     (:data:`FORMS`)."""
     import pandas as pd
 
-    if form not in FORMS:
-        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+    check_form(form)  # before the folds' fits
     features = list(features or MODEL_FEATURES)
     X, y = np.asarray(X, float), np.asarray(y, bool)
     q, _ = pd.factorize(np.asarray(query_ids), sort=False)

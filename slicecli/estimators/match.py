@@ -146,15 +146,30 @@ def fit_platt(z, right, peak=None, l2: float = 1e-6, iters: int = 100) -> tuple:
     if y.min() == y.max():
         raise SlicecliError(f"{WHAT}: every slice is labelled {'right' if y[0] else 'wrong'}: nothing to fit")
     X = np.stack(cols + [np.ones_like(z)], axis=1)
+
+    def objective(w):  # the penalised negative log-likelihood: log(1 + e^t) - y t, overflow-free
+        t = X @ w
+        return float(np.sum(np.logaddexp(0.0, t) - y * t) + 0.5 * l2 * (w @ w))
+
+    # start at the base rate (slopes 0): from there every Newton step is checked to lower the
+    # objective. A full step from a poor start diverges where the logits sit far from 0 (bev-net
+    # searched at 35 m: z ~ -5 +- 0.3, p(1 - p) ~ 0.007 at the identity, a slope of 2e11 came out)
     w = np.zeros(X.shape[1])
-    w[0] = 1.0
+    w[-1] = math.log(y.mean() / (1.0 - y.mean()))
+    f = objective(w)
     for _ in range(iters):
         p = _sigmoid(X @ w)
         g = X.T @ (p - y) + l2 * w
         H = (X * (p * (1 - p))[:, None]).T @ X + l2 * np.eye(X.shape[1])
         step = np.linalg.solve(H, g)
-        w = w - step
-        if np.max(np.abs(step)) < 1e-12 * (1 + np.max(np.abs(w))):
+        t = 1.0
+        while True:
+            f_new = objective(w - t * step)
+            if f_new <= f or t < 1e-8:
+                break
+            t *= 0.5
+        w, f = w - t * step, f_new
+        if np.max(np.abs(t * step)) < 1e-12 * (1 + np.max(np.abs(w))):
             break
     a, c = float(w[0]), float(w[-1])
     a_peak = float(w[1]) if peak is not None else 0.0

@@ -51,6 +51,21 @@ def test_platt_on_two_logit_values_is_the_closed_form_interpolation():
     assert c == pytest.approx(lg(0.25), abs=1e-5) and a == pytest.approx(lg(0.8) - lg(0.25), abs=1e-5)
 
 
+def test_platt_converges_on_logits_far_from_zero():
+    """Logits bunched far from 0 (bev-net searched at 35 m: z ~ -5 +- 0.3) are still the
+    closed-form two-group fit. A full Newton step from the identity (a = 1, c = 0: p(1 - p) ~ 0.007)
+    overshot there, and the fit came out with a slope of ~1e11 that replaced every slice."""
+    z = np.array([-5.0] * 1000 + [-4.7] * 1000)
+    y = np.array(([1] * 100 + [0] * 900) + ([1] * 600 + [0] * 400), dtype=bool)
+    a, c, _ = fit_platt(z, y)
+    lg = lambda p: math.log(p / (1 - p))  # noqa: E731
+    a_ref = (lg(0.6) - lg(0.1)) / 0.3
+    c_ref = lg(0.1) + 5.0 * a_ref
+    # the ridge 1e-6 |w|^2 moves the optimum by <= 1e-6 |w| / (the Hessian's smallest eigenvalue,
+    # ~0.3 here) ~ 1.5e-4: 1e-3 is several times that
+    assert a == pytest.approx(a_ref, abs=1e-3) and c == pytest.approx(c_ref, abs=1e-3)
+
+
 def test_platt_refuses_what_it_cannot_fit():
     with pytest.raises(SlicecliError, match="nothing to fit"):
         fit_platt(np.array([0.0, 1.0]), np.array([True, True]))

@@ -110,15 +110,27 @@ def load_state_dict_strict(model, sd: dict, path, what: str):
     return model
 
 
-def strip_checkpoint(src, dst) -> Path:
+def strip_checkpoint(src, dst, model: dict | None = None) -> Path:
     """Copy of a project checkpoint without the optimizer state (~1/3 of the size: for shipping
-    weights; ``--resume`` from it starts a fresh optimizer). Written atomically."""
+    weights; ``--resume`` from it starts a fresh optimizer). Written atomically. ``model``:
+    values that replace keys of the checkpoint's model config, the weights unchanged (e.g. a
+    bev-net's search ``range_m``: the same fully convolutional nets on a larger BEV); a key the
+    config does not have is an error."""
     import torch
 
     from slicecli.atomic import atomic_path
 
     obj = read_checkpoint(src)
     obj = {**obj, "optimizer": None}
+    if model:
+        conf = (obj.get("config") or {}).get("model") if isinstance(obj.get("config"), dict) else None
+        if not isinstance(conf, dict):
+            raise SlicecliError("no model config to change (not a project checkpoint)", path=src)
+        unknown = sorted(set(model) - set(conf))
+        if unknown:
+            raise SlicecliError(f"the model config has no key(s) {', '.join(unknown)} (it has {', '.join(conf)})",
+                                path=src)
+        obj["config"] = {**obj["config"], "model": {**conf, **model}}
     with atomic_path(dst, ".pt.tmp") as tmp:
         torch.save(obj, tmp)
     return Path(dst)

@@ -95,3 +95,25 @@ def test_strip_keeps_weights_and_drops_the_optimizer(tmp_path):
     assert small.stat().st_size < full.stat().st_size
     back, ck = load_ccvpe(small)
     assert ck["optimizer"] is None and all(torch.equal(back.state_dict()[k], v) for k, v in net.state_dict().items())
+
+
+def test_strip_with_model_overrides_changes_the_config_only(tmp_path):
+    """A shipped derivative (e.g. bev-net searched at another range) must carry the very same
+    weights and the changed key; a key the config lacks would be silently ignored at load: an error."""
+    from slicecli.learned.checkpoint import strip_checkpoint
+
+    conf = small_conf()
+    net, opt = _trained(conf)
+    full = save_checkpoint(tmp_path / "w.pt", net, config={"model": conf.to_dict(), "train": {"x": 1}}, epoch=3,
+                           optimizer=opt)
+    key = "out_size"
+    changed = strip_checkpoint(full, tmp_path / "c.pt", model={key: 2 * conf.out_size})
+    ck = torch.load(changed, map_location="cpu", weights_only=True)
+    assert ck["config"]["model"][key] == 2 * conf.out_size
+    assert {k: v for k, v in ck["config"]["model"].items() if k != key} == \
+        {k: v for k, v in conf.to_dict().items() if k != key}
+    assert ck["config"]["train"] == {"x": 1} and ck["epoch"] == 3 and ck["optimizer"] is None
+    assert all(torch.equal(ck["state_dict"][k], v) for k, v in net.state_dict().items())
+    with pytest.raises(SlicecliError, match="no key.*range_mm"):
+        strip_checkpoint(full, tmp_path / "d.pt", model={"range_mm": 30})
+    assert not (tmp_path / "d.pt").exists()

@@ -9,7 +9,7 @@ can, a single-shot camera pose for the whole panorama (the baseline).
 * ``oracle`` the truth plus a configurable noise and outlier model (:mod:`slicecli.estimators.oracle`)
 * ``ccvpe``  this project's CCVPE-style slice network (:mod:`slicecli.learned.ccvpe.estimator`)
 * ``bev-net`` bev's search on learned features (:mod:`slicecli.learned.bevnet.estimator`; the
-  shipped ``bev_net`` model is its default weights)
+  shipped ``bev_net_v3_30m`` model is its default weights: ``models.catalog.DEFAULT_WEIGHTS``)
 * ``slice-loc`` the published Slice-Loc model and its public inference pipeline
   (:mod:`slicecli.learned.sliceloc.estimator`; released checkpoints load strictly)
 

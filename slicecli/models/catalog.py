@@ -86,8 +86,10 @@ MODELS = {m.name: m for m in (
                  null="bev_net.null"),
     ShippedModel("bev_net_v2", "bev-net", "--estimator bev-net --estimator-set weights=bev_net_v2 (its calibration "
                  "comes along)", "slice", match="bev_net_v2.match"),
-    ShippedModel("bev_net_v3", "bev-net", "--estimator bev-net (the default weights; its calibration comes along)",
-                 "slice", match="bev_net_v3.match"),
+    ShippedModel("bev_net_v3", "bev-net", "--estimator bev-net --estimator-set weights=bev_net_v3 (its calibration "
+                 "comes along)", "slice", match="bev_net_v3.match"),
+    ShippedModel("bev_net_v3_30m", "bev-net", "--estimator bev-net (the default weights: v3's, searched on a 30-m BEV; "
+                 "its calibration comes along)", "slice", match="bev_net_v3_30m.match"),
     ShippedModel("slice_match", "ccvpe", "--estimator ccvpe --estimator-set weights=slice_match", "slice",
                  null="slice_match.null"),
     ShippedModel("slice_tiny", "ccvpe", "--estimator ccvpe --estimator-set weights=slice_tiny", "slice"),
@@ -99,10 +101,10 @@ MODELS = {m.name: m for m in (
     ShippedModel("retrieval_tiny", "retrieval", "retrieve --weights retrieval_tiny", "retrieval"),
 )}
 # estimator -> the shipped model it takes when its settings name no weights
-DEFAULT_WEIGHTS = {"bev-net": "bev_net_v3"}
-# the shipped estimator that is best on cities it has never seen (bev_net_v3.md: on six fresh
-# cities it accepts 65 % of the right tiles against v2's 62 % and v1's 52 %, at 3.5 % of the
-# wrong places against 3.6 / 5.8 %; bev 41 / 18 %), and the training-free one that needs no torch
+DEFAULT_WEIGHTS = {"bev-net": "bev_net_v3_30m"}
+# the shipped estimator that is best on cities it has never seen (bev_net_v3_30m.md: on four fresh
+# medium cities it accepts 84 % of the right tiles against v3's 75 % at 20 m and v1's 64 %, at
+# 3.7 % of the wrong places against 3.6 / 6.3 %; bev 48 / 21 %), and the training-free one that needs no torch
 BEST_ESTIMATOR = "bev-net"
 FALLBACK_ESTIMATOR = "bev"
 # the estimator settings that hold a checkpoint path (and the slice-match calibration's file,

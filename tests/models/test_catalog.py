@@ -48,7 +48,8 @@ def test_resolve_weights_a_path_wins_then_a_name(tmp_path, monkeypatch):
 
 
 def test_estimator_weights_fill_the_shipped_default():
-    shipped = {"weights": str(models_dir() / "bev_net_v3.pt"), "calibration": str(models_dir() / "bev_net_v3.match.json")}
+    shipped = {"weights": str(models_dir() / "bev_net_v3_30m.pt"),
+               "calibration": str(models_dir() / "bev_net_v3_30m.match.json")}
     assert estimator_weights("bev-net", None) == shipped
     assert estimator_weights("bev-net", {"threads": 1}) == {**shipped, "threads": 1}
     assert estimator_weights("ccvpe", {"weights": "slice_tiny", "single_weights": "pano_tiny"}) == {
@@ -62,10 +63,11 @@ def test_a_same_named_file_here_does_not_replace_a_default_nobody_gave(tmp_path,
     the working directory (a user's own training output) is not silently loaded instead."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bev_net").mkdir()
-    (tmp_path / "bev_net_v3").mkdir()
-    assert estimator_weights("bev-net", {}) == {"weights": str(models_dir() / "bev_net_v3.pt"),
-                                                "calibration": str(models_dir() / "bev_net_v3.match.json")}
-    assert estimator_weights("bev-net", {"weights": "bev_net_v3"}) == {"weights": "bev_net_v3"}  # given: the path wins
+    (tmp_path / "bev_net_v3_30m").mkdir()
+    assert estimator_weights("bev-net", {}) == {"weights": str(models_dir() / "bev_net_v3_30m.pt"),
+                                                "calibration": str(models_dir() / "bev_net_v3_30m.match.json")}
+    # given: the path wins
+    assert estimator_weights("bev-net", {"weights": "bev_net_v3_30m"}) == {"weights": "bev_net_v3_30m"}
 
 
 def test_recipe_path_and_the_retrieval_encoder_of_a_name(tmp_path):
@@ -81,12 +83,12 @@ def test_recipe_path_and_the_retrieval_encoder_of_a_name(tmp_path):
 
 
 def test_bev_net_needs_no_weights_and_takes_a_name(capsys, tmp_path):
-    """``localize --estimator bev-net`` without weights runs the shipped model (v3, with its
-    calibration), bit for bit as with its name and with its path."""
+    """``localize --estimator bev-net`` without weights runs the shipped model (v3 at 30 m, with
+    its calibration), bit for bit as with its name and with its path."""
     root = bundle_root() / "sample_data" / "vigor_synth"
     rows = []
-    for i, extra in enumerate(([], ["--estimator-set", "weights=bev_net_v3"],
-                               ["--estimator-set", f"weights={models_dir() / 'bev_net_v3.pt'}"])):
+    for i, extra in enumerate(([], ["--estimator-set", "weights=bev_net_v3_30m"],
+                               ["--estimator-set", f"weights={models_dir() / 'bev_net_v3_30m.pt'}"])):
         out = tmp_path / f"loc{i}.csv"
         code, _, err = run_cli(capsys, "localize", "--root", root, "--city", "SynthB", "--estimator", "bev-net", *extra,
                                "--limit", 1, "--no-single-shot", "--no-progress", "--out", out)
@@ -181,3 +183,16 @@ def test_the_default_estimators_reason_names_the_card_of_its_default_weights():
     assert name == catalog.BEST_ESTIMATOR == "bev-net"
     card = catalog.MODELS[catalog.DEFAULT_WEIGHTS["bev-net"]].card
     assert f"(its card: {card.name})" in why and card.is_file()
+
+
+def test_bev_net_v3_30m_is_v3s_weights_on_a_30m_bev():
+    """Its card says: v3's weights bit for bit, only the search's BEV range changed (20 -> 30 m);
+    a retrained or differently configured file under that name would make the card's table a lie."""
+    torch = pytest.importorskip("torch")
+    a = torch.load(models_dir() / "bev_net_v3.pt", map_location="cpu", weights_only=True)
+    b = torch.load(models_dir() / "bev_net_v3_30m.pt", map_location="cpu", weights_only=True)
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+    ma, mb = a["config"]["model"], b["config"]["model"]
+    assert (ma["range_m"], mb["range_m"]) == (20.0, 30.0)
+    assert {k: v for k, v in ma.items() if k != "range_m"} == {k: v for k, v in mb.items() if k != "range_m"}

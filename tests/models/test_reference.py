@@ -38,6 +38,9 @@ def _copy_models(tmp_path, monkeypatch):
     ("bev_net_v2", "REFERENCE no-match: 8 of 24", "REFERENCE no-match: 7 of 24", "no-match slices differ"),
     # v3's count is its calibration's as well: 7, the network's own count, must fail
     ("bev_net_v3", "REFERENCE no-match: 9 of 24", "REFERENCE no-match: 7 of 24", "no-match slices differ"),
+    # the 30-m search's count is its own calibration's too: the network's own 22 must fail
+    ("bev_net_v3_30m", "REFERENCE no-match: 7 of 24", "REFERENCE no-match: 22 of 24", "no-match slices differ"),
+    ("bev_net_v3_30m", "median slice heading error 1.88 deg", "median slice heading error 2.52 deg", "median heading"),
 ])
 def test_a_card_the_model_does_not_reproduce_fails(tmp_path, monkeypatch, name, old, new, what):
     """A check that cannot fail would bless any card: each broken number is caught, naming it."""

@@ -45,11 +45,11 @@ def main():
     items = [PairInput(q.query_id, q.positive.path.name, read_image(q.pano_path, "panorama"),
                        read_image(q.positive.path, "tile"), sp.info.meters_per_pixel, cam_h,
                        (q.heading_deg + 30.0) % 360.0, 50.0, SliceConf()) for q in sp.queries[:a.pairs]]
-    from slicecli.models.catalog import DEFAULT_WEIGHTS, resolve_weights
+    from slicecli.models.catalog import DEFAULT_WEIGHTS
 
     ests = {"bev": get_estimator("bev", {})}
-    for w in a.weights or [DEFAULT_WEIGHTS["bev-net"]]:
-        ests[f"bev-net {w}"] = get_estimator("bev-net", {"weights": resolve_weights(w)})
+    for w in a.weights or [DEFAULT_WEIGHTS["bev-net"]]:  # get_estimator resolves a shipped model's name
+        ests[f"bev-net {w}"] = get_estimator("bev-net", {"weights": w})
     wall = {k: [] for k in ests}
     cpu = {k: [] for k in ests}
     for _ in range(a.repeats):

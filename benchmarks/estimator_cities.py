@@ -9,6 +9,8 @@ cached in the city's folder, or with ``--work W`` in ``W/<root name>_<city>/`` (
 report's own ``confusion`` and ``accuracy_row``; lg NFA < 0):
 
 * top-1 validation (the rank-1 candidate of each query): TPR = TP / (TP + FN), RoTN = TN / (TN + FP);
+  with ``--quarter-margin-m M`` the same of the report's ``Slice-Loc+quarter`` decision (``TPR+q``,
+  ``RoTN+q``: accepted and the estimate in the central quarter widened by M m);
 * top-K: positives accepted (%) and wrong-place accepted (candidates whose tile misses the camera, %);
 * after filtering (the accepted rank-1 candidates): median error (m) and share > 10 m;
 * the paper's per-slice table over the positive pairs' slices (LOC.poses.csv: the slice scene
@@ -40,8 +42,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from nfa_evidence import evidence, read_rows, slice_table  # noqa: E402  (a sibling script)
 
+from slicecli.report.conf import ReportConf  # noqa: E402
+
 SLICECLI = [sys.executable, "-m", "slicecli"]
-COLUMNS = (("TPR", "top1_TPR", "min"), ("RoTN", "top1_RoTN", "min"), ("pos acc", "positives_accepted", "min"),
+QUARTER_MARGIN_M = ReportConf.quarter_margin_m  # the report's +quarter rows' margin (None: no columns)
+COLUMNS = (("TPR", "top1_TPR", "min"), ("RoTN", "top1_RoTN", "min"), ("TPR+q", "top1_TPR_quarter", "min"),
+           ("RoTN+q", "top1_RoTN_quarter", "min"), ("pos acc", "positives_accepted", "min"),
            ("wrong acc", "wrong_accepted", "max"), ("median m", "median_err_m", "max"),
            ("> 10 m", "share_gt10m", "max"), ("slice ori med", "slice_ori_median_deg", "max"),
            ("slice < 5 deg", "slice_ori_lt5deg", "min"), ("slice loc med m", "slice_loc_median_m", "max"))
@@ -106,10 +112,11 @@ def city_runs(root: Path, city: str, estimators, a) -> dict:
     return out
 
 
-def metrics(loc: Path) -> dict:
+def metrics(loc: Path, quarter_margin_m: float = QUARTER_MARGIN_M) -> dict:
     meta = json.loads(loc.with_name(loc.stem + ".meta.json").read_text())
     rows = read_rows(loc)
-    m = evidence(rows, int(meta["tile_size"]))
+    quarter = None if quarter_margin_m is None else (quarter_margin_m, float(meta["meters_per_pixel"]))
+    m = evidence(rows, int(meta["tile_size"]), quarter=quarter)
     m["top1_TPR"] = 100.0 * m["TP"] / (m["TP"] + m["FN"]) if m["TP"] + m["FN"] else float("nan")
     m.update(slice_table(rows, read_rows(loc.with_name(loc.stem + ".poses.csv"))))
     return m
@@ -117,21 +124,23 @@ def metrics(loc: Path) -> dict:
 
 def table(results: dict, names, groups=None) -> str:
     """Markdown: a row per (city, estimator), then the mean and worst per estimator over all
-    cities and over each of ``groups`` ({label: [city, ...]}, e.g. by difficulty)."""
-    head = "| city | estimator | " + " | ".join(c for c, _, _ in COLUMNS) + " |"
-    lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
+    cities and over each of ``groups`` ({label: [city, ...]}, e.g. by difficulty); a column no
+    city has (the +quarter ones without ``--quarter-margin-m``) is left out."""
+    cols = [c for c in COLUMNS if any(c[1] in per[n] for per in results.values() for n in names)]
+    head = "| city | estimator | " + " | ".join(c for c, _, _ in cols) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 2)]
 
     def fmt(v):
         return "-" if v is None or not np.isfinite(v) else f"{v:.1f}"
 
     for city, per in results.items():
         for n in names:
-            lines.append(f"| {city} | {n} | " + " | ".join(fmt(per[n][k]) for _, k, _ in COLUMNS) + " |")
+            lines.append(f"| {city} | {n} | " + " | ".join(fmt(per[n][k]) for _, k, _ in cols) + " |")
     for glabel, cities in [("", list(results))] + sorted((groups or {}).items()):
         for n in names:
             for label, pick in (("mean", np.nanmean), ("worst", None)):
                 vals = []
-                for _, k, w in COLUMNS:
+                for _, k, w in cols:
                     xs = np.array([results[c][n][k] for c in cities], dtype=float)
                     vals.append(float(pick(xs)) if pick is not None else float((np.nanmin if w == "min" else np.nanmax)(xs)))
                 what = f"{label} {glabel} ({len(cities)})" if glabel else label
@@ -159,6 +168,8 @@ def main(argv=None):
     ap.add_argument("--gps-noise-m", type=float, default=30.0)
     ap.add_argument("--gps-radius-m", type=float, default=1000.0)
     ap.add_argument("--work", default=None, help="folder for the runs (default: each city's own folder)")
+    ap.add_argument("--quarter-margin-m", type=float, default=QUARTER_MARGIN_M,
+                    help="add the +quarter columns (the report's Slice-Loc+quarter rows) at this margin (m)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     estimators = [parse_estimator(s) for s in a.estimator]
@@ -167,7 +178,7 @@ def main(argv=None):
         root, city = parse_city(spec)
         locs = city_runs(root, city, estimators, a)
         key = f"{root.name}/{city}"
-        results[key] = {n: metrics(p) for n, p in locs.items()}
+        results[key] = {n: metrics(p, a.quarter_margin_m) for n, p in locs.items()}
         d = difficulty(root, city)
         if d:
             groups.setdefault(d, []).append(key)

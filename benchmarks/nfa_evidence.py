@@ -13,7 +13,11 @@
 * localization (SPEC 6 failure detection, the report's ``accuracy_row``: a localization with an
   error > 10 m is a negative): ``loc_RoTN`` and the filtered median / share > 10 m over the
   report's accuracy population (the pairs whose tile is the positive, as ``slicecli report``'s
-  accuracy.csv), and ``loc_RoTN_all`` over every candidate localization of the run.
+  accuracy.csv), and ``loc_RoTN_all`` over every candidate localization of the run;
+* with ``quarter`` (``(margin m, m/px)``): the report's ``Slice-Loc+quarter`` decision (accepted and
+  the estimate in the tile's central quarter widened by the margin, ``slicecli.report.studies.
+  in_positive_square``): ``top1_TPR_quarter``, ``top1_RoTN_quarter`` and the filtered
+  ``median_err_m_quarter`` / ``share_gt10m_quarter``.
 
 With ``--poses`` (the run's LOC.poses.csv) it adds per-slice errors over the slices of the
 positive pairs, in the columns of the paper's supervision table: the slice scene point's error
@@ -40,8 +44,9 @@ import numpy as np
 from slicecli.report.metrics import NEGATIVE_M, accuracy_row, confusion
 
 
-def evidence(rows, S: int, tau: float = 0.0) -> dict:
-    """The metrics above from LOC.csv rows (dicts of strings); percentages and metres."""
+def evidence(rows, S: int, tau: float = 0.0, quarter=None) -> dict:
+    """The metrics above from LOC.csv rows (dicts of strings); percentages and metres.
+    ``quarter``: ``(margin_m, meters_per_pixel)`` adds the +quarter columns (VIGOR layout)."""
     acc = np.array([float(r["lg_nfa"]) < tau for r in rows])
     pos = np.array([r["positive"] == "true" for r in rows])
     gx, gy = (np.array([float(r[k]) for r in rows]) for k in ("gt_x", "gt_y"))
@@ -68,7 +73,25 @@ def evidence(rows, S: int, tau: float = 0.0) -> dict:
             "share_gt10m": pct(int((e > NEGATIVE_M).sum()), int(e.size)),
             "loc_RoTN": loc["RoTN"], "loc_negatives": int((err[pos] > NEGATIVE_M).sum()),
             "loc_median_m": loc["loc_median_m"], "loc_share_gt10m": loc["share_gt10m"],
-            "loc_RoTN_all": loc_all["RoTN"], "loc_negatives_all": int((err > NEGATIVE_M).sum())}
+            "loc_RoTN_all": loc_all["RoTN"], "loc_negatives_all": int((err > NEGATIVE_M).sum()),
+            **(quarter_columns(rows, top, pos, acc, err, S, *quarter) if quarter is not None else {})}
+
+
+def quarter_columns(rows, top, pos, acc, err, S, margin_m, mpp) -> dict:
+    """The top-1 validation of the report's ``Slice-Loc+quarter`` row (see the module doc)."""
+    import pandas as pd
+
+    from slicecli.report.studies import in_positive_square
+
+    xy = pd.DataFrame({k: [float(r[k]) for r in rows] for k in ("x", "y")})
+    inside, why = in_positive_square(xy, {"tile_size": S, "meters_per_pixel": mpp, "layout": "vigor"}, margin_m)
+    aq = acc & inside
+    c = confusion(pos[top], aq[top])
+    e = err[top & aq]
+    return {"top1_TPR_quarter": 100.0 * c["TP"] / (c["TP"] + c["FN"]) if c["TP"] + c["FN"] else float("nan"),
+            "top1_RoTN_quarter": c["RoTN"], "FP_quarter": c["FP"],
+            "median_err_m_quarter": float(np.median(e)) if e.size else float("nan"),
+            "share_gt10m_quarter": float(100.0 * (e > NEGATIVE_M).sum() / e.size) if e.size else float("nan")}
 
 
 def slice_table(rows, poses) -> dict:

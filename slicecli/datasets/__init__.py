@@ -12,9 +12,10 @@ is a table dataset; a ``split_slice_loc`` folder or a city with ``sat_img`` is D
 (``--layout`` on ``inspect`` and ``localize`` sets it).
 """
 
-from slicecli.datasets.types import evaluated_tile
+from slicecli.datasets.types import CENTRAL_QUARTER_HALF, evaluated_tile, square_distance
 from slicecli.datasets.layouts import (LAYOUTS, check_layout, detect_layout, forced_layout, get_layout, load_depth,
-                                       read_split, tile_centres, tile_ids, write_ground_truth)
+                                       positive_half, read_split, tile_centres, tile_ids,
+                                       write_ground_truth)
 
-__all__ = ["LAYOUTS", "check_layout", "detect_layout", "evaluated_tile", "forced_layout", "get_layout", "load_depth", "read_split",
-           "tile_centres", "tile_ids", "write_ground_truth"]
+__all__ = ["CENTRAL_QUARTER_HALF", "LAYOUTS", "check_layout", "detect_layout", "evaluated_tile", "forced_layout", "get_layout", "load_depth", "positive_half", "read_split",
+           "square_distance", "tile_centres", "tile_ids", "write_ground_truth"]

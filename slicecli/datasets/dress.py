@@ -429,6 +429,7 @@ class DressLayout(TileFolderLayout):
     in its own tile translated by the query's ``tile_shift`` (raw px)."""
 
     name = "dress-d"
+    positive_half = None  # every query has its own tile: no grid of overlapping tiles, no semi-positive
 
     def read_split(self, root, city, split="same_area_test", **kw):
         return read_split(root, city, split, **kw)

@@ -73,6 +73,14 @@ def tile_centres(ref_ids, layout: str = "vigor", *, root=None, city=None, tile_s
     return get_layout(layout).tile_centres(ref_ids, root=root, city=city, tile_size=tile_size)
 
 
+def positive_half(layout: str):
+    """Half the side (tile units) of the square about a tile's centre that holds the camera of
+    every query whose positive the tile is, in ``layout`` (``vigor``: the central quarter, 0.25),
+    or None where the layout defines no such square (``dress-d``: each query has its own tile;
+    ``table``: the positive is the nearest centre, on a grid of the user's choosing)."""
+    return get_layout(layout).positive_half
+
+
 def write_ground_truth(split, out) -> Path:
     """One row per panorama of ``split`` (a :class:`slicecli.datasets.types.Split` of any layout):
     ``query_id,pano,positive,gt_x,gt_y,lat,lon,meters_per_pixel`` (``slicecli inspect``; the same

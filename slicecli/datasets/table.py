@@ -453,6 +453,7 @@ class TableLayout:
     the local projection around the centre (SPEC tile frame: x east, y south, centre ``S/2``)."""
 
     name = "table"
+    positive_half = None  # the positive is the nearest centre: a square only on VIGOR's grid
 
     def read_split(self, root, city, split="same_area_test", **kw):
         return read_split(root, city, split, **kw)

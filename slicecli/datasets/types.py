@@ -1,6 +1,7 @@
 """The types every dataset layout reads into and every stage reads: :class:`Split` of
 :class:`Query` with their :class:`TileRef` tiles, and the city's :class:`CityInfo` (the same for
-the VIGOR and the DReSS-D layout); and :func:`read_lines`, the text-file reader of split files.
+the VIGOR and the DReSS-D layout); :func:`read_lines`, the text-file reader of split files; and
+:func:`square_distance`, the tile-frame measure of a layout's positive square.
 """
 
 from __future__ import annotations
@@ -146,6 +147,21 @@ def read_lines(path: Path) -> list:
         line = data[: exc.start].count(b"\n") + 1
         raise SlicecliError("not UTF-8 text", path=path, line=line) from None
     return text.splitlines()  # handles CRLF, LF and a missing final newline
+
+
+#: Half the side of VIGOR's positive square, tile units: the positive is the tile whose central
+#: quarter (S/2 x S/2 around the centre) holds the camera (SPEC 5.1; the grid's stride is S/2, so
+#: every camera lies in exactly one tile's central quarter).
+CENTRAL_QUARTER_HALF = 0.25
+
+
+def square_distance(x, y, tile_size):
+    """L-infinity distance (px) of the point ``(x, y)`` (px, SPEC tile frame) from the centre of
+    its ``tile_size``-px tile, ``max(|x - S/2|, |y - S/2|)`` (arrays broadcast; NaN stays NaN). The
+    point lies in the square of half side ``h`` tile units about the centre iff this is
+    ``<= h * S``."""
+    s = np.asarray(tile_size, float)
+    return np.maximum(np.abs(np.asarray(x, float) - s / 2.0), np.abs(np.asarray(y, float) - s / 2.0))
 
 
 def shift_tile(tile, sx: float, sy: float):

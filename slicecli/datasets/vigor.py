@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from slicecli.cache import LRU, digest, freeze
-from slicecli.datasets.types import CityInfo, Query, Split, TileFolderLayout, TileRef, read_lines
+from slicecli.datasets.types import CENTRAL_QUARTER_HALF, CityInfo, Query, Split, TileFolderLayout, TileRef, read_lines
 from slicecli.errors import SlicecliError
 from slicecli.geo import latlon_to_tile_pixel
 
@@ -360,6 +360,7 @@ class VigorLayout(TileFolderLayout):
     y south, centre ``S/2``)."""
 
     name = "vigor"
+    positive_half = CENTRAL_QUARTER_HALF  # SPEC 5.1: the positive's central quarter holds the camera
 
     def read_split(self, root, city, split="same_area_test", **kw) -> Split:
         return read_split(root, city, split, **kw)

@@ -20,6 +20,9 @@ leaves an earlier report untouched):
       that from the query's GPS fix (``top1_gps_dist_m``).
     * ``Slice-Loc``: the rank-1 pair, accepted iff lg NFA < tau.
     * ``GPS+Slice-Loc``: accepted iff both accept.
+    * ``Slice-Loc+quarter``, ``GPS+Slice-Loc+quarter`` (a layout with a positive square, VIGOR; not
+      with ``quarter_margin_m`` None): the rows above, also requiring the estimate in the tile's
+      central quarter widened by ``quarter_margin_m`` m (:func:`slicecli.report.studies.in_positive_square`).
     * ``Slice-Loc rerank@K`` (LOC.csv with several ranks; K = the largest rank): the candidate of
       :func:`slicecli.rerank.select` (lowest lg NFA, ties by rank), accepted iff lg NFA < tau.
     * ``GPS+Slice-Loc rerank@K``: the GPS-rejected candidates (``gps_ok`` false in RET.csv, or

@@ -21,6 +21,10 @@ class ReportConf:
 
     tau: float = 0.0  # accept iff lg NFA < tau
     tau_strict: float = -1.0  # the "Slice-Loc tau-1" row
+    # the "+quarter" validation rows: a rank-1 reference is validated iff lg NFA < tau and the
+    # estimate lies in the layout's positive square (VIGOR: the central quarter) widened by this (m);
+    # None (default: the rule of docs/learned.md did not adopt them): no such rows
+    quarter_margin_m: float | None = None
     gps_radius_m: float | None = None  # None: the retrieval run's own gating columns
     html: bool = False  # also write html/index.html: tables, plots, failure gallery (slicecli.report.html)
     gallery_max: int = 50  # at most this many gallery cards per category
@@ -30,6 +34,9 @@ class ReportConf:
         from slicecli.errors import SlicecliError
 
         g = self.gallery_max
+        q = self.quarter_margin_m
+        if q is not None and (isinstance(q, bool) or not isinstance(q, (int, float)) or not q >= 0):
+            raise SlicecliError(f"quarter_margin_m must be a number of metres >= 0 (or omitted), got {q!r}")
         if isinstance(g, bool) or not isinstance(g, int) or g < 0:
             raise SlicecliError(f"gallery_max must be an integer >= 0, got {g!r}")
 

@@ -13,7 +13,7 @@ from slicecli.report.conf import ReportInputs
 from slicecli.report.tables import flags, read_table, sidecar
 
 #: The LOC.csv columns the report reads (the others are not loaded: memory at VIGOR scale).
-LOC_USED = ("query_id", "ref_id", "rank", "lg_nfa", "loc_err_m", "ori_err_deg", "positive", "gt_x", "gt_y",
+LOC_USED = ("query_id", "ref_id", "x", "y", "rank", "lg_nfa", "loc_err_m", "ori_err_deg", "positive", "gt_x", "gt_y",
             "gt_heading")
 
 

@@ -68,7 +68,11 @@ def report_md(conf, inputs, val, rand, accu, notes, meta, retmetrics, out_dir=No
            "the selections' posteriors give their chance of being right (10-bin expected calibration error; "
            "mean squared error; 0 is perfect). ECE_chance: the median ECE a calibrated posterior shows on the "
            "same selections by chance (their outcomes drawn from the posteriors), ECE_p: the share of such "
-           "draws at least as far off as the row (small: miscalibrated beyond chance).", "",
+           "draws at least as far off as the row (small: miscalibrated beyond chance)."
+           + (f" +quarter rows: validated iff accepted and the estimate lies in the tile's central quarter "
+              f"widened by {conf.quarter_margin_m:g} m (the square that holds a positive's camera, SPEC 5.1; "
+              "an estimate outside it names a semi-positive or a wrong tile)." if conf.quarter_margin_m is not None
+              else ""), "",
            md_table(val, VALIDATION_COLUMNS, ["method", "TP", "FP", "TN", "FN", "PoTN", "RoTN", "F1", "Acc", "R@1",
                                                "Avg (m)", *QUERY_COLUMNS, *CALIBRATION_COLUMNS]), "",
            "### Paper (VIGOR Chicago, Sample4Geo top-1) — not our results", "",

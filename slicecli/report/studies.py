@@ -12,7 +12,7 @@ import numpy as np
 
 from slicecli.errors import SlicecliError
 from slicecli.report.conf import ReportConf, ReportInputs
-from slicecli.datasets import tile_centres
+from slicecli.datasets import positive_half, square_distance, tile_centres
 from slicecli.report.inputs import LOC_USED, ReportData
 from slicecli.report.metrics import (accuracy_row, candidate_pairs, confusion, most_confident, oracle_rows,
                                      selection_metrics)
@@ -49,6 +49,29 @@ def _gps(conf: ReportConf, d: ReportData):
     elif "gps_ok" in ret.columns:
         per = pd.Series(np.asarray(flags(ret["gps_ok"]), bool), index=index)
     return top1, per, how
+
+
+def in_positive_square(loc, meta: dict, margin_m):
+    """``(inside, why)``: per row of ``loc`` (a LOC table with ``x``, ``y`` px) whether the estimate
+    lies in the layout's positive square widened by ``margin_m`` (m; L-infinity, the tile frame of
+    ``meta``'s ``tile_size`` px at its ``meters_per_pixel``), a (N,) bool array; or ``(None, note)``
+    where the check is off (``margin_m`` None: note empty) or cannot be made.
+
+    A reference whose central quarter does not hold the camera is not the positive (SPEC 5.1),
+    so an estimate outside it says "wrong tile" even when the localization is meaningful: a
+    correctly localized semi-positive is a false positive of the validation (SPEC 6)."""
+    if margin_m is None:
+        return None, ""
+    layout = meta.get("layout") or "vigor"
+    half = positive_half(layout)
+    if half is None:
+        return None, f"+quarter rows omitted: the {layout} layout defines no positive square."
+    S, mpp = meta.get("tile_size"), meta.get("meters_per_pixel")
+    if not S or not mpp:
+        return None, "+quarter rows omitted: LOC.meta.json gives no tile_size and meters_per_pixel."
+    d = square_distance(loc["x"].to_numpy(float), loc["y"].to_numpy(float), float(S))
+    with np.errstate(invalid="ignore"):
+        return d <= half * float(S) + float(margin_m) / float(mpp), ""
 
 
 def validation(conf: ReportConf, d: ReportData):
@@ -90,6 +113,14 @@ def validation(conf: ReportConf, d: ReportData):
     rows.append(row("Slice-Loc", top, sl_acc, score="lg_nfa"))
     if gps is not None:
         rows.append(row("GPS+Slice-Loc", top, sl_acc & g_ok))
+    in_sq, why = in_positive_square(top, meta, conf.quarter_margin_m)
+    if in_sq is None:
+        if why:
+            notes.append(why)
+    else:
+        rows.append(row("Slice-Loc+quarter", top, sl_acc & in_sq))
+        if gps is not None:
+            rows.append(row("GPS+Slice-Loc+quarter", top, sl_acc & g_ok & in_sq))
     K = int(loc["rank"].max())
     if K > 1:
         sel = d.nfa_selection(conf.tau)

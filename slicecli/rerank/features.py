@@ -46,6 +46,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from slicecli.datasets import CENTRAL_QUARTER_HALF, square_distance
+
 #: The default agreement radius (m): a few times bev's median error on semi-positives (0.5 m).
 RADIUS_M = 5.0
 
@@ -93,9 +95,8 @@ SINGLE_DIST_CAP_M = 200.0
 #: 4: off_centre (issue 31: semi-positives kept at rank 1).
 FEATURES_VERSION = 4
 
-#: Half the side of a tile's central square, tile units: the positive is the tile whose central
-#: quarter (S/2 x S/2 around the centre) holds the camera (SPEC 2; VIGOR's grid has stride S/2).
-CENTRAL_HALF = 0.25
+#: Half the side of a tile's central square, tile units (VIGOR's positive square, SPEC 5.1).
+CENTRAL_HALF = CENTRAL_QUARTER_HALF
 
 
 def padded(query_id, rank):
@@ -146,9 +147,8 @@ def centrality(x, y, tile_size):
 def off_centre(x, y, tile_size):
     """1.0 where the estimate ``(x, y)`` (px) lies outside the central quarter of its
     ``tile_size``-px tile (``max(|x - S/2|, |y - S/2|) > S/4``), else 0.0; NaN stays NaN."""
-    s = np.asarray(tile_size, float)
-    d = np.maximum(np.abs(np.asarray(x, float) - s / 2.0), np.abs(np.asarray(y, float) - s / 2.0))
-    return np.where(np.isnan(d), np.nan, (d > CENTRAL_HALF * s).astype(float))
+    d = square_distance(x, y, tile_size)
+    return np.where(np.isnan(d), np.nan, (d > CENTRAL_HALF * np.asarray(tile_size, float)).astype(float))
 
 
 def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius_m: float = RADIUS_M):

@@ -17,13 +17,19 @@ SAMPLE = REPO / "sample_data" / "vigor_synth"
 import estimator_cities as ec  # noqa: E402
 
 
-def _check(results: dict, text: str, names, groups=None):
+def _check(results: dict, text: str, names, groups=None, quarter=False):
     """``groups``: {difficulty: [city, ...]} the benchmark should also summarise."""
     for per in results.values():
         for n in names:
             m = per[n]
             if m["TP"] + m["FN"]:
                 assert m["top1_TPR"] == pytest.approx(100 * m["TP"] / (m["TP"] + m["FN"])), "TPR = TP / (TP + FN)"
+                if quarter:
+                    assert m["top1_TPR_quarter"] <= m["top1_TPR"], "+quarter accepts a subset of the accepted"
+            if quarter:
+                assert m["FP_quarter"] <= m["FP"], "+quarter accepts a subset of the accepted"
+            assert ("top1_RoTN_quarter" in m) == quarter, "+quarter columns exactly when asked for"
+    assert ("| TPR+q |" in text) == quarter
     lines = [ln for ln in text.splitlines() if ln.startswith("| **")]
     assert len(lines) == 2 * len(names) * (1 + len(groups or {})), "a mean and a worst row per estimator and group"
     k = "positives_accepted"
@@ -53,7 +59,7 @@ def test_two_sample_cities_two_estimators(tmp_path):
     out = tmp_path / "r.json"
     args = ["--city", f"{SAMPLE}:SynthA", "--city", f"{SAMPLE}:SynthB", "--estimator", "bev=bev",
             "--estimator", "v1=bev-net:weights=bev_net", "--topk", "2", "--queries", "2", "--workers", "1",
-            "--work", str(tmp_path / "w"), "--json", str(out)]
+            "--work", str(tmp_path / "w"), "--json", str(out), "--quarter-margin-m", "1"]
     ec.main(args)
     results = json.loads(out.read_text())
     assert set(results) == {"vigor_synth/SynthA", "vigor_synth/SynthB"}
@@ -64,7 +70,7 @@ def test_two_sample_cities_two_estimators(tmp_path):
     with contextlib.redirect_stdout(buf):
         ec.main(args)
     assert loc.stat().st_mtime_ns == stamp, "a finished run is reused, not redone"
-    _check(results, buf.getvalue(), ["bev", "v1"])
+    _check(results, buf.getvalue(), ["bev", "v1"], quarter=True)
 
 
 @pytest.mark.slow

@@ -38,3 +38,42 @@ def test_vigor_and_dress_d_tiles_and_pair_scale_are_the_shared_rule(tmp_path):
         lay = get_layout(name)
         assert lay.tile_path(info, ref) == tmp_path / "C" / folder / ref, name
         assert lay.pair_meters_per_pixel(info, SimpleNamespace(meters_per_pixel=0.37), ref) == 0.37, name
+
+
+def test_positive_square_per_layout():
+    """Only VIGOR's grid has a square (its central quarter) that holds every positive's camera."""
+    from slicecli.datasets import positive_half
+
+    assert positive_half("vigor") == 0.25
+    assert positive_half("dress-d") is None and positive_half("table") is None
+
+
+def test_square_distance_closed_form():
+    import numpy as np
+
+    from slicecli.datasets import square_distance
+
+    got = square_distance([320, 480, 100, 320, np.nan], [320, 300, 330, 0, 1], 640)
+    assert got[:4].tolist() == [0.0, 160.0, 220.0, 320.0] and np.isnan(got[4]), "L-infinity px from the centre"
+
+
+try:
+    from hypothesis import given, strategies as st
+except ImportError:  # pragma: no cover
+    pass
+else:
+    @given(st.floats(-2000, 2000), st.floats(-2000, 2000), st.sampled_from([256, 512, 640, 1280]))
+    def test_square_distance_symmetries(x, y, s):
+        """The positive's square is centred and axis-aligned: the distance is the same under the
+        tile's reflections and its diagonal swap, scales with the tile, and is >= each axis offset."""
+        from slicecli.datasets import square_distance
+
+        import numpy as np
+
+        d = float(square_distance(x, y, s))
+        # a reflection rounds s - x and then (s - x) - s/2: two roundings of numbers <= |x| + |y| + s
+        tol = 2 * float(np.spacing(abs(x) + abs(y) + s))
+        assert abs(d - float(square_distance(s - x, y, s))) <= tol and abs(d - float(square_distance(x, s - y, s))) <= tol
+        assert d == float(square_distance(y, x, s)), "the diagonal swap is exact"
+        assert float(square_distance(2 * x, 2 * y, 2 * s)) == 2 * d, "doubling is exact in binary floating point"
+        assert d >= abs(x - s / 2) and d >= abs(y - s / 2)

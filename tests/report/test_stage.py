@@ -88,6 +88,14 @@ def test_end_to_end_sample(tmp_path, capsys):
                                     "GPS+Slice-Loc rerank@5", "oracle@5", "oracle-loc@5"]
     assert (v[["TP", "FP", "TN", "FN"]].iloc[:6].sum(axis=1) == 12).all()
     assert v[["TP", "FP", "TN", "FN"]].iloc[6:].isna().all().all(), "oracle rows have no confusion counts"
+    code, _, e = run_cli(capsys, "report", "--retrieval", ret, "--loc", loc, "--gt", gt, "--quarter-margin-m", "1",
+                         "--out", tmp_path / "repq")
+    assert code == 0, e
+    q = pd.read_csv(tmp_path / "repq" / "validation.csv").set_index("method")
+    assert list(q.index[2:6]) == ["Slice-Loc", "GPS+Slice-Loc", "Slice-Loc+quarter", "GPS+Slice-Loc+quarter"]
+    assert (q.loc["Slice-Loc+quarter", ["TP", "FP", "TN", "FN"]].sum() == 12
+            and q.loc["Slice-Loc+quarter", "TP"] + q.loc["Slice-Loc+quarter", "FP"]
+            <= q.loc["Slice-Loc", "TP"] + q.loc["Slice-Loc", "FP"]), "+quarter accepts a subset of Slice-Loc's"
     assert list(pd.read_csv(rep / "accuracy.csv").columns) == ACCURACY_COLUMNS
     r = pd.read_csv(rep / "random_validation.csv")
     assert list(r.columns) == RANDOM_COLUMNS and r["split"].tolist() == ["same_area_test"]

@@ -13,7 +13,7 @@ from _helpers import consistent_slices
 from slicecli.geo import haversine_m
 from slicecli.report import ACCURACY_COLUMNS, RANDOM_COLUMNS, VALIDATION_COLUMNS, ReportConf, ReportInputs, main
 from slicecli.report.inputs import load_inputs
-from slicecli.report.studies import validation
+from slicecli.report.studies import in_positive_square, validation
 
 T = {k: f"satellite_{40 + 0.001 * i:.6f}_-74.000000.png" for i, k in enumerate("ABCDEF")}
 LAT = {k: 40 + 0.001 * i for i, k in enumerate("ABCDEF")}
@@ -126,6 +126,48 @@ def test_validation_closed_form(tmp_path):
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def _square_inputs(d: Path, layout="vigor"):
+    """make_inputs with a 640-px tile frame: q1's accepted positive estimated 1.5 px beyond its
+    central quarter's east edge, q2's accepted wrong tile 2.5 px beyond it."""
+    inp = make_inputs(d)
+    loc = pd.read_csv(inp.loc, dtype={"inliers": str})
+    loc["x"], loc["y"] = 320.0, 320.0
+    loc.loc[(loc["query_id"] == "q1") & (loc["rank"] == 1), "x"] = 320 + 160 + 1.5
+    loc.loc[(loc["query_id"] == "q2") & (loc["rank"] == 1), "y"] = 320 - 160 - 2.5
+    loc.to_csv(inp.loc, index=False)
+    meta = json.loads((d / "LOC.meta.json").read_text())
+    (d / "LOC.meta.json").write_text(json.dumps({**meta, "tile_size": 640, "layout": layout}))
+    return inp
+
+
+@pytest.mark.parametrize("margin_m, want", [(1.0, dict(TP=1, FP=0, TN=2, FN=1)),  # 2 px: q1 in, q2 out
+                                            (0.0, dict(TP=0, FP=0, TN=2, FN=2)),  # both out
+                                            (1.5, dict(TP=1, FP=1, TN=1, FN=1))])  # 3 px: both in
+def test_quarter_rows_closed_form(tmp_path, margin_m, want):
+    """A rank-1 reference is validated iff accepted and its estimate lies in the central quarter
+    widened by the margin (MPP 0.5 m/px): a wrong count here means the square is not the
+    positive's (S/4 about the centre, L-infinity) or the margin is not in metres."""
+    rows, notes = validation(ReportConf(quarter_margin_m=margin_m), load_inputs(_square_inputs(tmp_path / "in")))
+    v = {r["method"]: r for r in rows}
+    _check(v["Slice-Loc"], TP=1, FP=1, TN=1, FN=1)  # the paper's row does not move
+    _check(v["Slice-Loc+quarter"], **want)
+    _check(v["GPS+Slice-Loc+quarter"], **want)  # q3's rank 1, GPS-rejected, is not accepted anyway
+    assert list(v)[4:6] == ["Slice-Loc+quarter", "GPS+Slice-Loc+quarter"]
+
+
+def test_quarter_rows_only_where_the_layout_has_a_square(tmp_path):
+    xy = pd.DataFrame({"x": [320.0, 481.0], "y": [320.0, 320.0]})
+    meta = {"tile_size": 640, "meters_per_pixel": 0.5}
+    inside, why = in_positive_square(xy, {**meta, "layout": "vigor"}, 0.0)
+    assert inside.tolist() == [True, False] and why == ""
+    for layout in ("dress-d", "table"):  # each query its own tile / the nearest centre: no square
+        inside, why = in_positive_square(xy, {**meta, "layout": layout}, 1.0)
+        assert inside is None and f"the {layout} layout defines no positive square" in why
+    assert in_positive_square(xy, {"layout": "vigor"}, 1.0)[0] is None, "no tile size: no square"
+    rows, notes = validation(ReportConf(), load_inputs(_square_inputs(tmp_path / "v")))  # the default: off
+    assert "Slice-Loc+quarter" not in {r["method"] for r in rows} and not any("+quarter" in n for n in notes)
+
+
 def test_query_columns_count_queries_without_retrieval(tmp_path):
     """q3 retrieved nothing (a GPS restrict): it stays in the SR@1 / LS / oracle denominator."""
     inp = make_inputs(tmp_path / "in")
@@ -208,3 +250,11 @@ def test_posterior_rerank_row_from_the_rerank_sidecar(tmp_path):
     v = _rows(tmp_path / "out" / "validation.csv")["Slice-Loc posterior@2"]
     assert (v["TP"], v["FP"], v["TN"], v["FN"]) == (2, 0, 1, 1)
     assert (v["SR@1"], v["LS@10m"], v["LS@5m"]) == (75.0, 50.0, 50.0)
+
+
+@pytest.mark.parametrize("bad", [-1.0, True, "1", float("nan")])
+def test_quarter_margin_must_be_metres(bad):
+    from slicecli.errors import SlicecliError
+
+    with pytest.raises(SlicecliError, match="quarter_margin_m must be a number of metres >= 0"):
+        ReportConf(quarter_margin_m=bad)

@@ -9,8 +9,9 @@ cached in the city's folder, or with ``--work W`` in ``W/<root name>_<city>/`` (
 report's own ``confusion`` and ``accuracy_row``; lg NFA < 0):
 
 * top-1 validation (the rank-1 candidate of each query): TPR = TP / (TP + FN), RoTN = TN / (TN + FP);
-  with ``--quarter-margin-m M`` the same of the report's ``Slice-Loc+quarter`` decision (``TPR+q``,
-  ``RoTN+q``: accepted and the estimate in the central quarter widened by M m);
+  and the same of the report's ``Slice-Loc+quarter`` decision (``TPR+q``, ``RoTN+q``: accepted and the
+  estimate in the central quarter widened by ``--quarter-margin-m``, default the report's 0 m;
+  ``--no-quarter``: no such columns);
 * top-K: positives accepted (%) and wrong-place accepted (candidates whose tile misses the camera, %);
 * after filtering (the accepted rank-1 candidates): median error (m) and share > 10 m;
 * the paper's per-slice table over the positive pairs' slices (LOC.poses.csv: the slice scene
@@ -45,7 +46,7 @@ from nfa_evidence import evidence, read_rows, slice_table  # noqa: E402  (a sibl
 from slicecli.report.conf import ReportConf  # noqa: E402
 
 SLICECLI = [sys.executable, "-m", "slicecli"]
-QUARTER_MARGIN_M = ReportConf.quarter_margin_m  # the report's +quarter rows' margin (None: no columns)
+QUARTER_MARGIN_M = ReportConf.quarter_margin_m  # the report's +quarter rows' margin (m)
 COLUMNS = (("TPR", "top1_TPR", "min"), ("RoTN", "top1_RoTN", "min"), ("TPR+q", "top1_TPR_quarter", "min"),
            ("RoTN+q", "top1_RoTN_quarter", "min"), ("pos acc", "positives_accepted", "min"),
            ("wrong acc", "wrong_accepted", "max"), ("median m", "median_err_m", "max"),
@@ -125,7 +126,7 @@ def metrics(loc: Path, quarter_margin_m: float = QUARTER_MARGIN_M) -> dict:
 def table(results: dict, names, groups=None) -> str:
     """Markdown: a row per (city, estimator), then the mean and worst per estimator over all
     cities and over each of ``groups`` ({label: [city, ...]}, e.g. by difficulty); a column no
-    city has (the +quarter ones without ``--quarter-margin-m``) is left out."""
+    city has (the +quarter ones with ``--no-quarter``) is left out."""
     cols = [c for c in COLUMNS if any(c[1] in per[n] for per in results.values() for n in names)]
     head = "| city | estimator | " + " | ".join(c for c, _, _ in cols) + " |"
     lines = [head, "|" + "---|" * (len(cols) + 2)]
@@ -169,7 +170,8 @@ def main(argv=None):
     ap.add_argument("--gps-radius-m", type=float, default=1000.0)
     ap.add_argument("--work", default=None, help="folder for the runs (default: each city's own folder)")
     ap.add_argument("--quarter-margin-m", type=float, default=QUARTER_MARGIN_M,
-                    help="add the +quarter columns (the report's Slice-Loc+quarter rows) at this margin (m)")
+                    help="margin (m) of the +quarter columns (the report's Slice-Loc+quarter rows)")
+    ap.add_argument("--no-quarter", action="store_true", help="no +quarter columns")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     estimators = [parse_estimator(s) for s in a.estimator]
@@ -178,7 +180,7 @@ def main(argv=None):
         root, city = parse_city(spec)
         locs = city_runs(root, city, estimators, a)
         key = f"{root.name}/{city}"
-        results[key] = {n: metrics(p, a.quarter_margin_m) for n, p in locs.items()}
+        results[key] = {n: metrics(p, None if a.no_quarter else a.quarter_margin_m) for n, p in locs.items()}
         d = difficulty(root, city)
         if d:
             groups.setdefault(d, []).append(key)

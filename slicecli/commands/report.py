@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from slicecli.commands.options import execution_options
+from slicecli.report.conf import ReportConf
 
 
 @click.command()
@@ -26,10 +27,12 @@ from slicecli.commands.options import execution_options
 @click.option("--gps-radius-m", type=float, default=None,
               help="Reject tiles farther than this from the GPS fix (default: the retrieval run's own gating, "
                    "whose default radius is 1000 m).")
-@click.option("--quarter-margin-m", type=click.FloatRange(min=0), default=None,
-              help="Add the +quarter validation rows: a rank-1 reference is validated iff lg NFA < tau and "
-                   "the estimate lies in the tile's central quarter (the square that holds a positive's "
-                   "camera) widened by this many metres [default: no such rows].")
+@click.option("--quarter-margin-m", type=click.FloatRange(min=0), default=ReportConf.quarter_margin_m,
+              show_default=True,
+              help="The +quarter validation rows: a rank-1 reference is validated iff lg NFA < tau and the "
+                   "estimate lies in the tile's central quarter (the square that holds a positive's camera) "
+                   "widened by this many metres.")
+@click.option("--no-quarter", is_flag=True, help="Leave out the +quarter validation rows.")
 @click.option("--html", "html", is_flag=True,
               help="Also write OUT/html/index.html: the tables (sortable), the plots and a failure gallery "
                    "(false positives, false negatives, largest errors, re-ranking changes) with `show` figures; "
@@ -38,7 +41,7 @@ from slicecli.commands.options import execution_options
               help="--html: at most this many gallery cards per category.")
 @execution_options(workers=None, workers_help="--html: processes (local) or actors (ray) drawing the gallery's "
                                               "figures [default: min(4, CPUs)].")
-def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m, quarter_margin_m, html,
+def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m, quarter_margin_m, no_quarter, html,
            gallery_max, execution, rerank_models=()):
     """validation.csv, random_validation.csv, accuracy.csv, plots and report.md (paper figures beside ours)."""
     from slicecli.execution import ExecConf
@@ -50,7 +53,8 @@ def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m,
         RerankModel.load(m)  # a bad model fails now, in one line, before any table is read
     ex = ExecConf.from_stage_settings({**gallery_execution().stage_settings(),
                                        **{k: v for k, v in execution.items() if v is not None}})
-    conf = ReportConf(tau=tau, gps_radius_m=gps_radius_m, quarter_margin_m=quarter_margin_m, html=html, gallery_max=gallery_max, execution=ex)
+    conf = ReportConf(tau=tau, gps_radius_m=gps_radius_m, quarter_margin_m=None if no_quarter else quarter_margin_m,
+                      html=html, gallery_max=gallery_max, execution=ex)
     inputs = ReportInputs(retrieval=retrieval, loc=loc, gt=gt, random_loc=list(random_loc), accuracy_loc=accuracy_loc,
                           rerank_models=list(rerank_models))
     d = main(conf, inputs, out)

@@ -22,9 +22,9 @@ class ReportConf:
     tau: float = 0.0  # accept iff lg NFA < tau
     tau_strict: float = -1.0  # the "Slice-Loc tau-1" row
     # the "+quarter" validation rows: a rank-1 reference is validated iff lg NFA < tau and the
-    # estimate lies in the layout's positive square (VIGOR: the central quarter) widened by this (m);
-    # None (default: the rule of docs/learned.md did not adopt them): no such rows
-    quarter_margin_m: float | None = None
+    # estimate lies in the layout's positive square (VIGOR: the central quarter) widened by this (m;
+    # 0 by the rule of docs/learned.md); None: no such rows
+    quarter_margin_m: float | None = 0.0
     gps_radius_m: float | None = None  # None: the retrieval run's own gating columns
     html: bool = False  # also write html/index.html: tables, plots, failure gallery (slicecli.report.html)
     gallery_max: int = 50  # at most this many gallery cards per category

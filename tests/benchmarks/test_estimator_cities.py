@@ -33,7 +33,8 @@ def _check(results: dict, text: str, names, groups=None, quarter=False):
     lines = [ln for ln in text.splitlines() if ln.startswith("| **")]
     assert len(lines) == 2 * len(names) * (1 + len(groups or {})), "a mean and a worst row per estimator and group"
     k = "positives_accepted"
-    col = 3 + [c for _, c, _ in ec.COLUMNS].index(k)
+    head = [c.strip() for c in text.splitlines()[0].split("|")]
+    col = head.index(next(label for label, key, _ in ec.COLUMNS if key == k))  # its cell in every row
     for g, cities in (groups or {}).items():
         for n in names:
             row = [ln for ln in lines if ln.startswith(f"| **mean {g} ({len(cities)})** | {n} |")]
@@ -71,6 +72,10 @@ def test_two_sample_cities_two_estimators(tmp_path):
         ec.main(args)
     assert loc.stat().st_mtime_ns == stamp, "a finished run is reused, not redone"
     _check(results, buf.getvalue(), ["bev", "v1"], quarter=True)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        ec.main(args + ["--no-quarter", "--json", str(tmp_path / "plain.json")])
+    _check(json.loads((tmp_path / "plain.json").read_text()), buf.getvalue(), ["bev", "v1"], quarter=False)
 
 
 @pytest.mark.slow
@@ -97,4 +102,4 @@ def test_five_generated_cities(tmp_path):
     groups = {}
     for i, d in enumerate(diffs):
         groups.setdefault(d, []).append(f"c{i}/C{i}")
-    _check(results, buf.getvalue(), ["bev"], groups)
+    _check(results, buf.getvalue(), ["bev"], groups, quarter=True)  # +quarter columns by default

@@ -197,13 +197,19 @@ def _chain(tmp_path, capsys, *, full):
                       ["localize", *common, "--pairs", d / "pairs.csv", "--estimator", "oracle", "--no-progress",
                        "--out", d / "LOCR.csv"]]
         if full or name == "table":  # quick: the report on the tables only (its one layout call below)
+            # the +quarter rows need VIGOR's grid (a table's positive is the nearest centre): compared
+            # without them, and the table's report says why it has none
             steps.append(["report", "--retrieval", d / "RET.csv", "--loc", d / "LOC.csv", "--gt", d / "gt.csv",
-                          *(["--random-loc", d / "LOCR.csv"] if full else []), "--out", d / "rep"])
+                          *(["--random-loc", d / "LOCR.csv"] if full else []), "--out", d / "rep",
+                          *(["--no-quarter"] if name == "vigor" else [])])
         for s in steps:
             code, _, e = run_cli(capsys, *s)
             assert code == 0, (name, s[0], e)
         outs[name] = {**_outputs(d), **({"rep/" + k: v for k, v in _outputs(d / "rep").items()}
                                          if (d / "rep").exists() else {})}
+        if name == "table":
+            assert "+quarter rows omitted: the table layout defines no positive square." in (
+                d / "rep" / "report.md").read_text()
     if not full:
         # the report's one layout-dependent input: the retrieved tiles' centres, bit for bit
         ids = pd.read_csv(tmp_path / "out-vigor" / "RET.csv")["ref_id"]

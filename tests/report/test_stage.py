@@ -84,18 +84,19 @@ def test_end_to_end_sample(tmp_path, capsys):
         assert (rep / f).stat().st_size > 0, f
     v = pd.read_csv(rep / "validation.csv")
     assert list(v.columns) == VALIDATION_COLUMNS
-    assert v["method"].tolist() == ["Retrieval", "GPS", "Slice-Loc", "GPS+Slice-Loc", "Slice-Loc rerank@5",
-                                    "GPS+Slice-Loc rerank@5", "oracle@5", "oracle-loc@5"]
-    assert (v[["TP", "FP", "TN", "FN"]].iloc[:6].sum(axis=1) == 12).all()
-    assert v[["TP", "FP", "TN", "FN"]].iloc[6:].isna().all().all(), "oracle rows have no confusion counts"
-    code, _, e = run_cli(capsys, "report", "--retrieval", ret, "--loc", loc, "--gt", gt, "--quarter-margin-m", "1",
+    assert v["method"].tolist() == ["Retrieval", "GPS", "Slice-Loc", "GPS+Slice-Loc", "Slice-Loc+quarter",
+                                    "GPS+Slice-Loc+quarter", "Slice-Loc rerank@5", "GPS+Slice-Loc rerank@5",
+                                    "oracle@5", "oracle-loc@5"]
+    assert (v[["TP", "FP", "TN", "FN"]].iloc[:8].sum(axis=1) == 12).all()
+    assert v[["TP", "FP", "TN", "FN"]].iloc[8:].isna().all().all(), "oracle rows have no confusion counts"
+    q = v.set_index("method")
+    assert (q.loc["Slice-Loc+quarter", "TP"] + q.loc["Slice-Loc+quarter", "FP"]
+            <= q.loc["Slice-Loc", "TP"] + q.loc["Slice-Loc", "FP"]), "+quarter accepts a subset of Slice-Loc's"
+    code, _, e = run_cli(capsys, "report", "--retrieval", ret, "--loc", loc, "--gt", gt, "--no-quarter",
                          "--out", tmp_path / "repq")
     assert code == 0, e
-    q = pd.read_csv(tmp_path / "repq" / "validation.csv").set_index("method")
-    assert list(q.index[2:6]) == ["Slice-Loc", "GPS+Slice-Loc", "Slice-Loc+quarter", "GPS+Slice-Loc+quarter"]
-    assert (q.loc["Slice-Loc+quarter", ["TP", "FP", "TN", "FN"]].sum() == 12
-            and q.loc["Slice-Loc+quarter", "TP"] + q.loc["Slice-Loc+quarter", "FP"]
-            <= q.loc["Slice-Loc", "TP"] + q.loc["Slice-Loc", "FP"]), "+quarter accepts a subset of Slice-Loc's"
+    assert pd.read_csv(tmp_path / "repq" / "validation.csv")["method"].tolist() == [
+        m for m in v["method"] if "+quarter" not in m], "--no-quarter: the rows without the check"
     assert list(pd.read_csv(rep / "accuracy.csv").columns) == ACCURACY_COLUMNS
     r = pd.read_csv(rep / "random_validation.csv")
     assert list(r.columns) == RANDOM_COLUMNS and r["split"].tolist() == ["same_area_test"]

@@ -164,7 +164,8 @@ def test_quarter_rows_only_where_the_layout_has_a_square(tmp_path):
         inside, why = in_positive_square(xy, {**meta, "layout": layout}, 1.0)
         assert inside is None and f"the {layout} layout defines no positive square" in why
     assert in_positive_square(xy, {"layout": "vigor"}, 1.0)[0] is None, "no tile size: no square"
-    rows, notes = validation(ReportConf(), load_inputs(_square_inputs(tmp_path / "v")))  # the default: off
+    assert ReportConf().quarter_margin_m == 0.0, "the margin docs/learned.md's rule chose"
+    rows, notes = validation(ReportConf(quarter_margin_m=None), load_inputs(_square_inputs(tmp_path / "v")))
     assert "Slice-Loc+quarter" not in {r["method"] for r in rows} and not any("+quarter" in n for n in notes)
 
 

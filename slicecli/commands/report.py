@@ -5,7 +5,6 @@ from __future__ import annotations
 import click
 
 from slicecli.commands.options import execution_options
-from slicecli.report.conf import ReportConf
 
 
 @click.command()
@@ -27,11 +26,10 @@ from slicecli.report.conf import ReportConf
 @click.option("--gps-radius-m", type=float, default=None,
               help="Reject tiles farther than this from the GPS fix (default: the retrieval run's own gating, "
                    "whose default radius is 1000 m).")
-@click.option("--quarter-margin-m", type=click.FloatRange(min=0), default=ReportConf.quarter_margin_m,
-              show_default=True,
+@click.option("--quarter-margin-m", type=click.FloatRange(min=0), default=None,
               help="The +quarter validation rows: a rank-1 reference is validated iff lg NFA < tau and the "
                    "estimate lies in the tile's central quarter (the square that holds a positive's camera) "
-                   "widened by this many metres.")
+                   "widened by this many metres [default: ReportConf's, 0].")
 @click.option("--no-quarter", is_flag=True, help="Leave out the +quarter validation rows.")
 @click.option("--html", "html", is_flag=True,
               help="Also write OUT/html/index.html: the tables (sortable), the plots and a failure gallery "
@@ -53,6 +51,8 @@ def report(retrieval, loc, gt, out, random_loc, accuracy_loc, tau, gps_radius_m,
         RerankModel.load(m)  # a bad model fails now, in one line, before any table is read
     ex = ExecConf.from_stage_settings({**gallery_execution().stage_settings(),
                                        **{k: v for k, v in execution.items() if v is not None}})
+    if quarter_margin_m is None:  # the default lives in ReportConf alone (importing it here would slow --help)
+        quarter_margin_m = ReportConf.quarter_margin_m
     conf = ReportConf(tau=tau, gps_radius_m=gps_radius_m, quarter_margin_m=None if no_quarter else quarter_margin_m,
                       html=html, gallery_max=gallery_max, execution=ex)
     inputs = ReportInputs(retrieval=retrieval, loc=loc, gt=gt, random_loc=list(random_loc), accuracy_loc=accuracy_loc,

@@ -2,7 +2,7 @@
 apply to fresh ones, with and without the GPS distance, and print the issue's table.
 
     .venv/bin/python benchmarks/rerank_cities.py --calib DIR1 DIR2 DIR3 --test DIR4 DIR5 [--k 5] [--out OUT]
-        [--form listwise|logistic]
+        [--form listwise|logistic] [--without FEATURE ...]
 
 Each DIR holds one city's run as benchmarks' helpers lay it out: ``ret{K}.csv`` (``slicecli
 retrieve --topk K --gps-noise-m 30``), ``loc{K}.csv`` (``slicecli localize --retrieval ret{K}.csv
@@ -66,14 +66,17 @@ def main(argv=None):
     ap.add_argument("--delta", type=float, default=0.1)
     ap.add_argument("--form", choices=("listwise", "logistic"), default="listwise",
                     help="the posterior's form (calibrate --rerank --form)")
+    ap.add_argument("--without", nargs="*", default=[], metavar="FEATURE",
+                    help="features left out of both calibrations (calibrate --rerank --without): an ablation")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     k = a.k
     locs = [x for d in a.calib for x in ("--loc", d / f"loc{k}.csv")]
     rets = [x for d in a.calib for x in ("--retrieval", d / f"ret{k}.csv")]
     gps, nogps = a.out / f"rerank-gps-k{k}.json", a.out / f"rerank-nogps-k{k}.json"
-    print(run("calibrate", "--rerank", *locs, *rets, "--delta", a.delta, "--form", a.form, "--out", gps))
-    print(run("calibrate", "--rerank", *locs, "--delta", a.delta, "--form", a.form, "--out", nogps))
+    without = [x for f in a.without for x in ("--without", f)]
+    print(run("calibrate", "--rerank", *locs, *rets, "--delta", a.delta, "--form", a.form, *without, "--out", gps))
+    print(run("calibrate", "--rerank", *locs, "--delta", a.delta, "--form", a.form, *without, "--out", nogps))
     rows = []
     for d in a.test:
         rep = a.out / f"report-{d.name}-k{k}"

@@ -25,9 +25,9 @@ def fit_k(dirs, k: int, gps: bool):
 
     tabs, evs = [], []
     for d in dirs:
-        df, tile, slices, tau = read_candidates(d / "loc20.csv", d / "ret20.csv" if gps else None)
+        df, tile, slices, tau, mpp = read_candidates(d / "loc20.csv", d / "ret20.csv" if gps else None)
         df = df[df["rank"] <= k].reset_index(drop=True)
-        evs.append(candidate_features(df, tile_size=tile, n_slices=slices, tau=tau))
+        evs.append(candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, mpp=mpp))
         tabs.append(df.assign(_city=d.name))
     df, ev = pd.concat(tabs, ignore_index=True), pd.concat(evs, ignore_index=True)
     feats = [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES or ev[f].notna().all()]

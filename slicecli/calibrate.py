@@ -205,7 +205,8 @@ RERANK_NEEDS = ("query_id", "rank", "lg_nfa", "n_inliers", "x", "y", "lat", "lon
 
 def run_meta(loc_csv, command: str) -> dict:
     """What a calibration reads of a top-K run's LOC.meta.json: ``tile_size`` (px), ``slices``,
-    ``tau``, ``null`` (its background model, None: SPEC 4's) and ``heading_from``; one-line errors
+    ``tau``, ``null`` (its background model, None: SPEC 4's), ``heading_from`` and ``mpp`` (the
+    tiles' m/px, None where the run does not say); one-line errors
     naming the file, and a run written with ``--filter`` refused (the rejected candidates are
     what a calibration learns from)."""
     import json
@@ -217,6 +218,8 @@ def run_meta(loc_csv, command: str) -> dict:
         st = meta["settings"]
         out = {"tile_size": int(meta["tile_size"]), "slices": int(st["slices"]), "tau": float(st["tau"]),
                "null": st.get("null"), "heading_from": st.get("heading_from", "all")}
+        mpp = meta.get("meters_per_pixel")
+        out["mpp"] = float(mpp) if isinstance(mpp, (int, float)) and not isinstance(mpp, bool) and mpp > 0 else None
         filtered = bool(st.get("filter"))
     except FileNotFoundError:
         raise SlicecliError("LOC.meta.json not found (the tile size, slice count and OSA settings come from it)",
@@ -231,7 +234,7 @@ def run_meta(loc_csv, command: str) -> dict:
 
 def read_candidates(loc_csv, retrieval=None):
     """A labelled localization run with several ranks per query: ``(table, tile_size (px),
-    slices, tau)``; the tile size, slice count and tau come from its LOC.meta.json. With
+    slices, tau, mpp (m/px or None))``, all but the table from its LOC.meta.json. With
     ``retrieval`` (its RET.csv), the table gets RET.csv's ``gps_dist_m`` per (query, rank)."""
     from slicecli.report.tables import read_table
 
@@ -255,7 +258,7 @@ def read_candidates(loc_csv, retrieval=None):
         raise SlicecliError("every candidate is rank 1: calibrate --rerank needs several ranks per query "
                             "(localize --retrieval --topk K, K >= 2)", path=loc_csv)
     meta = run_meta(loc_csv, "calibrate --rerank")
-    tile, slices, tau = meta["tile_size"], meta["slices"], meta["tau"]
+    tile, slices, tau, mpp = meta["tile_size"], meta["slices"], meta["tau"], meta["mpp"]
     if retrieval is not None:
         from slicecli.retrieval.outputs import read_gps_distances
 
@@ -263,11 +266,11 @@ def read_candidates(loc_csv, retrieval=None):
     from slicecli.report.tables import sidecar_evidence
 
     df = df.merge(sidecar_evidence(loc_csv), on=["query_id", "ref_id"], how="left")
-    return df, tile, slices, tau
+    return df, tile, slices, tau, mpp
 
 
 def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, target_precision: float = 0.9,
-                z: float = 2.0, retrieval=None, delta: float = 0.1, form: str = "listwise"):
+                z: float = 2.0, retrieval=None, delta: float = 0.1, form: str = "listwise", without=()):
     """Fit the re-ranking posterior (:func:`slicecli.rerank.fit`) on labelled localization runs of
     retrieved candidates (``positive`` = the tile is the query's positive) and write its JSON to
     ``out``. ``loc_csv``: one LOC.csv or a list of them, one per calibration city (with two or
@@ -275,11 +278,17 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
     ``retrieval``: the run's RET.csv with GPS (or a list, one per LOC.csv, None entries allowed):
     the GPS distance is then a feature. ``delta``: Learn-then-Test's error level of the
     acceptance threshold; ``form``: the posterior's (``listwise`` or ``logistic``,
-    :data:`slicecli.rerank.model.FORMS`). Returns the :class:`~slicecli.rerank.RerankModel`."""
+    :data:`slicecli.rerank.model.FORMS`); ``without``: feature names left out of the fit (an
+    ablation). Returns the :class:`~slicecli.rerank.RerankModel`."""
     import pandas as pd
 
     from slicecli.rerank import MODEL_FEATURES, RADIUS_M, candidate_features, fit as fit_rerank
     from slicecli.rerank.features import OPTIONAL_FEATURES
+
+    unknown = [f for f in without if f not in MODEL_FEATURES]
+    if unknown:
+        raise SlicecliError(f"unknown feature(s) {', '.join(unknown)} in --without: the features are "
+                            f"{', '.join(MODEL_FEATURES)}")
 
     locs = [loc_csv] if isinstance(loc_csv, (str, Path)) else list(loc_csv)
     rets = retrieval if isinstance(retrieval, (list, tuple)) else [retrieval] * len(locs)
@@ -296,15 +305,15 @@ def rerank_main(loc_csv, out, *, radius_m: float | None = None, folds: int = 5, 
     radius_m = RADIUS_M if radius_m is None else float(radius_m)
     tables, evs, tau0 = [], [], None
     for i, (loc, ret) in enumerate(zip(locs, rets)):
-        df, tile, slices, tau = read_candidates(loc, ret)
+        df, tile, slices, tau, mpp = read_candidates(loc, ret)
         if tau0 is not None and tau != tau0:
             raise SlicecliError(f"tau {tau:g} differs from the first run's {tau0:g}: calibrate runs made alike",
                                 path=loc)
         tau0 = tau
-        evs.append(candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, radius_m=radius_m))
+        evs.append(candidate_features(df, tile_size=tile, n_slices=slices, tau=tau, radius_m=radius_m, mpp=mpp))
         tables.append(df.assign(_city=f"{i}:{Path(loc).parent.name}/{Path(loc).stem}"))  # names in the summary
     df, ev = pd.concat(tables, ignore_index=True), pd.concat(evs, ignore_index=True)
-    feats = [f for f in MODEL_FEATURES if f not in OPTIONAL_FEATURES or ev[f].notna().all()]
+    feats = [f for f in MODEL_FEATURES if (f not in OPTIONAL_FEATURES or ev[f].notna().all()) and f not in without]
     qkey = (df["_city"] + "\x00" + df["query_id"]).to_numpy()  # one query id may recur in two cities
     if len(locs) < 2 and df["query_id"].nunique() < 2 * folds:
         raise SlicecliError(f"{df['query_id'].nunique()} queries: too few to calibrate with {folds} folds", path=locs[0])

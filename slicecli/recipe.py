@@ -521,15 +521,18 @@ class Runner:
             ret, rc = self.retrieve(data, calibration=True)
             locs.append(localize(f"calib-s{int(seed)}-top{topk}", pairs=ret, k=topk, conf=conf, data=data))
             rets.append(ret)
+        from slicecli.rerank.features import FEATURES_VERSION
         from slicecli.rerank.model import FORMS
 
         # the form always: a model cached before listwise became the default is another stage
         opts = {**{k: rr[k] for k in ("radius_m", "target_precision", "delta") if k in rr},
                 "form": rr.get("form", FORMS[0])}
         files = file_digests([str(p) for pair in zip(locs, rets) for p in pair])
-        # one city: the settings' form of earlier versions, so their cached model keeps its name
+        # the features' version too: a model cached on older definitions would be refused by
+        # localize ("recalibrate"), so it is another stage, fitted anew
         settings = ({"loc": str(locs[0]), "retrieval": str(rets[0]), "files": files, **opts} if len(locs) == 1 else
                     {"loc": [str(p) for p in locs], "retrieval": [str(p) for p in rets], "files": files, **opts})
+        settings["features_version"] = FEATURES_VERSION
         out = self.out / f"rerank-{self._digest(settings)}.json"
         gps = rets if (rc.gps_csv or rc.gps_noise_m) else None  # the GPS distance is a feature where there is a fix
         self._stage("calibrate (rerank)", settings, out, lambda: rerank_main(locs, out, retrieval=gps, **opts))

@@ -26,6 +26,33 @@ def test_cli_fits_and_prints_the_model(tmp_path, capsys):
     assert "gps_km" not in m.features, "a run without a GPS fix has no GPS feature"
 
 
+def test_the_runs_meters_per_pixel_brings_quarter_support(tmp_path, capsys):
+    """quarter_support needs the tiles' m/px, which calibrate reads from LOC.meta.json: with it
+    the feature is fitted, without it (or with a value that is no m/px) the model leaves it out
+    rather than fitting a column of NaN."""
+    feats = {}
+    for name, mpp in (("with", 0.1), ("without", None), ("bad", -1.0)):
+        (tmp_path / name).mkdir()
+        loc = write_run(make_table(120, seed=5, nfa_informative=True), tmp_path / name / "loc.csv")
+        if mpp is not None:
+            meta_p = loc.with_name("loc.meta.json")
+            meta_p.write_text(json.dumps({**json.loads(meta_p.read_text()), "meters_per_pixel": mpp}))
+        code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", loc, "--out", tmp_path / f"{name}.json")
+        assert code == 0, err
+        feats[name] = RerankModel.load(tmp_path / f"{name}.json").features
+    assert "quarter_support" in feats["with"]
+    assert "quarter_support" not in feats["without"] and feats["bad"] == feats["without"]
+    # --without: the ablation leaves a feature out of the same run's fit; a misspelt name is refused
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", tmp_path / "with" / "loc.csv", "--out",
+                           tmp_path / "abl.json", "--without", "quarter_support", "--without", "centrality")
+    assert code == 0, err
+    assert RerankModel.load(tmp_path / "abl.json").features == [f for f in feats["with"]
+                                                               if f not in ("quarter_support", "centrality")]
+    code, _, err = run_cli(capsys, "calibrate", "--rerank", "--loc", tmp_path / "with" / "loc.csv", "--out",
+                           tmp_path / "x.json", "--without", "quarter_suport")
+    assert code != 0 and "unknown feature(s) quarter_suport" in err and not (tmp_path / "x.json").exists()
+
+
 def test_cli_form_chooses_the_posterior_and_says_which(tmp_path, capsys):
     """--form: the default listwise posterior, --form logistic the per-candidate one; the model
     JSON records it and the printout names it; another value is refused before anything is written."""

@@ -202,6 +202,25 @@ def test_rerank_stage_names_do_not_depend_on_the_output_folder(tmp_path, capsys,
     assert names[0] == names[1], "a [rerank] study's stage names depend on its folder"
 
 
+def test_a_rerank_model_of_older_feature_definitions_is_another_stage(tmp_path, capsys, monkeypatch):
+    """A model cached under another FEATURES_VERSION would be refused by localize ("recalibrate"):
+    the calibration stage's name must change with the version, so a study refits it instead of
+    stopping on its own cache. Stubbed stages, as above."""
+    import slicecli.rerank.features as features
+    from slicecli.recipe import Runner
+
+    stub_stages(monkeypatch)
+    monkeypatch.setattr(Runner, "check", lambda self: None)
+    fast = ["--set", 'localize.estimator="oracle"', "--set", "localize.topk=2", "--set", "retrieve.topk=2",
+            "--set", "random.enabled=false", "--set", "rerank.seed=7", "--no-print-report"]
+    names = []
+    for version in (features.FEATURES_VERSION, features.FEATURES_VERSION + 1):
+        monkeypatch.setattr(features, "FEATURES_VERSION", version)
+        assert run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / f"v{version}", *fast)[0] == 0
+        names.append({p.name for p in (tmp_path / f"v{version}").iterdir() if p.name.startswith("rerank-")})
+    assert names[0] and names[1] and not names[0] & names[1], names
+
+
 def _lock_holder(lock, what):
     """Another process holding ``lock`` (flock, its pid written in), as a running slicecli would."""
     import subprocess

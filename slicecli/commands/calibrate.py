@@ -25,6 +25,9 @@ import click
 @click.option("--form", type=click.Choice(["listwise", "logistic"]), default="listwise", show_default=True,
               help="--rerank: the posterior's form: listwise (a query's candidates compete for one positive) or "
                    "logistic (each candidate on its own, the form before issue 31); docs/rerank.md.")
+@click.option("--without", "without", multiple=True, metavar="FEATURE",
+              help="--rerank: leave this feature out of the fit (repeatable): what it adds shows in the out-of-fold "
+                   "numbers of a fit with and without it (docs/rerank.md lists the features).")
 @click.option("--peak", is_flag=True,
               help="--match: weigh the slices' match_peak (how concentrated the evidence is) beside the logit.")
 @click.option("--angle-deg", type=float, default=10.0, show_default=True,
@@ -41,7 +44,7 @@ import click
               help="Use every pair's slice errors, not only those of the wrong references.")
 @click.option("--bin-deg", type=float, default=2.0, show_default=True, help="Histogram bin width (deg) of the fit.")
 def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_precision=0.9, retrieval=(),
-              delta=0.1, match=False, angle_deg=10.0, peak=False, form="listwise"):
+              delta=0.1, match=False, angle_deg=10.0, peak=False, form="listwise", without=()):
     """Fit Q (flat up to x1, then linear down to zero at x0) to slice errors under the null hypothesis.
 
     Least squares on the theta histogram (the two camera-defining slices of each pair left out);
@@ -55,7 +58,9 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     if rerank and match:
         raise SlicecliError("--rerank and --match fit different models: give one")
     if rerank:
-        return _rerank(loc, out, radius_m, target_precision, retrieval, delta, form)
+        return _rerank(loc, out, radius_m, target_precision, retrieval, delta, form, without)
+    if without:
+        raise SlicecliError("--without names features of the re-ranker: it needs --rerank")
     if match:
         return _match(loc, out, angle_deg, peak)
     if len(loc) != 1:
@@ -75,7 +80,7 @@ def calibrate(loc, out, use_all, bin_deg, rerank=False, radius_m=None, target_pr
     click.echo(f"wrote {out}")
 
 
-def _rerank(loc, out, radius_m, target_precision, retrieval, delta, form):
+def _rerank(loc, out, radius_m, target_precision, retrieval, delta, form, without=()):
     from slicecli.calibrate import rerank_main
     from slicecli.errors import SlicecliError
 
@@ -88,7 +93,7 @@ def _rerank(loc, out, radius_m, target_precision, retrieval, delta, form):
     if retrieval and len(retrieval) != len(loc):
         raise SlicecliError(f"{len(retrieval)} --retrieval for {len(loc)} --loc: give one per --loc, in order")
     m = rerank_main(list(loc), out, radius_m=radius_m, target_precision=target_precision,
-                    retrieval=list(retrieval) if retrieval else None, delta=delta, form=form)
+                    retrieval=list(retrieval) if retrieval else None, delta=delta, form=form, without=without)
     s = m.summary
     click.echo(f"{s['queries']} queries, {s['candidates']} candidates ({s['positives']} positives), "
                f"radius {m.radius_m:g} m, tau {m.tau:g}, {m.form} posterior")

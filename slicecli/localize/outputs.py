@@ -210,7 +210,7 @@ def _rerank(conf, info, keys, ranks, lg_nfa, cand, pairs=None):
 
         table = table.merge(read_gps_distances(pairs), on=["query_id", "rank"], how="left")
     return rerank(table, mode=conf.rerank_rule, model=model, tau=conf.osa.tau, min_posterior=conf.min_posterior,
-                  tile_size=info.tile_size, n_slices=conf.slicing.n)
+                  tile_size=info.tile_size, mpp=info.meters_per_pixel, n_slices=conf.slicing.n)
 
 
 def _rerank_text(ranked) -> dict:

@@ -318,7 +318,7 @@ def posterior_selections(d, models) -> list:
     out = []
     for (path, m), lab in zip(loaded, labels):
         name = lab if labels.count(lab) == 1 else f"{lab} ({path.stem})"
-        got = rerank(cand, mode="posterior", model=m, tile_size=meta.get("tile_size"),
+        got = rerank(cand, mode="posterior", model=m, tile_size=meta.get("tile_size"), mpp=meta.get("meters_per_pixel"),
                      n_slices=int((meta.get("settings") or {}).get("slices", 12)))
         out.append((name, got[got["selected"]][["query_id", "ref_id", "posterior", "rerank_accepted"]]))
     return out

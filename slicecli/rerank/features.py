@@ -23,6 +23,12 @@ RET.csv's column). Output: one row per candidate, in the input's order:
                      central quarter holds the camera (SPEC 2), a square, which the round
                      ``centrality`` only approximates: a right estimate off the central quarter
                      marks a semi-positive, however near the centre it is in ``centrality``.
+    quarter_support  the other accepted candidates of the list whose estimates lie in this
+                     candidate's central quarter (each estimate carried into this tile's pixel
+                     frame through the run's m/px). When the positive and its semi-positive
+                     neighbours all localize the camera, every estimate lies in the positive's
+                     quarter and in none of theirs, so the neighbours' evidence counts for the
+                     positive even where its own is the weaker. NaN without the m/px.
 
 The estimator's own evidence, where the run has it (issue 31; NaN otherwise, and a model is
 then fitted without it):
@@ -66,6 +72,7 @@ MODEL_FEATURES = {
     "support": "accepted candidates agreeing with this one (see module docstring)",
     "centrality": "distance of the estimate from the tile centre, tile units",
     "off_centre": "1 if the estimate lies outside the tile's central quarter (L-inf distance from the centre > 1/4 tile)",
+    "quarter_support": "other accepted candidates whose estimates lie in this tile's central quarter",
     "gps_km": "distance of the candidate tile from the query's GPS fix, km (RET.csv gps_dist_m)",
     "single_log_dist": "ln(1 + metres between the single-shot pose and the fused pose, capped at 200 m)",
     "single_score": "the single-shot pose's score (LOC.single.csv)",
@@ -79,7 +86,7 @@ MODEL_FEATURES = {
 #: Features a run may lack (no GPS fix, no single shot, no per-slice scores): a model is fitted
 #: without them where the calibration run has none, and a model that uses one refuses a run
 #: without it.
-OPTIONAL_FEATURES = ("gps_km", "single_log_dist", "single_score", "single_score_gap", "slice_score_mean",
+OPTIONAL_FEATURES = ("quarter_support", "gps_km", "single_log_dist", "single_score", "single_score_gap", "slice_score_mean",
                      "slice_score_gap", "raw_lg_nfa")
 
 #: The candidate-table columns the estimator's evidence comes from (NaN where a pair has none):
@@ -92,8 +99,8 @@ SINGLE_DIST_CAP_M = 200.0
 
 #: Bumped whenever a feature's definition changes: a model fitted on other definitions is refused.
 #: 2: the single-shot and per-slice score features (issue 31); 3: raw_lg_nfa (issue 30's evidence);
-#: 4: off_centre (issue 31: semi-positives kept at rank 1).
-FEATURES_VERSION = 4
+#: 4: off_centre (issue 31: semi-positives kept at rank 1); 5: quarter_support (issue 31).
+FEATURES_VERSION = 5
 
 #: Half the side of a tile's central square, tile units (VIGOR's positive square, SPEC 5.1).
 CENTRAL_HALF = CENTRAL_QUARTER_HALF
@@ -151,11 +158,32 @@ def off_centre(x, y, tile_size):
     return np.where(np.isnan(d), np.nan, (d > CENTRAL_HALF * np.asarray(tile_size, float)).astype(float))
 
 
-def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius_m: float = RADIUS_M):
+def quarter_support(x, y, east, north, accepted, valid, tile_size, mpp):
+    """Padded candidates (arrays (Q, K)): ``x``, ``y`` each estimate in its own tile frame (px),
+    ``east``, ``north`` the same estimates in one local metric frame per query (m), ``accepted``,
+    ``valid`` bools, ``tile_size`` (px) and ``mpp`` (m/px) numbers or (Q, K). Returns (Q, K)
+    float: for each candidate i, the other valid accepted candidates j whose estimate, carried
+    into i's frame (``x_i + (e_j - e_i) / mpp``, ``y_i - (n_j - n_i) / mpp``: rows run south),
+    lies in i's central quarter (L-inf distance from the centre <= S/4, :func:`off_centre`'s
+    complement); NaN where ``mpp`` is NaN."""
+    Q, K = np.shape(x)
+    S = np.broadcast_to(np.asarray(tile_size, float), (Q, K))[:, :, None]
+    m = np.broadcast_to(np.asarray(mpp, float), (Q, K))[:, :, None]
+    with np.errstate(invalid="ignore"):
+        xi = np.asarray(x, float)[:, :, None] + (east[:, None, :] - east[:, :, None]) / m
+        yi = np.asarray(y, float)[:, :, None] - (north[:, None, :] - north[:, :, None]) / m
+        inside = square_distance(xi, yi, S) <= CENTRAL_HALF * S
+    other = (valid & accepted)[:, None, :] & ~np.eye(K, dtype=bool)[None]
+    count = (inside & other).sum(axis=2).astype(float)
+    return np.where(np.isnan(m[:, :, 0]), np.nan, count)
+
+
+def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius_m: float = RADIUS_M, mpp=None):
     """Evidence of every candidate of ``df`` (a localization table, see the module docstring):
     a DataFrame in ``df``'s row order with ``east_m``, ``north_m``, ``hypothesis``, ``support``,
     ``centrality`` and the :data:`MODEL_FEATURES` columns. ``tile_size``: px (one number or one
-    per row); ``n_slices``: slices per panorama (for the inlier share)."""
+    per row); ``n_slices``: slices per panorama (for the inlier share); ``mpp``: the tiles' m/px
+    (one number or one per row; None: ``quarter_support`` is NaN)."""
     import pandas as pd
 
     from slicecli.geo import latlon_to_local
@@ -179,6 +207,12 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     pa = np.zeros((Q, K), bool)
     pa[q, pos] = accepted
     hyp, sup = agreement(pe, pn, pa, valid, radius_m)
+    ex, ey = df["x"].to_numpy(float), df["y"].to_numpy(float)  # the estimates in the tile frame, px
+    px, py, ps, pm = np.zeros((Q, K)), np.zeros((Q, K)), np.ones((Q, K)), np.ones((Q, K))
+    px[q, pos], py[q, pos] = ex, ey
+    ps[q, pos] = np.broadcast_to(np.asarray(tile_size, float), (n,))
+    pm[q, pos] = np.broadcast_to(np.asarray(np.nan if mpp is None else mpp, float), (n,))
+    qsup = quarter_support(px, py, pe, pn, pa, valid, ps, pm)
     if "retrieval_score" in df.columns:
         score = pd.to_numeric(df["retrieval_score"], errors="coerce").to_numpy(float)
     else:
@@ -187,7 +221,6 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     top[q[first]] = score[first]
     gap = top[q] - score
     gap = np.where(np.isfinite(gap), gap, 0.0)
-    ex, ey = df["x"].to_numpy(float), df["y"].to_numpy(float)  # the estimates in the tile frame, px
     cen = centrality(ex, ey, tile_size)
     gps = (pd.to_numeric(df["gps_dist_m"], errors="coerce").to_numpy(float) / 1000.0 if "gps_dist_m" in df.columns
            else np.full(n, np.nan))
@@ -209,7 +242,7 @@ def candidate_features(df, *, tile_size, n_slices: int, tau: float = 0.0, radius
     raw = np.where(np.isnan(raw), np.nan, np.clip(raw, *LG_NFA_RANGE))
     return pd.DataFrame({
         "east_m": east, "north_m": north, "hypothesis": hyp[q, pos], "support": sup[q, pos], "centrality": cen,
-        "off_centre": off_centre(ex, ey, tile_size),
+        "off_centre": off_centre(ex, ey, tile_size), "quarter_support": qsup[q, pos],
         "lg_nfa": np.clip(np.nan_to_num(lg, nan=LG_NFA_RANGE[1]), *LG_NFA_RANGE), "accepted": accepted.astype(float),
         "rank1": (rank == 1).astype(float), "log_rank": np.log(np.maximum(rank, 1.0)), "score_gap": gap,
         "inlier_share": df["n_inliers"].to_numpy(float) / float(n_slices), "gps_km": gps,

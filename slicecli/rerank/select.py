@@ -56,13 +56,14 @@ def select(df, *, topk: int | None = None, rerank: bool = True, tau: float = 0.0
 
 
 def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior: float | None = None,
-           tile_size=None, n_slices: int = 12, radius_m: float | None = None):
+           tile_size=None, n_slices: int = 12, radius_m: float | None = None, mpp=None):
     """Every candidate of ``df`` (LOC.csv's columns, several ranks per query) with its evidence
     (:data:`RERANK_COLUMNS`; ``posterior`` NaN without a model) and ``selected`` (one row per
     query: the ``nfa`` rule's pick or the ``posterior`` rule's) and ``rerank_accepted`` (the
     selected row is accepted: lg NFA < tau for ``nfa``, posterior >= ``min_posterior``
     (default: the model's) for ``posterior``; ``posterior`` is the model's calibrated chance of
-    being right, :meth:`~slicecli.rerank.RerankModel.calibrated`). ``tile_size``: px (None: ``df["tile_size"]``).
+    being right, :meth:`~slicecli.rerank.RerankModel.calibrated`). ``tile_size``: px (None: ``df["tile_size"]``);
+    ``mpp``: the tiles' m/px (None: ``quarter_support`` unknown, and a model using it refuses the run).
     ``radius_m``: None = the model's, else 5 m. Returns a new DataFrame in ``df``'s row order, index 0..N-1."""
     import math
 
@@ -80,7 +81,7 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
     if not len(d):
         return d.assign(**{c: [] for c in RERANK_COLUMNS}, selected=[])
     ts = d["tile_size"].to_numpy(float) if tile_size is None else tile_size
-    ev = candidate_features(d, tile_size=ts, n_slices=n_slices, tau=tau, radius_m=radius_m)
+    ev = candidate_features(d, tile_size=ts, n_slices=n_slices, tau=tau, radius_m=radius_m, mpp=mpp)
     if model is not None:
         X = ev[model.features].to_numpy(float)
         if np.isnan(X).any():
@@ -89,7 +90,8 @@ def rerank(df, *, mode: str = "nfa", model=None, tau: float = 0.0, min_posterior
 
             hints = {"gps_km": "gps_km: localize --retrieval a RET.csv retrieved with GPS",
                      "single": "single_*: the single shot (no --no-single-shot, an estimator that has one)",
-                     "slice": "slice_score_*: an estimator with per-slice scores"}
+                     "slice": "slice_score_*: an estimator with per-slice scores",
+                     "quarter": "quarter_support: the run's meters_per_pixel (LOC.meta.json)"}
             why = [h for k, h in hints.items() if any(f.startswith(k) for f in bad)]
             raise SlicecliError(f"the re-ranking model uses {', '.join(bad)}, which this run lacks for some "
                                 f"candidates ({'; '.join(why)})")

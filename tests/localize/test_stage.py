@@ -237,7 +237,9 @@ def test_rerank_model_writes_the_posterior_selection_with_its_evidence(tmp_path,
     full = _loc(out).merge(sidecar_evidence(out), on=["query_id", "ref_id"], how="left")
     picks = _loc(output_paths(out)["rerank"])
     assert list(picks.columns)[-len(RERANK_COLUMNS):] == list(RERANK_COLUMNS)
-    want = rerank(full.assign(tile_size=json.loads(output_paths(out)["meta"].read_text())["tile_size"]),
+    meta = json.loads(output_paths(out)["meta"].read_text())
+    assert "quarter_support" in RerankModel.load(model).features, "the run's m/px must reach calibrate"
+    want = rerank(full.assign(tile_size=meta["tile_size"]), mpp=meta["meters_per_pixel"],
                   mode="posterior", model=RerankModel.load(model), min_posterior=0.2).query("selected")
     assert picks["ref_id"].tolist() == want["ref_id"].tolist()
     assert (picks["rerank_accepted"].astype(str).str.lower() == "true").tolist() == want["rerank_accepted"].tolist()

@@ -5,7 +5,7 @@ import pandas as pd
 from hypothesis import given, settings, strategies as st
 
 from slicecli.geo import local_to_latlon
-from slicecli.rerank.features import agreement, candidate_features, centrality, off_centre
+from slicecli.rerank.features import agreement, candidate_features, centrality, off_centre, quarter_support
 
 LAT0, LON0 = 41.88, -87.63
 
@@ -44,6 +44,74 @@ def test_off_centre_is_scale_free_and_symmetric(x8, y8, s):
     a = off_centre(x, y, s)
     assert a == off_centre(2 * x, 2 * y, 2 * s), "off_centre must be in tile units, not px"
     assert a == off_centre(s - x, s - y, s) == off_centre(y, x, s), "the central quarter is a centred square"
+
+
+def _grid_run(accepted=(True, True, True, True, True)):
+    """One query on VIGOR's grid (640-px tiles at 0.1 m/px, stride 32 m): the camera P stands 5 m
+    east and 3 m south of the positive's centre (in its central quarter, half side 16 m), so it
+    lies in the tiles one stride east, south and south-east too, off their quarters (27, 29 m
+    from their centres). Every one of these four localizes P exactly; the fifth, a wrong tile
+    400 m away, puts the camera at its own centre. Estimates are px in each tile's own frame."""
+    centres = np.array([[0.0, 0.0], [32.0, 0.0], [0.0, -32.0], [32.0, -32.0], [400.0, 0.0]])  # east, north (m)
+    cam = np.array([5.0, -3.0])
+    est = np.vstack([np.repeat(cam[None], 4, axis=0), centres[4:]])
+    x = 320.0 + (est[:, 0] - centres[:, 0]) / 0.1
+    y = 320.0 - (est[:, 1] - centres[:, 1]) / 0.1  # rows run south
+    lat, lon = local_to_latlon(est[:, 0], est[:, 1], LAT0, LON0)
+    return pd.DataFrame({"query_id": "q", "rank": [2, 1, 3, 4, 5], "lg_nfa": [-3.0 if a else 1.0 for a in accepted],
+                         "n_inliers": 6, "x": x, "y": y, "lat": lat, "lon": lon})
+
+
+def test_quarter_support_counts_the_neighbours_estimates_in_the_positives_quarter():
+    """The positive's quarter holds its three accepted neighbours' estimates (3); no neighbour's
+    quarter holds anyone's (0), and the wrong tile's quarter holds nobody's but its own (0). A
+    rejected positive keeps its support (its neighbours' evidence is what it is for), a rejected
+    neighbour is no longer counted, and without the m/px the feature is unknown (NaN)."""
+    f = candidate_features(_grid_run(), tile_size=640, n_slices=12, mpp=0.1)
+    assert f["quarter_support"].tolist() == [3.0, 0.0, 0.0, 0.0, 0.0]
+    assert f["off_centre"].tolist() == [0.0, 1.0, 1.0, 1.0, 0.0], "the example's geometry is not VIGOR's grid"
+    f = candidate_features(_grid_run((False, True, False, True, True)), tile_size=640, n_slices=12, mpp=0.1)
+    assert f["quarter_support"].tolist() == [2.0, 0.0, 0.0, 0.0, 0.0]
+    assert np.isnan(candidate_features(_grid_run(), tile_size=640, n_slices=12)["quarter_support"]).all()
+
+
+def test_quarter_support_edge_is_inside_and_padding_is_not_counted():
+    """A neighbour 16 m east of candidate 0's centre lies on its quarter's edge (S/4 = 160 px at
+    0.1 m/px): counted, as off_centre counts the edge inside; 16.1 m: not; a padding slot that
+    sits at the centre is never counted. Candidate 0 is at its centre; east/north in metres."""
+    x, y = np.array([[320.0, 0.0, 0.0, 320.0]]), np.array([[320.0, 0.0, 0.0, 320.0]])
+    east, north = np.array([[0.0, 16.0, 16.1, 0.0]]), np.zeros((1, 4))
+    ok = np.array([[True, True, True, False]])
+    got = quarter_support(x, y, east, north, ok, ok, 640.0, 0.1)
+    assert got[0, 0] == 1.0, got
+    # north is -y: candidate 0 puts the camera 1 m north of its centre (y = 310 px); a neighbour
+    # 16.5 m south of that lies 15.5 m south of the centre (inside), one 15.5 m north 16.5 m
+    # north of it (outside). With the rows' direction flipped the two would swap.
+    y0 = np.array([[310.0, 0.0]])
+    two = np.array([[True, True]])
+    for north_m, want in ((-16.5, 1.0), (15.5, 0.0)):
+        got = quarter_support(x[:, :2], y0, np.zeros((1, 2)), np.array([[0.0, north_m]]), two, two, 640.0, 0.1)
+        assert got[0, 0] == want, (north_m, got)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 640), st.floats(0, 640), st.floats(-60, 60), st.floats(-60, 60),
+                          st.booleans()), min_size=1, max_size=6), st.sampled_from([0.05, 0.1, 0.125]))
+def test_quarter_support_is_metric_and_order_free(cands, mpp):
+    """The count is geometry, not units or order: halving the m/px while doubling the tile and
+    the px estimates, or doubling the metres with the m/px, leaves it unchanged, and so does
+    reversing the candidates' order (each count moves with its candidate)."""
+    c = np.array(cands, float)
+    x, y, e, n, a = (c[None, :, i] for i in range(5))
+    a = a.astype(bool)
+    v = np.ones_like(a)
+    base = quarter_support(x, y, e, n, a, v, 640.0, mpp)
+    assert base.max() <= a.sum(), "a candidate can count only the others that are accepted"
+    np.testing.assert_array_equal(quarter_support(2 * x, 2 * y, e, n, a, v, 1280.0, mpp / 2), base)
+    np.testing.assert_array_equal(quarter_support(x, y, 2 * e, 2 * n, a, v, 640.0, 2 * mpp), base)
+    r = slice(None, None, -1)
+    np.testing.assert_array_equal(quarter_support(x[:, r], y[:, r], e[:, r], n[:, r], a[:, r], v, 640.0, mpp),
+                                  base[:, r])
 
 
 def _table(east, lg, ranks=None):

@@ -112,3 +112,27 @@ def test_where_nfa_is_informative_the_posterior_raises_sr1(loc_table):
     sel = rerank(test, mode="posterior", model=model).query("selected")
     r1 = test[test["rank"] == 1]["positive"].mean()
     assert sel["positive"].mean() > r1 + 0.05, (sel["positive"].mean(), r1)
+
+
+def test_quarter_support_carries_the_neighbours_evidence_to_the_positive():
+    """Rank 1 and 2 are a semi-positive (accepted, lg NFA -6) and the positive (not accepted,
+    lg NFA 0.5); both put the camera 5 m east / 3 m south of the positive's centre. Only the
+    positive's central quarter holds the semi-positive's estimate, so a model that weighs
+    quarter_support selects the positive (the one SR@1 counts right); the same run without the
+    tiles' m/px is refused in one line, not scored with a made-up value."""
+    cam = np.array([5.0, -3.0])
+    centres = np.array([[32.0, 0.0], [0.0, 0.0]])  # east, north (m): the semi-positive one stride east
+    lat, lon = local_to_latlon(np.full(2, cam[0]), np.full(2, cam[1]), 41.88, -87.63)
+    df = pd.DataFrame({"query_id": "q", "ref_id": ["semi", "pos"], "rank": [1, 2], "lg_nfa": [-6.0, 0.5],
+                       "n_inliers": [8, 5], "x": 320.0 + (cam[0] - centres[:, 0]) / 0.1,
+                       "y": 320.0 - (cam[1] - centres[:, 1]) / 0.1, "lat": lat, "lon": lon, "tile_size": 640})
+    feats = CORE + ["quarter_support"]
+    coef = {f: 0.0 for f in feats} | {"lg_nfa": -0.2, "quarter_support": 3.0}
+    m = RerankModel(features=feats, coef=[coef[f] for f in feats], intercept=-1.0, mean=[0.0] * len(feats),
+                    scale=[1.0] * len(feats), margin=0.0, min_posterior=0.5)
+    assert candidate_features(df, tile_size=640, n_slices=12, mpp=0.1)["quarter_support"].tolist() == [0.0, 1.0]
+    got = rerank(df, mode="posterior", model=m, mpp=0.1)
+    assert got.loc[got["selected"], "ref_id"].tolist() == ["pos"], got[["ref_id", "posterior"]]
+    assert rerank(df, mode="nfa").loc[lambda g: g["selected"], "ref_id"].tolist() == ["semi"]
+    with pytest.raises(SlicecliError, match="uses quarter_support, which this run lacks.*meters_per_pixel"):
+        rerank(df, mode="posterior", model=m)

@@ -4,7 +4,8 @@ Per city (a dataset root with one city, e.g. ``slicecli synth --out DIR``): pola
 with the recipe's simulated GPS (``slicecli retrieve --weights retrieval_polar_tiny --topk K
 --gps-noise-m 30 --gps-radius-m 1000``, the same candidates for every estimator), then
 ``slicecli localize --retrieval --topk K --rotation-noise 45 --seed 0`` per estimator; both are
-cached in the city's folder, or with ``--work W`` in ``W/<root name>_<city>/`` (``ret{K}.csv``,
+cached in the city's folder, or with ``--work W`` in ``W/<root name>_<city>/`` (roots of the same
+name get their parents' names in front, see ``city_labels``; ``ret{K}.csv``,
 ``loc{K}_{name}.csv``; localize resumes its journal). Metrics per city and estimator (``benchmarks/nfa_evidence.py``'s definitions, the
 report's own ``confusion`` and ``accuracy_row``; lg NFA < 0):
 
@@ -84,10 +85,32 @@ def run(cmd, log: Path):
         raise SystemExit(f"failed (rc {r.returncode}), see {log}: {' '.join(map(str, cmd))}")
 
 
-def city_runs(root: Path, city: str, estimators, a) -> dict:
-    """The city's retrieval and one localization per estimator (cached); {name: LOC.csv}."""
+def city_labels(specs) -> list:
+    """One distinct label per ``(root, city)``: ``<root name>/<city>``, with as many of the root's
+    parent folders in front as it takes to tell two roots of the same name apart (``a/data/SynthC``,
+    ``b/data/SynthC``); the same city given twice is an error. The labels name the table's rows and,
+    with ``--work``, the cached runs' folders, so two cities must never share one."""
+    specs = [(Path(r), c) for r, c in specs]
+    full = [(r.resolve(), c) for r, c in specs]
+    if len(set(full)) < len(full):
+        dup = next(x for x in full if full.count(x) > 1)
+        raise SystemExit(f"city {dup[0]}:{dup[1]} given twice")
+    depth = [1] * len(full)
+    while True:
+        labels = ["/".join(r.parts[-d:] + (c,)) for (r, c), d in zip(full, depth)]
+        clash = [i for i, x in enumerate(labels) if labels.count(x) > 1]
+        if not clash:
+            return labels
+        for i in clash:  # only the namesakes grow: the others keep their short labels
+            depth[i] += 1
+
+
+def city_runs(root: Path, city: str, estimators, a, label: str | None = None) -> dict:
+    """The city's retrieval and one localization per estimator (cached; with ``--work`` in the
+    folder named by ``label``, default ``<root name>/<city>``); {name: LOC.csv}."""
     split = a.split
-    work = root if a.work is None else Path(a.work) / f"{root.name}_{city}"
+    label = label or f"{root.name}/{city}"
+    work = root if a.work is None else Path(a.work) / label.replace("/", "_")
     work.mkdir(parents=True, exist_ok=True)
     ret = work / f"ret{a.topk}.csv"
     log = work / "estimator_cities.log"
@@ -176,10 +199,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
     estimators = [parse_estimator(s) for s in a.estimator]
     results, groups = {}, {}
-    for spec in a.city:
-        root, city = parse_city(spec)
-        locs = city_runs(root, city, estimators, a)
-        key = f"{root.name}/{city}"
+    specs = [parse_city(spec) for spec in a.city]
+    for (root, city), key in zip(specs, city_labels(specs)):
+        locs = city_runs(root, city, estimators, a, key)
         results[key] = {n: metrics(p, None if a.no_quarter else a.quarter_margin_m) for n, p in locs.items()}
         d = difficulty(root, city)
         if d:

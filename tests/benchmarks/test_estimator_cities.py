@@ -55,6 +55,17 @@ def _check(results: dict, text: str, names, groups=None, quarter=False):
         assert float(worst) == pytest.approx(float(f"{np.nanmin(vals):.1f}")), "worst positives: the lowest city"
 
 
+def test_cities_under_roots_of_the_same_name_keep_their_own_rows_and_runs(tmp_path):
+    """Two roots named ``data`` (as `slicecli synth --out f7921/data` writes them) must not share a
+    row or a cached run folder: their labels take the parents' names; a third root keeps its short
+    label; the same city given twice is refused."""
+    specs = [(tmp_path / "a" / "data", "SynthC"), (tmp_path / "b" / "data", "SynthC"), (tmp_path / "x", "SynthC")]
+    assert ec.city_labels(specs) == ["a/data/SynthC", "b/data/SynthC", "x/SynthC"]
+    assert ec.city_labels(specs[2:]) == ["x/SynthC"], "a root without a namesake keeps <root name>/<city>"
+    with pytest.raises(SystemExit, match="given twice"):
+        ec.city_labels([specs[0], (tmp_path / "a" / "b" / ".." / "data", "SynthC")])
+
+
 def test_two_sample_cities_two_estimators(tmp_path):
     pytest.importorskip("torch")
     out = tmp_path / "r.json"

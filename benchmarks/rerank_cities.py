@@ -69,6 +69,9 @@ def main(argv=None):
     ap.add_argument("--without", nargs="*", default=[], metavar="FEATURE",
                     help="features left out of both calibrations (calibrate --rerank --without): an ablation")
     a = ap.parse_args(argv)
+    names = [d.name for d in a.test]
+    if len(set(names)) < len(names):  # each test city's report folder and row are named by it
+        sys.exit(f"test folders must have distinct names (got {' '.join(names)})")
     a.out.mkdir(parents=True, exist_ok=True)
     k = a.k
     locs = [x for d in a.calib for x in ("--loc", d / f"loc{k}.csv")]

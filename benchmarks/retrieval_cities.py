@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmark, run from any folder
-from estimator_cities import SLICECLI, parse_city  # noqa: E402
+from estimator_cities import SLICECLI, city_labels, parse_city  # noqa: E402
 
 METRICS = ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
 
@@ -77,9 +77,10 @@ def city_facts(root: Path, city: str) -> dict:
     return {k: m.get(k, "-") for k in ("preset", "difficulty", "seed")}
 
 
-def run_one(root, city, name, weights, a, work: Path, extra=()) -> dict:
-    """The metrics of one ``slicecli retrieve`` (cached) plus its wall time ``seconds``."""
-    out = work / f"{root.name}_{city}_{name}.csv"
+def run_one(root, city, name, weights, a, work: Path, extra=(), label: str | None = None) -> dict:
+    """The metrics of one ``slicecli retrieve`` (cached, named by ``label``: the city's distinct
+    label, :func:`estimator_cities.city_labels`) plus its wall time ``seconds``."""
+    out = work / f"{(label or f'{root.name}/{city}').replace('/', '_')}_{name}.csv"
     mfile = out.with_suffix(".metrics.json")
     tfile = out.with_suffix(".seconds")
     if a.fresh or not (mfile.exists() and tfile.exists()):
@@ -135,13 +136,13 @@ def main(argv=None) -> dict:
     rows = []
     print("| city | preset | difficulty | queries x tiles | encoder | R@1 | R@5 | R@10 | R@1% | hit rate | s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for spec in a.city:
-        root, city = parse_city(spec)
+    specs = [parse_city(spec) for spec in a.city]
+    for (root, city), label in zip(specs, city_labels(specs)):
         facts = city_facts(root, city)
         work = Path(a.work) if a.work else root
         work.mkdir(parents=True, exist_ok=True)
         for name, weights, extra in encoders:
-            m = run_one(root, city, name, weights, a, work, extra)
+            m = run_one(root, city, name, weights, a, work, extra, label)
             rows.append({"root": str(root), "city": city, "encoder": name, **facts, **m})
             print(f"| {city} ({root.name}) | {facts['preset']} | {facts['difficulty']} | {m['queries']} x {m['tiles']} | "
                   f"{name} | " + " | ".join(f"{m[k]:.2f}" for k in METRICS) + f" | {m['seconds']:.1f} |", flush=True)

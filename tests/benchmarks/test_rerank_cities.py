@@ -33,3 +33,16 @@ def test_pooled_rows_are_the_selections_of_all_cities_together(tmp_path):
     assert m["ECE"] == pytest.approx((0.15 + 0.45 + 0.85 + 0.1) / 5, abs=1e-12) == ece(p, y)
     assert (m["ECE_chance"], m["ECE_p"]) == ece_chance(p, y) and m["Brier"] == brier(p, y)
     assert rows["N"]["SR@1"] == pytest.approx(60.0) and rows["N"]["accepted %"] == 100.0
+
+
+def test_test_folders_of_the_same_name_are_refused_before_anything_runs(tmp_path):
+    """Each test city's report folder and table row are named by its folder: two test folders
+    named alike (a/f1, b/f1) would overwrite one report with the other, so they are refused
+    before any calibration runs or anything is written."""
+    (tmp_path / "a" / "f1").mkdir(parents=True)
+    (tmp_path / "b" / "f1").mkdir(parents=True)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit, match="distinct names"):
+        rc.main(["--calib", str(tmp_path / "a"), "--test", str(tmp_path / "a" / "f1"), str(tmp_path / "b" / "f1"),
+                 "--out", str(out)])
+    assert not out.exists()

@@ -47,7 +47,7 @@ DATASET_KEYS = {"root", "city", "split", "layout"}
 RANDOM_KEYS = {"enabled", "seed"}
 REPORT_KEYS = {"tau", "gps_radius_m", "html", "gallery_max"}
 SWEEP_KEYS = {"slices"}
-RERANK_KEYS = {"seed", "seeds", "radius_m", "target_precision", "delta", "form"}
+RERANK_KEYS = {"seed", "seeds", "radius_m", "target_precision", "delta", "form", "without"}
 # [execution] key (an ExecConf field) -> the stage setting it sets (slicecli.execution: where
 # retrieval's encoding and image localization run); none of them changes a result, so none is
 # part of a stage's name
@@ -390,6 +390,12 @@ class Runner:
             check_form(rr.get("form", FORMS[0]))
         except ValueError as exc:
             raise SlicecliError(str(exc)) from None
+        from slicecli.rerank.features import MODEL_FEATURES
+
+        without = rr.get("without", [])
+        if not isinstance(without, list) or any(f not in MODEL_FEATURES for f in without):
+            raise SlicecliError(f"without: expected a list of the re-ranker's features ({', '.join(MODEL_FEATURES)}), "
+                                f"got {without!r}")
 
     def _rerank_seeds(self) -> list:
         """[rerank]'s calibration cities: ``seed = S`` or ``seeds = [S1, ...]`` (distinct ints)."""
@@ -526,7 +532,7 @@ class Runner:
 
         # the form always: a model cached before listwise became the default is another stage
         opts = {**{k: rr[k] for k in ("radius_m", "target_precision", "delta") if k in rr},
-                "form": rr.get("form", FORMS[0])}
+                "form": rr.get("form", FORMS[0]), **({"without": list(rr["without"])} if rr.get("without") else {})}
         files = file_digests([str(p) for pair in zip(locs, rets) for p in pair])
         # the features' version too: a model cached on older definitions would be refused by
         # localize ("recalibrate"), so it is another stage, fitted anew

@@ -451,10 +451,19 @@ def test_rerank_seeds_calibrate_on_several_cities(tmp_path, capsys, monkeypatch)
     assert got["kw"]["form"] == "listwise", "the default form, always in the stage's settings (and so its name)"
     assert fits[1]["locs"] == got["locs"] and "retrieval" not in fits[1]["kw"] and fits[1]["kw"]["delta"] == 0.05
     assert calls.count("retrieve") == 3 and calls.count("localize") == 4  # 2 calibration cities + the study's
+    assert "without" not in got["kw"], "no [rerank] without: every feature, and the stage's name as before"
+    # without = [...]: the ablation reaches both fits, and it is another stage (another model file)
+    code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", *sets,
+                           "--set", 'rerank.without=["quarter_support"]')
+    assert code == 0, err
+    assert [f["kw"].get("without") for f in fits[2:]] == [["quarter_support"]] * 2, fits[2:]
+    assert len({p.name for p in (tmp_path / "s").glob("rerank-*.json") if ".stage" not in p.name}) == 4
     for rerank, words in (({"seeds": [7, 7]}, "distinct ints"), ({"seeds": [0, 7]}, "tested city's"),
                           ({"seed": 3, "seeds": [7]}, "one of them"), ({"seeds": []}, "distinct ints"),
                           ({"seeds": [7], "delta": 1.5}, "delta must be in"),
-                          ({"seeds": [7], "form": "softmax"}, "form must be one of listwise, logistic")):
+                          ({"seeds": [7], "form": "softmax"}, "form must be one of listwise, logistic"),
+                          ({"seeds": [7], "without": ["quarter_suport"]}, "without: expected a list of the re-ranker"),
+                          ({"seeds": [7], "without": "support"}, "without: expected a list")):
         r = load(RECIPES / "synth-city.toml")
         r["rerank"] = rerank
         with pytest.raises(SlicecliError, match=words):

@@ -392,10 +392,9 @@ class Runner:
             raise SlicecliError(str(exc)) from None
         from slicecli.rerank.features import MODEL_FEATURES
 
-        without = rr.get("without", [])
-        if not isinstance(without, list) or any(f not in MODEL_FEATURES for f in without):
+        if not isinstance(w := rr.get("without", []), list) or any(f not in MODEL_FEATURES for f in w):
             raise SlicecliError(f"without: expected a list of the re-ranker's features ({', '.join(MODEL_FEATURES)}), "
-                                f"got {without!r}")
+                                f"got {w!r}")
 
     def _rerank_seeds(self) -> list:
         """[rerank]'s calibration cities: ``seed = S`` or ``seeds = [S1, ...]`` (distinct ints)."""
@@ -534,8 +533,7 @@ class Runner:
         opts = {**{k: rr[k] for k in ("radius_m", "target_precision", "delta") if k in rr},
                 "form": rr.get("form", FORMS[0]), **({"without": list(rr["without"])} if rr.get("without") else {})}
         files = file_digests([str(p) for pair in zip(locs, rets) for p in pair])
-        # the features' version too: a model cached on older definitions would be refused by
-        # localize ("recalibrate"), so it is another stage, fitted anew
+        # and the features' version: a model of older definitions (refused by localize) is another stage
         settings = ({"loc": str(locs[0]), "retrieval": str(rets[0]), "files": files, **opts} if len(locs) == 1 else
                     {"loc": [str(p) for p in locs], "retrieval": [str(p) for p in rets], "files": files, **opts})
         settings["features_version"] = FEATURES_VERSION

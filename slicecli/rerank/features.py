@@ -102,9 +102,6 @@ SINGLE_DIST_CAP_M = 200.0
 #: 4: off_centre (issue 31: semi-positives kept at rank 1); 5: quarter_support (issue 31).
 FEATURES_VERSION = 5
 
-#: Half the side of a tile's central square, tile units (VIGOR's positive square, SPEC 5.1).
-CENTRAL_HALF = CENTRAL_QUARTER_HALF
-
 
 def padded(query_id, rank):
     """Group rows by query: ``(q, pos, order)`` with ``q`` the query index of each row (order of
@@ -155,7 +152,7 @@ def off_centre(x, y, tile_size):
     """1.0 where the estimate ``(x, y)`` (px) lies outside the central quarter of its
     ``tile_size``-px tile (``max(|x - S/2|, |y - S/2|) > S/4``), else 0.0; NaN stays NaN."""
     d = square_distance(x, y, tile_size)
-    return np.where(np.isnan(d), np.nan, (d > CENTRAL_HALF * np.asarray(tile_size, float)).astype(float))
+    return np.where(np.isnan(d), np.nan, (d > CENTRAL_QUARTER_HALF * np.asarray(tile_size, float)).astype(float))
 
 
 def quarter_support(x, y, east, north, accepted, valid, tile_size, mpp):
@@ -172,7 +169,7 @@ def quarter_support(x, y, east, north, accepted, valid, tile_size, mpp):
     with np.errstate(invalid="ignore"):
         xi = np.asarray(x, float)[:, :, None] + (east[:, None, :] - east[:, :, None]) / m
         yi = np.asarray(y, float)[:, :, None] - (north[:, None, :] - north[:, :, None]) / m
-        inside = square_distance(xi, yi, S) <= CENTRAL_HALF * S
+        inside = square_distance(xi, yi, S) <= CENTRAL_QUARTER_HALF * S
     other = (valid & accepted)[:, None, :] & ~np.eye(K, dtype=bool)[None]
     count = (inside & other).sum(axis=2).astype(float)
     return np.where(np.isnan(m[:, :, 0]), np.nan, count)

@@ -46,7 +46,7 @@ METRICS = ("R@1", "R@5", "R@10", "R@1%", "hit_rate")
 #: Retrieve settings an ``--encoder`` spec may add after its weights (``,KEY=VALUE``): these
 #: as ``slicecli retrieve`` flags, ENCODER_OPTS as ``--encoder-opt KEY=VALUE``.
 RETRIEVE_FLAGS = {"neighbour_weight": "--neighbour-weight", "neighbour_top": "--neighbour-top"}
-ENCODER_OPTS = ("tta",)
+ENCODER_OPTS = ("tta", "feature_rolls")
 
 
 def parse_encoder(spec: str):

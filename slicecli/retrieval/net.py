@@ -282,7 +282,7 @@ class RetrievalNet(nn.Module):
 
     def polar(self, x):
         """(B, 3, T, T) tiles -> (B, 3, H, W) polar images (:func:`polar_grid`)."""
-        g = self.polar_grid.expand(len(x), -1, -1, -1)
+        g = self.polar_grid.expand(x.shape[0], -1, -1, -1)  # x.shape, not len(x): the ONNX trace keeps the batch symbolic
         return torch.nn.functional.grid_sample(x, g, mode="bilinear", padding_mode="border", align_corners=False)
 
     def forward(self, x, view: str = "pano"):
@@ -294,19 +294,40 @@ class RetrievalNet(nn.Module):
         f = f.flatten(1) if self.conf.pool == "flatten" else f.mean(dim=(2, 3))
         return torch.nn.functional.normalize(self.head(f), dim=-1)
 
+    def rolled(self, x, view: str, rolls: int):
+        """(B, 3, H, W) images -> (rolls, B, dim) unit embeddings: the head applied to the final
+        (C, h, w) map rolled right by j * w / rolls columns, j = 0 .. rolls - 1 (j = 0: ``forward``).
+        On a ``tile_polar`` + ``flatten`` net, whose columns are azimuth sectors of both views, a roll
+        by a quarter of the width is the trainer's quarter-turn pair seen after the backbone: one
+        backbone pass, ``rolls`` heads. It differs from encoding the turned image near the roll's
+        seams (the convolutions pad with zeros, not around the circle)."""
+        if not (self.conf.tile_polar and self.conf.pool == "flatten"):
+            raise ValueError("feature rolls need a tile_polar net with pool = flatten (polar-tiny)")
+        if view == "tile":
+            x = self.polar(x)
+        f = self._features(x, view)
+        w = int(f.shape[3])
+        if rolls < 1 or w % rolls:
+            raise ValueError(f"feature rolls must divide the final map's width {w}, got {rolls}")
+        return torch.stack([torch.nn.functional.normalize(self.head(torch.roll(f, j * (w // rolls), dims=3).flatten(1)),
+                                                          dim=-1) for j in range(rolls)])
+
 
 class RetrievalView(nn.Module):
-    """One view's embedding, ``forward(x) = net(x, view)``: what the ONNX export of the learned
-    encoder's ``mode=onnx`` traces (the batch symbolic)."""
+    """One view's embedding, ``forward(x) = net(x, view)`` (or its ``rolls`` feature rolls): what
+    the ONNX export of the learned encoder's ``mode=onnx`` traces (the batch symbolic)."""
 
     inputs, outputs = ("images",), ("embeddings",)
     dynamic_axes = {"images": {0: "batch"}, "embeddings": {0: "batch"}}
 
-    def __init__(self, net: RetrievalNet, view: str):
+    def __init__(self, net: RetrievalNet, view: str, rolls: int = 1):
         super().__init__()
-        self.net, self.view = net, view
+        self.net, self.view, self.rolls = net, view, int(rolls)
 
     def forward(self, x):
+        """(B, dim) embeddings, or (B, rolls, dim) with ``rolls`` > 1 (:meth:`RetrievalNet.rolled`)."""
+        if self.rolls > 1:
+            return self.net.rolled(x, self.view, self.rolls).transpose(0, 1)
         return self.net(x, self.view)
 
     def example(self):

@@ -185,3 +185,36 @@ def test_an_empty_weights_setting_means_none():
                    ['retrieve.encoder="polar"', 'retrieve.weights=""'])
     conf = RetrieveConf.from_dict(r["retrieve"])
     assert conf.encoder == "polar" and conf.weights is None
+
+
+def test_rolled_heads_read_the_final_map_rolled_right_by_a_share_of_its_width():
+    """rolled(x, view, R)[j] is the head on the final (C, h, w) map rolled right by j * w / R
+    columns: with a head whose output d reads channel d at row 0, column 0, look j reads column
+    -j * w / R (mod w) of the map forward() sees; look 0 is forward() itself. A roll the other way,
+    a roll of rows or a look order that is not j's would read another column."""
+    m = _model()
+    rng = np.random.default_rng(1)
+    x = {"pano": imagenet_tensor(rng.integers(0, 255, (3, 16, 64, 3), dtype=np.uint8)),
+         "tile": imagenet_tensor(rng.integers(0, 255, (3, 32, 32, 3), dtype=np.uint8))}
+    with torch.no_grad():
+        for view in ("pano", "tile"):
+            assert torch.allclose(m.rolled(x[view], view, 4)[0], m(x[view], view), atol=1e-6)
+        C, h, w = 16, 2, 8
+        m.head.weight.zero_()
+        m.head.bias.zero_()
+        for d in range(16):
+            m.head.weight[d, d * h * w] = 1.0  # channel d, row 0, column 0 (flattened C, h, w)
+        for view, feed in (("pano", x["pano"]), ("tile", m.polar(x["tile"]))):
+            f = m._features(feed, view)
+            assert tuple(f.shape[1:]) == (C, h, w)
+            for R in (1, 2, 4):
+                got = m.rolled(x[view], view, R)
+                assert got.shape == (R, 3, 16)
+                for j in range(R):
+                    want = torch.nn.functional.normalize(f[:, :, 0, (-j * (w // R)) % w], dim=-1)
+                    assert torch.allclose(got[j], want, atol=1e-6), (view, R, j)
+    with pytest.raises(ValueError, match="divide"):
+        m.rolled(x["pano"], "pano", 3)
+    with pytest.raises(ValueError, match="tile_polar"):
+        torch.manual_seed(0)
+        net.make_model(net.make_conf("tiny")).rolled(x["pano"], "pano", 2)

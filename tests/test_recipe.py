@@ -76,13 +76,15 @@ def test_a_run_without_single_shot_still_reports(tmp_path, capsys):
 
 
 def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
-    """recipes/synth-city-learned.toml's models (retrieval, slice-pose estimator), run through the
-    whole chain on the bundled sample (its own city takes 10 min to generate)."""
+    """recipes/synth-city-learned.toml's models (retrieval with the recipe's test-time looks,
+    slice-pose estimator), run through the whole chain on the bundled sample (its own city takes
+    10 min to generate)."""
     pytest.importorskip("torch")
     r = load(RECIPES / "synth-city-learned.toml")
     est = r["localize"]["estimator_conf"]
     # a recipe's weights: a path relative to it, or a shipped model's name
     from slicecli.models import resolve_weights
+    from slicecli.retrieval.encoders.learned import tta_views
 
     models = [Path(resolve_weights(r["retrieve"]["weights"], RECIPES)), Path(resolve_weights(est["weights"], RECIPES))]
     assert all(p.is_file() for p in models), models
@@ -91,6 +93,7 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
     # top-1 and no random references: the models' path through the chain is under test, not more pairs
     code, _, err = run_cli(capsys, "run", RECIPES / "sample.toml", "--out", tmp_path / "s", "--no-print-report",
                            "--set", 'retrieve.encoder="learned"', "--set", f"retrieve.weights={quoted[0]}",
+                           "--set", f'retrieve.encoder_opts={{tta="{r["retrieve"]["encoder_opts"]["tta"]}"}}',
                            "--set", "retrieve.topk=1", "--set", "localize.topk=1", "--set", "random.enabled=false",
                            "--set", f'localize.estimator="{r["localize"]["estimator"]}"',
                            "--set", f"localize.estimator_conf={{weights={quoted[1]}, threads=1}}")
@@ -98,6 +101,8 @@ def test_the_learned_study_runs_with_the_shipped_models(tmp_path, capsys):
     acc = next((tmp_path / "s").glob("report-*/accuracy.csv")).read_text()
     assert "Slice-Loc," in acc and "single-shot," in acc  # bev-net's single shot: the whole panorama as one template
     assert next((tmp_path / "s").glob("retrieve-learned-*.csv")).exists()
+    fp = json.loads(next((tmp_path / "s").glob("retrieve-learned-*.metrics.json")).read_text())["fingerprint"]
+    assert fp.count(":tta-") == len(tta_views(r["retrieve"]["encoder_opts"]["tta"])) > 0, fp  # the recipe's looks
     # a name resolves to the model's file, whose digest names the stage (a replaced model reruns it)
     rec = json.loads(next((tmp_path / "s").glob("loc-bev-net-*-retrieved-*.csv.stage.json")).read_text())
     assert str(models[1]) in rec["settings"]["settings"]["files"], rec["settings"]["settings"].get("files")

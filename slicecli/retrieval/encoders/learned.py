@@ -174,10 +174,12 @@ class LearnedEncoder(Encoder):
         with progress_bar(desc, len(paths), self.progress) as adv, torch.no_grad():
             for a in range(0, len(paths), self.batch_size):
                 chunk = paths[a:a + self.batch_size]
-                imgs = [read_rgb(p) for p in chunk]
-                for v, name in enumerate(views):  # each view transforms the image, then resizes it as the trainer did
+                # resized once, as the trainer's load_images; each view then transforms the network-size
+                # image, as augment_pair does (and a look costs a pass, not another full-size resize)
+                imgs = [resize_rgb(read_rgb(p), size) for p in chunk]
+                for v, name in enumerate(views):
                     look = TTA_VIEWS[name][view] if name else None
-                    x = imagenet_tensor(np.stack([resize_rgb(np.ascontiguousarray(look(im)) if look else im, size)
+                    x = imagenet_tensor(np.stack([np.ascontiguousarray(look(im)) if look else im
                                                   for im in imgs])).to(self.device)
                     if self.graphs:
                         emb = self.graphs[view](x)[0].numpy()

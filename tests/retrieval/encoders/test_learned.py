@@ -52,10 +52,11 @@ def test_tta_rows_are_the_plain_and_each_views_embedding_side_by_side(tmp_path, 
     """tta: each row is [e(image), e(view 1 of it), ...] / sqrt(V), views in TTA_VIEWS order
     whatever the order named: unit norm, V times the dim, dot products the mean of the V
     cosines. Each block is checked against the plain encoder on a transformed copy written to
-    disk (PNG: lossless; the transforms by cv2, not by the encoder's code), so a swapped block, a
-    mirror of the wrong axis, a rotation that is not the trainer's pair (the tile turned k * 90 deg
-    clockwise, the panorama rolled right by k quarters of its width, a mirror applied first) or a
-    missing normalisation fails."""
+    disk (PNG: lossless; the transforms by cv2, not by the encoder's code), resized to the
+    network's size first as the trainer's load_images does before augment_pair, so a swapped
+    block, a mirror of the wrong axis, a rotation that is not the trainer's pair (the tile turned
+    k * 90 deg clockwise, the panorama rolled right by k quarters of its width, a mirror applied
+    first) or a missing normalisation fails."""
     import cv2
 
     panos = sorted((CITY / "panorama").glob("*.jpg"))[:3]
@@ -66,7 +67,8 @@ def test_tta_rows_are_the_plain_and_each_views_embedding_side_by_side(tmp_path, 
     assert enc.tta == views and enc.dim == V * plain.dim and enc.fingerprint() != plain.fingerprint()
 
     def transformed(p, view, kind):
-        im = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        size = plain.conf.pano_size if kind == "pano" else (plain.conf.tile_size,) * 2
+        im = cv2.resize(cv2.imread(str(p), cv2.IMREAD_COLOR), (size[1], size[0]), interpolation=cv2.INTER_AREA)
         if view.startswith("flip"):
             im = cv2.flip(im, 1)  # left-right
         k = {"rot90": 1, "rot180": 2, "rot270": 3}.get(view.split("-")[-1], 0)

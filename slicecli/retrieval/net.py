@@ -285,14 +285,21 @@ class RetrievalNet(nn.Module):
         g = self.polar_grid.expand(x.shape[0], -1, -1, -1)  # x.shape, not len(x): the ONNX trace keeps the batch symbolic
         return torch.nn.functional.grid_sample(x, g, mode="bilinear", padding_mode="border", align_corners=False)
 
-    def forward(self, x, view: str = "pano"):
+    def _final_map(self, x, view):
+        """(B, 3, H, W) images of ``view`` -> the final (B, C, h, w) feature map (tiles polar-resampled first)."""
         if view not in ("pano", "tile"):
             raise ValueError(f"view must be pano or tile, got {view!r}")
         if view == "tile" and self.conf.tile_polar:
             x = self.polar(x)
-        f = self._features(x, view)
+        return self._features(x, view)
+
+    def _embed(self, f):
+        """(B, C, h, w) final maps -> (B, dim) unit embeddings (the head)."""
         f = f.flatten(1) if self.conf.pool == "flatten" else f.mean(dim=(2, 3))
         return torch.nn.functional.normalize(self.head(f), dim=-1)
+
+    def forward(self, x, view: str = "pano"):
+        return self._embed(self._final_map(x, view))
 
     def rolled(self, x, view: str, rolls: int):
         """(B, 3, H, W) images -> (rolls, B, dim) unit embeddings: the head applied to the final
@@ -303,14 +310,11 @@ class RetrievalNet(nn.Module):
         seams (the convolutions pad with zeros, not around the circle)."""
         if not (self.conf.tile_polar and self.conf.pool == "flatten"):
             raise ValueError("feature rolls need a tile_polar net with pool = flatten (polar-tiny)")
-        if view == "tile":
-            x = self.polar(x)
-        f = self._features(x, view)
+        f = self._final_map(x, view)
         w = int(f.shape[3])
         if rolls < 1 or w % rolls:
             raise ValueError(f"feature rolls must divide the final map's width {w}, got {rolls}")
-        return torch.stack([torch.nn.functional.normalize(self.head(torch.roll(f, j * (w // rolls), dims=3).flatten(1)),
-                                                          dim=-1) for j in range(rolls)])
+        return torch.stack([self._embed(torch.roll(f, j * (w // rolls), dims=3)) for j in range(rolls)])
 
 
 class RetrievalView(nn.Module):

@@ -46,17 +46,19 @@ class LearnedSettings:
 def _view(k: int, flip: bool) -> dict:
     """The trainer's pair transform (retrieval.train.augment_pair) as a test-time view: mirrored
     first if ``flip`` (panorama columns u -> W-1-u, tile x -> T-1-x), then turned by k * 90 deg
-    clockwise (tile ``rot90(k=-k)``, panorama rolled right by k * W/4 columns)."""
-    def pano(im):
-        if k % 2 and im.shape[1] % 4:  # a quarter turn must be a whole number of columns, as in training
+    clockwise (tile ``rot90(k=-k)``, panorama rolled right by k * W/4 columns). Each map takes an
+    array and its row and column axes (``h``, ``w``): (H, W, 3) images (0, 1) or (B, H, W, C)
+    batches (1, 2), whose pixels it only moves."""
+    def pano(a, h=0, w=1):
+        if k % 2 and a.shape[w] % 4:  # a quarter turn must be a whole number of columns, as in training
             raise SlicecliError(f"learned encoder: tta rot90 / rot270 need a panorama width divisible by 4, "
-                                f"got {im.shape[1]}")
-        im = im[:, ::-1] if flip else im
-        return np.roll(im, k * im.shape[1] // 4, axis=1) if k else im
+                                f"got {a.shape[w]}")
+        a = np.flip(a, axis=w) if flip else a
+        return np.roll(a, k * a.shape[w] // 4, axis=w) if k else a
 
-    def tile(im):
-        im = im[:, ::-1] if flip else im
-        return np.rot90(im, k=-k) if k else im
+    def tile(a, h=0, w=1):
+        a = np.flip(a, axis=w) if flip else a
+        return np.rot90(a, k=-k, axes=(h, w)) if k else a
 
     return {"pano": pano, "tile": tile}
 
@@ -176,11 +178,13 @@ class LearnedEncoder(Encoder):
                 chunk = paths[a:a + self.batch_size]
                 # resized once, as the trainer's load_images; each view then transforms the network-size
                 # image, as augment_pair does (and a look costs a pass, not another full-size resize)
-                imgs = [resize_rgb(read_rgb(p), size) for p in chunk]
+                x0 = imagenet_tensor(np.stack([resize_rgb(read_rgb(p), size) for p in chunk]))
+                hwc = x0.permute(0, 2, 3, 1).numpy()  # the pixels in imagenet_tensor's own memory order
                 for v, name in enumerate(views):
-                    look = TTA_VIEWS[name][view] if name else None
-                    x = imagenet_tensor(np.stack([np.ascontiguousarray(look(im)) if look else im
-                                                  for im in imgs])).to(self.device)
+                    # a view only moves pixels, so it commutes with the per-pixel normalisation (done once);
+                    # laid out as imagenet_tensor lays it out, so the network sees the same strides
+                    x = (torch.from_numpy(np.ascontiguousarray(TTA_VIEWS[name][view](hwc, 1, 2))).permute(0, 3, 1, 2)
+                         if name else x0).to(self.device)
                     if self.graphs:
                         emb = self.graphs[view](x)[0].numpy()
                         emb = emb.transpose(1, 0, 2) if R > 1 else emb[None]
